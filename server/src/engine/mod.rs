@@ -1,0 +1,11 @@
+//! The calibration engine: pure mathematics, no I/O.
+//!
+//! Pipeline (paper, Figure 4): rotate each sensor's raw signal onto the trunk
+//! axes ([`rotation`], [`fit`]), convert to pitch and roll ([`inclination`]),
+//! fuse the sensors ([`fusion`]); score with [`metrics`]; [`simulate`] makes
+//! synthetic recipients with known truth.
+
+pub mod inclination;
+pub mod rotation;
+pub mod session;
+pub mod units;
