@@ -1,1 +1,220 @@
-fn main(){}
+//! The `trunkcal` command line.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use trunkcal::local;
+use trunkcal_server::engine::calibration::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method};
+use trunkcal_server::engine::fit::Solver;
+use trunkcal_server::engine::replicate::{ReplicateOptions, summarise};
+use trunkcal_server::engine::session::TrialSet;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "trunkcal",
+    version,
+    about = "Trunk pitch and roll from randomly oriented accelerometers"
+)]
+struct Cli {
+    /// Show error causes in full.
+    #[arg(long, global = true)]
+    verbose: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run the calibration engine on local CSV files (no server).
+    #[command(subcommand)]
+    Local(LocalCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum LocalCommand {
+    /// Simulate a recipient: DIR/mocap.csv, DIR/goniometer.csv, DIR/truth.json.
+    Simulate {
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_t = 6)]
+        sensors: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Calibrate from a session CSV and write the calibration document.
+    Fit(FitArgs),
+    /// Score a calibration on a session CSV.
+    Evaluate {
+        #[arg(long)]
+        calibration: PathBuf,
+        #[arg(long)]
+        test: PathBuf,
+        /// Test trials, e.g. 5-9 (default: the second half of the file's trials).
+        #[arg(long)]
+        trials: Option<String>,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Regenerate the paper's Tables 2 and 3 on simulated recipients.
+    Replicate {
+        #[arg(long, default_value_t = 6)]
+        subjects: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// MultiStart starts of the paper solver.
+        #[arg(long, default_value_t = Solver::DEFAULT_STARTS)]
+        starts: usize,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum MethodArg {
+    Mocap,
+    Goniometer,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum SolverArg {
+    Exact,
+    Paper,
+}
+
+#[derive(Args, Debug)]
+struct FitArgs {
+    #[arg(long)]
+    train: PathBuf,
+    #[arg(long, value_enum)]
+    method: MethodArg,
+    /// Training trials, e.g. 0-4 (mocap default: the first half; goniometer: all holds).
+    #[arg(long)]
+    trials: Option<String>,
+    #[arg(long, value_enum, default_value = "exact")]
+    solver: SolverArg,
+    /// MultiStart starts (paper solver).
+    #[arg(long, default_value_t = Solver::DEFAULT_STARTS)]
+    starts: usize,
+    /// Seed of the paper solver's random starts.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Goniometer: seconds of each hold used for training.
+    #[arg(long, default_value_t = DEFAULT_HOLD_SECONDS)]
+    hold_seconds: f64,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn parse_trials(s: Option<&str>) -> Result<Option<TrialSet>> {
+    s.map(|s| TrialSet::parse(s).context("--trials"))
+        .transpose()
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Local(cmd) => match cmd {
+            LocalCommand::Simulate { seed, sensors, out } => {
+                for path in local::simulate_to_dir(seed, sensors, &out)? {
+                    println!("wrote {}", path.display());
+                }
+            }
+            LocalCommand::Fit(a) => {
+                if a.starts == 0 {
+                    bail!("--starts must be at least 1");
+                }
+                let opts = CalibrationOptions {
+                    method: match a.method {
+                        MethodArg::Mocap => Method::Mocap,
+                        MethodArg::Goniometer => Method::Goniometer,
+                    },
+                    solver: match a.solver {
+                        SolverArg::Exact => Solver::Exact,
+                        SolverArg::Paper => Solver::Paper {
+                            starts: a.starts,
+                            seed: a.seed,
+                        },
+                    },
+                    trials: parse_trials(a.trials.as_deref())?,
+                    hold_seconds: a.hold_seconds,
+                    created_at: humantime::format_rfc3339_seconds(std::time::SystemTime::now())
+                        .to_string(),
+                    ..CalibrationOptions::default()
+                };
+                let cal = local::fit_file(&a.train, &opts, &a.out)?;
+                for w in &cal.warnings {
+                    eprintln!("warning: {w}");
+                }
+                print!("{}", local::calibration_summary(&cal));
+                println!("wrote {}", a.out.display());
+            }
+            LocalCommand::Evaluate {
+                calibration,
+                test,
+                trials,
+                json,
+            } => {
+                let trials = parse_trials(trials.as_deref())?;
+                let e = local::evaluate_file(&calibration, &test, trials.as_ref())?;
+                if json {
+                    println!("{}", serde_json::to_string(&e)?);
+                } else {
+                    print!("{}", local::evaluation_table(&e));
+                }
+            }
+            LocalCommand::Replicate {
+                subjects,
+                seed,
+                starts,
+                json,
+            } => {
+                if starts == 0 || subjects == 0 {
+                    bail!("--subjects and --starts must be at least 1");
+                }
+                let opts = ReplicateOptions {
+                    subjects,
+                    seed,
+                    starts,
+                };
+                let runs = local::replicate(&opts, |r| {
+                    eprintln!(
+                        "subject {} of {subjects}: {} calibration, {} solver done",
+                        r.subject + 1,
+                        r.method.name(),
+                        r.solver
+                    )
+                })?;
+                let summary = summarise(&runs);
+                if json {
+                    println!(
+                        "{}",
+                        serde_json::to_string(
+                            &serde_json::json!({"runs": runs, "summary": summary})
+                        )?
+                    );
+                } else {
+                    print!("{}", local::replication_tables(&runs, &summary));
+                }
+            }
+        },
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let verbose = cli.verbose;
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            if verbose {
+                eprintln!("error: {e:?}");
+            } else {
+                eprintln!("error: {e:#}");
+            }
+            ExitCode::FAILURE
+        }
+    }
+}

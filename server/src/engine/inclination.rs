@@ -31,7 +31,7 @@ impl Inclination {
 /// Eq. (7): `pitch = atan2(−a_x, √(a_y² + a_z²))`, positive in flexion.
 #[inline]
 pub fn pitch_of(a: &Vector3<f64>) -> f64 {
-    (-a.x).atan2(a.y.hypot(a.z))
+    (-a.x).atan2((a.y * a.y + a.z * a.z).sqrt())
 }
 
 /// Eq. (6): `roll = atan2(−a_y, a_z)`, positive in left lateral bending.
@@ -76,14 +76,7 @@ pub fn inclination_jacobian(a: &Vector3<f64>) -> Matrix2x3<f64> {
     }
     let h = h2.sqrt();
     let k = a.x / (h * n2);
-    Matrix2x3::new(
-        -h / n2,
-        k * a.y,
-        k * a.z,
-        0.0,
-        -a.z / h2,
-        a.y / h2,
-    )
+    Matrix2x3::new(-h / n2, k * a.y, k * a.z, 0.0, -a.z / h2, a.y / h2)
 }
 
 #[cfg(test)]
@@ -97,11 +90,19 @@ mod tests {
         // Flexion tips the trunk forward: gravity's reaction gains a −x part.
         let flexed = up_vector_deg(Degrees(30.0), Degrees(0.0));
         assert!(flexed.0.x < 0.0);
-        assert_relative_eq!(inclination(&flexed).pitch.to_degrees().0, 30.0, epsilon = 1e-12);
+        assert_relative_eq!(
+            inclination(&flexed).pitch.to_degrees().0,
+            30.0,
+            epsilon = 1e-12
+        );
         // Left bending: the reaction gains a −y part (y points left).
         let left = up_vector_deg(Degrees(0.0), Degrees(20.0));
         assert!(left.0.y < 0.0);
-        assert_relative_eq!(inclination(&left).roll.to_degrees().0, 20.0, epsilon = 1e-12);
+        assert_relative_eq!(
+            inclination(&left).roll.to_degrees().0,
+            20.0,
+            epsilon = 1e-12
+        );
         // Upright.
         let up = inclination(&TrunkVector::new(0.0, 0.0, 1.0));
         assert_eq!((up.pitch.0, up.roll.0), (0.0, 0.0));

@@ -5,7 +5,14 @@
 //! fuse the sensors ([`fusion`]); score with [`metrics`]; [`simulate`] makes
 //! synthetic recipients with known truth.
 
+pub mod calibration;
+pub mod fit;
+pub mod fusion;
 pub mod inclination;
+pub mod metrics;
+pub mod reference;
+pub mod replicate;
 pub mod rotation;
 pub mod session;
+pub mod simulate;
 pub mod units;

@@ -99,7 +99,7 @@ impl SensorToTrunk {
     /// Projects any 3×3 matrix onto the nearest proper rotation (SVD), so a
     /// matrix read back from JSON cannot smuggle in a reflection or a scale.
     pub fn from_matrix(m: &Matrix3<f64>) -> Self {
-        Self(Rotation3::from_matrix_eps(m, 1e-15, 100, Rotation3::identity()))
+        Self(nearest_rotation(m))
     }
 
     pub fn from_rotation(r: Rotation3<f64>) -> Self {
@@ -126,8 +126,23 @@ impl SensorToTrunk {
     /// The geodesic angle between two mountings: the size of the rotation
     /// that takes one onto the other.
     pub fn angle_to(&self, other: &SensorToTrunk) -> Degrees {
-        Radians(self.0.angle_to(&other.0)).to_degrees()
+        geodesic_angle(&self.0, &other.0).to_degrees()
     }
+}
+
+/// The proper rotation nearest to `m` in the Frobenius norm (SVD projection,
+/// with the sign fix that excludes reflections).
+pub fn nearest_rotation(m: &Matrix3<f64>) -> Rotation3<f64> {
+    let svd = m.svd(true, true);
+    let (u, v_t) = (svd.u.expect("requested"), svd.v_t.expect("requested"));
+    let d = (u.determinant() * v_t.determinant()).signum();
+    Rotation3::from_matrix_unchecked(u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t)
+}
+
+/// The geodesic distance between two rotations. (nalgebra's `angle_to`
+/// takes an `acos` that returns NaN when rounding pushes its argument past 1.)
+pub fn geodesic_angle(a: &Rotation3<f64>, b: &Rotation3<f64>) -> Radians {
+    rotation_angle(&(a.inverse() * b).into_inner())
 }
 
 /// The geodesic angle of a rotation matrix, robust near 0 and π.

@@ -162,7 +162,10 @@ impl Session {
         let mut previous = f64::NEG_INFINITY;
         for (i, f) in frames.into_iter().enumerate() {
             if !f.t.is_finite() {
-                return Err(SessionError::TimeNotFinite { frame: i, value: f.t });
+                return Err(SessionError::TimeNotFinite {
+                    frame: i,
+                    value: f.t,
+                });
             }
             if f.t < previous {
                 return Err(SessionError::TimeBackwards {
@@ -395,7 +398,10 @@ mod tests {
     #[test]
     fn rejects_time_going_backwards() {
         let e = Session::new(vec!["s1".into()], vec![frame(0.0), frame(0.01), frame(0.0)]);
-        assert!(matches!(e, Err(SessionError::TimeBackwards { frame: 2, .. })));
+        assert!(matches!(
+            e,
+            Err(SessionError::TimeBackwards { frame: 2, .. })
+        ));
     }
 
     #[test]
@@ -403,7 +409,10 @@ mod tests {
         let mut f = frame(0.0);
         f.readings[0].y = f64::NAN;
         let e = Session::new(vec!["s1".into()], vec![f]);
-        assert!(matches!(e, Err(SessionError::PartialReading { frame: 0, .. })));
+        assert!(matches!(
+            e,
+            Err(SessionError::PartialReading { frame: 0, .. })
+        ));
     }
 
     #[test]
@@ -425,7 +434,10 @@ mod tests {
         assert_eq!(s.to_string(), "0-2,5,7-8");
         assert!(TrialSet::parse("4-2").is_err());
         assert!(TrialSet::parse("a").is_err());
-        assert_eq!(TrialSet::first_half(&[0, 1, 2, 3, 4]).as_slice(), &[0, 1, 2]);
+        assert_eq!(
+            TrialSet::first_half(&[0, 1, 2, 3, 4]).as_slice(),
+            &[0, 1, 2]
+        );
         assert_eq!(TrialSet::second_half(&[0, 1, 2, 3, 4]).as_slice(), &[3, 4]);
     }
 }

@@ -1,0 +1,383 @@
+//! `trunkcal local …`: the engine on CSV files, no server involved.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+use trunkcal_server::engine::calibration::{
+    Calibration, CalibrationError, CalibrationOptions, Evaluation, Method, calibrate, evaluate,
+};
+use trunkcal_server::engine::fit::Solver;
+use trunkcal_server::engine::fusion::FusionKind;
+use trunkcal_server::engine::metrics::Metric;
+use trunkcal_server::engine::replicate::{ReplicateError, ReplicateOptions, SubjectRun, Summary};
+use trunkcal_server::engine::session::TrialSet;
+use trunkcal_server::engine::simulate::{SimConfig, SimError, simulate};
+
+use crate::csv::{CsvFileError, read_session_path, write_session_path};
+
+#[derive(Debug, Error)]
+pub enum LocalError {
+    #[error(transparent)]
+    Csv(#[from] CsvFileError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not a calibration document: {source}")]
+    BadCalibration {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{0}")]
+    Calibration(#[from] CalibrationError),
+    #[error("{0}")]
+    Simulate(#[from] SimError),
+    #[error("{0}")]
+    Replicate(#[from] ReplicateError),
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> LocalError + '_ {
+    move |source| LocalError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// `local simulate`: writes mocap.csv, goniometer.csv and truth.json.
+pub fn simulate_to_dir(seed: u64, sensors: usize, out: &Path) -> Result<Vec<PathBuf>, LocalError> {
+    let sim = simulate(&SimConfig {
+        seed,
+        sensors,
+        ..SimConfig::default()
+    })?;
+    std::fs::create_dir_all(out).map_err(io_err(out))?;
+    let mocap = out.join("mocap.csv");
+    let gonio = out.join("goniometer.csv");
+    let truth = out.join("truth.json");
+    let header = format!("trunkcal simulated recipient, seed {seed}");
+    write_session_path(
+        &mocap,
+        &sim.mocap,
+        Some(&sim.mocap_markers),
+        &[&header, "kind: mocap"],
+    )?;
+    write_session_path(
+        &gonio,
+        &sim.goniometer,
+        None,
+        &[&header, "kind: goniometer"],
+    )?;
+    let json = serde_json::to_string_pretty(&sim.truth).expect("truth serialises");
+    std::fs::write(&truth, json + "\n").map_err(io_err(&truth))?;
+    Ok(vec![mocap, gonio, truth])
+}
+
+/// `local fit`.
+pub fn fit_file(
+    train: &Path,
+    opts: &CalibrationOptions,
+    out: &Path,
+) -> Result<Calibration, LocalError> {
+    let file = read_session_path(train)?;
+    let cal = calibrate(&file.session, opts)?;
+    let json = serde_json::to_string_pretty(&cal).expect("calibration serialises");
+    std::fs::write(out, json + "\n").map_err(io_err(out))?;
+    Ok(cal)
+}
+
+pub fn read_calibration(path: &Path) -> Result<Calibration, LocalError> {
+    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    serde_json::from_str(&text).map_err(|source| LocalError::BadCalibration {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// `local evaluate`.
+pub fn evaluate_file(
+    calibration: &Path,
+    test: &Path,
+    trials: Option<&TrialSet>,
+) -> Result<Evaluation, LocalError> {
+    let cal = read_calibration(calibration)?;
+    let file = read_session_path(test)?;
+    Ok(evaluate(&cal, &file.session, trials)?)
+}
+
+/// `local replicate`.
+pub fn replicate(
+    opts: &ReplicateOptions,
+    on_run: impl FnMut(&SubjectRun),
+) -> Result<Vec<SubjectRun>, LocalError> {
+    Ok(trunkcal_server::engine::replicate::replicate(opts, on_run)?)
+}
+
+// ---------------------------------------------------------------------------
+// Human-readable output
+
+fn fmt_metric(m: &Metric) -> (String, String) {
+    let f = |v: f64, p: usize| {
+        if v.is_finite() {
+            format!("{v:.p$}")
+        } else {
+            "-".into()
+        }
+    };
+    (f(m.rmse_deg, 2), f(m.r, 3))
+}
+
+/// A plain text table with right-aligned columns.
+pub fn table(header: &[&str], rows: &[Vec<String>]) -> String {
+    let cols = header.len();
+    let mut widths: Vec<usize> = header.iter().map(|h| h.chars().count()).collect();
+    for r in rows {
+        for (w, c) in widths.iter_mut().zip(r) {
+            *w = (*w).max(c.chars().count());
+        }
+    }
+    let mut out = String::new();
+    let line = |out: &mut String, cells: Vec<&str>| {
+        for (i, c) in cells.iter().enumerate() {
+            let pad = widths[i] - c.chars().count();
+            if i == 0 {
+                out.push_str(c);
+                out.push_str(&" ".repeat(pad));
+            } else {
+                out.push_str("  ");
+                out.push_str(&" ".repeat(pad));
+                out.push_str(c);
+            }
+        }
+        out.push('\n');
+    };
+    line(&mut out, header.to_vec());
+    let rule: Vec<String> = widths.iter().map(|w| "-".repeat(*w)).collect();
+    line(&mut out, rule.iter().map(String::as_str).collect());
+    for r in rows {
+        let mut cells: Vec<&str> = r.iter().map(String::as_str).collect();
+        cells.resize(cols, "");
+        line(&mut out, cells);
+    }
+    out
+}
+
+pub fn evaluation_table(e: &Evaluation) -> String {
+    let mut rows = Vec::new();
+    for (kind, m) in &e.fusion {
+        let (pr, pc) = fmt_metric(&m.pitch);
+        let (rr, rc) = fmt_metric(&m.roll);
+        let name = if *kind == e.default_fusion {
+            format!("{} (default)", kind.name())
+        } else {
+            kind.name().to_string()
+        };
+        rows.push(vec![format!("fusion {name}"), pr, pc, rr, rc]);
+    }
+    for s in &e.sensors {
+        let (pr, pc) = fmt_metric(&s.pitch);
+        let (rr, rc) = fmt_metric(&s.roll);
+        rows.push(vec![format!("sensor {}", s.name), pr, pc, rr, rc]);
+    }
+    let mut out = format!("{} rows with a reference", e.samples);
+    if e.no_estimate > 0 {
+        let _ = write!(
+            out,
+            "; {} without an estimate (no usable sensor)",
+            e.no_estimate
+        );
+    }
+    out.push('\n');
+    out + &table(
+        &["", "pitch RMSE°", "pitch r", "roll RMSE°", "roll r"],
+        &rows,
+    )
+}
+
+pub fn calibration_summary(cal: &Calibration) -> String {
+    let mut out = format!(
+        "{} calibration, solver {}, trained on trials {} ({} rows)\n",
+        cal.method.name(),
+        cal.solver.name,
+        cal.training.trials,
+        cal.training.rows
+    );
+    let rows: Vec<Vec<String>> = cal
+        .sensors
+        .iter()
+        .map(|s| {
+            vec![
+                s.name.clone(),
+                format!("{:.2}", s.euler_deg[0]),
+                format!("{:.2}", s.euler_deg[1]),
+                format!("{:.2}", s.euler_deg[2]),
+                format!("{:.2}", s.training_rms_deg.pitch),
+                format!("{:.2}", s.training_rms_deg.roll),
+                format!("{:.4}", s.wahba.conditioning),
+            ]
+        })
+        .collect();
+    out += &table(
+        &[
+            "sensor",
+            "phi°",
+            "theta°",
+            "psi°",
+            "pitch rms°",
+            "roll rms°",
+            "wahba s2/s1",
+        ],
+        &rows,
+    );
+    let f = &cal.fusions;
+    let cv_rows: Vec<Vec<String>> = FusionKind::ALL
+        .iter()
+        .filter_map(|k| {
+            f.cv_rmse_deg.get(k).map(|e| {
+                vec![
+                    if *k == f.default {
+                        format!("{} (default)", k.name())
+                    } else {
+                        k.name().into()
+                    },
+                    format!("{:.2}", e.pitch),
+                    format!("{:.2}", e.roll),
+                ]
+            })
+        })
+        .collect();
+    if !cv_rows.is_empty() {
+        let _ = writeln!(
+            out,
+            "\ncross-validated fusion error (leave one {:?} out, {} folds):",
+            f.fold_by, f.cv_folds
+        );
+        out += &table(&["fusion", "pitch RMSE°", "roll RMSE°"], &cv_rows);
+    }
+    out += "\ntraining fit:\n";
+    out += &evaluation_table(&cal.training_metrics);
+    out
+}
+
+/// The paper's Tables 2 (mocap) and 3 (goniometer), regenerated.
+pub fn replication_tables(runs: &[SubjectRun], summary: &Summary) -> String {
+    let mut out = String::new();
+    for (method, title) in [
+        (
+            Method::Mocap,
+            "Table 2 — motion-capture calibration (train trials 0-4, test trials 5-9)",
+        ),
+        (
+            Method::Goniometer,
+            "Table 3 — clinical (goniometer) calibration (test: mocap trials 5-9)",
+        ),
+    ] {
+        let _ = writeln!(out, "{title}");
+        let mut rows = Vec::new();
+        for solver in ["paper", "exact"] {
+            let sel: Vec<&SubjectRun> = runs
+                .iter()
+                .filter(|r| r.method == method && r.solver == solver)
+                .collect();
+            let cell = |r: &SubjectRun,
+                        k: FusionKind,
+                        f: &dyn Fn(&trunkcal_server::engine::metrics::AxisMetrics) -> f64,
+                        p: usize| {
+                r.test
+                    .fusion
+                    .get(&k)
+                    .map(|m| format!("{:.p$}", f(m)))
+                    .unwrap_or_else(|| "-".into())
+            };
+            type Getter = fn(&trunkcal_server::engine::metrics::AxisMetrics) -> f64;
+            let getters: [(Getter, usize); 4] = [
+                (|m| m.pitch.r, 3),
+                (|m| m.roll.r, 3),
+                (|m| m.pitch.rmse_deg, 2),
+                (|m| m.roll.rmse_deg, 2),
+            ];
+            for r in &sel {
+                let mut row = vec![format!("S{}", r.subject + 1), solver.to_string()];
+                for (g, p) in &getters {
+                    for k in FusionKind::ALL {
+                        row.push(cell(r, k, g, *p));
+                    }
+                }
+                rows.push(row);
+            }
+            for (label, stat) in [("mean", 0), ("SD", 1)] {
+                let mut row = vec![label.to_string(), solver.to_string()];
+                for (g, p) in &getters {
+                    for k in FusionKind::ALL {
+                        let v: Vec<f64> = sel
+                            .iter()
+                            .filter_map(|r| r.test.fusion.get(&k).map(|m| g(m)))
+                            .collect();
+                        let (mean, sd) = mean_sd(&v);
+                        row.push(format!("{:.p$}", if stat == 0 { mean } else { sd }));
+                    }
+                }
+                rows.push(row);
+            }
+        }
+        out += &table(
+            &[
+                "subject", "solver", "r P W", "r P T", "r P G", "r R W", "r R T", "r R G",
+                "RMSE P W", "RMSE P T", "RMSE P G", "RMSE R W", "RMSE R T", "RMSE R G",
+            ],
+            &rows,
+        );
+        out.push('\n');
+    }
+    out += "W = weighted average (eq. 8), T = Townsend (eq. 9), G = gain-corrected (cross-validated); P = pitch, R = roll.\n";
+    let _ = writeln!(
+        out,
+        "exact solver test RMSE <= paper solver on every subject, both paper fusions, both axes: {}",
+        if summary.exact_never_worse {
+            "yes"
+        } else {
+            "NO"
+        }
+    );
+    for (name, s) in [
+        ("mocap", &summary.mocap),
+        ("goniometer", &summary.goniometer),
+    ] {
+        let _ = writeln!(
+            out,
+            "{name}: mean test RMSE, default fusion (exact) {:.2}° vs the paper's weighted average (paper solver) {:.2}°: {:+.1}%; default not worse on {}/{} subjects",
+            s.default_mean_rmse,
+            s.paper_weighted_mean_rmse,
+            -s.reduction_pct,
+            s.subjects_not_worse,
+            s.subjects
+        );
+    }
+    out
+}
+
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 {
+        v.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (mean, var.sqrt())
+}
+
+/// Parses `exact` / `paper`.
+pub fn parse_solver(name: &str, starts: usize, seed: u64) -> Option<Solver> {
+    match name {
+        "exact" => Some(Solver::Exact),
+        "paper" => Some(Solver::Paper { starts, seed }),
+        _ => None,
+    }
+}

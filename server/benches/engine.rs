@@ -1,0 +1,121 @@
+//! Engine benchmarks: the rotation fits, a whole calibration and run-time
+//! fusion, all on the seeded simulator's mocap session (seed 1: 10 trials,
+//! 6 sensors, 100 Hz). Targets and results are in `BENCHMARKS.md`.
+//!
+//! Run with `cargo bench -p trunkcal-server --bench engine`.
+
+use std::hint::black_box;
+use std::time::Duration;
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use trunkcal_server::engine::calibration::{Calibration, CalibrationOptions, calibrate};
+use trunkcal_server::engine::fit::{RotationSamples, Solver, fit_rotation};
+use trunkcal_server::engine::fusion::StreamState;
+use trunkcal_server::engine::inclination::Inclination;
+use trunkcal_server::engine::session::Session;
+use trunkcal_server::engine::simulate::{SimConfig, simulate};
+
+/// Frames timed per iteration of the fusion benchmark.
+const FUSE_FRAMES: usize = 10_000;
+
+fn session() -> Session {
+    simulate(&SimConfig {
+        seed: 1,
+        ..SimConfig::default()
+    })
+    .expect("the default simulation is valid")
+    .mocap
+}
+
+/// Each sensor's training samples on trials 0–4, built the way
+/// `calibration::calibrate` builds them: every frame with a known reference.
+fn training_samples(session: &Session) -> Vec<RotationSamples> {
+    let rows: Vec<usize> = (0..session.len())
+        .filter(|&i| session.trial(i) < 5 && session.reference(i).is_some())
+        .collect();
+    (0..session.sensor_count())
+        .map(|k| {
+            RotationSamples::new(rows.iter().map(|&i| {
+                let r = session.reference(i).expect("filtered on a known reference");
+                (session.reading(i, k).0, Inclination::from_trunk_angles(r))
+            }))
+        })
+        .collect()
+}
+
+fn fit_all(samples: &[RotationSamples], solver: Solver) -> f64 {
+    samples
+        .iter()
+        .map(|s| fit_rotation(s, solver).expect("training rows exist").cost)
+        .sum()
+}
+
+fn bench_fit(c: &mut Criterion) {
+    let session = session();
+    let samples = training_samples(&session);
+    let mut group = c.benchmark_group("fit");
+    group.bench_function("exact_6_sensors", |b| {
+        b.iter(|| fit_all(black_box(&samples), Solver::Exact))
+    });
+    group.sample_size(10);
+    group.warm_up_time(Duration::from_secs(1));
+    group.measurement_time(Duration::from_secs(10));
+    group.bench_function("paper_6_sensors_50_starts", |b| {
+        b.iter(|| {
+            fit_all(
+                black_box(&samples),
+                Solver::Paper {
+                    starts: 50,
+                    seed: 1,
+                },
+            )
+        })
+    });
+    group.finish();
+}
+
+fn bench_calibrate(c: &mut Criterion) {
+    let session = session();
+    let opts = CalibrationOptions::default();
+    let mut group = c.benchmark_group("calibrate");
+    group.sample_size(20);
+    group.bench_function("mocap_exact", |b| {
+        b.iter(|| calibrate(black_box(&session), &opts).expect("calibrates"))
+    });
+    group.finish();
+}
+
+fn bench_fuse(c: &mut Criterion) {
+    let session = session();
+    let cal: Calibration = calibrate(&session, &CalibrationOptions::default()).expect("calibrates");
+    let fuser = cal.fuser().expect("compiles");
+    // Real consecutive frames from the test half (trials 5–9), so the rate
+    // smoother sees a genuine stream.
+    let start = (0..session.len())
+        .find(|&i| session.trial(i) >= 5)
+        .expect("test trials exist");
+    let frames = start..(start + FUSE_FRAMES).min(session.len());
+    let mut group = c.benchmark_group("fuse");
+    group.throughput(Throughput::Elements(frames.len() as u64));
+    group.bench_function("6_sensors", |b| {
+        b.iter(|| {
+            let mut state = StreamState::default();
+            let mut sum = 0.0;
+            for i in frames.clone() {
+                let f = fuser.fuse(
+                    session.t(i),
+                    black_box(session.frame_readings(i)),
+                    &mut state,
+                );
+                if let Some(e) = f.estimate(fuser.default_kind()) {
+                    sum += e.pitch.0 + e.roll.0;
+                }
+            }
+            sum
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench_fit, bench_calibrate, bench_fuse);
+criterion_main!(benches);

@@ -1,0 +1,615 @@
+//! A whole calibration (paper Figure 4): choose the training rows, fit each
+//! sensor's rotation, fit every fusion, and score it — producing the
+//! versioned, serialisable [`Calibration`] document that the service stores
+//! and run-time fusion compiles ([`Calibration::fuser`]).
+
+use std::collections::BTreeMap;
+
+use nalgebra::Matrix3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::fit::{FitError, RotationSamples, Solver, WahbaDiagnostics, fit_rotation};
+use super::fusion::{
+    FoldBy, Fuser, FusionError, FusionKind, FusionSet, FusionTrainingSet, MAX_SENSORS, StreamState,
+    UsableRange, fit_fusions, sensor_angles,
+};
+use super::inclination::Inclination;
+use super::metrics::{AxisMetrics, Metric, MetricAccumulator};
+use super::rotation::EulerAngles;
+use super::session::{Session, TrialSet};
+
+/// The document format written into every calibration.
+pub const FORMAT: &str = "trunkcal.calibration.v1";
+/// The engine that made it.
+pub const ENGINE_VERSION: &str = env!("CARGO_PKG_VERSION");
+/// Default length of a goniometer hold used for training (paper §2.4).
+pub const DEFAULT_HOLD_SECONDS: f64 = 2.5;
+
+/// What the reference is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// Continuous motion-capture references on every row (paper §2.3).
+    Mocap,
+    /// Goniometer targets on labelled holds (paper §2.4).
+    Goniometer,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Mocap => "mocap",
+            Method::Goniometer => "goniometer",
+        }
+    }
+}
+
+/// How to calibrate.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CalibrationOptions {
+    pub method: Method,
+    pub solver: Solver,
+    /// Training trials; default: the first half for mocap, all for goniometer.
+    pub trials: Option<TrialSet>,
+    /// Goniometer: seconds from the start of each hold used for training.
+    pub hold_seconds: f64,
+    pub usable: UsableRange,
+    /// RFC 3339 time stamp written into the document (the engine reads no clock).
+    pub created_at: String,
+}
+
+impl Default for CalibrationOptions {
+    fn default() -> Self {
+        CalibrationOptions {
+            method: Method::Mocap,
+            solver: Solver::Exact,
+            trials: None,
+            hold_seconds: DEFAULT_HOLD_SECONDS,
+            usable: UsableRange::default(),
+            created_at: String::new(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CalibrationError {
+    #[error("{0} sensors: at most {MAX_SENSORS} are supported")]
+    TooManySensors(usize),
+    #[error("trials: {0} not in the session (it has {1})")]
+    UnknownTrial(u32, TrialSet),
+    #[error("hold_seconds must be a positive number of seconds, got {0}")]
+    BadHoldSeconds(f64),
+    #[error("no training rows: {0}")]
+    NoTrainingRows(String),
+    #[error("sensor {sensor}: {source}")]
+    Fit {
+        sensor: String,
+        #[source]
+        source: FitError,
+    },
+    #[error("fusion: {0}")]
+    Fusion(#[from] FusionError),
+    #[error("no evaluation rows: {0}")]
+    NoEvaluationRows(String),
+    #[error("the session's sensors {session:?} do not match the calibration's {calibration:?}")]
+    SensorMismatch {
+        session: Vec<String>,
+        calibration: Vec<String>,
+    },
+    #[error("cancelled")]
+    Cancelled,
+}
+
+/// Progress reports and cancellation, for long fits run by a service.
+pub trait FitControl: Sync {
+    /// `fraction` in [0, 1].
+    fn progress(&self, _fraction: f64, _stage: &str) {}
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// No progress, never cancelled.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct NoControl;
+impl FitControl for NoControl {}
+
+/// One sensor's fitted mounting.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SensorCalibration {
+    pub name: String,
+    /// (φ, θ, ψ) of eq. (4), degrees in [0, 360).
+    pub euler_deg: [f64; 3],
+    /// `R = Rx(φ) Ry(θ) Rz(ψ)`, row-major: trunk ← sensor.
+    pub matrix: [[f64; 3]; 3],
+    /// RMS training error of this sensor alone after its rotation.
+    pub training_rms_deg: TrainingResidual,
+    pub samples: usize,
+    pub wahba: WahbaDiagnostics,
+    /// The training data leave this rotation poorly determined.
+    pub poorly_determined: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainingResidual {
+    pub pitch: f64,
+    pub roll: f64,
+}
+
+/// Which solver made the rotations.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SolverInfo {
+    pub name: String,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub starts: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub seed: Option<u64>,
+}
+
+impl SolverInfo {
+    fn of(s: Solver) -> Self {
+        match s {
+            Solver::Exact => SolverInfo {
+                name: "exact".into(),
+                starts: None,
+                seed: None,
+            },
+            Solver::Paper { starts, seed } => SolverInfo {
+                name: "paper".into(),
+                starts: Some(starts),
+                seed: Some(seed),
+            },
+        }
+    }
+}
+
+/// What the calibration was trained on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainingInfo {
+    pub trials: TrialSet,
+    /// Goniometer only.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub hold_seconds: Option<f64>,
+    /// Rows with a reference that trained the fusion (every sensor present).
+    pub rows: usize,
+}
+
+/// The calibration document.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    pub format: String,
+    pub engine_version: String,
+    pub created_at: String,
+    pub method: Method,
+    pub solver: SolverInfo,
+    pub training: TrainingInfo,
+    pub sensors: Vec<SensorCalibration>,
+    pub fusions: FusionSet,
+    pub usable: UsableRange,
+    pub training_metrics: Evaluation,
+    pub warnings: Vec<String>,
+}
+
+/// Metrics of one sensor alone.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SensorMetrics {
+    pub name: String,
+    pub pitch: Metric,
+    pub roll: Metric,
+}
+
+/// A calibration scored against reference data (the `local evaluate --json`
+/// object).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    /// Rows with a known reference.
+    pub samples: usize,
+    pub default_fusion: FusionKind,
+    pub fusion: BTreeMap<FusionKind, AxisMetrics>,
+    pub sensors: Vec<SensorMetrics>,
+    /// Rows with a reference where the default fusion had no estimate (no
+    /// usable sensor); they are not in the metrics.
+    pub no_estimate: usize,
+}
+
+/// The rows a calibration trains on.
+#[derive(Debug)]
+struct Selection {
+    trials: TrialSet,
+    /// Every frame of the selected trials, in order (history for rates).
+    frames: Vec<usize>,
+    /// Per entry of `frames`: the CV group, if it is a training row.
+    training: Vec<Option<u32>>,
+    fold_by: FoldBy,
+}
+
+fn check_trials(session: &Session, trials: &TrialSet) -> Result<(), CalibrationError> {
+    let have = session.trials();
+    for &t in trials.as_slice() {
+        if have.binary_search(&t).is_err() {
+            return Err(CalibrationError::UnknownTrial(t, TrialSet::new(have)));
+        }
+    }
+    Ok(())
+}
+
+fn select_training(
+    session: &Session,
+    opts: &CalibrationOptions,
+) -> Result<Selection, CalibrationError> {
+    let all = session.trials();
+    let trials = match &opts.trials {
+        Some(t) => t.clone(),
+        None => match opts.method {
+            Method::Mocap => TrialSet::first_half(&all),
+            Method::Goniometer => TrialSet::new(all.clone()),
+        },
+    };
+    check_trials(session, &trials)?;
+    if opts.method == Method::Goniometer
+        && !(opts.hold_seconds.is_finite() && opts.hold_seconds > 0.0)
+    {
+        return Err(CalibrationError::BadHoldSeconds(opts.hold_seconds));
+    }
+    let frames: Vec<usize> = (0..session.len())
+        .filter(|&i| trials.contains(session.trial(i)))
+        .collect();
+    // Holds: maximal runs of one label within one trial.
+    let mut hold_index = 0u32;
+    let mut hold_start = f64::NAN;
+    let mut prev: Option<(u32, Option<super::session::Posture>)> = None;
+    let mut holds = Vec::with_capacity(frames.len());
+    for &i in &frames {
+        let key = (session.trial(i), session.label(i));
+        if prev != Some(key) {
+            if key.1.is_some() {
+                hold_index += 1;
+            }
+            hold_start = session.t(i);
+            prev = Some(key);
+        }
+        holds.push((hold_index, key.1.is_some(), session.t(i) - hold_start));
+    }
+    let is_training = |pos: usize, i: usize| {
+        session.reference(i).is_some()
+            && match opts.method {
+                Method::Mocap => true,
+                Method::Goniometer => {
+                    let (_, labelled, since) = holds[pos];
+                    labelled && since < opts.hold_seconds
+                }
+            }
+    };
+    let training_trials: std::collections::BTreeSet<u32> = frames
+        .iter()
+        .enumerate()
+        .filter(|&(pos, &i)| is_training(pos, i))
+        .map(|(_, &i)| session.trial(i))
+        .collect();
+    let fold_by = if training_trials.len() >= 3 {
+        FoldBy::Trial
+    } else {
+        FoldBy::Hold
+    };
+    let training = frames
+        .iter()
+        .enumerate()
+        .map(|(pos, &i)| {
+            is_training(pos, i).then(|| match fold_by {
+                FoldBy::Trial => session.trial(i),
+                FoldBy::Hold => holds[pos].0,
+            })
+        })
+        .collect::<Vec<_>>();
+    if training.iter().all(Option::is_none) {
+        let why = match opts.method {
+            Method::Mocap => {
+                format!("trials {trials} have no rows with both ref_pitch and ref_roll")
+            }
+            Method::Goniometer => {
+                format!("trials {trials} have no labelled hold with a goniometer reference")
+            }
+        };
+        return Err(CalibrationError::NoTrainingRows(why));
+    }
+    Ok(Selection {
+        trials,
+        frames,
+        training,
+        fold_by,
+    })
+}
+
+/// Calibrates a session.
+pub fn calibrate(
+    session: &Session,
+    opts: &CalibrationOptions,
+) -> Result<Calibration, CalibrationError> {
+    calibrate_with(session, opts, &NoControl)
+}
+
+/// Calibrates a session, reporting progress and honouring cancellation.
+pub fn calibrate_with(
+    session: &Session,
+    opts: &CalibrationOptions,
+    control: &dyn FitControl,
+) -> Result<Calibration, CalibrationError> {
+    let n = session.sensor_count();
+    if n > MAX_SENSORS {
+        return Err(CalibrationError::TooManySensors(n));
+    }
+    let sel = select_training(session, opts)?;
+    control.progress(0.0, "rotations");
+
+    // 1. Rotations, each sensor separately (paper §2.3), in parallel.
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let fits = (0..n)
+        .into_par_iter()
+        .map(|k| {
+            if control.cancelled() {
+                return Err(CalibrationError::Cancelled);
+            }
+            let samples =
+                RotationSamples::new(sel.frames.iter().zip(&sel.training).filter_map(|(&i, g)| {
+                    g.and(session.reference(i))
+                        .map(|r| (session.reading(i, k).0, Inclination::from_trunk_angles(r)))
+                }));
+            let fit =
+                fit_rotation(&samples, opts.solver).map_err(|source| CalibrationError::Fit {
+                    sensor: session.sensors()[k].clone(),
+                    source,
+                })?;
+            let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            control.progress(0.8 * finished as f64 / n as f64, "rotations");
+            Ok(fit)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if control.cancelled() {
+        return Err(CalibrationError::Cancelled);
+    }
+    let rotations: Vec<Matrix3<f64>> = fits.iter().map(|f| *f.rotation.matrix()).collect();
+
+    // 2. Fusion on the rows where every sensor is usable.
+    control.progress(0.8, "fusion");
+    let mut set = FusionTrainingSet::new(n)?;
+    let mut state = StreamState::default();
+    let all = super::fusion::SensorMask::all(n);
+    for (&i, group) in sel.frames.iter().zip(&sel.training) {
+        let (mask, angles) = sensor_angles(&rotations, opts.usable, session.frame_readings(i));
+        let rate = state.update(session.t(i), mask, &angles);
+        if let (Some(g), Some(r)) = (group, session.reference(i)) {
+            if mask == all {
+                set.push(*g, &angles, rate, r);
+            }
+        }
+    }
+    if set.rows() == 0 {
+        return Err(CalibrationError::NoTrainingRows(
+            "no training row has every sensor present and near 1 g".into(),
+        ));
+    }
+    let fusions = fit_fusions(&set, sel.fold_by)?;
+
+    let mut warnings = Vec::new();
+    let sensors: Vec<SensorCalibration> = fits
+        .iter()
+        .zip(session.sensors())
+        .map(|(f, name)| {
+            let e: EulerAngles = f.euler;
+            let m = f.rotation.matrix();
+            let poorly = f.wahba.is_poorly_determined();
+            if poorly {
+                warnings.push(format!(
+                    "sensor {name}: rotation poorly determined (Wahba conditioning s2/s1 = {:.4} < {}): the training postures barely tilt, so rotation about gravity is unconstrained; train on more distinct postures",
+                    f.wahba.conditioning,
+                    WahbaDiagnostics::WARN_BELOW
+                ));
+            }
+            SensorCalibration {
+                name: name.clone(),
+                euler_deg: [
+                    e.phi.to_degrees().0,
+                    e.theta.to_degrees().0,
+                    e.psi.to_degrees().0,
+                ],
+                matrix: [
+                    [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
+                    [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
+                    [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
+                ],
+                training_rms_deg: TrainingResidual {
+                    pitch: f.pitch_rms_deg,
+                    roll: f.roll_rms_deg,
+                },
+                samples: f.samples,
+                wahba: f.wahba,
+                poorly_determined: poorly,
+            }
+        })
+        .collect();
+    if fusions.cv_folds == 0 {
+        warnings.push(
+            "cross-validation needs at least two trials or holds: only the paper's weighted and Townsend fusions were fitted"
+                .into(),
+        );
+    }
+    let mut cal = Calibration {
+        format: FORMAT.into(),
+        engine_version: ENGINE_VERSION.into(),
+        created_at: opts.created_at.clone(),
+        method: opts.method,
+        solver: SolverInfo::of(opts.solver),
+        training: TrainingInfo {
+            trials: sel.trials.clone(),
+            hold_seconds: (opts.method == Method::Goniometer).then_some(opts.hold_seconds),
+            rows: set.rows(),
+        },
+        sensors,
+        fusions,
+        usable: opts.usable,
+        training_metrics: Evaluation {
+            samples: 0,
+            default_fusion: FusionKind::Weighted,
+            fusion: BTreeMap::new(),
+            sensors: Vec::new(),
+            no_estimate: 0,
+        },
+        warnings,
+    };
+    // 3. Training metrics, through the same run-time path as any evaluation.
+    let fuser = cal.fuser()?;
+    let include: Vec<bool> = sel.training.iter().map(Option::is_some).collect();
+    cal.training_metrics = score(&cal, &fuser, session, &sel.frames, &include)
+        .ok_or_else(|| CalibrationError::NoTrainingRows("no scored training rows".into()))?;
+    control.progress(1.0, "done");
+    Ok(cal)
+}
+
+impl Calibration {
+    pub fn sensor_names(&self) -> Vec<String> {
+        self.sensors.iter().map(|s| s.name.clone()).collect()
+    }
+
+    /// Compiles the document for run-time fusion.
+    pub fn fuser(&self) -> Result<Fuser, FusionError> {
+        let rotations = self
+            .sensors
+            .iter()
+            .map(|s| {
+                let m = Matrix3::from_fn(|i, j| s.matrix[i][j]);
+                *super::rotation::SensorToTrunk::from_matrix(&m).matrix()
+            })
+            .collect();
+        Fuser::new(rotations, self.fusions.clone(), self.usable)
+    }
+}
+
+/// Streams `frames` through the fuser (keeping history) and scores the rows
+/// where `include` is true.
+fn score(
+    cal: &Calibration,
+    fuser: &Fuser,
+    session: &Session,
+    frames: &[usize],
+    include: &[bool],
+) -> Option<Evaluation> {
+    let n = session.sensor_count();
+    let mut fused: BTreeMap<FusionKind, [MetricAccumulator; 2]> = FusionKind::ALL
+        .into_iter()
+        .filter(|&k| fuser.has(k))
+        .map(|k| (k, Default::default()))
+        .collect();
+    let mut per_sensor = vec![[MetricAccumulator::default(); 2]; n];
+    let mut state = StreamState::default();
+    let mut samples = 0;
+    let mut no_estimate = 0;
+    for (&i, &inc) in frames.iter().zip(include) {
+        let f = fuser.fuse(session.t(i), session.frame_readings(i), &mut state);
+        if !inc {
+            continue;
+        }
+        let refs = [session.ref_pitch(i), session.ref_roll(i)];
+        if refs.iter().all(Option::is_none) {
+            continue;
+        }
+        samples += 1;
+        if f.estimate(fuser.default_kind()).is_none() {
+            no_estimate += 1;
+        }
+        for (axis, r) in refs.iter().enumerate() {
+            let Some(r) = *r else { continue };
+            for (kind, acc) in fused.iter_mut() {
+                if let Some(e) = f.estimate(*kind) {
+                    let v = if axis == 0 { e.pitch.0 } else { e.roll.0 };
+                    acc[axis].push(v, r);
+                }
+            }
+            for (k, acc) in per_sensor.iter_mut().enumerate() {
+                if f.used.contains(k) {
+                    acc[axis].push(f.sensor_angles[k][axis], r);
+                }
+            }
+        }
+    }
+    if samples == 0 {
+        return None;
+    }
+    let nan = Metric {
+        rmse_deg: f64::NAN,
+        r: f64::NAN,
+    };
+    let pair = |a: &[MetricAccumulator; 2]| AxisMetrics {
+        pitch: a[0].finish().unwrap_or(nan),
+        roll: a[1].finish().unwrap_or(nan),
+    };
+    Some(Evaluation {
+        samples,
+        default_fusion: fuser.default_kind(),
+        fusion: fused.iter().map(|(k, a)| (*k, pair(a))).collect(),
+        sensors: cal
+            .sensors
+            .iter()
+            .zip(&per_sensor)
+            .map(|(s, a)| {
+                let m = pair(a);
+                SensorMetrics {
+                    name: s.name.clone(),
+                    pitch: m.pitch,
+                    roll: m.roll,
+                }
+            })
+            .collect(),
+        no_estimate,
+    })
+}
+
+/// Scores a calibration on a session's trials (default: the second half of
+/// its trials, the paper's test split).
+pub fn evaluate(
+    cal: &Calibration,
+    session: &Session,
+    trials: Option<&TrialSet>,
+) -> Result<Evaluation, CalibrationError> {
+    if session.sensors() != cal.sensor_names().as_slice() {
+        return Err(CalibrationError::SensorMismatch {
+            session: session.sensors().to_vec(),
+            calibration: cal.sensor_names(),
+        });
+    }
+    let trials = match trials {
+        Some(t) => t.clone(),
+        None => TrialSet::second_half(&session.trials()),
+    };
+    check_trials(session, &trials)?;
+    let fuser = cal.fuser()?;
+    let frames: Vec<usize> = (0..session.len())
+        .filter(|&i| trials.contains(session.trial(i)))
+        .collect();
+    let include = vec![true; frames.len()];
+    score(cal, &fuser, session, &frames, &include).ok_or_else(|| {
+        CalibrationError::NoEvaluationRows(format!(
+            "trials {{{trials}}} have no rows with a reference"
+        ))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::simulate::{SimConfig, simulate};
+
+    #[test]
+    fn document_round_trips_through_json() {
+        let sim = simulate(&SimConfig::ideal(1)).unwrap();
+        let cal = calibrate(&sim.mocap, &CalibrationOptions::default()).unwrap();
+        let json = serde_json::to_string(&cal).unwrap();
+        let back: Calibration = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.sensors, cal.sensors);
+        assert_eq!(back.fusions.weighted, cal.fusions.weighted);
+        // And it fuses identically after the trip.
+        let a = evaluate(&cal, &sim.mocap, None).unwrap();
+        let b = evaluate(&back, &sim.mocap, None).unwrap();
+        assert_eq!(a.fusion, b.fusion);
+    }
+}

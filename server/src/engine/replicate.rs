@@ -1,0 +1,253 @@
+//! The paper's Tables 2 and 3 regenerated on simulated recipients: both
+//! calibration methods, both solvers, every fusion, trained and tested the
+//! paper's way (mocap trials 0–4 or the goniometer holds; test on mocap
+//! trials 5–9).
+
+use serde::{Deserialize, Serialize};
+
+use super::calibration::{
+    CalibrationError, CalibrationOptions, Evaluation, Method, calibrate, evaluate,
+};
+use super::fit::Solver;
+use super::fusion::FusionKind;
+use super::session::TrialSet;
+use super::simulate::{SimConfig, SimError, simulate};
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReplicateOptions {
+    pub subjects: usize,
+    /// Subject i is simulated with seed `seed + i`.
+    pub seed: u64,
+    /// MultiStart starts of the paper solver.
+    pub starts: usize,
+}
+
+impl Default for ReplicateOptions {
+    fn default() -> Self {
+        ReplicateOptions {
+            subjects: 6,
+            seed: 1,
+            starts: Solver::DEFAULT_STARTS,
+        }
+    }
+}
+
+/// One calibration of one simulated subject, scored on its test trials.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SubjectRun {
+    pub subject: usize,
+    pub seed: u64,
+    pub method: Method,
+    pub solver: String,
+    pub test: Evaluation,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReplicateError {
+    #[error("simulation: {0}")]
+    Simulate(#[from] SimError),
+    #[error("subject {subject} ({method}, {solver}): {source}")]
+    Calibrate {
+        subject: usize,
+        method: &'static str,
+        solver: &'static str,
+        #[source]
+        source: CalibrationError,
+    },
+}
+
+/// Runs every subject, method and solver. `on_run` sees each result as it
+/// is produced (for progress output).
+pub fn replicate(
+    opts: &ReplicateOptions,
+    mut on_run: impl FnMut(&SubjectRun),
+) -> Result<Vec<SubjectRun>, ReplicateError> {
+    let mut runs = Vec::new();
+    let test_trials = TrialSet::parse("5-9").expect("valid");
+    for subject in 0..opts.subjects {
+        let seed = opts.seed + subject as u64;
+        let config = SimConfig {
+            seed,
+            ..SimConfig::default()
+        };
+        let sim = simulate(&config)?;
+        for method in [Method::Mocap, Method::Goniometer] {
+            for solver in [
+                Solver::Paper {
+                    starts: opts.starts,
+                    seed,
+                },
+                Solver::Exact,
+            ] {
+                let err = |source| ReplicateError::Calibrate {
+                    subject,
+                    method: method.name(),
+                    solver: solver.name(),
+                    source,
+                };
+                let (train, trials) = match method {
+                    Method::Mocap => (&sim.mocap, Some(TrialSet::parse("0-4").expect("valid"))),
+                    Method::Goniometer => (&sim.goniometer, None),
+                };
+                let cal = calibrate(
+                    train,
+                    &CalibrationOptions {
+                        method,
+                        solver,
+                        trials,
+                        ..CalibrationOptions::default()
+                    },
+                )
+                .map_err(err)?;
+                let test = evaluate(&cal, &sim.mocap, Some(&test_trials)).map_err(err)?;
+                let run = SubjectRun {
+                    subject,
+                    seed,
+                    method,
+                    solver: solver.name().to_string(),
+                    test,
+                };
+                on_run(&run);
+                runs.push(run);
+            }
+        }
+    }
+    Ok(runs)
+}
+
+/// How the default fusion compares with the paper's method for one
+/// calibration method.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MethodSummary {
+    /// Mean over subjects and both axes of the default fusion's test RMSE
+    /// (exact solver).
+    pub default_mean_rmse: f64,
+    /// The same for the paper's method: paper solver, weighted average.
+    pub paper_weighted_mean_rmse: f64,
+    /// `100 · (1 − default / paper)`.
+    pub reduction_pct: f64,
+    /// Subjects where the default's mean (pitch, roll) RMSE is not above the
+    /// paper method's.
+    pub subjects_not_worse: usize,
+    pub subjects: usize,
+}
+
+/// The acceptance numbers of a replication.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// `exact` test RMSE ≤ `paper` on every subject and method, weighted and
+    /// Townsend, pitch and roll (within 1e-6°: both converge to the same
+    /// optimum, so equal up to rounding is the expected case).
+    pub exact_never_worse: bool,
+    pub mocap: MethodSummary,
+    pub goniometer: MethodSummary,
+}
+
+fn find<'a>(
+    runs: &'a [SubjectRun],
+    subject: usize,
+    method: Method,
+    solver: &str,
+) -> Option<&'a SubjectRun> {
+    runs.iter()
+        .find(|r| r.subject == subject && r.method == method && r.solver == solver)
+}
+
+fn mean_rmse(e: &Evaluation, kind: FusionKind) -> Option<f64> {
+    e.fusion
+        .get(&kind)
+        .map(|m| 0.5 * (m.pitch.rmse_deg + m.roll.rmse_deg))
+}
+
+pub fn summarise(runs: &[SubjectRun]) -> Summary {
+    let subjects: Vec<usize> = {
+        let mut v: Vec<usize> = runs.iter().map(|r| r.subject).collect();
+        v.dedup();
+        v
+    };
+    let mut never_worse = true;
+    for &s in &subjects {
+        for method in [Method::Mocap, Method::Goniometer] {
+            let (Some(e), Some(p)) = (
+                find(runs, s, method, "exact"),
+                find(runs, s, method, "paper"),
+            ) else {
+                never_worse = false;
+                continue;
+            };
+            for kind in [FusionKind::Weighted, FusionKind::Townsend] {
+                match (e.test.fusion.get(&kind), p.test.fusion.get(&kind)) {
+                    (Some(a), Some(b)) => {
+                        if a.pitch.rmse_deg > b.pitch.rmse_deg + 1e-6
+                            || a.roll.rmse_deg > b.roll.rmse_deg + 1e-6
+                        {
+                            never_worse = false;
+                        }
+                    }
+                    _ => never_worse = false,
+                }
+            }
+        }
+    }
+    let method_summary = |method: Method| {
+        let mut d = Vec::new();
+        let mut p = Vec::new();
+        let mut not_worse = 0;
+        for &s in &subjects {
+            let (Some(e), Some(pp)) = (
+                find(runs, s, method, "exact"),
+                find(runs, s, method, "paper"),
+            ) else {
+                continue;
+            };
+            let (Some(dv), Some(pv)) = (
+                mean_rmse(&e.test, e.test.default_fusion),
+                mean_rmse(&pp.test, FusionKind::Weighted),
+            ) else {
+                continue;
+            };
+            if dv <= pv + 1e-9 {
+                not_worse += 1;
+            }
+            d.push(dv);
+            p.push(pv);
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let (dm, pm) = (mean(&d), mean(&p));
+        MethodSummary {
+            default_mean_rmse: dm,
+            paper_weighted_mean_rmse: pm,
+            reduction_pct: 100.0 * (1.0 - dm / pm),
+            subjects_not_worse: not_worse,
+            subjects: d.len(),
+        }
+    };
+    Summary {
+        exact_never_worse: never_worse,
+        mocap: method_summary(Method::Mocap),
+        goniometer: method_summary(Method::Goniometer),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The acceptance on the default simulation, six seeded
+    /// recipients, the paper solver with its 50 starts.
+    #[test]
+    fn default_simulation_meets_the_acceptance_bar() {
+        let runs = replicate(&ReplicateOptions::default(), |_| {}).unwrap();
+        assert_eq!(runs.len(), 6 * 2 * 2);
+        let s = summarise(&runs);
+        assert!(s.exact_never_worse, "{s:?}");
+        assert!(s.mocap.reduction_pct >= 20.0, "mocap: {:?}", s.mocap);
+        // Goniometer: the cross-validated default is never worse on average
+        // than the paper's weighted average.
+        assert!(
+            s.goniometer.default_mean_rmse <= s.goniometer.paper_weighted_mean_rmse + 1e-9,
+            "goniometer: {:?}",
+            s.goniometer
+        );
+    }
+}
