@@ -598,6 +598,7 @@ pub fn evaluate(
 mod tests {
     use super::*;
     use crate::engine::simulate::{SimConfig, simulate};
+    use crate::engine::fit::Solver;
 
     #[test]
     fn document_round_trips_through_json() {
@@ -611,5 +612,76 @@ mod tests {
         let a = evaluate(&cal, &sim.mocap, None).unwrap();
         let b = evaluate(&back, &sim.mocap, None).unwrap();
         assert_eq!(a.fusion, b.fusion);
+    }
+
+    /// The first acceptance line: a noise-free rigid simulation is
+    /// recovered within 0.05° per sensor and fused within 0.05° RMSE, by
+    /// both solvers.
+    #[test]
+    fn noise_free_rigid_simulation_is_recovered_by_both_solvers() {
+        let sim = simulate(&SimConfig::ideal(7)).unwrap();
+        for solver in [Solver::Exact, Solver::Paper { starts: 50, seed: 7 }] {
+            let cal = calibrate(
+                &sim.mocap,
+                &CalibrationOptions {
+                    solver,
+                    trials: Some(TrialSet::parse("0-4").unwrap()),
+                    ..CalibrationOptions::default()
+                },
+            )
+            .unwrap();
+            for (fitted, truth) in cal.sensors.iter().zip(&sim.truth.sensors) {
+                let a = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| fitted.matrix[i][j]));
+                let b = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| truth.rotation[i][j]));
+                let err = crate::engine::rotation::geodesic_angle(&a, &b).to_degrees().0;
+                assert!(err < 0.05, "{}: {} off by {err}°", solver.name(), fitted.name);
+            }
+            let test = evaluate(&cal, &sim.mocap, Some(&TrialSet::parse("5-9").unwrap())).unwrap();
+            assert_eq!(test.fusion.len(), 3);
+            for (kind, m) in &test.fusion {
+                assert!(
+                    m.pitch.rmse_deg < 0.05 && m.roll.rmse_deg < 0.05,
+                    "{} {kind:?}: {m:?}",
+                    solver.name()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn goniometer_trains_on_the_first_seconds_of_each_hold() {
+        let sim = simulate(&SimConfig::ideal(3)).unwrap();
+        let opts = CalibrationOptions {
+            method: Method::Goniometer,
+            ..CalibrationOptions::default()
+        };
+        let cal = calibrate(&sim.goniometer, &opts).unwrap();
+        // Five holds × 2.5 s × 100 Hz.
+        assert!((1240..=1260).contains(&cal.training.rows), "{}", cal.training.rows);
+        assert_eq!(cal.fusions.fold_by, FoldBy::Hold);
+        assert_eq!(cal.fusions.cv_folds, 5);
+        let longer = calibrate(&sim.goniometer, &CalibrationOptions { hold_seconds: 5.0, ..opts.clone() }).unwrap();
+        assert!((2490..=2510).contains(&longer.training.rows), "{}", longer.training.rows);
+        assert!(matches!(
+            calibrate(&sim.goniometer, &CalibrationOptions { hold_seconds: 0.0, ..opts }),
+            Err(CalibrationError::BadHoldSeconds(_))
+        ));
+    }
+
+    #[test]
+    fn bad_selections_are_clear_errors() {
+        let sim = simulate(&SimConfig::ideal(4)).unwrap();
+        let e = calibrate(
+            &sim.mocap,
+            &CalibrationOptions {
+                trials: Some(TrialSet::parse("12").unwrap()),
+                ..CalibrationOptions::default()
+            },
+        )
+        .unwrap_err();
+        assert_eq!(e.to_string(), "trials: 12 not in the session (it has 0-9)");
+        // A goniometer session has no trial 5-9 to test on.
+        let cal = calibrate(&sim.mocap, &CalibrationOptions::default()).unwrap();
+        assert!(evaluate(&cal, &sim.goniometer, Some(&TrialSet::parse("5-9").unwrap())).is_err());
     }
 }

@@ -1,0 +1,169 @@
+//! `trunkcal local …` driven as a user would: the real binary on real files.
+
+use std::path::{Path, PathBuf};
+
+use assert_cmd::Command;
+use serde_json::Value;
+
+fn trunkcal() -> Command {
+    Command::cargo_bin("trunkcal").expect("binary builds")
+}
+
+fn run_ok(args: &[&str]) -> String {
+    let out = trunkcal().args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "trunkcal {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn run_err(args: &[&str]) -> String {
+    let out = trunkcal().args(args).output().unwrap();
+    assert!(!out.status.success(), "trunkcal {args:?} should fail");
+    String::from_utf8(out.stderr).unwrap()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn simulate_fit_evaluate_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    run_ok(&["local", "simulate", "--seed", "5", "--out", s(&sim)]);
+    for f in ["mocap.csv", "goniometer.csv", "truth.json"] {
+        assert!(sim.join(f).is_file(), "{f}");
+    }
+    let truth: Value = serde_json::from_str(&std::fs::read_to_string(sim.join("truth.json")).unwrap()).unwrap();
+    assert_eq!(truth["sensors"].as_array().unwrap().len(), 6);
+
+    let cal = dir.path().join("cal.json");
+    let table = run_ok(&[
+        "local", "fit", "--train", s(&sim.join("mocap.csv")), "--method", "mocap", "--out", s(&cal),
+    ]);
+    assert!(table.contains("trained on trials 0-4"), "{table}");
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
+    assert_eq!(doc["format"], "trunkcal.calibration.v1");
+    assert_eq!(doc["method"], "mocap");
+    assert_eq!(doc["solver"]["name"], "exact");
+    assert_eq!(doc["sensors"].as_array().unwrap().len(), 6);
+    for k in ["weighted", "townsend", "gain"] {
+        assert!(doc["fusions"]["cv_rmse_deg"][k]["pitch"].as_f64().unwrap() > 0.0, "{k}");
+    }
+
+    // --json prints exactly one object with the documented shape.
+    let out = run_ok(&[
+        "local", "evaluate", "--calibration", s(&cal), "--test", s(&sim.join("mocap.csv")), "--json",
+    ]);
+    assert_eq!(out.trim().lines().count(), 1);
+    let e: Value = serde_json::from_str(out.trim()).unwrap();
+    let samples = e["samples"].as_u64().unwrap();
+    assert!(samples > 20_000, "{samples}");
+    let default = e["default_fusion"].as_str().unwrap();
+    assert!(e["fusion"][default].is_object());
+    for k in ["weighted", "townsend", "gain"] {
+        for axis in ["pitch", "roll"] {
+            let m = &e["fusion"][k][axis];
+            assert!(m["rmse_deg"].as_f64().unwrap() < 10.0);
+            assert!(m["r"].as_f64().unwrap() > 0.9);
+        }
+    }
+    let sensors = e["sensors"].as_array().unwrap();
+    assert_eq!(sensors.len(), 6);
+    assert_eq!(sensors[0]["name"], "s1");
+    assert!(sensors[0]["pitch"]["rmse_deg"].is_number());
+
+    // The goniometer calibration on the clinical session, tested on mocap.
+    let gcal = dir.path().join("gonio.json");
+    run_ok(&[
+        "local", "fit", "--train", s(&sim.join("goniometer.csv")), "--method", "goniometer", "--hold-seconds",
+        "2.5", "--out", s(&gcal),
+    ]);
+    let out = run_ok(&[
+        "local", "evaluate", "--calibration", s(&gcal), "--test", s(&sim.join("mocap.csv")), "--trials", "5-9",
+    ]);
+    assert!(out.contains("fusion weighted"), "{out}");
+}
+
+#[test]
+fn malformed_files_name_the_line_and_column() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.csv");
+    std::fs::write(
+        &bad,
+        "# a comment\nt,trial,label,ref_pitch,ref_roll,s1_x,s1_y,s1_z\n0,0,upright,0,0,0,0,1\n0.01,0,upright,0,0,0,abc,1\n",
+    )
+    .unwrap();
+    let err = run_err(&["local", "fit", "--train", s(&bad), "--method", "mocap", "--out", s(&dir.path().join("c.json"))]);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.starts_with("error: "), "{err}");
+    assert!(err.contains("line 4, column 7 (s1_y)"), "{err}");
+    assert!(!dir.path().join("c.json").exists(), "nothing half-written");
+
+    let err = run_err(&["local", "fit", "--train", s(&dir.path().join("missing.csv")), "--method", "mocap", "--out", "x.json"]);
+    assert!(err.contains("missing.csv"), "{err}");
+
+    // A trial list that does not parse.
+    let err = run_err(&["local", "evaluate", "--calibration", "x.json", "--test", s(&bad), "--trials", "9-5"]);
+    assert!(err.contains("--trials"), "{err}");
+}
+
+#[test]
+fn replicate_prints_the_paper_tables() {
+    let out = run_ok(&["local", "replicate", "--subjects", "1", "--starts", "3"]);
+    assert!(out.contains("Table 2"), "{out}");
+    assert!(out.contains("Table 3"), "{out}");
+    assert!(out.contains("S1"), "{out}");
+    assert!(out.contains("exact solver test RMSE <= paper solver"), "{out}");
+}
+
+/// The public BROAD recordings (`../shared/real`, see its README): fit on the
+/// first half of each file's trials, evaluate on the rest, unchanged.
+#[test]
+fn real_recordings_fit_and_evaluate() {
+    let dir = std::env::var_os("TRUNKCAL_REAL_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/real"));
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("real recordings expected in {} ({e}); set TRUNKCAL_REAL_DATA", dir.display()))
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "csv"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 3, "{files:?}");
+    let tmp = tempfile::tempdir().unwrap();
+    for f in &files {
+        let cal = tmp.path().join("cal.json");
+        let out = trunkcal()
+            .args(["local", "fit", "--train", s(f), "--method", "mocap", "--out", s(&cal)])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}: {}", f.display(), String::from_utf8_lossy(&out.stderr));
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        let doc: Value = serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
+        let conditioning = doc["sensors"][0]["wahba"]["conditioning"].as_f64().unwrap();
+        let name = f.file_name().unwrap().to_string_lossy();
+        if name.starts_with("broad_10") {
+            // Translation only: the rotation about gravity is undetermined, and we say so.
+            assert!(conditioning < 0.01, "{name}: {conditioning}");
+            assert!(stderr.contains("poorly determined"), "{name}: {stderr}");
+            assert!(!doc["warnings"].as_array().unwrap().is_empty());
+        } else {
+            assert!(conditioning > 0.05, "{name}: {conditioning}");
+            assert!(!stderr.contains("poorly determined"), "{name}: {stderr}");
+        }
+        let e: Value = serde_json::from_str(
+            run_ok(&["local", "evaluate", "--calibration", s(&cal), "--test", s(f), "--json"]).trim(),
+        )
+        .unwrap();
+        assert!(e["samples"].as_u64().unwrap() > 500, "{name}");
+        let d = e["default_fusion"].as_str().unwrap();
+        for axis in ["pitch", "roll"] {
+            let rmse = e["fusion"][d][axis]["rmse_deg"].as_f64().unwrap();
+            assert!(rmse < 3.0, "{name} {axis}: {rmse}");
+        }
+    }
+}
