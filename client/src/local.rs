@@ -314,7 +314,7 @@ pub fn replication_tables(runs: &[SubjectRun], summary: &Summary) -> String {
                     for k in FusionKind::ALL {
                         let v: Vec<f64> = sel
                             .iter()
-                            .filter_map(|r| r.test.fusion.get(&k).map(|m| g(m)))
+                            .filter_map(|r| r.test.fusion.get(&k).map(g))
                             .collect();
                         let (mean, sd) = mean_sd(&v);
                         row.push(format!("{:.p$}", if stat == 0 { mean } else { sd }));
@@ -335,12 +335,14 @@ pub fn replication_tables(runs: &[SubjectRun], summary: &Summary) -> String {
     out += "W = weighted average (eq. 8), T = Townsend (eq. 9), G = gain-corrected (cross-validated); P = pitch, R = roll.\n";
     let _ = writeln!(
         out,
-        "exact solver test RMSE <= paper solver on every subject, both paper fusions, both axes: {}",
+        "exact solver test RMSE <= paper solver (within {}°) on every subject, both paper fusions, both axes: {} (largest exact - paper: {:+.5}°)",
+        trunkcal_server::engine::replicate::EQUAL_WITHIN_DEG,
         if summary.exact_never_worse {
             "yes"
         } else {
             "NO"
-        }
+        },
+        summary.max_exact_minus_paper_deg
     );
     for (name, s) in [
         ("mocap", &summary.mocap),

@@ -597,8 +597,8 @@ pub fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::simulate::{SimConfig, simulate};
     use crate::engine::fit::Solver;
+    use crate::engine::simulate::{SimConfig, simulate};
 
     #[test]
     fn document_round_trips_through_json() {
@@ -620,7 +620,13 @@ mod tests {
     #[test]
     fn noise_free_rigid_simulation_is_recovered_by_both_solvers() {
         let sim = simulate(&SimConfig::ideal(7)).unwrap();
-        for solver in [Solver::Exact, Solver::Paper { starts: 50, seed: 7 }] {
+        for solver in [
+            Solver::Exact,
+            Solver::Paper {
+                starts: 50,
+                seed: 7,
+            },
+        ] {
             let cal = calibrate(
                 &sim.mocap,
                 &CalibrationOptions {
@@ -631,10 +637,21 @@ mod tests {
             )
             .unwrap();
             for (fitted, truth) in cal.sensors.iter().zip(&sim.truth.sensors) {
-                let a = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| fitted.matrix[i][j]));
-                let b = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| truth.rotation[i][j]));
-                let err = crate::engine::rotation::geodesic_angle(&a, &b).to_degrees().0;
-                assert!(err < 0.05, "{}: {} off by {err}°", solver.name(), fitted.name);
+                let a = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| {
+                    fitted.matrix[i][j]
+                }));
+                let b = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| {
+                    truth.rotation[i][j]
+                }));
+                let err = crate::engine::rotation::geodesic_angle(&a, &b)
+                    .to_degrees()
+                    .0;
+                assert!(
+                    err < 0.05,
+                    "{}: {} off by {err}°",
+                    solver.name(),
+                    fitted.name
+                );
             }
             let test = evaluate(&cal, &sim.mocap, Some(&TrialSet::parse("5-9").unwrap())).unwrap();
             assert_eq!(test.fusion.len(), 3);
@@ -657,13 +674,34 @@ mod tests {
         };
         let cal = calibrate(&sim.goniometer, &opts).unwrap();
         // Five holds × 2.5 s × 100 Hz.
-        assert!((1240..=1260).contains(&cal.training.rows), "{}", cal.training.rows);
+        assert!(
+            (1240..=1260).contains(&cal.training.rows),
+            "{}",
+            cal.training.rows
+        );
         assert_eq!(cal.fusions.fold_by, FoldBy::Hold);
         assert_eq!(cal.fusions.cv_folds, 5);
-        let longer = calibrate(&sim.goniometer, &CalibrationOptions { hold_seconds: 5.0, ..opts.clone() }).unwrap();
-        assert!((2490..=2510).contains(&longer.training.rows), "{}", longer.training.rows);
+        let longer = calibrate(
+            &sim.goniometer,
+            &CalibrationOptions {
+                hold_seconds: 5.0,
+                ..opts.clone()
+            },
+        )
+        .unwrap();
+        assert!(
+            (2490..=2510).contains(&longer.training.rows),
+            "{}",
+            longer.training.rows
+        );
         assert!(matches!(
-            calibrate(&sim.goniometer, &CalibrationOptions { hold_seconds: 0.0, ..opts }),
+            calibrate(
+                &sim.goniometer,
+                &CalibrationOptions {
+                    hold_seconds: 0.0,
+                    ..opts
+                }
+            ),
             Err(CalibrationError::BadHoldSeconds(_))
         ));
     }
@@ -682,6 +720,13 @@ mod tests {
         assert_eq!(e.to_string(), "trials: 12 not in the session (it has 0-9)");
         // A goniometer session has no trial 5-9 to test on.
         let cal = calibrate(&sim.mocap, &CalibrationOptions::default()).unwrap();
-        assert!(evaluate(&cal, &sim.goniometer, Some(&TrialSet::parse("5-9").unwrap())).is_err());
+        assert!(
+            evaluate(
+                &cal,
+                &sim.goniometer,
+                Some(&TrialSet::parse("5-9").unwrap())
+            )
+            .is_err()
+        );
     }
 }

@@ -21,15 +21,16 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::inclination::{Inclination, inclination_jacobian, pitch_of, roll_of, up_vector};
+use super::inclination::{Inclination, up_vector};
 use super::rotation::{EulerAngles, nearest_rotation};
 use super::units::wrap_radians;
 
 /// Which rotation solver to run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase", tag = "kind")]
 pub enum Solver {
     /// Closed-form Wahba start + Levenberg–Marquardt polish (the default).
+    #[default]
     Exact,
     /// The paper's MultiStart bounded least squares.
     Paper { starts: usize, seed: u64 },
@@ -43,12 +44,6 @@ impl Solver {
             Solver::Exact => "exact",
             Solver::Paper { .. } => "paper",
         }
-    }
-}
-
-impl Default for Solver {
-    fn default() -> Self {
-        Solver::Exact
     }
 }
 
@@ -94,7 +89,8 @@ pub struct RotationFit {
     pub pitch_rms_deg: f64,
     pub roll_rms_deg: f64,
     pub wahba: WahbaDiagnostics,
-    /// LM iterations (summed over starts for the paper solver).
+    /// LM iterations (summed over starts for the paper solver; for the exact
+    /// solver, evaluated steps of its subsample and full-data stages).
     pub iterations: usize,
 }
 
@@ -171,7 +167,40 @@ pub fn wahba_rotation(samples: &RotationSamples) -> (Rotation3<f64>, WahbaDiagno
 /// The paper's residuals for one row: pitch error and wrapped roll error.
 #[inline]
 fn residuals(a: &Vector3<f64>, target: (f64, f64)) -> (f64, f64) {
-    (pitch_of(a) - target.0, wrap_radians(roll_of(a) - target.1))
+    residuals_given_h(a, (a.y * a.y + a.z * a.z).sqrt(), target)
+}
+
+/// [`residuals`] given `h = √(a_y² + a_z²)`, which the Jacobian needs too.
+///
+/// `pitch_of`/`roll_of` (eqs. 6–7) written with `atan` where the quadrant is
+/// known: `atan2(y, x) = atan(y / x)` for `x > 0`, which covers the pitch
+/// (`h ≥ 0`) and every roll within ±90°. The results agree with `atan2` to an
+/// ulp or two (the rounding of the division); libm's `atan` is about twice as
+/// fast as its correctly rounded `atan2`, and these two calls are most of the
+/// solver's time. `atan2` remains for the other cases.
+#[inline(always)]
+fn residuals_given_h(a: &Vector3<f64>, h: f64, target: (f64, f64)) -> (f64, f64) {
+    use std::f64::consts::PI;
+    let pitch = if h > 0.0 {
+        (-a.x / h).atan()
+    } else {
+        (-a.x).atan2(h)
+    };
+    let roll = if a.z > 0.0 {
+        (-a.y / a.z).atan()
+    } else {
+        (-a.y).atan2(a.z)
+    };
+    let ep = pitch - target.0;
+    let er = roll - target.1;
+    // `wrap_radians` is the identity on (−π, π] (there `round(d / 2π)` is 0),
+    // where nearly every row lies: skip its `round` call.
+    let er = if er > -PI && er <= PI {
+        er
+    } else {
+        wrap_radians(er)
+    };
+    (ep, er)
 }
 
 /// Normal equations of one Gauss–Newton step.
@@ -181,34 +210,195 @@ struct Normal {
     cost: f64,
 }
 
-/// One streaming pass: cost, `JᵀJ` and `Jᵀe` at rotation `r`, for the
-/// left-perturbation `R ← exp([δ]×) R` (so `∂a/∂δ = −[a]×`).
-fn normal_equations_rotvec(samples: &RotationSamples, r: &Matrix3<f64>) -> Normal {
-    let mut h = Matrix3::zeros();
-    let mut g = Vector3::zeros();
-    let mut cost = 0.0;
-    for (d, &target) in samples.dirs.iter().zip(&samples.targets) {
-        let a = r * d;
-        let (ep, er) = residuals(&a, target);
-        cost += ep * ep + er * er;
-        let j = inclination_jacobian(&a) * (-a.cross_matrix());
-        let (jp, jr) = (j.row(0).transpose(), j.row(1).transpose());
-        h += jp * jp.transpose() + jr * jr.transpose();
-        g += jp * ep + jr * er;
-    }
-    Normal { h, g, cost }
+/// One axis's share of a pass: `JᵀJ`, `Jᵀe`, `Σ e∇²e` and `Σ e²` over the
+/// pitch (or the roll) residuals.
+#[derive(Clone, Copy, Debug, Default)]
+struct AxisSums {
+    h: Matrix3<f64>,
+    g: Vector3<f64>,
+    curvature: Matrix3<f64>,
+    sse: f64,
 }
 
+impl AxisSums {
+    /// The exact Hessian of `sse / 2`.
+    fn hessian(&self) -> Matrix3<f64> {
+        self.h + self.curvature
+    }
+
+    /// This axis's `sse` after the step `δ`, from its quadratic model
+    /// `sse + 2gᵀδ + δᵀ(JᵀJ + Σe∇²e)δ`.
+    fn sse_after(&self, delta: &Vector3<f64>) -> f64 {
+        self.sse + 2.0 * self.g.dot(delta) + delta.dot(&(self.hessian() * delta))
+    }
+}
+
+/// Everything one streaming pass over the rows accumulates.
+struct Pass {
+    /// `JᵀJ`, `Jᵀe` and the cost `Σ (e_pitch² + e_roll²)` (summed row by row).
+    normal: Normal,
+    pitch: AxisSums,
+    roll: AxisSums,
+}
+
+impl Pass {
+    /// `JᵀJ + Σ e∇²e`: the exact Hessian of `cost / 2` (zero curvature if the
+    /// pass did not compute it).
+    fn hessian(&self) -> Matrix3<f64> {
+        self.pitch.hessian() + self.roll.hessian()
+    }
+}
+
+/// Symmetric 3×3 from its upper triangle `[00, 01, 02, 11, 12, 22]`.
+fn symmetric(m: [f64; 6]) -> Matrix3<f64> {
+    Matrix3::new(m[0], m[1], m[2], m[1], m[3], m[4], m[2], m[4], m[5])
+}
+
+/// Rows per block of [`accumulate`].
+const BLOCK: usize = 256;
+
+/// One streaming pass over every `stride`-th row: cost, `JᵀJ` and `Jᵀe` at
+/// rotation `r` for the left perturbation `R ← exp([δ]×) R` (so
+/// `∂a/∂δ = −[a]×`), per axis, and with `CURVATURE` the second-order terms
+/// `Σ e ∇²e`.
+///
+/// Per row, with `a = R d`, `h = √(a_y² + a_z²)`, `u = a_y/h`, `w = a_z/h`,
+/// `t = a_x/h`, the Jacobian rows `∇f(a)ᵀ(−[a]×) = (a × ∇f(a))ᵀ` simplify to
+/// `J_pitch = (0, −w, u)` and `J_roll = (1, −tu, −tw)`. The Hessian of a
+/// residual `f(exp([δ]×) a)` at `δ = 0` is the symmetric part of
+/// `D(a × ∇f)(a) · (−[a]×)` (the antisymmetric rest comes from the
+/// exponential map and cancels); with `k = 1 + 2t²`:
+/// `∇²pitch = [[0, −u/2, −w/2], [·, tu², tuw], [·, ·, tw²]]`,
+/// `∇²roll = [[0, tw/2, −tu/2], [·, −uwk, (u² − w²)k/2], [·, ·, uwk]]`
+/// (checked against finite differences in the tests). The symmetric matrices
+/// are accumulated as their unique entries in scalars: nalgebra temporaries
+/// in the loop cost more than the arithmetic.
+fn accumulate<const CURVATURE: bool>(
+    samples: &RotationSamples,
+    r: &Matrix3<f64>,
+    stride: usize,
+) -> Pass {
+    let (m00, m01, m02) = (r[(0, 0)], r[(0, 1)], r[(0, 2)]);
+    let (m10, m11, m12) = (r[(1, 0)], r[(1, 1)], r[(1, 2)]);
+    let (m20, m21, m22) = (r[(2, 0)], r[(2, 1)], r[(2, 2)]);
+    let rotate = |d: &Vector3<f64>| {
+        Vector3::new(
+            m00 * d.x + m01 * d.y + m02 * d.z,
+            m10 * d.x + m11 * d.y + m12 * d.z,
+            m20 * d.x + m21 * d.y + m22 * d.z,
+        )
+    };
+    // Pitch: J has no x part, so only the (1, 2) block of JᵀJ is non-zero.
+    let (mut ph11, mut ph12, mut ph22, mut pg1, mut pg2) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut ps01, mut ps02, mut ps11, mut ps12, mut ps22) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut rh00, mut rh01, mut rh02, mut rh11, mut rh12, mut rh22) =
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut rg0, mut rg1, mut rg2) = (0.0, 0.0, 0.0);
+    let (mut rs01, mut rs02, mut rs11, mut rs12, mut rs22) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut cost, mut pitch_sse, mut roll_sse) = (0.0, 0.0, 0.0);
+    // Blocks of rows in two sweeps: first the residuals (the libm calls, with
+    // little else live across them), then the arithmetic, which keeps the
+    // accumulators in registers instead of spilling them around every call.
+    let mut residuals = [(0.0, 0.0); BLOCK];
+    let rows = (0..samples.len()).step_by(stride);
+    let mut rows = rows.peekable();
+    while let Some(&first) = rows.peek() {
+        let mut filled = 0;
+        for (slot, i) in residuals.iter_mut().zip(rows.by_ref()) {
+            let a = rotate(&samples.dirs[i]);
+            let (ep, er) =
+                residuals_given_h(&a, (a.y * a.y + a.z * a.z).sqrt(), samples.targets[i]);
+            *slot = (ep, er);
+            filled += 1;
+        }
+        for (&(ep, er), i) in residuals[..filled].iter().zip((first..).step_by(stride)) {
+            let (ep2, er2) = (ep * ep, er * er);
+            cost += ep2 + er2;
+            pitch_sse += ep2;
+            roll_sse += er2;
+            let a = rotate(&samples.dirs[i]);
+            let h2 = a.y * a.y + a.z * a.z;
+            // At pitch ±90° roll is undefined: no gradient (as `inclination_jacobian`).
+            if h2 < 1e-24 {
+                continue;
+            }
+            let inv_h = 1.0 / h2.sqrt();
+            let (u, w, t) = (a.y * inv_h, a.z * inv_h, a.x * inv_h);
+            let (tu, tw, uw) = (t * u, t * w, u * w);
+            ph11 += w * w;
+            ph12 -= uw;
+            ph22 += u * u;
+            pg1 -= w * ep;
+            pg2 += u * ep;
+            rh00 += 1.0;
+            rh01 -= tu;
+            rh02 -= tw;
+            rh11 += tu * tu;
+            rh12 += tu * tw;
+            rh22 += tw * tw;
+            rg0 += er;
+            rg1 -= tu * er;
+            rg2 -= tw * er;
+            if CURVATURE {
+                let (hp, hr) = (0.5 * ep, 0.5 * er);
+                ps01 -= hp * u;
+                ps02 -= hp * w;
+                ps11 += ep * tu * u;
+                ps12 += ep * tu * w;
+                ps22 += ep * tw * w;
+                let erk = er * (1.0 + 2.0 * t * t);
+                rs01 += hr * tw;
+                rs02 -= hr * tu;
+                rs11 -= erk * uw;
+                rs12 += 0.5 * erk * (u * u - w * w);
+                rs22 += erk * uw;
+            }
+        }
+    }
+    let pitch = AxisSums {
+        h: symmetric([0.0, 0.0, 0.0, ph11, ph12, ph22]),
+        g: Vector3::new(0.0, pg1, pg2),
+        curvature: symmetric([0.0, ps01, ps02, ps11, ps12, ps22]),
+        sse: pitch_sse,
+    };
+    let roll = AxisSums {
+        h: symmetric([rh00, rh01, rh02, rh11, rh12, rh22]),
+        g: Vector3::new(rg0, rg1, rg2),
+        curvature: symmetric([0.0, rs01, rs02, rs11, rs12, rs22]),
+        sse: roll_sse,
+    };
+    Pass {
+        normal: Normal {
+            h: pitch.h + roll.h,
+            g: pitch.g + roll.g,
+            cost,
+        },
+        pitch,
+        roll,
+    }
+}
+
+/// One streaming pass over all rows: cost, `JᵀJ` and `Jᵀe` at rotation `r`.
+fn normal_equations_rotvec(samples: &RotationSamples, r: &Matrix3<f64>) -> Normal {
+    accumulate::<false>(samples, r, 1).normal
+}
+
+/// The cost and its pitch and roll parts at `r`, without derivatives.
+fn residual_sums(samples: &RotationSamples, r: &Matrix3<f64>) -> (f64, f64, f64) {
+    let (mut cost, mut sp, mut sr) = (0.0, 0.0, 0.0);
+    for (d, &t) in samples.dirs.iter().zip(&samples.targets) {
+        let (ep, er) = residuals(&(r * d), t);
+        let (ep2, er2) = (ep * ep, er * er);
+        cost += ep2 + er2;
+        sp += ep2;
+        sr += er2;
+    }
+    (cost, sp, sr)
+}
+
+#[cfg(test)]
 fn cost_at(samples: &RotationSamples, r: &Matrix3<f64>) -> f64 {
-    samples
-        .dirs
-        .iter()
-        .zip(&samples.targets)
-        .map(|(d, &t)| {
-            let (ep, er) = residuals(&(r * d), t);
-            ep * ep + er * er
-        })
-        .sum()
+    residual_sums(samples, r).0
 }
 
 /// Levenberg–Marquardt settings shared by both solvers.
@@ -235,6 +425,27 @@ const PAPER_LM: LmSettings = LmSettings {
     cost_tolerance: 1e-6,
 };
 
+/// With at least this many rows, the exact solver first converges on every
+/// [`SUBSAMPLE_STRIDE`]-th row and only then iterates on all of them. This is
+/// a warm start and nothing more: the second stage is the same LM loop with
+/// the same tolerances on the full data, so the answer is still the
+/// full-data optimum. It saves a full pass (of three): on the simulator's
+/// sessions the subsample's optimum is ~4× closer to the full one than the
+/// Wahba start, close enough that one Newton step on all rows lands within
+/// [`FINAL_STEP_MAX`].
+const SUBSAMPLE_MIN_ROWS: usize = 8192;
+const SUBSAMPLE_STRIDE: usize = 8;
+
+/// A Newton step shorter than this (radians) is taken without evaluating the
+/// cost at its end: the quadratic model is then exact far below rounding
+/// (its third-order error is ~N·|δ|³ ≈ 1e-17 rad² against the cost sum's
+/// rounding of ~1e-14 relative), and the rotation it lands on is the
+/// optimum to ~|δ|² ≈ 1e-16 rad (quadratic convergence). The cost and its
+/// per-axis parts at that rotation come from the same model. This saves the
+/// last pass, which could only confirm the step (or reject it on rounding
+/// noise).
+const FINAL_STEP_MAX: f64 = 1e-7;
+
 /// Solves `(H + μ diag H) δ = −g`; `None` if singular.
 fn damped_step(n: &Normal, mu: f64) -> Option<Vector3<f64>> {
     let mut a = n.h;
@@ -244,44 +455,129 @@ fn damped_step(n: &Normal, mu: f64) -> Option<Vector3<f64>> {
     a.cholesky().map(|c| -c.solve(&n.g))
 }
 
-/// LM over a small rotation about the current estimate: no bounds needed,
-/// no gimbal lock.
-fn refine_rotation(
+/// The damped Newton step `δ = −(A + μ diag JᵀJ)⁻¹ g` on the exact Hessian
+/// `A = JᵀJ + Σ e∇²e` (quadratic convergence, where Gauss–Newton converges
+/// only linearly on these non-zero-residual problems), falling back to
+/// `A = JᵀJ` where the damped Hessian is not positive definite (far from a
+/// minimum). Returns the step, whether it is the Newton one, and `−gᵀδ`,
+/// the cost decrease the quadratic model predicts for the undamped Newton
+/// step (`gᵀA⁻¹g`); `None` if both matrices are singular.
+fn newton_step(p: &Pass, mu: f64) -> Option<(Vector3<f64>, bool, f64)> {
+    let n = &p.normal;
+    for (model, newton) in [(p.hessian(), true), (n.h, false)] {
+        let mut a = model;
+        for i in 0..3 {
+            a[(i, i)] += mu * n.h[(i, i)].max(1e-12);
+        }
+        if let Some(c) = a.cholesky() {
+            let delta = -c.solve(&n.g);
+            return Some((delta, newton, -n.g.dot(&delta)));
+        }
+    }
+    None
+}
+
+/// The result of the exact solver's refinement.
+struct Refined {
+    rotation: Matrix3<f64>,
+    cost: f64,
+    pitch_sse: f64,
+    roll_sse: f64,
+    /// Full or subsample passes after the first of each stage.
+    iterations: usize,
+}
+
+/// LM over a small rotation about the current estimate (no bounds needed,
+/// no gimbal lock) on every `stride`-th row, with exact Newton steps.
+///
+/// Every rotation is re-orthonormalised before it is evaluated, so the
+/// returned cost is the cost at the returned rotation. The loop stops
+/// - after a Newton step shorter than [`FINAL_STEP_MAX`], taken unevaluated;
+/// - before a step whose predicted decrease is below `cost_tolerance` of
+///   the cost or shorter than `step_tolerance`: the cost sum cannot resolve
+///   it (evaluating such steps only produced rejections on rounding noise);
+/// - after an evaluated step that decreased the cost by less than that.
+fn lm_rotvec(
     samples: &RotationSamples,
-    start: Matrix3<f64>,
+    stride: usize,
+    start: &Matrix3<f64>,
     lm: LmSettings,
-) -> (Matrix3<f64>, f64, usize) {
-    let mut r = start;
-    let mut n = normal_equations_rotvec(samples, &r);
+) -> Refined {
+    let mut r = nearest_rotation(start).into_inner();
+    let mut p = accumulate::<true>(samples, &r, stride);
     let mut mu = 1e-6;
     let mut iterations = 0;
+    let done = |r: Matrix3<f64>, p: &Pass, iterations| Refined {
+        rotation: r,
+        cost: p.normal.cost,
+        pitch_sse: p.pitch.sse,
+        roll_sse: p.roll.sse,
+        iterations,
+    };
     while iterations < lm.max_iterations {
-        iterations += 1;
-        let Some(delta) = damped_step(&n, mu) else {
+        let Some((delta, newton, predicted)) = newton_step(&p, mu) else {
             break;
         };
-        let candidate = Rotation3::new(delta).matrix() * r;
-        let next = normal_equations_rotvec(samples, &candidate);
-        if next.cost <= n.cost {
-            let decrease = n.cost - next.cost;
+        let step = delta.norm();
+        if step < lm.step_tolerance || predicted <= lm.cost_tolerance * p.normal.cost.max(1e-300) {
+            break;
+        }
+        let candidate = nearest_rotation(&(Rotation3::new(delta).matrix() * r)).into_inner();
+        if newton && step < FINAL_STEP_MAX {
+            let (pitch_sse, roll_sse) = (p.pitch.sse_after(&delta), p.roll.sse_after(&delta));
+            if pitch_sse >= 0.0 && roll_sse >= 0.0 {
+                return Refined {
+                    rotation: candidate,
+                    cost: pitch_sse + roll_sse,
+                    pitch_sse,
+                    roll_sse,
+                    iterations: iterations + 1,
+                };
+            }
+        }
+        iterations += 1;
+        let next = accumulate::<true>(samples, &candidate, stride);
+        if next.normal.cost <= p.normal.cost {
+            let decrease = p.normal.cost - next.normal.cost;
             r = candidate;
-            n = next;
+            p = next;
             mu = (mu / 3.0).max(1e-12);
-            if delta.norm() < lm.step_tolerance
-                || decrease <= lm.cost_tolerance * n.cost.max(1e-300)
-            {
+            if decrease <= lm.cost_tolerance * p.normal.cost.max(1e-300) {
                 break;
             }
         } else {
             mu *= 4.0;
-            if mu > 1e12 || delta.norm() < lm.step_tolerance {
+            if mu > 1e12 {
                 break;
             }
         }
     }
-    // Re-orthonormalise: many small products accumulate rounding.
-    let r = nearest_rotation(&r).into_inner();
-    (r, cost_at(samples, &r), iterations)
+    done(r, &p, iterations)
+}
+
+/// The exact solver's refinement from `start`: a warm start on a strided
+/// subsample for large data sets (see [`SUBSAMPLE_MIN_ROWS`]), then LM on
+/// all rows.
+fn refine_rotation(samples: &RotationSamples, start: Matrix3<f64>, lm: LmSettings) -> Refined {
+    refine_rotation_with(samples, start, lm, SUBSAMPLE_MIN_ROWS)
+}
+
+fn refine_rotation_with(
+    samples: &RotationSamples,
+    start: Matrix3<f64>,
+    lm: LmSettings,
+    subsample_min_rows: usize,
+) -> Refined {
+    let mut r = start;
+    let mut iterations = 0;
+    if samples.len() >= subsample_min_rows {
+        let warm = lm_rotvec(samples, SUBSAMPLE_STRIDE, &r, lm);
+        r = warm.rotation;
+        iterations += warm.iterations;
+    }
+    let mut full = lm_rotvec(samples, 1, &r, lm);
+    full.iterations += iterations;
+    full
 }
 
 /// Normal equations in the Euler angles themselves (the paper's variables),
@@ -365,8 +661,16 @@ pub fn fit_rotation(samples: &RotationSamples, solver: Solver) -> Result<Rotatio
         return Err(FitError::NoSamples);
     }
     let (wahba_r, wahba) = wahba_rotation(samples);
-    let (r, cost, iterations) = match solver {
-        Solver::Exact => refine_rotation(samples, *wahba_r.matrix(), EXACT_LM),
+    let (r, cost, iterations, (sp, sr)) = match solver {
+        Solver::Exact => {
+            let fit = refine_rotation(samples, *wahba_r.matrix(), EXACT_LM);
+            (
+                fit.rotation,
+                fit.cost,
+                fit.iterations,
+                (fit.pitch_sse, fit.roll_sse),
+            )
+        }
         Solver::Paper { starts, seed } => {
             if starts == 0 {
                 return Err(FitError::NoStarts);
@@ -388,16 +692,12 @@ pub fn fit_rotation(samples: &RotationSamples, solver: Solver) -> Result<Rotatio
                 }
             }
             let (q, cost) = best.expect("starts > 0");
-            (q.matrix(), cost, total)
+            let r = q.matrix();
+            let (_, sp, sr) = residual_sums(samples, &r);
+            (r, cost, total, (sp, sr))
         }
     };
     let rotation = Rotation3::from_matrix_unchecked(r);
-    let (mut sp, mut sr) = (0.0, 0.0);
-    for (d, &t) in samples.dirs.iter().zip(&samples.targets) {
-        let (ep, er) = residuals(&(r * d), t);
-        sp += ep * ep;
-        sr += er * er;
-    }
     let n = samples.len() as f64;
     Ok(RotationFit {
         rotation,

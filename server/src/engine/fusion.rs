@@ -513,7 +513,7 @@ pub fn townsend_weights(sigma: &[f64]) -> Option<Vec<f64>> {
         })
         .collect();
     let total: f64 = products.iter().sum();
-    if !(total > 0.0) || !total.is_finite() {
+    if total.is_nan() || total <= 0.0 || !total.is_finite() {
         return None;
     }
     Some(products.into_iter().map(|p| p / total).collect())
@@ -543,6 +543,9 @@ pub fn townsend_sigma_for(w: &[f64]) -> Vec<f64> {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GainTerms {
+    /// Intercept + one common gain on the weighted average: two parameters,
+    /// the model a five-hold goniometer session can support.
+    Common,
     /// Intercept + free per-sensor weights.
     Offset,
     /// + the other axis' sensor angles.
@@ -552,7 +555,12 @@ pub enum GainTerms {
 }
 
 impl GainTerms {
-    const ALL: [GainTerms; 3] = [GainTerms::Offset, GainTerms::Cross, GainTerms::CrossRate];
+    const ALL: [GainTerms; 4] = [
+        GainTerms::Common,
+        GainTerms::Offset,
+        GainTerms::Cross,
+        GainTerms::CrossRate,
+    ];
 
     fn indices(self, layout: Layout, axis: Axis, mask: SensorMask) -> Vec<usize> {
         let mut idx = vec![0];
@@ -561,7 +569,7 @@ impl GainTerms {
                 .filter(|&k| k < layout.n)
                 .map(|k| layout.angle(axis, k)),
         );
-        if self != GainTerms::Offset {
+        if matches!(self, GainTerms::Cross | GainTerms::CrossRate) {
             idx.extend(
                 mask.indices()
                     .filter(|&k| k < layout.n)
@@ -621,9 +629,49 @@ fn fit_weights(
     simplex_least_squares(&stats.sub_matrix(&idx), &stats.sub_vector(axis, &idx))
 }
 
-/// Ridge fit toward the weighted prior, on features `idx` (intercept first,
-/// then own-axis sensors in `mask` order, ...).
+/// Ridge fit toward the weighted prior of the model `terms` on the sensors
+/// of `mask`; coefficients over `terms.indices(..)` (intercept first, then
+/// own-axis sensors in mask order, ...).
 fn fit_gain(
+    stats: &GramStats,
+    layout: Layout,
+    axis: Axis,
+    terms: GainTerms,
+    mask: SensorMask,
+    lambda: f64,
+    prior_weights: &DVector<f64>,
+) -> Option<DVector<f64>> {
+    let idx = terms.indices(layout, axis, mask);
+    if terms != GainTerms::Common {
+        return fit_ridge(stats, layout, axis, &idx, lambda, prior_weights);
+    }
+    // ā = c + g · Σ w_k a_k: the coefficients are P θ with θ = (c, g) and
+    // P = [e_0, (0, w)]; the ridge pulls θ toward (0, 1).
+    let m = idx.len();
+    let mut p = DMatrix::zeros(m, 2);
+    p[(0, 0)] = 1.0;
+    for (a, w) in prior_weights.iter().enumerate() {
+        p[(1 + a, 1)] = *w;
+    }
+    let g = p.transpose() * stats.sub_matrix(&idx) * &p;
+    let c = p.transpose() * stats.sub_vector(axis, &idx);
+    let rows = stats.rows.max(1) as f64;
+    let floors = [rows, rows * ANGLE_FLOOR_DEG * ANGLE_FLOOR_DEG];
+    let prior = [0.0, 1.0];
+    let mut a = g.clone();
+    let mut rhs = c;
+    for i in 0..2 {
+        let d = lambda * g[(i, i)].max(floors[i]);
+        a[(i, i)] += d;
+        rhs[i] += d * prior[i];
+    }
+    let theta = a.cholesky()?.solve(&rhs);
+    Some(p * theta)
+}
+
+/// Ridge regression toward the weighted prior on features `idx` (intercept
+/// first, then own-axis sensors in `mask` order, ...).
+fn fit_ridge(
     stats: &GramStats,
     layout: Layout,
     axis: Axis,
@@ -754,7 +802,7 @@ pub fn fit_fusions(set: &FusionTrainingSet, fold_by: FoldBy) -> Result<FusionSet
                     let fold_sse: Option<Vec<f64>> = fold_data
                         .iter()
                         .map(|(train, held, w)| {
-                            fit_gain(train, layout, axis, &idx, lambda, w.get(axis))
+                            fit_gain(train, layout, axis, terms, full, lambda, w.get(axis))
                                 .map(|beta| held.sse(axis, &idx, &beta))
                         })
                         .collect();
@@ -827,11 +875,14 @@ pub fn fit_fusions(set: &FusionTrainingSet, fold_by: FoldBy) -> Result<FusionSet
     })
 }
 
-/// The one-standard-error rule (Hastie, Tibshirani & Friedman, ESL §7.10):
-/// among candidates ordered from most to least regularised, take the first
-/// whose cross-validated MSE is within one standard error of the best. With
-/// five holds, a more flexible model must win clearly, not by luck of the
-/// folds, before it replaces the paper's weighted average.
+/// Model choice by cross-validation, conservative on purpose:
+/// 1. a candidate is eligible only if it beats the weighted model (always
+///    `candidates[0]`) fold by fold: the mean of the paired per-fold MSE
+///    differences must exceed their standard error — with five holds, one
+///    lucky fold must not replace the paper's model;
+/// 2. among the eligible, the one-standard-error rule (Hastie, Tibshirani &
+///    Friedman, ESL §7.10): from most to least regularised, the first whose
+///    pooled CV MSE is within one standard error of the best.
 fn one_standard_error_choice(
     candidates: &[(GainTerms, Option<f64>, Vec<f64>)],
     folds: &[(GramStats, &GramStats, PerAxis<DVector<f64>>)],
@@ -842,27 +893,41 @@ fn one_standard_error_choice(
         .map(|(_, held, _)| held.rows.max(1) as f64)
         .collect();
     let k = fold_rows.len() as f64;
-    let stats = |sse: &[f64]| {
-        let pooled = sse.iter().sum::<f64>() / rows;
-        let per_fold: Vec<f64> = sse.iter().zip(&fold_rows).map(|(s, r)| s / r).collect();
-        let mean = per_fold.iter().sum::<f64>() / k;
-        let var = per_fold
-            .iter()
-            .map(|m| (m - mean) * (m - mean))
-            .sum::<f64>()
-            / (k - 1.0).max(1.0);
-        (pooled, (var / k).sqrt())
+    let per_fold =
+        |sse: &[f64]| -> Vec<f64> { sse.iter().zip(&fold_rows).map(|(s, r)| s / r).collect() };
+    let mean_se = |v: &[f64]| {
+        let mean = v.iter().sum::<f64>() / k;
+        let var = v.iter().map(|m| (m - mean) * (m - mean)).sum::<f64>() / (k - 1.0).max(1.0);
+        (mean, (var / k).sqrt())
     };
-    let (best_mse, best_se) = candidates
+    let pooled = |sse: &[f64]| sse.iter().sum::<f64>() / rows;
+    let base = per_fold(&candidates[0].2);
+    let eligible: Vec<&(GainTerms, Option<f64>, Vec<f64>)> = candidates
         .iter()
-        .map(|c| stats(&c.2))
-        .min_by(|a, b| a.0.total_cmp(&b.0))
-        .expect("the weighted model is always a candidate");
-    let threshold = best_mse + best_se;
-    candidates
+        .enumerate()
+        .filter(|(i, c)| {
+            if *i == 0 {
+                return true;
+            }
+            let diff: Vec<f64> = base
+                .iter()
+                .zip(per_fold(&c.2))
+                .map(|(b, m)| b - m)
+                .collect();
+            let (mean, se) = mean_se(&diff);
+            mean > se
+        })
+        .map(|(_, c)| c)
+        .collect();
+    let best = eligible
         .iter()
-        .find(|c| stats(&c.2).0 <= threshold)
-        .map(|c| (c.0, c.1, stats(&c.2).0.sqrt()))
+        .min_by(|a, b| pooled(&a.2).total_cmp(&pooled(&b.2)))
+        .expect("the weighted model is always eligible");
+    let threshold = pooled(&best.2) + mean_se(&per_fold(&best.2)).1;
+    eligible
+        .iter()
+        .find(|c| pooled(&c.2) <= threshold)
+        .map(|c| (c.0, c.1, pooled(&c.2).sqrt()))
         .expect("the best candidate satisfies its own threshold")
 }
 
@@ -901,13 +966,12 @@ fn gain_axis_for(
         }
         return Some(out);
     };
-    let idx = terms.indices(layout, axis, mask);
-    let beta = fit_gain(stats, layout, axis, &idx, lambda, weights)?;
+    let beta = fit_gain(stats, layout, axis, terms, mask, lambda, weights)?;
     out.intercept_deg = beta[0];
     let m = present.len();
     for (a, &k) in present.iter().enumerate() {
         out.sensor[k] = beta[1 + a];
-        if terms != GainTerms::Offset {
+        if matches!(terms, GainTerms::Cross | GainTerms::CrossRate) {
             out.cross[k] = beta[1 + m + a];
         }
     }
@@ -1014,7 +1078,7 @@ impl FusionSet {
             let w = self.weighted.get(axis);
             check(w, "weighted weights")?;
             let sum: f64 = w.iter().sum();
-            if !(sum > 0.0) || w.iter().any(|&x| x < 0.0) {
+            if sum.is_nan() || sum <= 0.0 || w.iter().any(|&x| x < 0.0) {
                 return Err(FusionError::Inconsistent(
                     "weights must be ≥ 0 with a positive sum".into(),
                 ));
@@ -1228,8 +1292,8 @@ impl Fuser {
         for axis in 0..2 {
             let other = 1 - axis;
             let (mut w, mut tw) = (0.0, 0.0);
-            for k in 0..self.n {
-                let a = angles[k][axis];
+            for (k, a) in angles.iter().take(self.n).enumerate() {
+                let a = a[axis];
                 w += p.weighted[axis][k] * a;
                 tw += p.townsend[axis][k] * a;
             }
@@ -1238,8 +1302,8 @@ impl Fuser {
             if let Some(g) = &p.gain {
                 let g = &g[axis];
                 let mut v = g.intercept + g.rate * rate[axis];
-                for k in 0..self.n {
-                    v += g.sensor[k] * angles[k][axis] + g.cross[k] * angles[k][other];
+                for (k, a) in angles.iter().take(self.n).enumerate() {
+                    v += g.sensor[k] * a[axis] + g.cross[k] * a[other];
                 }
                 est[2][axis] = v;
             }
@@ -1453,7 +1517,7 @@ mod tests {
             .iter()
             .enumerate()
         {
-            let f = fuser.fuse(i as f64 * 0.01, &vec![reading(p, r); 4], &mut state);
+            let f = fuser.fuse(i as f64 * 0.01, &[reading(p, r); 4], &mut state);
             for kind in [FusionKind::Weighted, FusionKind::Townsend] {
                 let e = f.estimate(kind).unwrap();
                 assert_relative_eq!(e.pitch.0, p, epsilon = 1e-9);

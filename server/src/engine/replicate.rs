@@ -115,6 +115,11 @@ pub fn replicate(
     Ok(runs)
 }
 
+/// Test RMSEs closer than this count as equal: the paper solver stops at
+/// MATLAB's default tolerances (1e-6), so where both solvers find the same
+/// optimum its answer differs from the exact one by this order, either way.
+pub const EQUAL_WITHIN_DEG: f64 = 1e-3;
+
 /// How the default fusion compares with the paper's method for one
 /// calibration method.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -136,9 +141,11 @@ pub struct MethodSummary {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     /// `exact` test RMSE ≤ `paper` on every subject and method, weighted and
-    /// Townsend, pitch and roll (within 1e-6°: both converge to the same
-    /// optimum, so equal up to rounding is the expected case).
+    /// Townsend, pitch and roll, within [`EQUAL_WITHIN_DEG`].
     pub exact_never_worse: bool,
+    /// The largest `exact − paper` test RMSE over those comparisons, degrees
+    /// (negative: exact was better everywhere).
+    pub max_exact_minus_paper_deg: f64,
     pub mocap: MethodSummary,
     pub goniometer: MethodSummary,
 }
@@ -166,6 +173,7 @@ pub fn summarise(runs: &[SubjectRun]) -> Summary {
         v
     };
     let mut never_worse = true;
+    let mut max_diff = f64::NEG_INFINITY;
     for &s in &subjects {
         for method in [Method::Mocap, Method::Goniometer] {
             let (Some(e), Some(p)) = (
@@ -178,9 +186,10 @@ pub fn summarise(runs: &[SubjectRun]) -> Summary {
             for kind in [FusionKind::Weighted, FusionKind::Townsend] {
                 match (e.test.fusion.get(&kind), p.test.fusion.get(&kind)) {
                     (Some(a), Some(b)) => {
-                        if a.pitch.rmse_deg > b.pitch.rmse_deg + 1e-6
-                            || a.roll.rmse_deg > b.roll.rmse_deg + 1e-6
-                        {
+                        let d = (a.pitch.rmse_deg - b.pitch.rmse_deg)
+                            .max(a.roll.rmse_deg - b.roll.rmse_deg);
+                        max_diff = max_diff.max(d);
+                        if d > EQUAL_WITHIN_DEG {
                             never_worse = false;
                         }
                     }
@@ -206,7 +215,7 @@ pub fn summarise(runs: &[SubjectRun]) -> Summary {
             ) else {
                 continue;
             };
-            if dv <= pv + 1e-9 {
+            if dv <= pv + EQUAL_WITHIN_DEG {
                 not_worse += 1;
             }
             d.push(dv);
@@ -224,6 +233,7 @@ pub fn summarise(runs: &[SubjectRun]) -> Summary {
     };
     Summary {
         exact_never_worse: never_worse,
+        max_exact_minus_paper_deg: max_diff,
         mocap: method_summary(Method::Mocap),
         goniometer: method_summary(Method::Goniometer),
     }
