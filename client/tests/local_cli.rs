@@ -37,12 +37,20 @@ fn simulate_fit_evaluate_round_trip() {
     for f in ["mocap.csv", "goniometer.csv", "truth.json"] {
         assert!(sim.join(f).is_file(), "{f}");
     }
-    let truth: Value = serde_json::from_str(&std::fs::read_to_string(sim.join("truth.json")).unwrap()).unwrap();
+    let truth: Value =
+        serde_json::from_str(&std::fs::read_to_string(sim.join("truth.json")).unwrap()).unwrap();
     assert_eq!(truth["sensors"].as_array().unwrap().len(), 6);
 
     let cal = dir.path().join("cal.json");
     let table = run_ok(&[
-        "local", "fit", "--train", s(&sim.join("mocap.csv")), "--method", "mocap", "--out", s(&cal),
+        "local",
+        "fit",
+        "--train",
+        s(&sim.join("mocap.csv")),
+        "--method",
+        "mocap",
+        "--out",
+        s(&cal),
     ]);
     assert!(table.contains("trained on trials 0-4"), "{table}");
     let doc: Value = serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
@@ -51,12 +59,21 @@ fn simulate_fit_evaluate_round_trip() {
     assert_eq!(doc["solver"]["name"], "exact");
     assert_eq!(doc["sensors"].as_array().unwrap().len(), 6);
     for k in ["weighted", "townsend", "gain"] {
-        assert!(doc["fusions"]["cv_rmse_deg"][k]["pitch"].as_f64().unwrap() > 0.0, "{k}");
+        assert!(
+            doc["fusions"]["cv_rmse_deg"][k]["pitch"].as_f64().unwrap() > 0.0,
+            "{k}"
+        );
     }
 
     // --json prints exactly one object with the documented shape.
     let out = run_ok(&[
-        "local", "evaluate", "--calibration", s(&cal), "--test", s(&sim.join("mocap.csv")), "--json",
+        "local",
+        "evaluate",
+        "--calibration",
+        s(&cal),
+        "--test",
+        s(&sim.join("mocap.csv")),
+        "--json",
     ]);
     assert_eq!(out.trim().lines().count(), 1);
     let e: Value = serde_json::from_str(out.trim()).unwrap();
@@ -79,11 +96,26 @@ fn simulate_fit_evaluate_round_trip() {
     // The goniometer calibration on the clinical session, tested on mocap.
     let gcal = dir.path().join("gonio.json");
     run_ok(&[
-        "local", "fit", "--train", s(&sim.join("goniometer.csv")), "--method", "goniometer", "--hold-seconds",
-        "2.5", "--out", s(&gcal),
+        "local",
+        "fit",
+        "--train",
+        s(&sim.join("goniometer.csv")),
+        "--method",
+        "goniometer",
+        "--hold-seconds",
+        "2.5",
+        "--out",
+        s(&gcal),
     ]);
     let out = run_ok(&[
-        "local", "evaluate", "--calibration", s(&gcal), "--test", s(&sim.join("mocap.csv")), "--trials", "5-9",
+        "local",
+        "evaluate",
+        "--calibration",
+        s(&gcal),
+        "--test",
+        s(&sim.join("mocap.csv")),
+        "--trials",
+        "5-9",
     ]);
     assert!(out.contains("fusion weighted"), "{out}");
 }
@@ -97,17 +129,44 @@ fn malformed_files_name_the_line_and_column() {
         "# a comment\nt,trial,label,ref_pitch,ref_roll,s1_x,s1_y,s1_z\n0,0,upright,0,0,0,0,1\n0.01,0,upright,0,0,0,abc,1\n",
     )
     .unwrap();
-    let err = run_err(&["local", "fit", "--train", s(&bad), "--method", "mocap", "--out", s(&dir.path().join("c.json"))]);
+    let err = run_err(&[
+        "local",
+        "fit",
+        "--train",
+        s(&bad),
+        "--method",
+        "mocap",
+        "--out",
+        s(&dir.path().join("c.json")),
+    ]);
     assert_eq!(err.lines().count(), 1, "{err}");
     assert!(err.starts_with("error: "), "{err}");
     assert!(err.contains("line 4, column 7 (s1_y)"), "{err}");
     assert!(!dir.path().join("c.json").exists(), "nothing half-written");
 
-    let err = run_err(&["local", "fit", "--train", s(&dir.path().join("missing.csv")), "--method", "mocap", "--out", "x.json"]);
+    let err = run_err(&[
+        "local",
+        "fit",
+        "--train",
+        s(&dir.path().join("missing.csv")),
+        "--method",
+        "mocap",
+        "--out",
+        "x.json",
+    ]);
     assert!(err.contains("missing.csv"), "{err}");
 
     // A trial list that does not parse.
-    let err = run_err(&["local", "evaluate", "--calibration", "x.json", "--test", s(&bad), "--trials", "9-5"]);
+    let err = run_err(&[
+        "local",
+        "evaluate",
+        "--calibration",
+        "x.json",
+        "--test",
+        s(&bad),
+        "--trials",
+        "9-5",
+    ]);
     assert!(err.contains("--trials"), "{err}");
 }
 
@@ -117,7 +176,10 @@ fn replicate_prints_the_paper_tables() {
     assert!(out.contains("Table 2"), "{out}");
     assert!(out.contains("Table 3"), "{out}");
     assert!(out.contains("S1"), "{out}");
-    assert!(out.contains("exact solver test RMSE <= paper solver"), "{out}");
+    assert!(
+        out.contains("exact solver test RMSE <= paper solver"),
+        "{out}"
+    );
 }
 
 /// The public BROAD recordings (`../shared/real`, see its README): fit on the
@@ -128,7 +190,12 @@ fn real_recordings_fit_and_evaluate() {
         .map(PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/real"));
     let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("real recordings expected in {} ({e}); set TRUNKCAL_REAL_DATA", dir.display()))
+        .unwrap_or_else(|e| {
+            panic!(
+                "real recordings expected in {} ({e}); set TRUNKCAL_REAL_DATA",
+                dir.display()
+            )
+        })
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|x| x == "csv"))
         .collect();
@@ -138,10 +205,24 @@ fn real_recordings_fit_and_evaluate() {
     for f in &files {
         let cal = tmp.path().join("cal.json");
         let out = trunkcal()
-            .args(["local", "fit", "--train", s(f), "--method", "mocap", "--out", s(&cal)])
+            .args([
+                "local",
+                "fit",
+                "--train",
+                s(f),
+                "--method",
+                "mocap",
+                "--out",
+                s(&cal),
+            ])
             .output()
             .unwrap();
-        assert!(out.status.success(), "{}: {}", f.display(), String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}: {}",
+            f.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
         let stderr = String::from_utf8_lossy(&out.stderr);
         let doc: Value = serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
         let conditioning = doc["sensors"][0]["wahba"]["conditioning"].as_f64().unwrap();
@@ -156,7 +237,16 @@ fn real_recordings_fit_and_evaluate() {
             assert!(!stderr.contains("poorly determined"), "{name}: {stderr}");
         }
         let e: Value = serde_json::from_str(
-            run_ok(&["local", "evaluate", "--calibration", s(&cal), "--test", s(f), "--json"]).trim(),
+            run_ok(&[
+                "local",
+                "evaluate",
+                "--calibration",
+                s(&cal),
+                "--test",
+                s(f),
+                "--json",
+            ])
+            .trim(),
         )
         .unwrap();
         assert!(e["samples"].as_u64().unwrap() > 500, "{name}");

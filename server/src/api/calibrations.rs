@@ -1,0 +1,231 @@
+use tonic::{Request, Response, Status};
+use tracing::{info, instrument};
+use trunkcal_proto::v1 as pb;
+use trunkcal_proto::v1::calibration_service_server::CalibrationService;
+
+use super::ApiState;
+use super::convert::{
+    calibration_pb, job_pb, method, metrics_pb, page_size, page_token, parse_calibration,
+    parse_recipient, parse_session, solver,
+};
+use super::error::{internal, invalid, store_status};
+use crate::engine::calibration::{DEFAULT_HOLD_SECONDS, evaluate};
+use crate::engine::session::TrialSet;
+use crate::jobs::JobSpec;
+
+#[derive(Debug, Clone)]
+pub struct CalibrationsService {
+    state: ApiState,
+}
+
+impl CalibrationsService {
+    pub fn new(state: ApiState) -> Self {
+        Self { state }
+    }
+
+    /// A session of `recipient`, named in `field`; NOT_FOUND if it belongs to
+    /// someone else.
+    async fn own_session(
+        &self,
+        field: &str,
+        recipient: &str,
+        name: &str,
+    ) -> Result<String, Status> {
+        let (r, s) = parse_session(field, name)?;
+        if r != recipient {
+            return Err(invalid(
+                field,
+                format!("{name} is not a session of recipients/{recipient}"),
+            ));
+        }
+        let rec = self
+            .state
+            .store
+            .get_session(&s)
+            .await
+            .map_err(store_status)?;
+        if rec.recipient_id != recipient {
+            return Err(Status::not_found(format!("session {s} not found")));
+        }
+        Ok(s)
+    }
+}
+
+fn trials(field: &str, s: &str) -> Result<Option<String>, Status> {
+    if s.is_empty() {
+        return Ok(None);
+    }
+    TrialSet::parse(s).map_err(|e| invalid(field, e))?;
+    Ok(Some(s.to_string()))
+}
+
+#[tonic::async_trait]
+impl CalibrationService for CalibrationsService {
+    #[instrument(skip_all, fields(rpc = "StartCalibration", recipient_id, job_id))]
+    async fn start_calibration(
+        &self,
+        req: Request<pb::StartCalibrationRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        let req = req.into_inner();
+        let recipient = parse_recipient("parent", &req.parent)?;
+        tracing::Span::current().record("recipient_id", recipient.as_str());
+        self.state
+            .store
+            .get_recipient(&recipient)
+            .await
+            .map_err(store_status)?;
+        let spec = req.spec.ok_or_else(|| invalid("spec", "required"))?;
+        if spec.training_session.is_empty() {
+            return Err(invalid("spec.training_session", "required"));
+        }
+        let training_session = self
+            .own_session("spec.training_session", &recipient, &spec.training_session)
+            .await?;
+        let test_session = if spec.test_session.is_empty() {
+            if !spec.test_trials.is_empty() {
+                return Err(invalid(
+                    "spec.test_trials",
+                    "given without spec.test_session",
+                ));
+            }
+            None
+        } else {
+            Some(
+                self.own_session("spec.test_session", &recipient, &spec.test_session)
+                    .await?,
+            )
+        };
+        if !(spec.hold_seconds.is_finite() && spec.hold_seconds >= 0.0) {
+            return Err(invalid(
+                "spec.hold_seconds",
+                "must be a non-negative number of seconds",
+            ));
+        }
+        let job_spec = JobSpec {
+            training_session,
+            training_trials: trials("spec.training_trials", &spec.training_trials)?,
+            test_session,
+            test_trials: trials("spec.test_trials", &spec.test_trials)?,
+            method: method("spec.method", spec.method)?,
+            solver: solver("spec.solver", spec.solver, spec.starts, 1)?,
+            hold_seconds: if spec.hold_seconds == 0.0 {
+                DEFAULT_HOLD_SECONDS
+            } else {
+                spec.hold_seconds
+            },
+        };
+        let spec_json = serde_json::to_string(&job_spec).map_err(|e| internal("job spec", e))?;
+        let job = self
+            .state
+            .store
+            .enqueue_job(&recipient, &spec_json)
+            .await
+            .map_err(store_status)?;
+        tracing::Span::current().record("job_id", job.id.as_str());
+        info!("calibration queued");
+        self.state.events.queued(&job.id);
+        Ok(Response::new(job_pb(&job)))
+    }
+
+    #[instrument(skip_all, fields(rpc = "ListCalibrations"))]
+    async fn list_calibrations(
+        &self,
+        req: Request<pb::ListCalibrationsRequest>,
+    ) -> Result<Response<pb::ListCalibrationsResponse>, Status> {
+        let req = req.into_inner();
+        let r = parse_recipient("parent", &req.parent)?;
+        self.state
+            .store
+            .get_recipient(&r)
+            .await
+            .map_err(store_status)?;
+        let page = self
+            .state
+            .store
+            .list_calibrations(
+                &r,
+                page_size("page_size", req.page_size)?,
+                page_token(&req.page_token),
+            )
+            .await
+            .map_err(store_status)?;
+        Ok(Response::new(pb::ListCalibrationsResponse {
+            calibrations: page
+                .items
+                .iter()
+                .map(calibration_pb)
+                .collect::<Result<_, _>>()?,
+            next_page_token: page.next_page_token.unwrap_or_default(),
+        }))
+    }
+
+    #[instrument(skip_all, fields(rpc = "GetCalibration"))]
+    async fn get_calibration(
+        &self,
+        req: Request<pb::GetCalibrationRequest>,
+    ) -> Result<Response<pb::Calibration>, Status> {
+        let (r, v) = parse_calibration("name", &req.into_inner().name)?;
+        let c = self
+            .state
+            .store
+            .get_calibration(&r, v)
+            .await
+            .map_err(store_status)?;
+        Ok(Response::new(calibration_pb(&c)?))
+    }
+
+    #[instrument(skip_all, fields(rpc = "ActivateCalibration"))]
+    async fn activate_calibration(
+        &self,
+        req: Request<pb::ActivateCalibrationRequest>,
+    ) -> Result<Response<pb::Calibration>, Status> {
+        let req = req.into_inner();
+        let (r, v) = parse_calibration("name", &req.name)?;
+        let actor = if req.actor.trim().is_empty() {
+            "unknown".to_string()
+        } else {
+            req.actor.trim().to_string()
+        };
+        let c = self
+            .state
+            .store
+            .activate_calibration(&r, v, &actor)
+            .await
+            .map_err(store_status)?;
+        info!(recipient_id = %r, version = v, %actor, "calibration activated");
+        Ok(Response::new(calibration_pb(&c)?))
+    }
+
+    #[instrument(skip_all, fields(rpc = "EvaluateCalibration"))]
+    async fn evaluate_calibration(
+        &self,
+        req: Request<pb::EvaluateCalibrationRequest>,
+    ) -> Result<Response<pb::EvaluateCalibrationResponse>, Status> {
+        let req = req.into_inner();
+        let (r, v) = parse_calibration("name", &req.name)?;
+        let c = self
+            .state
+            .store
+            .get_calibration(&r, v)
+            .await
+            .map_err(store_status)?;
+        let s = self.own_session("session", &r, &req.session).await?;
+        let trials = trials("trials", &req.trials)?.map(|t| TrialSet::parse(&t).expect("checked"));
+        let compiled = self.state.compiled(&r, v, &c.document_json)?;
+        let session = self
+            .state
+            .store
+            .load_session(&s)
+            .await
+            .map_err(store_status)?;
+        let metrics = tokio::task::spawn_blocking(move || {
+            evaluate(&compiled.document, &session, trials.as_ref())
+        })
+        .await
+        .map_err(|e| internal("evaluation", e))?
+        .map_err(|e| Status::failed_precondition(format!("session: {e}")))?;
+        Ok(Response::new(pb::EvaluateCalibrationResponse {
+            metrics: Some(metrics_pb(&metrics)),
+        }))
+    }
+}

@@ -1,0 +1,426 @@
+//! Protobuf ⇄ domain conversions and field checks.
+
+use nalgebra::Vector3;
+use tonic::Status;
+use trunkcal_proto::v1 as pb;
+
+use super::error::{internal, invalid};
+use crate::engine::calibration::{Evaluation, Method};
+use crate::engine::fit::Solver;
+use crate::engine::fusion::FusionKind;
+use crate::engine::metrics::Metric;
+use crate::engine::session::{Posture, RawFrame, Session};
+use crate::jobs::JobSpec;
+use crate::store::{
+    CalibrationRecord, JobRecord, JobState, Recipient, SessionKind, SessionRecord, UnixMs,
+};
+
+// ---------------------------------------------------------------------------
+// Resource names
+
+pub(crate) fn recipient_name(id: &str) -> String {
+    format!("recipients/{id}")
+}
+
+pub(crate) fn session_name(recipient: &str, id: &str) -> String {
+    format!("recipients/{recipient}/sessions/{id}")
+}
+
+pub(crate) fn calibration_name(recipient: &str, version: i64) -> String {
+    format!("recipients/{recipient}/calibrations/{version}")
+}
+
+pub(crate) fn job_name(id: &str) -> String {
+    format!("jobs/{id}")
+}
+
+fn segment_ok(s: &str) -> bool {
+    !s.is_empty()
+        && s.len() <= 128
+        && s.bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+}
+
+/// `recipients/{id}` → id.
+pub(crate) fn parse_recipient(field: &str, name: &str) -> Result<String, Status> {
+    match name.split('/').collect::<Vec<_>>().as_slice() {
+        ["recipients", id] if segment_ok(id) => Ok(id.to_string()),
+        _ => Err(invalid(
+            field,
+            format!("{name:?} is not a recipient name (recipients/{{id}})"),
+        )),
+    }
+}
+
+/// `recipients/{r}/sessions/{s}` → (r, s).
+pub(crate) fn parse_session(field: &str, name: &str) -> Result<(String, String), Status> {
+    match name.split('/').collect::<Vec<_>>().as_slice() {
+        ["recipients", r, "sessions", s] if segment_ok(r) && segment_ok(s) => {
+            Ok((r.to_string(), s.to_string()))
+        }
+        _ => Err(invalid(
+            field,
+            format!("{name:?} is not a session name (recipients/{{id}}/sessions/{{id}})"),
+        )),
+    }
+}
+
+/// `recipients/{r}/calibrations/{version}` → (r, version).
+pub(crate) fn parse_calibration(field: &str, name: &str) -> Result<(String, i64), Status> {
+    if let ["recipients", r, "calibrations", v] = name.split('/').collect::<Vec<_>>().as_slice() {
+        if let (true, Ok(v)) = (segment_ok(r), v.parse::<i64>()) {
+            if v >= 1 {
+                return Ok((r.to_string(), v));
+            }
+        }
+    }
+    Err(invalid(
+        field,
+        format!(
+            "{name:?} is not a calibration name (recipients/{{id}}/calibrations/{{version ≥ 1}})"
+        ),
+    ))
+}
+
+/// `jobs/{id}` → id.
+pub(crate) fn parse_job(field: &str, name: &str) -> Result<String, Status> {
+    match name.split('/').collect::<Vec<_>>().as_slice() {
+        ["jobs", id] if segment_ok(id) => Ok(id.to_string()),
+        _ => Err(invalid(
+            field,
+            format!("{name:?} is not a job name (jobs/{{id}})"),
+        )),
+    }
+}
+
+pub(crate) fn page_size(field: &str, v: i32) -> Result<u32, Status> {
+    if v < 0 {
+        return Err(invalid(field, "must not be negative"));
+    }
+    Ok(v as u32)
+}
+
+pub(crate) fn page_token(v: &str) -> Option<&str> {
+    (!v.is_empty()).then_some(v)
+}
+
+// ---------------------------------------------------------------------------
+// Times
+
+pub(crate) fn timestamp(t: UnixMs) -> prost_types::Timestamp {
+    prost_types::Timestamp {
+        seconds: t.0.div_euclid(1000),
+        nanos: (t.0.rem_euclid(1000) * 1_000_000) as i32,
+    }
+}
+
+pub(crate) fn unix_ms(field: &str, t: &prost_types::Timestamp) -> Result<UnixMs, Status> {
+    if !(0..1_000_000_000).contains(&t.nanos) {
+        return Err(invalid(field, "nanos must be in [0, 1e9)"));
+    }
+    t.seconds
+        .checked_mul(1000)
+        .and_then(|ms| ms.checked_add(i64::from(t.nanos / 1_000_000)))
+        .map(UnixMs)
+        .ok_or_else(|| invalid(field, "out of range"))
+}
+
+// ---------------------------------------------------------------------------
+// Enums
+
+pub(crate) fn session_kind(field: &str, k: i32) -> Result<SessionKind, Status> {
+    match pb::SessionKind::try_from(k) {
+        Ok(pb::SessionKind::Mocap) => Ok(SessionKind::Mocap),
+        Ok(pb::SessionKind::Goniometer) => Ok(SessionKind::Goniometer),
+        Ok(pb::SessionKind::Wear) => Ok(SessionKind::Wear),
+        _ => Err(invalid(field, "required: mocap, goniometer or wear")),
+    }
+}
+
+pub(crate) fn session_kind_pb(k: SessionKind) -> pb::SessionKind {
+    match k {
+        SessionKind::Mocap => pb::SessionKind::Mocap,
+        SessionKind::Goniometer => pb::SessionKind::Goniometer,
+        SessionKind::Wear => pb::SessionKind::Wear,
+    }
+}
+
+pub(crate) fn method(field: &str, m: i32) -> Result<Method, Status> {
+    match pb::CalibrationMethod::try_from(m) {
+        Ok(pb::CalibrationMethod::Mocap) => Ok(Method::Mocap),
+        Ok(pb::CalibrationMethod::Goniometer) => Ok(Method::Goniometer),
+        _ => Err(invalid(field, "required: mocap or goniometer")),
+    }
+}
+
+pub(crate) fn method_pb(m: Method) -> pb::CalibrationMethod {
+    match m {
+        Method::Mocap => pb::CalibrationMethod::Mocap,
+        Method::Goniometer => pb::CalibrationMethod::Goniometer,
+    }
+}
+
+pub(crate) fn solver(field: &str, s: i32, starts: i32, seed: u64) -> Result<Solver, Status> {
+    if starts < 0 {
+        return Err(invalid("spec.starts", "must not be negative"));
+    }
+    match pb::Solver::try_from(s) {
+        Ok(pb::Solver::Unspecified | pb::Solver::Exact) => Ok(Solver::Exact),
+        Ok(pb::Solver::Paper) => Ok(Solver::Paper {
+            starts: if starts == 0 {
+                Solver::DEFAULT_STARTS
+            } else {
+                starts as usize
+            },
+            seed,
+        }),
+        Err(_) => Err(invalid(field, format!("unknown solver {s}"))),
+    }
+}
+
+pub(crate) fn fusion_pb(k: FusionKind) -> pb::Fusion {
+    match k {
+        FusionKind::Weighted => pb::Fusion::Weighted,
+        FusionKind::Townsend => pb::Fusion::Townsend,
+        FusionKind::Gain => pb::Fusion::Gain,
+    }
+}
+
+/// `None` = the calibration's default.
+pub(crate) fn fusion(field: &str, f: i32) -> Result<Option<FusionKind>, Status> {
+    match pb::Fusion::try_from(f) {
+        Ok(pb::Fusion::Unspecified) => Ok(None),
+        Ok(pb::Fusion::Weighted) => Ok(Some(FusionKind::Weighted)),
+        Ok(pb::Fusion::Townsend) => Ok(Some(FusionKind::Townsend)),
+        Ok(pb::Fusion::Gain) => Ok(Some(FusionKind::Gain)),
+        Err(_) => Err(invalid(field, format!("unknown fusion {f}"))),
+    }
+}
+
+fn job_state_pb(s: JobState) -> pb::JobState {
+    match s {
+        JobState::Queued => pb::JobState::Queued,
+        JobState::Running => pb::JobState::Running,
+        JobState::Succeeded => pb::JobState::Succeeded,
+        JobState::Failed => pb::JobState::Failed,
+        JobState::Cancelled => pb::JobState::Cancelled,
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Frames
+
+pub(crate) fn label_pb(l: Option<Posture>) -> String {
+    l.map(|p| p.as_str().to_string()).unwrap_or_default()
+}
+
+/// One uploaded frame → raw frame, naming the frame in errors.
+pub(crate) fn raw_frame(index: usize, f: &pb::Frame, sensors: usize) -> Result<RawFrame, Status> {
+    let field = || format!("frames[{index}]");
+    if f.accel.len() != 3 * sensors {
+        return Err(invalid(
+            &format!("{}.accel", field()),
+            format!(
+                "expected {} values ({sensors} sensors × x, y, z), got {}",
+                3 * sensors,
+                f.accel.len()
+            ),
+        ));
+    }
+    let label =
+        Posture::parse_label(&f.label).map_err(|e| invalid(&format!("{}.label", field()), e))?;
+    Ok(RawFrame {
+        t: f.t,
+        trial: f.trial,
+        label,
+        ref_pitch: f.ref_pitch,
+        ref_roll: f.ref_roll,
+        readings: f
+            .accel
+            .chunks_exact(3)
+            .map(|c| Vector3::new(c[0], c[1], c[2]))
+            .collect(),
+    })
+}
+
+pub(crate) fn frame_pb(s: &Session, i: usize) -> pb::Frame {
+    pb::Frame {
+        t: s.t(i),
+        trial: s.trial(i),
+        label: label_pb(s.label(i)),
+        ref_pitch: s.ref_pitch(i),
+        ref_roll: s.ref_roll(i),
+        accel: s
+            .frame_readings(i)
+            .iter()
+            .flat_map(|v| [v.x, v.y, v.z])
+            .collect(),
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Resources
+
+pub(crate) fn recipient_pb(r: &Recipient) -> pb::Recipient {
+    pb::Recipient {
+        name: recipient_name(&r.id),
+        external_code: r.external_code.clone(),
+        display_name: r.display_name.clone(),
+        sensors: r
+            .sensors
+            .iter()
+            .map(|s| pb::Sensor {
+                name: s.name.clone(),
+                site: s.site.clone(),
+            })
+            .collect(),
+        notes: r.notes.clone(),
+        create_time: Some(timestamp(r.created_at)),
+        update_time: Some(timestamp(r.updated_at)),
+        active_calibration_version: r.active_version.unwrap_or(0),
+    }
+}
+
+pub(crate) fn session_pb(s: &SessionRecord) -> pb::Session {
+    let frames = s.stats.frames;
+    pb::Session {
+        name: session_name(&s.recipient_id, &s.id),
+        kind: session_kind_pb(s.kind) as i32,
+        sample_rate_hz: s.sample_rate_hz,
+        sensors: s.sensors.clone(),
+        recorded_at: Some(timestamp(s.recorded_at)),
+        notes: s.notes.clone(),
+        create_time: Some(timestamp(s.created_at)),
+        stats: Some(pb::SessionStats {
+            frames: frames as i64,
+            trials: s.stats.trials as i32,
+            duration_s: s.stats.duration_s,
+            reference_frames: s.stats.reference_frames as i64,
+            reference_coverage: if frames > 0 {
+                s.stats.reference_frames as f64 / frames as f64
+            } else {
+                0.0
+            },
+        }),
+    }
+}
+
+fn metric_pb(m: &Metric) -> pb::AxisMetric {
+    pb::AxisMetric {
+        rmse_deg: m.rmse_deg,
+        r: m.r,
+    }
+}
+
+pub(crate) fn metrics_pb(e: &Evaluation) -> pb::Metrics {
+    pb::Metrics {
+        samples: e.samples as i64,
+        default_fusion: fusion_pb(e.default_fusion) as i32,
+        fusions: e
+            .fusion
+            .iter()
+            .map(|(k, m)| pb::FusionMetrics {
+                fusion: fusion_pb(*k) as i32,
+                metrics: Some(pb::AxisMetrics {
+                    pitch: Some(metric_pb(&m.pitch)),
+                    roll: Some(metric_pb(&m.roll)),
+                }),
+            })
+            .collect(),
+        sensors: e
+            .sensors
+            .iter()
+            .map(|s| pb::SensorMetrics {
+                sensor: s.name.clone(),
+                metrics: Some(pb::AxisMetrics {
+                    pitch: Some(metric_pb(&s.pitch)),
+                    roll: Some(metric_pb(&s.roll)),
+                }),
+            })
+            .collect(),
+        no_estimate: e.no_estimate as i64,
+    }
+}
+
+pub(crate) fn spec_pb(recipient: &str, spec: &JobSpec) -> pb::CalibrationSpec {
+    let (starts, solver) = match spec.solver {
+        Solver::Exact => (0, pb::Solver::Exact),
+        Solver::Paper { starts, .. } => (starts as i32, pb::Solver::Paper),
+    };
+    pb::CalibrationSpec {
+        training_session: session_name(recipient, &spec.training_session),
+        training_trials: spec.training_trials.clone().unwrap_or_default(),
+        test_session: spec
+            .test_session
+            .as_deref()
+            .map(|s| session_name(recipient, s))
+            .unwrap_or_default(),
+        test_trials: spec.test_trials.clone().unwrap_or_default(),
+        method: method_pb(spec.method) as i32,
+        solver: solver as i32,
+        starts,
+        hold_seconds: spec.hold_seconds,
+    }
+}
+
+pub(crate) fn calibration_pb(c: &CalibrationRecord) -> Result<pb::Calibration, Status> {
+    let spec: JobSpec =
+        serde_json::from_str(&c.spec_json).map_err(|e| internal("calibration spec", e))?;
+    let training: Evaluation = serde_json::from_str(&c.training_metrics_json)
+        .map_err(|e| internal("training metrics", e))?;
+    let test: Option<Evaluation> = c
+        .test_metrics_json
+        .as_deref()
+        .map(serde_json::from_str)
+        .transpose()
+        .map_err(|e| internal("test metrics", e))?;
+    let warnings: Vec<String> =
+        serde_json::from_str(&c.warnings_json).map_err(|e| internal("warnings", e))?;
+    let default = FusionKind::parse(&c.default_fusion)
+        .ok_or_else(|| internal("default fusion", &c.default_fusion))?;
+    Ok(pb::Calibration {
+        name: calibration_name(&c.recipient_id, c.version),
+        version: c.version,
+        spec: Some(spec_pb(&c.recipient_id, &spec)),
+        create_time: Some(timestamp(c.created_at)),
+        job: job_name(&c.job_id),
+        default_fusion: fusion_pb(default) as i32,
+        training_metrics: Some(metrics_pb(&training)),
+        test_metrics: test.as_ref().map(metrics_pb),
+        active: c.active,
+        activations: c
+            .activations
+            .iter()
+            .map(|a| pb::Activation {
+                activate_time: Some(timestamp(a.activated_at)),
+                actor: a.actor.clone(),
+            })
+            .collect(),
+        warnings,
+        document_json: c.document_json.clone(),
+    })
+}
+
+pub(crate) fn job_pb(j: &JobRecord) -> pb::Job {
+    let state = job_state_pb(j.state);
+    pb::Job {
+        name: job_name(&j.id),
+        recipient: recipient_name(&j.recipient_id),
+        state: state as i32,
+        done: matches!(
+            j.state,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        ),
+        progress: j.progress,
+        stage: j.stage.clone(),
+        create_time: Some(timestamp(j.created_at)),
+        start_time: j.started_at.map(timestamp),
+        end_time: j.finished_at.map(timestamp),
+        error: j.error.clone().unwrap_or_default(),
+        calibration: j
+            .calibration_version
+            .map(|v| calibration_name(&j.recipient_id, v))
+            .unwrap_or_default(),
+        attempts: j.attempts as i32,
+    }
+}

@@ -1,0 +1,321 @@
+use std::pin::Pin;
+use std::sync::Arc;
+
+use futures::Stream;
+use nalgebra::Vector3;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+use tracing::{Instrument, info, info_span, instrument, warn};
+use trunkcal_proto::v1 as pb;
+use trunkcal_proto::v1::fuse_request::Msg;
+use trunkcal_proto::v1::fuse_service_server::FuseService;
+
+use super::convert::{fusion, fusion_pb, parse_recipient, session_name};
+use super::error::{invalid, store_status};
+use super::{ApiState, CompiledCalibration};
+use crate::engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
+use crate::engine::session::{RawFrame, Session};
+use crate::store::{NewSession, SessionKind, UnixMs};
+
+#[derive(Debug, Clone)]
+pub struct FuseStreamService {
+    state: ApiState,
+}
+
+impl FuseStreamService {
+    pub fn new(state: ApiState) -> Self {
+        Self { state }
+    }
+}
+
+type FuseStream = Pin<Box<dyn Stream<Item = Result<pb::FuseResponse, Status>> + Send>>;
+
+/// One open Fuse stream.
+struct StreamFuser {
+    compiled: Arc<CompiledCalibration>,
+    kind: FusionKind,
+    all: bool,
+    sensors: Vec<String>,
+    state: StreamState,
+    last_t: f64,
+    record: Option<Vec<RawFrame>>,
+    max_recorded: usize,
+    recording_truncated: bool,
+}
+
+impl StreamFuser {
+    fn frame(&mut self, f: &pb::FuseFrame) -> pb::FusedFrame {
+        let n = self.sensors.len();
+        let mut out = pb::FusedFrame {
+            t: f.t,
+            version: self.compiled.version,
+            ..Default::default()
+        };
+        if f.accel.len() != 3 * n {
+            out.error = format!(
+                "accel: expected {} values ({n} sensors × x, y, z), got {}",
+                3 * n,
+                f.accel.len()
+            );
+            return out;
+        }
+        if !f.t.is_finite() {
+            out.error = format!("t: must be a finite number of seconds, got {}", f.t);
+            return out;
+        }
+        if f.t < self.last_t {
+            out.error = format!(
+                "t: {} goes back in time (previous frame t = {})",
+                f.t, self.last_t
+            );
+            return out;
+        }
+        self.last_t = f.t;
+        let mut readings = [Vector3::zeros(); MAX_SENSORS];
+        for (k, c) in f.accel.chunks_exact(3).enumerate() {
+            readings[k] = Vector3::new(c[0], c[1], c[2]);
+        }
+        let readings = &readings[..n];
+        let fused = self.compiled.fuser.fuse(f.t, readings, &mut self.state);
+        out.sensors_used = fused
+            .used
+            .indices()
+            .filter(|&k| k < n)
+            .map(|k| self.sensors[k].clone())
+            .collect();
+        if let Some(e) = fused.estimate(self.kind) {
+            out.has_estimate = true;
+            out.pitch_deg = e.pitch.0;
+            out.roll_deg = e.roll.0;
+        }
+        if self.all {
+            out.all = FusionKind::ALL
+                .iter()
+                .filter_map(|&k| {
+                    fused.estimate(k).map(|e| pb::FusionEstimate {
+                        fusion: fusion_pb(k) as i32,
+                        pitch_deg: e.pitch.0,
+                        roll_deg: e.roll.0,
+                    })
+                })
+                .collect();
+        }
+        if let Some(rec) = &mut self.record {
+            if rec.len() < self.max_recorded {
+                // A reading that is not three finite numbers is stored as a
+                // dropout, the session format's only way to say "missing".
+                let clean = readings
+                    .iter()
+                    .map(|v| {
+                        if v.iter().all(|x| x.is_finite()) {
+                            *v
+                        } else {
+                            Vector3::repeat(f64::NAN)
+                        }
+                    })
+                    .collect();
+                rec.push(RawFrame {
+                    t: f.t,
+                    trial: 0,
+                    label: None,
+                    ref_pitch: None,
+                    ref_roll: None,
+                    readings: clean,
+                });
+            } else if !self.recording_truncated {
+                self.recording_truncated = true;
+                warn!(
+                    max = self.max_recorded,
+                    "recording full: later frames are fused but not stored"
+                );
+            }
+        }
+        out
+    }
+}
+
+#[tonic::async_trait]
+impl FuseService for FuseStreamService {
+    type FuseStream = FuseStream;
+
+    #[instrument(skip_all, fields(rpc = "Fuse", recipient_id))]
+    async fn fuse(
+        &self,
+        req: Request<Streaming<pb::FuseRequest>>,
+    ) -> Result<Response<Self::FuseStream>, Status> {
+        let mut inbound = req.into_inner();
+        let open = match inbound.message().await? {
+            Some(pb::FuseRequest {
+                msg: Some(Msg::Open(o)),
+            }) => o,
+            _ => return Err(invalid("open", "the first message must open the stream")),
+        };
+        let recipient_id = parse_recipient("open.recipient", &open.recipient)?;
+        tracing::Span::current().record("recipient_id", recipient_id.as_str());
+        let recipient = self
+            .state
+            .store
+            .get_recipient(&recipient_id)
+            .await
+            .map_err(store_status)?;
+        if open.version < 0 {
+            return Err(invalid("open.version", "must not be negative"));
+        }
+        let record = if open.version > 0 {
+            self.state
+                .store
+                .get_calibration(&recipient_id, open.version)
+                .await
+                .map_err(store_status)?
+        } else {
+            self.state
+                .store
+                .get_active_calibration(&recipient_id)
+                .await
+                .map_err(store_status)?
+                .ok_or_else(|| {
+                    Status::failed_precondition(format!(
+                        "recipients/{recipient_id} has no active calibration: run StartCalibration, then ActivateCalibration"
+                    ))
+                })?
+        };
+        let compiled = self
+            .state
+            .compiled(&recipient_id, record.version, &record.document_json)?;
+        let kind = match fusion("open.fusion", open.fusion)? {
+            None => compiled.fuser.default_kind(),
+            Some(k) if compiled.fuser.has(k) => k,
+            Some(k) => {
+                return Err(invalid(
+                    "open.fusion",
+                    format!(
+                        "calibration version {} has no {} fusion",
+                        record.version,
+                        k.name()
+                    ),
+                ));
+            }
+        };
+        if open.record && !(open.sample_rate_hz.is_finite() && open.sample_rate_hz > 0.0) {
+            return Err(invalid(
+                "open.sample_rate_hz",
+                "required (positive) when record is set",
+            ));
+        }
+        let sensors: Vec<String> = recipient.sensors.iter().map(|s| s.name.clone()).collect();
+        let mut fuser = StreamFuser {
+            compiled: compiled.clone(),
+            kind,
+            all: open.all_fusions,
+            sensors: sensors.clone(),
+            state: StreamState::default(),
+            last_t: f64::NEG_INFINITY,
+            record: open.record.then(Vec::new),
+            max_recorded: self.state.limits.max_recorded_frames,
+            recording_truncated: false,
+        };
+        let (tx, rx) = mpsc::channel(32);
+        let opened = pb::FuseResponse {
+            msg: Some(pb::fuse_response::Msg::Opened(pb::FuseOpened {
+                version: record.version,
+                fusion: fusion_pb(kind) as i32,
+                sensors,
+            })),
+        };
+        let state = self.state.clone();
+        let sample_rate = open.sample_rate_hz;
+        let span =
+            info_span!("fuse_stream", recipient_id = %recipient_id, version = record.version);
+        tokio::spawn(
+            async move {
+                info!("stream opened");
+                if tx.send(Ok(opened)).await.is_err() {
+                    return;
+                }
+                let mut frames = 0usize;
+                let ending: Option<Status> = loop {
+                    let msg = tokio::select! {
+                        m = inbound.message() => m,
+                        _ = state.shutdown.cancelled() => break Some(Status::unavailable("server shutting down")),
+                    };
+                    match msg {
+                        Ok(Some(pb::FuseRequest { msg: Some(Msg::Batch(b)) })) => {
+                            if b.frames.len() > state.limits.max_fuse_batch {
+                                break Some(Status::resource_exhausted(format!(
+                                    "max_fuse_batch: at most {} frames per batch",
+                                    state.limits.max_fuse_batch
+                                )));
+                            }
+                            frames += b.frames.len();
+                            let out: Vec<pb::FusedFrame> = b.frames.iter().map(|f| fuser.frame(f)).collect();
+                            let resp = pb::FuseResponse {
+                                msg: Some(pb::fuse_response::Msg::Batch(pb::FusedBatch { frames: out })),
+                            };
+                            if tx.send(Ok(resp)).await.is_err() {
+                                break None;
+                            }
+                        }
+                        Ok(Some(pb::FuseRequest { msg: Some(Msg::Open(_)) })) => {
+                            break Some(invalid("open", "the stream is already open"));
+                        }
+                        Ok(Some(pb::FuseRequest { msg: None })) => break Some(invalid("msg", "empty message")),
+                        Ok(None) => break None,
+                        Err(status) => {
+                            info!(%status, "client stream ended with an error");
+                            break None;
+                        }
+                    }
+                };
+                if let Some(rec) = fuser.record.take().filter(|r| !r.is_empty()) {
+                    match store_recording(&state, &recipient_id, &fuser.sensors, sample_rate, rec).await {
+                        Ok(name) => {
+                            let _ = tx
+                                .send(Ok(pb::FuseResponse {
+                                    msg: Some(pb::fuse_response::Msg::RecordedSession(name)),
+                                }))
+                                .await;
+                        }
+                        Err(status) => {
+                            let _ = tx.send(Err(status)).await;
+                            return;
+                        }
+                    }
+                }
+                info!(frames, "stream closed");
+                if let Some(status) = ending {
+                    let _ = tx.send(Err(status)).await;
+                }
+            }
+            .instrument(span),
+        );
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}
+
+async fn store_recording(
+    state: &ApiState,
+    recipient_id: &str,
+    sensors: &[String],
+    sample_rate_hz: f64,
+    frames: Vec<RawFrame>,
+) -> Result<String, Status> {
+    let session = Session::new(sensors.to_vec(), frames)
+        .map_err(|e| Status::internal(format!("recording: {e}")))?;
+    let rec = state
+        .store
+        .insert_session(
+            NewSession {
+                recipient_id: recipient_id.to_string(),
+                kind: SessionKind::Wear,
+                sample_rate_hz,
+                recorded_at: UnixMs::now(),
+                notes: "recorded by a Fuse stream".into(),
+            },
+            &session,
+        )
+        .await
+        .map_err(store_status)?;
+    info!(session_id = %rec.id, frames = session.len(), "recording stored");
+    Ok(session_name(recipient_id, &rec.id))
+}

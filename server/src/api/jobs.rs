@@ -1,0 +1,135 @@
+use std::pin::Pin;
+use std::time::Duration;
+
+use futures::Stream;
+use tokio::sync::broadcast::error::RecvError;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+use tracing::instrument;
+use trunkcal_proto::v1 as pb;
+use trunkcal_proto::v1::job_service_server::JobService;
+
+use super::ApiState;
+use super::convert::{job_pb, page_size, page_token, parse_job, parse_recipient};
+use super::error::store_status;
+
+#[derive(Debug, Clone)]
+pub struct JobsService {
+    state: ApiState,
+}
+
+impl JobsService {
+    pub fn new(state: ApiState) -> Self {
+        Self { state }
+    }
+}
+
+type JobStream = Pin<Box<dyn Stream<Item = Result<pb::Job, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl JobService for JobsService {
+    #[instrument(skip_all, fields(rpc = "GetJob"))]
+    async fn get_job(&self, req: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
+        let id = parse_job("name", &req.into_inner().name)?;
+        let j = self.state.store.get_job(&id).await.map_err(store_status)?;
+        Ok(Response::new(job_pb(&j)))
+    }
+
+    #[instrument(skip_all, fields(rpc = "ListJobs"))]
+    async fn list_jobs(
+        &self,
+        req: Request<pb::ListJobsRequest>,
+    ) -> Result<Response<pb::ListJobsResponse>, Status> {
+        let req = req.into_inner();
+        let recipient = if req.parent.is_empty() {
+            None
+        } else {
+            Some(parse_recipient("parent", &req.parent)?)
+        };
+        let page = self
+            .state
+            .store
+            .list_jobs(
+                recipient.as_deref(),
+                page_size("page_size", req.page_size)?,
+                page_token(&req.page_token),
+            )
+            .await
+            .map_err(store_status)?;
+        Ok(Response::new(pb::ListJobsResponse {
+            jobs: page.items.iter().map(job_pb).collect(),
+            next_page_token: page.next_page_token.unwrap_or_default(),
+        }))
+    }
+
+    #[instrument(skip_all, fields(rpc = "CancelJob"))]
+    async fn cancel_job(
+        &self,
+        req: Request<pb::CancelJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        let id = parse_job("name", &req.into_inner().name)?;
+        let j = self
+            .state
+            .store
+            .cancel_job(&id)
+            .await
+            .map_err(store_status)?;
+        self.state.events.changed(&id);
+        Ok(Response::new(job_pb(&j)))
+    }
+
+    type WatchJobStream = JobStream;
+
+    /// Sends the job now and after every change, until it is done. Changes
+    /// arrive as events from the workers; a periodic re-read covers any
+    /// missed event.
+    #[instrument(skip_all, fields(rpc = "WatchJob"))]
+    async fn watch_job(
+        &self,
+        req: Request<pb::WatchJobRequest>,
+    ) -> Result<Response<Self::WatchJobStream>, Status> {
+        let id = parse_job("name", &req.into_inner().name)?;
+        let store = self.state.store.clone();
+        let first = store.get_job(&id).await.map_err(store_status)?;
+        let mut events = self.state.events.subscribe();
+        let shutdown = self.state.shutdown.clone();
+        let (tx, rx) = mpsc::channel(16);
+        tokio::spawn(async move {
+            let mut last = job_pb(&first);
+            if tx.send(Ok(last.clone())).await.is_err() || last.done {
+                return;
+            }
+            let mut tick = tokio::time::interval(Duration::from_millis(500));
+            loop {
+                tokio::select! {
+                    ev = events.recv() => match ev {
+                        Ok(changed) if changed != id => continue,
+                        Ok(_) | Err(RecvError::Lagged(_)) => {}
+                        Err(RecvError::Closed) => return,
+                    },
+                    _ = tick.tick() => {}
+                    _ = tx.closed() => return,
+                    _ = shutdown.cancelled() => {
+                        let _ = tx.send(Err(Status::unavailable("server shutting down"))).await;
+                        return;
+                    }
+                }
+                let job = match store.get_job(&id).await {
+                    Ok(j) => job_pb(&j),
+                    Err(e) => {
+                        let _ = tx.send(Err(store_status(e))).await;
+                        return;
+                    }
+                };
+                if job != last {
+                    last = job.clone();
+                    if tx.send(Ok(job)).await.is_err() || last.done {
+                        return;
+                    }
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}

@@ -1,0 +1,155 @@
+use tonic::{Request, Response, Status};
+use tracing::instrument;
+use trunkcal_proto::v1 as pb;
+use trunkcal_proto::v1::recipient_service_server::RecipientService;
+
+use super::ApiState;
+use super::convert::{page_size, page_token, parse_recipient, recipient_pb};
+use super::error::{invalid, store_status};
+use crate::engine::fusion::MAX_SENSORS;
+use crate::engine::session::is_valid_sensor_name;
+use crate::store::NewRecipient;
+
+#[derive(Debug, Clone)]
+pub struct RecipientsService {
+    state: ApiState,
+}
+
+impl RecipientsService {
+    pub fn new(state: ApiState) -> Self {
+        Self { state }
+    }
+}
+
+#[tonic::async_trait]
+impl RecipientService for RecipientsService {
+    #[instrument(skip_all, fields(rpc = "CreateRecipient"))]
+    async fn create_recipient(
+        &self,
+        req: Request<pb::CreateRecipientRequest>,
+    ) -> Result<Response<pb::Recipient>, Status> {
+        let r = req
+            .into_inner()
+            .recipient
+            .ok_or_else(|| invalid("recipient", "required"))?;
+        let code = r.external_code.trim();
+        if code.is_empty() || code.len() > 200 {
+            return Err(invalid(
+                "recipient.external_code",
+                "required, at most 200 characters",
+            ));
+        }
+        if r.sensors.is_empty() {
+            return Err(invalid(
+                "recipient.sensors",
+                "at least one sensor is required",
+            ));
+        }
+        if r.sensors.len() > MAX_SENSORS {
+            return Err(invalid(
+                "recipient.sensors",
+                format!(
+                    "{} sensors: at most {MAX_SENSORS} are supported",
+                    r.sensors.len()
+                ),
+            ));
+        }
+        for (i, s) in r.sensors.iter().enumerate() {
+            if !is_valid_sensor_name(&s.name) {
+                return Err(invalid(
+                    &format!("recipient.sensors[{i}].name"),
+                    format!("{:?} must match [A-Za-z0-9-]+", s.name),
+                ));
+            }
+            if r.sensors[..i].iter().any(|o| o.name == s.name) {
+                return Err(invalid(
+                    &format!("recipient.sensors[{i}].name"),
+                    format!("{:?} appears twice", s.name),
+                ));
+            }
+        }
+        let created = self
+            .state
+            .store
+            .insert_recipient(NewRecipient {
+                external_code: code.to_string(),
+                display_name: r.display_name,
+                sensors: r.sensors.into_iter().map(|s| (s.name, s.site)).collect(),
+                notes: r.notes,
+            })
+            .await
+            .map_err(store_status)?;
+        Ok(Response::new(recipient_pb(&created)))
+    }
+
+    #[instrument(skip_all, fields(rpc = "GetRecipient"))]
+    async fn get_recipient(
+        &self,
+        req: Request<pb::GetRecipientRequest>,
+    ) -> Result<Response<pb::Recipient>, Status> {
+        let id = parse_recipient("name", &req.into_inner().name)?;
+        let r = self
+            .state
+            .store
+            .get_recipient(&id)
+            .await
+            .map_err(store_status)?;
+        Ok(Response::new(recipient_pb(&r)))
+    }
+
+    #[instrument(skip_all, fields(rpc = "ListRecipients"))]
+    async fn list_recipients(
+        &self,
+        req: Request<pb::ListRecipientsRequest>,
+    ) -> Result<Response<pb::ListRecipientsResponse>, Status> {
+        let req = req.into_inner();
+        let page = self
+            .state
+            .store
+            .list_recipients(
+                page_size("page_size", req.page_size)?,
+                page_token(&req.page_token),
+            )
+            .await
+            .map_err(store_status)?;
+        Ok(Response::new(pb::ListRecipientsResponse {
+            recipients: page.items.iter().map(recipient_pb).collect(),
+            next_page_token: page.next_page_token.unwrap_or_default(),
+        }))
+    }
+
+    #[instrument(skip_all, fields(rpc = "UpdateRecipient"))]
+    async fn update_recipient(
+        &self,
+        req: Request<pb::UpdateRecipientRequest>,
+    ) -> Result<Response<pb::Recipient>, Status> {
+        let req = req.into_inner();
+        let r = req
+            .recipient
+            .ok_or_else(|| invalid("recipient", "required"))?;
+        let id = parse_recipient("recipient.name", &r.name)?;
+        let mask = req
+            .update_mask
+            .ok_or_else(|| invalid("update_mask", "required"))?;
+        let (mut notes, mut display_name) = (None, None);
+        for path in &mask.paths {
+            match path.as_str() {
+                "notes" => notes = Some(r.notes.clone()),
+                "display_name" => display_name = Some(r.display_name.clone()),
+                other => {
+                    return Err(invalid(
+                        "update_mask",
+                        format!("{other:?} cannot be updated (only notes, display_name)"),
+                    ));
+                }
+            }
+        }
+        let updated = self
+            .state
+            .store
+            .update_recipient(&id, notes, display_name)
+            .await
+            .map_err(store_status)?;
+        Ok(Response::new(recipient_pb(&updated)))
+    }
+}

@@ -1,0 +1,65 @@
+//! Server configuration: every flag also reads an environment variable.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Parser, ValueEnum};
+
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    #[default]
+    Text,
+    Json,
+}
+
+/// `trunkcal-server`: the calibration service.
+#[derive(Parser, Debug, Clone)]
+#[command(name = "trunkcal-server", version, about)]
+pub struct Config {
+    /// SQLite database file; created with its migrations on first start.
+    #[arg(long, env = "TRUNKCAL_DB", default_value = "./trunkcal.db")]
+    pub db: PathBuf,
+    /// Address to listen on (port 0 picks a free one).
+    #[arg(long, env = "TRUNKCAL_LISTEN", default_value = "127.0.0.1:50051")]
+    pub listen: SocketAddr,
+    /// Background fit workers.
+    #[arg(long, env = "TRUNKCAL_WORKERS", default_value_t = 2)]
+    pub workers: usize,
+    /// Log format (filter with RUST_LOG).
+    #[arg(long, env = "TRUNKCAL_LOG_FORMAT", value_enum, default_value = "text")]
+    pub log_format: LogFormat,
+    /// Largest gRPC message accepted or sent, bytes.
+    #[arg(long, env = "TRUNKCAL_MAX_MESSAGE_BYTES", default_value_t = 16 * 1024 * 1024)]
+    pub max_message_bytes: usize,
+    /// How long a worker's claim on a job lasts without a heartbeat, seconds.
+    #[arg(long, env = "TRUNKCAL_JOB_LEASE_SECONDS", default_value_t = 30)]
+    pub job_lease_seconds: u64,
+    /// How long shutdown waits for streams and jobs before giving up, seconds.
+    #[arg(long, env = "TRUNKCAL_SHUTDOWN_GRACE_SECONDS", default_value_t = 10)]
+    pub shutdown_grace_seconds: u64,
+}
+
+impl Config {
+    /// Defaults for tests and the in-process demo: a given database, an
+    /// ephemeral loopback port.
+    pub fn for_database(db: PathBuf) -> Self {
+        Config {
+            db,
+            listen: "127.0.0.1:0".parse().expect("valid address"),
+            workers: 2,
+            log_format: LogFormat::Text,
+            max_message_bytes: 16 * 1024 * 1024,
+            job_lease_seconds: 30,
+            shutdown_grace_seconds: 10,
+        }
+    }
+
+    pub fn job_lease(&self) -> Duration {
+        Duration::from_secs(self.job_lease_seconds.max(1))
+    }
+
+    pub fn shutdown_grace(&self) -> Duration {
+        Duration::from_secs(self.shutdown_grace_seconds)
+    }
+}

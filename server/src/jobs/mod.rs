@@ -1,0 +1,342 @@
+//! Durable background fits. The `jobs` table is the queue; workers claim a
+//! job with a lease, run the engine on a blocking thread, renew the lease
+//! with each progress report, and write the calibration version and the job
+//! result in one transaction (`Store::complete_job`), guarded by the lease,
+//! so a job never produces two versions. At start every job a dead process
+//! left `running` goes back to the queue.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use tokio::sync::{Notify, broadcast, mpsc};
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+use tracing::{Instrument, info, info_span, warn};
+
+use crate::engine::calibration::{
+    Calibration, CalibrationOptions, DEFAULT_HOLD_SECONDS, FitControl, Method, calibrate_with,
+    evaluate,
+};
+use crate::engine::fit::Solver;
+use crate::engine::session::TrialSet;
+use crate::store::{JobRecord, NewCalibration, Store, StoreError};
+
+/// What a calibration job fits, as stored in `jobs.spec_json`. Validated by
+/// the api layer before it is queued.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JobSpec {
+    pub training_session: String,
+    pub training_trials: Option<String>,
+    pub test_session: Option<String>,
+    pub test_trials: Option<String>,
+    pub method: Method,
+    pub solver: Solver,
+    pub hold_seconds: f64,
+}
+
+impl JobSpec {
+    pub fn options(&self, created_at: String) -> Result<CalibrationOptions, String> {
+        let trials = match &self.training_trials {
+            Some(t) => Some(TrialSet::parse(t).map_err(|e| format!("training_trials: {e}"))?),
+            None => None,
+        };
+        Ok(CalibrationOptions {
+            method: self.method,
+            solver: self.solver,
+            trials,
+            hold_seconds: if self.hold_seconds > 0.0 {
+                self.hold_seconds
+            } else {
+                DEFAULT_HOLD_SECONDS
+            },
+            created_at,
+            ..CalibrationOptions::default()
+        })
+    }
+}
+
+/// Wakes idle workers and tells watchers that a job changed.
+#[derive(Debug, Clone)]
+pub struct JobEvents {
+    wake: Arc<Notify>,
+    changed: broadcast::Sender<String>,
+}
+
+impl Default for JobEvents {
+    fn default() -> Self {
+        JobEvents {
+            wake: Arc::new(Notify::new()),
+            changed: broadcast::channel(1024).0,
+        }
+    }
+}
+
+impl JobEvents {
+    /// A job was queued: wake a worker.
+    pub fn queued(&self, job_id: &str) {
+        self.wake.notify_one();
+        self.changed(job_id);
+    }
+
+    pub fn changed(&self, job_id: &str) {
+        let _ = self.changed.send(job_id.to_string());
+    }
+
+    pub fn subscribe(&self) -> broadcast::Receiver<String> {
+        self.changed.subscribe()
+    }
+}
+
+/// Settings of the worker pool.
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    pub workers: usize,
+    pub lease: Duration,
+    /// Idle workers poll this often even without a wake-up.
+    pub poll: Duration,
+}
+
+/// Starts `config.workers` workers on `tracker`; they stop when `shutdown`
+/// is cancelled, abandoning (not finishing) a running fit: its lease lapses
+/// and the next start requeues it.
+pub fn spawn_workers(
+    store: Store,
+    events: JobEvents,
+    config: WorkerConfig,
+    shutdown: CancellationToken,
+    tracker: &TaskTracker,
+) {
+    let instance = uuid::Uuid::new_v4().simple().to_string();
+    for i in 0..config.workers.max(1) {
+        let owner = format!("{instance}-{i}");
+        let (store, events, config, shutdown) = (
+            store.clone(),
+            events.clone(),
+            config.clone(),
+            shutdown.clone(),
+        );
+        tracker.spawn(async move { worker_loop(store, events, config, owner, shutdown).await });
+    }
+}
+
+async fn worker_loop(
+    store: Store,
+    events: JobEvents,
+    config: WorkerConfig,
+    owner: String,
+    shutdown: CancellationToken,
+) {
+    loop {
+        if shutdown.is_cancelled() {
+            return;
+        }
+        match run_once(&store, &events, &config, &owner, &shutdown).await {
+            Ok(true) => continue,
+            Ok(false) => {}
+            Err(e) => warn!(error = %e, "job queue error"),
+        }
+        tokio::select! {
+            _ = shutdown.cancelled() => return,
+            _ = events.wake.notified() => {}
+            _ = tokio::time::sleep(config.poll) => {}
+        }
+    }
+}
+
+/// Claims and runs at most one job; `Ok(false)` when the queue was empty.
+pub async fn run_once(
+    store: &Store,
+    events: &JobEvents,
+    config: &WorkerConfig,
+    owner: &str,
+    shutdown: &CancellationToken,
+) -> Result<bool, StoreError> {
+    store
+        .requeue_expired_leases(crate::store::UnixMs::now())
+        .await?;
+    let Some(job) = store.claim_next_job(owner, config.lease).await? else {
+        return Ok(false);
+    };
+    let span = info_span!("job", job_id = %job.id, recipient_id = %job.recipient_id, attempt = job.attempts);
+    events.changed(&job.id);
+    async {
+        info!("claimed");
+        let outcome = run_job(store, events, config, owner, &job, shutdown).await;
+        let result = match outcome {
+            Outcome::Done(new) => store.complete_job(&job.id, owner, new).await.map(|c| {
+                info!(version = c.version, "succeeded");
+            }),
+            Outcome::Failed(msg) => {
+                info!(error = %msg, "failed");
+                store.fail_job(&job.id, owner, &msg).await.map(|_| ())
+            }
+            Outcome::Cancelled => {
+                info!("cancelled");
+                store.finish_cancelled(&job.id, owner).await.map(|_| ())
+            }
+            Outcome::Abandoned => {
+                info!("abandoned at shutdown; it will be requeued");
+                Ok(())
+            }
+        };
+        events.changed(&job.id);
+        match result {
+            Err(StoreError::LeaseLost { .. }) => {
+                warn!("lease lost: another worker owns this job now");
+                Ok(true)
+            }
+            other => other.map(|_| true),
+        }
+    }
+    .instrument(span)
+    .await
+}
+
+enum Outcome {
+    Done(NewCalibration),
+    Failed(String),
+    Cancelled,
+    Abandoned,
+}
+
+/// Progress from the blocking fit to the async side.
+struct ChannelControl {
+    progress: mpsc::UnboundedSender<(f64, String)>,
+    cancel: Arc<AtomicBool>,
+}
+
+impl FitControl for ChannelControl {
+    fn progress(&self, fraction: f64, stage: &str) {
+        let _ = self.progress.send((fraction, stage.to_string()));
+    }
+    fn cancelled(&self) -> bool {
+        self.cancel.load(Ordering::Relaxed)
+    }
+}
+
+async fn run_job(
+    store: &Store,
+    events: &JobEvents,
+    config: &WorkerConfig,
+    owner: &str,
+    job: &JobRecord,
+    shutdown: &CancellationToken,
+) -> Outcome {
+    let spec: JobSpec = match serde_json::from_str(&job.spec_json) {
+        Ok(s) => s,
+        Err(e) => return Outcome::Failed(format!("job spec is unreadable: {e}")),
+    };
+    let created_at = humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string();
+    let opts = match spec.options(created_at) {
+        Ok(o) => o,
+        Err(e) => return Outcome::Failed(e),
+    };
+    let test_trials = match spec.test_trials.as_deref().map(TrialSet::parse).transpose() {
+        Ok(t) => t,
+        Err(e) => return Outcome::Failed(format!("test_trials: {e}")),
+    };
+    let train = match store.load_session(&spec.training_session).await {
+        Ok(s) => s,
+        Err(e) => {
+            return Outcome::Failed(format!("training_session {}: {e}", spec.training_session));
+        }
+    };
+    let test = match &spec.test_session {
+        Some(id) => match store.load_session(id).await {
+            Ok(s) => Some(s),
+            Err(e) => return Outcome::Failed(format!("test_session {id}: {e}")),
+        },
+        None => None,
+    };
+
+    let cancel = Arc::new(AtomicBool::new(false));
+    let (tx, mut rx) = mpsc::unbounded_channel();
+    let control = ChannelControl {
+        progress: tx,
+        cancel: cancel.clone(),
+    };
+    let span = tracing::Span::current();
+    let fit = tokio::task::spawn_blocking(move || {
+        let _guard = span.enter();
+        let cal = calibrate_with(&train, &opts, &control)?;
+        let test_metrics = match &test {
+            Some(t) => Some(evaluate(&cal, t, test_trials.as_ref())?),
+            None => None,
+        };
+        Ok::<_, crate::engine::calibration::CalibrationError>((cal, test_metrics))
+    });
+    tokio::pin!(fit);
+    let mut heartbeat = tokio::time::interval(config.lease / 3);
+    let mut last = (0.0, "starting".to_string());
+    let result = loop {
+        tokio::select! {
+            r = &mut fit => break r,
+            Some(p) = rx.recv() => last = p,
+            _ = heartbeat.tick() => {}
+            _ = shutdown.cancelled() => {
+                cancel.store(true, Ordering::Relaxed);
+                let _ = (&mut fit).await;
+                return Outcome::Abandoned;
+            }
+        }
+        // Every wake-up renews the lease and reads a pending cancellation.
+        while let Ok(p) = rx.try_recv() {
+            last = p;
+        }
+        match store.report_progress(&job.id, owner, last.0, &last.1).await {
+            Ok(ack) => {
+                if ack.cancel_requested {
+                    cancel.store(true, Ordering::Relaxed);
+                }
+                events.changed(&job.id);
+            }
+            Err(StoreError::LeaseLost { .. }) => {
+                cancel.store(true, Ordering::Relaxed);
+                let _ = (&mut fit).await;
+                return Outcome::Abandoned;
+            }
+            Err(e) => warn!(error = %e, "progress report failed"),
+        }
+    };
+    match result {
+        Err(join) => Outcome::Failed(format!("the fit crashed: {join}")),
+        Ok(Err(crate::engine::calibration::CalibrationError::Cancelled)) => {
+            if shutdown.is_cancelled() {
+                Outcome::Abandoned
+            } else {
+                Outcome::Cancelled
+            }
+        }
+        Ok(Err(e)) => Outcome::Failed(e.to_string()),
+        Ok(Ok((cal, test_metrics))) => {
+            match new_calibration(job, &spec, &cal, test_metrics.as_ref()) {
+                Ok(n) => Outcome::Done(n),
+                Err(e) => Outcome::Failed(e),
+            }
+        }
+    }
+}
+
+fn new_calibration(
+    job: &JobRecord,
+    spec: &JobSpec,
+    cal: &Calibration,
+    test: Option<&crate::engine::calibration::Evaluation>,
+) -> Result<NewCalibration, String> {
+    Ok(NewCalibration {
+        recipient_id: job.recipient_id.clone(),
+        job_id: job.id.clone(),
+        spec_json: json(spec)?,
+        document_json: json(cal)?,
+        default_fusion: cal.fusions.default.name().to_string(),
+        training_metrics_json: json(&cal.training_metrics)?,
+        test_metrics_json: test.map(json).transpose()?,
+        warnings_json: json(&cal.warnings)?,
+    })
+}
+
+fn json<T: Serialize>(v: &T) -> Result<String, String> {
+    serde_json::to_string(v).map_err(|e| format!("serialising the calibration: {e}"))
+}

@@ -1,0 +1,221 @@
+//! Assembles and runs the gRPC server: every service with finite message
+//! limits, health checking, reflection, a trace span per RPC, the job
+//! workers, and graceful shutdown.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+use tracing::{info, info_span, warn};
+use trunkcal_proto::v1::calibration_service_server::CalibrationServiceServer;
+use trunkcal_proto::v1::fuse_service_server::FuseServiceServer;
+use trunkcal_proto::v1::job_service_server::JobServiceServer;
+use trunkcal_proto::v1::recipient_service_server::RecipientServiceServer;
+use trunkcal_proto::v1::session_service_server::SessionServiceServer;
+
+use crate::api::{
+    ApiState, CalibrationsService, FuseStreamService, JobsService, Limits, RecipientsService,
+    SessionsService,
+};
+use crate::config::Config;
+use crate::jobs::{JobEvents, WorkerConfig, spawn_workers};
+use crate::store::{Store, StoreError};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    #[error("database {path}: {source}")]
+    Store {
+        path: String,
+        #[source]
+        source: StoreError,
+    },
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("gRPC server: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+}
+
+/// A built server, bound to its port, not yet serving.
+#[derive(Debug)]
+pub struct Server {
+    config: Config,
+    listener: TcpListener,
+    state: ApiState,
+    shutdown: CancellationToken,
+}
+
+impl Server {
+    /// Opens (creating and migrating) the database, requeues jobs a dead
+    /// process left running, and binds the listener.
+    pub async fn build(config: Config) -> Result<Server, ServerError> {
+        let store = Store::open(&config.db)
+            .await
+            .map_err(|source| ServerError::Store {
+                path: config.db.display().to_string(),
+                source,
+            })?;
+        let requeued = store
+            .requeue_running_jobs()
+            .await
+            .map_err(|source| ServerError::Store {
+                path: config.db.display().to_string(),
+                source,
+            })?;
+        if requeued > 0 {
+            info!(requeued, "requeued jobs left running by a previous process");
+        }
+        let listener =
+            TcpListener::bind(config.listen)
+                .await
+                .map_err(|source| ServerError::Bind {
+                    addr: config.listen,
+                    source,
+                })?;
+        let shutdown = CancellationToken::new();
+        let state = ApiState::new(
+            store,
+            JobEvents::default(),
+            shutdown.clone(),
+            Limits::default(),
+        );
+        Ok(Server {
+            config,
+            listener,
+            state,
+            shutdown,
+        })
+    }
+
+    pub fn local_addr(&self) -> SocketAddr {
+        self.listener
+            .local_addr()
+            .expect("a bound listener has an address")
+    }
+
+    /// Cancel it to shut the server down gracefully.
+    pub fn shutdown_token(&self) -> CancellationToken {
+        self.shutdown.clone()
+    }
+
+    pub fn store(&self) -> &Store {
+        &self.state.store
+    }
+
+    /// Serves until the shutdown token is cancelled, then: health goes
+    /// NOT_SERVING, new connections are refused, streams are told to end,
+    /// workers stop (a running fit is abandoned, never half-written: its job
+    /// is requeued at the next start), all within the grace period.
+    pub async fn run(self) -> Result<(), ServerError> {
+        let Server {
+            config,
+            listener,
+            state,
+            shutdown,
+        } = self;
+        let addr = listener.local_addr().ok();
+        let tracker = TaskTracker::new();
+        spawn_workers(
+            state.store.clone(),
+            state.events.clone(),
+            WorkerConfig {
+                workers: config.workers,
+                lease: config.job_lease(),
+                poll: Duration::from_secs(1),
+            },
+            shutdown.clone(),
+            &tracker,
+        );
+
+        let (health_reporter, health_service) = tonic_health::server::health_reporter();
+        health_reporter
+            .set_serving::<RecipientServiceServer<RecipientsService>>()
+            .await;
+        health_reporter
+            .set_serving::<SessionServiceServer<SessionsService>>()
+            .await;
+        health_reporter
+            .set_serving::<CalibrationServiceServer<CalibrationsService>>()
+            .await;
+        health_reporter
+            .set_serving::<JobServiceServer<JobsService>>()
+            .await;
+        health_reporter
+            .set_serving::<FuseServiceServer<FuseStreamService>>()
+            .await;
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(trunkcal_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()?;
+
+        let max = config.max_message_bytes;
+        macro_rules! limited {
+            ($server:ident, $svc:expr) => {
+                $server::new($svc)
+                    .max_decoding_message_size(max)
+                    .max_encoding_message_size(max)
+            };
+        }
+        let serving = {
+            let shutdown = shutdown.clone();
+            let health = health_reporter.clone();
+            async move {
+                shutdown.cancelled().await;
+                info!("shutting down: refusing new calls, ending streams");
+                health
+                    .set_not_serving::<RecipientServiceServer<RecipientsService>>()
+                    .await;
+                health
+                    .set_not_serving::<FuseServiceServer<FuseStreamService>>()
+                    .await;
+            }
+        };
+        info!(addr = ?addr, db = %config.db.display(), workers = config.workers, "serving");
+        tonic::transport::Server::builder()
+            // Unary calls and the response to a whole upload must finish in
+            // this time; streaming responses are not cut by it.
+            .timeout(Duration::from_secs(300))
+            .max_concurrent_streams(Some(1024))
+            .tcp_nodelay(true)
+            .http2_keepalive_interval(Some(Duration::from_secs(30)))
+            .trace_fn(|req| info_span!("rpc", path = %req.uri().path()))
+            .add_service(health_service)
+            .add_service(reflection)
+            .add_service(limited!(
+                RecipientServiceServer,
+                RecipientsService::new(state.clone())
+            ))
+            .add_service(limited!(
+                SessionServiceServer,
+                SessionsService::new(state.clone())
+            ))
+            .add_service(limited!(
+                CalibrationServiceServer,
+                CalibrationsService::new(state.clone())
+            ))
+            .add_service(limited!(JobServiceServer, JobsService::new(state.clone())))
+            .add_service(limited!(
+                FuseServiceServer,
+                FuseStreamService::new(state.clone())
+            ))
+            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), serving)
+            .await?;
+        tracker.close();
+        if tokio::time::timeout(config.shutdown_grace(), tracker.wait())
+            .await
+            .is_err()
+        {
+            warn!("workers did not stop within the grace period");
+        }
+        info!("stopped");
+        Ok(())
+    }
+}

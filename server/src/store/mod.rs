@@ -1,0 +1,274 @@
+//! Persistence: every SQL statement of the service lives in this module.
+//!
+//! One SQLite file in WAL mode, opened through [`Store::open`]. Each aggregate
+//! has its own file (recipients, sessions, calibrations, jobs); session frames
+//! are stored as checksummed binary chunks ([`frames`]).
+//!
+//! Rules every function here follows:
+//! - write transactions start with `BEGIN IMMEDIATE`, so concurrent writers
+//!   queue on the busy timeout instead of failing with `SQLITE_BUSY` when a
+//!   deferred transaction tries to upgrade;
+//! - a multi-row change (a session and its frames, a finished job and its
+//!   calibration) is one transaction, so readers see it whole or not at all;
+//! - queries are runtime-checked (`sqlx::query`), there is no build-time database.
+
+use std::fmt;
+use std::path::Path;
+use std::str::FromStr;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
+use sqlx::{Sqlite, Transaction};
+
+pub mod calibrations;
+pub mod frames;
+pub mod jobs;
+pub mod recipients;
+pub mod sessions;
+
+#[cfg(test)]
+mod tests;
+
+pub use calibrations::{ActivationRecord, CalibrationRecord, NewCalibration};
+pub use jobs::{JobRecord, JobState, ProgressAck};
+pub use recipients::{NewRecipient, Recipient, SensorSite};
+pub use sessions::{NewSession, SessionKind, SessionRecord, SessionStats};
+
+/// How long a connection waits for another writer before giving up.
+const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
+/// SQLite serialises writers anyway; a few connections let reads run beside a write.
+const MAX_CONNECTIONS: u32 = 4;
+
+/// Errors of the store. Only `api/error.rs` turns them into gRPC statuses.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("{what} {id:?} not found")]
+    NotFound { what: &'static str, id: String },
+    #[error("{field}: {message}")]
+    Conflict {
+        field: &'static str,
+        message: String,
+    },
+    #[error("page_token {token:?} is not a token this listing returned")]
+    InvalidPageToken { token: String },
+    #[error("stored data is corrupt: {what}")]
+    Corrupt { what: String },
+    #[error("job {job:?} is not running under this worker's lease")]
+    LeaseLost { job: String },
+    #[error("database error: {0}")]
+    Database(#[from] sqlx::Error),
+    #[error("migration failed: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+}
+
+impl StoreError {
+    fn not_found(what: &'static str, id: impl Into<String>) -> Self {
+        StoreError::NotFound {
+            what,
+            id: id.into(),
+        }
+    }
+
+    fn corrupt(what: impl Into<String>) -> Self {
+        StoreError::Corrupt { what: what.into() }
+    }
+}
+
+/// Maps a violated UNIQUE constraint to the client-facing field it protects;
+/// every other error passes through as [`StoreError::Database`].
+///
+/// SQLite names the columns, not the constraint, in its message
+/// (`UNIQUE constraint failed: recipients.external_code`), so that is what is matched.
+fn map_constraint(err: sqlx::Error) -> StoreError {
+    const UNIQUE_FIELDS: &[(&str, &str, &str)] = &[
+        (
+            "recipients.external_code",
+            "external_code",
+            "a recipient with this external code already exists",
+        ),
+        (
+            "recipient_sensors.recipient_id, recipient_sensors.name",
+            "sensors",
+            "sensor names must be unique within a recipient",
+        ),
+        (
+            "calibrations.job_id",
+            "job_id",
+            "this job has already produced a calibration",
+        ),
+    ];
+    if let sqlx::Error::Database(db) = &err {
+        if db.kind() == sqlx::error::ErrorKind::UniqueViolation {
+            let msg = db.message();
+            for &(columns, field, message) in UNIQUE_FIELDS {
+                if msg.ends_with(columns) {
+                    return StoreError::Conflict {
+                        field,
+                        message: message.to_string(),
+                    };
+                }
+            }
+        }
+    }
+    StoreError::Database(err)
+}
+
+/// A point in time as unix milliseconds, the only time representation stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct UnixMs(pub i64);
+
+impl UnixMs {
+    pub fn now() -> UnixMs {
+        let ms = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0, |d| i64::try_from(d.as_millis()).unwrap_or(i64::MAX));
+        UnixMs(ms)
+    }
+
+    /// `self + d`, saturating.
+    pub fn plus(self, d: Duration) -> UnixMs {
+        UnixMs(self.0.saturating_add(duration_ms(d)))
+    }
+}
+
+fn duration_ms(d: Duration) -> i64 {
+    i64::try_from(d.as_millis()).unwrap_or(i64::MAX)
+}
+
+/// A fresh identifier: a uuid v4 as 32 lowercase hex digits.
+fn new_id() -> String {
+    uuid::Uuid::new_v4().simple().to_string()
+}
+
+/// One page of a listing. `next_page_token` is `None` on the last page; pass it
+/// back unchanged to get the next one.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Page<T> {
+    pub items: Vec<T>,
+    pub next_page_token: Option<String>,
+}
+
+/// The page size used when the caller asks for 0.
+pub const DEFAULT_PAGE_SIZE: u32 = 50;
+/// Larger requests are clamped to this.
+pub const MAX_PAGE_SIZE: u32 = 1000;
+
+/// 0 → [`DEFAULT_PAGE_SIZE`], otherwise clamped to `1..=MAX_PAGE_SIZE`.
+pub fn clamp_page_size(page_size: u32) -> u32 {
+    match page_size {
+        0 => DEFAULT_PAGE_SIZE,
+        n => n.min(MAX_PAGE_SIZE),
+    }
+}
+
+/// Parses a page token made of `N` dot-separated decimal integers (the keyset
+/// position of the last row returned). An absent or empty token is the first page.
+fn parse_token<const N: usize>(token: Option<&str>) -> Result<Option<[i64; N]>, StoreError> {
+    let token = match token {
+        None | Some("") => return Ok(None),
+        Some(t) => t,
+    };
+    let bad = || StoreError::InvalidPageToken {
+        token: token.chars().take(64).collect(),
+    };
+    let mut out = [0i64; N];
+    let mut parts = token.split('.');
+    for slot in &mut out {
+        let part = parts.next().ok_or_else(bad)?;
+        // Only what format_token writes: optional '-', then ASCII digits.
+        let digits = part.strip_prefix('-').unwrap_or(part);
+        if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+            return Err(bad());
+        }
+        *slot = i64::from_str(part).map_err(|_| bad())?;
+    }
+    if parts.next().is_some() {
+        return Err(bad());
+    }
+    Ok(Some(out))
+}
+
+fn format_token(parts: &[i64]) -> String {
+    parts
+        .iter()
+        .map(i64::to_string)
+        .collect::<Vec<_>>()
+        .join(".")
+}
+
+/// Cuts a result fetched with `LIMIT page_size + 1` down to the page, with a
+/// token when the extra row shows that more follow.
+fn into_page<T>(mut rows: Vec<T>, page_size: u32, key: impl Fn(&T) -> Vec<i64>) -> Page<T> {
+    let page_size = page_size as usize;
+    let next_page_token = if rows.len() > page_size {
+        rows.truncate(page_size);
+        rows.last().map(|last| format_token(&key(last)))
+    } else {
+        None
+    };
+    Page {
+        items: rows,
+        next_page_token,
+    }
+}
+
+/// The handle every layer shares. Cloning is cheap (the pool is reference-counted).
+#[derive(Clone)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+impl fmt::Debug for Store {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Store")
+            .field("connections", &self.pool.size())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Store {
+    /// Opens (creating if missing) the database at `path` and applies pending migrations.
+    pub async fn open(path: &Path) -> Result<Store, StoreError> {
+        // Connection options, not PRAGMAs through the pool: a PRAGMA sent through
+        // the pool reaches one connection only; these apply to every connection.
+        let options = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            // FULL: a commit that returned survives power loss (WAL + NORMAL may not).
+            .synchronous(SqliteSynchronous::Full)
+            .foreign_keys(true)
+            .busy_timeout(BUSY_TIMEOUT);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(MAX_CONNECTIONS)
+            .connect_with(options)
+            .await?;
+        sqlx::migrate!("../migrations").run(&pool).await?;
+        Ok(Store { pool })
+    }
+
+    /// The pool, for tests and diagnostics; production code goes through the methods.
+    pub fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    /// `PRAGMA integrity_check`: `"ok"` for a healthy file, else SQLite's findings.
+    pub async fn integrity_check(&self) -> Result<String, StoreError> {
+        let lines: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
+            .fetch_all(&self.pool)
+            .await?;
+        Ok(lines.join("\n"))
+    }
+
+    /// Closes every connection (checkpointing the WAL); later calls fail.
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+
+    /// A write transaction holding SQLite's write lock from its first statement.
+    async fn begin_write(&self) -> Result<Transaction<'static, Sqlite>, StoreError> {
+        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    }
+}

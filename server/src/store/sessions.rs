@@ -1,0 +1,334 @@
+//! Sessions: recording metadata in `sessions`, frames in checksummed chunks
+//! (`session_chunks`, codec in [`super::frames`]).
+
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+
+use super::frames::{self, CHUNK_FRAMES};
+use super::recipients::require_recipient;
+use super::{
+    Page, Store, StoreError, UnixMs, clamp_page_size, into_page, map_constraint, new_id,
+    parse_token,
+};
+use crate::engine::session::Session;
+
+/// The protocol a session was recorded with; stored as lowercase text.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum SessionKind {
+    Mocap,
+    Goniometer,
+    Wear,
+}
+
+impl SessionKind {
+    pub const ALL: [SessionKind; 3] = [
+        SessionKind::Mocap,
+        SessionKind::Goniometer,
+        SessionKind::Wear,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SessionKind::Mocap => "mocap",
+            SessionKind::Goniometer => "goniometer",
+            SessionKind::Wear => "wear",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<SessionKind> {
+        SessionKind::ALL.into_iter().find(|k| k.as_str() == s)
+    }
+}
+
+/// Metadata of a session to insert; the frames come as a validated [`Session`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct NewSession {
+    pub recipient_id: String,
+    pub kind: SessionKind,
+    pub sample_rate_hz: f64,
+    pub recorded_at: UnixMs,
+    pub notes: String,
+}
+
+/// Summary numbers computed once at insert.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SessionStats {
+    pub frames: u64,
+    /// Distinct trial indices.
+    pub trials: u64,
+    /// Last `t` minus first `t`, seconds.
+    pub duration_s: f64,
+    /// Frames with both reference angles known.
+    pub reference_frames: u64,
+}
+
+impl SessionStats {
+    pub fn of(session: &Session) -> SessionStats {
+        let n = session.len();
+        SessionStats {
+            frames: n as u64,
+            trials: session.trials().len() as u64,
+            duration_s: if n == 0 {
+                0.0
+            } else {
+                session.t(n - 1) - session.t(0)
+            },
+            reference_frames: (0..n).filter(|&i| session.reference(i).is_some()).count() as u64,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct SessionRecord {
+    pub id: String,
+    pub recipient_id: String,
+    pub kind: SessionKind,
+    pub sample_rate_hz: f64,
+    /// Sensor names in reading order.
+    pub sensors: Vec<String>,
+    pub recorded_at: UnixMs,
+    pub notes: String,
+    pub created_at: UnixMs,
+    pub stats: SessionStats,
+}
+
+macro_rules! session_columns {
+    () => {
+        "seq, id, recipient_id, kind, sample_rate_hz, sensors_json, recorded_at, notes, \
+         created_at, frame_count, trial_count, duration_s, reference_frames"
+    };
+}
+
+fn count(row: &SqliteRow, column: &str, id: &str) -> Result<u64, StoreError> {
+    let v: i64 = row.try_get(column)?;
+    u64::try_from(v).map_err(|_| StoreError::corrupt(format!("session {id}: {column} = {v}")))
+}
+
+fn session_from_row(row: &SqliteRow) -> Result<(i64, SessionRecord), StoreError> {
+    let id: String = row.try_get("id")?;
+    let kind: String = row.try_get("kind")?;
+    let kind = SessionKind::parse(&kind)
+        .ok_or_else(|| StoreError::corrupt(format!("session {id}: unknown kind {kind:?}")))?;
+    let sensors_json: String = row.try_get("sensors_json")?;
+    let sensors: Vec<String> = serde_json::from_str(&sensors_json)
+        .map_err(|e| StoreError::corrupt(format!("session {id}: sensors_json: {e}")))?;
+    let stats = SessionStats {
+        frames: count(row, "frame_count", &id)?,
+        trials: count(row, "trial_count", &id)?,
+        duration_s: row.try_get("duration_s")?,
+        reference_frames: count(row, "reference_frames", &id)?,
+    };
+    Ok((
+        row.try_get("seq")?,
+        SessionRecord {
+            recipient_id: row.try_get("recipient_id")?,
+            kind,
+            sample_rate_hz: row.try_get("sample_rate_hz")?,
+            sensors,
+            recorded_at: UnixMs(row.try_get("recorded_at")?),
+            notes: row.try_get("notes")?,
+            created_at: UnixMs(row.try_get("created_at")?),
+            stats,
+            id,
+        },
+    ))
+}
+
+impl Store {
+    /// Stores a session and all its frames in one transaction: readers see the
+    /// whole session or nothing. Frames are encoded before the write lock is taken.
+    pub async fn insert_session(
+        &self,
+        new: NewSession,
+        session: &Session,
+    ) -> Result<SessionRecord, StoreError> {
+        let id = new_id();
+        let now = UnixMs::now();
+        let stats = SessionStats::of(session);
+        let sensors = session.sensors().to_vec();
+        let sensors_json = serde_json::to_string(&sensors)
+            .map_err(|e| StoreError::corrupt(format!("sensor names: {e}")))?;
+        let chunks: Vec<(i64, Vec<u8>)> = frames::chunk_ranges(session.len())
+            .map(|range| (range.len() as i64, frames::encode_chunk(session, range)))
+            .collect();
+
+        let mut tx = self.begin_write().await?;
+        require_recipient(&mut tx, &new.recipient_id).await?;
+        sqlx::query(
+            "INSERT INTO sessions (id, recipient_id, kind, sample_rate_hz, sensors_json, \
+             recorded_at, notes, created_at, frame_count, trial_count, duration_s, \
+             reference_frames) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&id)
+        .bind(&new.recipient_id)
+        .bind(new.kind.as_str())
+        .bind(new.sample_rate_hz)
+        .bind(&sensors_json)
+        .bind(new.recorded_at.0)
+        .bind(&new.notes)
+        .bind(now.0)
+        .bind(stats.frames as i64)
+        .bind(stats.trials as i64)
+        .bind(stats.duration_s)
+        .bind(stats.reference_frames as i64)
+        .execute(&mut *tx)
+        .await
+        .map_err(map_constraint)?;
+        for (seq, (frame_count, bytes)) in chunks.iter().enumerate() {
+            sqlx::query(
+                "INSERT INTO session_chunks (session_id, seq, frame_count, bytes, crc32) \
+                 VALUES (?, ?, ?, ?, ?)",
+            )
+            .bind(&id)
+            .bind(seq as i64)
+            .bind(frame_count)
+            .bind(bytes.as_slice())
+            .bind(i64::from(crc32fast::hash(bytes)))
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(SessionRecord {
+            id,
+            recipient_id: new.recipient_id,
+            kind: new.kind,
+            sample_rate_hz: new.sample_rate_hz,
+            sensors,
+            recorded_at: new.recorded_at,
+            notes: new.notes,
+            created_at: now,
+            stats,
+        })
+    }
+
+    pub async fn get_session(&self, id: &str) -> Result<SessionRecord, StoreError> {
+        let row = sqlx::query(concat!(
+            "SELECT ",
+            session_columns!(),
+            " FROM sessions WHERE id = ?"
+        ))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| StoreError::not_found("session", id))?;
+        Ok(session_from_row(&row)?.1)
+    }
+
+    /// A recipient's sessions, newest `recorded_at` first (ties: newest insert
+    /// first). `recorded_after` is inclusive and `recorded_before` exclusive,
+    /// so adjacent windows never share a session. `NotFound` for an unknown recipient.
+    pub async fn list_sessions(
+        &self,
+        recipient_id: &str,
+        kind: Option<SessionKind>,
+        recorded_after: Option<UnixMs>,
+        recorded_before: Option<UnixMs>,
+        page_size: u32,
+        page_token: Option<&str>,
+    ) -> Result<Page<SessionRecord>, StoreError> {
+        let page_size = clamp_page_size(page_size);
+        // Keyset position: (recorded_at, seq) of the last session returned.
+        let cursor = parse_token::<2>(page_token)?;
+        let mut tx = self.pool.begin().await?;
+        require_recipient(&mut tx, recipient_id).await?;
+        let rows = sqlx::query(concat!(
+            "SELECT ",
+            session_columns!(),
+            " FROM sessions WHERE recipient_id = ?1 \
+             AND (?2 IS NULL OR kind = ?2) \
+             AND (?3 IS NULL OR recorded_at >= ?3) \
+             AND (?4 IS NULL OR recorded_at < ?4) \
+             AND (?5 IS NULL OR (recorded_at, seq) < (?5, ?6)) \
+             ORDER BY recorded_at DESC, seq DESC LIMIT ?7"
+        ))
+        .bind(recipient_id)
+        .bind(kind.map(SessionKind::as_str))
+        .bind(recorded_after.map(|t| t.0))
+        .bind(recorded_before.map(|t| t.0))
+        .bind(cursor.map(|[at, _]| at))
+        .bind(cursor.map(|[_, seq]| seq))
+        .bind(i64::from(page_size) + 1)
+        .fetch_all(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        let items = rows
+            .iter()
+            .map(session_from_row)
+            .collect::<Result<Vec<_>, _>>()?;
+        let page = into_page(items, page_size, |(seq, s)| vec![s.recorded_at.0, *seq]);
+        Ok(Page {
+            items: page.items.into_iter().map(|(_, s)| s).collect(),
+            next_page_token: page.next_page_token,
+        })
+    }
+
+    /// Reads a session's frames back. Every chunk's length and CRC-32 are
+    /// checked, chunks must be numbered 0, 1, 2, … and add up to the stored
+    /// frame count; any mismatch is `Corrupt` naming the session and chunk.
+    pub async fn load_session(&self, id: &str) -> Result<Session, StoreError> {
+        // One read transaction: metadata and chunks from the same snapshot.
+        let mut tx = self.pool.begin().await?;
+        let row = sqlx::query(concat!(
+            "SELECT ",
+            session_columns!(),
+            " FROM sessions WHERE id = ?"
+        ))
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?
+        .ok_or_else(|| StoreError::not_found("session", id))?;
+        let (_, record) = session_from_row(&row)?;
+        let chunks = sqlx::query(
+            "SELECT seq, frame_count, bytes, crc32 FROM session_chunks \
+             WHERE session_id = ? ORDER BY seq",
+        )
+        .bind(id)
+        .fetch_all(&mut *tx)
+        .await?;
+        tx.commit().await?;
+
+        let n_sensors = record.sensors.len();
+        let expected_frames = usize::try_from(record.stats.frames).unwrap_or(usize::MAX);
+        let mut frames = Vec::with_capacity(expected_frames);
+        for (index, chunk) in chunks.iter().enumerate() {
+            let seq: i64 = chunk.try_get("seq")?;
+            let bad = |why: String| StoreError::corrupt(format!("session {id} chunk {seq}: {why}"));
+            if seq != index as i64 {
+                return Err(bad(format!("expected chunk {index} (a chunk is missing)")));
+            }
+            let frame_count: i64 = chunk.try_get("frame_count")?;
+            let frame_count = usize::try_from(frame_count)
+                .ok()
+                .filter(|&c| (1..=CHUNK_FRAMES).contains(&c))
+                .ok_or_else(|| bad(format!("frame_count {frame_count} out of range")))?;
+            let bytes: &[u8] = chunk.try_get("bytes")?;
+            let stored_crc: i64 = chunk.try_get("crc32")?;
+            // Length first: a truncated chunk says so rather than "bad checksum".
+            let size = frames::frame_size(n_sensors);
+            if bytes.len() != frame_count * size {
+                return Err(bad(format!(
+                    "{} bytes, expected {} ({frame_count} frames of {size})",
+                    bytes.len(),
+                    frame_count * size
+                )));
+            }
+            let crc = crc32fast::hash(bytes);
+            if i64::from(crc) != stored_crc {
+                return Err(bad(format!(
+                    "crc32 {crc:08x} does not match stored {stored_crc:08x}"
+                )));
+            }
+            let decoded = frames::decode_chunk(bytes, n_sensors, frame_count)
+                .map_err(|e| bad(e.to_string()))?;
+            frames.extend(decoded);
+        }
+        if frames.len() != expected_frames {
+            return Err(StoreError::corrupt(format!(
+                "session {id}: chunks hold {} frames, metadata says {expected_frames}",
+                frames.len()
+            )));
+        }
+        Session::new(record.sensors, frames)
+            .map_err(|e| StoreError::corrupt(format!("session {id}: stored frames: {e}")))
+    }
+}
