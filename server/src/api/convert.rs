@@ -160,9 +160,19 @@ pub(crate) fn method_pb(m: Method) -> pb::CalibrationMethod {
     }
 }
 
+/// The paper solver's starts per sensor: each takes up to ~0.2 s on a
+/// full mocap session, so this bounds a job to hours, not days.
+pub(crate) const MAX_PAPER_STARTS: usize = 10_000;
+
 pub(crate) fn solver(field: &str, s: i32, starts: i32, seed: u64) -> Result<Solver, Status> {
     if starts < 0 {
         return Err(invalid("spec.starts", "must not be negative"));
+    }
+    if starts as usize > MAX_PAPER_STARTS {
+        return Err(invalid(
+            "spec.starts",
+            format!("at most {MAX_PAPER_STARTS} starts (the paper used 50)"),
+        ));
     }
     match pb::Solver::try_from(s) {
         Ok(pb::Solver::Unspecified | pb::Solver::Exact) => Ok(Solver::Exact),

@@ -9,7 +9,7 @@ use nalgebra::Matrix3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::fit::{FitError, RotationSamples, Solver, WahbaDiagnostics, fit_rotation};
+use super::fit::{FitError, RotationSamples, Solver, WahbaDiagnostics, fit_rotation_until};
 use super::fusion::{
     FoldBy, Fuser, FusionError, FusionKind, FusionSet, FusionTrainingSet, MAX_SENSORS, StreamState,
     UsableRange, fit_fusions, sensor_angles,
@@ -355,11 +355,15 @@ pub fn calibrate_with(
                     g.and(session.reference(i))
                         .map(|r| (session.reading(i, k).0, Inclination::from_trunk_angles(r)))
                 }));
-            let fit =
-                fit_rotation(&samples, opts.solver).map_err(|source| CalibrationError::Fit {
-                    sensor: session.sensors()[k].clone(),
-                    source,
-                })?;
+            let fit = fit_rotation_until(&samples, opts.solver, &|| control.cancelled()).map_err(
+                |source| match source {
+                    FitError::Stopped => CalibrationError::Cancelled,
+                    source => CalibrationError::Fit {
+                        sensor: session.sensors()[k].clone(),
+                        source,
+                    },
+                },
+            )?;
             let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             control.progress(0.8 * finished as f64 / n as f64, "rotations");
             Ok(fit)

@@ -53,6 +53,8 @@ pub enum FitError {
     NoSamples,
     #[error("the paper solver needs at least one start")]
     NoStarts,
+    #[error("stopped on request")]
+    Stopped,
 }
 
 /// How well the training data pin the rotation down.
@@ -657,6 +659,17 @@ fn refine_euler_bounded(
 
 /// Fits one sensor's rotation with the chosen solver.
 pub fn fit_rotation(samples: &RotationSamples, solver: Solver) -> Result<RotationFit, FitError> {
+    fit_rotation_until(samples, solver, &|| false)
+}
+
+/// [`fit_rotation`], asking `stop` before each of the paper solver's starts
+/// (one start can take a tenth of a second on a long session, and a job of
+/// thousands of starts must still be cancellable).
+pub fn fit_rotation_until(
+    samples: &RotationSamples,
+    solver: Solver,
+    stop: &dyn Fn() -> bool,
+) -> Result<RotationFit, FitError> {
     if samples.is_empty() {
         return Err(FitError::NoSamples);
     }
@@ -680,6 +693,9 @@ pub fn fit_rotation(samples: &RotationSamples, solver: Solver) -> Result<Rotatio
             let mut total = 0;
             for _ in 0..starts {
                 use std::f64::consts::TAU;
+                if stop() {
+                    return Err(FitError::Stopped);
+                }
                 let start = EulerAngles::new(
                     rng.random_range(0.0..TAU),
                     rng.random_range(0.0..TAU),

@@ -1,0 +1,228 @@
+//! The `trunkcal-server` binary killed with SIGKILL in the middle of a fit:
+//! after a restart the job is requeued and finishes exactly once, every
+//! acknowledged write is there, and the database passes `integrity_check`.
+
+use std::net::TcpListener;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use tonic::transport::Channel;
+use trunkcal_proto::v1 as pb;
+use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
+use trunkcal_proto::v1::job_service_client::JobServiceClient;
+use trunkcal_proto::v1::recipient_service_client::RecipientServiceClient;
+use trunkcal_proto::v1::session_service_client::SessionServiceClient;
+use trunkcal_server::engine::simulate::{SimConfig, simulate};
+use trunkcal_server::store::Store;
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn spawn_server(db: &Path, port: u16, log: &Path) -> Child {
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .unwrap();
+    Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
+        .args(["--db", db.to_str().unwrap()])
+        .args(["--listen", &format!("127.0.0.1:{port}")])
+        .args(["--workers", "1"])
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::from(log.try_clone().unwrap()))
+        .stderr(Stdio::from(log))
+        .spawn()
+        .expect("the server binary starts")
+}
+
+async fn connect(port: u16) -> Channel {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        match Channel::from_shared(format!("http://127.0.0.1:{port}"))
+            .unwrap()
+            .connect()
+            .await
+        {
+            Ok(ch) => return ch,
+            Err(e) if Instant::now() < deadline => {
+                let _ = e;
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            Err(e) => panic!("server never came up: {e}"),
+        }
+    }
+}
+
+async fn job(ch: &Channel, name: &str) -> pb::Job {
+    JobServiceClient::new(ch.clone())
+        .get_job(pb::GetJobRequest { name: name.into() })
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("crash.db");
+    let log = dir.path().join("server.log");
+    let sim = simulate(&SimConfig {
+        seed: 9,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let session = &sim.mocap;
+
+    let port = free_port();
+    let mut server = spawn_server(&db, port, &log);
+    let ch = connect(port).await;
+    let r = RecipientServiceClient::new(ch.clone())
+        .create_recipient(pb::CreateRecipientRequest {
+            recipient: Some(pb::Recipient {
+                external_code: "CRASH-1".into(),
+                display_name: "Crash".into(),
+                sensors: session
+                    .sensors()
+                    .iter()
+                    .map(|s| pb::Sensor {
+                        name: s.clone(),
+                        site: "trunk".into(),
+                    })
+                    .collect(),
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut msgs = vec![pb::UploadSessionRequest {
+        part: Some(pb::upload_session_request::Part::Header(
+            pb::SessionHeader {
+                parent: r.name.clone(),
+                kind: pb::SessionKind::Mocap as i32,
+                sample_rate_hz: 100.0,
+                sensors: session.sensors().to_vec(),
+                ..Default::default()
+            },
+        )),
+    }];
+    let frames: Vec<pb::Frame> = (0..session.len())
+        .map(|i| pb::Frame {
+            t: session.t(i),
+            trial: session.trial(i),
+            label: session
+                .label(i)
+                .map(|p| p.as_str().into())
+                .unwrap_or_default(),
+            ref_pitch: session.ref_pitch(i),
+            ref_roll: session.ref_roll(i),
+            accel: session
+                .frame_readings(i)
+                .iter()
+                .flat_map(|v| [v.x, v.y, v.z])
+                .collect(),
+        })
+        .collect();
+    for c in frames.chunks(4096) {
+        msgs.push(pb::UploadSessionRequest {
+            part: Some(pb::upload_session_request::Part::Chunk(pb::FrameChunk {
+                frames: c.to_vec(),
+            })),
+        });
+    }
+    let uploaded = SessionServiceClient::new(ch.clone())
+        .upload_session(tokio_stream::iter(msgs))
+        .await
+        .expect("upload acknowledged")
+        .into_inner();
+    // The paper solver with enough starts that the fit takes seconds.
+    let started = CalibrationServiceClient::new(ch.clone())
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_session: uploaded.name.clone(),
+                training_trials: "0-1".into(),
+                method: pb::CalibrationMethod::Mocap as i32,
+                solver: pb::Solver::Paper as i32,
+                starts: 40,
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let j = job(&ch, &started.name).await;
+        if j.state == pb::JobState::Running as i32 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the job never ran: {j:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    server.kill().expect("SIGKILL"); // Child::kill is SIGKILL on Unix.
+    server.wait().unwrap();
+    drop(ch);
+
+    // Restart on the same file: the job is requeued and finishes.
+    let port = free_port();
+    let mut server = spawn_server(&db, port, &log);
+    let ch = connect(port).await;
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let finished = loop {
+        let j = job(&ch, &started.name).await;
+        if j.done {
+            break j;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the requeued job never finished: {j:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(
+        finished.state,
+        pb::JobState::Succeeded as i32,
+        "{finished:?}"
+    );
+    assert_eq!(
+        finished.attempts, 2,
+        "claimed once before the kill, once after"
+    );
+    let versions = CalibrationServiceClient::new(ch.clone())
+        .list_calibrations(pb::ListCalibrationsRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .calibrations;
+    assert_eq!(versions.len(), 1, "exactly one version");
+    assert_eq!(versions[0].job, started.name);
+    let again = SessionServiceClient::new(ch.clone())
+        .get_session(pb::GetSessionRequest {
+            name: uploaded.name.clone(),
+        })
+        .await
+        .expect("the acknowledged upload survived the kill")
+        .into_inner();
+    assert_eq!(again, uploaded);
+    server.kill().unwrap();
+    server.wait().unwrap();
+
+    let store = Store::open(&db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+    let log = std::fs::read_to_string(dir.path().join("server.log")).unwrap();
+    assert!(
+        log.contains("requeued"),
+        "the restart says it requeued: {log}"
+    );
+}
