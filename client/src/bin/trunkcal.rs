@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use trunkcal::cli::{Output, RemoteCommand, ServerArgs};
 use trunkcal::local;
 use trunkcal_server::engine::calibration::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method};
 use trunkcal_server::engine::fit::Solver;
@@ -21,6 +22,11 @@ struct Cli {
     /// Show error causes in full.
     #[arg(long, global = true)]
     verbose: bool,
+    /// Print one JSON value instead of tables.
+    #[arg(long, global = true)]
+    json: bool,
+    #[command(flatten)]
+    server: ServerArgs,
     #[command(subcommand)]
     command: Command,
 }
@@ -30,6 +36,8 @@ enum Command {
     /// Run the calibration engine on local CSV files (no server).
     #[command(subcommand)]
     Local(LocalCommand),
+    #[command(flatten)]
+    Remote(RemoteCommand),
 }
 
 #[derive(Subcommand, Debug)]
@@ -54,9 +62,6 @@ enum LocalCommand {
         /// Test trials, e.g. 5-9 (default: the second half of the file's trials).
         #[arg(long)]
         trials: Option<String>,
-        /// Print one JSON object instead of a table.
-        #[arg(long)]
-        json: bool,
     },
     /// Regenerate the paper's Tables 2 and 3 on simulated recipients.
     Replicate {
@@ -67,8 +72,6 @@ enum LocalCommand {
         /// MultiStart starts of the paper solver.
         #[arg(long, default_value_t = Solver::DEFAULT_STARTS)]
         starts: usize,
-        #[arg(long)]
-        json: bool,
     },
 }
 
@@ -114,7 +117,15 @@ fn parse_trials(s: Option<&str>) -> Result<Option<TrialSet>> {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    let json = cli.json;
     match cli.command {
+        Command::Remote(cmd) => {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+                .context("starting the async runtime")?;
+            rt.block_on(trunkcal::cli::run(&cli.server, Output { json }, cmd))?;
+        }
         Command::Local(cmd) => match cmd {
             LocalCommand::Simulate { seed, sensors, out } => {
                 for path in local::simulate_to_dir(seed, sensors, &out)? {
@@ -154,7 +165,6 @@ fn run(cli: Cli) -> Result<()> {
                 calibration,
                 test,
                 trials,
-                json,
             } => {
                 let trials = parse_trials(trials.as_deref())?;
                 let e = local::evaluate_file(&calibration, &test, trials.as_ref())?;
@@ -168,7 +178,6 @@ fn run(cli: Cli) -> Result<()> {
                 subjects,
                 seed,
                 starts,
-                json,
             } => {
                 if starts == 0 || subjects == 0 {
                     bail!("--subjects and --starts must be at least 1");
@@ -211,6 +220,12 @@ fn main() -> ExitCode {
         Err(e) => {
             if verbose {
                 eprintln!("error: {e:?}");
+                if let Some(detail) = e
+                    .downcast_ref::<trunkcal::ClientError>()
+                    .and_then(trunkcal::ClientError::detail)
+                {
+                    eprintln!("detail: {detail}");
+                }
             } else {
                 eprintln!("error: {e:#}");
             }

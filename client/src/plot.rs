@@ -1,0 +1,580 @@
+//! The paper's figures, drawn with plotters to PNG and SVG: fused against
+//! reference pitch (Figure 5) and roll (Figure 7) over time, and each
+//! sensor's fusion weights (Figure 6).
+//!
+//! Text is rendered with an embedded DejaVu Sans (the `dejavu` crate) through
+//! plotters' `ab_glyph` backend, so no system font or library is needed.
+
+use std::path::{Path, PathBuf};
+use std::sync::Once;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use trunkcal_server::engine::calibration::Calibration;
+use trunkcal_server::engine::fusion::townsend_weights;
+use trunkcal_server::engine::session::Session;
+
+use crate::remote::{fusion_name, pb};
+
+const FONT: &str = "sans-serif";
+/// Points per drawn series at most (min/max per bucket keeps the peaks).
+const MAX_POINTS: usize = 4000;
+
+static FONT_ONCE: Once = Once::new();
+
+fn register_font() {
+    FONT_ONCE.call_once(|| {
+        // The embedded font is valid: failure would be a build problem.
+        let _ = plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular());
+        let _ = plotters::style::register_font(FONT, FontStyle::Bold, dejavu::sans::bold());
+    });
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("{path}: {message}")]
+    Draw { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Data(String),
+}
+
+/// One drawn line: (t, value) with `None` breaking the line.
+#[derive(Clone, Debug)]
+pub struct Series {
+    pub label: String,
+    pub points: Vec<(f64, Option<f64>)>,
+    pub color: RGBColor,
+    pub width: u32,
+}
+
+/// Per-sensor weights of one model and axis.
+#[derive(Clone, Debug)]
+pub struct WeightSet {
+    pub label: String,
+    pub values: Vec<f64>,
+    pub color: RGBColor,
+}
+
+/// Everything the three figures show.
+#[derive(Clone, Debug)]
+pub struct Figures {
+    /// e.g. "recipients/x/sessions/y, calibration v2".
+    pub subtitle: String,
+    pub pitch: Vec<Series>,
+    pub roll: Vec<Series>,
+    pub sensors: Vec<String>,
+    pub weights: Vec<WeightSet>,
+}
+
+const REFERENCE: RGBColor = RGBColor(0, 0, 0);
+const FUSED: RGBColor = RGBColor(31, 119, 180);
+const WEIGHTED: RGBColor = RGBColor(255, 127, 14);
+
+/// The figures for `fused` (all fusions requested, frame i of `session` is
+/// frame i of `fused`) over the rows `rows`, with the weights of the
+/// calibration document.
+pub fn figures(
+    subtitle: String,
+    session: &Session,
+    fused: &[pb::FusedFrame],
+    rows: &[usize],
+    opened: &pb::FuseOpened,
+    document_json: &str,
+) -> Result<Figures, PlotError> {
+    let cal: Calibration = serde_json::from_str(document_json)
+        .map_err(|e| PlotError::Data(format!("calibration document: {e}")))?;
+    let primary = fusion_name(opened.fusion());
+    let estimate = |i: usize, kind: Option<pb::Fusion>, axis: usize| -> Option<f64> {
+        let f = fused.get(i)?;
+        let (p, r) = match kind {
+            None => f.has_estimate.then_some((f.pitch_deg, f.roll_deg))?,
+            Some(k) => f
+                .all
+                .iter()
+                .find(|e| e.fusion == k as i32)
+                .map(|e| (e.pitch_deg, e.roll_deg))?,
+        };
+        Some(if axis == 0 { p } else { r })
+    };
+    let mut axes: [Vec<Series>; 2] = [Vec::new(), Vec::new()];
+    for (axis, out) in axes.iter_mut().enumerate() {
+        let reference: Vec<(f64, Option<f64>)> = rows
+            .iter()
+            .map(|&i| {
+                let v = if axis == 0 {
+                    session.ref_pitch(i)
+                } else {
+                    session.ref_roll(i)
+                };
+                (session.t(i), v)
+            })
+            .collect();
+        out.push(Series {
+            label: "reference".into(),
+            points: reference,
+            color: REFERENCE,
+            width: 3,
+        });
+        if opened.fusion() != pb::Fusion::Weighted {
+            out.push(Series {
+                label: "weighted average (eq. 8)".into(),
+                points: rows
+                    .iter()
+                    .map(|&i| (session.t(i), estimate(i, Some(pb::Fusion::Weighted), axis)))
+                    .collect(),
+                color: WEIGHTED,
+                width: 1,
+            });
+        }
+        out.push(Series {
+            label: format!("fused ({primary}, v{})", opened.version),
+            points: rows
+                .iter()
+                .map(|&i| (session.t(i), estimate(i, None, axis)))
+                .collect(),
+            color: FUSED,
+            width: 2,
+        });
+    }
+    let [pitch, roll] = axes;
+    let f = &cal.fusions;
+    let mut weights = vec![
+        WeightSet {
+            label: "weighted, pitch".into(),
+            values: f.weighted.pitch.clone(),
+            color: RGBColor(31, 119, 180),
+        },
+        WeightSet {
+            label: "weighted, roll".into(),
+            values: f.weighted.roll.clone(),
+            color: RGBColor(174, 199, 232),
+        },
+    ];
+    if let (Some(tp), Some(tr)) = (
+        townsend_weights(&f.townsend.pitch),
+        townsend_weights(&f.townsend.roll),
+    ) {
+        weights.push(WeightSet {
+            label: "Townsend, pitch".into(),
+            values: tp,
+            color: RGBColor(44, 160, 44),
+        });
+        weights.push(WeightSet {
+            label: "Townsend, roll".into(),
+            values: tr,
+            color: RGBColor(152, 223, 138),
+        });
+    }
+    if let Some(g) = &f.gain {
+        weights.push(WeightSet {
+            label: "gain β, pitch".into(),
+            values: g.pitch.sensor.clone(),
+            color: RGBColor(255, 127, 14),
+        });
+        weights.push(WeightSet {
+            label: "gain β, roll".into(),
+            values: g.roll.sensor.clone(),
+            color: RGBColor(255, 187, 120),
+        });
+    }
+    Ok(Figures {
+        subtitle,
+        pitch,
+        roll,
+        sensors: cal.sensor_names(),
+        weights,
+    })
+}
+
+/// Writes pitch.{png,svg}, roll.{png,svg} and weights.{png,svg} into `dir`
+/// (created if needed); returns the files written.
+pub fn write_figures(dir: &Path, fig: &Figures) -> Result<Vec<PathBuf>, PlotError> {
+    register_font();
+    std::fs::create_dir_all(dir).map_err(|source| PlotError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let mut written = Vec::new();
+    let angle_size = (1400, 520);
+    for (name, title, series) in [
+        (
+            "pitch",
+            "Figure 5 — trunk pitch: fused vs reference",
+            &fig.pitch,
+        ),
+        (
+            "roll",
+            "Figure 7 — trunk roll: fused vs reference",
+            &fig.roll,
+        ),
+    ] {
+        let y_desc = format!("{name} (°)");
+        let png = dir.join(format!("{name}.png"));
+        draw_angle(
+            BitMapBackend::new(&png, angle_size).into_drawing_area(),
+            (title, &fig.subtitle),
+            &y_desc,
+            series,
+        )
+        .map_err(|message| PlotError::Draw {
+            path: png.clone(),
+            message,
+        })?;
+        written.push(png);
+        let svg = dir.join(format!("{name}.svg"));
+        draw_angle(
+            SVGBackend::new(&svg, angle_size).into_drawing_area(),
+            (title, &fig.subtitle),
+            &y_desc,
+            series,
+        )
+        .map_err(|message| PlotError::Draw {
+            path: svg.clone(),
+            message,
+        })?;
+        written.push(svg);
+    }
+    let caption = (
+        "Figure 6 — fusion weights per sensor",
+        fig.subtitle.as_str(),
+    );
+    let size = (1000, 540);
+    let png = dir.join("weights.png");
+    draw_weights(
+        BitMapBackend::new(&png, size).into_drawing_area(),
+        caption,
+        fig,
+    )
+    .map_err(|message| PlotError::Draw {
+        path: png.clone(),
+        message,
+    })?;
+    written.push(png);
+    let svg = dir.join("weights.svg");
+    draw_weights(
+        SVGBackend::new(&svg, size).into_drawing_area(),
+        caption,
+        fig,
+    )
+    .map_err(|message| PlotError::Draw {
+        path: svg.clone(),
+        message,
+    })?;
+    written.push(svg);
+    Ok(written)
+}
+
+/// Polylines of one series.
+type Runs = Vec<Vec<(f64, f64)>>;
+
+/// Contiguous runs of known values, each thinned to at most `max` points by
+/// keeping the minimum and maximum of each bucket in time order.
+pub fn segments(points: &[(f64, Option<f64>)], max: usize) -> Runs {
+    let mut runs: Runs = Vec::new();
+    let mut cur = Vec::new();
+    for &(t, v) in points {
+        match v {
+            Some(v) if v.is_finite() => cur.push((t, v)),
+            _ => {
+                if !cur.is_empty() {
+                    runs.push(std::mem::take(&mut cur));
+                }
+            }
+        }
+    }
+    if !cur.is_empty() {
+        runs.push(cur);
+    }
+    let total: usize = runs.iter().map(Vec::len).sum();
+    if total <= max {
+        return runs;
+    }
+    let buckets_total = (max / 2).max(1);
+    runs.into_iter()
+        .map(|run| {
+            let buckets = (buckets_total * run.len()).div_ceil(total).max(1);
+            let size = run.len().div_ceil(buckets);
+            let mut out = Vec::with_capacity(2 * buckets);
+            for b in run.chunks(size) {
+                let (mut lo, mut hi) = (0, 0);
+                for (j, p) in b.iter().enumerate() {
+                    if p.1 < b[lo].1 {
+                        lo = j;
+                    }
+                    if p.1 > b[hi].1 {
+                        hi = j;
+                    }
+                }
+                let (a, c) = if lo <= hi { (lo, hi) } else { (hi, lo) };
+                out.push(b[a]);
+                if c != a {
+                    out.push(b[c]);
+                }
+            }
+            out
+        })
+        .collect()
+}
+
+fn err<E: std::fmt::Debug>(e: E) -> String {
+    format!("{e:?}")
+}
+
+/// A title line with a smaller subtitle under it; the area below them.
+fn titled<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    (title, subtitle): (&str, &str),
+) -> Result<DrawingArea<DB, Shift>, String> {
+    root.fill(&WHITE).map_err(err)?;
+    let area = root.titled(title, (FONT, 21)).map_err(err)?;
+    let (w, _) = area.dim_in_pixel();
+    area.draw(&Text::new(
+        subtitle.to_string(),
+        (w as i32 / 2, 0),
+        TextStyle::from((FONT, 14).into_font())
+            .color(&RGBColor(90, 90, 90))
+            .pos(Pos::new(HPos::Center, VPos::Top)),
+    ))
+    .map_err(err)?;
+    Ok(area.margin(22, 0, 0, 0))
+}
+
+/// `-0.0` reads oddly on an axis.
+fn tick(v: f64, p: usize) -> String {
+    let v = if v.abs() < 0.5 * 10f64.powi(-(p as i32)) {
+        0.0
+    } else {
+        v
+    };
+    format!("{v:.p$}")
+}
+
+fn draw_angle<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    caption: (&str, &str),
+    y_desc: &str,
+    series: &[Series],
+) -> Result<(), String> {
+    let area = titled(&root, caption)?;
+    let drawn: Vec<(usize, Runs)> = series
+        .iter()
+        .enumerate()
+        .map(|(k, s)| (k, segments(&s.points, MAX_POINTS)))
+        .collect();
+    let all = || drawn.iter().flat_map(|(_, r)| r.iter().flatten());
+    let (mut t0, mut t1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for &(t, v) in all() {
+        t0 = t0.min(t);
+        t1 = t1.max(t);
+        y0 = y0.min(v);
+        y1 = y1.max(v);
+    }
+    if !t0.is_finite() {
+        return Err("nothing to plot: no reference or estimate in the rows".into());
+    }
+    if t1 <= t0 {
+        t1 = t0 + 1.0;
+    }
+    let pad = ((y1 - y0) * 0.06).max(1.0);
+    let (y0, y1) = (y0 - pad, y1 + pad);
+    let mut chart = ChartBuilder::on(&area)
+        .margin(14)
+        .x_label_area_size(42)
+        .y_label_area_size(58)
+        .build_cartesian_2d(t0..t1, y0..y1)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc(y_desc)
+        .x_label_formatter(&|v| tick(*v, 0))
+        .y_label_formatter(&|v| tick(*v, 0))
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 15))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(err)?;
+    for (k, runs) in &drawn {
+        let s = &series[*k];
+        let style = s.color.stroke_width(s.width);
+        let mut first = true;
+        for run in runs {
+            let ann = chart
+                .draw_series(LineSeries::new(run.iter().copied(), style))
+                .map_err(err)?;
+            if first {
+                let color = s.color;
+                ann.label(s.label.clone()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3))
+                });
+                first = false;
+            }
+        }
+    }
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(160, 160, 160))
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)
+}
+
+fn draw_weights<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    caption: (&str, &str),
+    fig: &Figures,
+) -> Result<(), String> {
+    let area = titled(&root, caption)?;
+    let n = fig.sensors.len();
+    if n == 0 || fig.weights.is_empty() {
+        return Err("no sensors".into());
+    }
+    let values = fig.weights.iter().flat_map(|w| w.values.iter().copied());
+    let (mut lo, mut hi) = (0.0f64, 0.0f64);
+    for v in values.filter(|v| v.is_finite()) {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if hi <= lo {
+        hi = lo + 1.0;
+    }
+    let pad = (hi - lo) * 0.08;
+    let names = fig.sensors.clone();
+    let formatter = move |x: &f64| {
+        let k = x.round();
+        if (x - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < names.len() {
+            names[k as usize].clone()
+        } else {
+            String::new()
+        }
+    };
+    let mut chart = ChartBuilder::on(&area)
+        .margin(14)
+        .x_label_area_size(42)
+        .y_label_area_size(58)
+        .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), (lo - pad)..(hi + pad))
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(n)
+        .x_label_formatter(&formatter)
+        .y_label_formatter(&|v| tick(*v, 1))
+        .x_desc("sensor")
+        .y_desc("weight")
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 15))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(err)?;
+    let m = fig.weights.len() as f64;
+    let group = 0.8;
+    let bar = group / m;
+    for (j, w) in fig.weights.iter().enumerate() {
+        let color = w.color;
+        let x_of = |k: usize| k as f64 - group / 2.0 + j as f64 * bar;
+        chart
+            .draw_series(
+                w.values
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, v)| v.is_finite())
+                    .map(|(k, v)| {
+                        Rectangle::new([(x_of(k), 0.0), (x_of(k) + bar * 0.92, *v)], color.filled())
+                    }),
+            )
+            .map_err(err)?
+            .label(w.label.clone())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 14, y + 6)], color.filled()));
+    }
+    chart
+        .draw_series(std::iter::once(PathElement::new(
+            vec![(-0.5, 0.0), (n as f64 - 0.5, 0.0)],
+            BLACK.stroke_width(1),
+        )))
+        .map_err(err)?;
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 13))
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(160, 160, 160))
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn segments_break_at_gaps_and_thin() {
+        let pts: Vec<(f64, Option<f64>)> = (0..10)
+            .map(|i| (i as f64, if i == 4 { None } else { Some(i as f64) }))
+            .collect();
+        let s = segments(&pts, 100);
+        assert_eq!(s.len(), 2);
+        assert_eq!(s[0].len(), 4);
+        assert_eq!(s[1].len(), 5);
+
+        let long: Vec<(f64, Option<f64>)> = (0..100_000)
+            .map(|i| (i as f64, Some(((i as f64) * 0.01).sin())))
+            .collect();
+        let s = segments(&long, 1000);
+        let n: usize = s.iter().map(Vec::len).sum();
+        assert!(n <= 1000, "{n}");
+        let max = s[0].iter().map(|p| p.1).fold(f64::MIN, f64::max);
+        assert!(max > 0.9999, "peaks survive thinning: {max}");
+    }
+
+    #[test]
+    fn draws_png_and_svg_without_system_fonts() {
+        let dir = tempfile::tempdir().unwrap();
+        let pts: Vec<(f64, Option<f64>)> = (0..500)
+            .map(|i| (i as f64 * 0.01, Some((i as f64 * 0.02).sin() * 30.0)))
+            .collect();
+        let series = vec![Series {
+            label: "reference".into(),
+            points: pts,
+            color: REFERENCE,
+            width: 2,
+        }];
+        let fig = Figures {
+            subtitle: "test".into(),
+            pitch: series.clone(),
+            roll: series,
+            sensors: vec!["s1".into(), "s2".into()],
+            weights: vec![WeightSet {
+                label: "weighted, pitch".into(),
+                values: vec![0.3, 0.7],
+                color: FUSED,
+            }],
+        };
+        let files = write_figures(dir.path(), &fig).unwrap();
+        assert_eq!(files.len(), 6);
+        for f in files {
+            let bytes = std::fs::read(&f).unwrap();
+            if f.extension().unwrap() == "png" {
+                assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+            } else {
+                assert!(String::from_utf8(bytes).unwrap().contains("<svg"));
+            }
+        }
+    }
+}

@@ -1,0 +1,549 @@
+//! How the CLI shows server resources: plain-text tables for people, one JSON
+//! value per command for `--json`.
+
+use std::fmt::Write as _;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use serde_json::{Value, json};
+
+use crate::local::table;
+use crate::remote::{fusion_name, job_state_name, method_name, pb, session_kind_name, solver_name};
+
+/// RFC 3339 with milliseconds, UTC; empty for an absent time.
+pub fn time(t: Option<&prost_types::Timestamp>) -> String {
+    let Some(t) = t else {
+        return String::new();
+    };
+    if t.seconds < 0 || !(0..1_000_000_000).contains(&t.nanos) {
+        return format!("{}s", t.seconds);
+    }
+    let st: SystemTime = UNIX_EPOCH + Duration::new(t.seconds as u64, t.nanos as u32);
+    humantime::format_rfc3339_millis(st).to_string()
+}
+
+fn time_json(t: Option<&prost_types::Timestamp>) -> Value {
+    match t {
+        Some(_) => Value::String(time(t)),
+        None => Value::Null,
+    }
+}
+
+/// A finite number, or JSON null (NaN r of a constant series).
+fn num(v: f64) -> Value {
+    serde_json::Number::from_f64(v).map_or(Value::Null, Value::Number)
+}
+
+fn fixed(v: f64, p: usize) -> String {
+    if v.is_finite() {
+        format!("{v:.p$}")
+    } else {
+        "-".into()
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Recipients
+
+pub fn recipient_json(r: &pb::Recipient) -> Value {
+    json!({
+        "name": r.name,
+        "external_code": r.external_code,
+        "display_name": r.display_name,
+        "sensors": r.sensors.iter().map(|s| json!({"name": s.name, "site": s.site})).collect::<Vec<_>>(),
+        "notes": r.notes,
+        "create_time": time_json(r.create_time.as_ref()),
+        "update_time": time_json(r.update_time.as_ref()),
+        "active_calibration_version": r.active_calibration_version,
+    })
+}
+
+pub fn recipient_text(r: &pb::Recipient) -> String {
+    let mut out = String::new();
+    let _ = writeln!(out, "{}", r.name);
+    let _ = writeln!(out, "  code:      {}", r.external_code);
+    let _ = writeln!(out, "  name:      {}", r.display_name);
+    let _ = writeln!(
+        out,
+        "  sensors:   {}",
+        r.sensors
+            .iter()
+            .map(|s| if s.site.is_empty() {
+                s.name.clone()
+            } else {
+                format!("{} ({})", s.name, s.site)
+            })
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let _ = writeln!(
+        out,
+        "  active calibration: {}",
+        if r.active_calibration_version == 0 {
+            "none".to_string()
+        } else {
+            format!("version {}", r.active_calibration_version)
+        }
+    );
+    if !r.notes.is_empty() {
+        let _ = writeln!(out, "  notes:     {}", r.notes);
+    }
+    let _ = writeln!(out, "  created:   {}", time(r.create_time.as_ref()));
+    out
+}
+
+pub fn recipients_table(rs: &[pb::Recipient]) -> String {
+    let rows: Vec<Vec<String>> = rs
+        .iter()
+        .map(|r| {
+            vec![
+                r.name.clone(),
+                r.external_code.clone(),
+                r.display_name.clone(),
+                r.sensors.len().to_string(),
+                if r.active_calibration_version == 0 {
+                    "-".into()
+                } else {
+                    r.active_calibration_version.to_string()
+                },
+                time(r.create_time.as_ref()),
+            ]
+        })
+        .collect();
+    table(
+        &[
+            "name",
+            "code",
+            "display name",
+            "sensors",
+            "active",
+            "created",
+        ],
+        &rows,
+    )
+}
+
+// ---------------------------------------------------------------------------
+// Sessions
+
+pub fn session_json(s: &pb::Session) -> Value {
+    let st = s.stats.unwrap_or_default();
+    json!({
+        "name": s.name,
+        "kind": session_kind_name(s.kind()),
+        "sample_rate_hz": num(s.sample_rate_hz),
+        "sensors": s.sensors,
+        "recorded_at": time_json(s.recorded_at.as_ref()),
+        "notes": s.notes,
+        "create_time": time_json(s.create_time.as_ref()),
+        "stats": {
+            "frames": st.frames,
+            "trials": st.trials,
+            "duration_s": num(st.duration_s),
+            "reference_frames": st.reference_frames,
+            "reference_coverage": num(st.reference_coverage),
+        },
+    })
+}
+
+pub fn session_text(s: &pb::Session) -> String {
+    let st = s.stats.unwrap_or_default();
+    let mut out = String::new();
+    let _ = writeln!(out, "{}", s.name);
+    let _ = writeln!(out, "  kind:        {}", session_kind_name(s.kind()));
+    let _ = writeln!(
+        out,
+        "  frames:      {} ({} trials, {:.1} s at {} Hz)",
+        st.frames, st.trials, st.duration_s, s.sample_rate_hz
+    );
+    let _ = writeln!(
+        out,
+        "  references:  {} frames ({:.1}%)",
+        st.reference_frames,
+        100.0 * st.reference_coverage
+    );
+    let _ = writeln!(out, "  sensors:     {}", s.sensors.join(", "));
+    let _ = writeln!(out, "  recorded at: {}", time(s.recorded_at.as_ref()));
+    if !s.notes.is_empty() {
+        let _ = writeln!(out, "  notes:       {}", s.notes);
+    }
+    out
+}
+
+pub fn sessions_table(ss: &[pb::Session]) -> String {
+    let rows: Vec<Vec<String>> = ss
+        .iter()
+        .map(|s| {
+            let st = s.stats.unwrap_or_default();
+            vec![
+                s.name.clone(),
+                session_kind_name(s.kind()).into(),
+                st.frames.to_string(),
+                st.trials.to_string(),
+                format!("{:.1}", st.duration_s),
+                format!("{:.0}%", 100.0 * st.reference_coverage),
+                time(s.recorded_at.as_ref()),
+            ]
+        })
+        .collect();
+    table(
+        &[
+            "name",
+            "kind",
+            "frames",
+            "trials",
+            "seconds",
+            "references",
+            "recorded at",
+        ],
+        &rows,
+    )
+}
+
+// ---------------------------------------------------------------------------
+// Metrics and calibrations
+
+fn axis_json(m: Option<&pb::AxisMetrics>) -> Value {
+    let m = m.cloned().unwrap_or_default();
+    let one = |a: Option<pb::AxisMetric>| {
+        let a = a.unwrap_or_default();
+        json!({"rmse_deg": num(a.rmse_deg), "r": num(a.r)})
+    };
+    json!({"pitch": one(m.pitch), "roll": one(m.roll)})
+}
+
+/// The same shape as `local evaluate --json`.
+pub fn metrics_json(m: &pb::Metrics) -> Value {
+    let fusion: serde_json::Map<String, Value> = m
+        .fusions
+        .iter()
+        .map(|f| {
+            (
+                fusion_name(f.fusion()).to_string(),
+                axis_json(f.metrics.as_ref()),
+            )
+        })
+        .collect();
+    json!({
+        "samples": m.samples,
+        "default_fusion": fusion_name(m.default_fusion()),
+        "fusion": fusion,
+        "sensors": m.sensors.iter().map(|s| {
+            let mut v = axis_json(s.metrics.as_ref());
+            v["name"] = Value::String(s.sensor.clone());
+            v
+        }).collect::<Vec<_>>(),
+        "no_estimate": m.no_estimate,
+    })
+}
+
+fn axis_cells(m: Option<&pb::AxisMetrics>) -> Vec<String> {
+    let m = m.cloned().unwrap_or_default();
+    let p = m.pitch.unwrap_or_default();
+    let r = m.roll.unwrap_or_default();
+    vec![
+        fixed(p.rmse_deg, 2),
+        fixed(p.r, 3),
+        fixed(r.rmse_deg, 2),
+        fixed(r.r, 3),
+    ]
+}
+
+/// The metrics as `local evaluate` prints them.
+pub fn metrics_table(m: &pb::Metrics) -> String {
+    let mut rows = Vec::new();
+    for f in &m.fusions {
+        let name = if f.fusion == m.default_fusion {
+            format!("fusion {} (default)", fusion_name(f.fusion()))
+        } else {
+            format!("fusion {}", fusion_name(f.fusion()))
+        };
+        let mut row = vec![name];
+        row.extend(axis_cells(f.metrics.as_ref()));
+        rows.push(row);
+    }
+    for s in &m.sensors {
+        let mut row = vec![format!("sensor {}", s.sensor)];
+        row.extend(axis_cells(s.metrics.as_ref()));
+        rows.push(row);
+    }
+    let mut out = format!("{} rows with a reference", m.samples);
+    if m.no_estimate > 0 {
+        let _ = write!(
+            out,
+            "; {} without an estimate (no usable sensor)",
+            m.no_estimate
+        );
+    }
+    out.push('\n');
+    out + &table(
+        &["", "pitch RMSE°", "pitch r", "roll RMSE°", "roll r"],
+        &rows,
+    )
+}
+
+fn spec_json(s: Option<&pb::CalibrationSpec>) -> Value {
+    let s = s.cloned().unwrap_or_default();
+    json!({
+        "training_session": s.training_session,
+        "training_trials": s.training_trials,
+        "test_session": s.test_session,
+        "test_trials": s.test_trials,
+        "method": method_name(s.method()),
+        "solver": solver_name(s.solver()),
+        "starts": s.starts,
+        "hold_seconds": num(s.hold_seconds),
+    })
+}
+
+pub fn calibration_json(c: &pb::Calibration, with_document: bool) -> Value {
+    let mut v = json!({
+        "name": c.name,
+        "version": c.version,
+        "spec": spec_json(c.spec.as_ref()),
+        "create_time": time_json(c.create_time.as_ref()),
+        "job": c.job,
+        "default_fusion": fusion_name(c.default_fusion()),
+        "training_metrics": c.training_metrics.as_ref().map(metrics_json),
+        "test_metrics": c.test_metrics.as_ref().map(metrics_json),
+        "active": c.active,
+        "activations": c.activations.iter().map(|a| json!({
+            "activate_time": time_json(a.activate_time.as_ref()),
+            "actor": a.actor,
+        })).collect::<Vec<_>>(),
+        "warnings": c.warnings,
+    });
+    if with_document {
+        v["document"] = serde_json::from_str(&c.document_json)
+            .unwrap_or(Value::String(c.document_json.clone()));
+    }
+    v
+}
+
+pub fn calibration_text(c: &pb::Calibration) -> String {
+    let spec = c.spec.clone().unwrap_or_default();
+    let mut out = String::new();
+    let _ = writeln!(out, "{}{}", c.name, if c.active { " (active)" } else { "" });
+    let _ = writeln!(
+        out,
+        "  method {}, solver {}, default fusion {}",
+        method_name(spec.method()),
+        solver_name(spec.solver()),
+        fusion_name(c.default_fusion())
+    );
+    let _ = writeln!(
+        out,
+        "  trained on {} trials {}",
+        spec.training_session,
+        if spec.training_trials.is_empty() {
+            "(default)"
+        } else {
+            &spec.training_trials
+        }
+    );
+    let _ = writeln!(
+        out,
+        "  created {} by {}",
+        time(c.create_time.as_ref()),
+        c.job
+    );
+    for a in &c.activations {
+        let _ = writeln!(
+            out,
+            "  activated {} by {}",
+            time(a.activate_time.as_ref()),
+            a.actor
+        );
+    }
+    for w in &c.warnings {
+        let _ = writeln!(out, "  warning: {w}");
+    }
+    if let Some(m) = &c.training_metrics {
+        out += "\ntraining fit:\n";
+        out += &metrics_table(m);
+    }
+    if let Some(m) = &c.test_metrics {
+        let _ = writeln!(
+            out,
+            "\ntest on {} trials {}:",
+            spec.test_session,
+            if spec.test_trials.is_empty() {
+                "(second half)"
+            } else {
+                &spec.test_trials
+            }
+        );
+        out += &metrics_table(m);
+    }
+    out
+}
+
+/// Test (else training) RMSE of the default fusion, pitch and roll.
+pub fn default_rmse(m: &pb::Metrics) -> Option<(f64, f64)> {
+    let f = m.fusions.iter().find(|f| f.fusion == m.default_fusion)?;
+    let a = f.metrics.as_ref()?;
+    Some((a.pitch.as_ref()?.rmse_deg, a.roll.as_ref()?.rmse_deg))
+}
+
+pub fn calibrations_table(cs: &[pb::Calibration]) -> String {
+    let rows: Vec<Vec<String>> = cs
+        .iter()
+        .map(|c| {
+            let spec = c.spec.clone().unwrap_or_default();
+            let m = c.test_metrics.as_ref().or(c.training_metrics.as_ref());
+            let (p, r) = m.and_then(default_rmse).unwrap_or((f64::NAN, f64::NAN));
+            vec![
+                c.version.to_string(),
+                if c.active { "*".into() } else { String::new() },
+                method_name(spec.method()).into(),
+                solver_name(spec.solver()).into(),
+                fusion_name(c.default_fusion()).into(),
+                fixed(p, 2),
+                fixed(r, 2),
+                if c.test_metrics.is_some() {
+                    "test"
+                } else {
+                    "train"
+                }
+                .into(),
+                time(c.create_time.as_ref()),
+            ]
+        })
+        .collect();
+    table(
+        &[
+            "version",
+            "active",
+            "method",
+            "solver",
+            "fusion",
+            "pitch RMSE°",
+            "roll RMSE°",
+            "on",
+            "created",
+        ],
+        &rows,
+    )
+}
+
+// ---------------------------------------------------------------------------
+// Jobs
+
+pub fn job_json(j: &pb::Job) -> Value {
+    json!({
+        "name": j.name,
+        "recipient": j.recipient,
+        "state": job_state_name(j.state()),
+        "done": j.done,
+        "progress": num(j.progress),
+        "stage": j.stage,
+        "create_time": time_json(j.create_time.as_ref()),
+        "start_time": time_json(j.start_time.as_ref()),
+        "end_time": time_json(j.end_time.as_ref()),
+        "error": j.error,
+        "calibration": j.calibration,
+        "attempts": j.attempts,
+    })
+}
+
+pub fn job_text(j: &pb::Job) -> String {
+    let mut out = String::new();
+    let _ = writeln!(out, "{}", j.name);
+    let _ = writeln!(out, "  recipient: {}", j.recipient);
+    let _ = writeln!(
+        out,
+        "  state:     {} ({:.0}%{})",
+        job_state_name(j.state()),
+        100.0 * j.progress,
+        if j.stage.is_empty() {
+            String::new()
+        } else {
+            format!(", {}", j.stage)
+        }
+    );
+    let _ = writeln!(out, "  created:   {}", time(j.create_time.as_ref()));
+    if j.start_time.is_some() {
+        let _ = writeln!(out, "  started:   {}", time(j.start_time.as_ref()));
+    }
+    if j.end_time.is_some() {
+        let _ = writeln!(out, "  ended:     {}", time(j.end_time.as_ref()));
+    }
+    if !j.calibration.is_empty() {
+        let _ = writeln!(out, "  calibration: {}", j.calibration);
+    }
+    if !j.error.is_empty() {
+        let _ = writeln!(out, "  error:     {}", j.error);
+    }
+    out
+}
+
+pub fn jobs_table(js: &[pb::Job]) -> String {
+    let rows: Vec<Vec<String>> = js
+        .iter()
+        .map(|j| {
+            vec![
+                j.name.clone(),
+                j.recipient.clone(),
+                job_state_name(j.state()).into(),
+                format!("{:.0}%", 100.0 * j.progress),
+                j.stage.clone(),
+                if j.error.is_empty() {
+                    j.calibration.clone()
+                } else {
+                    j.error.clone()
+                },
+                time(j.create_time.as_ref()),
+            ]
+        })
+        .collect();
+    table(
+        &[
+            "name",
+            "recipient",
+            "state",
+            "progress",
+            "stage",
+            "result",
+            "created",
+        ],
+        &rows,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn times_are_rfc3339() {
+        let t = prost_types::Timestamp {
+            seconds: 86_400,
+            nanos: 5_000_000,
+        };
+        assert_eq!(time(Some(&t)), "1970-01-02T00:00:00.005Z");
+        assert_eq!(time(None), "");
+    }
+
+    #[test]
+    fn nan_is_null() {
+        let m = pb::Metrics {
+            samples: 3,
+            default_fusion: pb::Fusion::Gain as i32,
+            fusions: vec![pb::FusionMetrics {
+                fusion: pb::Fusion::Gain as i32,
+                metrics: Some(pb::AxisMetrics {
+                    pitch: Some(pb::AxisMetric {
+                        rmse_deg: 1.5,
+                        r: f64::NAN,
+                    }),
+                    roll: None,
+                }),
+            }],
+            ..Default::default()
+        };
+        let v = metrics_json(&m);
+        assert_eq!(v["fusion"]["gain"]["pitch"]["rmse_deg"], 1.5);
+        assert!(v["fusion"]["gain"]["pitch"]["r"].is_null());
+        assert_eq!(v["default_fusion"], "gain");
+        assert!(metrics_table(&m).contains("fusion gain (default)"));
+    }
+}

@@ -1,0 +1,614 @@
+//! The server commands of `trunkcal`, driven as a user would: the real
+//! binary against a real server started in this process on an ephemeral
+//! port with its own SQLite database.
+
+use std::path::Path;
+use std::time::Duration;
+
+use assert_cmd::Command;
+use serde_json::Value;
+use tokio_util::sync::CancellationToken;
+use trunkcal::csv::{read_session_path, write_session_path};
+use trunkcal_server::config::Config;
+use trunkcal_server::engine::session::Session;
+use trunkcal_server::service::Server;
+
+/// A server on 127.0.0.1:0 with a temporary database, stopped on drop.
+struct TestServer {
+    url: String,
+    token: CancellationToken,
+    rt: Option<tokio::runtime::Runtime>,
+    _dir: tempfile::TempDir,
+}
+
+impl TestServer {
+    fn start() -> TestServer {
+        let dir = tempfile::tempdir().unwrap();
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let server = rt
+            .block_on(Server::build(Config::for_database(dir.path().join("t.db"))))
+            .unwrap();
+        let url = format!("http://{}", server.local_addr());
+        let token = server.shutdown_token();
+        rt.spawn(server.run());
+        TestServer {
+            url,
+            token,
+            rt: Some(rt),
+            _dir: dir,
+        }
+    }
+
+    fn cmd(&self) -> Command {
+        let mut c = Command::cargo_bin("trunkcal").expect("binary builds");
+        c.env_remove("TRUNKCAL_SERVER")
+            .env("RUST_BACKTRACE", "0")
+            .args(["--server", &self.url]);
+        c
+    }
+
+    fn ok(&self, args: &[&str]) -> String {
+        let out = self.cmd().args(args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "trunkcal {args:?} failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    }
+
+    fn json(&self, args: &[&str]) -> Value {
+        let mut all = vec!["--json"];
+        all.extend_from_slice(args);
+        let out = self.ok(&all);
+        assert_eq!(out.trim().lines().count(), 1, "one JSON line: {out}");
+        serde_json::from_str(out.trim()).unwrap()
+    }
+
+    /// stderr of a command that must fail.
+    fn err(&self, args: &[&str]) -> String {
+        let out = self.cmd().args(args).output().unwrap();
+        assert!(!out.status.success(), "trunkcal {args:?} should fail");
+        String::from_utf8(out.stderr).unwrap()
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        self.token.cancel();
+        if let Some(rt) = self.rt.take() {
+            rt.shutdown_timeout(Duration::from_secs(5));
+        }
+    }
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn one_line(stderr: &str) -> &str {
+    let t = stderr.trim_end();
+    assert_eq!(t.lines().count(), 1, "one line: {stderr:?}");
+    t
+}
+
+/// Every frame equal bit for bit (NaN dropouts included).
+fn assert_bit_identical(a: &Session, b: &Session) {
+    assert_eq!(a.sensors(), b.sensors());
+    assert_eq!(a.len(), b.len());
+    let bits = |v: Option<f64>| v.map(f64::to_bits);
+    for i in 0..a.len() {
+        assert_eq!(a.t(i).to_bits(), b.t(i).to_bits(), "t of frame {i}");
+        assert_eq!(a.trial(i), b.trial(i));
+        assert_eq!(a.label(i), b.label(i));
+        assert_eq!(bits(a.ref_pitch(i)), bits(b.ref_pitch(i)), "frame {i}");
+        assert_eq!(bits(a.ref_roll(i)), bits(b.ref_roll(i)), "frame {i}");
+        for (x, y) in a.frame_readings(i).iter().zip(b.frame_readings(i)) {
+            for c in 0..3 {
+                assert_eq!(x[c].to_bits(), y[c].to_bits(), "frame {i}");
+            }
+        }
+    }
+}
+
+fn create_recipient(srv: &TestServer, code: &str) -> String {
+    let out = srv.ok(&[
+        "recipients",
+        "create",
+        "--code",
+        code,
+        "--name",
+        "Test Person",
+        "--sensors",
+        "s1:right chest,s2:left chest,s3:right front abdomen,s4:left front abdomen,s5:right back,s6:left back",
+    ]);
+    let name = out.trim().to_string();
+    assert!(name.starts_with("recipients/"), "{out}");
+    name
+}
+
+#[test]
+fn full_workflow_through_the_cli() {
+    let srv = TestServer::start();
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    Command::cargo_bin("trunkcal")
+        .unwrap()
+        .args(["local", "simulate", "--seed", "5", "--out", s(&sim)])
+        .assert()
+        .success();
+    let mocap_csv = sim.join("mocap.csv");
+    let gonio_csv = sim.join("goniometer.csv");
+    // The same session, written by write_session alone (no marker columns,
+    // no comments), so that an export can match it byte for byte.
+    let original = read_session_path(&mocap_csv).unwrap();
+    let upload_csv = dir.path().join("upload.csv");
+    write_session_path(&upload_csv, &original.session, None, &[]).unwrap();
+
+    // Recipient.
+    let r = create_recipient(&srv, "WF-1");
+    let shown = srv.json(&["recipients", "show", &r]);
+    assert_eq!(shown["name"], r.as_str());
+    assert_eq!(shown["sensors"].as_array().unwrap().len(), 6);
+    assert_eq!(shown["sensors"][0]["site"], "right chest");
+    assert_eq!(shown["active_calibration_version"], 0);
+    let id = r.trim_start_matches("recipients/");
+    assert!(srv.ok(&["recipients", "list"]).contains(&r));
+    assert_eq!(srv.json(&["recipients", "show", id])["name"], r.as_str());
+
+    // Sessions.
+    let m = srv
+        .ok(&[
+            "sessions",
+            "upload",
+            s(&upload_csv),
+            "--recipient",
+            &r,
+            "--kind",
+            "mocap",
+        ])
+        .trim()
+        .to_string();
+    assert!(m.starts_with(&format!("{r}/sessions/")), "{m}");
+    let g = srv.json(&[
+        "sessions",
+        "upload",
+        s(&gonio_csv),
+        "--recipient",
+        id,
+        "--kind",
+        "goniometer",
+        "--notes",
+        "clinic visit",
+    ]);
+    let g = g["name"].as_str().unwrap().to_string();
+    let listed = srv.json(&["sessions", "list", "--recipient", &r]);
+    assert_eq!(listed.as_array().unwrap().len(), 2);
+    let shown = srv.json(&["sessions", "show", &m]);
+    assert_eq!(shown["kind"], "mocap");
+    assert_eq!(shown["sample_rate_hz"], 100.0);
+    assert_eq!(
+        shown["stats"]["frames"].as_u64().unwrap() as usize,
+        original.session.len()
+    );
+    assert_eq!(shown["stats"]["trials"], 10);
+
+    // Export round-trips: the same bits, and the same bytes when both files
+    // come from write_session.
+    let exported = dir.path().join("exported.csv");
+    srv.ok(&["sessions", "export", &m, "--out", s(&exported)]);
+    assert!(
+        std::fs::read(&exported).unwrap() == std::fs::read(&upload_csv).unwrap(),
+        "exported CSV differs from the uploaded one"
+    );
+    assert_bit_identical(
+        &read_session_path(&exported).unwrap().session,
+        &original.session,
+    );
+    let gonio_back = dir.path().join("gonio-back.csv");
+    let gid = g.rsplit('/').next().unwrap();
+    srv.ok(&[
+        "sessions",
+        "export",
+        gid,
+        "--recipient",
+        &r,
+        "--out",
+        s(&gonio_back),
+    ]);
+    assert_bit_identical(
+        &read_session_path(&gonio_back).unwrap().session,
+        &read_session_path(&gonio_csv).unwrap().session,
+    );
+
+    // Calibrate and wait: the new version with its held-out metrics.
+    let cal = srv.json(&[
+        "calibrate",
+        "--recipient",
+        &r,
+        "--train",
+        &m,
+        "--trials",
+        "0-4",
+        "--test",
+        &m,
+        "--test-trials",
+        "5-9",
+        "--method",
+        "mocap",
+        "--wait",
+    ]);
+    assert_eq!(cal["name"], format!("{r}/calibrations/1"));
+    assert_eq!(cal["spec"]["method"], "mocap");
+    assert_eq!(cal["active"], false);
+    let test = &cal["test_metrics"];
+    assert!(test["samples"].as_u64().unwrap() > 10_000);
+    let default = test["default_fusion"].as_str().unwrap();
+    let rmse = test["fusion"][default]["pitch"]["rmse_deg"]
+        .as_f64()
+        .unwrap();
+    assert!(rmse > 0.0 && rmse < 4.0, "test pitch RMSE {rmse}");
+    // The human form of --wait prints the metrics table.
+    let text = srv.ok(&[
+        "calibrate",
+        "--recipient",
+        &r,
+        "--train",
+        g.rsplit('/').next().unwrap(),
+        "--test",
+        &m,
+        "--method",
+        "goniometer",
+        "--wait",
+    ]);
+    assert!(text.contains("/calibrations/2"), "{text}");
+    assert!(text.contains("fusion weighted"), "{text}");
+    // Without --wait: a job name at once.
+    let job = srv
+        .ok(&[
+            "calibrate",
+            "--recipient",
+            &r,
+            "--train",
+            &g,
+            "--method",
+            "goniometer",
+        ])
+        .trim()
+        .to_string();
+    assert!(job.starts_with("jobs/"), "{job}");
+    let j = srv.json(&["jobs", "show", &job]);
+    assert_eq!(j["recipient"], r.as_str());
+    let jobs = srv.json(&["jobs", "list", "--recipient", &r]);
+    assert_eq!(jobs.as_array().unwrap().len(), 3);
+    // Cancelling a job returns it (unchanged when it already finished).
+    let cancelled = srv.json(&["jobs", "cancel", &job]);
+    assert!(
+        ["cancelled", "succeeded"].contains(&cancelled["state"].as_str().unwrap()),
+        "{cancelled}"
+    );
+
+    // Activate, list, show, evaluate.
+    assert!(
+        srv.ok(&["calibrations", "activate", "1", "--recipient", &r])
+            .contains(&format!("activated {r}/calibrations/1"))
+    );
+    assert_eq!(
+        srv.json(&["recipients", "show", &r])["active_calibration_version"],
+        1
+    );
+    let list = srv.json(&["calibrations", "list", "--recipient", &r]);
+    assert!(list.as_array().unwrap().len() >= 2);
+    let shown = srv.json(&[
+        "calibrations",
+        "show",
+        &format!("{r}/calibrations/1"),
+        "--document",
+    ]);
+    assert_eq!(shown["active"], true);
+    assert_eq!(shown["document"]["format"], "trunkcal.calibration.v1");
+    let eval = srv.json(&[
+        "calibrations",
+        "evaluate",
+        "1",
+        "--recipient",
+        &r,
+        "--session",
+        &m,
+        "--trials",
+        "5-9",
+    ]);
+    assert_eq!(eval, cal["test_metrics"]);
+
+    // Fuse the file through the stream (the active version by default).
+    let fused = dir.path().join("fused.csv");
+    let f = srv.json(&[
+        "fuse",
+        "--recipient",
+        &r,
+        "--input",
+        s(&mocap_csv),
+        "--out",
+        s(&fused),
+    ]);
+    assert_eq!(f["version"], 1);
+    assert_eq!(
+        f["frames"].as_u64().unwrap() as usize,
+        original.session.len()
+    );
+    assert_eq!(f["errors"], 0);
+    let fused_rmse = f["metrics"]["pitch"]["rmse_deg"].as_f64().unwrap();
+    assert!(fused_rmse < 4.0, "{fused_rmse}");
+    assert!(f["metrics"]["roll"]["r"].as_f64().unwrap() > 0.95);
+    let text = std::fs::read_to_string(&fused).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("t,pitch,roll,sensors_used"));
+    assert_eq!(
+        lines.next().unwrap().split(',').nth(3),
+        Some("s1 s2 s3 s4 s5 s6")
+    );
+    assert_eq!(text.lines().count(), original.session.len() + 1);
+    let table = srv.ok(&[
+        "fuse",
+        "--recipient",
+        &r,
+        "--input",
+        s(&gonio_csv),
+        "--version",
+        "2",
+        "--fusion",
+        "weighted",
+        "--out",
+        s(&fused),
+    ]);
+    assert!(table.contains("v2 (weighted fusion)"), "{table}");
+    assert!(table.contains("RMSE pitch"), "{table}");
+
+    // --realtime paces the frames by their timestamps (here one second).
+    let short = dir.path().join("short.csv");
+    let head = Session::new(
+        original.session.sensors().to_vec(),
+        (0..101).map(|i| original.session.raw_frame(i)).collect(),
+    )
+    .unwrap();
+    write_session_path(&short, &head, None, &[]).unwrap();
+    let started = std::time::Instant::now();
+    let f = srv.json(&[
+        "fuse",
+        "--recipient",
+        &r,
+        "--input",
+        s(&short),
+        "--out",
+        s(&fused),
+        "--realtime",
+    ]);
+    assert!(started.elapsed() >= Duration::from_millis(950));
+    assert_eq!(f["frames"], 101);
+
+    // Figures 5-7 as PNG and SVG.
+    let plots = dir.path().join("plots");
+    let out = srv.ok(&[
+        "plot",
+        "--session",
+        &m,
+        "--version",
+        "1",
+        "--trials",
+        "6",
+        "--out",
+        s(&plots),
+    ]);
+    assert_eq!(out.lines().count(), 6, "{out}");
+    for name in ["pitch", "roll", "weights"] {
+        let png = std::fs::read(plots.join(format!("{name}.png"))).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{name}.png");
+        assert!(png.len() > 10_000, "{name}.png has content");
+        let svg = std::fs::read_to_string(plots.join(format!("{name}.svg"))).unwrap();
+        assert!(svg.starts_with("<svg"), "{name}.svg");
+        assert!(svg.trim_end().ends_with("</svg>"), "{name}.svg");
+        assert!(
+            svg.contains("<polyline") || svg.contains("<rect"),
+            "{name}.svg"
+        );
+    }
+
+    // A short live companion stream, recorded as a wear session.
+    let c = srv.json(&[
+        "companion",
+        "--recipient",
+        &r,
+        "--seed",
+        "5",
+        "--duration",
+        "1s",
+        "--record",
+    ]);
+    assert_eq!(c["frames_planned"], 100);
+    assert_eq!(c["frames_fused"], 100);
+    assert_eq!(c["dropped"], 0);
+    assert_eq!(c["version"], 1);
+    let rec = c["recorded_session"].as_str().unwrap();
+    assert_eq!(srv.json(&["sessions", "show", rec])["kind"], "wear");
+    assert_eq!(srv.json(&["sessions", "show", rec])["stats"]["frames"], 100);
+}
+
+#[test]
+fn errors_are_one_clear_line() {
+    let srv = TestServer::start();
+    let dir = tempfile::tempdir().unwrap();
+
+    // Unknown recipient: not_found.
+    let e = srv.err(&["recipients", "show", "nosuchid"]);
+    assert!(one_line(&e).starts_with("error: not_found: "), "{e}");
+    let e = srv.err(&["sessions", "list", "--recipient", "nosuchid"]);
+    assert!(one_line(&e).starts_with("error: not_found: "), "{e}");
+
+    // A bad CSV names the file, line and column, before any upload.
+    let r = create_recipient(&srv, "ERR-1");
+    let bad = dir.path().join("bad.csv");
+    std::fs::write(
+        &bad,
+        "# comment\nt,trial,label,s1_x,s1_y,s1_z\n0,0,upright,0,0,1\n0.01,0,upright,0,abc,1\n",
+    )
+    .unwrap();
+    let e = srv.err(&[
+        "sessions",
+        "upload",
+        s(&bad),
+        "--recipient",
+        &r,
+        "--kind",
+        "mocap",
+    ]);
+    let line = one_line(&e);
+    assert!(line.starts_with("error: "), "{e}");
+    assert!(line.contains("bad.csv: line 4, column 5 (s1_y)"), "{e}");
+    let e = srv.err(&[
+        "fuse",
+        "--recipient",
+        &r,
+        "--input",
+        s(&bad),
+        "--out",
+        s(&dir.path().join("x.csv")),
+    ]);
+    assert!(one_line(&e).contains("line 4, column 5"), "{e}");
+
+    // A file with other sensors than the recipient's.
+    let other = dir.path().join("other.csv");
+    std::fs::write(&other, "t,trial,label,q1_x,q1_y,q1_z\n0,0,,0,0,1\n").unwrap();
+    let e = srv.err(&[
+        "sessions",
+        "upload",
+        s(&other),
+        "--recipient",
+        &r,
+        "--kind",
+        "wear",
+    ]);
+    assert!(one_line(&e).contains("not the recipient's sensors"), "{e}");
+
+    // Fuse before any calibration: failed_precondition.
+    let ok = dir.path().join("ok.csv");
+    std::fs::write(
+        &ok,
+        "t,trial,label,s1_x,s1_y,s1_z,s2_x,s2_y,s2_z,s3_x,s3_y,s3_z,s4_x,s4_y,s4_z,s5_x,s5_y,s5_z,s6_x,s6_y,s6_z\n\
+         0,0,,0,0,1,0,0,1,0,0,1,0,0,1,0,0,1,0,0,1\n",
+    )
+    .unwrap();
+    let e = srv.err(&[
+        "fuse",
+        "--recipient",
+        &r,
+        "--input",
+        s(&ok),
+        "--out",
+        s(&dir.path().join("x.csv")),
+    ]);
+    assert!(
+        one_line(&e).starts_with("error: failed_precondition: "),
+        "{e}"
+    );
+
+    // A duplicate code, a bad trial list, a calibration without a recipient.
+    let e = srv.err(&[
+        "recipients",
+        "create",
+        "--code",
+        "ERR-1",
+        "--name",
+        "x",
+        "--sensors",
+        "s1",
+    ]);
+    assert!(one_line(&e).starts_with("error: already_exists: "), "{e}");
+    let e = srv.err(&["calibrations", "show", "7"]);
+    assert!(one_line(&e).contains("--recipient"), "{e}");
+    let e = srv.err(&["calibrations", "show", "7", "--recipient", &r]);
+    assert!(one_line(&e).starts_with("error: not_found: "), "{e}");
+    let e = srv.err(&["jobs", "show", "nosuchjob"]);
+    assert!(one_line(&e).starts_with("error: not_found: "), "{e}");
+
+    // Nothing listening.
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    let url = format!("http://127.0.0.1:{port}");
+    let out = Command::cargo_bin("trunkcal")
+        .unwrap()
+        .env("TRUNKCAL_SERVER", &url)
+        .args(["recipients", "list"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = String::from_utf8(out.stderr).unwrap();
+    assert_eq!(one_line(&e), format!("error: server unreachable at {url}"));
+}
+
+#[test]
+fn demo_runs_end_to_end_and_names_its_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let figs = dir.path().join("figs");
+    let started = std::time::Instant::now();
+    let out = Command::cargo_bin("trunkcal")
+        .unwrap()
+        .current_dir(dir.path())
+        .env_remove("TRUNKCAL_SERVER")
+        .args(["demo", "--seed", "3", "--out", s(&figs)])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "demo failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(started.elapsed() < Duration::from_secs(60));
+    let text = String::from_utf8(out.stdout).unwrap();
+    for step in 1..=8 {
+        assert!(
+            text.contains(&format!("[{step}/8] ")),
+            "step {step}: {text}"
+        );
+    }
+    assert!(text.contains("Table 2 style"), "{text}");
+    assert!(text.contains("Table 3 style"), "{text}");
+    assert!(text.contains("weighted (eq. 8)"), "{text}");
+    assert!(text.contains(s(&figs)), "names its folder: {text}");
+    for f in [
+        "pitch.png",
+        "pitch.svg",
+        "roll.png",
+        "roll.svg",
+        "weights.png",
+        "weights.svg",
+    ] {
+        assert!(figs.join(f).is_file(), "{f}");
+    }
+    let png = std::fs::read(figs.join("weights.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+
+    // --json: the steps go to stderr, one summary object to stdout; the
+    // default folder is named after the seed, in the working directory.
+    let out = Command::cargo_bin("trunkcal")
+        .unwrap()
+        .current_dir(dir.path())
+        .args(["--json", "demo", "--seed", "4", "--sensors", "3"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["figures_dir"], "trunkcal-demo-seed4");
+    assert!(dir.path().join("trunkcal-demo-seed4/pitch.png").is_file());
+    let g = &v["tables"]["mocap"]["fusion"]["gain"]["pitch"]["rmse_deg"];
+    assert!(g.as_f64().unwrap() > 0.0, "{v}");
+}
