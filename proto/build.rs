@@ -11,6 +11,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "trunkcal/v1/calibrations.proto",
         "trunkcal/v1/jobs.proto",
         "trunkcal/v1/fuse.proto",
+        "trunkcal/v1/admin.proto",
     ];
     println!("cargo:rerun-if-changed=trunkcal");
     let out = PathBuf::from(std::env::var("OUT_DIR")?);

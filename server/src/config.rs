@@ -38,11 +38,33 @@ pub struct Config {
     /// How long shutdown waits for streams and jobs before giving up, seconds.
     #[arg(long, env = "TRUNKCAL_SHUTDOWN_GRACE_SECONDS", default_value_t = 10)]
     pub shutdown_grace_seconds: u64,
+    /// No authentication, for local development and the demo: every caller
+    /// is an admin. Refused unless --listen is a loopback address.
+    #[arg(long, env = "TRUNKCAL_INSECURE_LOCAL")]
+    pub insecure_local: bool,
+    /// PEM certificate chain: serve TLS (with --tls-key).
+    #[arg(long, env = "TRUNKCAL_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "TRUNKCAL_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Frames in one uploaded session.
+    #[arg(long, env = "TRUNKCAL_MAX_SESSION_FRAMES", default_value_t = 5_000_000)]
+    pub max_session_frames: usize,
+    /// Frames in one Fuse batch.
+    #[arg(long, env = "TRUNKCAL_MAX_FUSE_BATCH", default_value_t = 10_000)]
+    pub max_fuse_batch: usize,
+    /// Open Fuse streams, all callers together.
+    #[arg(long, env = "TRUNKCAL_MAX_FUSE_STREAMS", default_value_t = 1024)]
+    pub max_fuse_streams: usize,
+    /// Open Fuse streams per token.
+    #[arg(long, env = "TRUNKCAL_MAX_FUSE_STREAMS_PER_TOKEN", default_value_t = 8)]
+    pub max_fuse_streams_per_token: usize,
 }
 
 impl Config {
     /// Defaults for tests and the in-process demo: a given database, an
-    /// ephemeral loopback port.
+    /// ephemeral loopback port, no authentication (`insecure_local`).
     pub fn for_database(db: PathBuf) -> Self {
         Config {
             db,
@@ -52,6 +74,13 @@ impl Config {
             max_message_bytes: 16 * 1024 * 1024,
             job_lease_seconds: 30,
             shutdown_grace_seconds: 10,
+            insecure_local: true,
+            tls_cert: None,
+            tls_key: None,
+            max_session_frames: 5_000_000,
+            max_fuse_batch: 10_000,
+            max_fuse_streams: 1024,
+            max_fuse_streams_per_token: 8,
         }
     }
 

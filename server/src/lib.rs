@@ -2,6 +2,7 @@
 //! SQLite store, the durable fit worker and the gRPC service around them.
 
 pub mod api;
+pub mod auth;
 pub mod config;
 pub mod engine;
 pub mod jobs;

@@ -1,14 +1,169 @@
-//! `trunkcal-server`: parse the configuration, start logging, serve until
-//! SIGINT or SIGTERM.
+//! `trunkcal-server`: serve (the default), or administer the database
+//! offline (`token create`, `backup`).
 
-use anyhow::Result;
-use clap::Parser;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand, ValueEnum};
+use trunkcal_server::auth::{generate_secret, hash_secret};
 use trunkcal_server::config::Config;
 use trunkcal_server::service::Server;
+use trunkcal_server::store::{NewToken, Store, TokenScope, UnixMs};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "trunkcal-server",
+    version,
+    about = "The trunkcal calibration service"
+)]
+struct Cli {
+    #[command(flatten)]
+    serve: Config,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Bearer tokens, created directly on the database (works offline: this
+    /// is how the first admin token is made).
+    Token {
+        #[command(subcommand)]
+        command: TokenCommand,
+    },
+    /// A consistent copy of the database, safe while the server runs.
+    Backup {
+        #[arg(long, env = "TRUNKCAL_DB", default_value = "./trunkcal.db")]
+        db: PathBuf,
+        /// Where to write the copy; must not exist.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum RoleArg {
+    Admin,
+    Clinician,
+    Device,
+}
+
+#[derive(Subcommand, Debug)]
+enum TokenCommand {
+    /// Creates a token and prints its secret, alone, on the last line of
+    /// stdout. The secret is shown once; only its hash is stored.
+    Create {
+        #[arg(long, env = "TRUNKCAL_DB", default_value = "./trunkcal.db")]
+        db: PathBuf,
+        #[arg(long, value_enum)]
+        role: RoleArg,
+        /// Clinic id (clinician tokens).
+        #[arg(long)]
+        clinic: Option<String>,
+        /// Recipient id (device tokens).
+        #[arg(long)]
+        recipient: Option<String>,
+        #[arg(long, default_value = "")]
+        label: String,
+        /// Lifetime, e.g. `90days`; default: no expiry.
+        #[arg(long, value_parser = humantime::parse_duration)]
+        ttl: Option<Duration>,
+    },
+}
 
 #[tokio::main]
-async fn main() -> Result<()> {
-    let config = Config::parse();
+async fn main() -> std::process::ExitCode {
+    match run(Cli::parse()).await {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            // One line, whatever RUST_BACKTRACE says.
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        None => serve(cli.serve).await,
+        Some(Command::Backup { db, out }) => {
+            if !db.exists() {
+                bail!("database {} does not exist", db.display());
+            }
+            if out.exists() {
+                bail!(
+                    "{} already exists; a backup never overwrites",
+                    out.display()
+                );
+            }
+            let store = Store::open(&db)
+                .await
+                .with_context(|| format!("opening {}", db.display()))?;
+            store
+                .backup_to(&out)
+                .await
+                .with_context(|| format!("writing {}", out.display()))?;
+            let copy = Store::open(&out).await?;
+            let check = copy.integrity_check().await?;
+            if check != "ok" {
+                bail!("the copy failed its integrity check: {check}");
+            }
+            println!("wrote {} (integrity_check: ok)", out.display());
+            Ok(())
+        }
+        Some(Command::Token {
+            command:
+                TokenCommand::Create {
+                    db,
+                    role,
+                    clinic,
+                    recipient,
+                    label,
+                    ttl,
+                },
+        }) => {
+            let scope = match (role, clinic, recipient) {
+                (RoleArg::Admin, None, None) => TokenScope::Admin,
+                (RoleArg::Clinician, Some(c), None) => TokenScope::Clinic(c),
+                (RoleArg::Device, None, Some(r)) => TokenScope::Recipient(r),
+                (RoleArg::Admin, _, _) => {
+                    bail!("an admin token takes neither --clinic nor --recipient")
+                }
+                (RoleArg::Clinician, _, _) => {
+                    bail!("a clinician token needs --clinic (and no --recipient)")
+                }
+                (RoleArg::Device, _, _) => {
+                    bail!("a device token needs --recipient (and no --clinic)")
+                }
+            };
+            let store = Store::open(&db)
+                .await
+                .with_context(|| format!("opening {}", db.display()))?;
+            let secret = generate_secret();
+            let token = store
+                .insert_token(
+                    NewToken {
+                        scope,
+                        label,
+                        expires_at: ttl.map(|d| UnixMs::now().plus(d)),
+                        created_by: "cli:token-create".into(),
+                    },
+                    &hash_secret(&secret),
+                )
+                .await?;
+            eprintln!(
+                "created tokens/{} ({}); the secret below is shown once",
+                token.id,
+                token.scope.role().as_str()
+            );
+            println!("{secret}");
+            Ok(())
+        }
+    }
+}
+
+async fn serve(config: Config) -> Result<()> {
     trunkcal_server::telemetry::init(config.log_format);
     let server = Server::build(config).await?;
     let shutdown = server.shutdown_token();

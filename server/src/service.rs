@@ -16,10 +16,13 @@ use trunkcal_proto::v1::job_service_server::JobServiceServer;
 use trunkcal_proto::v1::recipient_service_server::RecipientServiceServer;
 use trunkcal_proto::v1::session_service_server::SessionServiceServer;
 
+use trunkcal_proto::v1::admin_service_server::AdminServiceServer;
+
 use crate::api::{
-    ApiState, CalibrationsService, FuseStreamService, JobsService, Limits, RecipientsService,
-    SessionsService,
+    AdminsService, ApiState, CalibrationsService, FuseStreamService, JobsService, Limits,
+    RecipientsService, SessionsService,
 };
+use crate::auth::{AuthLayer, AuthMode};
 use crate::config::Config;
 use crate::jobs::{JobEvents, WorkerConfig, spawn_workers};
 use crate::store::{Store, StoreError};
@@ -42,6 +45,16 @@ pub enum ServerError {
     Transport(#[from] tonic::transport::Error),
     #[error("reflection: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
+    #[error(
+        "--insecure-local serves without authentication, so it only binds loopback; {addr} is not"
+    )]
+    InsecureNotLoopback { addr: SocketAddr },
+    #[error("TLS: {path}: {source}")]
+    TlsFile {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 /// A built server, bound to its port, not yet serving.
@@ -73,6 +86,11 @@ impl Server {
         if requeued > 0 {
             info!(requeued, "requeued jobs left running by a previous process");
         }
+        if config.insecure_local && !config.listen.ip().is_loopback() {
+            return Err(ServerError::InsecureNotLoopback {
+                addr: config.listen,
+            });
+        }
         let listener =
             TcpListener::bind(config.listen)
                 .await
@@ -81,12 +99,14 @@ impl Server {
                     source,
                 })?;
         let shutdown = CancellationToken::new();
-        let state = ApiState::new(
-            store,
-            JobEvents::default(),
-            shutdown.clone(),
-            Limits::default(),
-        );
+        let limits = Limits {
+            max_session_frames: config.max_session_frames,
+            max_fuse_batch: config.max_fuse_batch,
+            max_fuse_streams: config.max_fuse_streams,
+            max_fuse_streams_per_token: config.max_fuse_streams_per_token,
+            ..Limits::default()
+        };
+        let state = ApiState::new(store, JobEvents::default(), shutdown.clone(), limits);
         Ok(Server {
             config,
             listener,
@@ -151,6 +171,9 @@ impl Server {
         health_reporter
             .set_serving::<FuseServiceServer<FuseStreamService>>()
             .await;
+        health_reporter
+            .set_serving::<AdminServiceServer<AdminsService>>()
+            .await;
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(trunkcal_proto::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -178,8 +201,29 @@ impl Server {
                     .await;
             }
         };
+        let auth = if config.insecure_local {
+            warn!(
+                "--insecure-local: NO AUTHENTICATION, every caller is an admin; bound to loopback only"
+            );
+            AuthMode::InsecureLocal
+        } else {
+            AuthMode::Tokens(state.store.clone())
+        };
+        let mut builder = tonic::transport::Server::builder();
+        if let (Some(cert), Some(key)) = (&config.tls_cert, &config.tls_key) {
+            let read = |p: &std::path::PathBuf| {
+                std::fs::read(p).map_err(|source| ServerError::TlsFile {
+                    path: p.display().to_string(),
+                    source,
+                })
+            };
+            let identity = tonic::transport::Identity::from_pem(read(cert)?, read(key)?);
+            builder =
+                builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
+            info!(cert = %cert.display(), "serving TLS");
+        }
         info!(addr = ?addr, db = %config.db.display(), workers = config.workers, "serving");
-        tonic::transport::Server::builder()
+        builder
             // Unary calls and the response to a whole upload must finish in
             // this time; streaming responses are not cut by it.
             .timeout(Duration::from_secs(300))
@@ -187,6 +231,7 @@ impl Server {
             .tcp_nodelay(true)
             .http2_keepalive_interval(Some(Duration::from_secs(30)))
             .trace_fn(|req| info_span!("rpc", path = %req.uri().path()))
+            .layer(AuthLayer::new(auth))
             .add_service(health_service)
             .add_service(reflection)
             .add_service(limited!(
@@ -205,6 +250,10 @@ impl Server {
             .add_service(limited!(
                 FuseServiceServer,
                 FuseStreamService::new(state.clone())
+            ))
+            .add_service(limited!(
+                AdminServiceServer,
+                AdminsService::new(state.clone())
             ))
             .serve_with_incoming_shutdown(TcpListenerStream::new(listener), serving)
             .await?;

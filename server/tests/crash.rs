@@ -33,7 +33,7 @@ fn spawn_server(db: &Path, port: u16, log: &Path) -> Child {
     Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
         .args(["--db", db.to_str().unwrap()])
         .args(["--listen", &format!("127.0.0.1:{port}")])
-        .args(["--workers", "1"])
+        .args(["--workers", "1", "--insecure-local"])
         .env("RUST_LOG", "info")
         .stdout(Stdio::from(log.try_clone().unwrap()))
         .stderr(Stdio::from(log))
@@ -136,6 +136,11 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
             })),
         });
     }
+    msgs.push(pb::UploadSessionRequest {
+        part: Some(pb::upload_session_request::Part::End(pb::UploadEnd {
+            frame_count: frames.len() as i64,
+        })),
+    });
     let uploaded = SessionServiceClient::new(ch.clone())
         .upload_session(tokio_stream::iter(msgs))
         .await
@@ -225,4 +230,104 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
         log.contains("requeued"),
         "the restart says it requeued: {log}"
     );
+}
+
+fn spawn_secure(db: &Path, port: u16, log: &Path) -> Child {
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .unwrap();
+    Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
+        .args(["--db", db.to_str().unwrap()])
+        .args(["--listen", &format!("127.0.0.1:{port}")])
+        .stdout(Stdio::from(log.try_clone().unwrap()))
+        .stderr(Stdio::from(log))
+        .spawn()
+        .expect("the server binary starts")
+}
+
+fn with_token<T>(msg: T, token: &str) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(msg);
+    r.metadata_mut()
+        .insert("authorization", format!("Bearer {token}").parse().unwrap());
+    r
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bootstrap_token_then_an_online_backup_restores() {
+    use trunkcal_proto::v1::admin_service_client::AdminServiceClient;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("live.db");
+    let log = dir.path().join("server.log");
+
+    // The first admin token, offline: the secret alone on the last line.
+    let out = Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
+        .args(["token", "create", "--role", "admin", "--label", "first"])
+        .args(["--db", db.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    let secret = stdout.lines().last().unwrap().to_string();
+    assert!(
+        secret.starts_with("tcal_") && secret.len() == 69,
+        "{stdout:?}"
+    );
+
+    let port = free_port();
+    let mut server = spawn_secure(&db, port, &log);
+    let ch = connect(port).await;
+    let mut admin = AdminServiceClient::new(ch.clone());
+    let refused = admin
+        .list_clinics(pb::ListClinicsRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::Unauthenticated);
+    let clinic = admin
+        .create_clinic(with_token(
+            pb::CreateClinicRequest {
+                clinic: Some(pb::Clinic {
+                    display_name: "Backup clinic".into(),
+                    ..Default::default()
+                }),
+            },
+            &secret,
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+
+    // An online backup while the server runs.
+    let copy = dir.path().join("copy.db");
+    let out = Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
+        .args(["backup", "--db", db.to_str().unwrap()])
+        .args(["--out", copy.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let again = Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
+        .args(["backup", "--db", db.to_str().unwrap()])
+        .args(["--out", copy.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!again.status.success(), "a backup never overwrites");
+    server.kill().unwrap();
+    server.wait().unwrap();
+
+    // Restore: a server on the copy has the clinic, and the token works.
+    let port = free_port();
+    let mut restored = spawn_secure(&copy, port, &log);
+    let ch = connect(port).await;
+    let clinics = AdminServiceClient::new(ch)
+        .list_clinics(with_token(pb::ListClinicsRequest::default(), &secret))
+        .await
+        .unwrap()
+        .into_inner()
+        .clinics;
+    assert_eq!(clinics, vec![clinic]);
+    restored.kill().unwrap();
+    restored.wait().unwrap();
+    let store = Store::open(&copy).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
 }

@@ -10,6 +10,7 @@ use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 use tonic::transport::Channel;
 use trunkcal_proto::v1 as pb;
+use trunkcal_proto::v1::admin_service_client::AdminServiceClient;
 use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
 use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
 use trunkcal_proto::v1::job_service_client::JobServiceClient;
@@ -67,6 +68,7 @@ impl TestServer {
             sessions: SessionServiceClient::new(ch.clone()),
             calibrations: CalibrationServiceClient::new(ch.clone()),
             jobs: JobServiceClient::new(ch.clone()),
+            admin: AdminServiceClient::new(ch.clone()),
             fuse: FuseServiceClient::new(ch.clone())
                 .max_decoding_message_size(64 << 20)
                 .max_encoding_message_size(64 << 20),
@@ -95,6 +97,7 @@ pub struct Clients {
     pub sessions: SessionServiceClient<Channel>,
     pub calibrations: CalibrationServiceClient<Channel>,
     pub jobs: JobServiceClient<Channel>,
+    pub admin: AdminServiceClient<Channel>,
     pub fuse: FuseServiceClient<Channel>,
     pub channel: Channel,
 }
@@ -120,7 +123,7 @@ pub fn frames_pb(session: &Session) -> Vec<pb::Frame> {
         .collect()
 }
 
-/// An upload stream: the header, then the frames in chunks of `chunk`.
+/// An upload stream: the header, the frames in chunks of `chunk`, the end.
 pub fn upload_messages(
     header: pb::SessionHeader,
     frames: Vec<pb::Frame>,
@@ -135,6 +138,11 @@ pub fn upload_messages(
             part: Some(Part::Chunk(pb::FrameChunk { frames: c.to_vec() })),
         });
     }
+    msgs.push(pb::UploadSessionRequest {
+        part: Some(Part::End(pb::UploadEnd {
+            frame_count: frames.len() as i64,
+        })),
+    });
     msgs
 }
 

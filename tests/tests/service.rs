@@ -509,6 +509,12 @@ async fn bad_uploads_are_refused_with_the_field_named_and_leave_nothing() {
     let e = send(upload_messages(h(), frames, 100)).await.unwrap_err();
     assert_invalid(&e, "frames[9].ref_pitch");
 
+    let mut frames = frames_pb(session);
+    frames[11].accel[4] = 40.0;
+    let e = send(upload_messages(h(), frames, 100)).await.unwrap_err();
+    assert_invalid(&e, "frames[11].accel[4]");
+    assert!(e.message().contains("16 g"), "{e:?}");
+
     let mut wrong = h();
     wrong.sensors.reverse();
     let e = send(upload_messages(wrong, frames_pb(session), 100))
@@ -532,6 +538,23 @@ async fn bad_uploads_are_refused_with_the_field_named_and_leave_nothing() {
 
     let e = send(upload_messages(h(), vec![], 100)).await.unwrap_err();
     assert_invalid(&e, "chunk");
+
+    // Without the explicit end message nothing is committed: a client cut
+    // off mid-upload can look exactly like a clean end of stream.
+    let mut msgs = upload_messages(h(), frames_pb(session), 100);
+    msgs.pop();
+    let e = send(msgs).await.unwrap_err();
+    assert_eq!(e.code(), Code::Aborted, "{e:?}");
+    assert!(e.message().contains("nothing was stored"), "{e:?}");
+    let mut msgs = upload_messages(h(), frames_pb(session), 100);
+    msgs.remove(2);
+    let e = send(msgs).await.unwrap_err();
+    assert_invalid(&e, "end.frame_count");
+    let mut msgs = upload_messages(h(), frames_pb(session), 100);
+    let end = msgs.pop().unwrap();
+    msgs.insert(2, end);
+    let e = send(msgs).await.unwrap_err();
+    assert_invalid(&e, "end");
 
     let mut msgs = upload_messages(h(), frames_pb(session), 100);
     msgs.remove(0);
@@ -720,12 +743,56 @@ async fn unknown_ids_bad_names_and_conflicts_get_proper_codes() {
         .unwrap_err();
     assert_invalid(&e, "spec.training_trials");
 
+    // A selection the fit cannot use is refused at once, naming the field.
+    let e = c
+        .calibrations
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_trials: "40-44".into(),
+                ..mocap_spec(&s.name)
+            }),
+        })
+        .await
+        .unwrap_err();
+    assert_invalid(&e, "spec.training_trials");
+    assert!(e.message().contains("40"), "{e:?}");
+    // One posture only: the rotation about gravity is not identifiable.
+    let upright: Vec<usize> = (0..sim.goniometer.len())
+        .take_while(|&i| sim.goniometer.label(i).is_some())
+        .collect();
+    let one_posture = Session::new(
+        sim.goniometer.sensors().to_vec(),
+        upright
+            .iter()
+            .map(|&i| sim.goniometer.raw_frame(i))
+            .collect(),
+    )
+    .unwrap();
+    let lone = upload(&mut c, &r.name, pb::SessionKind::Goniometer, &one_posture)
+        .await
+        .unwrap();
+    let e = c
+        .calibrations
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_session: lone.name.clone(),
+                method: pb::CalibrationMethod::Goniometer as i32,
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap_err();
+    assert_invalid(&e, "spec.training_trials");
+    assert!(e.message().contains("not identifiable"), "{e:?}");
+
     // A job that fails keeps the engine's reason, and makes no version.
     let job = start_calibration(
         &mut c,
         &r.name,
         pb::CalibrationSpec {
-            training_trials: "40-44".into(),
+            test_trials: "40-44".into(),
             ..mocap_spec(&s.name)
         },
     )
@@ -803,6 +870,7 @@ async fn fuse_flags_bad_frames_keeps_streaming_and_records_wear() {
     frames[10].accel.truncate(5);
     frames[20].t = f64::NAN;
     frames[30].t = frames[29].t - 0.5;
+    frames[50].accel[2] = f64::INFINITY;
     // A sensor dropout (NaN reading) is not an error: the others carry on.
     for v in &mut frames[40].accel[0..3] {
         *v = f64::NAN;
@@ -838,9 +906,14 @@ async fn fuse_flags_bad_frames_keeps_streaming_and_records_wear() {
         "{:?}",
         out.frames[30]
     );
-    for i in [10, 20, 30] {
+    for i in [10, 20, 30, 50] {
         assert!(!out.frames[i].has_estimate);
     }
+    assert!(
+        out.frames[50].error.contains("accel[2]"),
+        "{:?}",
+        out.frames[50]
+    );
     assert!(out.frames[40].error.is_empty() && out.frames[40].has_estimate);
     assert_eq!(
         out.frames[40].sensors_used.len(),
@@ -852,7 +925,7 @@ async fn fuse_flags_bad_frames_keeps_streaming_and_records_wear() {
             .contains(&sim.mocap.sensors()[0])
     );
     let good = out.frames.iter().filter(|f| f.error.is_empty()).count();
-    assert_eq!(good, 197);
+    assert_eq!(good, 196);
     // Responses come back in order, each echoing its frame's t (NaN included).
     for (f, sent) in out.frames.iter().zip(&sent_t) {
         assert_eq!(f.t.to_bits(), sent.to_bits());

@@ -4,12 +4,15 @@ use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::calibration_service_server::CalibrationService;
 
 use super::ApiState;
+use super::access::{Action, actor_label, caller};
 use super::convert::{
     calibration_pb, job_pb, method, metrics_pb, page_size, page_token, parse_calibration,
     parse_recipient, parse_session, solver,
 };
 use super::error::{internal, invalid, store_status};
-use crate::engine::calibration::{DEFAULT_HOLD_SECONDS, evaluate};
+use crate::engine::calibration::{
+    CalibrationError, DEFAULT_HOLD_SECONDS, check_training_selection, evaluate,
+};
 use crate::engine::session::TrialSet;
 use crate::jobs::JobSpec;
 
@@ -66,14 +69,13 @@ impl CalibrationService for CalibrationsService {
         &self,
         req: Request<pb::StartCalibrationRequest>,
     ) -> Result<Response<pb::Job>, Status> {
+        let p = caller(&req)?;
         let req = req.into_inner();
         let recipient = parse_recipient("parent", &req.parent)?;
         tracing::Span::current().record("recipient_id", recipient.as_str());
         self.state
-            .store
-            .get_recipient(&recipient)
-            .await
-            .map_err(store_status)?;
+            .recipient_for(&p, &recipient, Action::Write)
+            .await?;
         let spec = req.spec.ok_or_else(|| invalid("spec", "required"))?;
         if spec.training_session.is_empty() {
             return Err(invalid("spec.training_session", "required"));
@@ -114,6 +116,27 @@ impl CalibrationService for CalibrationsService {
                 spec.hold_seconds
             },
         };
+        // Refuse a selection the fit cannot use now, as INVALID_ARGUMENT,
+        // instead of queueing a job that is bound to fail.
+        let training = self
+            .state
+            .store
+            .load_session(&job_spec.training_session)
+            .await
+            .map_err(store_status)?;
+        let opts = job_spec
+            .options(String::new())
+            .map_err(|e| invalid("spec.training_trials", e))?;
+        tokio::task::spawn_blocking(move || check_training_selection(&training, &opts))
+            .await
+            .map_err(|e| internal("training selection", e))?
+            .map_err(|e| {
+                let field = match e {
+                    CalibrationError::BadHoldSeconds(_) => "spec.hold_seconds",
+                    _ => "spec.training_trials",
+                };
+                invalid(field, e)
+            })?;
         let spec_json = serde_json::to_string(&job_spec).map_err(|e| internal("job spec", e))?;
         let job = self
             .state
@@ -132,13 +155,10 @@ impl CalibrationService for CalibrationsService {
         &self,
         req: Request<pb::ListCalibrationsRequest>,
     ) -> Result<Response<pb::ListCalibrationsResponse>, Status> {
+        let p = caller(&req)?;
         let req = req.into_inner();
         let r = parse_recipient("parent", &req.parent)?;
-        self.state
-            .store
-            .get_recipient(&r)
-            .await
-            .map_err(store_status)?;
+        self.state.recipient_for(&p, &r, Action::Read).await?;
         let page = self
             .state
             .store
@@ -164,7 +184,31 @@ impl CalibrationService for CalibrationsService {
         &self,
         req: Request<pb::GetCalibrationRequest>,
     ) -> Result<Response<pb::Calibration>, Status> {
+        let p = caller(&req)?;
         let (r, v) = parse_calibration("name", &req.into_inner().name)?;
+        // A device may read only the version it is served.
+        let recipient = self.state.recipient_for(&p, &r, Action::Read).await;
+        let recipient = match recipient {
+            Ok(rec) => rec,
+            Err(e) if e.code() == tonic::Code::PermissionDenied => {
+                let rec = self
+                    .state
+                    .store
+                    .get_recipient(&r)
+                    .await
+                    .map_err(store_status)?;
+                super::access::authorize(
+                    &p,
+                    &rec,
+                    Action::ReadCalibration {
+                        active: rec.active_version == Some(v),
+                    },
+                )?;
+                rec
+            }
+            Err(e) => return Err(e),
+        };
+        let _ = recipient;
         let c = self
             .state
             .store
@@ -179,13 +223,11 @@ impl CalibrationService for CalibrationsService {
         &self,
         req: Request<pb::ActivateCalibrationRequest>,
     ) -> Result<Response<pb::Calibration>, Status> {
+        let p = caller(&req)?;
         let req = req.into_inner();
         let (r, v) = parse_calibration("name", &req.name)?;
-        let actor = if req.actor.trim().is_empty() {
-            "unknown".to_string()
-        } else {
-            req.actor.trim().to_string()
-        };
+        self.state.recipient_for(&p, &r, Action::Write).await?;
+        let actor = actor_label(&p, &req.actor);
         let c = self
             .state
             .store
@@ -201,8 +243,10 @@ impl CalibrationService for CalibrationsService {
         &self,
         req: Request<pb::EvaluateCalibrationRequest>,
     ) -> Result<Response<pb::EvaluateCalibrationResponse>, Status> {
+        let p = caller(&req)?;
         let req = req.into_inner();
         let (r, v) = parse_calibration("name", &req.name)?;
+        self.state.recipient_for(&p, &r, Action::Read).await?;
         let c = self
             .state
             .store

@@ -30,6 +30,33 @@ pub(crate) fn calibration_name(recipient: &str, version: i64) -> String {
     format!("recipients/{recipient}/calibrations/{version}")
 }
 
+pub(crate) fn clinic_name(id: &str) -> String {
+    format!("clinics/{id}")
+}
+
+pub(crate) fn token_name(id: &str) -> String {
+    format!("tokens/{id}")
+}
+
+/// `clinics/{id}` → id.
+pub(crate) fn parse_clinic(field: &str, name: &str) -> Result<String, Status> {
+    parse_simple(field, name, "clinics/", "a clinic name (clinics/{id})")
+}
+
+/// `tokens/{id}` → id.
+pub(crate) fn parse_token_name(field: &str, name: &str) -> Result<String, Status> {
+    parse_simple(field, name, "tokens/", "a token name (tokens/{id})")
+}
+
+fn parse_simple(field: &str, name: &str, prefix: &str, what: &str) -> Result<String, Status> {
+    match name.strip_prefix(prefix) {
+        Some(id) if !id.is_empty() && id.bytes().all(|b| b.is_ascii_alphanumeric()) => {
+            Ok(id.to_string())
+        }
+        _ => Err(invalid(field, format!("{name:?} is not {what}"))),
+    }
+}
+
 pub(crate) fn job_name(id: &str) -> String {
     format!("jobs/{id}")
 }
@@ -225,6 +252,23 @@ pub(crate) fn label_pb(l: Option<Posture>) -> String {
 }
 
 /// One uploaded frame → raw frame, naming the frame in errors.
+/// No body-worn accelerometer reports more than this (in g); a larger or
+/// infinite value is corrupt input, not a measurement. NaN stays allowed: it
+/// is the session format's dropout.
+pub(crate) const MAX_ABS_ACCEL_G: f64 = 16.0;
+
+pub(crate) const ACCEL_RANGE_MESSAGE: &str =
+    "outside ±16 g (the largest acceleration a body-worn sensor reports); NaN marks a dropout";
+
+/// The first accel component that is infinite or beyond ±[`MAX_ABS_ACCEL_G`],
+/// as `accel[j]`.
+pub(crate) fn accel_out_of_range(accel: &[f64]) -> Option<String> {
+    accel
+        .iter()
+        .position(|v| !v.is_nan() && v.abs() > MAX_ABS_ACCEL_G)
+        .map(|j| format!("accel[{j}]"))
+}
+
 pub(crate) fn raw_frame(index: usize, f: &pb::Frame, sensors: usize) -> Result<RawFrame, Status> {
     let field = || format!("frames[{index}]");
     if f.accel.len() != 3 * sensors {
@@ -236,6 +280,9 @@ pub(crate) fn raw_frame(index: usize, f: &pb::Frame, sensors: usize) -> Result<R
                 f.accel.len()
             ),
         ));
+    }
+    if let Some(e) = accel_out_of_range(&f.accel) {
+        return Err(invalid(&format!("{}.{e}", field()), ACCEL_RANGE_MESSAGE));
     }
     let label =
         Posture::parse_label(&f.label).map_err(|e| invalid(&format!("{}.label", field()), e))?;
@@ -288,6 +335,7 @@ pub(crate) fn recipient_pb(r: &Recipient) -> pb::Recipient {
         create_time: Some(timestamp(r.created_at)),
         update_time: Some(timestamp(r.updated_at)),
         active_calibration_version: r.active_version.unwrap_or(0),
+        clinic: r.clinic_id.as_deref().map(clinic_name).unwrap_or_default(),
     }
 }
 

@@ -11,7 +11,10 @@ use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::fuse_request::Msg;
 use trunkcal_proto::v1::fuse_service_server::FuseService;
 
-use super::convert::{fusion, fusion_pb, parse_recipient, session_name};
+use super::access::{Action, caller};
+use super::convert::{
+    ACCEL_RANGE_MESSAGE, accel_out_of_range, fusion, fusion_pb, parse_recipient, session_name,
+};
 use super::error::{invalid, store_status};
 use super::{ApiState, CompiledCalibration};
 use crate::engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
@@ -58,6 +61,10 @@ impl StreamFuser {
                 3 * n,
                 f.accel.len()
             );
+            return out;
+        }
+        if let Some(e) = accel_out_of_range(&f.accel) {
+            out.error = format!("{e}: {ACCEL_RANGE_MESSAGE}");
             return out;
         }
         if !f.t.is_finite() {
@@ -144,6 +151,7 @@ impl FuseService for FuseStreamService {
         &self,
         req: Request<Streaming<pb::FuseRequest>>,
     ) -> Result<Response<Self::FuseStream>, Status> {
+        let p = caller(&req)?;
         let mut inbound = req.into_inner();
         let open = match inbound.message().await? {
             Some(pb::FuseRequest {
@@ -155,10 +163,9 @@ impl FuseService for FuseStreamService {
         tracing::Span::current().record("recipient_id", recipient_id.as_str());
         let recipient = self
             .state
-            .store
-            .get_recipient(&recipient_id)
-            .await
-            .map_err(store_status)?;
+            .recipient_for(&p, &recipient_id, Action::Fuse)
+            .await?;
+        let slot = self.state.open_stream(&p.actor)?;
         if open.version < 0 {
             return Err(invalid("open.version", "must not be negative"));
         }
@@ -229,6 +236,7 @@ impl FuseService for FuseStreamService {
             info_span!("fuse_stream", recipient_id = %recipient_id, version = record.version);
         tokio::spawn(
             async move {
+                let _slot = slot;
                 info!("stream opened");
                 if tx.send(Ok(opened)).await.is_err() {
                     return;

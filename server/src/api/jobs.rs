@@ -11,6 +11,7 @@ use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::job_service_server::JobService;
 
 use super::ApiState;
+use super::access::{Action, actor_label, caller};
 use super::convert::{job_pb, page_size, page_token, parse_job, parse_recipient};
 use super::error::store_status;
 
@@ -27,12 +28,33 @@ impl JobsService {
 
 type JobStream = Pin<Box<dyn Stream<Item = Result<pb::Job, Status>> + Send>>;
 
+impl JobsService {
+    /// The job, if `p` may do `action` to its recipient; a job outside the
+    /// caller's scope is as absent as one that never existed.
+    async fn job_for(
+        &self,
+        p: &crate::auth::Principal,
+        id: &str,
+        action: Action,
+    ) -> Result<crate::store::JobRecord, Status> {
+        let j = self.state.store.get_job(id).await.map_err(store_status)?;
+        match self.state.recipient_for(p, &j.recipient_id, action).await {
+            Ok(_) => Ok(j),
+            Err(e) if e.code() == tonic::Code::NotFound => {
+                Err(Status::not_found(format!("job {id} not found")))
+            }
+            Err(e) => Err(e),
+        }
+    }
+}
+
 #[tonic::async_trait]
 impl JobService for JobsService {
     #[instrument(skip_all, fields(rpc = "GetJob"))]
     async fn get_job(&self, req: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
+        let p = caller(&req)?;
         let id = parse_job("name", &req.into_inner().name)?;
-        let j = self.state.store.get_job(&id).await.map_err(store_status)?;
+        let j = self.job_for(&p, &id, Action::Read).await?;
         Ok(Response::new(job_pb(&j)))
     }
 
@@ -41,11 +63,17 @@ impl JobService for JobsService {
         &self,
         req: Request<pb::ListJobsRequest>,
     ) -> Result<Response<pb::ListJobsResponse>, Status> {
+        let p = caller(&req)?;
         let req = req.into_inner();
         let recipient = if req.parent.is_empty() {
+            super::access::require_admin(&p).map_err(|_| {
+                Status::permission_denied("parent: only an admin may list every recipient's jobs")
+            })?;
             None
         } else {
-            Some(parse_recipient("parent", &req.parent)?)
+            let r = parse_recipient("parent", &req.parent)?;
+            self.state.recipient_for(&p, &r, Action::Read).await?;
+            Some(r)
         };
         let page = self
             .state
@@ -68,11 +96,13 @@ impl JobService for JobsService {
         &self,
         req: Request<pb::CancelJobRequest>,
     ) -> Result<Response<pb::Job>, Status> {
+        let p = caller(&req)?;
         let id = parse_job("name", &req.into_inner().name)?;
+        self.job_for(&p, &id, Action::Write).await?;
         let j = self
             .state
             .store
-            .cancel_job(&id)
+            .cancel_job(&id, &actor_label(&p, ""))
             .await
             .map_err(store_status)?;
         self.state.events.changed(&id);
@@ -89,9 +119,10 @@ impl JobService for JobsService {
         &self,
         req: Request<pb::WatchJobRequest>,
     ) -> Result<Response<Self::WatchJobStream>, Status> {
+        let p = caller(&req)?;
         let id = parse_job("name", &req.into_inner().name)?;
         let store = self.state.store.clone();
-        let first = store.get_job(&id).await.map_err(store_status)?;
+        let first = self.job_for(&p, &id, Action::Read).await?;
         let mut events = self.state.events.subscribe();
         let shutdown = self.state.shutdown.clone();
         let (tx, rx) = mpsc::channel(16);

@@ -2,6 +2,8 @@
 //! calls the store, the engine or the job queue, and converts back; errors
 //! become statuses only in [`error`].
 
+pub(crate) mod access;
+pub(crate) mod admin;
 pub(crate) mod calibrations;
 pub(crate) mod convert;
 pub(crate) mod error;
@@ -20,6 +22,7 @@ use crate::engine::fusion::Fuser;
 use crate::jobs::JobEvents;
 use crate::store::Store;
 
+pub use admin::AdminsService;
 pub use calibrations::CalibrationsService;
 pub use fuse::FuseStreamService;
 pub use jobs::JobsService;
@@ -35,6 +38,9 @@ pub struct Limits {
     pub max_recorded_frames: usize,
     /// Frames per Fuse batch.
     pub max_fuse_batch: usize,
+    /// Open Fuse streams in total, and per token.
+    pub max_fuse_streams: usize,
+    pub max_fuse_streams_per_token: usize,
 }
 
 impl Default for Limits {
@@ -43,6 +49,8 @@ impl Default for Limits {
             max_session_frames: 5_000_000,
             max_recorded_frames: 2_000_000,
             max_fuse_batch: 10_000,
+            max_fuse_streams: 1024,
+            max_fuse_streams_per_token: 8,
         }
     }
 }
@@ -59,6 +67,27 @@ pub struct ApiState {
     pub shutdown: CancellationToken,
     pub limits: Limits,
     fusers: Arc<Mutex<FuserCache>>,
+    /// Open Fuse streams per actor (token).
+    streams: Arc<Mutex<HashMap<String, usize>>>,
+}
+
+/// One open Fuse stream counted against the limits; dropping it frees the slot.
+#[derive(Debug)]
+pub(crate) struct StreamSlot {
+    streams: Arc<Mutex<HashMap<String, usize>>>,
+    actor: String,
+}
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        let mut m = self.streams.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(n) = m.get_mut(&self.actor) {
+            *n -= 1;
+            if *n == 0 {
+                m.remove(&self.actor);
+            }
+        }
+    }
 }
 
 /// A calibration version compiled for run-time fusion.
@@ -82,7 +111,32 @@ impl ApiState {
             shutdown,
             limits,
             fusers: Arc::default(),
+            streams: Arc::default(),
         }
+    }
+
+    /// Takes a Fuse stream slot for `actor`, or says which limit is reached.
+    pub(crate) fn open_stream(&self, actor: &str) -> Result<StreamSlot, tonic::Status> {
+        let mut m = self.streams.lock().unwrap_or_else(|e| e.into_inner());
+        let total: usize = m.values().sum();
+        if total >= self.limits.max_fuse_streams {
+            return Err(tonic::Status::resource_exhausted(format!(
+                "max_fuse_streams: {} Fuse streams are open, the server's limit",
+                self.limits.max_fuse_streams
+            )));
+        }
+        let mine = m.entry(actor.to_string()).or_insert(0);
+        if *mine >= self.limits.max_fuse_streams_per_token {
+            return Err(tonic::Status::resource_exhausted(format!(
+                "max_fuse_streams_per_token: this token already has {} Fuse streams open",
+                self.limits.max_fuse_streams_per_token
+            )));
+        }
+        *mine += 1;
+        Ok(StreamSlot {
+            streams: self.streams.clone(),
+            actor: actor.to_string(),
+        })
     }
 
     /// Compiles (or reuses) a calibration version: versions are immutable,

@@ -4,11 +4,12 @@ use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::recipient_service_server::RecipientService;
 
 use super::ApiState;
-use super::convert::{page_size, page_token, parse_recipient, recipient_pb};
+use super::access::{Action, caller};
+use super::convert::{page_size, page_token, parse_clinic, parse_recipient, recipient_pb};
 use super::error::{invalid, store_status};
 use crate::engine::fusion::MAX_SENSORS;
 use crate::engine::session::is_valid_sensor_name;
-use crate::store::NewRecipient;
+use crate::store::{NewRecipient, TokenScope};
 
 #[derive(Debug, Clone)]
 pub struct RecipientsService {
@@ -28,10 +29,34 @@ impl RecipientService for RecipientsService {
         &self,
         req: Request<pb::CreateRecipientRequest>,
     ) -> Result<Response<pb::Recipient>, Status> {
+        let p = caller(&req)?;
         let r = req
             .into_inner()
             .recipient
             .ok_or_else(|| invalid("recipient", "required"))?;
+        let requested_clinic = if r.clinic.is_empty() {
+            None
+        } else {
+            Some(parse_clinic("recipient.clinic", &r.clinic)?)
+        };
+        let clinic_id = match (&p.scope, requested_clinic) {
+            (TokenScope::Admin, c) => c,
+            (TokenScope::Clinic(own), None) => Some(own.clone()),
+            (TokenScope::Clinic(own), Some(c)) if &c == own => Some(c),
+            (TokenScope::Clinic(_), Some(_)) => {
+                return Err(Status::permission_denied(
+                    "recipient.clinic: a clinician creates recipients in their own clinic only",
+                ));
+            }
+            (TokenScope::Recipient(_), _) => {
+                return Err(Status::permission_denied(
+                    "a device token cannot create recipients",
+                ));
+            }
+        };
+        if let Some(c) = &clinic_id {
+            self.state.store.get_clinic(c).await.map_err(store_status)?;
+        }
         let code = r.external_code.trim();
         if code.is_empty() || code.len() > 200 {
             return Err(invalid(
@@ -72,6 +97,7 @@ impl RecipientService for RecipientsService {
             .state
             .store
             .insert_recipient(NewRecipient {
+                clinic_id,
                 external_code: code.to_string(),
                 display_name: r.display_name,
                 sensors: r.sensors.into_iter().map(|s| (s.name, s.site)).collect(),
@@ -87,13 +113,9 @@ impl RecipientService for RecipientsService {
         &self,
         req: Request<pb::GetRecipientRequest>,
     ) -> Result<Response<pb::Recipient>, Status> {
+        let p = caller(&req)?;
         let id = parse_recipient("name", &req.into_inner().name)?;
-        let r = self
-            .state
-            .store
-            .get_recipient(&id)
-            .await
-            .map_err(store_status)?;
+        let r = self.state.recipient_for(&p, &id, Action::Read).await?;
         Ok(Response::new(recipient_pb(&r)))
     }
 
@@ -102,11 +124,22 @@ impl RecipientService for RecipientsService {
         &self,
         req: Request<pb::ListRecipientsRequest>,
     ) -> Result<Response<pb::ListRecipientsResponse>, Status> {
+        let p = caller(&req)?;
+        let clinic = match &p.scope {
+            TokenScope::Admin => None,
+            TokenScope::Clinic(c) => Some(c.clone()),
+            TokenScope::Recipient(_) => {
+                return Err(Status::permission_denied(
+                    "a device token cannot list recipients",
+                ));
+            }
+        };
         let req = req.into_inner();
         let page = self
             .state
             .store
-            .list_recipients(
+            .list_recipients_in(
+                clinic.as_deref(),
                 page_size("page_size", req.page_size)?,
                 page_token(&req.page_token),
             )
@@ -123,11 +156,13 @@ impl RecipientService for RecipientsService {
         &self,
         req: Request<pb::UpdateRecipientRequest>,
     ) -> Result<Response<pb::Recipient>, Status> {
+        let p = caller(&req)?;
         let req = req.into_inner();
         let r = req
             .recipient
             .ok_or_else(|| invalid("recipient", "required"))?;
         let id = parse_recipient("recipient.name", &r.name)?;
+        self.state.recipient_for(&p, &id, Action::Write).await?;
         let mask = req
             .update_mask
             .ok_or_else(|| invalid("update_mask", "required"))?;
@@ -151,5 +186,22 @@ impl RecipientService for RecipientsService {
             .await
             .map_err(store_status)?;
         Ok(Response::new(recipient_pb(&updated)))
+    }
+
+    #[instrument(skip_all, fields(rpc = "DeleteRecipient"))]
+    async fn delete_recipient(
+        &self,
+        req: Request<pb::DeleteRecipientRequest>,
+    ) -> Result<Response<()>, Status> {
+        let p = caller(&req)?;
+        let id = parse_recipient("name", &req.into_inner().name)?;
+        self.state.recipient_for(&p, &id, Action::Delete).await?;
+        self.state
+            .store
+            .delete_recipient(&id, &p.actor)
+            .await
+            .map_err(store_status)?;
+        tracing::info!(recipient_id = %id, actor = %p.actor, "recipient deleted");
+        Ok(Response::new(()))
     }
 }

@@ -9,6 +9,7 @@ use trunkcal_proto::v1::session_service_server::SessionService;
 use trunkcal_proto::v1::upload_session_request::Part;
 
 use super::ApiState;
+use super::access::{Action, caller};
 use super::convert::{
     frame_pb, page_size, page_token, parse_recipient, parse_session, raw_frame, session_kind,
     session_pb, unix_ms,
@@ -61,6 +62,7 @@ impl SessionService for SessionsService {
         &self,
         req: Request<Streaming<pb::UploadSessionRequest>>,
     ) -> Result<Response<pb::Session>, Status> {
+        let p = caller(&req)?;
         let mut stream = req.into_inner();
         let header = match stream.message().await? {
             Some(pb::UploadSessionRequest {
@@ -84,10 +86,8 @@ impl SessionService for SessionsService {
         }
         let recipient = self
             .state
-            .store
-            .get_recipient(&recipient_id)
-            .await
-            .map_err(store_status)?;
+            .recipient_for(&p, &recipient_id, Action::Upload(kind))
+            .await?;
         let expected: Vec<&str> = recipient.sensors.iter().map(|s| s.name.as_str()).collect();
         if header.sensors != expected {
             return Err(invalid(
@@ -104,8 +104,13 @@ impl SessionService for SessionsService {
         };
         let n = expected.len();
         let mut frames: Vec<RawFrame> = Vec::new();
+        let mut announced: Option<i64> = None;
         while let Some(msg) = stream.message().await? {
+            if announced.is_some() {
+                return Err(invalid("end", "must be the last message of the upload"));
+            }
             match msg.part {
+                Some(Part::End(end)) => announced = Some(end.frame_count),
                 Some(Part::Chunk(chunk)) => {
                     if frames.len() + chunk.frames.len() > self.state.limits.max_session_frames {
                         return Err(Status::resource_exhausted(format!(
@@ -120,6 +125,24 @@ impl SessionService for SessionsService {
                 Some(Part::Header(_)) => return Err(invalid("header", "sent twice")),
                 None => return Err(invalid("part", "empty message")),
             }
+        }
+        match announced {
+            None => {
+                return Err(Status::aborted(
+                    "end: the upload stream ended without its end message; nothing was stored \
+                     (send UploadEnd with the frame count to commit)",
+                ));
+            }
+            Some(n) if n != frames.len() as i64 => {
+                return Err(invalid(
+                    "end.frame_count",
+                    format!(
+                        "{n} frames announced, {} received; nothing was stored",
+                        frames.len()
+                    ),
+                ));
+            }
+            Some(_) => {}
         }
         let session = Session::new(header.sensors.clone(), frames).map_err(session_error_status)?;
         let record = self
@@ -147,7 +170,9 @@ impl SessionService for SessionsService {
         &self,
         req: Request<pb::GetSessionRequest>,
     ) -> Result<Response<pb::Session>, Status> {
+        let p = caller(&req)?;
         let (r, s) = parse_session("name", &req.into_inner().name)?;
+        self.state.recipient_for(&p, &r, Action::Read).await?;
         let rec = self
             .state
             .store
@@ -165,13 +190,10 @@ impl SessionService for SessionsService {
         &self,
         req: Request<pb::ListSessionsRequest>,
     ) -> Result<Response<pb::ListSessionsResponse>, Status> {
+        let p = caller(&req)?;
         let req = req.into_inner();
         let r = parse_recipient("parent", &req.parent)?;
-        self.state
-            .store
-            .get_recipient(&r)
-            .await
-            .map_err(store_status)?;
+        self.state.recipient_for(&p, &r, Action::Read).await?;
         let kind: Option<SessionKind> = if req.kind == 0 {
             None
         } else {
@@ -213,8 +235,10 @@ impl SessionService for SessionsService {
         &self,
         req: Request<pb::ReadSessionFramesRequest>,
     ) -> Result<Response<Self::ReadSessionFramesStream>, Status> {
+        let p = caller(&req)?;
         let req = req.into_inner();
         let (r, s) = parse_session("name", &req.name)?;
+        self.state.recipient_for(&p, &r, Action::Read).await?;
         if req.chunk_frames < 0 {
             return Err(invalid("chunk_frames", "must not be negative"));
         }

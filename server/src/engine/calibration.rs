@@ -18,6 +18,7 @@ use super::inclination::Inclination;
 use super::metrics::{AxisMetrics, Metric, MetricAccumulator};
 use super::rotation::EulerAngles;
 use super::session::{Session, TrialSet};
+use super::units::TrunkAngles;
 
 /// The document format written into every calibration.
 pub const FORMAT: &str = "trunkcal.calibration.v1";
@@ -82,6 +83,11 @@ pub enum CalibrationError {
     BadHoldSeconds(f64),
     #[error("no training rows: {0}")]
     NoTrainingRows(String),
+    #[error(
+        "the rotation is not identifiable: {0}; train on at least two postures \
+         (e.g. upright and a flexion or lateral bend) at least {MIN_POSTURE_SPREAD_DEG}° apart"
+    )]
+    NotIdentifiable(String),
     #[error("sensor {sensor}: {source}")]
     Fit {
         sensor: String,
@@ -313,12 +319,61 @@ fn select_training(
         };
         return Err(CalibrationError::NoTrainingRows(why));
     }
+    check_posture_spread(session, &frames, &training)?;
     Ok(Selection {
         trials,
         frames,
         training,
         fold_by,
     })
+}
+
+/// Training references must differ by at least this much in pitch or roll
+/// (below it the data hold one posture; a spread just above it is accepted
+/// with the Wahba conditioning warning, as for `broad_10`).
+pub const MIN_POSTURE_SPREAD_DEG: f64 = 5.0;
+
+/// With a single posture all gravity directions coincide and the rotation
+/// about gravity is free (Wahba's problem has rank one): refuse rather than
+/// return an arbitrary rotation.
+fn check_posture_spread(
+    session: &Session,
+    frames: &[usize],
+    training: &[Option<u32>],
+) -> Result<(), CalibrationError> {
+    let refs: Vec<TrunkAngles> = frames
+        .iter()
+        .zip(training)
+        .filter(|(_, g)| g.is_some())
+        .filter_map(|(&i, _)| session.reference(i))
+        .collect();
+    let Some(first) = refs.first() else {
+        return Ok(());
+    };
+    let spread = refs
+        .iter()
+        .map(|r| {
+            let dp = crate::engine::units::wrap_degrees(r.pitch.0 - first.pitch.0).abs();
+            let dr = crate::engine::units::wrap_degrees(r.roll.0 - first.roll.0).abs();
+            dp.max(dr)
+        })
+        .fold(0.0, f64::max);
+    if spread < MIN_POSTURE_SPREAD_DEG {
+        return Err(CalibrationError::NotIdentifiable(format!(
+            "the {} training references span only {spread:.1}° of pitch and roll",
+            refs.len()
+        )));
+    }
+    Ok(())
+}
+
+/// Checks a training selection without fitting: the errors
+/// [`calibrate`] would return for a bad selection, at once.
+pub fn check_training_selection(
+    session: &Session,
+    opts: &CalibrationOptions,
+) -> Result<(), CalibrationError> {
+    select_training(session, opts).map(|_| ())
 }
 
 /// Calibrates a session.

@@ -244,6 +244,14 @@ impl Store {
         .bind(actor)
         .execute(&mut *tx)
         .await?;
+        super::access::audit(
+            &mut tx,
+            actor,
+            "activate_calibration",
+            &format!("recipients/{recipient_id}/calibrations/{version}"),
+            "",
+        )
+        .await?;
         let c = fetch_calibration(&mut tx, recipient_id, version)
             .await?
             .ok_or_else(|| {

@@ -332,7 +332,7 @@ impl Store {
     /// A client's cancel: a queued job is cancelled at once; a running one gets
     /// `cancel_requested`, which its worker sees at its next progress report; a
     /// finished job is returned unchanged.
-    pub async fn cancel_job(&self, job_id: &str) -> Result<JobRecord, StoreError> {
+    pub async fn cancel_job(&self, job_id: &str, actor: &str) -> Result<JobRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         let row = sqlx::query(concat!(
             "UPDATE jobs SET \
@@ -348,8 +348,10 @@ impl Store {
         .bind(job_id)
         .fetch_optional(&mut *tx)
         .await?;
+        let record = job(row)?.ok_or_else(|| StoreError::not_found("job", job_id))?;
+        super::access::audit(&mut tx, actor, "cancel_job", &format!("jobs/{job_id}"), "").await?;
         tx.commit().await?;
-        job(row)?.ok_or_else(|| StoreError::not_found("job", job_id))
+        Ok(record)
     }
 
     /// Releases every lease that expired before `now` (its worker is presumed

@@ -22,6 +22,7 @@ use sqlx::sqlite::{
 };
 use sqlx::{Sqlite, Transaction};
 
+pub mod access;
 pub mod calibrations;
 pub mod frames;
 pub mod jobs;
@@ -31,6 +32,7 @@ pub mod sessions;
 #[cfg(test)]
 mod tests;
 
+pub use access::{AuditEvent, Clinic, NewToken, Role, TokenRecord, TokenScope};
 pub use calibrations::{ActivationRecord, CalibrationRecord, NewCalibration};
 pub use jobs::{JobRecord, JobState, ProgressAck};
 pub use recipients::{NewRecipient, Recipient, SensorSite};
@@ -92,6 +94,11 @@ fn map_constraint(err: sqlx::Error) -> StoreError {
             "recipient_sensors.recipient_id, recipient_sensors.name",
             "sensors",
             "sensor names must be unique within a recipient",
+        ),
+        (
+            "clinics.display_name",
+            "display_name",
+            "a clinic with this name already exists",
         ),
         (
             "calibrations.job_id",
@@ -260,6 +267,21 @@ impl Store {
             .fetch_all(&self.pool)
             .await?;
         Ok(lines.join("\n"))
+    }
+
+    /// A consistent copy of the whole database at `out` (`VACUUM INTO`: one
+    /// read transaction, so it is safe while the server writes). `out` must
+    /// not exist yet.
+    pub async fn backup_to(&self, out: &Path) -> Result<(), StoreError> {
+        let out = out.to_str().ok_or_else(|| StoreError::Conflict {
+            field: "out",
+            message: "the backup path must be valid UTF-8".into(),
+        })?;
+        sqlx::query("VACUUM INTO ?")
+            .bind(out)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
     }
 
     /// Closes every connection (checkpointing the WAL); later calls fail.

@@ -17,6 +17,8 @@ pub struct NewRecipient {
     /// `(name, site)` per sensor, in declaration order.
     pub sensors: Vec<(String, String)>,
     pub notes: String,
+    /// The clinic it belongs to (`None`: reachable by admins only).
+    pub clinic_id: Option<String>,
 }
 
 /// A sensor and where on the body it sits.
@@ -37,12 +39,13 @@ pub struct Recipient {
     pub updated_at: UnixMs,
     /// The calibration version served for this recipient, if one was activated.
     pub active_version: Option<i64>,
+    pub clinic_id: Option<String>,
 }
 
 /// The columns [`recipient_from_row`] reads, for `concat!` into static SQL.
 macro_rules! recipient_columns {
     () => {
-        "seq, id, external_code, display_name, notes, created_at, updated_at, active_version"
+        "seq, id, external_code, display_name, notes, created_at, updated_at, active_version, clinic_id"
     };
 }
 
@@ -58,6 +61,7 @@ fn recipient_from_row(row: &SqliteRow) -> Result<(i64, Recipient), sqlx::Error> 
             created_at: UnixMs(row.try_get("created_at")?),
             updated_at: UnixMs(row.try_get("updated_at")?),
             active_version: row.try_get("active_version")?,
+            clinic_id: row.try_get("clinic_id")?,
         },
     ))
 }
@@ -126,8 +130,9 @@ impl Store {
         let now = UnixMs::now();
         let mut tx = self.begin_write().await?;
         sqlx::query(
-            "INSERT INTO recipients (id, external_code, display_name, notes, created_at, updated_at) \
-             VALUES (?, ?, ?, ?, ?, ?)",
+            "INSERT INTO recipients \
+             (id, external_code, display_name, notes, created_at, updated_at, clinic_id) \
+             VALUES (?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&id)
         .bind(&new.external_code)
@@ -135,6 +140,7 @@ impl Store {
         .bind(&new.notes)
         .bind(now.0)
         .bind(now.0)
+        .bind(&new.clinic_id)
         .execute(&mut *tx)
         .await
         .map_err(map_constraint)?;
@@ -165,6 +171,7 @@ impl Store {
             created_at: now,
             updated_at: now,
             active_version: None,
+            clinic_id: new.clinic_id,
         })
     }
 
@@ -199,15 +206,26 @@ impl Store {
         page_size: u32,
         page_token: Option<&str>,
     ) -> Result<Page<Recipient>, StoreError> {
+        self.list_recipients_in(None, page_size, page_token).await
+    }
+
+    /// [`Store::list_recipients`], limited to one clinic when `clinic_id` is given.
+    pub async fn list_recipients_in(
+        &self,
+        clinic_id: Option<&str>,
+        page_size: u32,
+        page_token: Option<&str>,
+    ) -> Result<Page<Recipient>, StoreError> {
         let page_size = clamp_page_size(page_size);
         let after = parse_token::<1>(page_token)?.map_or(0, |[seq]| seq);
         let mut tx = self.pool.begin().await?;
         let rows = sqlx::query(concat!(
             "SELECT ",
             recipient_columns!(),
-            " FROM recipients WHERE seq > ? ORDER BY seq LIMIT ?"
+            " FROM recipients WHERE seq > ? AND (?2 IS NULL OR clinic_id = ?2) ORDER BY seq LIMIT ?3"
         ))
         .bind(after)
+        .bind(clinic_id)
         .bind(i64::from(page_size) + 1)
         .fetch_all(&mut *tx)
         .await?;

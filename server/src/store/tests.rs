@@ -23,6 +23,7 @@ async fn open() -> (TempDir, Store) {
 
 fn new_recipient(code: &str) -> NewRecipient {
     NewRecipient {
+        clinic_id: None,
         external_code: code.to_string(),
         display_name: format!("Recipient {code}"),
         sensors: vec![
@@ -1098,13 +1099,13 @@ async fn cancel_semantics_by_state() {
     let queued = store.enqueue_job(&r.id, "{}").await.unwrap();
 
     // Queued: cancelled at once, and never claimed.
-    let c = store.cancel_job(&queued.id).await.unwrap();
+    let c = store.cancel_job(&queued.id, "tester").await.unwrap();
     assert_eq!(c.state, JobState::Cancelled);
     assert!(c.finished_at.is_some());
     assert_eq!(store.claim_next_job("w2", LEASE).await.unwrap(), None);
 
     // Running: only flagged; the worker learns it from its next report.
-    let c = store.cancel_job(&running.id).await.unwrap();
+    let c = store.cancel_job(&running.id, "tester").await.unwrap();
     assert_eq!(c.state, JobState::Running);
     assert!(c.cancel_requested);
     assert_eq!(c.finished_at, None);
@@ -1118,15 +1119,15 @@ async fn cancel_semantics_by_state() {
 
     // Finished: unchanged.
     let before = store.get_job(&done.id).await.unwrap();
-    assert_eq!(store.cancel_job(&done.id).await.unwrap(), before);
+    assert_eq!(store.cancel_job(&done.id, "tester").await.unwrap(), before);
     let succeeded = make_version(&store, &r.id).await;
     let job = store.get_job(&succeeded.job_id).await.unwrap();
-    let after = store.cancel_job(&job.id).await.unwrap();
+    let after = store.cancel_job(&job.id, "tester").await.unwrap();
     assert_eq!(after, job);
     assert_eq!(after.state, JobState::Succeeded);
 
     assert!(matches!(
-        store.cancel_job("nope").await,
+        store.cancel_job("nope", "tester").await,
         Err(StoreError::NotFound { what: "job", .. })
     ));
 }
@@ -1201,7 +1202,7 @@ async fn requeue_expired_leases_only_touches_expired_ones() {
         .claim_next_job("w3", Duration::from_millis(10))
         .await
         .unwrap();
-    store.cancel_job(&cancelled.id).await.unwrap();
+    store.cancel_job(&cancelled.id, "tester").await.unwrap();
 
     let now = UnixMs::now().plus(Duration::from_secs(60));
     assert_eq!(store.requeue_expired_leases(now).await.unwrap(), 2);
