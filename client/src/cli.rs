@@ -24,11 +24,12 @@ use crate::remote::{
     reorder_sensors, session_name,
 };
 use crate::render;
+use crate::transport::{ConnectOptions, Token, TrustedCa, is_https, is_local_url};
 
 /// Options every server command shares.
 #[derive(Args, Debug, Clone)]
 pub struct ServerArgs {
-    /// The trunkcal server.
+    /// The trunkcal server: http://HOST:PORT, or https://HOST:PORT for TLS.
     #[arg(long, global = true, env = "TRUNKCAL_SERVER", default_value = DEFAULT_SERVER)]
     pub server: String,
     /// How long to wait for the server to answer a connection.
@@ -40,6 +41,53 @@ pub struct ServerArgs {
         value_parser = humantime::parse_duration
     )]
     pub connect_timeout: Duration,
+    /// Bearer token sent with every request (its value is never printed).
+    #[arg(
+        long,
+        global = true,
+        env = "TRUNKCAL_TOKEN",
+        hide_env_values = true,
+        value_name = "TOKEN"
+    )]
+    pub token: Option<Token>,
+    /// For an https:// server: trust this PEM CA (or self-signed server)
+    /// certificate instead of the system's roots.
+    #[arg(long, global = true, env = "TRUNKCAL_CA", value_name = "FILE")]
+    pub ca: Option<PathBuf>,
+    /// For an https:// server: the name its certificate must carry, when it
+    /// is not the URL's host (e.g. the URL has an IP address).
+    #[arg(long, global = true, env = "TRUNKCAL_TLS_DOMAIN", value_name = "NAME")]
+    pub tls_domain: Option<String>,
+}
+
+impl ServerArgs {
+    /// The connection options these flags give: the token checked, the CA
+    /// file read. Errors name the flag or the file, never the token.
+    pub fn connect_options(&self) -> Result<ConnectOptions> {
+        let mut opts = ConnectOptions::new().timeout(self.connect_timeout);
+        if let Some(t) = &self.token {
+            t.validate().context("--token (or TRUNKCAL_TOKEN)")?;
+            opts.token = Some(t.clone());
+        }
+        if let Some(path) = &self.ca {
+            opts.ca = Some(TrustedCa::from_file(path).context("--ca (or TRUNKCAL_CA)")?);
+        }
+        opts.tls_domain = self.tls_domain.clone();
+        Ok(opts)
+    }
+
+    /// Connects as the flags say. A token about to travel unencrypted off
+    /// this machine is warned about (once, on stderr).
+    pub async fn connect(&self) -> Result<Client> {
+        let opts = self.connect_options()?;
+        if opts.token.is_some() && !is_https(&self.server) && !is_local_url(&self.server) {
+            eprintln!(
+                "warning: the bearer token is sent unencrypted to {}: use an https:// server URL",
+                self.server
+            );
+        }
+        Ok(Client::connect_with(&self.server, &opts).await?)
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -396,7 +444,7 @@ pub async fn run(server: &ServerArgs, out: Output, cmd: RemoteCommand) -> Result
     if let RemoteCommand::Demo(a) = cmd {
         return demo(out, a).await;
     }
-    let client = Client::connect(&server.server, server.connect_timeout).await?;
+    let client = server.connect().await?;
     match cmd {
         RemoteCommand::Recipients(c) => recipients(&client, out, c).await,
         RemoteCommand::Sessions(c) => sessions(&client, out, c).await,

@@ -76,13 +76,26 @@ impl fmt::Display for CsvError {
             write!(f, ", column {c}")?;
         }
         if let Some(name) = &self.column_name {
-            write!(f, " ({name})")?;
+            // A column name is the file's text: escaped if it could do
+            // anything but print (an escape sequence, a carriage return).
+            if name.chars().any(needs_escape) {
+                write!(f, " ({name:?})")?;
+            } else {
+                write!(f, " ({name})")?;
+            }
         }
         write!(f, ": {}", self.message)
     }
 }
 
 impl std::error::Error for CsvError {}
+
+/// Whether `c` in file text would not print as itself on a terminal, the way
+/// `{:?}` sees it (controls, separators, format characters such as
+/// bidirectional overrides).
+fn needs_escape(c: char) -> bool {
+    !matches!(c, '"' | '\'' | '\\') && c.escape_debug().nth(1).is_some()
+}
 
 impl CsvError {
     fn at_line(line: usize, message: impl Into<String>) -> Self {

@@ -11,5 +11,7 @@ pub mod plot;
 pub mod progress;
 pub mod remote;
 pub mod render;
+pub mod transport;
 
 pub use remote::{Client, ClientError};
+pub use transport::{ConnectOptions, Token, TrustedCa};

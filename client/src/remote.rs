@@ -6,8 +6,12 @@
 //! type is more useful (a [`Session`] read back), the engine's types. List
 //! methods follow `next_page_token` and return every item.
 //!
-//! Errors are [`ClientError`]: an unreachable server, a gRPC status (with its
-//! canonical code name), a bad CSV file, or a reply that breaks the protocol.
+//! Errors are [`ClientError`]: an unreachable server, a refused TLS
+//! handshake, a gRPC status (with its canonical code name), a bad CSV file,
+//! or a reply that breaks the protocol.
+//!
+//! How the channel is opened (TLS, a trusted CA) and the bearer token sent
+//! with every request are [`crate::transport`]'s.
 
 use std::future::Future;
 use std::time::Duration;
@@ -16,7 +20,8 @@ use nalgebra::Vector3;
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::{Channel, Endpoint};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
 use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
 use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
 use trunkcal_proto::v1::job_service_client::JobServiceClient;
@@ -25,6 +30,7 @@ use trunkcal_proto::v1::session_service_client::SessionServiceClient;
 use trunkcal_server::engine::session::{Posture, RawFrame, Session, SessionError};
 
 use crate::csv::{CsvFileError, SessionFile};
+use crate::transport::{BearerAuth, ConnectOptions, Token, connect_channel};
 
 pub use trunkcal_proto::v1 as pb;
 
@@ -50,8 +56,21 @@ pub enum ClientError {
     Timeout { url: String, timeout: Duration },
     #[error("invalid server URL {url:?}: {message}")]
     BadUrl { url: String, message: String },
-    /// A gRPC status: `code` is its canonical name (`not_found`, …).
-    #[error("{code}: {message}")]
+    /// The TLS handshake failed (`message` says why and what to try; the
+    /// transport error is kept for `--verbose`).
+    #[error("TLS handshake with {url} failed: {message}")]
+    Tls {
+        url: String,
+        message: String,
+        cause: tonic::transport::Error,
+    },
+    /// Connection options that cannot work: a bad token, CA file or TLS
+    /// setting. Never contains the token.
+    #[error("{0}")]
+    Options(String),
+    /// A gRPC status: `code` is its canonical name (`not_found`, …), then
+    /// the server's message if it sent one.
+    #[error("{code}{}", if message.is_empty() { String::new() } else { format!(": {message}") })]
     Status {
         code: &'static str,
         message: String,
@@ -79,15 +98,8 @@ impl ClientError {
     /// error's causes, or a status's details.
     pub fn detail(&self) -> Option<String> {
         match self {
-            ClientError::Connect { cause, .. } => {
-                let mut out = cause.to_string();
-                let mut src = std::error::Error::source(cause);
-                while let Some(e) = src {
-                    out.push_str(": ");
-                    out.push_str(&e.to_string());
-                    src = e.source();
-                }
-                Some(out)
+            ClientError::Connect { cause, .. } | ClientError::Tls { cause, .. } => {
+                Some(crate::transport::error_chain(cause))
             }
             ClientError::Status { status, .. } => Some(format!("{status:?}")),
             _ => None,
@@ -374,67 +386,84 @@ pub struct FuseOptions {
 // ---------------------------------------------------------------------------
 // The client
 
-/// A connection to a trunkcal server. Cheap to clone.
+/// The transport under every service stub: the channel, with the bearer
+/// token added to each request.
+pub type AuthChannel = InterceptedService<Channel, BearerAuth>;
+
+/// A connection to a trunkcal server. Cheap to clone. `Debug` never shows
+/// the token.
 #[derive(Clone, Debug)]
 pub struct Client {
     url: String,
-    recipients: RecipientServiceClient<Channel>,
-    sessions: SessionServiceClient<Channel>,
-    calibrations: CalibrationServiceClient<Channel>,
-    jobs: JobServiceClient<Channel>,
-    fuse: FuseServiceClient<Channel>,
+    channel: Channel,
+    auth: BearerAuth,
+    recipients: RecipientServiceClient<AuthChannel>,
+    sessions: SessionServiceClient<AuthChannel>,
+    calibrations: CalibrationServiceClient<AuthChannel>,
+    jobs: JobServiceClient<AuthChannel>,
+    fuse: FuseServiceClient<AuthChannel>,
 }
 
 macro_rules! limited {
-    ($client:ident, $channel:expr) => {
-        $client::new($channel)
+    ($client:ident, $channel:expr, $auth:expr) => {
+        $client::with_interceptor($channel, $auth.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES)
     };
 }
 
 impl Client {
-    /// Connects (eagerly: an unreachable server fails here) within `timeout`.
+    /// Connects (eagerly: an unreachable server fails here) within
+    /// `timeout`, without a token and, for `https://`, trusting the system's
+    /// roots.
     pub async fn connect(url: &str, timeout: Duration) -> Result<Client> {
-        let endpoint = Endpoint::from_shared(url.to_string())
-            .map_err(|e| ClientError::BadUrl {
-                url: url.to_string(),
-                message: e.to_string(),
-            })?
-            .connect_timeout(timeout)
-            .tcp_nodelay(true)
-            .http2_keep_alive_interval(Duration::from_secs(30))
-            .keep_alive_while_idle(true);
-        // The endpoint's connect timeout covers TCP; this also bounds a
-        // stalled HTTP/2 handshake.
-        let channel = match tokio::time::timeout(timeout * 2, endpoint.connect()).await {
-            Ok(Ok(c)) => c,
-            Ok(Err(cause)) => {
-                return Err(ClientError::Connect {
-                    url: url.to_string(),
-                    cause,
-                });
-            }
-            Err(_) => {
-                return Err(ClientError::Timeout {
-                    url: url.to_string(),
-                    timeout,
-                });
-            }
-        };
-        Ok(Self::from_channel(url, channel))
+        Self::connect_with(url, &ConnectOptions::new().timeout(timeout)).await
     }
 
-    /// A client on an existing channel.
+    /// Connects as `opts` say: the token is checked before anything is sent
+    /// (a token that cannot be metadata fails here, not on the first call),
+    /// then the channel is opened eagerly with [`connect_channel`].
+    pub async fn connect_with(url: &str, opts: &ConnectOptions) -> Result<Client> {
+        let auth = BearerAuth::new(opts.token.as_ref())?;
+        let channel = connect_channel(url, opts).await?;
+        Ok(Self::build(url, channel, auth))
+    }
+
+    /// A client on an existing channel, without a token.
     pub fn from_channel(url: &str, channel: Channel) -> Client {
+        Self::build(url, channel, BearerAuth::default())
+    }
+
+    /// The same connection with another token (`None`: none).
+    pub fn with_token(&self, token: Option<&Token>) -> Result<Client> {
+        Ok(Self::build(
+            &self.url,
+            self.channel.clone(),
+            BearerAuth::new(token)?,
+        ))
+    }
+
+    fn build(url: &str, channel: Channel, auth: BearerAuth) -> Client {
         Client {
             url: url.to_string(),
-            recipients: limited!(RecipientServiceClient, channel.clone()),
-            sessions: limited!(SessionServiceClient, channel.clone()),
-            calibrations: limited!(CalibrationServiceClient, channel.clone()),
-            jobs: limited!(JobServiceClient, channel.clone()),
-            fuse: limited!(FuseServiceClient, channel),
+            recipients: limited!(RecipientServiceClient, channel.clone(), auth),
+            sessions: limited!(SessionServiceClient, channel.clone(), auth),
+            calibrations: limited!(CalibrationServiceClient, channel.clone(), auth),
+            jobs: limited!(JobServiceClient, channel.clone(), auth),
+            fuse: limited!(FuseServiceClient, channel.clone(), auth),
+            channel,
+            auth,
         }
+    }
+
+    /// The underlying channel (no token on it), e.g. for health checks.
+    pub fn channel(&self) -> &Channel {
+        &self.channel
+    }
+
+    /// Whether requests carry a bearer token.
+    pub fn has_token(&self) -> bool {
+        self.auth.has_token()
     }
 
     pub fn url(&self) -> &str {
@@ -599,6 +628,14 @@ impl Client {
                 progress(end, total);
                 start = end;
             }
+            // The explicit commit: without it the server stores nothing.
+            let _ = tx
+                .send(pb::UploadSessionRequest {
+                    part: Some(pb::upload_session_request::Part::End(pb::UploadEnd {
+                        frame_count: total as i64,
+                    })),
+                })
+                .await;
         };
         let mut client = self.sessions.clone();
         let call = client.upload_session(ReceiverStream::new(rx));
@@ -1189,5 +1226,7 @@ mod tests {
         let e: ClientError = tonic::Status::not_found("recipient x not found").into();
         assert_eq!(e.to_string(), "not_found: recipient x not found");
         assert_eq!(e.code(), Some(tonic::Code::NotFound));
+        let e: ClientError = tonic::Status::unimplemented("").into();
+        assert_eq!(e.to_string(), "unimplemented");
     }
 }
