@@ -221,6 +221,9 @@ fn into_page<T>(mut rows: Vec<T>, page_size: u32, key: impl Fn(&T) -> Vec<i64>) 
     }
 }
 
+/// Every migration in `migrations/`, embedded at build time.
+pub(crate) static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+
 /// The handle every layer shares. Cloning is cheap (the pool is reference-counted).
 #[derive(Clone)]
 pub struct Store {
@@ -252,7 +255,7 @@ impl Store {
             .max_connections(MAX_CONNECTIONS)
             .connect_with(options)
             .await?;
-        sqlx::migrate!("../migrations").run(&pool).await?;
+        MIGRATOR.run(&pool).await?;
         Ok(Store { pool })
     }
 

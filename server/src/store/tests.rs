@@ -172,7 +172,7 @@ async fn reopening_runs_no_migration_twice() {
     assert_eq!(store.get_recipient(&r.id).await.unwrap(), r);
     assert_eq!(
         count(&store, "SELECT COUNT(*) FROM _sqlx_migrations").await,
-        1
+        super::MIGRATOR.migrations.len() as i64
     );
 }
 
