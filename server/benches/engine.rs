@@ -57,6 +57,12 @@ fn bench_fit(c: &mut Criterion) {
     group.bench_function("exact_6_sensors", |b| {
         b.iter(|| fit_all(black_box(&samples), Solver::Exact))
     });
+    // Building the samples (normalised readings, and the reference
+    // up-vectors that the Wahba start uses): outside `exact_6_sensors`, but
+    // part of every calibration.
+    group.bench_function("samples_6_sensors", |b| {
+        b.iter(|| training_samples(black_box(&session)))
+    });
     group.sample_size(10);
     group.warm_up_time(Duration::from_secs(1));
     group.measurement_time(Duration::from_secs(10));

@@ -21,7 +21,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::inclination::{Inclination, up_vector};
+use super::fastmath::{atan2_slices, sin_cos_slices};
+use super::inclination::Inclination;
 use super::rotation::{EulerAngles, nearest_rotation};
 use super::units::wrap_radians;
 
@@ -96,12 +97,23 @@ pub struct RotationFit {
     pub iterations: usize,
 }
 
-/// The training data of one sensor: normalised readings and reference angles.
+/// The training data of one sensor: normalised readings and reference angles,
+/// column by column (the passes over them are vectorised loops).
 #[derive(Clone, Debug, Default)]
 pub struct RotationSamples {
-    dirs: Vec<Vector3<f64>>,
-    /// (pitch, roll) in radians.
-    targets: Vec<(f64, f64)>,
+    /// The unit reading `â = a / |a|`.
+    dx: Vec<f64>,
+    dy: Vec<f64>,
+    dz: Vec<f64>,
+    /// The reference pitch and roll, radians.
+    pitch: Vec<f64>,
+    roll: Vec<f64>,
+    /// The reference up-vector `u = (−sin p, −sin r cos p, cos r cos p)` (the
+    /// inverse of eqs. 6–7, as `inclination::up_vector`): the Wahba start's
+    /// target, computed once here rather than in every fit.
+    ux: Vec<f64>,
+    uy: Vec<f64>,
+    uz: Vec<f64>,
 }
 
 impl RotationSamples {
@@ -112,19 +124,119 @@ impl RotationSamples {
         for (a, target) in readings {
             let n = a.norm();
             if n.is_finite() && n > 1e-9 {
-                s.dirs.push(a / n);
-                s.targets.push((target.pitch.0, target.roll.0));
+                let d = a / n;
+                s.dx.push(d.x);
+                s.dy.push(d.y);
+                s.dz.push(d.z);
+                s.pitch.push(target.pitch.0);
+                s.roll.push(target.roll.0);
             }
         }
+        let len = s.len();
+        let (mut sin_p, mut cos_p) = (vec![0.0; len], vec![0.0; len]);
+        let (mut sin_r, mut cos_r) = (vec![0.0; len], vec![0.0; len]);
+        sin_cos_slices(&s.pitch, &mut sin_p, &mut cos_p);
+        sin_cos_slices(&s.roll, &mut sin_r, &mut cos_r);
+        s.ux = sin_p.iter().map(|sp| -sp).collect();
+        s.uy = sin_r.iter().zip(&cos_p).map(|(sr, cp)| -sr * cp).collect();
+        s.uz = cos_r.iter().zip(&cos_p).map(|(cr, cp)| cr * cp).collect();
         s
     }
 
     pub fn len(&self) -> usize {
-        self.dirs.len()
+        self.dx.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.dirs.is_empty()
+        self.dx.is_empty()
+    }
+
+    /// Every `stride`-th row, as a sample of its own.
+    fn every(&self, stride: usize) -> RotationSamples {
+        let pick = |v: &Vec<f64>| v.chunks(stride).map(|c| c[0]).collect();
+        RotationSamples {
+            dx: pick(&self.dx),
+            dy: pick(&self.dy),
+            dz: pick(&self.dz),
+            pitch: pick(&self.pitch),
+            roll: pick(&self.roll),
+            ux: pick(&self.ux),
+            uy: pick(&self.uy),
+            uz: pick(&self.uz),
+        }
+    }
+}
+
+/// Rows per block of the passes over the samples: each block's per-row
+/// intermediates live in arrays on the stack (about 16 KB, within L1).
+const BLOCK: usize = 128;
+/// Partial sums per accumulator in the passes: the two lanes of an SSE2
+/// register, so the loops vectorise without reordering any single sum.
+const LANES: usize = 2;
+
+/// Two rows side by side: the lanes of an SSE2 register. Written as plain
+/// pairs of scalar operations, which the compiler packs.
+#[derive(Clone, Copy, Debug, Default)]
+struct Pair([f64; LANES]);
+
+impl Pair {
+    const ZERO: Pair = Pair([0.0; LANES]);
+
+    /// Rows `c` and `c + 1` of a block column.
+    #[inline(always)]
+    fn at(column: &[f64; BLOCK], c: usize) -> Pair {
+        Pair([column[c], column[c + 1]])
+    }
+
+    /// The two partial sums added up.
+    fn total(self) -> f64 {
+        self.0[0] + self.0[1]
+    }
+}
+
+impl std::ops::Add for Pair {
+    type Output = Pair;
+    #[inline(always)]
+    fn add(self, o: Pair) -> Pair {
+        Pair([self.0[0] + o.0[0], self.0[1] + o.0[1]])
+    }
+}
+
+impl std::ops::Sub for Pair {
+    type Output = Pair;
+    #[inline(always)]
+    fn sub(self, o: Pair) -> Pair {
+        Pair([self.0[0] - o.0[0], self.0[1] - o.0[1]])
+    }
+}
+
+impl std::ops::Mul for Pair {
+    type Output = Pair;
+    #[inline(always)]
+    fn mul(self, o: Pair) -> Pair {
+        Pair([self.0[0] * o.0[0], self.0[1] * o.0[1]])
+    }
+}
+
+impl std::ops::Mul<Pair> for f64 {
+    type Output = Pair;
+    #[inline(always)]
+    fn mul(self, o: Pair) -> Pair {
+        Pair([self * o.0[0], self * o.0[1]])
+    }
+}
+
+impl std::ops::AddAssign for Pair {
+    #[inline(always)]
+    fn add_assign(&mut self, o: Pair) {
+        *self = *self + o;
+    }
+}
+
+impl std::ops::SubAssign for Pair {
+    #[inline(always)]
+    fn sub_assign(&mut self, o: Pair) {
+        *self = *self - o;
     }
 }
 
@@ -132,14 +244,20 @@ impl RotationSamples {
 /// `B = Σ u_t â_tᵀ` (Markley's solution, with the sign fix for a proper
 /// rotation).
 pub fn wahba_rotation(samples: &RotationSamples) -> (Rotation3<f64>, WahbaDiagnostics) {
-    let mut b = Matrix3::zeros();
-    for (d, &(p, r)) in samples.dirs.iter().zip(&samples.targets) {
-        let u = up_vector(Inclination {
-            pitch: super::units::Radians(p),
-            roll: super::units::Radians(r),
-        });
-        b += u.0 * d.transpose();
+    // B = Σ u dᵀ, two rows at a time (a last odd row pairs with zeros).
+    let s = samples;
+    let pair = |v: &[f64], i: usize| Pair([v[i], v.get(i + 1).copied().unwrap_or(0.0)]);
+    let mut sums = [Pair::ZERO; 9];
+    for i in (0..s.len()).step_by(LANES) {
+        let d = [pair(&s.dx, i), pair(&s.dy, i), pair(&s.dz, i)];
+        let u = [pair(&s.ux, i), pair(&s.uy, i), pair(&s.uz, i)];
+        for (row, ui) in u.iter().enumerate() {
+            for (col, dj) in d.iter().enumerate() {
+                sums[3 * row + col] += *ui * *dj;
+            }
+        }
     }
+    let mut b = Matrix3::from_fn(|row, col| sums[3 * row + col].total());
     b /= samples.len().max(1) as f64;
     let svd = b.svd(true, true);
     let (u, v_t) = (svd.u.unwrap(), svd.v_t.unwrap());
@@ -164,45 +282,6 @@ pub fn wahba_rotation(samples: &RotationSamples) -> (Rotation3<f64>, WahbaDiagno
             conditioning,
         },
     )
-}
-
-/// The paper's residuals for one row: pitch error and wrapped roll error.
-#[inline]
-fn residuals(a: &Vector3<f64>, target: (f64, f64)) -> (f64, f64) {
-    residuals_given_h(a, (a.y * a.y + a.z * a.z).sqrt(), target)
-}
-
-/// [`residuals`] given `h = √(a_y² + a_z²)`, which the Jacobian needs too.
-///
-/// `pitch_of`/`roll_of` (eqs. 6–7) written with `atan` where the quadrant is
-/// known: `atan2(y, x) = atan(y / x)` for `x > 0`, which covers the pitch
-/// (`h ≥ 0`) and every roll within ±90°. The results agree with `atan2` to an
-/// ulp or two (the rounding of the division); libm's `atan` is about twice as
-/// fast as its correctly rounded `atan2`, and these two calls are most of the
-/// solver's time. `atan2` remains for the other cases.
-#[inline(always)]
-fn residuals_given_h(a: &Vector3<f64>, h: f64, target: (f64, f64)) -> (f64, f64) {
-    use std::f64::consts::PI;
-    let pitch = if h > 0.0 {
-        (-a.x / h).atan()
-    } else {
-        (-a.x).atan2(h)
-    };
-    let roll = if a.z > 0.0 {
-        (-a.y / a.z).atan()
-    } else {
-        (-a.y).atan2(a.z)
-    };
-    let ep = pitch - target.0;
-    let er = roll - target.1;
-    // `wrap_radians` is the identity on (−π, π] (there `round(d / 2π)` is 0),
-    // where nearly every row lies: skip its `round` call.
-    let er = if er > -PI && er <= PI {
-        er
-    } else {
-        wrap_radians(er)
-    };
-    (ep, er)
 }
 
 /// Normal equations of one Gauss–Newton step.
@@ -256,13 +335,128 @@ fn symmetric(m: [f64; 6]) -> Matrix3<f64> {
     Matrix3::new(m[0], m[1], m[2], m[1], m[3], m[4], m[2], m[4], m[5])
 }
 
-/// Rows per block of [`accumulate`].
-const BLOCK: usize = 256;
+/// One block's per-row quantities for [`accumulate`], zero past its last
+/// row (a zero row adds nothing to any sum).
+struct BlockRows {
+    /// The paper's residuals: pitch error and wrapped roll error.
+    ep: [f64; BLOCK],
+    er: [f64; BLOCK],
+    /// `t = a_x/h`, `u = a_y/h`, `w = a_z/h` with `h = √(a_y² + a_z²)`, and
+    /// the products `tu`, `tw`.
+    t: [f64; BLOCK],
+    u: [f64; BLOCK],
+    w: [f64; BLOCK],
+    tu: [f64; BLOCK],
+    tw: [f64; BLOCK],
+    /// 1, or 0 where the row has no gradient: pitch ±90° (`h ≈ 0`), where
+    /// roll is undefined (as `inclination_jacobian`), and in the padding.
+    live: [f64; BLOCK],
+    /// Scratch: the `atan2` arguments and results, pitch lanes then roll.
+    y: [f64; 2 * BLOCK],
+    x: [f64; 2 * BLOCK],
+    angle: [f64; 2 * BLOCK],
+}
 
-/// One streaming pass over every `stride`-th row: cost, `JᵀJ` and `Jᵀe` at
-/// rotation `r` for the left perturbation `R ← exp([δ]×) R` (so
-/// `∂a/∂δ = −[a]×`), per axis, and with `CURVATURE` the second-order terms
-/// `Σ e ∇²e`.
+impl BlockRows {
+    const ZERO: BlockRows = BlockRows {
+        ep: [0.0; BLOCK],
+        er: [0.0; BLOCK],
+        t: [0.0; BLOCK],
+        u: [0.0; BLOCK],
+        w: [0.0; BLOCK],
+        tu: [0.0; BLOCK],
+        tw: [0.0; BLOCK],
+        live: [0.0; BLOCK],
+        y: [0.0; 2 * BLOCK],
+        x: [1.0; 2 * BLOCK],
+        angle: [0.0; 2 * BLOCK],
+    };
+
+    /// Rows `start..start + len` (`len ≤ BLOCK`) at rotation `m` (row-major).
+    ///
+    /// `a = R â`, then eq. (7) `pitch = atan2(−a_x, h)` and eq. (6)
+    /// `roll = atan2(−a_y, a_z)` for the whole block in one call of
+    /// [`atan2_slices`] (pitch lanes first, then roll lanes), and the
+    /// residuals against the reference, roll wrapped to (−π, π].
+    fn fill(&mut self, samples: &RotationSamples, m: &[f64; 9], start: usize, len: usize) {
+        use std::f64::consts::{PI, TAU};
+        let rows = start..start + len;
+        let (dx, dy, dz) = (
+            &samples.dx[rows.clone()],
+            &samples.dy[rows.clone()],
+            &samples.dz[rows.clone()],
+        );
+        let (y_pitch, y_roll) = self.y.split_at_mut(BLOCK);
+        let (x_pitch, x_roll) = self.x.split_at_mut(BLOCK);
+        if len < BLOCK {
+            // atan2(0, 1) = 0 in the padding lanes.
+            for lanes in [&mut y_pitch[len..], &mut y_roll[len..]] {
+                lanes.fill(0.0);
+            }
+            for lanes in [&mut x_pitch[len..], &mut x_roll[len..]] {
+                lanes.fill(1.0);
+            }
+        }
+        for i in 0..len {
+            let ax = m[0] * dx[i] + m[1] * dy[i] + m[2] * dz[i];
+            let ay = m[3] * dx[i] + m[4] * dy[i] + m[5] * dz[i];
+            let az = m[6] * dx[i] + m[7] * dy[i] + m[8] * dz[i];
+            let h2 = ay * ay + az * az;
+            let h = h2.sqrt();
+            y_pitch[i] = -ax;
+            x_pitch[i] = h;
+            y_roll[i] = -ay;
+            x_roll[i] = az;
+            let live = h2 >= 1e-24;
+            let inv_h = if live { 1.0 / h } else { 0.0 };
+            let (t, u, w) = (ax * inv_h, ay * inv_h, az * inv_h);
+            (self.t[i], self.u[i], self.w[i]) = (t, u, w);
+            (self.tu[i], self.tw[i]) = (t * u, t * w);
+            self.live[i] = if live { 1.0 } else { 0.0 };
+        }
+        atan2_slices(&self.y, &self.x, &mut self.angle);
+        let (pitch, roll) = self.angle.split_at(BLOCK);
+        let (target_pitch, target_roll) = (&samples.pitch[rows.clone()], &samples.roll[rows]);
+        // `wrap_radians` is one step of ±2π for |d| < 3π, which holds for
+        // any roll target within ±2π (roll itself is within ±π).
+        let mut far = false;
+        for i in 0..len {
+            self.ep[i] = pitch[i] - target_pitch[i];
+            let d = roll[i] - target_roll[i];
+            self.er[i] = if d > PI {
+                d - TAU
+            } else if d <= -PI {
+                d + TAU
+            } else {
+                d
+            };
+            far |= d.abs() >= 3.0 * PI;
+        }
+        if far {
+            for i in 0..len {
+                self.er[i] = wrap_radians(roll[i] - target_roll[i]);
+            }
+        }
+        if len < BLOCK {
+            for column in [
+                &mut self.ep,
+                &mut self.er,
+                &mut self.t,
+                &mut self.u,
+                &mut self.w,
+                &mut self.tu,
+                &mut self.tw,
+                &mut self.live,
+            ] {
+                column[len..].fill(0.0);
+            }
+        }
+    }
+}
+
+/// One streaming pass over the rows: cost, `JᵀJ` and `Jᵀe` at rotation `r`
+/// for the left perturbation `R ← exp([δ]×) R` (so `∂a/∂δ = −[a]×`), per
+/// axis, and with `CURVATURE` the second-order terms `Σ e ∇²e`.
 ///
 /// Per row, with `a = R d`, `h = √(a_y² + a_z²)`, `u = a_y/h`, `w = a_z/h`,
 /// `t = a_x/h`, the Jacobian rows `∇f(a)ᵀ(−[a]×) = (a × ∇f(a))ᵀ` simplify to
@@ -273,107 +467,114 @@ const BLOCK: usize = 256;
 /// `∇²pitch = [[0, −u/2, −w/2], [·, tu², tuw], [·, ·, tw²]]`,
 /// `∇²roll = [[0, tw/2, −tu/2], [·, −uwk, (u² − w²)k/2], [·, ·, uwk]]`
 /// (checked against finite differences in the tests). The symmetric matrices
-/// are accumulated as their unique entries in scalars: nalgebra temporaries
-/// in the loop cost more than the arithmetic.
-fn accumulate<const CURVATURE: bool>(
-    samples: &RotationSamples,
-    r: &Matrix3<f64>,
-    stride: usize,
-) -> Pass {
-    let (m00, m01, m02) = (r[(0, 0)], r[(0, 1)], r[(0, 2)]);
-    let (m10, m11, m12) = (r[(1, 0)], r[(1, 1)], r[(1, 2)]);
-    let (m20, m21, m22) = (r[(2, 0)], r[(2, 1)], r[(2, 2)]);
-    let rotate = |d: &Vector3<f64>| {
-        Vector3::new(
-            m00 * d.x + m01 * d.y + m02 * d.z,
-            m10 * d.x + m11 * d.y + m12 * d.z,
-            m20 * d.x + m21 * d.y + m22 * d.z,
-        )
-    };
+/// are accumulated as their unique entries.
+///
+/// Block by block ([`BlockRows::fill`]), then vectorised sweeps over the
+/// block's columns, two rows at a time (a [`Pair`] of partial sums per
+/// entry) and at most eight sums per sweep, so they stay in registers.
+fn accumulate<const CURVATURE: bool>(samples: &RotationSamples, r: &Matrix3<f64>) -> Pass {
+    let m = [
+        r[(0, 0)],
+        r[(0, 1)],
+        r[(0, 2)],
+        r[(1, 0)],
+        r[(1, 1)],
+        r[(1, 2)],
+        r[(2, 0)],
+        r[(2, 1)],
+        r[(2, 2)],
+    ];
+    let [mut cost, mut pitch_sse, mut roll_sse] = [Pair::ZERO; 3];
     // Pitch: J has no x part, so only the (1, 2) block of JᵀJ is non-zero.
-    let (mut ph11, mut ph12, mut ph22, mut pg1, mut pg2) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    let (mut ps01, mut ps02, mut ps11, mut ps12, mut ps22) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    let (mut rh00, mut rh01, mut rh02, mut rh11, mut rh12, mut rh22) =
-        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-    let (mut rg0, mut rg1, mut rg2) = (0.0, 0.0, 0.0);
-    let (mut rs01, mut rs02, mut rs11, mut rs12, mut rs22) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    let (mut cost, mut pitch_sse, mut roll_sse) = (0.0, 0.0, 0.0);
-    // Blocks of rows in two sweeps: first the residuals (the libm calls, with
-    // little else live across them), then the arithmetic, which keeps the
-    // accumulators in registers instead of spilling them around every call.
-    let mut residuals = [(0.0, 0.0); BLOCK];
-    let rows = (0..samples.len()).step_by(stride);
-    let mut rows = rows.peekable();
-    while let Some(&first) = rows.peek() {
-        let mut filled = 0;
-        for (slot, i) in residuals.iter_mut().zip(rows.by_ref()) {
-            let a = rotate(&samples.dirs[i]);
-            let (ep, er) =
-                residuals_given_h(&a, (a.y * a.y + a.z * a.z).sqrt(), samples.targets[i]);
-            *slot = (ep, er);
-            filled += 1;
-        }
-        for (&(ep, er), i) in residuals[..filled].iter().zip((first..).step_by(stride)) {
+    let [mut ph11, mut ph12, mut ph22, mut pg1, mut pg2] = [Pair::ZERO; 5];
+    let [mut rh00, mut rh01, mut rh02, mut rh11, mut rh12, mut rh22] = [Pair::ZERO; 6];
+    let [mut rg0, mut rg1, mut rg2] = [Pair::ZERO; 3];
+    let [mut ps01, mut ps02, mut ps11, mut ps12, mut ps22] = [Pair::ZERO; 5];
+    let [mut rs01, mut rs02, mut rs11, mut rs12, mut rs22] = [Pair::ZERO; 5];
+    let mut b = BlockRows::ZERO;
+    for start in (0..samples.len()).step_by(BLOCK) {
+        b.fill(samples, &m, start, BLOCK.min(samples.len() - start));
+        // Sweeps of at most eight sums each, so the sums stay in registers
+        // (SSE2 has sixteen).
+        for c in (0..BLOCK).step_by(LANES) {
+            let (ep, er) = (Pair::at(&b.ep, c), Pair::at(&b.er, c));
+            let (u, w) = (Pair::at(&b.u, c), Pair::at(&b.w, c));
             let (ep2, er2) = (ep * ep, er * er);
             cost += ep2 + er2;
             pitch_sse += ep2;
             roll_sse += er2;
-            let a = rotate(&samples.dirs[i]);
-            let h2 = a.y * a.y + a.z * a.z;
-            // At pitch ±90° roll is undefined: no gradient (as `inclination_jacobian`).
-            if h2 < 1e-24 {
-                continue;
-            }
-            let inv_h = 1.0 / h2.sqrt();
-            let (u, w, t) = (a.y * inv_h, a.z * inv_h, a.x * inv_h);
-            let (tu, tw, uw) = (t * u, t * w, u * w);
             ph11 += w * w;
-            ph12 -= uw;
+            ph12 -= u * w;
             ph22 += u * u;
             pg1 -= w * ep;
             pg2 += u * ep;
-            rh00 += 1.0;
+        }
+        for c in (0..BLOCK).step_by(LANES) {
+            let (er, live) = (Pair::at(&b.er, c), Pair::at(&b.live, c));
+            let (tu, tw) = (Pair::at(&b.tu, c), Pair::at(&b.tw, c));
+            rh00 += live;
             rh01 -= tu;
             rh02 -= tw;
+            rg0 += live * er;
+            rg1 -= tu * er;
+            rg2 -= tw * er;
+        }
+        if !CURVATURE {
+            for c in (0..BLOCK).step_by(LANES) {
+                let (tu, tw) = (Pair::at(&b.tu, c), Pair::at(&b.tw, c));
+                rh11 += tu * tu;
+                rh12 += tu * tw;
+                rh22 += tw * tw;
+            }
+            continue;
+        }
+        for c in (0..BLOCK).step_by(LANES) {
+            let ep = Pair::at(&b.ep, c);
+            let (u, w) = (Pair::at(&b.u, c), Pair::at(&b.w, c));
+            let (tu, tw) = (Pair::at(&b.tu, c), Pair::at(&b.tw, c));
             rh11 += tu * tu;
             rh12 += tu * tw;
             rh22 += tw * tw;
-            rg0 += er;
-            rg1 -= tu * er;
-            rg2 -= tw * er;
-            if CURVATURE {
-                let (hp, hr) = (0.5 * ep, 0.5 * er);
-                ps01 -= hp * u;
-                ps02 -= hp * w;
-                ps11 += ep * tu * u;
-                ps12 += ep * tu * w;
-                ps22 += ep * tw * w;
-                let erk = er * (1.0 + 2.0 * t * t);
-                rs01 += hr * tw;
-                rs02 -= hr * tu;
-                rs11 -= erk * uw;
-                rs12 += 0.5 * erk * (u * u - w * w);
-                rs22 += erk * uw;
-            }
+            let hp = 0.5 * ep;
+            ps01 -= hp * u;
+            ps02 -= hp * w;
+            ps11 += ep * tu * u;
+            ps12 += ep * tu * w;
+            ps22 += ep * tw * w;
+        }
+        for c in (0..BLOCK).step_by(LANES) {
+            let (er, t) = (Pair::at(&b.er, c), Pair::at(&b.t, c));
+            let (u, w) = (Pair::at(&b.u, c), Pair::at(&b.w, c));
+            let (tu, tw) = (Pair::at(&b.tu, c), Pair::at(&b.tw, c));
+            let hr = 0.5 * er;
+            let erk = er * (Pair([1.0; LANES]) + 2.0 * (t * t));
+            let uw = u * w;
+            rs01 += hr * tw;
+            rs02 -= hr * tu;
+            rs11 -= erk * uw;
+            rs12 += 0.5 * erk * (u * u - w * w);
+            rs22 += erk * uw;
         }
     }
+    let sym = |m: [Pair; 6]| symmetric(m.map(Pair::total));
+    let zero = Pair::ZERO;
     let pitch = AxisSums {
-        h: symmetric([0.0, 0.0, 0.0, ph11, ph12, ph22]),
-        g: Vector3::new(0.0, pg1, pg2),
-        curvature: symmetric([0.0, ps01, ps02, ps11, ps12, ps22]),
-        sse: pitch_sse,
+        h: sym([zero, zero, zero, ph11, ph12, ph22]),
+        g: Vector3::new(0.0, pg1.total(), pg2.total()),
+        curvature: sym([zero, ps01, ps02, ps11, ps12, ps22]),
+        sse: pitch_sse.total(),
     };
     let roll = AxisSums {
-        h: symmetric([rh00, rh01, rh02, rh11, rh12, rh22]),
-        g: Vector3::new(rg0, rg1, rg2),
-        curvature: symmetric([0.0, rs01, rs02, rs11, rs12, rs22]),
-        sse: roll_sse,
+        h: sym([rh00, rh01, rh02, rh11, rh12, rh22]),
+        g: Vector3::new(rg0.total(), rg1.total(), rg2.total()),
+        curvature: sym([zero, rs01, rs02, rs11, rs12, rs22]),
+        sse: roll_sse.total(),
     };
     Pass {
         normal: Normal {
             h: pitch.h + roll.h,
             g: pitch.g + roll.g,
-            cost,
+            cost: cost.total(),
         },
         pitch,
         roll,
@@ -382,20 +583,13 @@ fn accumulate<const CURVATURE: bool>(
 
 /// One streaming pass over all rows: cost, `JᵀJ` and `Jᵀe` at rotation `r`.
 fn normal_equations_rotvec(samples: &RotationSamples, r: &Matrix3<f64>) -> Normal {
-    accumulate::<false>(samples, r, 1).normal
+    accumulate::<false>(samples, r).normal
 }
 
 /// The cost and its pitch and roll parts at `r`, without derivatives.
 fn residual_sums(samples: &RotationSamples, r: &Matrix3<f64>) -> (f64, f64, f64) {
-    let (mut cost, mut sp, mut sr) = (0.0, 0.0, 0.0);
-    for (d, &t) in samples.dirs.iter().zip(&samples.targets) {
-        let (ep, er) = residuals(&(r * d), t);
-        let (ep2, er2) = (ep * ep, er * er);
-        cost += ep2 + er2;
-        sp += ep2;
-        sr += er2;
-    }
-    (cost, sp, sr)
+    let p = accumulate::<false>(samples, r);
+    (p.normal.cost, p.pitch.sse, p.roll.sse)
 }
 
 #[cfg(test)]
@@ -411,12 +605,16 @@ struct LmSettings {
     step_tolerance: f64,
     /// Stop when the relative cost decrease is smaller than this.
     cost_tolerance: f64,
+    /// Take a Newton step shorter than this (radians) without evaluating
+    /// it, and stop (see [`FINAL_STEP_MAX`]).
+    final_step_max: f64,
 }
 
 const EXACT_LM: LmSettings = LmSettings {
     max_iterations: 100,
     step_tolerance: 1e-12,
     cost_tolerance: 1e-15,
+    final_step_max: FINAL_STEP_MAX,
 };
 
 /// MATLAB's `lsqcurvefit` defaults (StepTolerance and FunctionTolerance 1e-6,
@@ -425,6 +623,7 @@ const PAPER_LM: LmSettings = LmSettings {
     max_iterations: 400,
     step_tolerance: 1e-6,
     cost_tolerance: 1e-6,
+    final_step_max: 0.0,
 };
 
 /// With at least this many rows, the exact solver first converges on every
@@ -434,9 +633,16 @@ const PAPER_LM: LmSettings = LmSettings {
 /// full-data optimum. It saves a full pass (of three): on the simulator's
 /// sessions the subsample's optimum is ~4× closer to the full one than the
 /// Wahba start, close enough that one Newton step on all rows lands within
-/// [`FINAL_STEP_MAX`].
+/// [`FINAL_STEP_MAX`]. The warm start itself stops at a Newton step under
+/// [`WARM_FINAL_STEP_MAX`].
 const SUBSAMPLE_MIN_ROWS: usize = 8192;
 const SUBSAMPLE_STRIDE: usize = 8;
+
+/// The warm start's `final_step_max`: its optimum is ~1e-3 rad from the
+/// full-data one anyway, so converging it past a 1e-5 rad Newton step (one
+/// more subsample pass) moved the full stage's start by ~1e-11 rad and
+/// changed nothing after it.
+const WARM_FINAL_STEP_MAX: f64 = 1e-5;
 
 /// A Newton step shorter than this (radians) is taken without evaluating the
 /// cost at its end: the quadratic model is then exact far below rounding
@@ -490,23 +696,19 @@ struct Refined {
 }
 
 /// LM over a small rotation about the current estimate (no bounds needed,
-/// no gimbal lock) on every `stride`-th row, with exact Newton steps.
+/// no gimbal lock), with exact Newton steps.
 ///
 /// Every rotation is re-orthonormalised before it is evaluated, so the
 /// returned cost is the cost at the returned rotation. The loop stops
-/// - after a Newton step shorter than [`FINAL_STEP_MAX`], taken unevaluated;
+/// - after a Newton step shorter than `final_step_max` ([`FINAL_STEP_MAX`]
+///   for the full data), taken unevaluated;
 /// - before a step whose predicted decrease is below `cost_tolerance` of
 ///   the cost or shorter than `step_tolerance`: the cost sum cannot resolve
 ///   it (evaluating such steps only produced rejections on rounding noise);
 /// - after an evaluated step that decreased the cost by less than that.
-fn lm_rotvec(
-    samples: &RotationSamples,
-    stride: usize,
-    start: &Matrix3<f64>,
-    lm: LmSettings,
-) -> Refined {
+fn lm_rotvec(samples: &RotationSamples, start: &Matrix3<f64>, lm: LmSettings) -> Refined {
     let mut r = nearest_rotation(start).into_inner();
-    let mut p = accumulate::<true>(samples, &r, stride);
+    let mut p = accumulate::<true>(samples, &r);
     let mut mu = 1e-6;
     let mut iterations = 0;
     let done = |r: Matrix3<f64>, p: &Pass, iterations| Refined {
@@ -525,7 +727,7 @@ fn lm_rotvec(
             break;
         }
         let candidate = nearest_rotation(&(Rotation3::new(delta).matrix() * r)).into_inner();
-        if newton && step < FINAL_STEP_MAX {
+        if newton && step < lm.final_step_max {
             let (pitch_sse, roll_sse) = (p.pitch.sse_after(&delta), p.roll.sse_after(&delta));
             if pitch_sse >= 0.0 && roll_sse >= 0.0 {
                 return Refined {
@@ -538,7 +740,7 @@ fn lm_rotvec(
             }
         }
         iterations += 1;
-        let next = accumulate::<true>(samples, &candidate, stride);
+        let next = accumulate::<true>(samples, &candidate);
         if next.normal.cost <= p.normal.cost {
             let decrease = p.normal.cost - next.normal.cost;
             r = candidate;
@@ -573,11 +775,15 @@ fn refine_rotation_with(
     let mut r = start;
     let mut iterations = 0;
     if samples.len() >= subsample_min_rows {
-        let warm = lm_rotvec(samples, SUBSAMPLE_STRIDE, &r, lm);
+        let warm_lm = LmSettings {
+            final_step_max: WARM_FINAL_STEP_MAX,
+            ..lm
+        };
+        let warm = lm_rotvec(&samples.every(SUBSAMPLE_STRIDE), &r, warm_lm);
         r = warm.rotation;
         iterations += warm.iterations;
     }
-    let mut full = lm_rotvec(samples, 1, &r, lm);
+    let mut full = lm_rotvec(samples, &r, lm);
     full.iterations += iterations;
     full
 }
@@ -730,6 +936,7 @@ pub fn fit_rotation_until(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::inclination::up_vector;
     use crate::engine::rotation::geodesic_angle;
     use crate::engine::units::{Degrees, Radians};
     use proptest::prelude::*;
@@ -824,6 +1031,84 @@ mod tests {
                 exact.cost,
                 paper.cost
             );
+        }
+    }
+
+    /// The blocked, vectorised pass against a plain per-row evaluation with
+    /// the standard library's `atan2` and the formulas of [`accumulate`]'s
+    /// documentation: a length that is no multiple of the block, a row at
+    /// pitch ±90° exactly (no gradient), and roll targets beyond ±3π (the
+    /// general wrap).
+    #[test]
+    fn accumulate_matches_a_plain_evaluation() {
+        let truth = random_rotation(21);
+        let mut postures = protocol_postures();
+        postures.truncate(1001);
+        let mut s = samples_for(&truth, &postures, 3.0, 21);
+        for (i, roll) in s.roll.iter_mut().enumerate().step_by(97) {
+            *roll += if i % 2 == 0 { 4.0 } else { -4.0 } * std::f64::consts::TAU;
+        }
+        let r = *(truth * Rotation3::new(Vector3::new(0.01, -0.02, 0.015))).matrix();
+        // A reading that `r` takes exactly onto the trunk's −x axis.
+        let d = r.transpose() * Vector3::new(-1.0, 0.0, 0.0);
+        (s.dx[500], s.dy[500], s.dz[500]) = (d.x, d.y, d.z);
+        let pass = accumulate::<true>(&s, &r);
+
+        let (mut cost, mut g) = (0.0, Vector3::zeros());
+        let (mut h, mut curvature) = (Matrix3::zeros(), Matrix3::zeros());
+        for i in 0..s.len() {
+            let a = r * Vector3::new(s.dx[i], s.dy[i], s.dz[i]);
+            let h2 = a.y * a.y + a.z * a.z;
+            let ep = (-a.x).atan2(h2.sqrt()) - s.pitch[i];
+            let er = wrap_radians((-a.y).atan2(a.z) - s.roll[i]);
+            cost += ep * ep + er * er;
+            if h2 < 1e-24 {
+                continue;
+            }
+            let (u, w, t) = (a.y / h2.sqrt(), a.z / h2.sqrt(), a.x / h2.sqrt());
+            let jp = Vector3::new(0.0, -w, u);
+            let jr = Vector3::new(1.0, -t * u, -t * w);
+            h += jp * jp.transpose() + jr * jr.transpose();
+            g += jp * ep + jr * er;
+            let k = 1.0 + 2.0 * t * t;
+            let hp = Matrix3::new(
+                0.0,
+                -u / 2.0,
+                -w / 2.0,
+                -u / 2.0,
+                t * u * u,
+                t * u * w,
+                -w / 2.0,
+                t * u * w,
+                t * w * w,
+            );
+            let hr = Matrix3::new(
+                0.0,
+                t * w / 2.0,
+                -t * u / 2.0,
+                t * w / 2.0,
+                -u * w * k,
+                (u * u - w * w) * k / 2.0,
+                -t * u / 2.0,
+                (u * u - w * w) * k / 2.0,
+                u * w * k,
+            );
+            curvature += hp * ep + hr * er;
+        }
+        let close = |a: f64, b: f64, scale: f64| (a - b).abs() <= 1e-12 * scale;
+        assert!(
+            close(pass.normal.cost, cost, cost),
+            "{} {cost}",
+            pass.normal.cost
+        );
+        let n = s.len() as f64;
+        for i in 0..3 {
+            assert!(close(pass.normal.g[i], g[i], n), "g {i}");
+            for j in 0..3 {
+                assert!(close(pass.normal.h[(i, j)], h[(i, j)], n), "h {i} {j}");
+                let c = pass.pitch.curvature[(i, j)] + pass.roll.curvature[(i, j)];
+                assert!(close(c, curvature[(i, j)], n), "curvature {i} {j}");
+            }
         }
     }
 

@@ -35,12 +35,13 @@
 //!   gains: when nothing generalises, the penalty goes to infinity.
 
 use std::collections::{BTreeMap, HashMap};
+use std::ops::Deref;
 use std::sync::{Arc, Mutex};
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::inclination::{pitch_of, roll_of};
+use super::fastmath::{BATCH, atan2_batch};
 use super::units::{TrunkAngles, wrap_degrees};
 
 /// Most sensors a calibration may have (the sensor mask is a `u16`).
@@ -147,7 +148,24 @@ impl SensorMask {
         self.0 == 0
     }
     pub fn indices(self) -> impl Iterator<Item = usize> {
-        (0..MAX_SENSORS).filter(move |&k| self.contains(k))
+        MaskIndices(self.0)
+    }
+}
+
+/// The set bits of a mask, lowest first.
+struct MaskIndices(u16);
+
+impl Iterator for MaskIndices {
+    type Item = usize;
+
+    #[inline]
+    fn next(&mut self) -> Option<usize> {
+        if self.0 == 0 {
+            return None;
+        }
+        let k = self.0.trailing_zeros() as usize;
+        self.0 &= self.0 - 1;
+        Some(k)
     }
 }
 
@@ -308,13 +326,19 @@ impl StreamState {
     ) -> [f64; 2] {
         let mut sum = [0.0; 2];
         let mut count = 0usize;
+        // The smoother's step for the last `dt` seen: the sensors of a frame
+        // nearly always share it, so it costs two divisions per frame.
+        let mut step = (f64::NAN, 0.0, 0.0);
         for k in mask.indices() {
             let a = angles[k];
             let dt = t - self.last_t[k];
             if self.seen[k] && dt > 0.0 && dt <= MAX_GAP_S {
-                let alpha = dt / (RATE_TAU_S + dt);
+                if dt != step.0 {
+                    step = (dt, dt / (RATE_TAU_S + dt), 1.0 / dt);
+                }
+                let (_, alpha, inv_dt) = step;
                 for (c, &ac) in a.iter().enumerate() {
-                    let inst = wrap_degrees(ac - self.prev[k][c]) / dt;
+                    let inst = wrap_degrees(ac - self.prev[k][c]) * inv_dt;
                     self.rate[k][c] += alpha * (inst - self.rate[k][c]);
                 }
                 self.has_history[k] = true;
@@ -1140,19 +1164,56 @@ pub fn sensor_angles(
     usable: UsableRange,
     readings: &[Vector3<f64>],
 ) -> (SensorMask, [[f64; 2]; MAX_SENSORS]) {
-    let mut mask = 0u16;
     let mut angles = [[0.0; 2]; MAX_SENSORS];
+    let mask = sensor_angles_into(rotations, usable, readings, &mut angles);
+    (mask, angles)
+}
+
+/// [`sensor_angles`] into `angles`, which must be all zeros on entry (the
+/// entries of unusable sensors stay so).
+///
+/// Eq. (5) `a = R · a_raw` per sensor, then eq. (7)
+/// `pitch = atan2(−a_x, √(a_y² + a_z²))` and eq. (6) `roll = atan2(−a_y, a_z)`
+/// of up to eight sensors at a time in one [`atan2_batch`] (lanes `2k` and
+/// `2k + 1`), which evaluates them together in vectorised stages; the angles
+/// are those of `inclination::{pitch_of, roll_of}`.
+fn sensor_angles_into(
+    rotations: &[Matrix3<f64>],
+    usable: UsableRange,
+    readings: &[Vector3<f64>],
+    angles: &mut [[f64; 2]; MAX_SENSORS],
+) -> SensorMask {
+    const PER_BATCH: usize = BATCH / 2;
     let (lo, hi) = (usable.min_g * usable.min_g, usable.max_g * usable.max_g);
-    for (k, (r, a)) in rotations.iter().zip(readings).enumerate() {
-        let norm2 = a.norm_squared();
-        // NaN fails both comparisons.
-        if norm2 >= lo && norm2 <= hi {
-            let v = r * a;
-            angles[k] = [pitch_of(&v).to_degrees(), roll_of(&v).to_degrees()];
-            mask |= 1 << k;
+    let mut mask = 0u16;
+    for (batch, ((rotations, readings), angles)) in rotations
+        .chunks(PER_BATCH)
+        .zip(readings.chunks(PER_BATCH))
+        .zip(angles.chunks_mut(PER_BATCH))
+        .enumerate()
+    {
+        // atan2(0, 1) = 0 in the lanes of unusable sensors.
+        let (mut y, mut x) = ([0.0; BATCH], [1.0; BATCH]);
+        let mut usable_here = 0u16;
+        for (k, (r, a)) in rotations.iter().zip(readings).enumerate() {
+            let norm2 = a.norm_squared();
+            // NaN fails both comparisons.
+            if norm2 >= lo && norm2 <= hi {
+                usable_here |= 1 << k;
+                let v = r * a;
+                let lanes = 2 * k..2 * k + 2;
+                y[lanes.clone()].copy_from_slice(&[-v.x, -v.y]);
+                x[lanes].copy_from_slice(&[(v.y * v.y + v.z * v.z).sqrt(), v.z]);
+            }
         }
+        let mut rad = [0.0; BATCH];
+        atan2_batch(&y, &x, &mut rad);
+        for k in SensorMask(usable_here).indices() {
+            angles[k] = [rad[2 * k].to_degrees(), rad[2 * k + 1].to_degrees()];
+        }
+        mask |= usable_here << (batch * PER_BATCH);
     }
-    (SensorMask(mask), angles)
+    SensorMask(mask)
 }
 
 /// The fused estimate of one frame.
@@ -1168,6 +1229,13 @@ pub struct FusedFrame {
 }
 
 impl FusedFrame {
+    /// No sensor, no estimate.
+    const NONE: FusedFrame = FusedFrame {
+        used: SensorMask(0),
+        estimates: [None; 3],
+        sensor_angles: [[0.0; 2]; MAX_SENSORS],
+    };
+
     pub fn estimate(&self, kind: FusionKind) -> Option<TrunkAngles> {
         self.estimates[kind.index()]
     }
@@ -1181,9 +1249,29 @@ pub struct Fuser {
     rotations: Vec<Matrix3<f64>>,
     usable: UsableRange,
     default: FusionKind,
-    table: Vec<Option<Arc<SubsetParams>>>,
+    /// Every subset's parameters by mask (up to [`SUBSET_TABLE_MAX_SENSORS`];
+    /// index 0, no sensor, is `None`).
+    table: Vec<Option<SubsetParams>>,
     lazy: Mutex<HashMap<u16, Arc<SubsetParams>>>,
     fusions: FusionSet,
+}
+
+/// One subset's parameters: borrowed from the table, or shared out of the
+/// lazily filled cache.
+enum ParamsRef<'a> {
+    Table(&'a SubsetParams),
+    Cached(Arc<SubsetParams>),
+}
+
+impl Deref for ParamsRef<'_> {
+    type Target = SubsetParams;
+
+    fn deref(&self) -> &SubsetParams {
+        match self {
+            ParamsRef::Table(p) => p,
+            ParamsRef::Cached(p) => p,
+        }
+    }
 }
 
 impl Fuser {
@@ -1206,7 +1294,7 @@ impl Fuser {
         if n <= SUBSET_TABLE_MAX_SENSORS {
             table.push(None);
             for m in 1..(1u32 << n) {
-                table.push(Some(Arc::new(fusions.subset_params(SensorMask(m as u16))?)));
+                table.push(Some(fusions.subset_params(SensorMask(m as u16))?));
             }
         } else {
             table.push(None);
@@ -1247,17 +1335,17 @@ impl Fuser {
         kind != FusionKind::Gain || self.fusions.gain.is_some()
     }
 
-    fn params(&self, mask: SensorMask) -> Option<Arc<SubsetParams>> {
+    fn params(&self, mask: SensorMask) -> Option<ParamsRef<'_>> {
         if let Some(Some(p)) = self.table.get(mask.0 as usize) {
-            return Some(p.clone());
+            return Some(ParamsRef::Table(p));
         }
         let mut lazy = self.lazy.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(p) = lazy.get(&mask.0) {
-            return Some(p.clone());
+            return Some(ParamsRef::Cached(p.clone()));
         }
         let p = Arc::new(self.fusions.subset_params(mask).ok()?);
         lazy.insert(mask.0, p.clone());
-        Some(p)
+        Some(ParamsRef::Cached(p))
     }
 
     /// Each usable sensor's rotated pitch and roll (see [`sensor_angles`]).
@@ -1272,56 +1360,57 @@ impl Fuser {
     /// fresh [`StreamState`] per stream. A frame whose reading count differs
     /// from the calibration's sensor count gets no estimate.
     pub fn fuse(&self, t: f64, readings: &[Vector3<f64>], state: &mut StreamState) -> FusedFrame {
-        let none = FusedFrame {
-            used: SensorMask(0),
-            estimates: [None; 3],
-            sensor_angles: [[0.0; 2]; MAX_SENSORS],
-        };
+        // Built in place (the frame is a few hundred bytes) and filled in.
+        let mut out = FusedFrame::NONE;
         if readings.len() != self.n {
-            return none;
+            return out;
         }
-        let (mask, angles) = self.sensor_angles(readings);
-        let rate = state.update(t, mask, &angles);
+        let mask = sensor_angles_into(
+            &self.rotations,
+            self.usable,
+            readings,
+            &mut out.sensor_angles,
+        );
+        let angles = &out.sensor_angles;
+        let rate = state.update(t, mask, angles);
         if mask.is_empty() {
-            return none;
+            return out;
         }
         let Some(p) = self.params(mask) else {
-            return none;
+            return FusedFrame::NONE;
         };
-        let mut est = [[0.0f64; 2]; 3];
-        for axis in 0..2 {
-            let other = 1 - axis;
-            let (mut w, mut tw) = (0.0, 0.0);
-            for (k, a) in angles.iter().take(self.n).enumerate() {
-                let a = a[axis];
-                w += p.weighted[axis][k] * a;
-                tw += p.townsend[axis][k] * a;
+        // Eqs. (8)–(9) and the gain model, pitch and roll side by side (the
+        // two lanes of a register); each sum in sensor order.
+        let angles = &angles[..self.n];
+        let (mut weighted, mut townsend) = ([0.0f64; 2], [0.0f64; 2]);
+        for (k, a) in angles.iter().enumerate() {
+            for c in 0..2 {
+                weighted[c] += p.weighted[c][k] * a[c];
+                townsend[c] += p.townsend[c][k] * a[c];
             }
-            est[0][axis] = w;
-            est[1][axis] = tw;
-            if let Some(g) = &p.gain {
-                let g = &g[axis];
-                let mut v = g.intercept + g.rate * rate[axis];
-                for (k, a) in angles.iter().take(self.n).enumerate() {
-                    v += g.sensor[k] * a[axis] + g.cross[k] * a[other];
+        }
+        let mut gain = [0.0f64; 2];
+        if let Some(g) = &p.gain {
+            gain = [0, 1].map(|c| g[c].intercept + g[c].rate * rate[c]);
+            for (k, a) in angles.iter().enumerate() {
+                for c in 0..2 {
+                    gain[c] += g[c].sensor[k] * a[c] + g[c].cross[k] * a[1 - c];
                 }
-                est[2][axis] = v;
             }
         }
+        let est = [weighted, townsend, gain];
         let angle = |e: [f64; 2]| Some(TrunkAngles::new(e[0], e[1]));
-        FusedFrame {
-            used: mask,
-            estimates: [
-                angle(est[0]),
-                angle(est[1]),
-                if p.gain.is_some() {
-                    angle(est[2])
-                } else {
-                    None
-                },
-            ],
-            sensor_angles: angles,
-        }
+        out.used = mask;
+        out.estimates = [
+            angle(est[0]),
+            angle(est[1]),
+            if p.gain.is_some() {
+                angle(est[2])
+            } else {
+                None
+            },
+        ];
+        out
     }
 }
 
@@ -1574,6 +1663,59 @@ mod tests {
                 for k in 0..4 {
                     if m & (1 << k) == 0 {
                         assert_eq!(p.weighted[axis][k], 0.0);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The batched eqs. (5)–(7) of run-time fusion against the standard
+    /// library's `atan2` (within 1e-12°, far inside the 1e-9° the fused
+    /// output may move) and bit for bit against `inclination`'s scalar
+    /// functions, over random rotations, dropouts and the `a_y = a_z = 0`
+    /// corner where roll falls back to `std`.
+    #[test]
+    fn sensor_angles_match_std_inclination() {
+        use crate::engine::inclination::{pitch_of, roll_of};
+        use crate::engine::rotation::EulerAngles;
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let tau = std::f64::consts::TAU;
+        for n in [1, 6, 7, 12, MAX_SENSORS] {
+            for _ in 0..2000 {
+                let (rotations, readings): (Vec<Matrix3<f64>>, Vec<Vector3<f64>>) = (0..n)
+                    .map(|_| {
+                        let e = [0; 3].map(|_| rng.random_range(0.0..tau));
+                        let r = EulerAngles::new(e[0], e[1], e[2]).matrix();
+                        match rng.random_range(0..10) {
+                            0 => (r, Vector3::new(f64::NAN, 0.0, 1.0)),
+                            1 => (r, Vector3::new(0.0, 0.0, 2.0)),
+                            // Along the trunk's x axis: a_y = a_z = 0 exactly.
+                            2 => (Matrix3::identity(), Vector3::new(-1.0, -0.0, 0.0)),
+                            _ => {
+                                let a = [0; 3].map(|_| rng.random_range(-1.0..1.0));
+                                (r, Vector3::from(a).normalize())
+                            }
+                        }
+                    })
+                    .unzip();
+                let (mask, angles) = sensor_angles(&rotations, UsableRange::default(), &readings);
+                for (k, (r, a)) in rotations.iter().zip(&readings).enumerate() {
+                    let norm2 = a.norm_squared();
+                    assert_eq!(mask.contains(k), (0.25..=2.25).contains(&norm2));
+                    if !mask.contains(k) {
+                        assert_eq!(angles[k], [0.0; 2]);
+                        continue;
+                    }
+                    let v = r * a;
+                    let fast = [pitch_of(&v).to_degrees(), roll_of(&v).to_degrees()];
+                    assert_eq!(angles[k].map(f64::to_bits), fast.map(f64::to_bits));
+                    let h = (v.y * v.y + v.z * v.z).sqrt();
+                    let exact = [(-v.x).atan2(h).to_degrees(), (-v.y).atan2(v.z).to_degrees()];
+                    for c in 0..2 {
+                        assert!(
+                            (angles[k][c] - exact[c]).abs() < 1e-12,
+                            "{angles:?} {exact:?}"
+                        );
                     }
                 }
             }

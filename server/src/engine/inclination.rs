@@ -3,6 +3,7 @@
 
 use nalgebra::{Matrix2x3, Vector3};
 
+use super::fastmath;
 use super::units::{Degrees, Radians, TrunkAngles, TrunkVector};
 
 /// Pitch and roll in radians: the working form inside the solvers.
@@ -29,15 +30,16 @@ impl Inclination {
 }
 
 /// Eq. (7): `pitch = atan2(−a_x, √(a_y² + a_z²))`, positive in flexion.
+/// ([`fastmath::atan2`]: within 2 ulp of `f64::atan2`, same special values.)
 #[inline]
 pub fn pitch_of(a: &Vector3<f64>) -> f64 {
-    (-a.x).atan2((a.y * a.y + a.z * a.z).sqrt())
+    fastmath::atan2(-a.x, (a.y * a.y + a.z * a.z).sqrt())
 }
 
 /// Eq. (6): `roll = atan2(−a_y, a_z)`, positive in left lateral bending.
 #[inline]
 pub fn roll_of(a: &Vector3<f64>) -> f64 {
-    (-a.y).atan2(a.z)
+    fastmath::atan2(-a.y, a.z)
 }
 
 /// Eqs. (6)–(7) together.
