@@ -46,6 +46,9 @@ impl TestServer {
     fn cmd(&self) -> Command {
         let mut c = Command::cargo_bin("trunkcal").expect("binary builds");
         c.env_remove("TRUNKCAL_SERVER")
+            .env_remove("TRUNKCAL_TOKEN")
+            .env_remove("TRUNKCAL_CA")
+            .env_remove("TRUNKCAL_TLS_DOMAIN")
             .env("RUST_BACKTRACE", "0")
             .args(["--server", &self.url]);
         c
@@ -611,4 +614,107 @@ fn demo_runs_end_to_end_and_names_its_folder() {
     assert!(dir.path().join("trunkcal-demo-seed4/pitch.png").is_file());
     let g = &v["tables"]["mocap"]["fusion"]["gain"]["pitch"]["rmse_deg"];
     assert!(g.as_f64().unwrap() > 0.0, "{v}");
+}
+
+/// The real server with authentication and TLS on, driven through the CLI's
+/// `--token` and `--ca`: the token opens it, its absence or a made-up one is
+/// refused on one line, and the secret is printed nowhere.
+#[test]
+fn tokens_and_tls_against_the_real_server() {
+    use trunkcal_server::auth::{generate_secret, hash_secret};
+    use trunkcal_server::store::{NewToken, TokenScope};
+
+    let dir = tempfile::tempdir().unwrap();
+    let cert = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let cert_file = dir.path().join("server.pem");
+    let key_file = dir.path().join("server.key");
+    std::fs::write(&cert_file, cert.cert.pem()).unwrap();
+    std::fs::write(&key_file, cert.signing_key.serialize_pem()).unwrap();
+
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let mut config = Config::for_database(dir.path().join("t.db"));
+    config.insecure_local = false;
+    config.tls_cert = Some(cert_file.clone());
+    config.tls_key = Some(key_file);
+    let server = rt.block_on(Server::build(config)).unwrap();
+    let secret = generate_secret();
+    rt.block_on(server.store().insert_token(
+        NewToken {
+            scope: TokenScope::Admin,
+            label: "remote_cli test".into(),
+            expires_at: None,
+            created_by: "test".into(),
+        },
+        &hash_secret(&secret),
+    ))
+    .unwrap();
+    let url = format!("https://localhost:{}", server.local_addr().port());
+    let stop = server.shutdown_token();
+    rt.spawn(server.run());
+    let srv = TestServer {
+        url,
+        token: stop,
+        rt: Some(rt),
+        _dir: dir,
+    };
+    let ca = s(&cert_file).to_string();
+
+    // With the token and the CA: the call goes through.
+    let out = srv
+        .cmd()
+        .env("TRUNKCAL_TOKEN", &secret)
+        .args(["--ca", &ca, "--json", "recipients", "list"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "[]");
+    let name = srv
+        .cmd()
+        .args(["--ca", &ca, "--token", &secret, "recipients", "create"])
+        .args(["--code", "T1", "--name", "Tess", "--sensors", "s1,s2"])
+        .output()
+        .unwrap();
+    assert!(
+        name.status.success(),
+        "{}",
+        String::from_utf8_lossy(&name.stderr)
+    );
+
+    // Without a token, with a made-up one: one line, the server's reason.
+    let line = srv.err(&["--ca", &ca, "recipients", "list"]);
+    assert_eq!(one_line(&line), "error: unauthenticated: no bearer token");
+    let fake = format!("{secret}0");
+    for args in [
+        vec!["--ca", &ca, "--token", &fake, "recipients", "list"],
+        vec![
+            "--ca",
+            &ca,
+            "--token",
+            &fake,
+            "--verbose",
+            "recipients",
+            "list",
+        ],
+    ] {
+        let err = srv.err(&args);
+        assert!(err.starts_with("error: unauthenticated"), "{err}");
+        assert!(!err.contains(&secret), "the secret leaked: {err}");
+    }
+
+    // Without the CA the handshake is refused, and says what to do.
+    let line = srv.err(&["--token", &secret, "recipients", "list"]);
+    let line = one_line(&line);
+    assert!(
+        line.starts_with("error: TLS handshake with https://localhost:"),
+        "{line}"
+    );
+    assert!(
+        line.contains("--ca FILE") && !line.contains(&secret),
+        "{line}"
+    );
 }
