@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::fit::{FitError, RotationSamples, Solver, WahbaDiagnostics, fit_rotation_until};
 use super::fusion::{
-    FoldBy, Fuser, FusionError, FusionKind, FusionSet, FusionTrainingSet, MAX_SENSORS, StreamState,
-    UsableRange, fit_fusions, sensor_angles,
+    FoldBy, Fuser, FusionError, FusionKind, FusionSet, FusionTrainingSet, MAX_SENSORS, SensorMask,
+    StreamState, UsableRange, fit_fusions, sensor_angles,
 };
 use super::inclination::Inclination;
 use super::metrics::{AxisMetrics, Metric, MetricAccumulator};
@@ -195,6 +195,33 @@ pub struct Calibration {
     pub usable: UsableRange,
     pub training_metrics: Evaluation,
     pub warnings: Vec<String>,
+    /// Set when this document is an earlier calibration with some sensors
+    /// taken out of the fusion ([`Calibration::without_sensors`]); absent in
+    /// fitted documents (and in documents written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reweighted: Option<Reweighting>,
+}
+
+/// Where a re-weighted calibration came from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Reweighting {
+    /// The sensors whose readings the fusion now ignores (rotations kept).
+    pub excluded: Vec<String>,
+    /// The sensors the fusion used before this re-weighting.
+    pub from_sensors: Vec<String>,
+    /// `created_at` of the document it was derived from.
+    pub from_created_at: String,
+}
+
+/// Why a calibration cannot be re-weighted.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ReweightError {
+    #[error("sensor {0:?} is not in the calibration")]
+    UnknownSensor(String),
+    #[error("excluding {0:?} would leave no sensor to fuse")]
+    NoSensorLeft(Vec<String>),
+    #[error("fusion: {0}")]
+    Fusion(#[from] FusionError),
 }
 
 /// Metrics of one sensor alone.
@@ -433,7 +460,7 @@ pub fn calibrate_with(
     control.progress(0.8, "fusion");
     let mut set = FusionTrainingSet::new(n)?;
     let mut state = StreamState::default();
-    let all = super::fusion::SensorMask::all(n);
+    let all = SensorMask::all(n);
     for (&i, group) in sel.frames.iter().zip(&sel.training) {
         let (mask, angles) = sensor_angles(&rotations, opts.usable, session.frame_readings(i));
         let rate = state.update(session.t(i), mask, &angles);
@@ -515,6 +542,7 @@ pub fn calibrate_with(
             no_estimate: 0,
         },
         warnings,
+        reweighted: None,
     };
     // 3. Training metrics, through the same run-time path as any evaluation.
     let fuser = cal.fuser()?;
@@ -541,6 +569,61 @@ impl Calibration {
             })
             .collect();
         Fuser::new(rotations, self.fusions.clone(), self.usable)
+    }
+
+    /// The sensors the fusion uses (all but those excluded by re-weighting).
+    pub fn active_sensor_names(&self) -> Vec<String> {
+        let active = self.fusions.active();
+        self.sensors
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| active.contains(*k))
+            .map(|(_, s)| s.name.clone())
+            .collect()
+    }
+
+    /// A new document whose fusion ignores `excluded` (e.g. a module that
+    /// migrated) and uses the optimal weights of the remaining sensors,
+    /// refitted on this calibration's training statistics
+    /// ([`FusionSet::without`]). The excluded sensors stay in the document
+    /// with their rotations and zero weight, so the sensor list, the Fuser's
+    /// frame layout and `evaluate` are unchanged: a Fuse stream keeps sending
+    /// every sensor and the excluded readings are ignored. Excluding sensors
+    /// of an already re-weighted document accumulates.
+    pub fn without_sensors(&self, excluded: &[String]) -> Result<Calibration, ReweightError> {
+        let names = self.sensor_names();
+        let mut drop = 0u16;
+        for e in excluded {
+            let k = names
+                .iter()
+                .position(|n| n == e)
+                .ok_or_else(|| ReweightError::UnknownSensor(e.clone()))?;
+            drop |= 1 << k;
+        }
+        let before = self.active_sensor_names();
+        if SensorMask(self.fusions.active().0 & !drop).is_empty() {
+            return Err(ReweightError::NoSensorLeft(excluded.to_vec()));
+        }
+        let fusions = self.fusions.without(SensorMask(drop))?;
+        let mut out = self.clone();
+        out.fusions = fusions;
+        let now_excluded: Vec<String> = names
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| out.fusions.excluded.contains(*k))
+            .map(|(_, n)| n.clone())
+            .collect();
+        out.warnings.push(format!(
+            "re-weighted without {}: the fusion ignores these sensors and uses weights refitted on the original training data for {}; training_metrics and cross-validation describe the calibration before re-weighting",
+            now_excluded.join(", "),
+            out.active_sensor_names().join(", ")
+        ));
+        out.reweighted = Some(Reweighting {
+            excluded: now_excluded,
+            from_sensors: before,
+            from_created_at: self.created_at.clone(),
+        });
+        Ok(out)
     }
 }
 

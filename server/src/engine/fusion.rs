@@ -758,6 +758,16 @@ pub struct FusionSet {
     pub default: FusionKind,
     /// Training statistics over all rows: lets any sensor subset be refitted.
     pub stats: GramStats,
+    /// Sensors taken out of the fusion after training (a module that moved):
+    /// their readings are ignored and every model is the optimal one on the
+    /// remaining sensors, refitted on `stats`. Absent (0) in ordinary
+    /// documents.
+    #[serde(default, skip_serializing_if = "mask_is_empty")]
+    pub excluded: SensorMask,
+}
+
+fn mask_is_empty(m: &SensorMask) -> bool {
+    m.is_empty()
 }
 
 /// Fits every fusion model on the training set.
@@ -896,6 +906,7 @@ pub fn fit_fusions(set: &FusionTrainingSet, fold_by: FoldBy) -> Result<FusionSet
         fold_by,
         default,
         stats: total,
+        excluded: SensorMask(0),
     })
 }
 
@@ -1044,11 +1055,77 @@ impl FusionSet {
         Layout { n: self.sensors }
     }
 
-    /// Optimal parameters of every model for the sensors in `mask`: refitted
-    /// on the training statistics, not merely renormalised.
+    /// The sensors the fusion may use: all but the excluded ones.
+    pub fn active(&self) -> SensorMask {
+        SensorMask(SensorMask::all(self.sensors).0 & !self.excluded.0)
+    }
+
+    /// The same fusion with `drop` excluded as well: every model refitted on
+    /// the remaining sensors from the training statistics (the optimal subset
+    /// solution, not renormalised weights). Cross-validated errors describe
+    /// the full set and are removed; the default model is kept.
+    pub fn without(&self, drop: SensorMask) -> Result<FusionSet, FusionError> {
+        let n = self.sensors;
+        let mut out = self.clone();
+        out.excluded = SensorMask((self.excluded.0 | drop.0) & SensorMask::all(n).0);
+        let active = out.active();
+        if active.is_empty() {
+            return Err(FusionError::Inconsistent(
+                "every sensor would be excluded".into(),
+            ));
+        }
+        let layout = self.layout();
+        let present: Vec<usize> = active.indices().collect();
+        let mut weighted = PerAxis::<Vec<f64>>::default();
+        let mut gain = PerAxis::<Option<GainAxis>>::default();
+        for axis in Axis::BOTH {
+            let w = fit_weights(&self.stats, layout, axis, active)?;
+            let mut full = vec![0.0; n];
+            for (a, &k) in present.iter().enumerate() {
+                full[k] = w[a];
+            }
+            if let Some(g) = &self.gain {
+                let ga = g.get(axis);
+                let fitted =
+                    gain_axis_for(&self.stats, layout, axis, active, ga.terms, ga.lambda, &w)
+                        .ok_or_else(|| {
+                            FusionError::Inconsistent("gain subset is singular".into())
+                        })?;
+                match axis {
+                    Axis::Pitch => gain.pitch = Some(fitted),
+                    Axis::Roll => gain.roll = Some(fitted),
+                }
+            }
+            match axis {
+                Axis::Pitch => weighted.pitch = full,
+                Axis::Roll => weighted.roll = full,
+            }
+        }
+        out.townsend = PerAxis {
+            pitch: townsend_sigma_for(&weighted.pitch),
+            roll: townsend_sigma_for(&weighted.roll),
+        };
+        out.weighted = weighted;
+        out.gain = match (gain.pitch, gain.roll) {
+            (Some(pitch), Some(roll)) => Some(PerAxis { pitch, roll }),
+            _ => None,
+        };
+        out.cv_rmse_deg.clear();
+        Ok(out)
+    }
+
+    /// Optimal parameters of every model for the sensors in `mask` (less the
+    /// excluded ones): refitted on the training statistics, not merely
+    /// renormalised.
     fn subset_params(&self, mask: SensorMask) -> Result<SubsetParams, FusionError> {
         let layout = self.layout();
         let n = self.sensors;
+        let mask = SensorMask(mask.0 & self.active().0);
+        if mask.is_empty() {
+            return Err(FusionError::Inconsistent(
+                "no active sensor in the subset".into(),
+            ));
+        }
         if mask == SensorMask::all(n) {
             return self.full_params();
         }
@@ -1291,17 +1368,26 @@ impl Fuser {
             )));
         }
         let mut table = Vec::new();
+        let active = fusions.active();
         if n <= SUBSET_TABLE_MAX_SENSORS {
             table.push(None);
             for m in 1..(1u32 << n) {
-                table.push(Some(fusions.subset_params(SensorMask(m as u16))?));
+                // A subset of excluded sensors only has no estimate.
+                let params = if m as u16 & active.0 == 0 {
+                    None
+                } else {
+                    Some(fusions.subset_params(SensorMask(m as u16))?)
+                };
+                table.push(params);
             }
         } else {
             table.push(None);
-            // The full set is always ready; other subsets are solved on use.
-            let full = SensorMask::all(n);
+            // The active set is always ready; other subsets are solved on use.
             let mut lazy = HashMap::new();
-            lazy.insert(full.0, Arc::new(fusions.full_params()?));
+            if active.is_empty() {
+                return Err(FusionError::Inconsistent("every sensor is excluded".into()));
+            }
+            lazy.insert(active.0, Arc::new(fusions.subset_params(active)?));
             return Ok(Fuser {
                 n,
                 rotations,
@@ -1371,6 +1457,9 @@ impl Fuser {
             readings,
             &mut out.sensor_angles,
         );
+        // Excluded sensors are read (the stream sends every sensor) but never
+        // used, not even for the rate.
+        let mask = SensorMask(mask.0 & !self.fusions.excluded.0);
         let angles = &out.sensor_angles;
         let rate = state.update(t, mask, angles);
         if mask.is_empty() {

@@ -6,6 +6,7 @@
 //! synthetic recipients with known truth.
 
 pub mod calibration;
+pub mod drift;
 pub mod fastmath;
 pub mod fit;
 pub mod fusion;

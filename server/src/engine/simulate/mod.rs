@@ -20,6 +20,7 @@
 //! sample rate or the noise level does.
 
 mod body;
+pub mod longterm;
 mod protocol;
 
 pub use body::{SimulatedBody, SimulatedSensor, Site, TissueParams, trunk_from_world};

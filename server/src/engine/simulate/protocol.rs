@@ -112,16 +112,16 @@ impl Sway {
 
 /// Emits frames segment by segment, keeping the commanded pose continuous so
 /// that finite-difference accelerations never see a jump.
-struct Builder {
+pub(super) struct Builder {
     fs: f64,
     sway: Sway,
     frames: Vec<PoseFrame>,
     holds: Vec<Hold>,
-    pose: (f64, f64),
+    pub(super) pose: (f64, f64),
 }
 
 impl Builder {
-    fn new(fs: f64, sway: Sway, start: TrunkAngles) -> Self {
+    pub(super) fn new(fs: f64, sway: Sway, start: TrunkAngles) -> Self {
         Self {
             fs,
             sway,
@@ -154,7 +154,13 @@ impl Builder {
     }
 
     /// Holds the current pose; call [`Builder::move_to`] first to change it.
-    fn hold(&mut self, trial: u32, posture: Posture, secs: f64, target: Option<TrunkAngles>) {
+    pub(super) fn hold(
+        &mut self,
+        trial: u32,
+        posture: Posture,
+        secs: f64,
+        target: Option<TrunkAngles>,
+    ) {
         let n = self.samples(secs);
         let start_s = self.frames.len() as f64 / self.fs;
         for _ in 0..n {
@@ -172,7 +178,7 @@ impl Builder {
 
     /// A minimum-jerk (quintic) move: zero velocity and acceleration at both
     /// ends, so body acceleration is continuous.
-    fn move_to(&mut self, trial: u32, to: TrunkAngles, secs: f64) {
+    pub(super) fn move_to(&mut self, trial: u32, to: TrunkAngles, secs: f64) {
         let n = self.samples(secs);
         let from = self.pose;
         let to = (to.pitch.0, to.roll.0);
@@ -185,7 +191,7 @@ impl Builder {
         self.pose = to;
     }
 
-    fn finish(self) -> Trajectory {
+    pub(super) fn finish(self) -> Trajectory {
         Trajectory {
             sample_rate_hz: self.fs,
             frames: self.frames,
