@@ -12,6 +12,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "trunkcal/v1/jobs.proto",
         "trunkcal/v1/fuse.proto",
         "trunkcal/v1/admin.proto",
+        "trunkcal/v1/drift.proto",
     ];
     println!("cargo:rerun-if-changed=trunkcal");
     let out = PathBuf::from(std::env::var("OUT_DIR")?);

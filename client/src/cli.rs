@@ -13,6 +13,7 @@ use trunkcal_server::engine::session::TrialSet;
 use crate::companion::{CompanionOptions, run_companion};
 use crate::csv::{read_session_path, write_session_path};
 use crate::demo::{DemoOptions, run_demo};
+use crate::drift::{self, DriftArgs, PlotDriftArgs, RecalibrationCommand};
 use crate::fusing::{
     Score, counts, fusion_label, has_references, score, score_table, write_fused_csv_path,
 };
@@ -110,8 +111,14 @@ pub enum RemoteCommand {
     Fuse(FuseArgs),
     /// Stream a simulated recipient's sensors live through Fuse (100 Hz).
     Companion(CompanionArgs),
-    /// Figures 5-7 of the paper for a stored session and a calibration.
+    /// Figures 5-7 of the paper for a stored session and a calibration
+    /// (`plot drift`: the drift monitor's evidence over months).
     Plot(PlotArgs),
+    /// Calibration history and the drift monitor's verdict per sensor.
+    Drift(DriftArgs),
+    /// Recalibration advice and requests between the app and the clinic.
+    #[command(subcommand)]
+    Recalibration(RecalibrationCommand),
     /// The whole service end to end on a simulated recipient, in-process.
     Demo(DemoArgs),
 }
@@ -290,6 +297,37 @@ pub enum CalibrationsCommand {
         #[arg(long)]
         actor: Option<String>,
     },
+    /// Every version oldest first, with its metrics and active periods.
+    History {
+        #[arg(long)]
+        recipient: String,
+    },
+    /// Two versions side by side: rotation and weight change per sensor,
+    /// and each scored on B's data.
+    Compare {
+        a: String,
+        b: String,
+        #[arg(long)]
+        recipient: Option<String>,
+    },
+    /// A new version without the named sensors (weights refitted, no new data).
+    Reweight {
+        name: String,
+        #[arg(long)]
+        recipient: Option<String>,
+        /// Sensor to leave out (repeat, or comma-separated).
+        #[arg(long, required = true, value_delimiter = ',')]
+        exclude: Vec<String>,
+        /// Wait for the new version and show it.
+        #[arg(long)]
+        wait: bool,
+    },
+    /// Before activating: the version against the active one on the same evidence.
+    Review {
+        name: String,
+        #[arg(long)]
+        recipient: Option<String>,
+    },
     /// Score a version on a stored session.
     Evaluate {
         name: String,
@@ -365,10 +403,13 @@ pub struct CompanionArgs {
 }
 
 #[derive(Args, Debug)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 pub struct PlotArgs {
+    #[command(subcommand)]
+    what: Option<PlotWhat>,
     /// Session (full name, or ID with --recipient).
-    #[arg(long)]
-    session: String,
+    #[arg(long, required = true)]
+    session: Option<String>,
     #[arg(long)]
     recipient: Option<String>,
     /// Calibration version (default: the active one).
@@ -378,8 +419,14 @@ pub struct PlotArgs {
     #[arg(long)]
     trials: Option<String>,
     /// Folder for pitch/roll/weights .png and .svg.
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required = true)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum PlotWhat {
+    /// Disagreement per sensor over months, with the threshold line.
+    Drift(PlotDriftArgs),
 }
 
 #[derive(Args, Debug)]
@@ -453,7 +500,13 @@ pub async fn run(server: &ServerArgs, out: Output, cmd: RemoteCommand) -> Result
         RemoteCommand::Jobs(c) => jobs(&client, out, c).await,
         RemoteCommand::Fuse(a) => fuse(&client, out, a).await,
         RemoteCommand::Companion(a) => companion(&client, out, a).await,
+        RemoteCommand::Plot(PlotArgs {
+            what: Some(PlotWhat::Drift(a)),
+            ..
+        }) => drift::plot_drift(&client, out.json, a).await,
         RemoteCommand::Plot(a) => plot_cmd(&client, out, a).await,
+        RemoteCommand::Drift(a) => drift::drift(&client, out.json, a).await,
+        RemoteCommand::Recalibration(c) => drift::recalibration(&client, out.json, c).await,
         RemoteCommand::Demo(_) => unreachable!("handled above"),
     }
 }
@@ -622,6 +675,7 @@ async fn calibrate(client: &Client, out: Output, a: CalibrateArgs) -> Result<()>
         solver: a.solver.pb() as i32,
         starts: a.starts.map_or(0, |s| s.min(i32::MAX as u32) as i32),
         hold_seconds: a.hold_seconds.unwrap_or(0.0),
+        ..Default::default()
     };
     let job = client.start_calibration(&r, spec).await?;
     if !a.wait {
@@ -686,6 +740,31 @@ async fn calibrations(client: &Client, out: Output, c: CalibrationsCommand) -> R
             } else {
                 println!("activated {}", c.name);
             }
+        }
+        CalibrationsCommand::History { recipient } => {
+            drift::history(client, out.json, &recipient).await?;
+        }
+        CalibrationsCommand::Compare { a, b, recipient } => {
+            drift::compare(client, out.json, &a, &b, recipient.as_deref()).await?;
+        }
+        CalibrationsCommand::Reweight {
+            name,
+            recipient,
+            exclude,
+            wait,
+        } => {
+            drift::reweight(
+                client,
+                out.json,
+                &name,
+                recipient.as_deref(),
+                &exclude,
+                wait,
+            )
+            .await?;
+        }
+        CalibrationsCommand::Review { name, recipient } => {
+            drift::review(client, out.json, &name, recipient.as_deref()).await?;
         }
         CalibrationsCommand::Evaluate {
             name,
@@ -896,7 +975,10 @@ async fn companion(client: &Client, out: Output, a: CompanionArgs) -> Result<()>
 }
 
 async fn plot_cmd(client: &Client, out: Output, a: PlotArgs) -> Result<()> {
-    let session_name = session_name(&a.session, a.recipient.as_deref())?;
+    let (Some(session), Some(out_dir)) = (&a.session, &a.out) else {
+        bail!("plot needs --session and --out (or: plot drift --recipient R --out DIR)");
+    };
+    let session_name = session_name(session, a.recipient.as_deref())?;
     let recipient = parent_recipient(&session_name)
         .with_context(|| format!("{session_name:?} is not a session name"))?;
     let (_, session) = client.export_session(&session_name).await?;
@@ -949,10 +1031,10 @@ async fn plot_cmd(client: &Client, out: Output, a: PlotArgs) -> Result<()> {
         &fused.opened,
         &cal.document_json,
     )?;
-    let files = plot::write_figures(&a.out, &figs)?;
+    let files = plot::write_figures(out_dir, &figs)?;
     if out.json {
         print_json(&json!({
-            "out": a.out.display().to_string(),
+            "out": out_dir.display().to_string(),
             "version": version,
             "files": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
         }))?;

@@ -5,6 +5,7 @@ pub mod cli;
 pub mod companion;
 pub mod csv;
 pub mod demo;
+pub mod drift;
 pub mod fusing;
 pub mod local;
 pub mod plot;

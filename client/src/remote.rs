@@ -23,6 +23,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
+use trunkcal_proto::v1::drift_service_client::DriftServiceClient;
 use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
 use trunkcal_proto::v1::job_service_client::JobServiceClient;
 use trunkcal_proto::v1::recipient_service_client::RecipientServiceClient;
@@ -402,6 +403,7 @@ pub struct Client {
     calibrations: CalibrationServiceClient<AuthChannel>,
     jobs: JobServiceClient<AuthChannel>,
     fuse: FuseServiceClient<AuthChannel>,
+    drift: DriftServiceClient<AuthChannel>,
 }
 
 macro_rules! limited {
@@ -451,6 +453,7 @@ impl Client {
             calibrations: limited!(CalibrationServiceClient, channel.clone(), auth),
             jobs: limited!(JobServiceClient, channel.clone(), auth),
             fuse: limited!(FuseServiceClient, channel.clone(), auth),
+            drift: limited!(DriftServiceClient, channel.clone(), auth),
             channel,
             auth,
         }
@@ -806,6 +809,167 @@ impl Client {
             .into_inner()
             .metrics
             .ok_or_else(|| ClientError::Protocol("EvaluateCalibration returned no metrics".into()))
+    }
+
+    // -- drift ---------------------------------------------------------------
+
+    /// Every version of a recipient, oldest first, with its active periods.
+    pub async fn calibration_history(
+        &self,
+        recipient: &str,
+    ) -> Result<Vec<pb::CalibrationHistoryEntry>> {
+        let mut out = Vec::new();
+        let mut token = String::new();
+        loop {
+            let resp = self
+                .drift
+                .clone()
+                .list_calibration_history(pb::ListCalibrationHistoryRequest {
+                    parent: recipient_name(recipient),
+                    page_size: 1000,
+                    page_token: token,
+                    ..Default::default()
+                })
+                .await?
+                .into_inner();
+            out.extend(resp.entries);
+            if resp.next_page_token.is_empty() {
+                return Ok(out);
+            }
+            token = resp.next_page_token;
+        }
+    }
+
+    pub async fn compare_calibrations(
+        &self,
+        a: &str,
+        b: &str,
+    ) -> Result<pb::CalibrationComparison> {
+        Ok(self
+            .drift
+            .clone()
+            .compare_calibrations(pb::CompareCalibrationsRequest {
+                a: a.to_string(),
+                b: b.to_string(),
+            })
+            .await?
+            .into_inner())
+    }
+
+    /// The drift monitor's verdict (`version` 0: the active one;
+    /// `threshold_deg` 0: the default rule).
+    pub async fn drift_report(
+        &self,
+        recipient: &str,
+        version: i64,
+        threshold_deg: f64,
+    ) -> Result<pb::DriftReport> {
+        Ok(self
+            .drift
+            .clone()
+            .get_drift_report(pb::GetDriftReportRequest {
+                recipient: recipient_name(recipient),
+                version,
+                threshold_deg,
+            })
+            .await?
+            .into_inner())
+    }
+
+    pub async fn reweight_calibration(&self, name: &str, exclude: &[String]) -> Result<pb::Job> {
+        Ok(self
+            .drift
+            .clone()
+            .reweight_calibration(pb::ReweightCalibrationRequest {
+                name: name.to_string(),
+                exclude_sensors: exclude.to_vec(),
+            })
+            .await?
+            .into_inner())
+    }
+
+    pub async fn recalibration_advice(&self, recipient: &str) -> Result<pb::RecalibrationAdvice> {
+        Ok(self
+            .drift
+            .clone()
+            .get_recalibration_advice(pb::GetRecalibrationAdviceRequest {
+                recipient: recipient_name(recipient),
+            })
+            .await?
+            .into_inner())
+    }
+
+    pub async fn request_recalibration(
+        &self,
+        recipient: &str,
+        reason: &str,
+    ) -> Result<pb::RecalibrationRequest> {
+        Ok(self
+            .drift
+            .clone()
+            .request_recalibration(pb::RequestRecalibrationRequest {
+                recipient: recipient_name(recipient),
+                reason: reason.to_string(),
+            })
+            .await?
+            .into_inner())
+    }
+
+    /// Requests newest first: one recipient's, or every one the caller may see.
+    pub async fn list_recalibration_requests(
+        &self,
+        recipient: Option<&str>,
+        open_only: bool,
+    ) -> Result<Vec<pb::RecalibrationRequest>> {
+        let mut out = Vec::new();
+        let mut token = String::new();
+        loop {
+            let resp = self
+                .drift
+                .clone()
+                .list_recalibration_requests(pb::ListRecalibrationRequestsRequest {
+                    parent: recipient.map(recipient_name).unwrap_or_default(),
+                    open_only,
+                    page_size: 1000,
+                    page_token: token,
+                })
+                .await?
+                .into_inner();
+            out.extend(resp.requests);
+            if resp.next_page_token.is_empty() {
+                return Ok(out);
+            }
+            token = resp.next_page_token;
+        }
+    }
+
+    pub async fn resolve_recalibration_request(
+        &self,
+        name: &str,
+        resolution: &str,
+        activate: bool,
+    ) -> Result<pb::RecalibrationRequest> {
+        Ok(self
+            .drift
+            .clone()
+            .resolve_recalibration_request(pb::ResolveRecalibrationRequestRequest {
+                name: name.to_string(),
+                resolution: resolution.to_string(),
+                activate,
+            })
+            .await?
+            .into_inner())
+    }
+
+    pub async fn review_calibration(&self, name: &str) -> Result<pb::CalibrationReview> {
+        Ok(self
+            .drift
+            .clone()
+            .review_calibration(pb::ReviewCalibrationRequest {
+                name: name.to_string(),
+            })
+            .await?
+            .into_inner())
     }
 
     // -- jobs ----------------------------------------------------------------

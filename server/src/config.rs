@@ -60,6 +60,10 @@ pub struct Config {
     /// Open Fuse streams per token.
     #[arg(long, env = "TRUNKCAL_MAX_FUSE_STREAMS_PER_TOKEN", default_value_t = 8)]
     pub max_fuse_streams_per_token: usize,
+    /// Days raw `wear` sessions are kept (their still-window summaries, which
+    /// drift analysis reads, are kept for good); 0 keeps them forever.
+    #[arg(long, env = "TRUNKCAL_WEAR_RETENTION_DAYS", default_value_t = 30)]
+    pub wear_retention_days: u64,
 }
 
 impl Config {
@@ -81,11 +85,18 @@ impl Config {
             max_fuse_batch: 10_000,
             max_fuse_streams: 1024,
             max_fuse_streams_per_token: 8,
+            wear_retention_days: 30,
         }
     }
 
     pub fn job_lease(&self) -> Duration {
         Duration::from_secs(self.job_lease_seconds.max(1))
+    }
+
+    /// `None`: keep raw wear forever.
+    pub fn wear_retention(&self) -> Option<Duration> {
+        (self.wear_retention_days > 0)
+            .then(|| Duration::from_secs(self.wear_retention_days.saturating_mul(86_400)))
     }
 
     pub fn shutdown_grace(&self) -> Duration {

@@ -6,6 +6,7 @@ pub mod auth;
 pub mod config;
 pub mod engine;
 pub mod jobs;
+pub mod monitor;
 pub mod service;
 pub mod store;
 pub mod telemetry;

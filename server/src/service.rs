@@ -17,10 +17,11 @@ use trunkcal_proto::v1::recipient_service_server::RecipientServiceServer;
 use trunkcal_proto::v1::session_service_server::SessionServiceServer;
 
 use trunkcal_proto::v1::admin_service_server::AdminServiceServer;
+use trunkcal_proto::v1::drift_service_server::DriftServiceServer;
 
 use crate::api::{
-    AdminsService, ApiState, CalibrationsService, FuseStreamService, JobsService, Limits,
-    RecipientsService, SessionsService,
+    AdminsService, ApiState, CalibrationsService, DriftsService, FuseStreamService, JobsService,
+    Limits, RecipientsService, SessionsService,
 };
 use crate::auth::{AuthLayer, AuthMode};
 use crate::config::Config;
@@ -154,6 +155,9 @@ impl Server {
             shutdown.clone(),
             &tracker,
         );
+        if let Some(keep) = config.wear_retention() {
+            tracker.spawn(prune_wear(state.store.clone(), keep, shutdown.clone()));
+        }
 
         let (health_reporter, health_service) = tonic_health::server::health_reporter();
         health_reporter
@@ -173,6 +177,9 @@ impl Server {
             .await;
         health_reporter
             .set_serving::<AdminServiceServer<AdminsService>>()
+            .await;
+        health_reporter
+            .set_serving::<DriftServiceServer<DriftsService>>()
             .await;
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(trunkcal_proto::FILE_DESCRIPTOR_SET)
@@ -255,6 +262,10 @@ impl Server {
                 AdminServiceServer,
                 AdminsService::new(state.clone())
             ))
+            .add_service(limited!(
+                DriftServiceServer,
+                DriftsService::new(state.clone())
+            ))
             .serve_with_incoming_shutdown(TcpListenerStream::new(listener), serving)
             .await?;
         tracker.close();
@@ -266,5 +277,27 @@ impl Server {
         }
         info!("stopped");
         Ok(())
+    }
+}
+
+/// Retention of raw wear sessions: at start and then hourly, deletes those
+/// older than `keep` (their still-window summaries stay).
+async fn prune_wear(store: Store, keep: Duration, shutdown: CancellationToken) {
+    let mut tick = tokio::time::interval(Duration::from_secs(3600));
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = shutdown.cancelled() => return,
+        }
+        let cutoff = crate::store::UnixMs(
+            crate::store::UnixMs::now()
+                .0
+                .saturating_sub(i64::try_from(keep.as_millis()).unwrap_or(i64::MAX)),
+        );
+        match store.prune_wear_sessions(cutoff).await {
+            Ok(0) => {}
+            Ok(n) => info!(sessions = n, "retention: deleted raw wear sessions"),
+            Err(e) => warn!(error = %e, "retention sweep failed"),
+        }
     }
 }

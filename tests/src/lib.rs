@@ -12,6 +12,7 @@ use tonic::transport::Channel;
 use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::admin_service_client::AdminServiceClient;
 use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
+use trunkcal_proto::v1::drift_service_client::DriftServiceClient;
 use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
 use trunkcal_proto::v1::job_service_client::JobServiceClient;
 use trunkcal_proto::v1::recipient_service_client::RecipientServiceClient;
@@ -69,6 +70,7 @@ impl TestServer {
             calibrations: CalibrationServiceClient::new(ch.clone()),
             jobs: JobServiceClient::new(ch.clone()),
             admin: AdminServiceClient::new(ch.clone()),
+            drift: DriftServiceClient::new(ch.clone()),
             fuse: FuseServiceClient::new(ch.clone())
                 .max_decoding_message_size(64 << 20)
                 .max_encoding_message_size(64 << 20),
@@ -98,6 +100,7 @@ pub struct Clients {
     pub calibrations: CalibrationServiceClient<Channel>,
     pub jobs: JobServiceClient<Channel>,
     pub admin: AdminServiceClient<Channel>,
+    pub drift: DriftServiceClient<Channel>,
     pub fuse: FuseServiceClient<Channel>,
     pub channel: Channel,
 }

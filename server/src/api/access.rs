@@ -26,6 +26,8 @@ pub(crate) enum Action {
     ReadCalibration {
         active: bool,
     },
+    /// Ask for recalibration advice or request a recalibration (the phone app).
+    Recalibration,
     Delete,
 }
 
@@ -84,10 +86,12 @@ pub(crate) fn authorize(p: &Principal, r: &Recipient, action: Action) -> Result<
             match action {
                 Action::Upload(SessionKind::Wear | SessionKind::Goniometer)
                 | Action::Fuse
-                | Action::ReadCalibration { active: true } => Ok(()),
+                | Action::ReadCalibration { active: true }
+                | Action::Recalibration => Ok(()),
                 _ => Err(Status::permission_denied(
                     "a device token may only upload wear and goniometer sessions, open Fuse \
-                     streams and read the active calibration of its recipient",
+                     streams, read the active calibration of its recipient and ask for \
+                     recalibration",
                 )),
             }
         }
@@ -134,7 +138,7 @@ mod tests {
         }
     }
 
-    const ALL: [Action; 9] = [
+    const ALL: [Action; 10] = [
         Action::Read,
         Action::Write,
         Action::Upload(SessionKind::Mocap),
@@ -143,6 +147,7 @@ mod tests {
         Action::Fuse,
         Action::ReadCalibration { active: true },
         Action::ReadCalibration { active: false },
+        Action::Recalibration,
         Action::Delete,
     ];
 
@@ -180,6 +185,7 @@ mod tests {
             Action::Upload(SessionKind::Wear),
             Action::Fuse,
             Action::ReadCalibration { active: true },
+            Action::Recalibration,
         ];
         for a in ALL {
             let other = authorize(&p, &recipient("r2", Some("c")), a).unwrap_err();

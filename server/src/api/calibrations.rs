@@ -115,6 +115,7 @@ impl CalibrationService for CalibrationsService {
             } else {
                 spec.hold_seconds
             },
+            reweight: None,
         };
         // Refuse a selection the fit cannot use now, as INVALID_ARGUMENT,
         // instead of queueing a job that is bound to fail.

@@ -418,6 +418,12 @@ pub(crate) fn spec_pb(recipient: &str, spec: &JobSpec) -> pb::CalibrationSpec {
         solver: solver as i32,
         starts,
         hold_seconds: spec.hold_seconds,
+        reweighted_from_version: spec.reweight.as_ref().map_or(0, |r| r.from_version),
+        excluded_sensors: spec
+            .reweight
+            .as_ref()
+            .map(|r| r.exclude.clone())
+            .unwrap_or_default(),
     }
 }
 

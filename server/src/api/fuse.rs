@@ -19,7 +19,8 @@ use super::error::{invalid, store_status};
 use super::{ApiState, CompiledCalibration};
 use crate::engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
 use crate::engine::session::{RawFrame, Session};
-use crate::store::{NewSession, SessionKind, UnixMs};
+use crate::monitor::StreamMonitor;
+use crate::store::{NewSession, SessionFollowUp, SessionKind, UnixMs, WearSource, WearWindows};
 
 #[derive(Debug, Clone)]
 pub struct FuseStreamService {
@@ -45,7 +46,13 @@ struct StreamFuser {
     record: Option<Vec<RawFrame>>,
     max_recorded: usize,
     recording_truncated: bool,
+    /// Still-window summaries for the drift monitor, kept whether or not
+    /// the stream records.
+    monitor: StreamMonitor,
 }
+
+/// Still windows kept per stream (a 2 s window each: hours of stillness).
+const MAX_STREAM_WINDOWS: usize = 20_000;
 
 impl StreamFuser {
     fn frame(&mut self, f: &pb::FuseFrame) -> pb::FusedFrame {
@@ -84,6 +91,11 @@ impl StreamFuser {
             readings[k] = Vector3::new(c[0], c[1], c[2]);
         }
         let readings = &readings[..n];
+        let mut present = [None; MAX_SENSORS];
+        for (slot, v) in present.iter_mut().zip(readings) {
+            *slot = v.iter().all(|x| x.is_finite()).then_some(*v);
+        }
+        self.monitor.push(f.t, &present[..n]);
         let fused = self.compiled.fuser.fuse(f.t, readings, &mut self.state);
         out.sensors_used = fused
             .used
@@ -221,13 +233,27 @@ impl FuseService for FuseStreamService {
             record: open.record.then(Vec::new),
             max_recorded: self.state.limits.max_recorded_frames,
             recording_truncated: false,
+            monitor: StreamMonitor::new(sensors.clone(), MAX_STREAM_WINDOWS),
         };
+        let drifted = super::drift::drifted_sensors(&self.state, &record).await?;
         let (tx, rx) = mpsc::channel(32);
         let opened = pb::FuseResponse {
             msg: Some(pb::fuse_response::Msg::Opened(pb::FuseOpened {
                 version: record.version,
                 fusion: fusion_pb(kind) as i32,
                 sensors,
+                drift_warning: if drifted.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        "the drift monitor flagged {} as moved since version {}: the angles may \
+                         be off; recalibrate, or use a version re-weighted without {}",
+                        drifted.join(", "),
+                        record.version,
+                        if drifted.len() == 1 { "it" } else { "them" }
+                    )
+                },
+                drifted_sensors: drifted,
             })),
         };
         let state = self.state.clone();
@@ -275,18 +301,31 @@ impl FuseService for FuseStreamService {
                         }
                     }
                 };
-                if let Some(rec) = fuser.record.take().filter(|r| !r.is_empty()) {
-                    match store_recording(&state, &recipient_id, &fuser.sensors, sample_rate, rec).await {
-                        Ok(name) => {
-                            let _ = tx
-                                .send(Ok(pb::FuseResponse {
-                                    msg: Some(pb::fuse_response::Msg::RecordedSession(name)),
-                                }))
-                                .await;
+                let recording = fuser.record.take().filter(|r| !r.is_empty());
+                let summary = std::mem::replace(&mut fuser.monitor, StreamMonitor::new(Vec::new(), 0))
+                    .finish(&recipient_id, None);
+                match recording {
+                    Some(rec) => {
+                        let windows = summary.map(|s| s.windows);
+                        match store_recording(&state, &recipient_id, &fuser.sensors, sample_rate, rec, windows).await {
+                            Ok(name) => {
+                                let _ = tx
+                                    .send(Ok(pb::FuseResponse {
+                                        msg: Some(pb::fuse_response::Msg::RecordedSession(name)),
+                                    }))
+                                    .await;
+                            }
+                            Err(status) => {
+                                let _ = tx.send(Err(status)).await;
+                                return;
+                            }
                         }
-                        Err(status) => {
-                            let _ = tx.send(Err(status)).await;
-                            return;
+                    }
+                    None => {
+                        if let Some(summary) = summary.filter(|s| s.windows.window_count > 0) {
+                            if let Err(e) = state.store.insert_wear_summary(&summary).await {
+                                warn!(error = %e, "storing the stream's still-window summary failed");
+                            }
                         }
                     }
                 }
@@ -307,12 +346,13 @@ async fn store_recording(
     sensors: &[String],
     sample_rate_hz: f64,
     frames: Vec<RawFrame>,
+    windows: Option<WearWindows>,
 ) -> Result<String, Status> {
     let session = Session::new(sensors.to_vec(), frames)
         .map_err(|e| Status::internal(format!("recording: {e}")))?;
-    let rec = state
+    let (rec, _) = state
         .store
-        .insert_session(
+        .insert_session_with(
             NewSession {
                 recipient_id: recipient_id.to_string(),
                 kind: SessionKind::Wear,
@@ -321,6 +361,10 @@ async fn store_recording(
                 notes: "recorded by a Fuse stream".into(),
             },
             &session,
+            SessionFollowUp {
+                wear_windows: windows.map(|w| (WearSource::Fuse, w)),
+                answer_open_request: None,
+            },
         )
         .await
         .map_err(store_status)?;

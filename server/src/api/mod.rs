@@ -6,6 +6,7 @@ pub(crate) mod access;
 pub(crate) mod admin;
 pub(crate) mod calibrations;
 pub(crate) mod convert;
+pub(crate) mod drift;
 pub(crate) mod error;
 pub(crate) mod fuse;
 pub(crate) mod jobs;
@@ -24,6 +25,7 @@ use crate::store::Store;
 
 pub use admin::AdminsService;
 pub use calibrations::CalibrationsService;
+pub use drift::DriftsService;
 pub use fuse::FuseStreamService;
 pub use jobs::JobsService;
 pub use recipients::RecipientsService;

@@ -14,9 +14,13 @@ use super::convert::{
     frame_pb, page_size, page_token, parse_recipient, parse_session, raw_frame, session_kind,
     session_pb, unix_ms,
 };
-use super::error::{invalid, store_status};
+use super::error::{internal, invalid, store_status};
+use crate::engine::calibration::{DEFAULT_HOLD_SECONDS, Method};
+use crate::engine::fit::Solver;
 use crate::engine::session::{RawFrame, Session, SessionError};
-use crate::store::{NewSession, SessionKind, UnixMs};
+use crate::jobs::JobSpec;
+use crate::monitor;
+use crate::store::{NewSession, SessionFollowUp, SessionKind, UnixMs, WearSource};
 
 #[derive(Debug, Clone)]
 pub struct SessionsService {
@@ -145,10 +149,42 @@ impl SessionService for SessionsService {
             Some(_) => {}
         }
         let session = Session::new(header.sensors.clone(), frames).map_err(session_error_status)?;
-        let record = self
+        // Wear feeds the drift monitor: its still-window summary commits with it.
+        let (session, wear_windows) = if kind == SessionKind::Wear {
+            tokio::task::spawn_blocking(move || {
+                let w = monitor::summarize_session(&session, recorded_at);
+                (session, Some(w))
+            })
+            .await
+            .map_err(|e| internal("still-window summary", e))?
+        } else {
+            (session, None)
+        };
+        let wear_windows = wear_windows
+            .transpose()
+            .map_err(|e| internal("still-window summary", e))?
+            .map(|w| (WearSource::Upload, w));
+        // A goniometer session answers an open recalibration request: its
+        // calibration job is queued in the same transaction.
+        let answer_open_request = (kind == SessionKind::Goniometer).then(|| {
+            Box::new(|session_id: &str| {
+                serde_json::to_string(&JobSpec {
+                    training_session: session_id.to_string(),
+                    training_trials: None,
+                    test_session: None,
+                    test_trials: None,
+                    method: Method::Goniometer,
+                    solver: Solver::Exact,
+                    hold_seconds: DEFAULT_HOLD_SECONDS,
+                    reweight: None,
+                })
+                .expect("a job spec serialises")
+            }) as Box<dyn FnOnce(&str) -> String + Send>
+        });
+        let (record, answered) = self
             .state
             .store
-            .insert_session(
+            .insert_session_with(
                 NewSession {
                     recipient_id: recipient_id.clone(),
                     kind,
@@ -157,9 +193,17 @@ impl SessionService for SessionsService {
                     notes: header.notes,
                 },
                 &session,
+                SessionFollowUp {
+                    wear_windows,
+                    answer_open_request,
+                },
             )
             .await
             .map_err(store_status)?;
+        if let Some(a) = answered {
+            info!(request = %a.request_id, job_id = %a.job.id, "goniometer session answers a recalibration request");
+            self.state.events.queued(&a.job.id);
+        }
         tracing::Span::current().record("session_id", record.id.as_str());
         info!(frames = session.len(), "session stored");
         Ok(Response::new(session_pb(&record)))

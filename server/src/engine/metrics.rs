@@ -5,6 +5,9 @@ use serde::{Deserialize, Serialize};
 /// One axis' agreement with the reference.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Metric {
+    /// `NaN` (serialised as null) when there was nothing to score, e.g. a
+    /// sensor a re-weighted calibration leaves out.
+    #[serde(with = "nan_as_null")]
     pub rmse_deg: f64,
     /// Pearson's r; `NaN` (serialised as null) when either series is constant.
     #[serde(with = "nan_as_null")]

@@ -34,6 +34,18 @@ pub struct JobSpec {
     pub method: Method,
     pub solver: Solver,
     pub hold_seconds: f64,
+    /// Set for a version derived from another without a new fit
+    /// (DriftService.ReweightCalibration); the other fields are then copied
+    /// from the source version's spec.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reweight: Option<Reweight>,
+}
+
+/// A version re-weighted from `from_version` without the `exclude` sensors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Reweight {
+    pub from_version: i64,
+    pub exclude: Vec<String>,
 }
 
 impl JobSpec {
@@ -229,6 +241,9 @@ async fn run_job(
         Err(e) => return Outcome::Failed(format!("job spec is unreadable: {e}")),
     };
     let created_at = humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string();
+    if let Some(rw) = &spec.reweight {
+        return run_reweight(store, job, &spec, rw, created_at).await;
+    }
     let opts = match spec.options(created_at) {
         Ok(o) => o,
         Err(e) => return Outcome::Failed(e),
@@ -312,6 +327,64 @@ async fn run_job(
         Ok(Err(e)) => Outcome::Failed(e.to_string()),
         Ok(Ok((cal, test_metrics))) => {
             match new_calibration(job, &spec, &cal, test_metrics.as_ref()) {
+                Ok(n) => Outcome::Done(n),
+                Err(e) => Outcome::Failed(e),
+            }
+        }
+    }
+}
+
+/// A re-weighted version: the source document without the excluded sensors
+/// (fusion refitted on its stored training statistics), scored on the test
+/// session when the source had one. Cheap, so it needs no progress or lease
+/// renewal; it runs as a job so it is durable and exactly-once like a fit.
+async fn run_reweight(
+    store: &Store,
+    job: &JobRecord,
+    spec: &JobSpec,
+    rw: &Reweight,
+    created_at: String,
+) -> Outcome {
+    let source = match store
+        .get_calibration(&job.recipient_id, rw.from_version)
+        .await
+    {
+        Ok(c) => c,
+        Err(e) => return Outcome::Failed(format!("version {}: {e}", rw.from_version)),
+    };
+    let document: Calibration = match serde_json::from_str(&source.document_json) {
+        Ok(d) => d,
+        Err(e) => return Outcome::Failed(format!("version {} document: {e}", rw.from_version)),
+    };
+    let test = match &spec.test_session {
+        Some(id) => match store.load_session(id).await {
+            Ok(s) => Some(s),
+            Err(e) => return Outcome::Failed(format!("test_session {id}: {e}")),
+        },
+        None => None,
+    };
+    let test_trials = match spec.test_trials.as_deref().map(TrialSet::parse).transpose() {
+        Ok(t) => t,
+        Err(e) => return Outcome::Failed(format!("test_trials: {e}")),
+    };
+    let (exclude, from) = (rw.exclude.clone(), rw.from_version);
+    let made = tokio::task::spawn_blocking(move || {
+        let mut cal = document
+            .without_sensors(&exclude)
+            .map_err(|e| format!("re-weighting version {from}: {e}"))?;
+        cal.created_at = created_at;
+        let test_metrics = match &test {
+            Some(t) => Some(evaluate(&cal, t, test_trials.as_ref()).map_err(|e| e.to_string())?),
+            None => None,
+        };
+        Ok::<_, String>((cal, test_metrics))
+    })
+    .await;
+    match made {
+        Err(join) => Outcome::Failed(format!("the re-weighting crashed: {join}")),
+        Ok(Err(e)) => Outcome::Failed(e),
+        Ok(Ok((cal, test_metrics))) => {
+            match new_calibration(job, spec, &cal, test_metrics.as_ref()) {
                 Ok(n) => Outcome::Done(n),
                 Err(e) => Outcome::Failed(e),
             }

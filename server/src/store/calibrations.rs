@@ -194,6 +194,72 @@ impl Store {
         Ok(page)
     }
 
+    /// A recipient's calibrations for a history view: oldest version first,
+    /// `created_after` inclusive and `created_before` exclusive.
+    pub async fn list_calibration_history(
+        &self,
+        recipient_id: &str,
+        created_after: Option<UnixMs>,
+        created_before: Option<UnixMs>,
+        page_size: u32,
+        page_token: Option<&str>,
+    ) -> Result<Page<CalibrationRecord>, StoreError> {
+        let page_size = clamp_page_size(page_size);
+        let after_version = parse_token::<1>(page_token)?.map_or(0, |[v]| v);
+        let mut tx = self.pool.begin().await?;
+        require_recipient(&mut tx, recipient_id).await?;
+        let rows = sqlx::query(concat!(
+            calibration_select!(),
+            "WHERE c.recipient_id = ?1 AND c.version > ?2 \
+             AND (?3 IS NULL OR c.created_at >= ?3) AND (?4 IS NULL OR c.created_at < ?4) \
+             ORDER BY c.version LIMIT ?5"
+        ))
+        .bind(recipient_id)
+        .bind(after_version)
+        .bind(created_after.map(|t| t.0))
+        .bind(created_before.map(|t| t.0))
+        .bind(i64::from(page_size) + 1)
+        .fetch_all(&mut *tx)
+        .await?;
+        let items = rows
+            .iter()
+            .map(calibration_from_row)
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut page = into_page(items, page_size, |c| vec![c.version]);
+        for c in &mut page.items {
+            load_activations(&mut tx, c).await?;
+        }
+        tx.commit().await?;
+        Ok(page)
+    }
+
+    /// Every activation of any version of the recipient, oldest first: the
+    /// timeline that says when each version stopped being served.
+    pub async fn list_recipient_activations(
+        &self,
+        recipient_id: &str,
+    ) -> Result<Vec<(i64, ActivationRecord)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT version, activated_at, actor FROM calibration_activations \
+             WHERE recipient_id = ? ORDER BY seq",
+        )
+        .bind(recipient_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok((
+                    r.try_get("version")?,
+                    ActivationRecord {
+                        activated_at: UnixMs(r.try_get("activated_at")?),
+                        actor: r.try_get("actor")?,
+                    },
+                ))
+            })
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(StoreError::from)
+    }
+
     pub async fn get_calibration(
         &self,
         recipient_id: &str,
@@ -213,50 +279,8 @@ impl Store {
         version: i64,
         actor: &str,
     ) -> Result<CalibrationRecord, StoreError> {
-        let now = UnixMs::now();
         let mut tx = self.begin_write().await?;
-        require_recipient(&mut tx, recipient_id).await?;
-        let exists: Option<i64> =
-            sqlx::query_scalar("SELECT 1 FROM calibrations WHERE recipient_id = ? AND version = ?")
-                .bind(recipient_id)
-                .bind(version)
-                .fetch_optional(&mut *tx)
-                .await?;
-        if exists.is_none() {
-            return Err(StoreError::not_found(
-                "calibration",
-                calibration_id(recipient_id, version),
-            ));
-        }
-        sqlx::query("UPDATE recipients SET active_version = ?, updated_at = ? WHERE id = ?")
-            .bind(version)
-            .bind(now.0)
-            .bind(recipient_id)
-            .execute(&mut *tx)
-            .await?;
-        sqlx::query(
-            "INSERT INTO calibration_activations (recipient_id, version, activated_at, actor) \
-             VALUES (?, ?, ?, ?)",
-        )
-        .bind(recipient_id)
-        .bind(version)
-        .bind(now.0)
-        .bind(actor)
-        .execute(&mut *tx)
-        .await?;
-        super::access::audit(
-            &mut tx,
-            actor,
-            "activate_calibration",
-            &format!("recipients/{recipient_id}/calibrations/{version}"),
-            "",
-        )
-        .await?;
-        let c = fetch_calibration(&mut tx, recipient_id, version)
-            .await?
-            .ok_or_else(|| {
-                StoreError::not_found("calibration", calibration_id(recipient_id, version))
-            })?;
+        let c = activate_in(&mut tx, recipient_id, version, actor).await?;
         tx.commit().await?;
         Ok(c)
     }
@@ -281,4 +305,55 @@ impl Store {
         tx.commit().await?;
         Ok(c)
     }
+}
+
+/// The body of [`Store::activate_calibration`], for callers that activate as
+/// part of a larger write transaction (`BEGIN IMMEDIATE`).
+pub(super) async fn activate_in(
+    conn: &mut SqliteConnection,
+    recipient_id: &str,
+    version: i64,
+    actor: &str,
+) -> Result<CalibrationRecord, StoreError> {
+    let now = UnixMs::now();
+    require_recipient(conn, recipient_id).await?;
+    let exists: Option<i64> =
+        sqlx::query_scalar("SELECT 1 FROM calibrations WHERE recipient_id = ? AND version = ?")
+            .bind(recipient_id)
+            .bind(version)
+            .fetch_optional(&mut *conn)
+            .await?;
+    if exists.is_none() {
+        return Err(StoreError::not_found(
+            "calibration",
+            calibration_id(recipient_id, version),
+        ));
+    }
+    sqlx::query("UPDATE recipients SET active_version = ?, updated_at = ? WHERE id = ?")
+        .bind(version)
+        .bind(now.0)
+        .bind(recipient_id)
+        .execute(&mut *conn)
+        .await?;
+    sqlx::query(
+        "INSERT INTO calibration_activations (recipient_id, version, activated_at, actor) \
+         VALUES (?, ?, ?, ?)",
+    )
+    .bind(recipient_id)
+    .bind(version)
+    .bind(now.0)
+    .bind(actor)
+    .execute(&mut *conn)
+    .await?;
+    super::access::audit(
+        conn,
+        actor,
+        "activate_calibration",
+        &format!("recipients/{recipient_id}/calibrations/{version}"),
+        "",
+    )
+    .await?;
+    fetch_calibration(conn, recipient_id, version)
+        .await?
+        .ok_or_else(|| StoreError::not_found("calibration", calibration_id(recipient_id, version)))
 }

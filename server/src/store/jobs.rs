@@ -144,19 +144,9 @@ impl Store {
     ) -> Result<JobRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         require_recipient(&mut tx, recipient_id).await?;
-        let row = sqlx::query(concat!(
-            "INSERT INTO jobs (id, recipient_id, state, spec_json, stage, created_at) \
-             VALUES (?, ?, 'queued', ?, 'queued', ?) RETURNING ",
-            job_columns!()
-        ))
-        .bind(new_id())
-        .bind(recipient_id)
-        .bind(spec_json)
-        .bind(UnixMs::now().0)
-        .fetch_one(&mut *tx)
-        .await?;
+        let job = enqueue_in(&mut tx, recipient_id, spec_json).await?;
         tx.commit().await?;
-        Ok(job_from_row(&row)?.1)
+        Ok(job)
     }
 
     /// Takes the oldest queued job for `owner` with a lease of `lease`, or
@@ -430,4 +420,24 @@ impl Store {
             next_page_token: page.next_page_token,
         })
     }
+}
+
+/// Queues a job inside the caller's write transaction.
+pub(super) async fn enqueue_in(
+    conn: &mut sqlx::SqliteConnection,
+    recipient_id: &str,
+    spec_json: &str,
+) -> Result<JobRecord, StoreError> {
+    let row = sqlx::query(concat!(
+        "INSERT INTO jobs (id, recipient_id, state, spec_json, stage, created_at) \
+         VALUES (?, ?, 'queued', ?, 'queued', ?) RETURNING ",
+        job_columns!()
+    ))
+    .bind(new_id())
+    .bind(recipient_id)
+    .bind(spec_json)
+    .bind(UnixMs::now().0)
+    .fetch_one(&mut *conn)
+    .await?;
+    Ok(job_from_row(&row)?.1)
 }

@@ -24,6 +24,7 @@ use sqlx::{Sqlite, Transaction};
 
 pub mod access;
 pub mod calibrations;
+pub mod drift;
 pub mod frames;
 pub mod jobs;
 pub mod recipients;
@@ -34,9 +35,14 @@ mod tests;
 
 pub use access::{AuditEvent, Clinic, NewToken, Role, TokenRecord, TokenScope};
 pub use calibrations::{ActivationRecord, CalibrationRecord, NewCalibration};
+pub use drift::{
+    NewWearSummary, RecalibrationRequestRecord, WearSource, WearSummaryRecord, WearWindows,
+};
 pub use jobs::{JobRecord, JobState, ProgressAck};
 pub use recipients::{NewRecipient, Recipient, SensorSite};
-pub use sessions::{NewSession, SessionKind, SessionRecord, SessionStats};
+pub use sessions::{
+    AnsweredRequest, NewSession, SessionFollowUp, SessionKind, SessionRecord, SessionStats,
+};
 
 /// How long a connection waits for another writer before giving up.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(5);

@@ -4,7 +4,9 @@
 use sqlx::Row;
 use sqlx::sqlite::SqliteRow;
 
+use super::drift::{self, NewWearSummary, WearSource, WearWindows};
 use super::frames::{self, CHUNK_FRAMES};
+use super::jobs::{JobRecord, enqueue_in};
 use super::recipients::require_recipient;
 use super::{
     Page, Store, StoreError, UnixMs, clamp_page_size, into_page, map_constraint, new_id,
@@ -48,6 +50,33 @@ pub struct NewSession {
     pub sample_rate_hz: f64,
     pub recorded_at: UnixMs,
     pub notes: String,
+}
+
+/// What else an upload commits with its session.
+#[derive(Default)]
+pub struct SessionFollowUp {
+    /// The session's still-window summary (wear sessions) and where it came from.
+    pub wear_windows: Option<(WearSource, WearWindows)>,
+    /// If the recipient has an unanswered recalibration request, queue the
+    /// job whose spec this makes from the new session's id, and link both.
+    #[allow(clippy::type_complexity)]
+    pub answer_open_request: Option<Box<dyn FnOnce(&str) -> String + Send>>,
+}
+
+impl std::fmt::Debug for SessionFollowUp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SessionFollowUp")
+            .field("wear_windows", &self.wear_windows)
+            .field("answer_open_request", &self.answer_open_request.is_some())
+            .finish()
+    }
+}
+
+/// The recalibration request an upload answered, and the job it queued.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AnsweredRequest {
+    pub request_id: String,
+    pub job: JobRecord,
 }
 
 /// Summary numbers computed once at insert.
@@ -142,6 +171,21 @@ impl Store {
         new: NewSession,
         session: &Session,
     ) -> Result<SessionRecord, StoreError> {
+        let (record, _) = self
+            .insert_session_with(new, session, SessionFollowUp::default())
+            .await?;
+        Ok(record)
+    }
+
+    /// [`Store::insert_session`] plus, in the same transaction, the
+    /// session's wear summary and the answer to the recipient's open
+    /// recalibration request (a queued calibration job), as `follow` asks.
+    pub async fn insert_session_with(
+        &self,
+        new: NewSession,
+        session: &Session,
+        follow: SessionFollowUp,
+    ) -> Result<(SessionRecord, Option<AnsweredRequest>), StoreError> {
         let id = new_id();
         let now = UnixMs::now();
         let stats = SessionStats::of(session);
@@ -187,8 +231,25 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         }
+        if let Some((source, windows)) = follow.wear_windows {
+            let summary = NewWearSummary {
+                recipient_id: new.recipient_id.clone(),
+                source,
+                session_id: Some(id.clone()),
+                windows,
+            };
+            drift::insert_summary(&mut tx, &summary).await?;
+        }
+        let mut answered = None;
+        if let Some(spec_for) = follow.answer_open_request {
+            if let Some(request_id) = drift::unanswered_request(&mut tx, &new.recipient_id).await? {
+                let job = enqueue_in(&mut tx, &new.recipient_id, &spec_for(&id)).await?;
+                drift::answer_request(&mut tx, &request_id, &id, &job.id).await?;
+                answered = Some(AnsweredRequest { request_id, job });
+            }
+        }
         tx.commit().await?;
-        Ok(SessionRecord {
+        let record = SessionRecord {
             id,
             recipient_id: new.recipient_id,
             kind: new.kind,
@@ -198,7 +259,8 @@ impl Store {
             notes: new.notes,
             created_at: now,
             stats,
-        })
+        };
+        Ok((record, answered))
     }
 
     pub async fn get_session(&self, id: &str) -> Result<SessionRecord, StoreError> {

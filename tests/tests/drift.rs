@@ -1,0 +1,398 @@
+//! Longitudinal drift end to end: three months of a simulated recipient's
+//! daily wear through the real server, with one module migrating slowly,
+//! one jumping and the rest staying put. The monitor must flag the moving
+//! ones soon after they move and never the stable ones; the advice must say
+//! why; a re-weighted version must beat the stale one on the truth; a
+//! goniometer session answering a recalibration request must start its
+//! calibration; the review must compare it with the active version.
+
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use trunkcal_e2e::*;
+use trunkcal_proto::v1 as pb;
+use trunkcal_server::config::Config;
+use trunkcal_server::engine::session::Session;
+use trunkcal_server::engine::simulate::longterm::{LongTermConfig, LongTermSim};
+
+/// Simulated day `d` starts `d` days after `t0`.
+fn day_time(t0: SystemTime, day: u32) -> prost_types::Timestamp {
+    let t = t0 + Duration::from_secs(u64::from(day) * 86_400);
+    let d = t.duration_since(UNIX_EPOCH).unwrap();
+    prost_types::Timestamp {
+        seconds: d.as_secs() as i64,
+        nanos: d.subsec_nanos() as i32,
+    }
+}
+
+async fn upload_at(
+    c: &mut Clients,
+    recipient: &str,
+    kind: pb::SessionKind,
+    session: &Session,
+    at: prost_types::Timestamp,
+) -> pb::Session {
+    let mut h = header(recipient, kind, session);
+    h.recorded_at = Some(at);
+    let msgs = upload_messages(h, frames_pb(session), 4096);
+    c.sessions
+        .upload_session(tokio_stream::iter(msgs))
+        .await
+        .expect("upload accepted")
+        .into_inner()
+}
+
+async fn report(c: &mut Clients, recipient: &str) -> pb::DriftReport {
+    c.drift
+        .get_drift_report(pb::GetDriftReportRequest {
+            recipient: recipient.into(),
+            ..Default::default()
+        })
+        .await
+        .expect("drift report")
+        .into_inner()
+}
+
+fn state_of(r: &pb::DriftReport, sensor: &str) -> pb::DriftState {
+    r.sensors
+        .iter()
+        .find(|s| s.sensor == sensor)
+        .unwrap_or_else(|| panic!("{sensor} in the report: {r:?}"))
+        .state()
+}
+
+/// Mean of pitch and roll RMSE of the default fusion.
+fn rmse(m: &pb::Metrics) -> f64 {
+    let f = m
+        .fusions
+        .iter()
+        .find(|f| f.fusion == m.default_fusion)
+        .expect("default fusion scored");
+    let a = f.metrics.as_ref().unwrap();
+    (a.pitch.as_ref().unwrap().rmse_deg + a.roll.as_ref().unwrap().rmse_deg) / 2.0
+}
+
+async fn evaluate(c: &mut Clients, cal: &str, session: &str) -> pb::Metrics {
+    c.calibrations
+        .evaluate_calibration(pb::EvaluateCalibrationRequest {
+            name: cal.into(),
+            session: session.into(),
+            trials: String::new(),
+        })
+        .await
+        .expect("evaluation")
+        .into_inner()
+        .metrics
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn months_of_wear_flag_the_moving_modules_and_only_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = Config::for_database(dir.path().join("drift.db"));
+    config.wear_retention_days = 0;
+    let server = TestServer::start_with(config).await;
+    let mut c = server.clients().await;
+
+    let lt = LongTermConfig::default();
+    let sim = LongTermSim::new(lt.clone()).expect("valid scenario");
+    let slow = &sim.body.sensors[lt.migrations[0].sensor].name;
+    let jump = &sim.body.sensors[lt.migrations[1].sensor].name;
+    let jump_day = 45;
+    let slow_start_day = 20;
+    let names: Vec<String> = sim.body.sensor_names();
+
+    let r = create_recipient(&mut c, "DRIFT1", &names).await;
+    let t0 = SystemTime::now();
+
+    // Day 0: the lab calibration, activated.
+    let initial = sim.initial_session().unwrap();
+    let s0 = upload_at(
+        &mut c,
+        &r.name,
+        pb::SessionKind::Mocap,
+        &initial,
+        day_time(t0, 0),
+    )
+    .await;
+    let job = c
+        .calibrations
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_session: s0.name.clone(),
+                training_trials: "0-2".into(),
+                test_session: s0.name.clone(),
+                test_trials: "3-5".into(),
+                method: pb::CalibrationMethod::Mocap as i32,
+                solver: pb::Solver::Exact as i32,
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let job = wait_for_job(&mut c, &job.name).await;
+    assert_eq!(job.state(), pb::JobState::Succeeded, "{job:?}");
+    let v1 = job.calibration.clone();
+    c.calibrations
+        .activate_calibration(pb::ActivateCalibrationRequest {
+            name: v1.clone(),
+            actor: "lab".into(),
+        })
+        .await
+        .unwrap();
+
+    // Days 1..=90 of wear; the verdict after each.
+    let mut first_flag: std::collections::BTreeMap<String, u32> = Default::default();
+    for day in 1..=lt.days {
+        let wear = sim.wear_session(day).unwrap();
+        upload_at(
+            &mut c,
+            &r.name,
+            pb::SessionKind::Wear,
+            &wear,
+            day_time(t0, day),
+        )
+        .await;
+        let rep = report(&mut c, &r.name).await;
+        for s in &rep.sensors {
+            if s.state() == pb::DriftState::Drifted {
+                first_flag.entry(s.sensor.clone()).or_insert(day);
+            }
+        }
+    }
+    let rep = report(&mut c, &r.name).await;
+    assert_eq!(rep.recordings as u32, lt.days, "{rep:?}");
+    // The jump is caught within 3 wear sessions of happening.
+    let caught = *first_flag
+        .get(jump)
+        .unwrap_or_else(|| panic!("{jump} never flagged: {rep:?}"));
+    assert!(
+        (jump_day..=jump_day + 3).contains(&caught),
+        "{jump} jumped on day {jump_day}, flagged on day {caught}"
+    );
+    // The slow migration is caught once it exceeds the threshold: within a
+    // bounded number of days of starting (0.3°/day; threshold ≤ ~5°).
+    let caught = *first_flag
+        .get(slow)
+        .unwrap_or_else(|| panic!("{slow} never flagged: {rep:?}"));
+    assert!(
+        caught > slow_start_day && caught <= slow_start_day + 35,
+        "{slow} started migrating on day {slow_start_day}, flagged on day {caught}"
+    );
+    // The stable ones never.
+    for n in &names {
+        if n != slow && n != jump {
+            assert!(
+                !first_flag.contains_key(n),
+                "{n} is stable but was flagged on day {:?}",
+                first_flag[n]
+            );
+        }
+    }
+    assert_eq!(state_of(&rep, jump), pb::DriftState::Drifted);
+    assert_eq!(state_of(&rep, slow), pb::DriftState::Drifted);
+
+    // The advice names the moved modules.
+    let advice = c
+        .drift
+        .get_recalibration_advice(pb::GetRecalibrationAdviceRequest {
+            recipient: r.name.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(advice.recommended, "{advice:?}");
+    assert!(
+        advice.reason.contains(slow.as_str()) && advice.reason.contains(jump.as_str()),
+        "{}",
+        advice.reason
+    );
+    assert_ne!(advice.action(), pb::RecalibrationAction::None);
+    assert!(advice.interim_reweight_possible, "{advice:?}");
+
+    // Fuse says so when it opens.
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(pb::FuseRequest {
+        msg: Some(pb::fuse_request::Msg::Open(pb::FuseOpen {
+            recipient: r.name.clone(),
+            ..Default::default()
+        })),
+    })
+    .await
+    .unwrap();
+    let mut fused = c
+        .fuse
+        .fuse(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let opened = match fused.message().await.unwrap().unwrap().msg {
+        Some(pb::fuse_response::Msg::Opened(o)) => o,
+        other => panic!("expected opened, got {other:?}"),
+    };
+    drop(tx);
+    let mut flagged = opened.drifted_sensors.clone();
+    flagged.sort();
+    let mut expected = vec![slow.clone(), jump.clone()];
+    expected.sort();
+    assert_eq!(flagged, expected, "{opened:?}");
+    assert!(!opened.drift_warning.is_empty());
+
+    // Re-weighted without the flagged sensors: better than the stale
+    // version on today's truth (a mocap session on the last day).
+    let job = c
+        .drift
+        .reweight_calibration(pb::ReweightCalibrationRequest {
+            name: v1.clone(),
+            exclude_sensors: expected.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let job = wait_for_job(&mut c, &job.name).await;
+    assert_eq!(job.state(), pb::JobState::Succeeded, "{job:?}");
+    let v2 = job.calibration.clone();
+    let late = sim.mocap_session(lt.days).unwrap();
+    let late = upload_at(
+        &mut c,
+        &r.name,
+        pb::SessionKind::Mocap,
+        &late,
+        day_time(t0, lt.days),
+    )
+    .await;
+    let stale = rmse(&evaluate(&mut c, &v1, &late.name).await);
+    let reweighted = rmse(&evaluate(&mut c, &v2, &late.name).await);
+    assert!(
+        reweighted < stale,
+        "re-weighted {reweighted:.2}° must beat stale {stale:.2}° on day {}",
+        lt.days
+    );
+    let v2_cal = c
+        .calibrations
+        .get_calibration(pb::GetCalibrationRequest { name: v2.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    let spec = v2_cal.spec.unwrap();
+    assert_eq!(spec.reweighted_from_version, 1);
+    assert_eq!(spec.excluded_sensors, expected);
+
+    // Comparison: the two versions share rotations; weights moved off the
+    // excluded sensors; cross-evaluation is a number.
+    let cmp = c
+        .drift
+        .compare_calibrations(pb::CompareCalibrationsRequest {
+            a: v1.clone(),
+            b: v2.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    for s in &cmp.sensors {
+        if s.in_both {
+            assert!(s.rotation_change_deg < 1e-6, "{s:?}");
+        }
+    }
+    assert!(cmp.cross_evaluation.is_some(), "{cmp:?}");
+
+    // The app asks for recalibration; a goniometer session answers it and
+    // starts the job by itself.
+    let q = c
+        .drift
+        .request_recalibration(pb::RequestRecalibrationRequest {
+            recipient: r.name.clone(),
+            reason: advice.reason.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(q.state(), pb::RecalibrationRequestState::Open);
+    let again = c
+        .drift
+        .request_recalibration(pb::RequestRecalibrationRequest {
+            recipient: r.name.clone(),
+            reason: "twice".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(again.code(), tonic::Code::AlreadyExists, "{again:?}");
+    let gonio = sim.goniometer_session(lt.days).unwrap();
+    upload_at(
+        &mut c,
+        &r.name,
+        pb::SessionKind::Goniometer,
+        &gonio,
+        day_time(t0, lt.days),
+    )
+    .await;
+    let listed = c
+        .drift
+        .list_recalibration_requests(pb::ListRecalibrationRequestsRequest {
+            parent: r.name.clone(),
+            open_only: true,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(listed.requests.len(), 1);
+    let q = &listed.requests[0];
+    assert!(
+        !q.job.is_empty(),
+        "the goniometer upload started a job: {q:?}"
+    );
+    let job = wait_for_job(&mut c, &q.job).await;
+    assert_eq!(job.state(), pb::JobState::Succeeded, "{job:?}");
+    let v3 = job.calibration.clone();
+
+    // Before activation: the review compares it with the active version on
+    // the same recent still windows.
+    let review = c
+        .drift
+        .review_calibration(pb::ReviewCalibrationRequest { name: v3.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(review.active, v1);
+    assert!(review.still_windows > 0, "{review:?}");
+    assert!(
+        review.candidate_consistency_deg < review.active_consistency_deg,
+        "the fresh goniometer fit agrees better in still periods: {review:?}"
+    );
+    assert_eq!(review.verdict(), pb::ReviewVerdict::Better, "{review:?}");
+
+    let resolved = c
+        .drift
+        .resolve_recalibration_request(pb::ResolveRecalibrationRequestRequest {
+            name: q.name.clone(),
+            resolution: "reviewed, activated".into(),
+            activate: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(resolved.state(), pb::RecalibrationRequestState::Resolved);
+    assert_eq!(resolved.calibration, v3);
+
+    // History: oldest first, v1's active period closed by v3's activation.
+    let h = c
+        .drift
+        .list_calibration_history(pb::ListCalibrationHistoryRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let versions: Vec<i64> = h.entries.iter().map(|e| e.version).collect();
+    assert_eq!(versions, vec![1, 2, 3]);
+    assert_eq!(h.entries[0].active_periods.len(), 1);
+    assert!(h.entries[0].active_periods[0].end_time.is_some());
+    assert!(h.entries[2].active);
+    assert!(h.entries[2].active_periods[0].end_time.is_none());
+    assert_eq!(h.entries[1].reweighted_from_version, 1);
+
+    server.stop().await;
+}
