@@ -162,6 +162,7 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
         }
     }
     let rep = report(&mut c, &r.name).await;
+    eprintln!("first day each sensor was flagged: {first_flag:?}");
     assert_eq!(rep.recordings as u32, lt.days, "{rep:?}");
     // The jump is caught within 3 wear sessions of happening.
     let caught = *first_flag
@@ -394,5 +395,134 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
     assert!(h.entries[2].active_periods[0].end_time.is_none());
     assert_eq!(h.entries[1].reweighted_from_version, 1);
 
+    server.stop().await;
+}
+
+/// Streams `session` through Fuse (optionally recording) and returns what
+/// the stream said when it opened and the recorded session, if any.
+async fn fuse_through(
+    c: &mut Clients,
+    recipient: &str,
+    session: &Session,
+    record: bool,
+) -> (pb::FuseOpened, Option<String>) {
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(pb::FuseRequest {
+        msg: Some(pb::fuse_request::Msg::Open(pb::FuseOpen {
+            recipient: recipient.into(),
+            record,
+            sample_rate_hz: 100.0,
+            ..Default::default()
+        })),
+    })
+    .await
+    .unwrap();
+    let mut inbound = c
+        .fuse
+        .fuse(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let frames: Vec<pb::FuseFrame> = (0..session.len())
+        .map(|i| pb::FuseFrame {
+            t: session.t(i),
+            accel: session
+                .frame_readings(i)
+                .iter()
+                .flat_map(|v| [v.x, v.y, v.z])
+                .collect(),
+        })
+        .collect();
+    let sender = tokio::spawn(async move {
+        for chunk in frames.chunks(500) {
+            tx.send(pb::FuseRequest {
+                msg: Some(pb::fuse_request::Msg::Batch(pb::FuseBatch {
+                    frames: chunk.to_vec(),
+                })),
+            })
+            .await
+            .unwrap();
+        }
+    });
+    let mut opened = None;
+    let mut recorded = None;
+    let mut fused = 0;
+    while let Some(m) = inbound.message().await.expect("stream healthy") {
+        match m.msg {
+            Some(pb::fuse_response::Msg::Opened(o)) => opened = Some(o),
+            Some(pb::fuse_response::Msg::Batch(b)) => fused += b.frames.len(),
+            Some(pb::fuse_response::Msg::RecordedSession(s)) => recorded = Some(s),
+            None => {}
+        }
+    }
+    sender.await.unwrap();
+    assert_eq!(fused, session.len());
+    (opened.expect("opened first"), recorded)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fuse_streams_feed_the_monitor_with_or_without_a_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(&dir.path().join("fuse.db")).await;
+    let mut c = server.clients().await;
+    let sim = LongTermSim::new(LongTermConfig::default()).unwrap();
+    let r = create_recipient(&mut c, "FUSE1", &sim.body.sensor_names()).await;
+    let s0 = upload(
+        &mut c,
+        &r.name,
+        pb::SessionKind::Mocap,
+        &sim.initial_session().unwrap(),
+    )
+    .await
+    .unwrap();
+    let job = c
+        .calibrations
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_session: s0.name.clone(),
+                training_trials: "0-2".into(),
+                method: pb::CalibrationMethod::Mocap as i32,
+                solver: pb::Solver::Exact as i32,
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let job = wait_for_job(&mut c, &job.name).await;
+    c.calibrations
+        .activate_calibration(pb::ActivateCalibrationRequest {
+            name: job.calibration.clone(),
+            actor: "lab".into(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(report(&mut c, &r.name).await.recordings, 0);
+
+    // Not recorded: the summary alone is kept.
+    let (opened, recorded) =
+        fuse_through(&mut c, &r.name, &sim.wear_session(1).unwrap(), false).await;
+    assert!(opened.drifted_sensors.is_empty(), "{opened:?}");
+    assert!(recorded.is_none());
+    let rep = report(&mut c, &r.name).await;
+    assert_eq!(rep.recordings, 1, "{rep:?}");
+    assert!(rep.still_windows > 0, "{rep:?}");
+
+    // Recorded: a wear session and its summary, committed together.
+    let (_, recorded) = fuse_through(&mut c, &r.name, &sim.wear_session(2).unwrap(), true).await;
+    let recorded = recorded.expect("the stream recorded a session");
+    let stored = c
+        .sessions
+        .get_session(pb::GetSessionRequest { name: recorded })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(stored.kind(), pb::SessionKind::Wear);
+    let rep = report(&mut c, &r.name).await;
+    assert_eq!(rep.recordings, 2, "{rep:?}");
+    for s in &rep.sensors {
+        assert_eq!(s.points.len(), 2, "one point per recording: {s:?}");
+    }
     server.stop().await;
 }

@@ -277,21 +277,30 @@ impl Store {
     /// Retention of raw wear: deletes `wear` sessions recorded before
     /// `cutoff` (their summaries stay, unlinked). Returns how many went.
     pub async fn prune_wear_sessions(&self, cutoff: UnixMs) -> Result<u64, StoreError> {
+        // Old raw wear, except a session that trained or tests a calibration:
+        // that is evidence for the version and stays.
+        macro_rules! doomed {
+            () => {
+                "SELECT id FROM sessions s WHERE s.kind = 'wear' AND s.recorded_at < ?1 \
+                 AND NOT EXISTS (SELECT 1 FROM calibrations c WHERE \
+                   json_extract(c.spec_json, '$.training_session') = s.id \
+                   OR json_extract(c.spec_json, '$.test_session') = s.id)"
+            };
+        }
         let mut tx = self.begin_write().await?;
-        sqlx::query(
-            "UPDATE wear_summaries SET session_id = NULL WHERE session_id IN \
-             (SELECT id FROM sessions WHERE kind = 'wear' AND recorded_at < ?)",
-        )
+        sqlx::query(concat!(
+            "UPDATE wear_summaries SET session_id = NULL WHERE session_id IN (",
+            doomed!(),
+            ")"
+        ))
         .bind(cutoff.0)
         .execute(&mut *tx)
         .await?;
-        // A session that trained or tests a calibration is evidence for it: keep it.
-        let gone = sqlx::query(
-            "DELETE FROM sessions WHERE kind = 'wear' AND recorded_at < ? \
-             AND NOT EXISTS (SELECT 1 FROM calibrations c WHERE \
-               json_extract(c.spec_json, '$.training_session') = sessions.id \
-               OR json_extract(c.spec_json, '$.test_session') = sessions.id)",
-        )
+        let gone = sqlx::query(concat!(
+            "DELETE FROM sessions WHERE id IN (",
+            doomed!(),
+            ")"
+        ))
         .bind(cutoff.0)
         .execute(&mut *tx)
         .await?

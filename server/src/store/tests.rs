@@ -1264,3 +1264,325 @@ async fn list_jobs_newest_first_and_by_recipient() {
         .unwrap();
     assert_eq!(row.get::<i64, _>("n"), 2);
 }
+
+// ----------------------------------------------------------------- drift
+
+fn windows_at(sensors: &[&str], started_at: i64, count: u64) -> WearWindows {
+    WearWindows {
+        sensors: sensors.iter().map(|s| s.to_string()).collect(),
+        started_at: UnixMs(started_at),
+        ended_at: UnixMs(started_at + 60_000),
+        frame_count: 6000,
+        window_count: count,
+        windows_json: format!("[{}]", vec!["{}"; count as usize].join(",")),
+    }
+}
+
+fn wear_follow_up(started_at: i64) -> SessionFollowUp {
+    SessionFollowUp {
+        wear_windows: Some((WearSource::Upload, windows_at(&["s1", "s2"], started_at, 2))),
+        answer_open_request: None,
+    }
+}
+
+#[tokio::test]
+async fn a_wear_summary_commits_with_its_session_and_lists_oldest_first() {
+    let (_dir, store) = open().await;
+    let r = recipient(&store, "A1").await;
+    for at in [3_000, 1_000, 2_000] {
+        store
+            .insert_session_with(
+                new_session(&r.id, SessionKind::Wear, at),
+                &small_session(),
+                wear_follow_up(at),
+            )
+            .await
+            .unwrap();
+    }
+    // A Fuse stream that did not record: a summary without a session.
+    store
+        .insert_wear_summary(&NewWearSummary {
+            recipient_id: r.id.clone(),
+            source: WearSource::Fuse,
+            session_id: None,
+            windows: windows_at(&["s1", "s2"], 4_000, 1),
+        })
+        .await
+        .unwrap();
+    let all = store
+        .list_wear_summaries(&r.id, None, None, 100)
+        .await
+        .unwrap();
+    let times: Vec<i64> = all.iter().map(|w| w.windows.started_at.0).collect();
+    assert_eq!(times, vec![1_000, 2_000, 3_000, 4_000]);
+    assert!(all[..3].iter().all(|w| w.session_id.is_some()));
+    assert_eq!(all[3].source, WearSource::Fuse);
+    assert_eq!(all[3].session_id, None);
+    // [since, until) and, over a limit, the newest ones (still oldest first).
+    let mid = store
+        .list_wear_summaries(&r.id, Some(UnixMs(2_000)), Some(UnixMs(4_000)), 100)
+        .await
+        .unwrap();
+    assert_eq!(
+        mid.iter()
+            .map(|w| w.windows.started_at.0)
+            .collect::<Vec<_>>(),
+        vec![2_000, 3_000]
+    );
+    let newest = store
+        .list_wear_summaries(&r.id, None, None, 2)
+        .await
+        .unwrap();
+    assert_eq!(
+        newest
+            .iter()
+            .map(|w| w.windows.started_at.0)
+            .collect::<Vec<_>>(),
+        vec![3_000, 4_000]
+    );
+    // A failed insert (unknown recipient) writes neither session nor summary.
+    let err = store
+        .insert_session_with(
+            new_session("nobody", SessionKind::Wear, 9),
+            &small_session(),
+            wear_follow_up(9),
+        )
+        .await
+        .unwrap_err();
+    assert!(matches!(err, StoreError::NotFound { .. }), "{err}");
+    assert_eq!(
+        count(&store, "SELECT COUNT(*) FROM wear_summaries").await,
+        4
+    );
+    assert_eq!(count(&store, "SELECT COUNT(*) FROM sessions").await, 3);
+}
+
+#[tokio::test]
+async fn retention_prunes_old_raw_wear_but_keeps_summaries_and_evidence() {
+    let (_dir, store) = open().await;
+    let r = recipient(&store, "A1").await;
+    let mut ids = Vec::new();
+    for at in [1_000, 2_000, 5_000] {
+        let (s, _) = store
+            .insert_session_with(
+                new_session(&r.id, SessionKind::Wear, at),
+                &small_session(),
+                wear_follow_up(at),
+            )
+            .await
+            .unwrap();
+        ids.push(s.id);
+    }
+    let mocap = store
+        .insert_session(
+            new_session(&r.id, SessionKind::Mocap, 1_000),
+            &small_session(),
+        )
+        .await
+        .unwrap();
+    // The wear session at 2 000 trained a calibration: it is evidence, kept.
+    let job = store
+        .enqueue_job(&r.id, &format!(r#"{{"training_session":"{}"}}"#, ids[1]))
+        .await
+        .unwrap();
+    store.claim_next_job("w", LEASE).await.unwrap().unwrap();
+    let mut cal = new_calibration(&r.id, &job.id);
+    cal.spec_json = format!(r#"{{"training_session":"{}"}}"#, ids[1]);
+    store.complete_job(&job.id, "w", cal).await.unwrap();
+
+    let gone = store.prune_wear_sessions(UnixMs(3_000)).await.unwrap();
+    assert_eq!(gone, 1);
+    assert!(matches!(
+        store.get_session(&ids[0]).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    store.get_session(&ids[1]).await.unwrap();
+    store.get_session(&ids[2]).await.unwrap();
+    store.get_session(&mocap.id).await.unwrap();
+    let summaries = store
+        .list_wear_summaries(&r.id, None, None, 100)
+        .await
+        .unwrap();
+    assert_eq!(summaries.len(), 3, "summaries outlive their raw sessions");
+    assert_eq!(summaries[0].session_id, None);
+    assert_eq!(summaries[1].session_id.as_deref(), Some(ids[1].as_str()));
+    assert_eq!(
+        count(
+            &store,
+            "SELECT COUNT(*) FROM session_chunks WHERE session_id NOT IN (SELECT id FROM sessions)"
+        )
+        .await,
+        0
+    );
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+#[tokio::test]
+async fn a_recalibration_request_is_answered_by_a_goniometer_upload_and_resolved() {
+    let (_dir, store) = open().await;
+    let r = recipient(&store, "A1").await;
+    let q = store
+        .insert_recalibration_request(&r.id, "s2 moved", "token:dev")
+        .await
+        .unwrap();
+    assert_eq!(q.job_id, None);
+    let twice = store
+        .insert_recalibration_request(&r.id, "again", "token:dev")
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(
+            twice,
+            StoreError::Conflict {
+                field: "recipient",
+                ..
+            }
+        ),
+        "{twice}"
+    );
+    // Nothing to activate yet.
+    let early = store
+        .resolve_recalibration_request(&q.id, "clin", "", true)
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(
+            early,
+            StoreError::Conflict {
+                field: "activate",
+                ..
+            }
+        ),
+        "{early}"
+    );
+
+    let follow = |spec: &'static str| SessionFollowUp {
+        wear_windows: None,
+        answer_open_request: Some(Box::new(move |id: &str| spec.replace("ID", id))),
+    };
+    let (s, answered) = store
+        .insert_session_with(
+            new_session(&r.id, SessionKind::Goniometer, 10),
+            &small_session(),
+            follow(r#"{"training_session":"ID"}"#),
+        )
+        .await
+        .unwrap();
+    let answered = answered.expect("the open request is answered");
+    assert_eq!(answered.request_id, q.id);
+    assert_eq!(
+        answered.job.spec_json,
+        format!(r#"{{"training_session":"{}"}}"#, s.id)
+    );
+    // A second goniometer session does not answer it again.
+    let (_, again) = store
+        .insert_session_with(
+            new_session(&r.id, SessionKind::Goniometer, 11),
+            &small_session(),
+            follow(r#"{"x":"ID"}"#),
+        )
+        .await
+        .unwrap();
+    assert!(again.is_none());
+    assert_eq!(count(&store, "SELECT COUNT(*) FROM jobs").await, 1);
+
+    let q = store.get_recalibration_request(&q.id).await.unwrap();
+    assert_eq!(q.session_id.as_deref(), Some(s.id.as_str()));
+    assert_eq!(q.job_state, Some(JobState::Queued));
+    store.claim_next_job("w", LEASE).await.unwrap().unwrap();
+    let made = store
+        .complete_job(
+            &answered.job.id,
+            "w",
+            new_calibration(&r.id, &answered.job.id),
+        )
+        .await
+        .unwrap();
+    let open = store
+        .open_recalibration_request(&r.id)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(open.job_version, Some(made.version));
+
+    let done = store
+        .resolve_recalibration_request(&q.id, "clin", "reviewed", true)
+        .await
+        .unwrap();
+    assert_eq!(done.resolved_by.as_deref(), Some("clin"));
+    assert_eq!(
+        store.get_recipient(&r.id).await.unwrap().active_version,
+        Some(made.version)
+    );
+    let again = store
+        .resolve_recalibration_request(&q.id, "clin", "", false)
+        .await
+        .unwrap_err();
+    assert!(matches!(again, StoreError::Conflict { .. }), "{again}");
+    assert!(
+        store
+            .open_recalibration_request(&r.id)
+            .await
+            .unwrap()
+            .is_none()
+    );
+    // Audited; and a new request may be opened now.
+    let audit = store.list_audit_events(100, None).await.unwrap();
+    assert!(
+        audit
+            .items
+            .iter()
+            .any(|e| e.action == "resolve_recalibration_request" && e.actor == "clin"),
+        "{audit:?}"
+    );
+    store
+        .insert_recalibration_request(&r.id, "again later", "token:dev")
+        .await
+        .unwrap();
+    let page = store
+        .list_recalibration_requests(Some(&r.id), None, false, 10, None)
+        .await
+        .unwrap();
+    assert_eq!(page.items.len(), 2);
+    let open_only = store
+        .list_recalibration_requests(None, None, true, 10, None)
+        .await
+        .unwrap();
+    assert_eq!(open_only.items.len(), 1);
+}
+
+#[tokio::test]
+async fn history_lists_oldest_first_and_the_activation_timeline() {
+    let (_dir, store) = open().await;
+    let r = recipient(&store, "A1").await;
+    for _ in 0..3 {
+        make_version(&store, &r.id).await;
+    }
+    store.activate_calibration(&r.id, 1, "a").await.unwrap();
+    store.activate_calibration(&r.id, 3, "b").await.unwrap();
+    let page = store
+        .list_calibration_history(&r.id, None, None, 2, None)
+        .await
+        .unwrap();
+    assert_eq!(
+        page.items.iter().map(|c| c.version).collect::<Vec<_>>(),
+        vec![1, 2]
+    );
+    let rest = store
+        .list_calibration_history(&r.id, None, None, 2, page.next_page_token.as_deref())
+        .await
+        .unwrap();
+    assert_eq!(
+        rest.items.iter().map(|c| c.version).collect::<Vec<_>>(),
+        vec![3]
+    );
+    assert!(rest.next_page_token.is_none());
+    let timeline = store.list_recipient_activations(&r.id).await.unwrap();
+    assert_eq!(
+        timeline
+            .iter()
+            .map(|(v, a)| (*v, a.actor.as_str()))
+            .collect::<Vec<_>>(),
+        vec![(1, "a"), (3, "b")]
+    );
+}
