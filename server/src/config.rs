@@ -6,6 +6,8 @@ use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
 
+use crate::engine::fusion::MAX_SENSORS;
+
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
     #[default]
@@ -60,6 +62,21 @@ pub struct Config {
     /// Open Fuse streams per token.
     #[arg(long, env = "TRUNKCAL_MAX_FUSE_STREAMS_PER_TOKEN", default_value_t = 8)]
     pub max_fuse_streams_per_token: usize,
+    /// Sensors a recipient may have, 1 to 16 (the engine's limit).
+    #[arg(long, env = "TRUNKCAL_MAX_SENSORS_PER_RECIPIENT", default_value_t = MAX_SENSORS)]
+    pub max_sensors_per_recipient: usize,
+    /// Frames one token may upload per minute (a token bucket holding a
+    /// minute's worth): at least --max-session-frames, or the largest
+    /// sessions could never be uploaded.
+    #[arg(
+        long,
+        env = "TRUNKCAL_MAX_UPLOAD_FRAMES_PER_MINUTE",
+        default_value_t = 6_000_000
+    )]
+    pub max_upload_frames_per_minute: u64,
+    /// Uploads in progress per token.
+    #[arg(long, env = "TRUNKCAL_MAX_UPLOADS_PER_TOKEN", default_value_t = 4)]
+    pub max_uploads_per_token: usize,
 }
 
 impl Config {
@@ -81,6 +98,9 @@ impl Config {
             max_fuse_batch: 10_000,
             max_fuse_streams: 1024,
             max_fuse_streams_per_token: 8,
+            max_sensors_per_recipient: MAX_SENSORS,
+            max_upload_frames_per_minute: 6_000_000,
+            max_uploads_per_token: 4,
         }
     }
 

@@ -20,10 +20,11 @@ use trunkcal_proto::v1::admin_service_server::AdminServiceServer;
 
 use crate::api::{
     AdminsService, ApiState, CalibrationsService, FuseStreamService, JobsService, Limits,
-    RecipientsService, SessionsService,
+    RecipientsService, SessionsService, name_message_size_limit,
 };
 use crate::auth::{AuthLayer, AuthMode};
 use crate::config::Config;
+use crate::engine::fusion::MAX_SENSORS;
 use crate::jobs::{JobEvents, WorkerConfig, spawn_workers};
 use crate::store::{Store, StoreError};
 
@@ -49,12 +50,58 @@ pub enum ServerError {
         "--insecure-local serves without authentication, so it only binds loopback; {addr} is not"
     )]
     InsecureNotLoopback { addr: SocketAddr },
+    #[error("--{flag} {value}: {why}")]
+    BadLimit {
+        flag: &'static str,
+        value: u64,
+        why: String,
+    },
     #[error("TLS: {path}: {source}")]
     TlsFile {
         path: String,
         #[source]
         source: std::io::Error,
     },
+}
+
+/// The configured limits, checked before anything is opened.
+fn limits(config: &Config) -> Result<Limits, ServerError> {
+    let bad = |flag, value: usize, why: &str| ServerError::BadLimit {
+        flag,
+        value: value as u64,
+        why: why.to_string(),
+    };
+    if !(1..=MAX_SENSORS).contains(&config.max_sensors_per_recipient) {
+        return Err(bad(
+            "max-sensors-per-recipient",
+            config.max_sensors_per_recipient,
+            &format!("must be 1 to {MAX_SENSORS}, the most sensors the engine fuses"),
+        ));
+    }
+    if config.max_uploads_per_token == 0 {
+        return Err(bad("max-uploads-per-token", 0, "must be at least 1"));
+    }
+    if config.max_upload_frames_per_minute == 0 {
+        return Err(bad("max-upload-frames-per-minute", 0, "must be at least 1"));
+    }
+    if config.max_upload_frames_per_minute < config.max_session_frames as u64 {
+        warn!(
+            max_upload_frames_per_minute = config.max_upload_frames_per_minute,
+            max_session_frames = config.max_session_frames,
+            "sessions larger than the per-minute upload rate can never be uploaded"
+        );
+    }
+    Ok(Limits {
+        max_session_frames: config.max_session_frames,
+        max_fuse_batch: config.max_fuse_batch,
+        max_fuse_streams: config.max_fuse_streams,
+        max_fuse_streams_per_token: config.max_fuse_streams_per_token,
+        max_sensors_per_recipient: config.max_sensors_per_recipient,
+        max_upload_frames_per_minute: config.max_upload_frames_per_minute,
+        max_uploads_per_token: config.max_uploads_per_token,
+        max_message_bytes: config.max_message_bytes,
+        ..Limits::default()
+    })
 }
 
 /// A built server, bound to its port, not yet serving.
@@ -70,6 +117,7 @@ impl Server {
     /// Opens (creating and migrating) the database, requeues jobs a dead
     /// process left running, and binds the listener.
     pub async fn build(config: Config) -> Result<Server, ServerError> {
+        let limits = limits(&config)?;
         let store = Store::open(&config.db)
             .await
             .map_err(|source| ServerError::Store {
@@ -99,13 +147,6 @@ impl Server {
                     source,
                 })?;
         let shutdown = CancellationToken::new();
-        let limits = Limits {
-            max_session_frames: config.max_session_frames,
-            max_fuse_batch: config.max_fuse_batch,
-            max_fuse_streams: config.max_fuse_streams,
-            max_fuse_streams_per_token: config.max_fuse_streams_per_token,
-            ..Limits::default()
-        };
         let state = ApiState::new(store, JobEvents::default(), shutdown.clone(), limits);
         Ok(Server {
             config,
@@ -232,6 +273,9 @@ impl Server {
             .http2_keepalive_interval(Some(Duration::from_secs(30)))
             .trace_fn(|req| info_span!("rpc", path = %req.uri().path()))
             .layer(AuthLayer::new(auth))
+            .layer(tower::util::MapResponseLayer::new(
+                move |res: http::Response<tonic::body::Body>| name_message_size_limit(res, max),
+            ))
             .add_service(health_service)
             .add_service(reflection)
             .add_service(limited!(

@@ -16,9 +16,11 @@ use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
 use trunkcal_proto::v1::job_service_client::JobServiceClient;
 use trunkcal_proto::v1::recipient_service_client::RecipientServiceClient;
 use trunkcal_proto::v1::session_service_client::SessionServiceClient;
+use trunkcal_server::auth::{generate_secret, hash_secret};
 use trunkcal_server::config::Config;
 use trunkcal_server::engine::session::Session;
 use trunkcal_server::service::Server;
+use trunkcal_server::store::{NewToken, Store, TokenScope};
 
 /// A running server and its database file.
 #[derive(Debug)]
@@ -212,6 +214,37 @@ pub async fn wait_for_job(c: &mut Clients, job: &str) -> pb::Job {
     let last = last.expect("at least one job update");
     assert!(last.done, "watch ended before the job was done: {last:?}");
     last
+}
+
+/// A request carrying `token` (or none) in the `authorization` metadata.
+pub fn req<T>(msg: T, token: Option<&str>) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(msg);
+    if let Some(t) = token {
+        r.metadata_mut()
+            .insert("authorization", format!("Bearer {t}").parse().unwrap());
+    }
+    r
+}
+
+/// The first admin token, made on the database as `trunkcal-server token
+/// create --role admin` does; returns its secret.
+pub async fn bootstrap_admin(db: &Path) -> String {
+    let store = Store::open(db).await.unwrap();
+    let secret = generate_secret();
+    store
+        .insert_token(
+            NewToken {
+                scope: TokenScope::Admin,
+                label: "bootstrap".into(),
+                expires_at: None,
+                created_by: "test".into(),
+            },
+            &hash_secret(&secret),
+        )
+        .await
+        .unwrap();
+    store.close().await;
+    secret
 }
 
 /// Bit-level equality of two f64s, so NaN dropouts compare equal to themselves.

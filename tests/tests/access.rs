@@ -5,48 +5,17 @@
 
 use std::time::Duration;
 
-use tonic::{Code, Request};
+use tonic::Code;
 use trunkcal_e2e::*;
 use trunkcal_proto::v1 as pb;
-use trunkcal_server::auth::{generate_secret, hash_secret};
 use trunkcal_server::config::Config;
 use trunkcal_server::engine::simulate::{SimConfig, simulate};
-use trunkcal_server::store::{NewToken, Store, TokenScope};
-
-/// A request carrying `token` (or none) in the `authorization` metadata.
-fn req<T>(msg: T, token: Option<&str>) -> Request<T> {
-    let mut r = Request::new(msg);
-    if let Some(t) = token {
-        r.metadata_mut()
-            .insert("authorization", format!("Bearer {t}").parse().unwrap());
-    }
-    r
-}
 
 fn code<T>(r: Result<T, tonic::Status>) -> Code {
     match r {
         Ok(_) => Code::Ok,
         Err(s) => s.code(),
     }
-}
-
-async fn bootstrap_admin(db: &std::path::Path) -> String {
-    let store = Store::open(db).await.unwrap();
-    let secret = generate_secret();
-    store
-        .insert_token(
-            NewToken {
-                scope: TokenScope::Admin,
-                label: "bootstrap".into(),
-                expires_at: None,
-                created_by: "test".into(),
-            },
-            &hash_secret(&secret),
-        )
-        .await
-        .unwrap();
-    store.close().await;
-    secret
 }
 
 /// The fixture every case runs against: two clinics, a recipient in each,

@@ -3,13 +3,15 @@
 use nalgebra::Vector3;
 use tonic::Status;
 use trunkcal_proto::v1 as pb;
+use trunkcal_proto::v1::upload_session_request::Part as UploadPart;
 
 use super::error::{internal, invalid};
 use crate::engine::calibration::{Evaluation, Method};
 use crate::engine::fit::Solver;
 use crate::engine::fusion::FusionKind;
+use crate::engine::fusion::MAX_SENSORS;
 use crate::engine::metrics::Metric;
-use crate::engine::session::{Posture, RawFrame, Session};
+use crate::engine::session::{Posture, RawFrame, Session, SessionError};
 use crate::jobs::JobSpec;
 use crate::store::{
     CalibrationRecord, JobRecord, JobState, Recipient, SessionKind, SessionRecord, UnixMs,
@@ -313,6 +315,196 @@ pub(crate) fn frame_pb(s: &Session, i: usize) -> pb::Frame {
             .flat_map(|v| [v.x, v.y, v.z])
             .collect(),
     }
+}
+
+// ---------------------------------------------------------------------------
+// Uploads and Fuse frames: what arrives on the wire, checked into frames.
+// Pure functions, so `decode_fuzz` drives exactly what the RPCs run.
+
+/// A validation failure of a whole session, as the field it concerns.
+pub(crate) fn session_error_status(e: SessionError) -> Status {
+    let field = match &e {
+        SessionError::NoSensors
+        | SessionError::BadSensorName(_)
+        | SessionError::DuplicateSensor(_) => "header.sensors".to_string(),
+        SessionError::Empty => "chunk".to_string(),
+        SessionError::TimeNotFinite { frame, .. } | SessionError::TimeBackwards { frame, .. } => {
+            format!("frames[{frame}].t")
+        }
+        SessionError::ReferenceNotFinite { frame, field, .. } => format!("frames[{frame}].{field}"),
+        SessionError::WrongSensorCount { frame, .. }
+        | SessionError::PartialReading { frame, .. } => {
+            format!("frames[{frame}].accel")
+        }
+        SessionError::UnknownLabel(_) => "label".to_string(),
+    };
+    invalid(&field, e)
+}
+
+/// An upload's first message, checked (all but the recipient's sensors,
+/// which need the recipient).
+#[derive(Debug)]
+pub(crate) struct UploadHeader {
+    pub(crate) recipient_id: String,
+    pub(crate) kind: SessionKind,
+    pub(crate) recorded_at: UnixMs,
+    pub(crate) header: pb::SessionHeader,
+}
+
+pub(crate) fn upload_header(
+    first: Option<pb::UploadSessionRequest>,
+) -> Result<UploadHeader, Status> {
+    let header = match first {
+        Some(pb::UploadSessionRequest {
+            part: Some(UploadPart::Header(h)),
+        }) => h,
+        _ => {
+            return Err(invalid(
+                "header",
+                "the first message must carry the session header",
+            ));
+        }
+    };
+    let recipient_id = parse_recipient("header.parent", &header.parent)?;
+    let kind = session_kind("header.kind", header.kind)?;
+    if !(header.sample_rate_hz.is_finite() && header.sample_rate_hz > 0.0) {
+        return Err(invalid(
+            "header.sample_rate_hz",
+            "must be a positive number of hertz",
+        ));
+    }
+    let recorded_at = match &header.recorded_at {
+        Some(t) => unix_ms("header.recorded_at", t)?,
+        None => UnixMs::now(),
+    };
+    Ok(UploadHeader {
+        recipient_id,
+        kind,
+        recorded_at,
+        header,
+    })
+}
+
+/// The frames of an upload as its messages arrive after the header: each
+/// frame checked on arrival ([`raw_frame`]), the whole session when the
+/// commit arrives ([`UploadFrames::finish`]).
+#[derive(Debug)]
+pub(crate) struct UploadFrames {
+    sensors: Vec<String>,
+    max_frames: usize,
+    frames: Vec<RawFrame>,
+    announced: Option<i64>,
+}
+
+impl UploadFrames {
+    /// For a session of `sensors`, holding at most `max_frames` frames.
+    pub(crate) fn new(sensors: Vec<String>, max_frames: usize) -> Self {
+        UploadFrames {
+            sensors,
+            max_frames,
+            frames: Vec::new(),
+            announced: None,
+        }
+    }
+
+    /// Frames the message carries (for rate limits, before [`Self::push`]).
+    pub(crate) fn frames_in(msg: &pb::UploadSessionRequest) -> usize {
+        match &msg.part {
+            Some(UploadPart::Chunk(c)) => c.frames.len(),
+            _ => 0,
+        }
+    }
+
+    /// One message after the header.
+    pub(crate) fn push(&mut self, msg: pb::UploadSessionRequest) -> Result<(), Status> {
+        if self.announced.is_some() {
+            return Err(invalid("end", "must be the last message of the upload"));
+        }
+        match msg.part {
+            Some(UploadPart::End(end)) => self.announced = Some(end.frame_count),
+            Some(UploadPart::Chunk(chunk)) => {
+                if chunk.frames.len() > self.max_frames - self.frames.len() {
+                    return Err(Status::resource_exhausted(format!(
+                        "max_session_frames: a session holds at most {} frames",
+                        self.max_frames
+                    )));
+                }
+                let n = self.sensors.len();
+                for f in &chunk.frames {
+                    self.frames.push(raw_frame(self.frames.len(), f, n)?);
+                }
+            }
+            Some(UploadPart::Header(_)) => return Err(invalid("header", "sent twice")),
+            None => return Err(invalid("part", "empty message")),
+        }
+        Ok(())
+    }
+
+    /// The stream ended: the session, if it was committed with the right
+    /// frame count and is valid as a whole.
+    pub(crate) fn finish(self) -> Result<Session, Status> {
+        match self.announced {
+            None => {
+                return Err(Status::aborted(
+                    "end: the upload stream ended without its end message; nothing was stored \
+                     (send UploadEnd with the frame count to commit)",
+                ));
+            }
+            Some(n) if n != self.frames.len() as i64 => {
+                return Err(invalid(
+                    "end.frame_count",
+                    format!(
+                        "{n} frames announced, {} received; nothing was stored",
+                        self.frames.len()
+                    ),
+                ));
+            }
+            Some(_) => {}
+        }
+        Session::new(self.sensors, self.frames).map_err(session_error_status)
+    }
+}
+
+/// A Fuse frame's readings for `sensors` sensors, checked: three values a
+/// sensor, each within ±16 g or NaN (a dropout), a finite time no earlier
+/// than `last_t`. The error is the frame's `error` text.
+pub(crate) fn fuse_readings(
+    f: &pb::FuseFrame,
+    sensors: usize,
+    last_t: f64,
+) -> Result<[Vector3<f64>; MAX_SENSORS], String> {
+    if sensors > MAX_SENSORS {
+        return Err(format!(
+            "{sensors} sensors: at most {MAX_SENSORS} are supported"
+        ));
+    }
+    if f.accel.len() != 3 * sensors {
+        return Err(format!(
+            "accel: expected {} values ({sensors} sensors × x, y, z), got {}",
+            3 * sensors,
+            f.accel.len()
+        ));
+    }
+    if let Some(e) = accel_out_of_range(&f.accel) {
+        return Err(format!("{e}: {ACCEL_RANGE_MESSAGE}"));
+    }
+    if !f.t.is_finite() {
+        return Err(format!(
+            "t: must be a finite number of seconds, got {}",
+            f.t
+        ));
+    }
+    if f.t < last_t {
+        return Err(format!(
+            "t: {} goes back in time (previous frame t = {last_t})",
+            f.t
+        ));
+    }
+    let mut readings = [Vector3::zeros(); MAX_SENSORS];
+    for (k, c) in f.accel.chunks_exact(3).enumerate() {
+        readings[k] = Vector3::new(c[0], c[1], c[2]);
+    }
+    Ok(readings)
 }
 
 // ---------------------------------------------------------------------------

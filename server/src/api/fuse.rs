@@ -12,12 +12,10 @@ use trunkcal_proto::v1::fuse_request::Msg;
 use trunkcal_proto::v1::fuse_service_server::FuseService;
 
 use super::access::{Action, caller};
-use super::convert::{
-    ACCEL_RANGE_MESSAGE, accel_out_of_range, fusion, fusion_pb, parse_recipient, session_name,
-};
-use super::error::{invalid, store_status};
+use super::convert::{fuse_readings, fusion, fusion_pb, parse_recipient, session_name};
+use super::error::{invalid, oversize, store_status};
 use super::{ApiState, CompiledCalibration};
-use crate::engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
+use crate::engine::fusion::{FusionKind, StreamState};
 use crate::engine::session::{RawFrame, Session};
 use crate::store::{NewSession, SessionKind, UnixMs};
 
@@ -55,34 +53,14 @@ impl StreamFuser {
             version: self.compiled.version,
             ..Default::default()
         };
-        if f.accel.len() != 3 * n {
-            out.error = format!(
-                "accel: expected {} values ({n} sensors × x, y, z), got {}",
-                3 * n,
-                f.accel.len()
-            );
-            return out;
-        }
-        if let Some(e) = accel_out_of_range(&f.accel) {
-            out.error = format!("{e}: {ACCEL_RANGE_MESSAGE}");
-            return out;
-        }
-        if !f.t.is_finite() {
-            out.error = format!("t: must be a finite number of seconds, got {}", f.t);
-            return out;
-        }
-        if f.t < self.last_t {
-            out.error = format!(
-                "t: {} goes back in time (previous frame t = {})",
-                f.t, self.last_t
-            );
-            return out;
-        }
+        let readings = match fuse_readings(f, n, self.last_t) {
+            Ok(r) => r,
+            Err(e) => {
+                out.error = e;
+                return out;
+            }
+        };
         self.last_t = f.t;
-        let mut readings = [Vector3::zeros(); MAX_SENSORS];
-        for (k, c) in f.accel.chunks_exact(3).enumerate() {
-            readings[k] = Vector3::new(c[0], c[1], c[2]);
-        }
         let readings = &readings[..n];
         let fused = self.compiled.fuser.fuse(f.t, readings, &mut self.state);
         out.sensors_used = fused
@@ -270,6 +248,9 @@ impl FuseService for FuseStreamService {
                         Ok(Some(pb::FuseRequest { msg: None })) => break Some(invalid("msg", "empty message")),
                         Ok(None) => break None,
                         Err(status) => {
+                            if let Some(s) = oversize(&status, state.limits.max_message_bytes) {
+                                break Some(s);
+                            }
                             info!(%status, "client stream ended with an error");
                             break None;
                         }

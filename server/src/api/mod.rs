@@ -9,21 +9,25 @@ pub(crate) mod convert;
 pub(crate) mod error;
 pub(crate) mod fuse;
 pub(crate) mod jobs;
+pub(crate) mod quota;
 pub(crate) mod recipients;
 pub(crate) mod sessions;
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 use tokio_util::sync::CancellationToken;
 
 use crate::engine::calibration::Calibration;
-use crate::engine::fusion::Fuser;
+use crate::engine::fusion::{Fuser, MAX_SENSORS};
 use crate::jobs::JobEvents;
 use crate::store::Store;
+use quota::{Gauge, GaugeFull, RateLimiter, Slot};
 
 pub use admin::AdminsService;
 pub use calibrations::CalibrationsService;
+pub use error::name_message_size_limit;
 pub use fuse::FuseStreamService;
 pub use jobs::JobsService;
 pub use recipients::RecipientsService;
@@ -41,6 +45,14 @@ pub struct Limits {
     /// Open Fuse streams in total, and per token.
     pub max_fuse_streams: usize,
     pub max_fuse_streams_per_token: usize,
+    /// Sensors per recipient, at most [`MAX_SENSORS`].
+    pub max_sensors_per_recipient: usize,
+    /// Frames a token may upload per minute (token bucket).
+    pub max_upload_frames_per_minute: u64,
+    /// Uploads in progress per token.
+    pub max_uploads_per_token: usize,
+    /// Largest gRPC message either way, bytes.
+    pub max_message_bytes: usize,
 }
 
 impl Default for Limits {
@@ -51,6 +63,10 @@ impl Default for Limits {
             max_fuse_batch: 10_000,
             max_fuse_streams: 1024,
             max_fuse_streams_per_token: 8,
+            max_sensors_per_recipient: MAX_SENSORS,
+            max_upload_frames_per_minute: 6_000_000,
+            max_uploads_per_token: 4,
+            max_message_bytes: 16 * 1024 * 1024,
         }
     }
 }
@@ -68,26 +84,11 @@ pub struct ApiState {
     pub limits: Limits,
     fusers: Arc<Mutex<FuserCache>>,
     /// Open Fuse streams per actor (token).
-    streams: Arc<Mutex<HashMap<String, usize>>>,
-}
-
-/// One open Fuse stream counted against the limits; dropping it frees the slot.
-#[derive(Debug)]
-pub(crate) struct StreamSlot {
-    streams: Arc<Mutex<HashMap<String, usize>>>,
-    actor: String,
-}
-
-impl Drop for StreamSlot {
-    fn drop(&mut self) {
-        let mut m = self.streams.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(n) = m.get_mut(&self.actor) {
-            *n -= 1;
-            if *n == 0 {
-                m.remove(&self.actor);
-            }
-        }
-    }
+    streams: Gauge,
+    /// Uploads in progress per actor.
+    uploads: Gauge,
+    /// Uploaded frames per actor.
+    upload_rate: RateLimiter,
 }
 
 /// A calibration version compiled for run-time fusion.
@@ -111,32 +112,53 @@ impl ApiState {
             shutdown,
             limits,
             fusers: Arc::default(),
-            streams: Arc::default(),
+            streams: Gauge::new(limits.max_fuse_streams_per_token, limits.max_fuse_streams),
+            uploads: Gauge::new(limits.max_uploads_per_token, usize::MAX),
+            upload_rate: RateLimiter::new(limits.max_upload_frames_per_minute),
         }
     }
 
     /// Takes a Fuse stream slot for `actor`, or says which limit is reached.
-    pub(crate) fn open_stream(&self, actor: &str) -> Result<StreamSlot, tonic::Status> {
-        let mut m = self.streams.lock().unwrap_or_else(|e| e.into_inner());
-        let total: usize = m.values().sum();
-        if total >= self.limits.max_fuse_streams {
-            return Err(tonic::Status::resource_exhausted(format!(
-                "max_fuse_streams: {} Fuse streams are open, the server's limit",
-                self.limits.max_fuse_streams
-            )));
-        }
-        let mine = m.entry(actor.to_string()).or_insert(0);
-        if *mine >= self.limits.max_fuse_streams_per_token {
-            return Err(tonic::Status::resource_exhausted(format!(
-                "max_fuse_streams_per_token: this token already has {} Fuse streams open",
-                self.limits.max_fuse_streams_per_token
-            )));
-        }
-        *mine += 1;
-        Ok(StreamSlot {
-            streams: self.streams.clone(),
-            actor: actor.to_string(),
+    pub(crate) fn open_stream(&self, actor: &str) -> Result<Slot, tonic::Status> {
+        self.streams.take(actor).map_err(|full| {
+            tonic::Status::resource_exhausted(match full {
+                GaugeFull::Total => format!(
+                    "max_fuse_streams: {} Fuse streams are open, the server's limit",
+                    self.limits.max_fuse_streams
+                ),
+                GaugeFull::PerKey => format!(
+                    "max_fuse_streams_per_token: this token already has {} Fuse streams open",
+                    self.limits.max_fuse_streams_per_token
+                ),
+            })
         })
+    }
+
+    /// Takes an upload slot for `actor`, or says the limit is reached.
+    pub(crate) fn open_upload(&self, actor: &str) -> Result<Slot, tonic::Status> {
+        self.uploads.take(actor).map_err(|_| {
+            tonic::Status::resource_exhausted(format!(
+                "max_uploads_per_token: this token already has {} uploads in progress",
+                self.limits.max_uploads_per_token
+            ))
+        })
+    }
+
+    /// Counts `frames` more uploaded frames against `actor`'s rate.
+    pub(crate) fn upload_frames(&self, actor: &str, frames: usize) -> Result<(), tonic::Status> {
+        let per_minute = self.upload_rate.per_minute();
+        self.upload_rate
+            .take(actor, frames as u64, Instant::now())
+            .map_err(|wait| {
+                let retry = match wait {
+                    Some(d) => format!("the next chunk fits in {:.1} s", d.as_secs_f64()),
+                    None => "a chunk this large never fits".to_string(),
+                };
+                tonic::Status::resource_exhausted(format!(
+                    "max_upload_frames_per_minute: this token may upload {per_minute} frames a \
+                     minute; this upload went past it and nothing of it was stored ({retry})"
+                ))
+            })
     }
 
     /// Compiles (or reuses) a calibration version: versions are immutable,

@@ -7,7 +7,6 @@ use super::ApiState;
 use super::access::{Action, caller};
 use super::convert::{page_size, page_token, parse_clinic, parse_recipient, recipient_pb};
 use super::error::{invalid, store_status};
-use crate::engine::fusion::MAX_SENSORS;
 use crate::engine::session::is_valid_sensor_name;
 use crate::store::{NewRecipient, TokenScope};
 
@@ -70,14 +69,13 @@ impl RecipientService for RecipientsService {
                 "at least one sensor is required",
             ));
         }
-        if r.sensors.len() > MAX_SENSORS {
-            return Err(invalid(
-                "recipient.sensors",
-                format!(
-                    "{} sensors: at most {MAX_SENSORS} are supported",
-                    r.sensors.len()
-                ),
-            ));
+        let max = self.state.limits.max_sensors_per_recipient;
+        if r.sensors.len() > max {
+            return Err(Status::resource_exhausted(format!(
+                "max_sensors_per_recipient: recipient.sensors has {} sensors, this server \
+                 allows at most {max}",
+                r.sensors.len()
+            )));
         }
         for (i, s) in r.sensors.iter().enumerate() {
             if !is_valid_sensor_name(&s.name) {

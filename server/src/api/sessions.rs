@@ -6,17 +6,15 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::{info, instrument};
 use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::session_service_server::SessionService;
-use trunkcal_proto::v1::upload_session_request::Part;
 
 use super::ApiState;
 use super::access::{Action, caller};
 use super::convert::{
-    frame_pb, page_size, page_token, parse_recipient, parse_session, raw_frame, session_kind,
-    session_pb, unix_ms,
+    UploadFrames, UploadHeader, frame_pb, page_size, page_token, parse_recipient, parse_session,
+    session_kind, session_pb, unix_ms, upload_header,
 };
 use super::error::{invalid, store_status};
-use crate::engine::session::{RawFrame, Session, SessionError};
-use crate::store::{NewSession, SessionKind, UnixMs};
+use crate::store::{NewSession, SessionKind};
 
 #[derive(Debug, Clone)]
 pub struct SessionsService {
@@ -27,26 +25,6 @@ impl SessionsService {
     pub fn new(state: ApiState) -> Self {
         Self { state }
     }
-}
-
-/// A validation failure of a whole session, as the field it concerns.
-pub(crate) fn session_error_status(e: SessionError) -> Status {
-    let field = match &e {
-        SessionError::NoSensors
-        | SessionError::BadSensorName(_)
-        | SessionError::DuplicateSensor(_) => "header.sensors".to_string(),
-        SessionError::Empty => "chunk".to_string(),
-        SessionError::TimeNotFinite { frame, .. } | SessionError::TimeBackwards { frame, .. } => {
-            format!("frames[{frame}].t")
-        }
-        SessionError::ReferenceNotFinite { frame, field, .. } => format!("frames[{frame}].{field}"),
-        SessionError::WrongSensorCount { frame, .. }
-        | SessionError::PartialReading { frame, .. } => {
-            format!("frames[{frame}].accel")
-        }
-        SessionError::UnknownLabel(_) => "label".to_string(),
-    };
-    invalid(&field, e)
 }
 
 type FrameStream =
@@ -64,26 +42,13 @@ impl SessionService for SessionsService {
     ) -> Result<Response<pb::Session>, Status> {
         let p = caller(&req)?;
         let mut stream = req.into_inner();
-        let header = match stream.message().await? {
-            Some(pb::UploadSessionRequest {
-                part: Some(Part::Header(h)),
-            }) => h,
-            _ => {
-                return Err(invalid(
-                    "header",
-                    "the first message must carry the session header",
-                ));
-            }
-        };
-        let recipient_id = parse_recipient("header.parent", &header.parent)?;
+        let UploadHeader {
+            recipient_id,
+            kind,
+            recorded_at,
+            header,
+        } = upload_header(stream.message().await?)?;
         tracing::Span::current().record("recipient_id", recipient_id.as_str());
-        let kind = session_kind("header.kind", header.kind)?;
-        if !(header.sample_rate_hz.is_finite() && header.sample_rate_hz > 0.0) {
-            return Err(invalid(
-                "header.sample_rate_hz",
-                "must be a positive number of hertz",
-            ));
-        }
         let recipient = self
             .state
             .recipient_for(&p, &recipient_id, Action::Upload(kind))
@@ -98,53 +63,14 @@ impl SessionService for SessionsService {
                 ),
             ));
         }
-        let recorded_at = match &header.recorded_at {
-            Some(t) => unix_ms("header.recorded_at", t)?,
-            None => UnixMs::now(),
-        };
-        let n = expected.len();
-        let mut frames: Vec<RawFrame> = Vec::new();
-        let mut announced: Option<i64> = None;
+        let _slot = self.state.open_upload(&p.actor)?;
+        let mut upload = UploadFrames::new(header.sensors, self.state.limits.max_session_frames);
         while let Some(msg) = stream.message().await? {
-            if announced.is_some() {
-                return Err(invalid("end", "must be the last message of the upload"));
-            }
-            match msg.part {
-                Some(Part::End(end)) => announced = Some(end.frame_count),
-                Some(Part::Chunk(chunk)) => {
-                    if frames.len() + chunk.frames.len() > self.state.limits.max_session_frames {
-                        return Err(Status::resource_exhausted(format!(
-                            "max_session_frames: a session holds at most {} frames",
-                            self.state.limits.max_session_frames
-                        )));
-                    }
-                    for f in &chunk.frames {
-                        frames.push(raw_frame(frames.len(), f, n)?);
-                    }
-                }
-                Some(Part::Header(_)) => return Err(invalid("header", "sent twice")),
-                None => return Err(invalid("part", "empty message")),
-            }
+            self.state
+                .upload_frames(&p.actor, UploadFrames::frames_in(&msg))?;
+            upload.push(msg)?;
         }
-        match announced {
-            None => {
-                return Err(Status::aborted(
-                    "end: the upload stream ended without its end message; nothing was stored \
-                     (send UploadEnd with the frame count to commit)",
-                ));
-            }
-            Some(n) if n != frames.len() as i64 => {
-                return Err(invalid(
-                    "end.frame_count",
-                    format!(
-                        "{n} frames announced, {} received; nothing was stored",
-                        frames.len()
-                    ),
-                ));
-            }
-            Some(_) => {}
-        }
-        let session = Session::new(header.sensors.clone(), frames).map_err(session_error_status)?;
+        let session = upload.finish()?;
         let record = self
             .state
             .store
