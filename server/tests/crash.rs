@@ -59,6 +59,27 @@ async fn connect(port: u16) -> Channel {
     }
 }
 
+async fn create_recipient(ch: &Channel, code: &str, sensors: &[String]) -> pb::Recipient {
+    RecipientServiceClient::new(ch.clone())
+        .create_recipient(pb::CreateRecipientRequest {
+            recipient: Some(pb::Recipient {
+                external_code: code.into(),
+                display_name: format!("Crash {code}"),
+                sensors: sensors
+                    .iter()
+                    .map(|s| pb::Sensor {
+                        name: s.clone(),
+                        site: "trunk".into(),
+                    })
+                    .collect(),
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+}
+
 async fn job(ch: &Channel, name: &str) -> pb::Job {
     JobServiceClient::new(ch.clone())
         .get_job(pb::GetJobRequest { name: name.into() })
@@ -82,25 +103,7 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
     let port = free_port();
     let mut server = spawn_server(&db, port, &log);
     let ch = connect(port).await;
-    let r = RecipientServiceClient::new(ch.clone())
-        .create_recipient(pb::CreateRecipientRequest {
-            recipient: Some(pb::Recipient {
-                external_code: "CRASH-1".into(),
-                display_name: "Crash".into(),
-                sensors: session
-                    .sensors()
-                    .iter()
-                    .map(|s| pb::Sensor {
-                        name: s.clone(),
-                        site: "trunk".into(),
-                    })
-                    .collect(),
-                ..Default::default()
-            }),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let r = create_recipient(&ch, "CRASH-1", session.sensors()).await;
     let mut msgs = vec![pb::UploadSessionRequest {
         part: Some(pb::upload_session_request::Part::Header(
             pb::SessionHeader {
@@ -329,5 +332,149 @@ async fn bootstrap_token_then_an_online_backup_restores() {
     restored.kill().unwrap();
     restored.wait().unwrap();
     let store = Store::open(&copy).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+/// Frame `i` of a synthetic recording of `sensors` sensors: smooth motion
+/// near 1 g, a dropout now and then, references on some frames.
+fn synthetic_frame(i: usize, sensors: usize) -> pb::Frame {
+    let x = i as f64 * 0.01;
+    pb::Frame {
+        t: x,
+        trial: (i / 5000) as u32,
+        label: String::new(),
+        ref_pitch: (i % 3 == 0).then(|| 20.0 * (x * 0.3).sin()),
+        ref_roll: (i % 3 == 0).then(|| 10.0 * (x * 0.2).cos()),
+        accel: (0..sensors)
+            .flat_map(|k| {
+                if (i + k) % 97 == 0 {
+                    [f64::NAN; 3]
+                } else {
+                    let a = x * 0.5 + k as f64;
+                    [0.3 * a.sin(), 0.2 * a.cos(), 0.9 + 0.01 * (3.0 * a).sin()]
+                }
+            })
+            .collect(),
+    }
+}
+
+fn chunk_msg(frames: Vec<pb::Frame>) -> pb::UploadSessionRequest {
+    pb::UploadSessionRequest {
+        part: Some(pb::upload_session_request::Part::Chunk(pb::FrameChunk {
+            frames,
+        })),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_upload_killed_mid_stream_leaves_no_partial_session() {
+    use pb::upload_session_request::Part;
+    const SENSORS: usize = 6;
+    const LARGE: usize = 200_000;
+    const CHUNK: usize = 2000;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("upload-crash.db");
+    let log = dir.path().join("server.log");
+    let port = free_port();
+    let mut server = spawn_server(&db, port, &log);
+    let ch = connect(port).await;
+    let sensors: Vec<String> = (1..=SENSORS).map(|k| format!("s{k}")).collect();
+    let r = create_recipient(&ch, "CRASH-UP", &sensors).await;
+    let header = |notes: &str| pb::UploadSessionRequest {
+        part: Some(Part::Header(pb::SessionHeader {
+            parent: r.name.clone(),
+            kind: pb::SessionKind::Wear as i32,
+            sample_rate_hz: 100.0,
+            sensors: sensors.clone(),
+            notes: notes.into(),
+            ..Default::default()
+        })),
+    };
+
+    // One complete, acknowledged upload.
+    let complete: Vec<pb::Frame> = (0..20_000).map(|i| synthetic_frame(i, SENSORS)).collect();
+    let mut msgs = vec![header("complete")];
+    msgs.extend(complete.chunks(CHUNK).map(|c| chunk_msg(c.to_vec())));
+    msgs.push(pb::UploadSessionRequest {
+        part: Some(Part::End(pb::UploadEnd {
+            frame_count: complete.len() as i64,
+        })),
+    });
+    let acknowledged = SessionServiceClient::new(ch.clone())
+        .upload_session(tokio_stream::iter(msgs))
+        .await
+        .expect("the complete upload is acknowledged")
+        .into_inner();
+
+    // A large upload (200 000 frames × 6 sensors), killed after half of it
+    // has gone: the channel holds at most one message, so once it is empty
+    // the server has been reading the stream.
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    let mut sessions = SessionServiceClient::new(ch.clone());
+    let large = tokio::spawn(async move {
+        sessions
+            .upload_session(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+    });
+    tx.send(header("large")).await.unwrap();
+    for start in (0..LARGE / 2).step_by(CHUNK) {
+        let frames = (start..start + CHUNK)
+            .map(|i| synthetic_frame(i, SENSORS))
+            .collect();
+        tx.send(chunk_msg(frames)).await.unwrap();
+    }
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while tx.capacity() < tx.max_capacity() {
+        assert!(Instant::now() < deadline, "the server stopped reading");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    server.kill().expect("SIGKILL");
+    server.wait().unwrap();
+    let refused = large.await.unwrap();
+    assert!(refused.is_err(), "an upload cut off is not acknowledged");
+    drop((tx, ch));
+
+    // Restart on the same file: only the acknowledged session, bit for bit.
+    let port = free_port();
+    let mut server = spawn_server(&db, port, &log);
+    let ch = connect(port).await;
+    let mut sessions = SessionServiceClient::new(ch.clone());
+    let listed = sessions
+        .list_sessions(pb::ListSessionsRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions;
+    assert_eq!(listed, vec![acknowledged.clone()], "no partial session");
+    let mut stream = sessions
+        .read_session_frames(pb::ReadSessionFramesRequest {
+            name: acknowledged.name.clone(),
+            chunk_frames: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut back = Vec::new();
+    while let Some(m) = stream.message().await.unwrap() {
+        back.extend(m.frames);
+    }
+    assert_eq!(back.len(), complete.len());
+    let bits = |f: &pb::Frame| {
+        let mut v = vec![f.t.to_bits(), u64::from(f.trial)];
+        v.extend([f.ref_pitch, f.ref_roll].map(|r| r.map(f64::to_bits).unwrap_or(1)));
+        v.extend(f.accel.iter().map(|a| a.to_bits()));
+        v
+    };
+    for (i, (a, b)) in back.iter().zip(&complete).enumerate() {
+        assert_eq!(bits(a), bits(b), "frame {i}");
+        assert_eq!(a.label, b.label);
+    }
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let store = Store::open(&db).await.unwrap();
     assert_eq!(store.integrity_check().await.unwrap(), "ok");
 }
