@@ -55,6 +55,11 @@ pub const SUBSET_TABLE_MAX_SENSORS: usize = 10;
 pub const RATE_TAU_S: f64 = 0.1;
 /// A sensor unseen for longer than this loses its rate history.
 pub const MAX_GAP_S: f64 = 0.25;
+/// Frames closer in time than this count as simultaneous for the rate (as
+/// equal times do): no accelerometer samples at a megahertz, and over a
+/// subnormal step 1/dt overflows and the rate, then the fused angle, would
+/// be infinite (found by `api::decode_fuzz`).
+pub const MIN_RATE_STEP_S: f64 = 1e-6;
 
 /// Which fusion model.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -332,7 +337,7 @@ impl StreamState {
         for k in mask.indices() {
             let a = angles[k];
             let dt = t - self.last_t[k];
-            if self.seen[k] && dt > 0.0 && dt <= MAX_GAP_S {
+            if self.seen[k] && (MIN_RATE_STEP_S..=MAX_GAP_S).contains(&dt) {
                 if dt != step.0 {
                     step = (dt, dt / (RATE_TAU_S + dt), 1.0 / dt);
                 }
@@ -342,7 +347,7 @@ impl StreamState {
                     self.rate[k][c] += alpha * (inst - self.rate[k][c]);
                 }
                 self.has_history[k] = true;
-            } else if !(self.seen[k] && dt == 0.0) {
+            } else if !(self.seen[k] && (0.0..MIN_RATE_STEP_S).contains(&dt)) {
                 // First sight, a gap, or time going backwards: start over.
                 self.rate[k] = [0.0; 2];
                 self.has_history[k] = false;
@@ -1732,5 +1737,21 @@ mod tests {
         assert!(r[0] > 0.0);
         // A gap: history is dropped.
         assert_eq!(s.update(5.0, SensorMask(1), &a), [0.0, 0.0]);
+    }
+
+    /// `api::decode_fuzz` found this: a step of 6e-309 s made 1/dt infinite,
+    /// and the gain model's fused angle -inf.
+    #[test]
+    fn rate_over_a_subnormal_time_step_stays_finite() {
+        let mut s = StreamState::default();
+        let mut a = [[0.0; 2]; MAX_SENSORS];
+        s.update(-5e-324, SensorMask(1), &a);
+        a[0] = [30.0, -20.0];
+        let r = s.update(6.217495280438097e-309, SensorMask(1), &a);
+        assert!(r.iter().all(|v| v.is_finite()), "{r:?}");
+        // The history is kept: the next ordinary step has a rate.
+        a[0] = [31.0, -20.0];
+        let r = s.update(0.01, SensorMask(1), &a);
+        assert!(r[0].is_finite() && r[0] > 0.0, "{r:?}");
     }
 }
