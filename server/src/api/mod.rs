@@ -6,6 +6,8 @@ pub(crate) mod access;
 pub(crate) mod admin;
 pub(crate) mod calibrations;
 pub(crate) mod convert;
+#[cfg(test)]
+mod decode_fuzz;
 pub(crate) mod error;
 pub(crate) mod fuse;
 pub(crate) mod jobs;
