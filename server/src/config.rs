@@ -6,6 +6,8 @@ use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
 
+use crate::engine::fusion::MAX_SENSORS;
+
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
     #[default]
@@ -64,6 +66,21 @@ pub struct Config {
     /// drift analysis reads, are kept for good); 0 keeps them forever.
     #[arg(long, env = "TRUNKCAL_WEAR_RETENTION_DAYS", default_value_t = 30)]
     pub wear_retention_days: u64,
+    /// Sensors a recipient may have, 1 to 16 (the engine's limit).
+    #[arg(long, env = "TRUNKCAL_MAX_SENSORS_PER_RECIPIENT", default_value_t = MAX_SENSORS)]
+    pub max_sensors_per_recipient: usize,
+    /// Frames one token may upload per minute (a token bucket holding a
+    /// minute's worth): at least --max-session-frames, or the largest
+    /// sessions could never be uploaded.
+    #[arg(
+        long,
+        env = "TRUNKCAL_MAX_UPLOAD_FRAMES_PER_MINUTE",
+        default_value_t = 6_000_000
+    )]
+    pub max_upload_frames_per_minute: u64,
+    /// Uploads in progress per token.
+    #[arg(long, env = "TRUNKCAL_MAX_UPLOADS_PER_TOKEN", default_value_t = 4)]
+    pub max_uploads_per_token: usize,
 }
 
 impl Config {
@@ -86,6 +103,9 @@ impl Config {
             max_fuse_streams: 1024,
             max_fuse_streams_per_token: 8,
             wear_retention_days: 30,
+            max_sensors_per_recipient: MAX_SENSORS,
+            max_upload_frames_per_minute: 6_000_000,
+            max_uploads_per_token: 4,
         }
     }
 
