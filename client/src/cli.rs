@@ -3,7 +3,7 @@
 
 use std::io::Write as _;
 use std::path::PathBuf;
-use std::time::Duration;
+use std::time::{Duration, SystemTime};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand, ValueEnum};
@@ -177,6 +177,11 @@ pub enum SessionsCommand {
         /// Hz (default: from the frame times).
         #[arg(long)]
         sample_rate: Option<f64>,
+        /// When the recording started, RFC 3339 in UTC, e.g.
+        /// 2026-03-01T08:00:00Z (default: the server's now). The drift
+        /// monitor counts wear recorded after a version was made.
+        #[arg(long, value_name = "RFC3339", value_parser = humantime::parse_rfc3339_weak)]
+        recorded_at: Option<SystemTime>,
     },
     List {
         #[arg(long)]
@@ -451,7 +456,8 @@ pub struct Output {
     pub json: bool,
 }
 
-fn print_json(v: &Value) -> Result<()> {
+/// `--json`: one value on one line.
+pub(crate) fn print_json(v: &Value) -> Result<()> {
     let mut out = std::io::stdout().lock();
     serde_json::to_writer(&mut out, v)?;
     writeln!(out)?;
@@ -563,6 +569,7 @@ async fn sessions(client: &Client, out: Output, c: SessionsCommand) -> Result<()
             kind,
             notes,
             sample_rate,
+            recorded_at,
         } => {
             let f = read_session_path(&file)?;
             let bar = progress::frames_bar_if_large(f.session.len(), "uploading");
@@ -574,6 +581,7 @@ async fn sessions(client: &Client, out: Output, c: SessionsCommand) -> Result<()
                     &UploadOptions {
                         notes,
                         sample_rate_hz: sample_rate,
+                        recorded_at: recorded_at.map(prost_types::Timestamp::from),
                         ..UploadOptions::default()
                     },
                     |done, _| bar.set_position(done as u64),

@@ -4,10 +4,11 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{Result, bail};
 use clap::{Args, Subcommand};
 use serde_json::{Value, json};
 
+use crate::cli::print_json;
 use crate::local::table;
 use crate::plot;
 use crate::remote::{
@@ -67,8 +68,10 @@ pub enum RecalibrationCommand {
 pub struct PlotDriftArgs {
     #[arg(long)]
     pub recipient: String,
+    /// Calibration version (default: the active one).
     #[arg(long, default_value_t = 0)]
     pub version: i64,
+    /// As for `trunkcal drift`.
     #[arg(long)]
     pub threshold: Option<f64>,
     /// Folder for drift.png and drift.svg.
@@ -296,16 +299,20 @@ fn requests_table(qs: &[pb::RecalibrationRequest]) -> String {
     )
 }
 
-fn print_json(v: &Value) -> Result<()> {
-    println!("{}", serde_json::to_string_pretty(v)?);
-    Ok(())
+/// `--threshold` on the wire, where 0 asks for the calibration's own.
+fn threshold_deg(t: Option<f64>) -> Result<f64> {
+    match t {
+        None => Ok(0.0),
+        Some(t) if t.is_finite() && t > 0.0 => Ok(t),
+        Some(t) => bail!("--threshold: {t} is not a positive number of degrees"),
+    }
 }
 
 /// `trunkcal drift`: the history, then the monitor's verdict per sensor.
 pub async fn drift(client: &Client, json_out: bool, a: DriftArgs) -> Result<()> {
     let history = client.calibration_history(&a.recipient).await?;
     let report = client
-        .drift_report(&a.recipient, a.version, a.threshold.unwrap_or(0.0))
+        .drift_report(&a.recipient, a.version, threshold_deg(a.threshold)?)
         .await?;
     if json_out {
         return print_json(&json!({
@@ -591,7 +598,7 @@ pub async fn history(client: &Client, json_out: bool, recipient: &str) -> Result
 /// sensor's threshold line (baseline + threshold).
 pub async fn plot_drift(client: &Client, json_out: bool, a: PlotDriftArgs) -> Result<()> {
     let report = client
-        .drift_report(&a.recipient, a.version, a.threshold.unwrap_or(0.0))
+        .drift_report(&a.recipient, a.version, threshold_deg(a.threshold)?)
         .await?;
     let series: Vec<plot::DriftSeries> = report
         .sensors
@@ -611,8 +618,8 @@ pub async fn plot_drift(client: &Client, json_out: bool, a: PlotDriftArgs) -> Re
                 .collect(),
         })
         .collect();
-    let files = plot::write_drift(&a.out, &report.calibration, &series)
-        .with_context(|| format!("drawing the drift of {}", report.calibration))?;
+    // The error names the calibration (no data) or the file (drawing).
+    let files = plot::write_drift(&a.out, &report.calibration, &series)?;
     if json_out {
         return print_json(&json!({
             "out": a.out.display().to_string(),

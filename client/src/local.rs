@@ -11,7 +11,10 @@ use trunkcal_server::engine::fit::Solver;
 use trunkcal_server::engine::fusion::FusionKind;
 use trunkcal_server::engine::metrics::Metric;
 use trunkcal_server::engine::replicate::{ReplicateError, ReplicateOptions, SubjectRun, Summary};
-use trunkcal_server::engine::session::TrialSet;
+use trunkcal_server::engine::session::{Session, TrialSet};
+use serde::Serialize;
+use trunkcal_server::engine::simulate::longterm::{
+LongTermConfig, LongTermSim, MigrationKind};
 use trunkcal_server::engine::simulate::{SimConfig, SimError, simulate};
 
 use crate::csv::{CsvFileError, read_session_path, write_session_path};
@@ -74,6 +77,142 @@ pub fn simulate_to_dir(seed: u64, sensors: usize, out: &Path) -> Result<Vec<Path
     let json = serde_json::to_string_pretty(&sim.truth).expect("truth serialises");
     std::fs::write(&truth, json + "\n").map_err(io_err(&truth))?;
     Ok(vec![mocap, gonio, truth])
+}
+
+/// `truth.json` of `local simulate --long-term`: the scenario, and each
+/// day's true mountings by sensor name.
+#[derive(Debug, Serialize)]
+pub struct LongTermTruth {
+    pub seed: u64,
+    pub days: u32,
+    pub wear_s: f64,
+    pub sample_rate_hz: f64,
+    pub sensors: Vec<String>,
+    /// The sensors that move, and how.
+    pub migrations: Vec<NamedMigration>,
+    pub goniometer_days: Vec<u32>,
+    /// Day 0 (the initial mocap session) to `days`.
+    pub truth: Vec<DayTruthByName>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct NamedMigration {
+    pub sensor: String,
+    /// Trunk frame.
+    pub axis: [f64; 3],
+    pub kind: MigrationKind,
+}
+
+#[derive(Debug, Serialize)]
+pub struct DayTruthByName {
+    pub day: u32,
+    pub sensors: Vec<SensorDayTruth>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SensorDayTruth {
+    pub name: String,
+    /// The rotation away from the day-0 mounting, degrees.
+    pub migration_deg: f64,
+    /// The true mounting (trunk ← sensor, `a_trunk = R a_raw`), row-major.
+    pub rotation: [[f64; 3]; 3],
+}
+
+/// What `local simulate --long-term` wrote.
+#[derive(Debug)]
+pub struct LongTermFiles {
+    pub files: Vec<PathBuf>,
+    /// Names of the sensors that migrate during the scenario.
+    pub migrating: Vec<String>,
+}
+
+/// `local simulate --long-term`: `initial_mocap.csv` (day 0),
+/// `wear_dayNNN.csv` for days 1..=days, `goniometer_dayNNN.csv` on the
+/// goniometer days, and `truth.json`. One day is in memory at a time;
+/// `on_file` hears of each file once it is written.
+pub fn simulate_long_term_to_dir(
+    config: LongTermConfig,
+    out: &Path,
+    mut on_file: impl FnMut(&Path),
+) -> Result<LongTermFiles, LocalError> {
+    let sim = LongTermSim::new(config)?;
+    let cfg = &sim.config;
+    std::fs::create_dir_all(out).map_err(io_err(out))?;
+    let names = sim.body.sensor_names();
+    let header = format!(
+        "trunkcal long-term simulated recipient, seed {}",
+        cfg.base.seed
+    );
+    let mut files = Vec::new();
+    let mut write = |name: String, session: &Session, kind: &str, day: u32| -> Result<(), LocalError> {
+        let path = out.join(name);
+        let day_line = format!("day: {day}");
+        write_session_path(&path, session, None, &[&header, kind, &day_line])?;
+        on_file(&path);
+        files.push(path);
+        Ok(())
+    };
+    write("initial_mocap.csv".into(), &sim.initial_session()?, "kind: mocap", 0)?;
+    let goniometer_days = sim.goniometer_days();
+    for day in 1..=cfg.days {
+        write(format!("wear_day{day:03}.csv"), &sim.wear_session(day)?, "kind: wear", day)?;
+        if goniometer_days.contains(&day) {
+            write(
+                format!("goniometer_day{day:03}.csv"),
+                &sim.goniometer_session(day)?,
+                "kind: goniometer",
+                day,
+            )?;
+        }
+    }
+    let migrations: Vec<NamedMigration> = cfg
+        .migrations
+        .iter()
+        .map(|m| NamedMigration {
+            sensor: names[m.sensor].clone(),
+            axis: m.axis,
+            kind: m.kind,
+        })
+        .collect();
+    let mut migrating: Vec<String> = Vec::new();
+    for m in &migrations {
+        if !migrating.contains(&m.sensor) {
+            migrating.push(m.sensor.clone());
+        }
+    }
+    let truth = LongTermTruth {
+        seed: cfg.base.seed,
+        days: cfg.days,
+        wear_s: cfg.wear_s,
+        sample_rate_hz: cfg.base.sample_rate_hz,
+        sensors: names.clone(),
+        migrations,
+        goniometer_days,
+        truth: (0..=cfg.days)
+            .map(|day| {
+                let t = sim.truth(day);
+                DayTruthByName {
+                    day,
+                    sensors: names
+                        .iter()
+                        .zip(t.rotations)
+                        .zip(t.migration_deg)
+                        .map(|((name, rotation), migration_deg)| SensorDayTruth {
+                            name: name.clone(),
+                            migration_deg,
+                            rotation,
+                        })
+                        .collect(),
+                }
+            })
+            .collect(),
+    };
+    let path = out.join("truth.json");
+    let json = serde_json::to_string_pretty(&truth).expect("truth serialises");
+    std::fs::write(&path, json + "\n").map_err(io_err(&path))?;
+    on_file(&path);
+    files.push(path);
+    Ok(LongTermFiles { files, migrating })
 }
 
 /// `local fit`.

@@ -257,3 +257,130 @@ fn real_recordings_fit_and_evaluate() {
         }
     }
 }
+
+/// The geodesic angle between two row-major rotations, degrees.
+fn angle_between(a: &Value, b: &Value) -> f64 {
+    let m = |v: &Value, i: usize, j: usize| v[i][j].as_f64().unwrap();
+    // trace(Aᵀ B) = Σ a_ij b_ij
+    let tr: f64 = (0..3)
+        .flat_map(|i| (0..3).map(move |j| (i, j)))
+        .map(|(i, j)| m(a, i, j) * m(b, i, j))
+        .sum();
+    ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+#[test]
+fn long_term_simulation_writes_every_day_and_its_truth() {
+    use trunkcal::csv::read_session_path;
+
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("lt");
+    let v: Value = serde_json::from_str(
+        run_ok(&[
+            "--json",
+            "local",
+            "simulate",
+            "--long-term",
+            "--days",
+            "46",
+            "--wear",
+            "12s",
+            "--seed",
+            "3",
+            "--out",
+            s(&out),
+        ])
+        .trim(),
+    )
+    .unwrap();
+    // Day 0 mocap, 46 wear days, the goniometer on day 30, the truth.
+    let files = v["files"].as_array().unwrap();
+    assert_eq!(files.len(), 1 + 46 + 1 + 1, "{v}");
+    assert_eq!(v["migrating_sensors"], serde_json::json!(["s3", "s5"]));
+    for f in [
+        "initial_mocap.csv",
+        "wear_day001.csv",
+        "wear_day046.csv",
+        "goniometer_day030.csv",
+        "truth.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f}");
+        assert!(files.iter().any(|p| p.as_str().unwrap().ends_with(f)), "{f}");
+    }
+    assert!(!out.join("wear_day047.csv").exists());
+    assert!(!out.join("goniometer_day031.csv").exists());
+
+    // Every file parses back with the Session CSV reader.
+    let names: Vec<String> = (1..=6).map(|k| format!("s{k}")).collect();
+    let initial = read_session_path(&out.join("initial_mocap.csv")).unwrap();
+    assert_eq!(initial.session.sensors(), names.as_slice());
+    assert!((0..initial.session.len()).all(|i| initial.session.ref_pitch(i).is_some()));
+    assert_eq!(initial.session.trial(initial.session.len() - 1), 5);
+    for day in [1, 45, 46] {
+        let wear = read_session_path(&out.join(format!("wear_day{day:03}.csv"))).unwrap();
+        let w = &wear.session;
+        assert_eq!(w.sensors(), names.as_slice());
+        assert!(w.len() >= 1200, "day {day}: {} frames", w.len());
+        assert!((0..w.len()).all(|i| w.ref_pitch(i).is_none() && w.label(i).is_none()));
+        assert!(wear.comments.iter().any(|c| c.contains(&format!("day: {day}"))));
+    }
+    let gonio = read_session_path(&out.join("goniometer_day030.csv")).unwrap();
+    assert!((0..gonio.session.len()).any(|i| gonio.session.ref_pitch(i).is_some()));
+
+    // The truth: day 0 to 46 by sensor name; s5 jumps 12° on day 45, s3
+    // turns 0.3°/day from day 20, the rest never move.
+    let truth: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("truth.json")).unwrap()).unwrap();
+    let moving: Vec<&str> = truth["migrations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["sensor"].as_str().unwrap())
+        .collect();
+    assert_eq!(moving, ["s3", "s5"]);
+    let days = truth["truth"].as_array().unwrap();
+    assert_eq!(days.len(), 47);
+    let sensor = |day: usize, name: &str| -> &Value {
+        assert_eq!(days[day]["day"], day);
+        days[day]["sensors"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == name)
+            .unwrap()
+    };
+    let migration = |day: usize, name: &str| sensor(day, name)["migration_deg"].as_f64().unwrap();
+    assert_eq!(migration(44, "s5"), 0.0);
+    assert!((migration(45, "s5") - 12.0).abs() < 1e-9);
+    let jump = angle_between(&sensor(44, "s5")["rotation"], &sensor(45, "s5")["rotation"]);
+    assert!((jump - 12.0).abs() < 1e-6, "s5 turned {jump}° on day 45");
+    assert_eq!(migration(20, "s3"), 0.0);
+    assert!((migration(30, "s3") - 3.0).abs() < 1e-9);
+    for name in ["s1", "s2", "s4", "s6"] {
+        assert!(days.iter().all(|d| d["sensors"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|s| s["name"] != name || s["migration_deg"] == 0.0)));
+        let still = angle_between(&sensor(0, name)["rotation"], &sensor(46, name)["rotation"]);
+        assert!(still < 1e-4, "{name} moved {still}°");
+    }
+
+    // The human form names each file as it is written.
+    let text = run_ok(&[
+        "local",
+        "simulate",
+        "--long-term",
+        "--days",
+        "1",
+        "--wear",
+        "10s",
+        "--out",
+        s(&dir.path().join("one")),
+    ]);
+    assert_eq!(text.lines().count(), 3, "{text}");
+    assert!(text.lines().all(|l| l.starts_with("wrote ")), "{text}");
+    // --days belongs to --long-term.
+    let err = run_err(&["local", "simulate", "--days", "3", "--out", "x"]);
+    assert!(err.contains("--long-term"), "{err}");
+}

@@ -3,7 +3,7 @@
 //! port with its own SQLite database.
 
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use assert_cmd::Command;
 use serde_json::Value;
@@ -70,6 +70,11 @@ impl TestServer {
         let out = self.ok(&all);
         assert_eq!(out.trim().lines().count(), 1, "one JSON line: {out}");
         serde_json::from_str(out.trim()).unwrap()
+    }
+
+    /// Runs a future on the server's runtime (for the typed client).
+    fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
+        self.rt.as_ref().expect("running").block_on(f)
     }
 
     /// stderr of a command that must fail.
@@ -717,4 +722,317 @@ fn tokens_and_tls_against_the_real_server() {
         line.contains("--ca FILE") && !line.contains(&secret),
         "{line}"
     );
+}
+
+fn rfc3339(t: SystemTime) -> String {
+    humantime::format_rfc3339_seconds(t).to_string()
+}
+
+fn sensor<'a>(report: &'a Value, name: &str) -> &'a Value {
+    report["sensors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["sensor"] == name)
+        .unwrap_or_else(|| panic!("{name} in {report}"))
+}
+
+/// Two months of simulated wear (the long-term scenario, shortened), most of
+/// it through the typed client and the last days and the lab session
+/// through `sessions upload --recorded-at`; then every drift command as a
+/// user types it.
+#[test]
+fn drift_commands_on_two_months_of_wear() {
+    use trunkcal::remote::{Client, UploadOptions, pb};
+    use trunkcal_server::engine::simulate::longterm::{LongTermConfig, LongTermSim};
+
+    let started = std::time::Instant::now();
+    let srv = TestServer::start();
+    let dir = tempfile::tempdir().unwrap();
+    let lt = LongTermConfig {
+        days: 60,
+        ..LongTermConfig::default()
+    };
+    let sim = LongTermSim::new(lt.clone()).unwrap();
+    let r = create_recipient(&srv, "DRIFT-CLI");
+    assert_eq!(
+        sim.body.sensor_names(),
+        ["s1", "s2", "s3", "s4", "s5", "s6"],
+        "the recipient's sensors are the simulator's"
+    );
+
+    // Nothing to monitor yet: one line each, the server's reason.
+    for args in [
+        vec!["drift", "--recipient", r.as_str()],
+        vec!["recalibration", "advice", "--recipient", r.as_str()],
+        vec!["plot", "drift", "--recipient", r.as_str(), "--out", "x"],
+    ] {
+        let e = srv.err(&args);
+        let line = one_line(&e);
+        assert!(line.starts_with("error: failed_precondition: "), "{e}");
+        assert!(line.contains("no active calibration"), "{e}");
+    }
+
+    // The lab session, dated yesterday with --recorded-at.
+    let yesterday = SystemTime::now() - Duration::from_secs(86_400);
+    let lab = dir.path().join("initial_mocap.csv");
+    write_session_path(&lab, &sim.initial_session().unwrap(), None, &[]).unwrap();
+    let m = srv.json(&[
+        "sessions",
+        "upload",
+        s(&lab),
+        "--recipient",
+        &r,
+        "--kind",
+        "mocap",
+        "--recorded-at",
+        &rfc3339(yesterday),
+    ]);
+    let recorded = humantime::parse_rfc3339(m["recorded_at"].as_str().unwrap()).unwrap();
+    assert_eq!(
+        recorded.duration_since(UNIX_EPOCH).unwrap().as_secs(),
+        yesterday.duration_since(UNIX_EPOCH).unwrap().as_secs(),
+        "{m}"
+    );
+    let m = m["name"].as_str().unwrap().to_string();
+    let cal = srv.json(&[
+        "calibrate",
+        "--recipient",
+        &r,
+        "--train",
+        &m,
+        "--trials",
+        "0-2",
+        "--test",
+        &m,
+        "--test-trials",
+        "3-5",
+        "--method",
+        "mocap",
+        "--wait",
+    ]);
+    assert_eq!(cal["name"], format!("{r}/calibrations/1"));
+    srv.ok(&["calibrations", "activate", "1", "--recipient", &r]);
+    // Calibrated, but no wear yet: nothing to draw, said on one line.
+    let e = srv.err(&[
+        "plot",
+        "drift",
+        "--recipient",
+        &r,
+        "--out",
+        s(&dir.path().join("empty")),
+    ]);
+    assert!(one_line(&e).contains("no wear recordings"), "{e}");
+
+    // Wear day d is recorded d days after the calibration was made (the
+    // monitor reads only wear newer than the version it judges).
+    let t0 = SystemTime::now();
+    let day_at = |day: u32| t0 + Duration::from_secs(u64::from(day) * 86_400);
+    let client = srv
+        .block_on(Client::connect(&srv.url, Duration::from_secs(5)))
+        .unwrap();
+    let by_cli = 3;
+    for day in 1..=lt.days - by_cli {
+        let wear = sim.wear_session(day).unwrap();
+        let opts = UploadOptions {
+            recorded_at: Some(day_at(day).into()),
+            ..UploadOptions::default()
+        };
+        srv.block_on(client.upload_session(&r, pb::SessionKind::Wear, &wear, &opts, |_, _| {}))
+            .unwrap();
+    }
+    let wear_csv = dir.path().join("wear.csv");
+    for day in lt.days - by_cli + 1..=lt.days {
+        write_session_path(&wear_csv, &sim.wear_session(day).unwrap(), None, &[]).unwrap();
+        srv.ok(&[
+            "sessions",
+            "upload",
+            s(&wear_csv),
+            "--recipient",
+            &r,
+            "--kind",
+            "wear",
+            "--recorded-at",
+            &rfc3339(day_at(day)),
+        ]);
+    }
+
+    // The verdict: the jumping s5 and the slowly turning s3 drifted, the
+    // others did not; every day counted.
+    let v = srv.json(&["drift", "--recipient", &r]);
+    let report = &v["report"];
+    assert_eq!(report["recordings"], lt.days, "{report}");
+    assert_eq!(report["calibration"], format!("{r}/calibrations/1"));
+    assert_eq!(report["recommend_recalibration"], true, "{report}");
+    assert_eq!(sensor(report, "s5")["state"], "DRIFTED", "{report}");
+    assert_eq!(sensor(report, "s3")["state"], "DRIFTED", "{report}");
+    for stable in ["s1", "s2", "s4", "s6"] {
+        assert_eq!(sensor(report, stable)["state"], "stable", "{report}");
+    }
+    let s5 = sensor(report, "s5");
+    assert_eq!(s5["points"].as_array().unwrap().len(), lt.days as usize);
+    let moved = s5["estimated_rotation_change_deg"].as_f64().unwrap();
+    assert!((6.0..18.0).contains(&moved), "s5 moved 12°, estimated {moved}°");
+    let since = humantime::parse_rfc3339(s5["since"].as_str().unwrap()).unwrap();
+    assert!(since >= day_at(44), "s5 drifted since {since:?}");
+    assert_eq!(v["history"].as_array().unwrap().len(), 1);
+    assert_eq!(v["history"][0]["active"], true);
+
+    // The same as text: the history, a row per sensor, the verdict.
+    let text = srv.ok(&["drift", "--recipient", &r]);
+    assert!(text.contains("calibration history of"), "{text}");
+    assert!(text.contains("verdict"), "{text}");
+    for (name, state) in [("s1", "stable"), ("s3", "DRIFTED"), ("s5", "DRIFTED")] {
+        assert!(
+            text.lines()
+                .any(|l| l.starts_with(name) && l.contains(state)),
+            "{name} {state}: {text}"
+        );
+    }
+    let verdict = text.lines().last().unwrap();
+    assert!(verdict.starts_with("RECALIBRATE: "), "{text}");
+    assert!(verdict.contains("s5"), "{verdict}");
+    // A stricter threshold of our own is passed on; a negative one refused here.
+    let strict = srv.json(&["drift", "--recipient", &r, "--threshold", "50"]);
+    assert_eq!(sensor(&strict["report"], "s5")["threshold_deg"], 50.0);
+    assert_eq!(sensor(&strict["report"], "s5")["state"], "stable");
+    let e = srv.err(&["drift", "--recipient", &r, "--threshold", "-1"]);
+    assert_eq!(
+        one_line(&e),
+        "error: --threshold: -1 is not a positive number of degrees"
+    );
+
+    // The figure.
+    let plots = dir.path().join("plots");
+    let files = srv.json(&["plot", "drift", "--recipient", &r, "--out", s(&plots)]);
+    assert_eq!(files["files"].as_array().unwrap().len(), 2, "{files}");
+    let png = std::fs::read(plots.join("drift.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(png.len() > 10_000, "drift.png has content");
+    let svg = std::fs::read_to_string(plots.join("drift.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
+    assert!(svg.contains("s5 (drifted)"), "the legend marks s5");
+
+    // Advice, then a request; a second one while it is open is refused.
+    let advice = srv.json(&["recalibration", "advice", "--recipient", &r]);
+    assert_eq!(advice["recommended"], true, "{advice}");
+    assert_ne!(advice["action"], "none", "{advice}");
+    assert!(advice["reason"].as_str().unwrap().contains("s5"), "{advice}");
+    assert_eq!(advice["open_request"], "");
+    let text = srv.ok(&["recalibration", "advice", "--recipient", &r]);
+    assert!(text.starts_with("recalibrate ("), "{text}");
+    assert!(text.contains("calibrations reweight"), "{text}");
+    let q = srv
+        .ok(&[
+            "recalibration",
+            "request",
+            "--recipient",
+            &r,
+            "--reason",
+            "s5 moved",
+        ])
+        .trim()
+        .to_string();
+    assert!(q.starts_with(&format!("{r}/recalibrationRequests/")), "{q}");
+    let e = srv.err(&["recalibration", "request", "--recipient", &r]);
+    assert!(one_line(&e).starts_with("error: already_exists: "), "{e}");
+    let open = srv.json(&["recalibration", "list", "--recipient", &r, "--open"]);
+    assert_eq!(open.as_array().unwrap().len(), 1, "{open}");
+    assert_eq!(open[0]["name"], q.as_str());
+    assert_eq!(open[0]["state"], "open");
+    assert_eq!(open[0]["reason"], "s5 moved");
+    assert!(srv.ok(&["recalibration", "list"]).contains(&q));
+    assert_eq!(
+        srv.json(&["recalibration", "advice", "--recipient", &r])["open_request"],
+        q.as_str()
+    );
+
+    // Meanwhile: v1 without s5, a new version marked as such.
+    let out = srv.ok(&[
+        "calibrations",
+        "reweight",
+        "1",
+        "--recipient",
+        &r,
+        "--exclude",
+        "s5",
+        "--wait",
+    ]);
+    assert!(
+        out.starts_with(&format!("{r}/calibrations/2 (re-weighted from {r}/calibrations/1 without s5)")),
+        "{out}"
+    );
+    let e = srv.err(&[
+        "calibrations",
+        "reweight",
+        "1",
+        "--recipient",
+        &r,
+        "--exclude",
+        "s9",
+    ]);
+    let line = one_line(&e);
+    assert!(line.starts_with("error: invalid_argument: exclude_sensors[0]: "), "{e}");
+    let history = srv.ok(&["calibrations", "history", "--recipient", &r]);
+    let rows: Vec<&str> = history.lines().skip(2).collect();
+    assert_eq!(rows.len(), 2, "{history}");
+    assert!(rows[0].starts_with('1') && !rows[0].contains("without"), "{history}");
+    assert!(rows[1].starts_with('2') && rows[1].contains("v1 without s5"), "{history}");
+    let h = srv.json(&["calibrations", "history", "--recipient", &r]);
+    assert_eq!(h[1]["reweighted_from_version"], 1);
+    assert_eq!(h[1]["excluded_sensors"], serde_json::json!(["s5"]));
+
+    // The comparison: the shared rotations did not change, s5 is in v1 only.
+    let text = srv.ok(&["calibrations", "compare", "1", "2", "--recipient", &r]);
+    for name in ["s1", "s2", "s3", "s4", "s6"] {
+        let row = text
+            .lines()
+            .find(|l| l.starts_with(name))
+            .unwrap_or_else(|| panic!("{name}: {text}"));
+        assert_eq!(row.split_whitespace().nth(1), Some("0.00"), "{row}");
+    }
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with("s5") && l.contains("only in one")),
+        "{text}"
+    );
+    let c = srv.json(&["calibrations", "compare", "1", "2", "--recipient", &r]);
+    for sc in c["sensors"].as_array().unwrap() {
+        if sc["in_both"] == true {
+            assert!(sc["rotation_change_deg"].as_f64().unwrap() < 1e-6, "{sc}");
+        }
+    }
+    assert!(c["cross_evaluation"].is_object(), "{c}");
+    let e = srv.err(&["calibrations", "compare", "1", "9", "--recipient", &r]);
+    assert!(one_line(&e).starts_with("error: not_found: "), "{e}");
+
+    // The review of v2 against the active v1, on the same still windows.
+    let review = srv.json(&["calibrations", "review", "2", "--recipient", &r]);
+    assert_eq!(review["candidate"], format!("{r}/calibrations/2"));
+    assert_eq!(review["active"], format!("{r}/calibrations/1"));
+    assert!(review["still_windows"].as_i64().unwrap() > 0, "{review}");
+    let verdict = review["verdict"].as_str().unwrap().to_string();
+    let text = srv.ok(&["calibrations", "review", "2", "--recipient", &r]);
+    assert!(text.starts_with(&format!("{verdict}: ")), "{text}");
+
+    // The clinic closes the request.
+    let out = srv.ok(&[
+        "recalibration",
+        "resolve",
+        &q,
+        "--resolution",
+        "re-weighted without s5 until the lab visit",
+    ]);
+    assert_eq!(out.trim(), format!("resolved {q}"));
+    let all = srv.json(&["recalibration", "list", "--recipient", &r]);
+    assert_eq!(all[0]["state"], "resolved", "{all}");
+    assert!(
+        srv.json(&["recalibration", "list", "--recipient", &r, "--open"])
+            .as_array()
+            .unwrap()
+            .is_empty()
+    );
+    let e = srv.err(&["recalibration", "resolve", &q]);
+    assert!(one_line(&e).starts_with("error: "), "{e}");
+    eprintln!("drift CLI scenario: {:?}", started.elapsed());
 }

@@ -11,6 +11,7 @@ use trunkcal_server::engine::calibration::{CalibrationOptions, DEFAULT_HOLD_SECO
 use trunkcal_server::engine::fit::Solver;
 use trunkcal_server::engine::replicate::{ReplicateOptions, summarise};
 use trunkcal_server::engine::session::TrialSet;
+use trunkcal_server::engine::simulate::longterm::LongTermConfig;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -42,7 +43,8 @@ enum Command {
 
 #[derive(Subcommand, Debug)]
 enum LocalCommand {
-    /// Simulate a recipient: DIR/mocap.csv, DIR/goniometer.csv, DIR/truth.json.
+    /// Simulate a recipient: DIR/mocap.csv, DIR/goniometer.csv, DIR/truth.json
+    /// (with --long-term: months of daily wear with migrating modules).
     Simulate {
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -50,6 +52,18 @@ enum LocalCommand {
         sensors: usize,
         #[arg(long)]
         out: PathBuf,
+        /// Months of one recipient: DIR/initial_mocap.csv (day 0),
+        /// DIR/wear_dayNNN.csv every day, DIR/goniometer_dayNNN.csv every 30
+        /// days, DIR/truth.json; the third sensor migrates slowly from day
+        /// 20, the fifth jumps 12° on day 45, the others stay put.
+        #[arg(long)]
+        long_term: bool,
+        /// With --long-term: days of wear after the calibration [default: 90].
+        #[arg(long, requires = "long_term", value_parser = clap::value_parser!(u32).range(1..=3650))]
+        days: Option<u32>,
+        /// With --long-term: length of each daily wear session [default: 150s].
+        #[arg(long, requires = "long_term", value_parser = humantime::parse_duration)]
+        wear: Option<std::time::Duration>,
     },
     /// Calibrate from a session CSV and write the calibration document.
     Fit(FitArgs),
@@ -127,9 +141,41 @@ fn run(cli: Cli) -> Result<()> {
             rt.block_on(trunkcal::cli::run(&cli.server, Output { json }, cmd))?;
         }
         Command::Local(cmd) => match cmd {
-            LocalCommand::Simulate { seed, sensors, out } => {
-                for path in local::simulate_to_dir(seed, sensors, &out)? {
-                    println!("wrote {}", path.display());
+            LocalCommand::Simulate {
+                seed,
+                sensors,
+                out,
+                long_term,
+                days,
+                wear,
+            } => {
+                let print = |path: &std::path::Path| {
+                    if !json {
+                        println!("wrote {}", path.display());
+                    }
+                };
+                let (files, migrating) = if long_term {
+                    let mut config = LongTermConfig::default();
+                    config.base.seed = seed;
+                    config.base.sensors = sensors;
+                    config.days = days.unwrap_or(config.days);
+                    config.wear_s = wear.map_or(config.wear_s, |d| d.as_secs_f64());
+                    let done = local::simulate_long_term_to_dir(config, &out, print)?;
+                    (done.files, Some(done.migrating))
+                } else {
+                    let files = local::simulate_to_dir(seed, sensors, &out)?;
+                    files.iter().for_each(|p| print(p));
+                    (files, None)
+                };
+                if json {
+                    let mut v = serde_json::json!({
+                        "out": out.display().to_string(),
+                        "files": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+                    });
+                    if let Some(m) = migrating {
+                        v["migrating_sensors"] = m.into();
+                    }
+                    println!("{v}");
                 }
             }
             LocalCommand::Fit(a) => {
