@@ -299,6 +299,17 @@ fn headline(e: &crate::engine::calibration::Evaluation) -> Option<f64> {
 /// still windows (inter-sensor consistency) and on the candidate's test
 /// session (never on its training session, which carries the operator's
 /// error it was fitted to), and says which is better.
+/// The sensors whose rotation changed by more than [`MOVED_SENSOR_DEG`]
+/// between the two compared versions, in sensor order.
+pub fn moved_sensors(comparison: &crate::engine::drift::CalibrationComparison) -> Vec<String> {
+    comparison
+        .sensors
+        .iter()
+        .filter(|s| s.rotation_change_deg > MOVED_SENSOR_DEG)
+        .map(|s| s.name.clone())
+        .collect()
+}
+
 pub async fn review(
     store: &Store,
     recipient_id: &str,
@@ -345,12 +356,7 @@ pub async fn review(
     }
 
     let comparison = crate::engine::drift::compare_calibrations(active, cand);
-    let moved_sensors: Vec<String> = comparison
-        .sensors
-        .iter()
-        .filter(|s| s.rotation_change_deg > MOVED_SENSOR_DEG)
-        .map(|s| s.name.clone())
-        .collect();
+    let moved_sensors = moved_sensors(&comparison);
 
     // Each kind of evidence votes better (-1), worse (+1) or nothing.
     let vote = |delta: f64| {

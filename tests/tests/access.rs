@@ -493,6 +493,7 @@ async fn every_rpc(w: &World, token: Option<&str>) -> Vec<(&'static str, Code)> 
                 .await,
         ),
     ));
+    out.extend(drift_rpcs(w, token).await);
     let open = pb::FuseRequest {
         msg: Some(pb::fuse_request::Msg::Open(pb::FuseOpen {
             recipient: ra.clone(),
@@ -585,6 +586,191 @@ async fn every_rpc(w: &World, token: Option<&str>) -> Vec<(&'static str, Code)> 
     out
 }
 
+/// Requests recalibration of recipient A as the admin (fixture setup, not
+/// part of the matrix).
+async fn open_request(w: &World) -> String {
+    let mut c = w.c.clone();
+    c.drift
+        .request_recalibration(req(
+            pb::RequestRecalibrationRequest {
+                recipient: w.recipient_a.clone(),
+                reason: "fixture".into(),
+            },
+            Some(&w.admin),
+        ))
+        .await
+        .expect("the admin opens a request")
+        .into_inner()
+        .name
+}
+
+/// Resolves a request as the admin (fixture cleanup): at most one request
+/// per recipient is open, so each case leaves none behind.
+async fn close_request(w: &World, name: &str) {
+    let mut c = w.c.clone();
+    c.drift
+        .resolve_recalibration_request(req(
+            pb::ResolveRecalibrationRequestRequest {
+                name: name.into(),
+                resolution: "fixture".into(),
+                activate: false,
+            },
+            Some(&w.admin),
+        ))
+        .await
+        .expect("the admin resolves a request");
+}
+
+/// Every DriftService RPC once, as `token`, against recipient A.
+async fn drift_rpcs(w: &World, token: Option<&str>) -> Vec<(&'static str, Code)> {
+    let mut c = w.c.clone();
+    let ra = w.recipient_a.clone();
+    let mut out = Vec::new();
+    out.push((
+        "ListCalibrationHistory",
+        code(
+            c.drift
+                .list_calibration_history(req(
+                    pb::ListCalibrationHistoryRequest {
+                        parent: ra.clone(),
+                        ..Default::default()
+                    },
+                    token,
+                ))
+                .await,
+        ),
+    ));
+    out.push((
+        "CompareCalibrations",
+        code(
+            c.drift
+                .compare_calibrations(req(
+                    pb::CompareCalibrationsRequest {
+                        a: w.active.clone(),
+                        b: w.inactive.clone(),
+                    },
+                    token,
+                ))
+                .await,
+        ),
+    ));
+    out.push((
+        "GetDriftReport",
+        code(
+            c.drift
+                .get_drift_report(req(
+                    pb::GetDriftReportRequest {
+                        recipient: ra.clone(),
+                        ..Default::default()
+                    },
+                    token,
+                ))
+                .await,
+        ),
+    ));
+    out.push((
+        "ReweightCalibration",
+        code(
+            c.drift
+                .reweight_calibration(req(
+                    pb::ReweightCalibrationRequest {
+                        name: w.active.clone(),
+                        exclude_sensors: vec!["s1".into()],
+                    },
+                    token,
+                ))
+                .await,
+        ),
+    ));
+    out.push((
+        "RefitMovedSensors",
+        code(
+            c.drift
+                .refit_moved_sensors(req(
+                    pb::RefitMovedSensorsRequest {
+                        candidate: w.inactive.clone(),
+                        base: w.active.clone(),
+                        sensors: vec!["s1".into()],
+                    },
+                    token,
+                ))
+                .await,
+        ),
+    ));
+    out.push((
+        "GetRecalibrationAdvice",
+        code(
+            c.drift
+                .get_recalibration_advice(req(
+                    pb::GetRecalibrationAdviceRequest {
+                        recipient: ra.clone(),
+                    },
+                    token,
+                ))
+                .await,
+        ),
+    ));
+    let made = c
+        .drift
+        .request_recalibration(req(
+            pb::RequestRecalibrationRequest {
+                recipient: ra.clone(),
+                reason: "matrix".into(),
+            },
+            token,
+        ))
+        .await;
+    if let Ok(q) = &made {
+        close_request(w, &q.get_ref().name).await;
+    }
+    out.push(("RequestRecalibration", code(made)));
+    out.push((
+        "ListRecalibrationRequests",
+        code(
+            c.drift
+                .list_recalibration_requests(req(
+                    pb::ListRecalibrationRequestsRequest {
+                        parent: ra.clone(),
+                        ..Default::default()
+                    },
+                    token,
+                ))
+                .await,
+        ),
+    ));
+    let q = open_request(w).await;
+    let resolved = code(
+        c.drift
+            .resolve_recalibration_request(req(
+                pb::ResolveRecalibrationRequestRequest {
+                    name: q.clone(),
+                    resolution: "matrix".into(),
+                    activate: false,
+                },
+                token,
+            ))
+            .await,
+    );
+    if resolved != Code::Ok {
+        close_request(w, &q).await;
+    }
+    out.push(("ResolveRecalibrationRequest", resolved));
+    out.push((
+        "ReviewCalibration",
+        code(
+            c.drift
+                .review_calibration(req(
+                    pb::ReviewCalibrationRequest {
+                        name: w.inactive.clone(),
+                    },
+                    token,
+                ))
+                .await,
+        ),
+    ));
+    out
+}
+
 fn expect(got: &[(&'static str, Code)], who: &str, rule: impl Fn(&str) -> Code) {
     let wrong: Vec<String> = got
         .iter()
@@ -635,9 +821,12 @@ async fn every_rpc_obeys_the_same_scope_rules() {
 
     let device = every_rpc(&w, Some(&w.device_a)).await;
     expect(&device, "device of recipient A", |rpc| match rpc {
-        "UploadSession(wear)" | "UploadSession(goniometer)" | "GetCalibration(active)" | "Fuse" => {
-            Code::Ok
-        }
+        "UploadSession(wear)"
+        | "UploadSession(goniometer)"
+        | "GetCalibration(active)"
+        | "Fuse"
+        | "GetRecalibrationAdvice"
+        | "RequestRecalibration" => Code::Ok,
         _ => Code::PermissionDenied,
     });
 

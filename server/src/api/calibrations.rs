@@ -116,6 +116,7 @@ impl CalibrationService for CalibrationsService {
                 spec.hold_seconds
             },
             reweight: None,
+            merge: None,
         };
         // Refuse a selection the fit cannot use now, as INVALID_ARGUMENT,
         // instead of queueing a job that is bound to fail.

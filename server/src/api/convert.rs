@@ -424,6 +424,13 @@ pub(crate) fn spec_pb(recipient: &str, spec: &JobSpec) -> pb::CalibrationSpec {
             .as_ref()
             .map(|r| r.exclude.clone())
             .unwrap_or_default(),
+        merged_base_version: spec.merge.as_ref().map_or(0, |m| m.base_version),
+        merged_candidate_version: spec.merge.as_ref().map_or(0, |m| m.candidate_version),
+        merged_sensors: spec
+            .merge
+            .as_ref()
+            .map(|m| m.sensors.clone())
+            .unwrap_or_default(),
     }
 }
 

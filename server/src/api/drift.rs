@@ -15,7 +15,9 @@ use super::convert::{
 };
 use super::error::{internal, invalid, store_status};
 use crate::auth::Principal;
-use crate::engine::calibration::{Calibration, Evaluation, evaluate};
+use crate::engine::calibration::{
+    Calibration, Evaluation, MergeError, check_rotation_merge, evaluate,
+};
 use crate::engine::drift::{
     CalibrationComparison, DriftStatus, DriftVerdict, SensorDrift, WeightChange,
     compare_calibrations,
@@ -23,7 +25,7 @@ use crate::engine::drift::{
 use crate::engine::fit::Solver;
 use crate::engine::fusion::{FusionKind, PerAxis};
 use crate::engine::session::TrialSet;
-use crate::jobs::{JobSpec, Reweight};
+use crate::jobs::{JobSpec, Reweight, RotationMerge};
 use crate::monitor::{self, MonitorError, Report};
 use crate::store::{CalibrationRecord, JobState, RecalibrationRequestRecord, TokenScope, UnixMs};
 
@@ -406,7 +408,14 @@ impl DriftService for DriftsService {
                 active_periods,
                 active: c.active,
                 reweighted_from_version: spec.reweight.as_ref().map_or(0, |w| w.from_version),
-                excluded_sensors: spec.reweight.map(|w| w.exclude).unwrap_or_default(),
+                excluded_sensors: spec
+                    .reweight
+                    .as_ref()
+                    .map(|w| w.exclude.clone())
+                    .unwrap_or_default(),
+                merged_base_version: spec.merge.as_ref().map_or(0, |m| m.base_version),
+                merged_candidate_version: spec.merge.as_ref().map_or(0, |m| m.candidate_version),
+                merged_sensors: spec.merge.map(|m| m.sensors).unwrap_or_default(),
             });
         }
         Ok(Response::new(pb::ListCalibrationHistoryResponse {
@@ -554,6 +563,110 @@ impl DriftService for DriftsService {
             .map_err(store_status)?;
         tracing::Span::current().record("job_id", job.id.as_str());
         info!(from_version, excluded = ?req.exclude_sensors, "re-weighting queued");
+        self.state.events.queued(&job.id);
+        Ok(Response::new(job_pb(&job)))
+    }
+
+    #[instrument(skip_all, fields(rpc = "RefitMovedSensors", job_id))]
+    async fn refit_moved_sensors(
+        &self,
+        req: Request<pb::RefitMovedSensorsRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        let p = caller(&req)?;
+        let req = req.into_inner();
+        if req.candidate.is_empty() {
+            return Err(invalid("candidate", "required"));
+        }
+        let cand = self
+            .calibration(&p, "candidate", &req.candidate, Action::Write)
+            .await?;
+        let r = cand.recipient_id.clone();
+        let base = if req.base.is_empty() {
+            self.state
+                .store
+                .get_active_calibration(&r)
+                .await
+                .map_err(store_status)?
+                .ok_or_else(|| {
+                    Status::failed_precondition(format!(
+                        "base: recipients/{r} has no active calibration; name the version to keep"
+                    ))
+                })?
+        } else {
+            let b = self
+                .calibration(&p, "base", &req.base, Action::Write)
+                .await?;
+            if b.recipient_id != r {
+                return Err(invalid(
+                    "base",
+                    "must be a version of the same recipient as candidate",
+                ));
+            }
+            b
+        };
+        if base.version == cand.version {
+            return Err(invalid("base", "must be another version than candidate"));
+        }
+        let (db, dc) = (document_of(&base)?, document_of(&cand)?);
+        let sensors = if req.sensors.is_empty() {
+            let moved = monitor::moved_sensors(&compare_calibrations(&db, &dc));
+            if moved.is_empty() {
+                return Err(Status::failed_precondition(format!(
+                    "sensors: no sensor's rotation changed by more than {}° between versions {} \
+                     and {}; name the sensors to take from the candidate",
+                    monitor::MOVED_SENSOR_DEG,
+                    base.version,
+                    cand.version
+                )));
+            }
+            moved
+        } else {
+            req.sensors.clone()
+        };
+        check_rotation_merge(&db, &dc, &sensors).map_err(|e| {
+            let field = match &e {
+                MergeError::SensorSetsDiffer { .. } => "candidate".to_string(),
+                MergeError::UnknownSensor(s) | MergeError::DuplicateSensor(s) => sensors
+                    .iter()
+                    .position(|n| n == s)
+                    .map_or("sensors".into(), |i| format!("sensors[{i}]")),
+                _ => "sensors".to_string(),
+            };
+            invalid(&field, e)
+        })?;
+        // The new version's spec is the candidate's (its training session
+        // refits the fusion, its test session scores it), marked as merged.
+        let mut spec = spec_of(&cand)?;
+        match self.state.store.get_session(&spec.training_session).await {
+            Ok(_) => {}
+            Err(crate::store::StoreError::NotFound { .. }) => {
+                return Err(Status::failed_precondition(format!(
+                    "candidate: its training session {} is no longer stored",
+                    session_name(&r, &spec.training_session)
+                )));
+            }
+            Err(e) => return Err(store_status(e)),
+        }
+        spec.reweight = None;
+        spec.merge = Some(RotationMerge {
+            base_version: base.version,
+            candidate_version: cand.version,
+            sensors: sensors.clone(),
+        });
+        let spec_json = serde_json::to_string(&spec).map_err(|e| internal("job spec", e))?;
+        let job = self
+            .state
+            .store
+            .enqueue_job(&r, &spec_json)
+            .await
+            .map_err(store_status)?;
+        tracing::Span::current().record("job_id", job.id.as_str());
+        info!(
+            base_version = base.version,
+            candidate_version = cand.version,
+            ?sensors,
+            "rotation merge queued"
+        );
         self.state.events.queued(&job.id);
         Ok(Response::new(job_pb(&job)))
     }

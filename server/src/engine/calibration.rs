@@ -200,6 +200,61 @@ pub struct Calibration {
     /// fitted documents (and in documents written before it existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reweighted: Option<Reweighting>,
+    /// Set when the rotations were taken from two calibrations
+    /// ([`refit_with_rotations_from`]): where each sensor's came from.
+    /// Absent in fitted documents (and in documents written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotations_from: Option<RotationSources>,
+}
+
+/// Which document a sensor's rotation was taken from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RotationOrigin {
+    /// The calibration kept (usually the active one).
+    Base,
+    /// The fresh fit whose rotations replace the moved sensors'.
+    Candidate,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SensorRotationSource {
+    pub name: String,
+    pub from: RotationOrigin,
+}
+
+/// Where the rotations of a merged calibration came from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RotationSources {
+    /// One entry per sensor, in the document's sensor order.
+    pub sensors: Vec<SensorRotationSource>,
+    /// `created_at` and solver of the two documents.
+    pub base_created_at: String,
+    pub base_solver: SolverInfo,
+    pub candidate_created_at: String,
+    pub candidate_solver: SolverInfo,
+    /// Sensors the base's fusion excluded whose rotation was kept: still
+    /// excluded here.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub still_excluded: Vec<String>,
+}
+
+/// Why two calibrations cannot be merged.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MergeError {
+    #[error("name at least one sensor whose rotation to take from the candidate")]
+    NoSensors,
+    #[error("sensor {0:?} is not in the calibrations")]
+    UnknownSensor(String),
+    #[error("sensor {0:?} is named twice")]
+    DuplicateSensor(String),
+    #[error("the calibrations have different sensors: {base:?} and {candidate:?}")]
+    SensorSetsDiffer {
+        base: Vec<String>,
+        candidate: Vec<String>,
+    },
+    #[error("{0}")]
+    Calibration(#[from] CalibrationError),
 }
 
 /// Where a re-weighted calibration came from.
@@ -458,40 +513,14 @@ pub fn calibrate_with(
 
     // 2. Fusion on the rows where every sensor is usable.
     control.progress(0.8, "fusion");
-    let mut set = FusionTrainingSet::new(n)?;
-    let mut state = StreamState::default();
-    let all = SensorMask::all(n);
-    for (&i, group) in sel.frames.iter().zip(&sel.training) {
-        let (mask, angles) = sensor_angles(&rotations, opts.usable, session.frame_readings(i));
-        let rate = state.update(session.t(i), mask, &angles);
-        if let (Some(g), Some(r)) = (group, session.reference(i)) {
-            if mask == all {
-                set.push(*g, &angles, rate, r);
-            }
-        }
-    }
-    if set.rows() == 0 {
-        return Err(CalibrationError::NoTrainingRows(
-            "no training row has every sensor present and near 1 g".into(),
-        ));
-    }
-    let fusions = fit_fusions(&set, sel.fold_by)?;
+    let (fusions, rows) = fit_fusion_on(session, &sel, &rotations, opts.usable)?;
 
-    let mut warnings = Vec::new();
     let sensors: Vec<SensorCalibration> = fits
         .iter()
         .zip(session.sensors())
         .map(|(f, name)| {
             let e: EulerAngles = f.euler;
             let m = f.rotation.matrix();
-            let poorly = f.wahba.is_poorly_determined();
-            if poorly {
-                warnings.push(format!(
-                    "sensor {name}: rotation poorly determined (Wahba conditioning s2/s1 = {:.4} < {}): the training postures barely tilt, so rotation about gravity is unconstrained; train on more distinct postures",
-                    f.wahba.conditioning,
-                    WahbaDiagnostics::WARN_BELOW
-                ));
-            }
             SensorCalibration {
                 name: name.clone(),
                 euler_deg: [
@@ -510,47 +539,118 @@ pub fn calibrate_with(
                 },
                 samples: f.samples,
                 wahba: f.wahba,
-                poorly_determined: poorly,
+                poorly_determined: f.wahba.is_poorly_determined(),
             }
         })
         .collect();
-    if fusions.cv_folds == 0 {
-        warnings.push(
-            "cross-validation needs at least two trials or holds: only the paper's weighted and Townsend fusions were fitted"
-                .into(),
-        );
-    }
+    let mut warnings = rotation_warnings(&sensors);
+    warnings.extend(cv_warning(&fusions));
     let mut cal = Calibration {
         format: FORMAT.into(),
         engine_version: ENGINE_VERSION.into(),
         created_at: opts.created_at.clone(),
         method: opts.method,
         solver: SolverInfo::of(opts.solver),
-        training: TrainingInfo {
-            trials: sel.trials.clone(),
-            hold_seconds: (opts.method == Method::Goniometer).then_some(opts.hold_seconds),
-            rows: set.rows(),
-        },
+        training: training_info(opts, &sel, rows),
         sensors,
         fusions,
         usable: opts.usable,
-        training_metrics: Evaluation {
+        training_metrics: Evaluation::empty(),
+        warnings,
+        reweighted: None,
+        rotations_from: None,
+    };
+    // 3. Training metrics, through the same run-time path as any evaluation.
+    score_training(&mut cal, session, &sel)?;
+    control.progress(1.0, "done");
+    Ok(cal)
+}
+
+/// Step 2 of a calibration, shared by [`calibrate_with`] and
+/// [`refit_with_rotations_from`]: every fusion model (eq. 8 on the simplex,
+/// eq. 9, the gain model) fitted on the selection's training rows where
+/// every sensor is usable under `rotations`. Returns the rows used too.
+fn fit_fusion_on(
+    session: &Session,
+    sel: &Selection,
+    rotations: &[Matrix3<f64>],
+    usable: UsableRange,
+) -> Result<(FusionSet, usize), CalibrationError> {
+    let n = session.sensor_count();
+    let mut set = FusionTrainingSet::new(n)?;
+    let mut state = StreamState::default();
+    let all = SensorMask::all(n);
+    for (&i, group) in sel.frames.iter().zip(&sel.training) {
+        let (mask, angles) = sensor_angles(rotations, usable, session.frame_readings(i));
+        let rate = state.update(session.t(i), mask, &angles);
+        if let (Some(g), Some(r)) = (group, session.reference(i)) {
+            if mask == all {
+                set.push(*g, &angles, rate, r);
+            }
+        }
+    }
+    if set.rows() == 0 {
+        return Err(CalibrationError::NoTrainingRows(
+            "no training row has every sensor present and near 1 g".into(),
+        ));
+    }
+    Ok((fit_fusions(&set, sel.fold_by)?, set.rows()))
+}
+
+fn rotation_warnings(sensors: &[SensorCalibration]) -> Vec<String> {
+    sensors
+        .iter()
+        .filter(|s| s.poorly_determined)
+        .map(|s| {
+            format!(
+                "sensor {}: rotation poorly determined (Wahba conditioning s2/s1 = {:.4} < {}): the training postures barely tilt, so rotation about gravity is unconstrained; train on more distinct postures",
+                s.name,
+                s.wahba.conditioning,
+                WahbaDiagnostics::WARN_BELOW
+            )
+        })
+        .collect()
+}
+
+fn cv_warning(fusions: &FusionSet) -> Option<String> {
+    (fusions.cv_folds == 0).then(|| {
+        "cross-validation needs at least two trials or holds: only the paper's weighted and Townsend fusions were fitted"
+            .into()
+    })
+}
+
+fn training_info(opts: &CalibrationOptions, sel: &Selection, rows: usize) -> TrainingInfo {
+    TrainingInfo {
+        trials: sel.trials.clone(),
+        hold_seconds: (opts.method == Method::Goniometer).then_some(opts.hold_seconds),
+        rows,
+    }
+}
+
+/// Step 3: training metrics through the same run-time path as any evaluation.
+fn score_training(
+    cal: &mut Calibration,
+    session: &Session,
+    sel: &Selection,
+) -> Result<(), CalibrationError> {
+    let fuser = cal.fuser()?;
+    let include: Vec<bool> = sel.training.iter().map(Option::is_some).collect();
+    cal.training_metrics = score(cal, &fuser, session, &sel.frames, &include)
+        .ok_or_else(|| CalibrationError::NoTrainingRows("no scored training rows".into()))?;
+    Ok(())
+}
+
+impl Evaluation {
+    /// A placeholder before scoring.
+    fn empty() -> Self {
+        Evaluation {
             samples: 0,
             default_fusion: FusionKind::Weighted,
             fusion: BTreeMap::new(),
             sensors: Vec::new(),
             no_estimate: 0,
-        },
-        warnings,
-        reweighted: None,
-    };
-    // 3. Training metrics, through the same run-time path as any evaluation.
-    let fuser = cal.fuser()?;
-    let include: Vec<bool> = sel.training.iter().map(Option::is_some).collect();
-    cal.training_metrics = score(&cal, &fuser, session, &sel.frames, &include)
-        .ok_or_else(|| CalibrationError::NoTrainingRows("no scored training rows".into()))?;
-    control.progress(1.0, "done");
-    Ok(cal)
+        }
+    }
 }
 
 impl Calibration {
@@ -560,15 +660,18 @@ impl Calibration {
 
     /// Compiles the document for run-time fusion.
     pub fn fuser(&self) -> Result<Fuser, FusionError> {
-        let rotations = self
-            .sensors
+        Fuser::new(self.rotations(), self.fusions.clone(), self.usable)
+    }
+
+    /// Each sensor's rotation as run-time fusion uses it.
+    fn rotations(&self) -> Vec<Matrix3<f64>> {
+        self.sensors
             .iter()
             .map(|s| {
                 let m = Matrix3::from_fn(|i, j| s.matrix[i][j]);
                 *super::rotation::SensorToTrunk::from_matrix(&m).matrix()
             })
-            .collect();
-        Fuser::new(rotations, self.fusions.clone(), self.usable)
+            .collect()
     }
 
     /// The sensors the fusion uses (all but those excluded by re-weighting).
@@ -625,6 +728,147 @@ impl Calibration {
         });
         Ok(out)
     }
+}
+
+/// Checks a merge of `candidate`'s rotations for `sensors` into `base`
+/// without fitting: both documents have the same sensors in the same order,
+/// and `sensors` names each at most once. Returns the mask of the sensors
+/// taken from the candidate.
+pub fn check_rotation_merge(
+    base: &Calibration,
+    candidate: &Calibration,
+    sensors: &[String],
+) -> Result<SensorMask, MergeError> {
+    let names = base.sensor_names();
+    if candidate.sensor_names() != names {
+        return Err(MergeError::SensorSetsDiffer {
+            base: names,
+            candidate: candidate.sensor_names(),
+        });
+    }
+    if sensors.is_empty() {
+        return Err(MergeError::NoSensors);
+    }
+    let mut take = 0u16;
+    for s in sensors {
+        let k = names
+            .iter()
+            .position(|n| n == s)
+            .ok_or_else(|| MergeError::UnknownSensor(s.clone()))?;
+        if take & (1 << k) != 0 {
+            return Err(MergeError::DuplicateSensor(s.clone()));
+        }
+        take |= 1 << k;
+    }
+    Ok(SensorMask(take))
+}
+
+/// When only some modules moved (issue 6, "prefer keeping the rest of the
+/// active calibration"): a calibration whose rotations for `sensors` are the
+/// `candidate`'s (a fresh fit, e.g. a home goniometer session) and whose
+/// other rotations are exactly `base`'s (usually the active version, fitted
+/// on better reference data), with every fusion model refitted under those
+/// rotations (eq. 8 on the simplex, eq. 9, the gain model, as
+/// [`calibrate_with`] fits them) on the reference rows `opts` selects from
+/// `session` — normally the candidate's own training session, the newest
+/// reference evidence.
+///
+/// A stable sensor thus keeps the rotation the candidate's operator error
+/// would have disturbed, and the moved one gets its new mounting. Sensors
+/// `base` excluded from its fusion and not taken from the candidate stay
+/// excluded (their rotation is as stale as it was). The document records
+/// where each rotation came from ([`Calibration::rotations_from`]); each
+/// sensor's `training_rms_deg` and Wahba diagnostics are those of the fit
+/// it came from. Deterministic: no randomness, no clock (`opts.created_at`).
+pub fn refit_with_rotations_from(
+    base: &Calibration,
+    candidate: &Calibration,
+    sensors: &[String],
+    session: &Session,
+    opts: &CalibrationOptions,
+) -> Result<Calibration, MergeError> {
+    let take = check_rotation_merge(base, candidate, sensors)?;
+    let names = base.sensor_names();
+    if session.sensors() != names.as_slice() {
+        return Err(CalibrationError::SensorMismatch {
+            session: session.sensors().to_vec(),
+            calibration: names,
+        }
+        .into());
+    }
+    let sel = select_training(session, opts)?;
+    let merged: Vec<SensorCalibration> = (0..names.len())
+        .map(|k| {
+            if take.contains(k) {
+                candidate.sensors[k].clone()
+            } else {
+                base.sensors[k].clone()
+            }
+        })
+        .collect();
+    let mut cal = Calibration {
+        format: FORMAT.into(),
+        engine_version: ENGINE_VERSION.into(),
+        created_at: opts.created_at.clone(),
+        method: opts.method,
+        solver: base.solver.clone(),
+        training: training_info(opts, &sel, 0),
+        sensors: merged,
+        fusions: base.fusions.clone(),
+        usable: opts.usable,
+        training_metrics: Evaluation::empty(),
+        warnings: Vec::new(),
+        reweighted: None,
+        rotations_from: None,
+    };
+    let (mut fusions, rows) = fit_fusion_on(session, &sel, &cal.rotations(), opts.usable)?;
+    cal.training.rows = rows;
+    let still_excluded = SensorMask(base.fusions.excluded.0 & !take.0);
+    if !still_excluded.is_empty() {
+        fusions = fusions
+            .without(still_excluded)
+            .map_err(CalibrationError::from)?;
+    }
+    cal.fusions = fusions;
+    let pick =
+        |mask: SensorMask| -> Vec<String> { mask.indices().map(|k| names[k].clone()).collect() };
+    let mut warnings = rotation_warnings(&cal.sensors);
+    warnings.extend(cv_warning(&cal.fusions));
+    warnings.push(format!(
+        "rotations of {} taken from the calibration of {}, the others kept from the calibration of {}; every fusion refitted on this training data",
+        pick(take).join(", "),
+        candidate.created_at,
+        base.created_at
+    ));
+    if !still_excluded.is_empty() {
+        warnings.push(format!(
+            "{} stay excluded from the fusion, as in the calibration of {}",
+            pick(still_excluded).join(", "),
+            base.created_at
+        ));
+    }
+    cal.warnings = warnings;
+    cal.rotations_from = Some(RotationSources {
+        sensors: names
+            .iter()
+            .enumerate()
+            .map(|(k, n)| SensorRotationSource {
+                name: n.clone(),
+                from: if take.contains(k) {
+                    RotationOrigin::Candidate
+                } else {
+                    RotationOrigin::Base
+                },
+            })
+            .collect(),
+        base_created_at: base.created_at.clone(),
+        base_solver: base.solver.clone(),
+        candidate_created_at: candidate.created_at.clone(),
+        candidate_solver: candidate.solver.clone(),
+        still_excluded: pick(still_excluded),
+    });
+    score_training(&mut cal, session, &sel)?;
+    Ok(cal)
 }
 
 /// Streams `frames` through the fuser (keeping history) and scores the rows
@@ -870,5 +1114,170 @@ mod tests {
             )
             .is_err()
         );
+    }
+
+    /// `session` with every reference shifted by an operator bias, degrees.
+    fn biased(session: &Session, pitch: f64, roll: f64) -> Session {
+        let frames = (0..session.len())
+            .map(|i| {
+                let mut f = session.raw_frame(i);
+                f.ref_pitch = f.ref_pitch.map(|p| p + pitch);
+                f.ref_roll = f.ref_roll.map(|r| r + roll);
+                f
+            })
+            .collect();
+        Session::new(session.sensors().to_vec(), frames).unwrap()
+    }
+
+    fn rotation_error_deg(s: &SensorCalibration, truth: &[[f64; 3]; 3]) -> f64 {
+        let a = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| s.matrix[i][j]));
+        let b = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| truth[i][j]));
+        crate::engine::rotation::geodesic_angle(&a, &b)
+            .to_degrees()
+            .0
+    }
+
+    /// Issue 6, "when only some sensors moved, prefer keeping the rest":
+    /// s5 jumps 12° on day 45; on day 60 a home goniometer session whose
+    /// operator leans every reference by (+4°, −3°) (on top of the
+    /// simulator's per-hold error) is fitted. Taking only s5's rotation from
+    /// that fit and keeping the lab's for the rest beats the stale lab
+    /// calibration on a day-90 mocap session, and the stable sensors keep
+    /// rotations closer to the truth than the biased fit's.
+    #[test]
+    fn refit_with_rotations_from_takes_only_the_moved_sensor() {
+        use crate::engine::simulate::longterm::{LongTermConfig, LongTermSim};
+        let lt = LongTermConfig::default();
+        let jump = lt.migrations[1];
+        let sim = LongTermSim::new(LongTermConfig {
+            migrations: vec![jump],
+            ..lt
+        })
+        .unwrap();
+        let active = calibrate(
+            &sim.initial_session().unwrap(),
+            &CalibrationOptions::default(),
+        )
+        .unwrap();
+        let gonio = biased(&sim.goniometer_session(60).unwrap(), 4.0, -3.0);
+        let gopts = CalibrationOptions {
+            method: Method::Goniometer,
+            created_at: "day 60".into(),
+            ..CalibrationOptions::default()
+        };
+        let candidate = calibrate(&gonio, &gopts).unwrap();
+        let moved = vec![sim.body.sensors[jump.sensor].name.clone()];
+        let merged =
+            refit_with_rotations_from(&active, &candidate, &moved, &gonio, &gopts).unwrap();
+
+        let truth = sim.truth(90);
+        for (k, s) in merged.sensors.iter().enumerate() {
+            if k == jump.sensor {
+                assert_eq!(s, &candidate.sensors[k]);
+            } else {
+                assert_eq!(
+                    s, &active.sensors[k],
+                    "stable rotations are the active's exactly"
+                );
+                let (m, c) = (
+                    rotation_error_deg(s, &truth.rotations[k]),
+                    rotation_error_deg(&candidate.sensors[k], &truth.rotations[k]),
+                );
+                assert!(
+                    m <= c,
+                    "{}: kept {m:.2}° vs candidate {c:.2}° from the truth",
+                    s.name
+                );
+            }
+        }
+        let from = merged.rotations_from.as_ref().unwrap();
+        assert_eq!(from.sensors.len(), 6);
+        for (k, f) in from.sensors.iter().enumerate() {
+            assert_eq!(f.name, merged.sensors[k].name);
+            let want = if k == jump.sensor {
+                RotationOrigin::Candidate
+            } else {
+                RotationOrigin::Base
+            };
+            assert_eq!(f.from, want);
+        }
+        assert_eq!(from.candidate_created_at, "day 60");
+        assert_eq!(merged.method, Method::Goniometer);
+        for w in [
+            &merged.fusions.weighted.pitch,
+            &merged.fusions.weighted.roll,
+        ] {
+            assert!(w.iter().all(|&v| v >= 0.0), "{w:?}");
+            approx::assert_abs_diff_eq!(w.iter().sum::<f64>(), 1.0, epsilon = 1e-9);
+        }
+
+        let late = sim.mocap_session(90).unwrap();
+        let all = TrialSet::new(late.trials());
+        let rmse = |c: &Calibration| {
+            let e = evaluate(c, &late, Some(&all)).unwrap();
+            let m = e.fusion[&e.default_fusion];
+            (m.pitch.rmse_deg + m.roll.rmse_deg) / 2.0
+        };
+        let (stale, cand, fixed) = (rmse(&active), rmse(&candidate), rmse(&merged));
+        let mut kept = merged.clone();
+        kept.fusions = active.fusions.clone();
+        let mut kept_w = kept.clone();
+        kept_w.fusions.default = FusionKind::Weighted;
+        eprintln!(
+            "day 90: stale {stale:.2}°, candidate {cand:.2}°, merged {fixed:.2}° (default {:?}, weights {:?}), base fusion kept {:.2}° weighted {:.2}°",
+            merged.fusions.default,
+            merged.fusions.weighted,
+            rmse(&kept),
+            rmse(&kept_w)
+        );
+        assert!(fixed < stale, "merged {fixed:.2}° vs stale {stale:.2}°");
+
+        // Deterministic, and it survives the JSON round trip.
+        let again = refit_with_rotations_from(&active, &candidate, &moved, &gonio, &gopts).unwrap();
+        assert_eq!(again, merged);
+        let back: Calibration =
+            serde_json::from_str(&serde_json::to_string(&merged).unwrap()).unwrap();
+        assert_eq!(back.rotations_from, merged.rotations_from);
+    }
+
+    #[test]
+    fn refit_with_rotations_from_rejects_bad_sensor_lists() {
+        let sim = simulate(&SimConfig::ideal(5)).unwrap();
+        let a = calibrate(&sim.mocap, &CalibrationOptions::default()).unwrap();
+        let opts = CalibrationOptions::default();
+        let merge = |c: &Calibration, names: &[&str]| {
+            let names: Vec<String> = names.iter().map(|s| s.to_string()).collect();
+            refit_with_rotations_from(&a, c, &names, &sim.mocap, &opts)
+        };
+        assert_eq!(
+            merge(&a, &["s9"]).unwrap_err(),
+            MergeError::UnknownSensor("s9".into())
+        );
+        assert_eq!(merge(&a, &[]).unwrap_err(), MergeError::NoSensors);
+        assert_eq!(
+            merge(&a, &["s1", "s1"]).unwrap_err(),
+            MergeError::DuplicateSensor("s1".into())
+        );
+        let mut other = a.clone();
+        other.sensors.swap(0, 1);
+        assert!(matches!(
+            merge(&other, &["s1"]).unwrap_err(),
+            MergeError::SensorSetsDiffer { .. }
+        ));
+        // A session with other sensors cannot refit the fusion.
+        let mut fewer = a.clone();
+        fewer.sensors.pop();
+        let e = refit_with_rotations_from(&fewer, &fewer, &["s1".into()], &sim.mocap, &opts)
+            .unwrap_err();
+        assert!(
+            matches!(
+                e,
+                MergeError::Calibration(CalibrationError::SensorMismatch { .. })
+            ),
+            "{e:?}"
+        );
+        // Merging a calibration with itself reproduces its rotations.
+        let same = merge(&a, &["s2"]).unwrap();
+        assert_eq!(same.sensors, a.sensors);
     }
 }

@@ -17,7 +17,7 @@ use tracing::{Instrument, info, info_span, warn};
 
 use crate::engine::calibration::{
     Calibration, CalibrationOptions, DEFAULT_HOLD_SECONDS, FitControl, Method, calibrate_with,
-    evaluate,
+    evaluate, refit_with_rotations_from,
 };
 use crate::engine::fit::Solver;
 use crate::engine::session::TrialSet;
@@ -39,6 +39,21 @@ pub struct JobSpec {
     /// from the source version's spec.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reweight: Option<Reweight>,
+    /// Set for a version merged from two without a new rotation fit
+    /// (DriftService.RefitMovedSensors); the other fields are then copied
+    /// from the candidate version's spec (its training session refits the
+    /// fusion).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub merge: Option<RotationMerge>,
+}
+
+/// A version with `sensors`' rotations from `candidate_version` and every
+/// other rotation from `base_version`, fusion refitted.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RotationMerge {
+    pub base_version: i64,
+    pub candidate_version: i64,
+    pub sensors: Vec<String>,
 }
 
 /// A version re-weighted from `from_version` without the `exclude` sensors.
@@ -241,6 +256,9 @@ async fn run_job(
         Err(e) => return Outcome::Failed(format!("job spec is unreadable: {e}")),
     };
     let created_at = humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string();
+    if let Some(m) = &spec.merge {
+        return run_merge(store, job, &spec, m, created_at).await;
+    }
     if let Some(rw) = &spec.reweight {
         return run_reweight(store, job, &spec, rw, created_at).await;
     }
@@ -382,6 +400,81 @@ async fn run_reweight(
     .await;
     match made {
         Err(join) => Outcome::Failed(format!("the re-weighting crashed: {join}")),
+        Ok(Err(e)) => Outcome::Failed(e),
+        Ok(Ok((cal, test_metrics))) => {
+            match new_calibration(job, spec, &cal, test_metrics.as_ref()) {
+                Ok(n) => Outcome::Done(n),
+                Err(e) => Outcome::Failed(e),
+            }
+        }
+    }
+}
+
+async fn load_document(store: &Store, job: &JobRecord, version: i64) -> Result<Calibration, String> {
+    let record = store
+        .get_calibration(&job.recipient_id, version)
+        .await
+        .map_err(|e| format!("version {version}: {e}"))?;
+    serde_json::from_str(&record.document_json)
+        .map_err(|e| format!("version {version} document: {e}"))
+}
+
+/// A merged version ([`refit_with_rotations_from`]): the candidate's
+/// rotations for the moved sensors, the base's for the rest, every fusion
+/// refitted on the candidate's training session; scored on its test
+/// session when it has one. A fusion fit without rotation fits: like a
+/// re-weighting it needs no progress or lease renewal.
+async fn run_merge(
+    store: &Store,
+    job: &JobRecord,
+    spec: &JobSpec,
+    m: &RotationMerge,
+    created_at: String,
+) -> Outcome {
+    let base = match load_document(store, job, m.base_version).await {
+        Ok(d) => d,
+        Err(e) => return Outcome::Failed(e),
+    };
+    let candidate = match load_document(store, job, m.candidate_version).await {
+        Ok(d) => d,
+        Err(e) => return Outcome::Failed(e),
+    };
+    let opts = match spec.options(created_at) {
+        Ok(o) => o,
+        Err(e) => return Outcome::Failed(e),
+    };
+    let train = match store.load_session(&spec.training_session).await {
+        Ok(s) => s,
+        Err(e) => {
+            return Outcome::Failed(format!("training_session {}: {e}", spec.training_session));
+        }
+    };
+    let test = match &spec.test_session {
+        Some(id) => match store.load_session(id).await {
+            Ok(s) => Some(s),
+            Err(e) => return Outcome::Failed(format!("test_session {id}: {e}")),
+        },
+        None => None,
+    };
+    let test_trials = match spec.test_trials.as_deref().map(TrialSet::parse).transpose() {
+        Ok(t) => t,
+        Err(e) => return Outcome::Failed(format!("test_trials: {e}")),
+    };
+    let sensors = m.sensors.clone();
+    let span = tracing::Span::current();
+    let made = tokio::task::spawn_blocking(move || {
+        let _guard = span.enter();
+        let cal = refit_with_rotations_from(&base, &candidate, &sensors, &train, &opts)
+            .map_err(|e| format!("merging rotations: {e}"))?;
+        let test_metrics = match &test {
+            Some(t) => Some(evaluate(&cal, t, test_trials.as_ref()).map_err(|e| e.to_string())?),
+            None => None,
+        };
+        Ok::<_, String>((cal, test_metrics))
+    })
+    .await;
+    match made {
+        Err(join) => Outcome::Failed(format!("the merge crashed: {join}")),
         Ok(Err(e)) => Outcome::Failed(e),
         Ok(Ok((cal, test_metrics))) => {
             match new_calibration(job, spec, &cal, test_metrics.as_ref()) {
