@@ -18,7 +18,7 @@ use crate::engine::calibration::{DEFAULT_HOLD_SECONDS, Method};
 use crate::engine::fit::Solver;
 use crate::jobs::JobSpec;
 use crate::monitor;
-use crate::store::{NewSession, SessionFollowUp, SessionKind, UnixMs, WearSource};
+use crate::store::{NewSession, SessionFollowUp, SessionKind, WearSource};
 
 #[derive(Debug, Clone)]
 pub struct SessionsService {
@@ -103,6 +103,7 @@ impl SessionService for SessionsService {
                     solver: Solver::Exact,
                     hold_seconds: DEFAULT_HOLD_SECONDS,
                     reweight: None,
+            merge: None,
                 })
                 .expect("a job spec serialises")
             }) as Box<dyn FnOnce(&str) -> String + Send>
