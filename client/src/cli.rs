@@ -327,6 +327,25 @@ pub enum CalibrationsCommand {
         #[arg(long)]
         wait: bool,
     },
+    /// When only some sensors moved: a new version with the candidate's
+    /// rotations for those sensors and the base's for the rest, every fusion
+    /// refitted on the candidate's training session.
+    RefitMoved {
+        /// The fresh fit whose rotations the moved sensors take.
+        candidate: String,
+        #[arg(long)]
+        recipient: Option<String>,
+        /// The version whose other rotations are kept (default: the active one).
+        #[arg(long)]
+        base: Option<String>,
+        /// Sensors to take from the candidate (repeat, or comma-separated;
+        /// default: those whose rotation changed by more than 3°).
+        #[arg(long, value_delimiter = ',')]
+        sensors: Vec<String>,
+        /// Wait for the new version and show it.
+        #[arg(long)]
+        wait: bool,
+    },
     /// Before activating: the version against the active one on the same evidence.
     Review {
         name: String,
@@ -767,6 +786,26 @@ async fn calibrations(client: &Client, out: Output, c: CalibrationsCommand) -> R
                 &name,
                 recipient.as_deref(),
                 &exclude,
+                wait,
+            )
+            .await?;
+        }
+        CalibrationsCommand::RefitMoved {
+            candidate,
+            recipient,
+            base,
+            sensors,
+            wait,
+        } => {
+            drift::refit_moved(
+                client,
+                out.json,
+                drift::RefitMoved {
+                    candidate: &candidate,
+                    base: base.as_deref(),
+                    recipient: recipient.as_deref(),
+                    sensors: &sensors,
+                },
                 wait,
             )
             .await?;

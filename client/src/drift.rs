@@ -25,7 +25,7 @@ pub struct DriftArgs {
     pub version: i64,
     /// Degrees over a sensor's baseline that count as drift (default: the
     /// calibration's own error, at least 3°).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub threshold: Option<f64>,
 }
 
@@ -72,7 +72,7 @@ pub struct PlotDriftArgs {
     #[arg(long, default_value_t = 0)]
     pub version: i64,
     /// As for `trunkcal drift`.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub threshold: Option<f64>,
     /// Folder for drift.png and drift.svg.
     #[arg(long)]
@@ -143,6 +143,9 @@ pub fn history_json(h: &pb::CalibrationHistoryEntry) -> Value {
         })).collect::<Vec<_>>(),
         "reweighted_from_version": (h.reweighted_from_version > 0).then_some(h.reweighted_from_version),
         "excluded_sensors": h.excluded_sensors,
+        "merged_base_version": (h.merged_base_version > 0).then_some(h.merged_base_version),
+        "merged_candidate_version": (h.merged_candidate_version > 0).then_some(h.merged_candidate_version),
+        "merged_sensors": h.merged_sensors,
     })
 }
 
@@ -171,6 +174,13 @@ pub fn history_table(hs: &[pb::CalibrationHistoryEntry]) -> String {
                     "v{} without {}",
                     h.reweighted_from_version,
                     h.excluded_sensors.join(",")
+                )
+            } else if h.merged_base_version > 0 {
+                format!(
+                    "v{} with {} from v{}",
+                    h.merged_base_version,
+                    h.merged_sensors.join(","),
+                    h.merged_candidate_version
                 )
             } else {
                 String::new()
@@ -534,20 +544,65 @@ pub async fn reweight(
 ) -> Result<()> {
     let name = calibration_name(name, recipient)?;
     let job = client.reweight_calibration(&name, exclude).await?;
+    let how = format!("re-weighted from {name} without {}", exclude.join(", "));
+    queued_version(client, json_out, &job, wait, &how).await
+}
+
+/// What `calibrations refit-moved` asks for.
+#[derive(Debug)]
+pub struct RefitMoved<'a> {
+    pub candidate: &'a str,
+    pub base: Option<&'a str>,
+    pub recipient: Option<&'a str>,
+    pub sensors: &'a [String],
+}
+
+/// `calibrations refit-moved`: queues the merge and prints the job (or,
+/// with `wait`, the new version and where its rotations came from).
+pub async fn refit_moved(
+    client: &Client,
+    json_out: bool,
+    r: RefitMoved<'_>,
+    wait: bool,
+) -> Result<()> {
+    let candidate = calibration_name(r.candidate, r.recipient)?;
+    let base = r
+        .base
+        .map(|b| calibration_name(b, r.recipient))
+        .transpose()?;
+    let job = client
+        .refit_moved_sensors(&candidate, base.as_deref().unwrap_or(""), r.sensors)
+        .await?;
+    let sensors = if r.sensors.is_empty() {
+        "the moved sensors".to_string()
+    } else {
+        r.sensors.join(", ")
+    };
+    let how = format!(
+        "rotations of {sensors} from {candidate}, the rest from {}",
+        base.as_deref().unwrap_or("the active version")
+    );
+    queued_version(client, json_out, &job, wait, &how).await
+}
+
+/// A job that makes a version: prints the job, or with `wait` the version.
+async fn queued_version(
+    client: &Client,
+    json_out: bool,
+    job: &pb::Job,
+    wait: bool,
+    how: &str,
+) -> Result<()> {
     if wait {
         let cal = crate::cli::wait_for_calibration(client, &job_name(&job.name)).await?;
         if json_out {
             return print_json(&render::calibration_json(&cal, false));
         }
-        println!(
-            "{} (re-weighted from {name} without {})",
-            cal.name,
-            exclude.join(", ")
-        );
+        println!("{} ({how})", cal.name);
         return Ok(());
     }
     if json_out {
-        return print_json(&render::job_json(&job));
+        return print_json(&render::job_json(job));
     }
     println!("{}", job.name);
     Ok(())

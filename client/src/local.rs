@@ -3,6 +3,7 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+use serde::Serialize;
 use thiserror::Error;
 use trunkcal_server::engine::calibration::{
     Calibration, CalibrationError, CalibrationOptions, Evaluation, Method, calibrate, evaluate,
@@ -12,9 +13,7 @@ use trunkcal_server::engine::fusion::FusionKind;
 use trunkcal_server::engine::metrics::Metric;
 use trunkcal_server::engine::replicate::{ReplicateError, ReplicateOptions, SubjectRun, Summary};
 use trunkcal_server::engine::session::{Session, TrialSet};
-use serde::Serialize;
-use trunkcal_server::engine::simulate::longterm::{
-LongTermConfig, LongTermSim, MigrationKind};
+use trunkcal_server::engine::simulate::longterm::{LongTermConfig, LongTermSim, MigrationKind};
 use trunkcal_server::engine::simulate::{SimConfig, SimError, simulate};
 
 use crate::csv::{CsvFileError, read_session_path, write_session_path};
@@ -144,18 +143,29 @@ pub fn simulate_long_term_to_dir(
         cfg.base.seed
     );
     let mut files = Vec::new();
-    let mut write = |name: String, session: &Session, kind: &str, day: u32| -> Result<(), LocalError> {
-        let path = out.join(name);
-        let day_line = format!("day: {day}");
-        write_session_path(&path, session, None, &[&header, kind, &day_line])?;
-        on_file(&path);
-        files.push(path);
-        Ok(())
-    };
-    write("initial_mocap.csv".into(), &sim.initial_session()?, "kind: mocap", 0)?;
+    let mut write =
+        |name: String, session: &Session, kind: &str, day: u32| -> Result<(), LocalError> {
+            let path = out.join(name);
+            let day_line = format!("day: {day}");
+            write_session_path(&path, session, None, &[&header, kind, &day_line])?;
+            on_file(&path);
+            files.push(path);
+            Ok(())
+        };
+    write(
+        "initial_mocap.csv".into(),
+        &sim.initial_session()?,
+        "kind: mocap",
+        0,
+    )?;
     let goniometer_days = sim.goniometer_days();
     for day in 1..=cfg.days {
-        write(format!("wear_day{day:03}.csv"), &sim.wear_session(day)?, "kind: wear", day)?;
+        write(
+            format!("wear_day{day:03}.csv"),
+            &sim.wear_session(day)?,
+            "kind: wear",
+            day,
+        )?;
         if goniometer_days.contains(&day) {
             write(
                 format!("goniometer_day{day:03}.csv"),

@@ -888,6 +888,26 @@ impl Client {
             .into_inner())
     }
 
+    /// `base` empty: the active version; `sensors` empty: those whose
+    /// rotation changed by more than 3°.
+    pub async fn refit_moved_sensors(
+        &self,
+        candidate: &str,
+        base: &str,
+        sensors: &[String],
+    ) -> Result<pb::Job> {
+        Ok(self
+            .drift
+            .clone()
+            .refit_moved_sensors(pb::RefitMovedSensorsRequest {
+                candidate: candidate.to_string(),
+                base: base.to_string(),
+                sensors: sensors.to_vec(),
+            })
+            .await?
+            .into_inner())
+    }
+
     pub async fn recalibration_advice(&self, recipient: &str) -> Result<pb::RecalibrationAdvice> {
         Ok(self
             .drift

@@ -305,7 +305,10 @@ fn long_term_simulation_writes_every_day_and_its_truth() {
         "truth.json",
     ] {
         assert!(out.join(f).is_file(), "{f}");
-        assert!(files.iter().any(|p| p.as_str().unwrap().ends_with(f)), "{f}");
+        assert!(
+            files.iter().any(|p| p.as_str().unwrap().ends_with(f)),
+            "{f}"
+        );
     }
     assert!(!out.join("wear_day047.csv").exists());
     assert!(!out.join("goniometer_day031.csv").exists());
@@ -322,7 +325,11 @@ fn long_term_simulation_writes_every_day_and_its_truth() {
         assert_eq!(w.sensors(), names.as_slice());
         assert!(w.len() >= 1200, "day {day}: {} frames", w.len());
         assert!((0..w.len()).all(|i| w.ref_pitch(i).is_none() && w.label(i).is_none()));
-        assert!(wear.comments.iter().any(|c| c.contains(&format!("day: {day}"))));
+        assert!(
+            wear.comments
+                .iter()
+                .any(|c| c.contains(&format!("day: {day}")))
+        );
     }
     let gonio = read_session_path(&out.join("goniometer_day030.csv")).unwrap();
     assert!((0..gonio.session.len()).any(|i| gonio.session.ref_pitch(i).is_some()));
@@ -357,11 +364,13 @@ fn long_term_simulation_writes_every_day_and_its_truth() {
     assert_eq!(migration(20, "s3"), 0.0);
     assert!((migration(30, "s3") - 3.0).abs() < 1e-9);
     for name in ["s1", "s2", "s4", "s6"] {
-        assert!(days.iter().all(|d| d["sensors"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .all(|s| s["name"] != name || s["migration_deg"] == 0.0)));
+        assert!(days.iter().all(|d| {
+            d["sensors"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .all(|s| s["name"] != name || s["migration_deg"] == 0.0)
+        }));
         let still = angle_between(&sensor(0, name)["rotation"], &sensor(46, name)["rotation"]);
         assert!(still < 1e-4, "{name} moved {still}°");
     }

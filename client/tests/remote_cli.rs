@@ -870,9 +870,18 @@ fn drift_commands_on_two_months_of_wear() {
         assert_eq!(sensor(report, stable)["state"], "stable", "{report}");
     }
     let s5 = sensor(report, "s5");
-    assert_eq!(s5["points"].as_array().unwrap().len(), lt.days as usize);
+    // One point per recording in which s5 had enough still windows: most days.
+    let points = s5["points"].as_array().unwrap().len();
+    assert!(
+        (lt.days as usize * 9 / 10..=lt.days as usize).contains(&points),
+        "{points} points for {} days",
+        lt.days
+    );
     let moved = s5["estimated_rotation_change_deg"].as_f64().unwrap();
-    assert!((6.0..18.0).contains(&moved), "s5 moved 12°, estimated {moved}°");
+    assert!(
+        (6.0..18.0).contains(&moved),
+        "s5 moved 12°, estimated {moved}°"
+    );
     let since = humantime::parse_rfc3339(s5["since"].as_str().unwrap()).unwrap();
     assert!(since >= day_at(44), "s5 drifted since {since:?}");
     assert_eq!(v["history"].as_array().unwrap().len(), 1);
@@ -917,7 +926,10 @@ fn drift_commands_on_two_months_of_wear() {
     let advice = srv.json(&["recalibration", "advice", "--recipient", &r]);
     assert_eq!(advice["recommended"], true, "{advice}");
     assert_ne!(advice["action"], "none", "{advice}");
-    assert!(advice["reason"].as_str().unwrap().contains("s5"), "{advice}");
+    assert!(
+        advice["reason"].as_str().unwrap().contains("s5"),
+        "{advice}"
+    );
     assert_eq!(advice["open_request"], "");
     let text = srv.ok(&["recalibration", "advice", "--recipient", &r]);
     assert!(text.starts_with("recalibrate ("), "{text}");
@@ -959,7 +971,9 @@ fn drift_commands_on_two_months_of_wear() {
         "--wait",
     ]);
     assert!(
-        out.starts_with(&format!("{r}/calibrations/2 (re-weighted from {r}/calibrations/1 without s5)")),
+        out.starts_with(&format!(
+            "{r}/calibrations/2 (re-weighted from {r}/calibrations/1 without s5)"
+        )),
         "{out}"
     );
     let e = srv.err(&[
@@ -972,30 +986,34 @@ fn drift_commands_on_two_months_of_wear() {
         "s9",
     ]);
     let line = one_line(&e);
-    assert!(line.starts_with("error: invalid_argument: exclude_sensors[0]: "), "{e}");
+    assert!(
+        line.starts_with("error: invalid_argument: exclude_sensors[0]: "),
+        "{e}"
+    );
     let history = srv.ok(&["calibrations", "history", "--recipient", &r]);
     let rows: Vec<&str> = history.lines().skip(2).collect();
     assert_eq!(rows.len(), 2, "{history}");
-    assert!(rows[0].starts_with('1') && !rows[0].contains("without"), "{history}");
-    assert!(rows[1].starts_with('2') && rows[1].contains("v1 without s5"), "{history}");
+    assert!(
+        rows[0].starts_with('1') && !rows[0].contains("without"),
+        "{history}"
+    );
+    assert!(
+        rows[1].starts_with('2') && rows[1].contains("v1 without s5"),
+        "{history}"
+    );
     let h = srv.json(&["calibrations", "history", "--recipient", &r]);
     assert_eq!(h[1]["reweighted_from_version"], 1);
     assert_eq!(h[1]["excluded_sensors"], serde_json::json!(["s5"]));
 
-    // The comparison: the shared rotations did not change, s5 is in v1 only.
+    // The comparison: no rotation changed (v2 keeps s5's, unused).
     let text = srv.ok(&["calibrations", "compare", "1", "2", "--recipient", &r]);
-    for name in ["s1", "s2", "s3", "s4", "s6"] {
+    for name in ["s1", "s2", "s3", "s4", "s5", "s6"] {
         let row = text
             .lines()
             .find(|l| l.starts_with(name))
             .unwrap_or_else(|| panic!("{name}: {text}"));
         assert_eq!(row.split_whitespace().nth(1), Some("0.00"), "{row}");
     }
-    assert!(
-        text.lines()
-            .any(|l| l.starts_with("s5") && l.contains("only in one")),
-        "{text}"
-    );
     let c = srv.json(&["calibrations", "compare", "1", "2", "--recipient", &r]);
     for sc in c["sensors"].as_array().unwrap() {
         if sc["in_both"] == true {
@@ -1034,5 +1052,79 @@ fn drift_commands_on_two_months_of_wear() {
     );
     let e = srv.err(&["recalibration", "resolve", &q]);
     assert!(one_line(&e).starts_with("error: "), "{e}");
+    // Request closed: a home goniometer fit, then only s5's rotation taken from it; the
+    // rest stays the active v1's.
+    let gonio = dir.path().join("goniometer.csv");
+    write_session_path(&gonio, &sim.goniometer_session(lt.days).unwrap(), None, &[]).unwrap();
+    let g = srv
+        .ok(&[
+            "sessions",
+            "upload",
+            s(&gonio),
+            "--recipient",
+            &r,
+            "--kind",
+            "goniometer",
+            "--recorded-at",
+            &rfc3339(day_at(lt.days)),
+        ])
+        .trim()
+        .to_string();
+    let v3 = srv.json(&[
+        "calibrate",
+        "--recipient",
+        &r,
+        "--train",
+        &g,
+        "--method",
+        "goniometer",
+        "--wait",
+    ]);
+    assert_eq!(v3["name"], format!("{r}/calibrations/3"), "{v3}");
+    let e = srv.err(&[
+        "calibrations",
+        "refit-moved",
+        "3",
+        "--recipient",
+        &r,
+        "--sensors",
+        "s9",
+    ]);
+    assert!(
+        one_line(&e).starts_with("error: invalid_argument: sensors[0]: "),
+        "{e}"
+    );
+    let out = srv.ok(&[
+        "calibrations",
+        "refit-moved",
+        "3",
+        "--recipient",
+        &r,
+        "--sensors",
+        "s5",
+        "--wait",
+    ]);
+    assert!(
+        out.starts_with(&format!(
+            "{r}/calibrations/4 (rotations of s5 from {r}/calibrations/3, the rest from the active version)"
+        )),
+        "{out}"
+    );
+    let h = srv.json(&["calibrations", "history", "--recipient", &r]);
+    assert_eq!(h[3]["merged_base_version"], 1, "{h}");
+    assert_eq!(h[3]["merged_candidate_version"], 3, "{h}");
+    assert_eq!(h[3]["merged_sensors"], serde_json::json!(["s5"]));
+    let history = srv.ok(&["calibrations", "history", "--recipient", &r]);
+    assert!(history.contains("v1 with s5 from v3"), "{history}");
+    let c = srv.json(&["calibrations", "compare", "1", "4", "--recipient", &r]);
+    for sc in c["sensors"].as_array().unwrap() {
+        let change = sc["rotation_change_deg"].as_f64().unwrap();
+        if sc["sensor"] == "s5" {
+            assert!(change > 3.0, "s5 takes the fresh rotation: {sc}");
+        } else {
+            assert!(change < 1e-9, "the others keep v1's: {sc}");
+        }
+    }
+
     eprintln!("drift CLI scenario: {:?}", started.elapsed());
 }

@@ -571,8 +571,8 @@ async fn refitting_only_the_moved_sensor_keeps_the_rest_of_the_active_version() 
         day_time(t0, 0),
     )
     .await;
-    let fit = |session: &str, method: pb::CalibrationMethod, trials: &str| {
-        pb::StartCalibrationRequest {
+    let fit =
+        |session: &str, method: pb::CalibrationMethod, trials: &str| pb::StartCalibrationRequest {
             parent: r.name.clone(),
             spec: Some(pb::CalibrationSpec {
                 training_session: session.into(),
@@ -580,8 +580,7 @@ async fn refitting_only_the_moved_sensor_keeps_the_rest_of_the_active_version() 
                 method: method as i32,
                 ..Default::default()
             }),
-        }
-    };
+        };
     let job = c
         .calibrations
         .start_calibration(fit(&s0.name, pb::CalibrationMethod::Mocap, "0-2"))
@@ -740,10 +739,7 @@ async fn refitting_only_the_moved_sensor_keeps_the_rest_of_the_active_version() 
         .unwrap()
         .into_inner();
     let e = &h.entries[2];
-    assert_eq!(
-        (e.merged_base_version, e.merged_candidate_version),
-        (1, 2)
-    );
+    assert_eq!((e.merged_base_version, e.merged_candidate_version), (1, 2));
     assert_eq!(e.merged_sensors, vec![moved]);
     server.stop().await;
 }

@@ -6,9 +6,9 @@ pub(crate) mod access;
 pub(crate) mod admin;
 pub(crate) mod calibrations;
 pub(crate) mod convert;
-pub(crate) mod drift;
 #[cfg(test)]
 mod decode_fuzz;
+pub(crate) mod drift;
 pub(crate) mod error;
 pub(crate) mod fuse;
 pub(crate) mod jobs;

@@ -103,7 +103,7 @@ impl SessionService for SessionsService {
                     solver: Solver::Exact,
                     hold_seconds: DEFAULT_HOLD_SECONDS,
                     reweight: None,
-            merge: None,
+                    merge: None,
                 })
                 .expect("a job spec serialises")
             }) as Box<dyn FnOnce(&str) -> String + Send>

@@ -201,7 +201,7 @@ pub struct Calibration {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reweighted: Option<Reweighting>,
     /// Set when the rotations were taken from two calibrations
-    /// ([`refit_with_rotations_from`]): where each sensor's came from.
+    /// ([`merge_rotations`]): where each sensor's came from.
     /// Absent in fitted documents (and in documents written before it existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rotations_from: Option<RotationSources>,
@@ -567,7 +567,7 @@ pub fn calibrate_with(
 }
 
 /// Step 2 of a calibration, shared by [`calibrate_with`] and
-/// [`refit_with_rotations_from`]: every fusion model (eq. 8 on the simplex,
+/// [`merge_rotations`]: every fusion model (eq. 8 on the simplex,
 /// eq. 9, the gain model) fitted on the selection's training rows where
 /// every sensor is usable under `rotations`. Returns the rows used too.
 fn fit_fusion_on(
@@ -766,21 +766,23 @@ pub fn check_rotation_merge(
 /// When only some modules moved (issue 6, "prefer keeping the rest of the
 /// active calibration"): a calibration whose rotations for `sensors` are the
 /// `candidate`'s (a fresh fit, e.g. a home goniometer session) and whose
-/// other rotations are exactly `base`'s (usually the active version, fitted
-/// on better reference data), with every fusion model refitted under those
-/// rotations (eq. 8 on the simplex, eq. 9, the gain model, as
-/// [`calibrate_with`] fits them) on the reference rows `opts` selects from
-/// `session` — normally the candidate's own training session, the newest
-/// reference evidence.
+/// other rotations and fusion models are exactly `base`'s (usually the
+/// active version, fitted on better reference data).
 ///
-/// A stable sensor thus keeps the rotation the candidate's operator error
-/// would have disturbed, and the moved one gets its new mounting. Sensors
-/// `base` excluded from its fusion and not taken from the candidate stay
-/// excluded (their rotation is as stale as it was). The document records
-/// where each rotation came from ([`Calibration::rotations_from`]); each
-/// sensor's `training_rms_deg` and Wahba diagnostics are those of the fit
-/// it came from. Deterministic: no randomness, no clock (`opts.created_at`).
-pub fn refit_with_rotations_from(
+/// Why the base's fusion is kept, not refitted on the candidate's session: a
+/// moved sensor's new rotation maps its readings back to the trunk frame, so
+/// its angles are again those the base's fusion was fitted on; refitting the
+/// fusion on a home goniometer session would instead spread that session's
+/// operator error (often several degrees, carried by its offset and gain
+/// terms) to every sensor. The moved sensor's rotation carries the
+/// candidate's error, diluted by its weight. Sensors `base` excluded from
+/// its fusion and not taken from the candidate stay excluded; a taken one
+/// is included again, the fusion refitted on the base's training statistics
+/// ([`FusionSet::with_excluded`]). Training metrics are scored on the rows
+/// `opts` selects from `session` (the candidate's training session). The
+/// document records where each rotation came from
+/// ([`Calibration::rotations_from`]). Deterministic: no randomness, no clock.
+pub fn merge_rotations(
     base: &Calibration,
     candidate: &Calibration,
     sensors: &[String],
@@ -806,36 +808,19 @@ pub fn refit_with_rotations_from(
             }
         })
         .collect();
-    let mut cal = Calibration {
-        format: FORMAT.into(),
-        engine_version: ENGINE_VERSION.into(),
-        created_at: opts.created_at.clone(),
-        method: opts.method,
-        solver: base.solver.clone(),
-        training: training_info(opts, &sel, 0),
-        sensors: merged,
-        fusions: base.fusions.clone(),
-        usable: opts.usable,
-        training_metrics: Evaluation::empty(),
-        warnings: Vec::new(),
-        reweighted: None,
-        rotations_from: None,
-    };
-    let (mut fusions, rows) = fit_fusion_on(session, &sel, &cal.rotations(), opts.usable)?;
-    cal.training.rows = rows;
     let still_excluded = SensorMask(base.fusions.excluded.0 & !take.0);
-    if !still_excluded.is_empty() {
-        fusions = fusions
-            .without(still_excluded)
-            .map_err(CalibrationError::from)?;
-    }
-    cal.fusions = fusions;
+    let fusions = if still_excluded == base.fusions.excluded {
+        base.fusions.clone()
+    } else {
+        base.fusions
+            .with_excluded(still_excluded)
+            .map_err(CalibrationError::from)?
+    };
     let pick =
         |mask: SensorMask| -> Vec<String> { mask.indices().map(|k| names[k].clone()).collect() };
-    let mut warnings = rotation_warnings(&cal.sensors);
-    warnings.extend(cv_warning(&cal.fusions));
+    let mut warnings = rotation_warnings(&merged);
     warnings.push(format!(
-        "rotations of {} taken from the calibration of {}, the others kept from the calibration of {}; every fusion refitted on this training data",
+        "rotations of {} taken from the calibration of {}; the other rotations and the fusion kept from the calibration of {}",
         pick(take).join(", "),
         candidate.created_at,
         base.created_at
@@ -847,27 +832,41 @@ pub fn refit_with_rotations_from(
             base.created_at
         ));
     }
-    cal.warnings = warnings;
-    cal.rotations_from = Some(RotationSources {
-        sensors: names
-            .iter()
-            .enumerate()
-            .map(|(k, n)| SensorRotationSource {
-                name: n.clone(),
-                from: if take.contains(k) {
-                    RotationOrigin::Candidate
-                } else {
-                    RotationOrigin::Base
-                },
-            })
-            .collect(),
-        base_created_at: base.created_at.clone(),
-        base_solver: base.solver.clone(),
-        candidate_created_at: candidate.created_at.clone(),
-        candidate_solver: candidate.solver.clone(),
-        still_excluded: pick(still_excluded),
-    });
+    let mut cal = Calibration {
+        format: FORMAT.into(),
+        engine_version: ENGINE_VERSION.into(),
+        created_at: opts.created_at.clone(),
+        method: opts.method,
+        solver: base.solver.clone(),
+        training: training_info(opts, &sel, 0),
+        sensors: merged,
+        fusions,
+        usable: opts.usable,
+        training_metrics: Evaluation::empty(),
+        warnings,
+        reweighted: None,
+        rotations_from: Some(RotationSources {
+            sensors: names
+                .iter()
+                .enumerate()
+                .map(|(k, n)| SensorRotationSource {
+                    name: n.clone(),
+                    from: if take.contains(k) {
+                        RotationOrigin::Candidate
+                    } else {
+                        RotationOrigin::Base
+                    },
+                })
+                .collect(),
+            base_created_at: base.created_at.clone(),
+            base_solver: base.solver.clone(),
+            candidate_created_at: candidate.created_at.clone(),
+            candidate_solver: candidate.solver.clone(),
+            still_excluded: pick(still_excluded),
+        }),
+    };
     score_training(&mut cal, session, &sel)?;
+    cal.training.rows = cal.training_metrics.samples;
     Ok(cal)
 }
 
@@ -1145,7 +1144,7 @@ mod tests {
     /// calibration on a day-90 mocap session, and the stable sensors keep
     /// rotations closer to the truth than the biased fit's.
     #[test]
-    fn refit_with_rotations_from_takes_only_the_moved_sensor() {
+    fn merge_rotations_takes_only_the_moved_sensor() {
         use crate::engine::simulate::longterm::{LongTermConfig, LongTermSim};
         let lt = LongTermConfig::default();
         let jump = lt.migrations[1];
@@ -1167,8 +1166,7 @@ mod tests {
         };
         let candidate = calibrate(&gonio, &gopts).unwrap();
         let moved = vec![sim.body.sensors[jump.sensor].name.clone()];
-        let merged =
-            refit_with_rotations_from(&active, &candidate, &moved, &gonio, &gopts).unwrap();
+        let merged = merge_rotations(&active, &candidate, &moved, &gonio, &gopts).unwrap();
 
         let truth = sim.truth(90);
         for (k, s) in merged.sensors.iter().enumerate() {
@@ -1219,35 +1217,60 @@ mod tests {
             (m.pitch.rmse_deg + m.roll.rmse_deg) / 2.0
         };
         let (stale, cand, fixed) = (rmse(&active), rmse(&candidate), rmse(&merged));
-        let mut kept = merged.clone();
-        kept.fusions = active.fusions.clone();
-        let mut kept_w = kept.clone();
-        kept_w.fusions.default = FusionKind::Weighted;
-        eprintln!(
-            "day 90: stale {stale:.2}°, candidate {cand:.2}°, merged {fixed:.2}° (default {:?}, weights {:?}), base fusion kept {:.2}° weighted {:.2}°",
-            merged.fusions.default,
-            merged.fusions.weighted,
-            rmse(&kept),
-            rmse(&kept_w)
-        );
+        eprintln!("day 90: stale {stale:.2}°, candidate {cand:.2}°, merged {fixed:.2}°");
+        assert_eq!(merged.fusions, active.fusions, "the base's fusion is kept");
         assert!(fixed < stale, "merged {fixed:.2}° vs stale {stale:.2}°");
 
         // Deterministic, and it survives the JSON round trip.
-        let again = refit_with_rotations_from(&active, &candidate, &moved, &gonio, &gopts).unwrap();
+        let again = merge_rotations(&active, &candidate, &moved, &gonio, &gopts).unwrap();
         assert_eq!(again, merged);
         let back: Calibration =
             serde_json::from_str(&serde_json::to_string(&merged).unwrap()).unwrap();
         assert_eq!(back.rotations_from, merged.rotations_from);
+
+        // Base re-weighted without the moved sensor: taking it back from the
+        // candidate brings it back into the fusion, refitted on the base's
+        // statistics (the same weights as before the exclusion).
+        let reweighted = active.without_sensors(&moved).unwrap();
+        let back_in = merge_rotations(&reweighted, &candidate, &moved, &gonio, &gopts).unwrap();
+        assert!(back_in.fusions.excluded.is_empty());
+        assert!(back_in.rotations_from.unwrap().still_excluded.is_empty());
+        for (a, b) in [
+            (
+                &back_in.fusions.weighted.pitch,
+                &active.fusions.weighted.pitch,
+            ),
+            (
+                &back_in.fusions.weighted.roll,
+                &active.fusions.weighted.roll,
+            ),
+        ] {
+            for (x, y) in a.iter().zip(b.iter()) {
+                approx::assert_abs_diff_eq!(x, y, epsilon = 1e-9);
+            }
+        }
+        // Another sensor excluded in the base stays excluded.
+        let other = vec![active.sensors[(jump.sensor + 1) % 6].name.clone()];
+        let still = merge_rotations(
+            &active.without_sensors(&other).unwrap(),
+            &candidate,
+            &moved,
+            &gonio,
+            &gopts,
+        )
+        .unwrap();
+        assert_eq!(still.rotations_from.unwrap().still_excluded, other);
+        assert_eq!(still.fusions.excluded.indices().count(), 1);
     }
 
     #[test]
-    fn refit_with_rotations_from_rejects_bad_sensor_lists() {
+    fn merge_rotations_rejects_bad_sensor_lists() {
         let sim = simulate(&SimConfig::ideal(5)).unwrap();
         let a = calibrate(&sim.mocap, &CalibrationOptions::default()).unwrap();
         let opts = CalibrationOptions::default();
         let merge = |c: &Calibration, names: &[&str]| {
             let names: Vec<String> = names.iter().map(|s| s.to_string()).collect();
-            refit_with_rotations_from(&a, c, &names, &sim.mocap, &opts)
+            merge_rotations(&a, c, &names, &sim.mocap, &opts)
         };
         assert_eq!(
             merge(&a, &["s9"]).unwrap_err(),
@@ -1267,8 +1290,7 @@ mod tests {
         // A session with other sensors cannot refit the fusion.
         let mut fewer = a.clone();
         fewer.sensors.pop();
-        let e = refit_with_rotations_from(&fewer, &fewer, &["s1".into()], &sim.mocap, &opts)
-            .unwrap_err();
+        let e = merge_rotations(&fewer, &fewer, &["s1".into()], &sim.mocap, &opts).unwrap_err();
         assert!(
             matches!(
                 e,

@@ -1070,9 +1070,16 @@ impl FusionSet {
     /// solution, not renormalised weights). Cross-validated errors describe
     /// the full set and are removed; the default model is kept.
     pub fn without(&self, drop: SensorMask) -> Result<FusionSet, FusionError> {
+        self.with_excluded(SensorMask(self.excluded.0 | drop.0))
+    }
+
+    /// The same fusion with exactly `excluded` left out (an excluded sensor
+    /// can come back): every model refitted from the training statistics,
+    /// which hold every sensor, as [`Self::without`] does.
+    pub fn with_excluded(&self, excluded: SensorMask) -> Result<FusionSet, FusionError> {
         let n = self.sensors;
         let mut out = self.clone();
-        out.excluded = SensorMask((self.excluded.0 | drop.0) & SensorMask::all(n).0);
+        out.excluded = SensorMask(excluded.0 & SensorMask::all(n).0);
         let active = out.active();
         if active.is_empty() {
             return Err(FusionError::Inconsistent(

@@ -17,7 +17,7 @@ use tracing::{Instrument, info, info_span, warn};
 
 use crate::engine::calibration::{
     Calibration, CalibrationOptions, DEFAULT_HOLD_SECONDS, FitControl, Method, calibrate_with,
-    evaluate, refit_with_rotations_from,
+    evaluate, merge_rotations,
 };
 use crate::engine::fit::Solver;
 use crate::engine::session::TrialSet;
@@ -48,7 +48,7 @@ pub struct JobSpec {
 }
 
 /// A version with `sensors`' rotations from `candidate_version` and every
-/// other rotation from `base_version`, fusion refitted.
+/// other rotation, and the fusion, from `base_version`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RotationMerge {
     pub base_version: i64,
@@ -410,7 +410,11 @@ async fn run_reweight(
     }
 }
 
-async fn load_document(store: &Store, job: &JobRecord, version: i64) -> Result<Calibration, String> {
+async fn load_document(
+    store: &Store,
+    job: &JobRecord,
+    version: i64,
+) -> Result<Calibration, String> {
     let record = store
         .get_calibration(&job.recipient_id, version)
         .await
@@ -419,11 +423,11 @@ async fn load_document(store: &Store, job: &JobRecord, version: i64) -> Result<C
         .map_err(|e| format!("version {version} document: {e}"))
 }
 
-/// A merged version ([`refit_with_rotations_from`]): the candidate's
-/// rotations for the moved sensors, the base's for the rest, every fusion
-/// refitted on the candidate's training session; scored on its test
-/// session when it has one. A fusion fit without rotation fits: like a
-/// re-weighting it needs no progress or lease renewal.
+/// A merged version ([`merge_rotations`]): the candidate's rotations for
+/// the moved sensors, the base's rotations and fusion for the rest; scored
+/// on the candidate's training session and its test session when it has
+/// one. No fit at all: like a re-weighting it needs no progress or lease
+/// renewal.
 async fn run_merge(
     store: &Store,
     job: &JobRecord,
@@ -464,7 +468,7 @@ async fn run_merge(
     let span = tracing::Span::current();
     let made = tokio::task::spawn_blocking(move || {
         let _guard = span.enter();
-        let cal = refit_with_rotations_from(&base, &candidate, &sensors, &train, &opts)
+        let cal = merge_rotations(&base, &candidate, &sensors, &train, &opts)
             .map_err(|e| format!("merging rotations: {e}"))?;
         let test_metrics = match &test {
             Some(t) => Some(evaluate(&cal, t, test_trials.as_ref()).map_err(|e| e.to_string())?),

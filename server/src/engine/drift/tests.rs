@@ -4,7 +4,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
-use crate::engine::calibration::{CalibrationOptions, Method, calibrate, evaluate};
+use crate::engine::calibration::{CalibrationOptions, calibrate, evaluate};
 use crate::engine::rotation::SensorToTrunk;
 use crate::engine::session::{RawFrame, TrialSet};
 use crate::engine::simulate::longterm::{LongTermConfig, LongTermSim};
@@ -329,26 +329,7 @@ fn two_sensors_are_ambiguous_and_a_minority_is_blamed() {
 #[test]
 fn long_term_drift_is_detected_and_reweighting_helps() {
     let sim = LongTermSim::new(LongTermConfig::default()).unwrap();
-    let cal = calibrate(
-        &sim.initial_session().unwrap(),
-        &CalibrationOptions::default(),
-    )
-    .unwrap();
-    let mut sessions = Vec::new();
-    let mut recent = std::collections::VecDeque::new();
-    for day in 1..=sim.config.days {
-        let w = still_windows(&sim.wear_session(day).unwrap(), &StillConfig::default()).unwrap();
-        sessions.push(SessionDisagreement {
-            time_s: day as f64 * 86_400.0,
-            sensors: leave_one_out_disagreement(&cal, &w).unwrap(),
-        });
-        recent.push_back(w);
-        if recent.len() > 5 {
-            recent.pop_front();
-        }
-    }
-    let recent: Vec<StillWindow> = recent.into_iter().flatten().collect();
-    let v = assess_drift(&cal, &sessions, &recent, &DriftConfig::default()).unwrap();
+    let (cal, v, recent) = monitor_every_day(&sim);
     let day_of = |s: &SensorDrift| s.since_s.map(|t| t / 86_400.0);
     for (k, s) in v.sensors.iter().enumerate() {
         match k {
@@ -372,6 +353,72 @@ fn long_term_drift_is_detected_and_reweighting_helps() {
             _ => assert_eq!(s.status, DriftStatus::Stable, "{}: {s:?}", s.name),
         }
     }
+    reweighting_helps(&sim, &cal, &v, &recent);
+}
+
+/// The slow migration alone (no jump elsewhere to disturb the others'
+/// reference): still caught within 15 days of its truth crossing the
+/// threshold, and nothing else flagged.
+#[test]
+fn a_slow_migration_alone_is_caught() {
+    let lt = LongTermConfig::default();
+    let slow = lt.migrations[0];
+    let sim = LongTermSim::new(LongTermConfig {
+        migrations: vec![slow],
+        ..lt
+    })
+    .unwrap();
+    let (_, v, _) = monitor_every_day(&sim);
+    for (k, s) in v.sensors.iter().enumerate() {
+        if k == slow.sensor {
+            assert_eq!(s.status, DriftStatus::Drifted, "{v:?}");
+            let d = s.since_s.unwrap() / 86_400.0;
+            let crossing = 20.0 + s.threshold_deg / 0.3;
+            eprintln!("slow migration alone: flagged from day {d}, truth crossed on {crossing}");
+            assert!(
+                d >= 20.0 && d <= crossing + 15.0,
+                "slow drift flagged from day {d}, truth crossed on {crossing}"
+            );
+        } else {
+            assert_eq!(s.status, DriftStatus::Stable, "{}: {s:?}", s.name);
+        }
+    }
+}
+
+/// Calibrates on day 0, summarises every day's wear and assesses the lot;
+/// also returns the last five days' still windows.
+fn monitor_every_day(sim: &LongTermSim) -> (Calibration, DriftVerdict, Vec<StillWindow>) {
+    let cal = calibrate(
+        &sim.initial_session().unwrap(),
+        &CalibrationOptions::default(),
+    )
+    .unwrap();
+    let mut sessions = Vec::new();
+    let mut recent = std::collections::VecDeque::new();
+    for day in 1..=sim.config.days {
+        let w = still_windows(&sim.wear_session(day).unwrap(), &StillConfig::default()).unwrap();
+        sessions.push(SessionDisagreement {
+            time_s: day as f64 * 86_400.0,
+            sensors: leave_one_out_disagreement(&cal, &w).unwrap(),
+        });
+        recent.push_back(w);
+        if recent.len() > 5 {
+            recent.pop_front();
+        }
+    }
+    let recent: Vec<StillWindow> = recent.into_iter().flatten().collect();
+    let v = assess_drift(&cal, &sessions, &recent, &DriftConfig::default()).unwrap();
+    (cal, v, recent)
+}
+
+/// Re-weighted without the flagged modules: closer to the truth on day 80
+/// and more consistent than the stale calibration.
+fn reweighting_helps(
+    sim: &LongTermSim,
+    cal: &Calibration,
+    v: &DriftVerdict,
+    recent: &[StillWindow],
+) {
     assert!(v.recommend_recalibration);
     // Re-weight without the moved modules and score both against the truth.
     let moved: Vec<String> = v
@@ -388,17 +435,13 @@ fn long_term_drift_is_detected_and_reweighting_helps() {
         let m = e.fusion[&e.default_fusion];
         (m.pitch.rmse_deg.powi(2) + m.roll.rmse_deg.powi(2)).sqrt()
     };
-    let (stale, fixed) = (rmse(&cal), rmse(&re));
+    let (stale, fixed) = (rmse(cal), rmse(&re));
     assert!(
         fixed < stale,
         "re-weighted {fixed:.2}° vs stale {stale:.2}°"
     );
     // The re-weighted calibration is also the more consistent one.
-    let a = consistency_score(&cal, &recent)
-        .unwrap()
-        .median_deg
-        .unwrap();
-    let b = consistency_score(&re, &recent).unwrap().median_deg.unwrap();
+    let a = consistency_score(cal, recent).unwrap().median_deg.unwrap();
+    let b = consistency_score(&re, recent).unwrap().median_deg.unwrap();
     assert!(b < a, "{b} vs {a}");
-    let _ = Method::Mocap;
 }
