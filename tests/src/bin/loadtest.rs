@@ -77,7 +77,14 @@ fn percentile(sorted: &[Duration], p: f64) -> Duration {
 async fn main() -> Result<()> {
     let args = parse_args()?;
     let dir = tempfile::tempdir()?;
-    let server = TestServer::start(&dir.path().join("load.db")).await;
+    // Every stream stands for one phone, but without tokens they all come
+    // from one caller: lift the per-caller stream limit to the streams asked.
+    let config = trunkcal_server::config::Config {
+        max_fuse_streams_per_token: args.streams.max(8),
+        max_fuse_streams: (args.streams + 1).max(1024),
+        ..trunkcal_server::config::Config::for_database(dir.path().join("load.db"))
+    };
+    let server = TestServer::start_with(config).await;
     let mut c = server.clients().await;
     let sim = simulate(&SimConfig::default())?;
     let r = create_recipient(&mut c, "LOAD-1", sim.mocap.sensors()).await;
