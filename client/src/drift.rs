@@ -496,6 +496,8 @@ fn sensor_comparison_json(s: &pb::SensorComparison) -> Value {
         "sensor": s.sensor,
         "in_both": s.in_both,
         "rotation_change_deg": s.in_both.then_some(s.rotation_change_deg),
+        "excluded_in_a": s.excluded_in_a,
+        "excluded_in_b": s.excluded_in_b,
         "weights": s.weights.iter().map(|w| json!({
             "fusion": crate::remote::fusion_name(w.fusion()),
             "pitch": [w.pitch_before, w.pitch_after],
@@ -523,11 +525,23 @@ fn sensors_table(ss: &[pb::SensorComparison]) -> String {
                     .unwrap_or_default(),
                 w.map(|w| format!("{} → {}", f2(w.roll_before), f2(w.roll_after)))
                     .unwrap_or_default(),
+                match (s.excluded_in_a, s.excluded_in_b) {
+                    (false, false) => String::new(),
+                    (true, false) => "excluded in A".into(),
+                    (false, true) => "excluded in B".into(),
+                    (true, true) => "excluded in both".into(),
+                },
             ]
         })
         .collect();
     table(
-        &["sensor", "rotation change°", "weight pitch", "weight roll"],
+        &[
+            "sensor",
+            "rotation change°",
+            "weight pitch",
+            "weight roll",
+            "fusion",
+        ],
         &rows,
     )
 }

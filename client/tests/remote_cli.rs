@@ -1007,6 +1007,11 @@ fn drift_commands_on_two_months_of_wear() {
 
     // The comparison: no rotation changed (v2 keeps s5's, unused).
     let text = srv.ok(&["calibrations", "compare", "1", "2", "--recipient", &r]);
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with("s5") && l.trim_end().ends_with("excluded in B")),
+        "{text}"
+    );
     for name in ["s1", "s2", "s3", "s4", "s5", "s6"] {
         let row = text
             .lines()
@@ -1016,6 +1021,8 @@ fn drift_commands_on_two_months_of_wear() {
     }
     let c = srv.json(&["calibrations", "compare", "1", "2", "--recipient", &r]);
     for sc in c["sensors"].as_array().unwrap() {
+        assert_eq!(sc["excluded_in_a"], false, "{sc}");
+        assert_eq!(sc["excluded_in_b"], sc["sensor"] == "s5", "{sc}");
         if sc["in_both"] == true {
             assert!(sc["rotation_change_deg"].as_f64().unwrap() < 1e-6, "{sc}");
         }

@@ -149,6 +149,8 @@ fn comparison_pb(c: &CalibrationComparison) -> Vec<pb::SensorComparison> {
             sensor: s.name.clone(),
             in_both: true,
             rotation_change_deg: s.rotation_change_deg,
+            excluded_in_a: s.excluded[0],
+            excluded_in_b: s.excluded[1],
             weights: vec![
                 change(FusionKind::Weighted, &s.weighted),
                 change(FusionKind::Townsend, &s.townsend),

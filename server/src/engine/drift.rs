@@ -676,6 +676,9 @@ pub struct SensorComparison {
     pub weighted: PerAxis<WeightChange>,
     /// Eq. (9) effective weights.
     pub townsend: PerAxis<WeightChange>,
+    /// Left out of A's / B's fusion by a re-weighting (its rotation is
+    /// still in the document, its weights are zero).
+    pub excluded: [bool; 2],
 }
 
 /// Two calibrations of one recipient, side by side (scores on data are
@@ -751,6 +754,10 @@ pub fn compare_calibrations(a: &Calibration, b: &Calibration) -> CalibrationComp
             .0,
             weighted: pair(&wa, &wb),
             townsend: pair(&ta, &tb),
+            excluded: [
+                a.fusions.excluded.contains(i),
+                b.fusions.excluded.contains(j),
+            ],
         });
     }
     let only_in_b = b

@@ -238,6 +238,9 @@ fn without_sensors_refits_weights_and_ignores_the_reading() {
     assert_eq!(cmp.sensors.len(), 6);
     assert!(cmp.sensors.iter().all(|s| s.rotation_change_deg < 1e-9));
     assert!((cmp.sensors[1].weighted.pitch.b).abs() < 1e-12);
+    for (k, s) in cmp.sensors.iter().enumerate() {
+        assert_eq!(s.excluded, [false, k == 1], "{}", s.name);
+    }
     assert!(matches!(
         cal.without_sensors(&["nope".into()]),
         Err(crate::engine::calibration::ReweightError::UnknownSensor(_))
