@@ -34,11 +34,13 @@ pub enum LocalError {
         #[source]
         source: serde_json::Error,
     },
-    #[error("{0}")]
+    // Transparent: `{0}` with `#[from]` (a source) printed the message
+    // twice in the one-line error.
+    #[error(transparent)]
     Calibration(#[from] CalibrationError),
-    #[error("{0}")]
+    #[error(transparent)]
     Simulate(#[from] SimError),
-    #[error("{0}")]
+    #[error(transparent)]
     Replicate(#[from] ReplicateError),
 }
 

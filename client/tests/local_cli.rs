@@ -53,6 +53,21 @@ fn simulate_fit_evaluate_round_trip() {
         s(&cal),
     ]);
     assert!(table.contains("trained on trials 0-4"), "{table}");
+    // A selection the fit cannot use: said once, on one line.
+    let e = run_err(&[
+        "local",
+        "fit",
+        "--train",
+        s(&sim.join("mocap.csv")),
+        "--trials",
+        "99",
+        "--method",
+        "mocap",
+        "--out",
+        s(&dir.path().join("never.json")),
+    ]);
+    assert_eq!(e, "error: trials: 99 not in the session (it has 0-9)\n");
+    assert!(!dir.path().join("never.json").exists());
     let doc: Value = serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
     assert_eq!(doc["format"], "trunkcal.calibration.v1");
     assert_eq!(doc["method"], "mocap");

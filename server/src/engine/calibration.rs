@@ -253,7 +253,7 @@ pub enum MergeError {
         base: Vec<String>,
         candidate: Vec<String>,
     },
-    #[error("{0}")]
+    #[error(transparent)]
     Calibration(#[from] CalibrationError),
 }
 
