@@ -152,6 +152,25 @@ pub fn code_name(code: tonic::Code) -> &'static str {
 
 pub type Result<T, E = ClientError> = std::result::Result<T, E>;
 
+/// Every item of a paginated list, in order: `fetch` gets a page token ("" for
+/// the first page) and returns that page's items and the next token ("" after
+/// the last page).
+async fn all_pages<T, Fut>(mut fetch: impl FnMut(String) -> Fut) -> Result<Vec<T>>
+where
+    Fut: Future<Output = Result<(Vec<T>, String)>>,
+{
+    let mut out = Vec::new();
+    let mut token = String::new();
+    loop {
+        let (items, next) = fetch(token).await?;
+        out.extend(items);
+        if next.is_empty() {
+            return Ok(out);
+        }
+        token = next;
+    }
+}
+
 // ---------------------------------------------------------------------------
 // Resource names
 
@@ -512,24 +531,18 @@ impl Client {
 
     /// Every recipient (all pages).
     pub async fn list_recipients(&self) -> Result<Vec<pb::Recipient>> {
-        let mut out = Vec::new();
-        let mut token = String::new();
-        loop {
-            let resp = self
-                .recipients
-                .clone()
-                .list_recipients(pb::ListRecipientsRequest {
-                    page_size: 1000,
-                    page_token: token,
-                })
-                .await?
-                .into_inner();
-            out.extend(resp.recipients);
-            if resp.next_page_token.is_empty() {
-                return Ok(out);
+        all_pages(|page_token| {
+            let mut client = self.recipients.clone();
+            let req = pb::ListRecipientsRequest {
+                page_size: 1000,
+                page_token,
+            };
+            async move {
+                let resp = client.list_recipients(req).await?.into_inner();
+                Ok((resp.recipients, resp.next_page_token))
             }
-            token = resp.next_page_token;
-        }
+        })
+        .await
     }
 
     /// Updates the fields given (`None` leaves a field alone).
@@ -665,28 +678,22 @@ impl Client {
         recipient: &str,
         kind: pb::SessionKind,
     ) -> Result<Vec<pb::Session>> {
-        let mut out = Vec::new();
-        let mut token = String::new();
-        loop {
-            let resp = self
-                .sessions
-                .clone()
-                .list_sessions(pb::ListSessionsRequest {
-                    parent: recipient_name(recipient),
-                    page_size: 1000,
-                    page_token: token,
-                    kind: kind as i32,
-                    recorded_after: None,
-                    recorded_before: None,
-                })
-                .await?
-                .into_inner();
-            out.extend(resp.sessions);
-            if resp.next_page_token.is_empty() {
-                return Ok(out);
+        all_pages(|page_token| {
+            let mut client = self.sessions.clone();
+            let req = pb::ListSessionsRequest {
+                parent: recipient_name(recipient),
+                page_size: 1000,
+                page_token,
+                kind: kind as i32,
+                recorded_after: None,
+                recorded_before: None,
+            };
+            async move {
+                let resp = client.list_sessions(req).await?.into_inner();
+                Ok((resp.sessions, resp.next_page_token))
             }
-            token = resp.next_page_token;
-        }
+        })
+        .await
     }
 
     /// The raw ReadSessionFrames stream.
@@ -746,25 +753,19 @@ impl Client {
 
     /// Every calibration of a recipient, newest first.
     pub async fn list_calibrations(&self, recipient: &str) -> Result<Vec<pb::Calibration>> {
-        let mut out = Vec::new();
-        let mut token = String::new();
-        loop {
-            let resp = self
-                .calibrations
-                .clone()
-                .list_calibrations(pb::ListCalibrationsRequest {
-                    parent: recipient_name(recipient),
-                    page_size: 1000,
-                    page_token: token,
-                })
-                .await?
-                .into_inner();
-            out.extend(resp.calibrations);
-            if resp.next_page_token.is_empty() {
-                return Ok(out);
+        all_pages(|page_token| {
+            let mut client = self.calibrations.clone();
+            let req = pb::ListCalibrationsRequest {
+                parent: recipient_name(recipient),
+                page_size: 1000,
+                page_token,
+            };
+            async move {
+                let resp = client.list_calibrations(req).await?.into_inner();
+                Ok((resp.calibrations, resp.next_page_token))
             }
-            token = resp.next_page_token;
-        }
+        })
+        .await
     }
 
     pub async fn get_calibration(&self, name: &str) -> Result<pb::Calibration> {
@@ -818,26 +819,20 @@ impl Client {
         &self,
         recipient: &str,
     ) -> Result<Vec<pb::CalibrationHistoryEntry>> {
-        let mut out = Vec::new();
-        let mut token = String::new();
-        loop {
-            let resp = self
-                .drift
-                .clone()
-                .list_calibration_history(pb::ListCalibrationHistoryRequest {
-                    parent: recipient_name(recipient),
-                    page_size: 1000,
-                    page_token: token,
-                    ..Default::default()
-                })
-                .await?
-                .into_inner();
-            out.extend(resp.entries);
-            if resp.next_page_token.is_empty() {
-                return Ok(out);
+        all_pages(|page_token| {
+            let mut client = self.drift.clone();
+            let req = pb::ListCalibrationHistoryRequest {
+                parent: recipient_name(recipient),
+                page_size: 1000,
+                page_token,
+                ..Default::default()
+            };
+            async move {
+                let resp = client.list_calibration_history(req).await?.into_inner();
+                Ok((resp.entries, resp.next_page_token))
             }
-            token = resp.next_page_token;
-        }
+        })
+        .await
     }
 
     pub async fn compare_calibrations(
@@ -941,26 +936,20 @@ impl Client {
         recipient: Option<&str>,
         open_only: bool,
     ) -> Result<Vec<pb::RecalibrationRequest>> {
-        let mut out = Vec::new();
-        let mut token = String::new();
-        loop {
-            let resp = self
-                .drift
-                .clone()
-                .list_recalibration_requests(pb::ListRecalibrationRequestsRequest {
-                    parent: recipient.map(recipient_name).unwrap_or_default(),
-                    open_only,
-                    page_size: 1000,
-                    page_token: token,
-                })
-                .await?
-                .into_inner();
-            out.extend(resp.requests);
-            if resp.next_page_token.is_empty() {
-                return Ok(out);
+        all_pages(|page_token| {
+            let mut client = self.drift.clone();
+            let req = pb::ListRecalibrationRequestsRequest {
+                parent: recipient.map(recipient_name).unwrap_or_default(),
+                open_only,
+                page_size: 1000,
+                page_token,
+            };
+            async move {
+                let resp = client.list_recalibration_requests(req).await?.into_inner();
+                Ok((resp.requests, resp.next_page_token))
             }
-            token = resp.next_page_token;
-        }
+        })
+        .await
     }
 
     pub async fn resolve_recalibration_request(
@@ -1007,25 +996,19 @@ impl Client {
 
     /// Every job, or every job of one recipient.
     pub async fn list_jobs(&self, recipient: Option<&str>) -> Result<Vec<pb::Job>> {
-        let mut out = Vec::new();
-        let mut token = String::new();
-        loop {
-            let resp = self
-                .jobs
-                .clone()
-                .list_jobs(pb::ListJobsRequest {
-                    parent: recipient.map(recipient_name).unwrap_or_default(),
-                    page_size: 1000,
-                    page_token: token,
-                })
-                .await?
-                .into_inner();
-            out.extend(resp.jobs);
-            if resp.next_page_token.is_empty() {
-                return Ok(out);
+        all_pages(|page_token| {
+            let mut client = self.jobs.clone();
+            let req = pb::ListJobsRequest {
+                parent: recipient.map(recipient_name).unwrap_or_default(),
+                page_size: 1000,
+                page_token,
+            };
+            async move {
+                let resp = client.list_jobs(req).await?.into_inner();
+                Ok((resp.jobs, resp.next_page_token))
             }
-            token = resp.next_page_token;
-        }
+        })
+        .await
     }
 
     pub async fn cancel_job(&self, name: &str) -> Result<pb::Job> {

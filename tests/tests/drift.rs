@@ -41,6 +41,25 @@ async fn upload_at(
         .into_inner()
 }
 
+/// Waits for a job that makes a version, checks it succeeded, and returns
+/// the version's name.
+async fn succeeded_version(c: &mut Clients, job: &str) -> String {
+    let job = wait_for_job(c, job).await;
+    assert_eq!(job.state(), pb::JobState::Succeeded, "{job:?}");
+    job.calibration
+}
+
+/// Activates `version` as the lab does.
+async fn activate(c: &mut Clients, version: &str) {
+    c.calibrations
+        .activate_calibration(pb::ActivateCalibrationRequest {
+            name: version.into(),
+            actor: "lab".into(),
+        })
+        .await
+        .unwrap();
+}
+
 async fn report(c: &mut Clients, recipient: &str) -> pb::DriftReport {
     c.drift
         .get_drift_report(pb::GetDriftReportRequest {
@@ -131,16 +150,8 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
         .await
         .unwrap()
         .into_inner();
-    let job = wait_for_job(&mut c, &job.name).await;
-    assert_eq!(job.state(), pb::JobState::Succeeded, "{job:?}");
-    let v1 = job.calibration.clone();
-    c.calibrations
-        .activate_calibration(pb::ActivateCalibrationRequest {
-            name: v1.clone(),
-            actor: "lab".into(),
-        })
-        .await
-        .unwrap();
+    let v1 = succeeded_version(&mut c, &job.name).await;
+    activate(&mut c, &v1).await;
 
     // Days 1..=90 of wear; the verdict after each.
     let mut first_flag: std::collections::BTreeMap<String, u32> = Default::default();
@@ -251,9 +262,7 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
         .await
         .unwrap()
         .into_inner();
-    let job = wait_for_job(&mut c, &job.name).await;
-    assert_eq!(job.state(), pb::JobState::Succeeded, "{job:?}");
-    let v2 = job.calibration.clone();
+    let v2 = succeeded_version(&mut c, &job.name).await;
     let late = sim.mocap_session(lt.days).unwrap();
     let late = upload_at(
         &mut c,
@@ -344,9 +353,7 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
         !q.job.is_empty(),
         "the goniometer upload started a job: {q:?}"
     );
-    let job = wait_for_job(&mut c, &q.job).await;
-    assert_eq!(job.state(), pb::JobState::Succeeded, "{job:?}");
-    let v3 = job.calibration.clone();
+    let v3 = succeeded_version(&mut c, &q.job).await;
 
     // Before activation: the review compares it with the active version on
     // the same recent still windows.
@@ -490,14 +497,8 @@ async fn fuse_streams_feed_the_monitor_with_or_without_a_recording() {
         .await
         .unwrap()
         .into_inner();
-    let job = wait_for_job(&mut c, &job.name).await;
-    c.calibrations
-        .activate_calibration(pb::ActivateCalibrationRequest {
-            name: job.calibration.clone(),
-            actor: "lab".into(),
-        })
-        .await
-        .unwrap();
+    let v1 = succeeded_version(&mut c, &job.name).await;
+    activate(&mut c, &v1).await;
     assert_eq!(report(&mut c, &r.name).await.recordings, 0);
 
     // Not recorded: the summary alone is kept.
@@ -587,16 +588,8 @@ async fn refitting_only_the_moved_sensor_keeps_the_rest_of_the_active_version() 
         .await
         .unwrap()
         .into_inner();
-    let job = wait_for_job(&mut c, &job.name).await;
-    assert_eq!(job.state(), pb::JobState::Succeeded, "{job:?}");
-    let v1 = job.calibration.clone();
-    c.calibrations
-        .activate_calibration(pb::ActivateCalibrationRequest {
-            name: v1.clone(),
-            actor: "lab".into(),
-        })
-        .await
-        .unwrap();
+    let v1 = succeeded_version(&mut c, &job.name).await;
+    activate(&mut c, &v1).await;
 
     // Day 60, after the jump: a biased home goniometer session and its fit.
     let gonio = biased(&sim.goniometer_session(60).unwrap(), 4.0, -3.0);
@@ -614,9 +607,7 @@ async fn refitting_only_the_moved_sensor_keeps_the_rest_of_the_active_version() 
         .await
         .unwrap()
         .into_inner();
-    let job = wait_for_job(&mut c, &job.name).await;
-    assert_eq!(job.state(), pb::JobState::Succeeded, "{job:?}");
-    let v2 = job.calibration.clone();
+    let v2 = succeeded_version(&mut c, &job.name).await;
 
     // Bad requests name the field.
     for (req, field) in [
@@ -668,9 +659,7 @@ async fn refitting_only_the_moved_sensor_keeps_the_rest_of_the_active_version() 
         .await
         .unwrap()
         .into_inner();
-    let job = wait_for_job(&mut c, &job.name).await;
-    assert_eq!(job.state(), pb::JobState::Succeeded, "{job:?}");
-    let v3 = job.calibration.clone();
+    let v3 = succeeded_version(&mut c, &job.name).await;
     let spec = c
         .calibrations
         .get_calibration(pb::GetCalibrationRequest { name: v3.clone() })

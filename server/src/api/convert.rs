@@ -154,6 +154,14 @@ pub(crate) fn unix_ms(field: &str, t: &prost_types::Timestamp) -> Result<UnixMs,
         .ok_or_else(|| invalid(field, "out of range"))
 }
 
+/// [`unix_ms`] of a timestamp the request may leave unset.
+pub(crate) fn optional_unix_ms(
+    field: &str,
+    t: Option<&prost_types::Timestamp>,
+) -> Result<Option<UnixMs>, Status> {
+    t.map(|t| unix_ms(field, t)).transpose()
+}
+
 // ---------------------------------------------------------------------------
 // Enums
 

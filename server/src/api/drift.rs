@@ -10,8 +10,8 @@ use trunkcal_proto::v1::drift_service_server::DriftService;
 use super::ApiState;
 use super::access::{Action, actor_label, caller};
 use super::convert::{
-    calibration_name, fusion_pb, job_name, job_pb, method_pb, metrics_pb, page_size, page_token,
-    parse_calibration, parse_recipient, session_name, timestamp, unix_ms,
+    calibration_name, fusion_pb, job_name, job_pb, method_pb, metrics_pb, optional_unix_ms,
+    page_size, page_token, parse_calibration, parse_recipient, session_name, timestamp,
 };
 use super::error::{internal, invalid, store_status};
 use crate::auth::Principal;
@@ -350,16 +350,8 @@ impl DriftService for DriftsService {
         let req = req.into_inner();
         let r = parse_recipient("parent", &req.parent)?;
         self.state.recipient_for(&p, &r, Action::Read).await?;
-        let after = req
-            .created_after
-            .as_ref()
-            .map(|t| unix_ms("created_after", t))
-            .transpose()?;
-        let before = req
-            .created_before
-            .as_ref()
-            .map(|t| unix_ms("created_before", t))
-            .transpose()?;
+        let after = optional_unix_ms("created_after", req.created_after.as_ref())?;
+        let before = optional_unix_ms("created_before", req.created_before.as_ref())?;
         let store = &self.state.store;
         let page = store
             .list_calibration_history(

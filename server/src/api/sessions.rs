@@ -10,8 +10,8 @@ use trunkcal_proto::v1::session_service_server::SessionService;
 use super::ApiState;
 use super::access::{Action, caller};
 use super::convert::{
-    UploadFrames, UploadHeader, frame_pb, page_size, page_token, parse_recipient, parse_session,
-    session_kind, session_pb, unix_ms, upload_header,
+    UploadFrames, UploadHeader, frame_pb, optional_unix_ms, page_size, page_token, parse_recipient,
+    parse_session, session_kind, session_pb, upload_header,
 };
 use super::error::{internal, invalid, store_status};
 use crate::engine::calibration::{DEFAULT_HOLD_SECONDS, Method};
@@ -170,16 +170,8 @@ impl SessionService for SessionsService {
         } else {
             Some(session_kind("kind", req.kind)?)
         };
-        let after = req
-            .recorded_after
-            .as_ref()
-            .map(|t| unix_ms("recorded_after", t))
-            .transpose()?;
-        let before = req
-            .recorded_before
-            .as_ref()
-            .map(|t| unix_ms("recorded_before", t))
-            .transpose()?;
+        let after = optional_unix_ms("recorded_after", req.recorded_after.as_ref())?;
+        let before = optional_unix_ms("recorded_before", req.recorded_before.as_ref())?;
         let page = self
             .state
             .store

@@ -20,7 +20,7 @@ use crate::engine::calibration::{
     evaluate, merge_rotations,
 };
 use crate::engine::fit::Solver;
-use crate::engine::session::TrialSet;
+use crate::engine::session::{Session, TrialSet};
 use crate::store::{JobRecord, NewCalibration, Store, StoreError};
 
 /// What a calibration job fits, as stored in `jobs.spec_json`. Validated by
@@ -266,22 +266,17 @@ async fn run_job(
         Ok(o) => o,
         Err(e) => return Outcome::Failed(e),
     };
-    let test_trials = match spec.test_trials.as_deref().map(TrialSet::parse).transpose() {
+    let test_trials = match parse_test_trials(&spec) {
         Ok(t) => t,
-        Err(e) => return Outcome::Failed(format!("test_trials: {e}")),
+        Err(e) => return Outcome::Failed(e),
     };
-    let train = match store.load_session(&spec.training_session).await {
+    let train = match load_training_session(store, &spec).await {
         Ok(s) => s,
-        Err(e) => {
-            return Outcome::Failed(format!("training_session {}: {e}", spec.training_session));
-        }
+        Err(e) => return Outcome::Failed(e),
     };
-    let test = match &spec.test_session {
-        Some(id) => match store.load_session(id).await {
-            Ok(s) => Some(s),
-            Err(e) => return Outcome::Failed(format!("test_session {id}: {e}")),
-        },
-        None => None,
+    let test = match load_test_session(store, &spec).await {
+        Ok(t) => t,
+        Err(e) => return Outcome::Failed(e),
     };
 
     let cancel = Arc::new(AtomicBool::new(false));
@@ -363,51 +358,19 @@ async fn run_reweight(
     rw: &Reweight,
     created_at: String,
 ) -> Outcome {
-    let source = match store
-        .get_calibration(&job.recipient_id, rw.from_version)
-        .await
-    {
-        Ok(c) => c,
-        Err(e) => return Outcome::Failed(format!("version {}: {e}", rw.from_version)),
-    };
-    let document: Calibration = match serde_json::from_str(&source.document_json) {
+    let document = match load_document(store, job, rw.from_version).await {
         Ok(d) => d,
-        Err(e) => return Outcome::Failed(format!("version {} document: {e}", rw.from_version)),
-    };
-    let test = match &spec.test_session {
-        Some(id) => match store.load_session(id).await {
-            Ok(s) => Some(s),
-            Err(e) => return Outcome::Failed(format!("test_session {id}: {e}")),
-        },
-        None => None,
-    };
-    let test_trials = match spec.test_trials.as_deref().map(TrialSet::parse).transpose() {
-        Ok(t) => t,
-        Err(e) => return Outcome::Failed(format!("test_trials: {e}")),
+        Err(e) => return Outcome::Failed(e),
     };
     let (exclude, from) = (rw.exclude.clone(), rw.from_version);
-    let made = tokio::task::spawn_blocking(move || {
+    run_derived(store, job, spec, "re-weighting", move || {
         let mut cal = document
             .without_sensors(&exclude)
             .map_err(|e| format!("re-weighting version {from}: {e}"))?;
         cal.created_at = created_at;
-        let test_metrics = match &test {
-            Some(t) => Some(evaluate(&cal, t, test_trials.as_ref()).map_err(|e| e.to_string())?),
-            None => None,
-        };
-        Ok::<_, String>((cal, test_metrics))
+        Ok(cal)
     })
-    .await;
-    match made {
-        Err(join) => Outcome::Failed(format!("the re-weighting crashed: {join}")),
-        Ok(Err(e)) => Outcome::Failed(e),
-        Ok(Ok((cal, test_metrics))) => {
-            match new_calibration(job, spec, &cal, test_metrics.as_ref()) {
-                Ok(n) => Outcome::Done(n),
-                Err(e) => Outcome::Failed(e),
-            }
-        }
-    }
+    .await
 }
 
 async fn load_document(
@@ -447,29 +410,40 @@ async fn run_merge(
         Ok(o) => o,
         Err(e) => return Outcome::Failed(e),
     };
-    let train = match store.load_session(&spec.training_session).await {
+    let train = match load_training_session(store, spec).await {
         Ok(s) => s,
-        Err(e) => {
-            return Outcome::Failed(format!("training_session {}: {e}", spec.training_session));
-        }
-    };
-    let test = match &spec.test_session {
-        Some(id) => match store.load_session(id).await {
-            Ok(s) => Some(s),
-            Err(e) => return Outcome::Failed(format!("test_session {id}: {e}")),
-        },
-        None => None,
-    };
-    let test_trials = match spec.test_trials.as_deref().map(TrialSet::parse).transpose() {
-        Ok(t) => t,
-        Err(e) => return Outcome::Failed(format!("test_trials: {e}")),
+        Err(e) => return Outcome::Failed(e),
     };
     let sensors = m.sensors.clone();
+    run_derived(store, job, spec, "merge", move || {
+        merge_rotations(&base, &candidate, &sensors, &train, &opts)
+            .map_err(|e| format!("merging rotations: {e}"))
+    })
+    .await
+}
+
+/// A version derived from stored ones without a fit (re-weighting, merge):
+/// `derive` runs off the async threads, the result is scored on the spec's
+/// test session when it has one, and becomes the job's outcome.
+async fn run_derived(
+    store: &Store,
+    job: &JobRecord,
+    spec: &JobSpec,
+    what: &str,
+    derive: impl FnOnce() -> Result<Calibration, String> + Send + 'static,
+) -> Outcome {
+    let test = match load_test_session(store, spec).await {
+        Ok(t) => t,
+        Err(e) => return Outcome::Failed(e),
+    };
+    let test_trials = match parse_test_trials(spec) {
+        Ok(t) => t,
+        Err(e) => return Outcome::Failed(e),
+    };
     let span = tracing::Span::current();
     let made = tokio::task::spawn_blocking(move || {
         let _guard = span.enter();
-        let cal = merge_rotations(&base, &candidate, &sensors, &train, &opts)
-            .map_err(|e| format!("merging rotations: {e}"))?;
+        let cal = derive()?;
         let test_metrics = match &test {
             Some(t) => Some(evaluate(&cal, t, test_trials.as_ref()).map_err(|e| e.to_string())?),
             None => None,
@@ -478,7 +452,7 @@ async fn run_merge(
     })
     .await;
     match made {
-        Err(join) => Outcome::Failed(format!("the merge crashed: {join}")),
+        Err(join) => Outcome::Failed(format!("the {what} crashed: {join}")),
         Ok(Err(e)) => Outcome::Failed(e),
         Ok(Ok((cal, test_metrics))) => {
             match new_calibration(job, spec, &cal, test_metrics.as_ref()) {
@@ -487,6 +461,32 @@ async fn run_merge(
             }
         }
     }
+}
+
+async fn load_training_session(store: &Store, spec: &JobSpec) -> Result<Session, String> {
+    store
+        .load_session(&spec.training_session)
+        .await
+        .map_err(|e| format!("training_session {}: {e}", spec.training_session))
+}
+
+async fn load_test_session(store: &Store, spec: &JobSpec) -> Result<Option<Session>, String> {
+    match &spec.test_session {
+        Some(id) => store
+            .load_session(id)
+            .await
+            .map(Some)
+            .map_err(|e| format!("test_session {id}: {e}")),
+        None => Ok(None),
+    }
+}
+
+fn parse_test_trials(spec: &JobSpec) -> Result<Option<TrialSet>, String> {
+    spec.test_trials
+        .as_deref()
+        .map(TrialSet::parse)
+        .transpose()
+        .map_err(|e| format!("test_trials: {e}"))
 }
 
 fn new_calibration(
