@@ -8,7 +8,7 @@ use std::time::{Duration, SystemTime};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::{Value, json};
-use trunkcal_server::engine::session::TrialSet;
+use trunkcal_engine::session::TrialSet;
 
 use crate::companion::{CompanionOptions, run_companion};
 use crate::csv::{read_session_path, write_session_path};

@@ -15,15 +15,13 @@ use std::time::Duration;
 use rand_chacha::ChaCha8Rng;
 use rand_chacha::rand_core::SeedableRng;
 use tokio::time::{Instant, MissedTickBehavior};
-use trunkcal_server::engine::session::Session;
-use trunkcal_server::engine::simulate::{
+use trunkcal_engine::session::Session;
+use trunkcal_engine::simulate::{
     PeakAngles, SimConfig, SimulatedBody, Stream, mocap_protocol, stream_rng,
 };
 
 use crate::fusing::{Score, score};
-use crate::remote::{
-    Client, ClientError, FuseEvent, FuseOptions, drive, flat_readings, pb, recipient_name,
-};
+use crate::remote::{Client, ClientError, FuseEvent, FuseOptions, drive, pb, recipient_name};
 
 /// Random streams of the companion's own movement (beyond every
 /// `simulate::Stream`).
@@ -225,7 +223,7 @@ pub async fn run_companion(
                 }
                 frames.push(pb::FuseFrame {
                     t: session_ref.t(next),
-                    accel: flat_readings(session_ref.frame_readings(next)),
+                    accel: trunkcal_proto::wire::flat_readings(session_ref.frame_readings(next)),
                 });
                 next += 1;
             }
@@ -322,7 +320,7 @@ pub async fn run_companion(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use trunkcal_server::engine::simulate::simulate;
+    use trunkcal_engine::simulate::simulate;
 
     #[test]
     fn same_body_new_movement() {

@@ -17,8 +17,8 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector3;
-use trunkcal_server::engine::reference::{ReferenceError, reference_from_markers};
-use trunkcal_server::engine::session::{
+use trunkcal_engine::reference::{ReferenceError, reference_from_markers};
+use trunkcal_engine::session::{
     MarkerFrame, Posture, RawFrame, Session, SessionError, is_valid_sensor_name,
 };
 
@@ -906,7 +906,7 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
     use std::time::Instant;
-    use trunkcal_server::engine::units::TrunkAngles;
+    use trunkcal_engine::units::TrunkAngles;
 
     fn read(text: &str) -> Result<SessionFile, CsvError> {
         read_session(text.as_bytes())

@@ -10,9 +10,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use indicatif::MultiProgress;
 use serde_json::{Value, json};
+use trunkcal_engine::session::{Session, TrialSet};
+use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_server::config::Config;
-use trunkcal_server::engine::session::{Session, TrialSet};
-use trunkcal_server::engine::simulate::{SimConfig, simulate};
 use trunkcal_server::service::Server;
 
 use crate::fusing::{Score, fusion_label, score_all, score_table};

@@ -6,8 +6,8 @@ use std::fmt::Write as _;
 use std::io::{self, BufWriter, Write};
 use std::path::Path;
 
-use trunkcal_server::engine::metrics::{AxisMetrics, Metric, MetricAccumulator};
-use trunkcal_server::engine::session::Session;
+use trunkcal_engine::metrics::{AxisMetrics, Metric, MetricAccumulator};
+use trunkcal_engine::session::Session;
 
 use crate::local::table;
 use crate::remote::{fusion_name, pb};
@@ -229,7 +229,7 @@ pub fn counts(fused: &[pb::FusedFrame]) -> FuseCounts {
 mod tests {
     use super::*;
     use nalgebra::Vector3;
-    use trunkcal_server::engine::session::RawFrame;
+    use trunkcal_engine::session::RawFrame;
 
     fn session() -> Session {
         let frames = (0..4)

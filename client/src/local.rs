@@ -5,16 +5,16 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 use thiserror::Error;
-use trunkcal_server::engine::calibration::{
+use trunkcal_engine::calibration::{
     Calibration, CalibrationError, CalibrationOptions, Evaluation, Method, calibrate, evaluate,
 };
-use trunkcal_server::engine::fit::Solver;
-use trunkcal_server::engine::fusion::FusionKind;
-use trunkcal_server::engine::metrics::Metric;
-use trunkcal_server::engine::replicate::{ReplicateError, ReplicateOptions, SubjectRun, Summary};
-use trunkcal_server::engine::session::{Session, TrialSet};
-use trunkcal_server::engine::simulate::longterm::{LongTermConfig, LongTermSim, MigrationKind};
-use trunkcal_server::engine::simulate::{SimConfig, SimError, simulate};
+use trunkcal_engine::fit::Solver;
+use trunkcal_engine::fusion::FusionKind;
+use trunkcal_engine::metrics::Metric;
+use trunkcal_engine::replicate::{ReplicateError, ReplicateOptions, SubjectRun, Summary};
+use trunkcal_engine::session::{Session, TrialSet};
+use trunkcal_engine::simulate::longterm::{LongTermConfig, LongTermSim, MigrationKind};
+use trunkcal_engine::simulate::{SimConfig, SimError, simulate};
 
 use crate::csv::{CsvFileError, read_session_path, write_session_path};
 
@@ -264,7 +264,7 @@ pub fn replicate(
     opts: &ReplicateOptions,
     on_run: impl FnMut(&SubjectRun),
 ) -> Result<Vec<SubjectRun>, LocalError> {
-    Ok(trunkcal_server::engine::replicate::replicate(opts, on_run)?)
+    Ok(trunkcal_engine::replicate::replicate(opts, on_run)?)
 }
 
 // ---------------------------------------------------------------------------
@@ -435,7 +435,7 @@ pub fn replication_tables(runs: &[SubjectRun], summary: &Summary) -> String {
                 .collect();
             let cell = |r: &SubjectRun,
                         k: FusionKind,
-                        f: &dyn Fn(&trunkcal_server::engine::metrics::AxisMetrics) -> f64,
+                        f: &dyn Fn(&trunkcal_engine::metrics::AxisMetrics) -> f64,
                         p: usize| {
                 r.test
                     .fusion
@@ -443,7 +443,7 @@ pub fn replication_tables(runs: &[SubjectRun], summary: &Summary) -> String {
                     .map(|m| format!("{:.p$}", f(m)))
                     .unwrap_or_else(|| "-".into())
             };
-            type Getter = fn(&trunkcal_server::engine::metrics::AxisMetrics) -> f64;
+            type Getter = fn(&trunkcal_engine::metrics::AxisMetrics) -> f64;
             let getters: [(Getter, usize); 4] = [
                 (|m| m.pitch.r, 3),
                 (|m| m.roll.r, 3),
@@ -487,7 +487,7 @@ pub fn replication_tables(runs: &[SubjectRun], summary: &Summary) -> String {
     let _ = writeln!(
         out,
         "exact solver test RMSE <= paper solver (within {}°) on every subject, both paper fusions, both axes: {} (largest exact - paper: {:+.5}°)",
-        trunkcal_server::engine::replicate::EQUAL_WITHIN_DEG,
+        trunkcal_engine::replicate::EQUAL_WITHIN_DEG,
         if summary.exact_never_worse {
             "yes"
         } else {

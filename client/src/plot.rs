@@ -11,9 +11,9 @@ use std::sync::Once;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
-use trunkcal_server::engine::calibration::Calibration;
-use trunkcal_server::engine::fusion::townsend_weights;
-use trunkcal_server::engine::session::Session;
+use trunkcal_engine::calibration::Calibration;
+use trunkcal_engine::fusion::townsend_weights;
+use trunkcal_engine::session::Session;
 
 use crate::remote::{fusion_name, pb};
 

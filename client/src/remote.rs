@@ -16,24 +16,25 @@
 use std::future::Future;
 use std::time::Duration;
 
-use nalgebra::Vector3;
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
+use trunkcal_engine::session::{RawFrame, Session, SessionError};
 use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
 use trunkcal_proto::v1::drift_service_client::DriftServiceClient;
 use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
 use trunkcal_proto::v1::job_service_client::JobServiceClient;
 use trunkcal_proto::v1::recipient_service_client::RecipientServiceClient;
 use trunkcal_proto::v1::session_service_client::SessionServiceClient;
-use trunkcal_server::engine::session::{Posture, RawFrame, Session, SessionError};
 
 use crate::csv::{CsvFileError, SessionFile};
 use crate::transport::{BearerAuth, ConnectOptions, Token, connect_channel};
+use trunkcal_proto::wire::{flat_readings, frame_pb};
 
 pub use trunkcal_proto::v1 as pb;
+pub use trunkcal_proto::wire;
 
 /// The server's message size limit (16 MiB); the client accepts as much.
 pub const MAX_MESSAGE_BYTES: usize = 16 * 1024 * 1024;
@@ -230,48 +231,9 @@ pub fn parent_recipient(name: &str) -> Option<String> {
 // ---------------------------------------------------------------------------
 // Frames
 
-/// Frame `i` of a session as the wire sends it.
-pub fn frame_pb(s: &Session, i: usize) -> pb::Frame {
-    pb::Frame {
-        t: s.t(i),
-        trial: s.trial(i),
-        label: s
-            .label(i)
-            .map(|p| p.as_str().to_string())
-            .unwrap_or_default(),
-        ref_pitch: s.ref_pitch(i),
-        ref_roll: s.ref_roll(i),
-        accel: flat_readings(s.frame_readings(i)),
-    }
-}
-
-/// Readings as `x, y, z` per sensor.
-pub fn flat_readings(r: &[Vector3<f64>]) -> Vec<f64> {
-    r.iter().flat_map(|v| [v.x, v.y, v.z]).collect()
-}
-
 /// A frame read back from the server.
-pub fn raw_frame(index: usize, f: &pb::Frame, sensors: usize) -> Result<RawFrame> {
-    if f.accel.len() != 3 * sensors {
-        return Err(ClientError::Protocol(format!(
-            "frame {index}: {} accel values for {sensors} sensors",
-            f.accel.len()
-        )));
-    }
-    let label = Posture::parse_label(&f.label)
-        .map_err(|e| ClientError::Protocol(format!("frame {index}: {e}")))?;
-    Ok(RawFrame {
-        t: f.t,
-        trial: f.trial,
-        label,
-        ref_pitch: f.ref_pitch,
-        ref_roll: f.ref_roll,
-        readings: f
-            .accel
-            .chunks_exact(3)
-            .map(|c| Vector3::new(c[0], c[1], c[2]))
-            .collect(),
-    })
+fn raw_frame(index: usize, f: &pb::Frame, sensors: usize) -> Result<RawFrame> {
+    wire::raw_frame(index, f, sensors).map_err(|e| ClientError::Protocol(e.to_string()))
 }
 
 /// The session with its sensors in `order` (every sensor exactly once).
@@ -1326,6 +1288,7 @@ pub fn job_state_name(s: pb::JobState) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector3;
 
     fn session(sensors: &[&str]) -> Session {
         let frames = (0..5)

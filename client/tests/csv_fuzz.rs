@@ -22,7 +22,7 @@ use proptest::prelude::*;
 use proptest::sample::Index;
 use proptest::test_runner::Config;
 use trunkcal::csv::{CsvError, SessionFile, read_session, write_session_with_comments};
-use trunkcal_server::engine::session::{MarkerFrame, Posture, RawFrame, Session};
+use trunkcal_engine::session::{MarkerFrame, Posture, RawFrame, Session};
 
 const MARKERS: [&str; 4] = ["C7", "SACR", "LASI", "RASI"];
 

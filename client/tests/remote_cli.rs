@@ -9,8 +9,8 @@ use assert_cmd::Command;
 use serde_json::Value;
 use tokio_util::sync::CancellationToken;
 use trunkcal::csv::{read_session_path, write_session_path};
+use trunkcal_engine::session::Session;
 use trunkcal_server::config::Config;
-use trunkcal_server::engine::session::Session;
 use trunkcal_server::service::Server;
 
 /// A server on 127.0.0.1:0 with a temporary database, stopped on drop.
@@ -744,7 +744,7 @@ fn sensor<'a>(report: &'a Value, name: &str) -> &'a Value {
 #[test]
 fn drift_commands_on_two_months_of_wear() {
     use trunkcal::remote::{Client, UploadOptions, pb};
-    use trunkcal_server::engine::simulate::longterm::{LongTermConfig, LongTermSim};
+    use trunkcal_engine::simulate::longterm::{LongTermConfig, LongTermSim};
 
     let started = std::time::Instant::now();
     let srv = TestServer::start();

@@ -4,7 +4,6 @@
 pub mod api;
 pub mod auth;
 pub mod config;
-pub mod engine;
 pub mod jobs;
 pub mod monitor;
 pub mod service;

@@ -1,24 +1,24 @@
 //! The drift monitor: turns everyday wear into still-window summaries as it
 //! arrives (uploaded `wear` sessions, Fuse streams), and reads those
 //! summaries back for the drift verdict, recalibration advice and the review
-//! of a new version. The mathematics is in [`crate::engine::drift`]; this
+//! of a new version. The mathematics is in [`trunkcal_engine::drift`]; this
 //! module only moves summaries between the engine and the store.
 
 use std::collections::BTreeMap;
 
 use nalgebra::Vector3;
 
-use crate::engine::calibration::Calibration;
-use crate::engine::drift::{
-    ConsistencyScore, DriftConfig, DriftError, DriftVerdict, SessionDisagreement, StillConfig,
-    StillDetector, StillWindow, assess_drift, consistency_score, leave_one_out_disagreement,
-    still_windows,
-};
-use crate::engine::session::Session;
 use crate::store::{
     CalibrationRecord, NewWearSummary, Store, StoreError, UnixMs, WearSource, WearSummaryRecord,
     WearWindows,
 };
+use trunkcal_engine::calibration::Calibration;
+use trunkcal_engine::drift::{
+    ConsistencyScore, DriftConfig, DriftError, DriftVerdict, SessionDisagreement, StillConfig,
+    StillDetector, StillWindow, assess_drift, consistency_score, leave_one_out_disagreement,
+    still_windows,
+};
+use trunkcal_engine::session::Session;
 
 /// At most this many wear recordings are read for one analysis (about a
 /// year of daily wear); older evidence than that does not change a verdict.
@@ -285,11 +285,11 @@ pub struct Review {
     pub consistency: [f64; 2],
     pub still_windows: usize,
     /// Both on the candidate's held-out reference data, when it has some.
-    pub metrics: [Option<crate::engine::calibration::Evaluation>; 2],
+    pub metrics: [Option<trunkcal_engine::calibration::Evaluation>; 2],
     pub moved_sensors: Vec<String>,
 }
 
-fn headline(e: &crate::engine::calibration::Evaluation) -> Option<f64> {
+fn headline(e: &trunkcal_engine::calibration::Evaluation) -> Option<f64> {
     e.fusion
         .get(&e.default_fusion)
         .map(|m| (m.pitch.rmse_deg + m.roll.rmse_deg) / 2.0)
@@ -297,7 +297,7 @@ fn headline(e: &crate::engine::calibration::Evaluation) -> Option<f64> {
 
 /// The sensors whose rotation changed by more than [`MOVED_SENSOR_DEG`]
 /// between the two compared versions, in sensor order.
-pub fn moved_sensors(comparison: &crate::engine::drift::CalibrationComparison) -> Vec<String> {
+pub fn moved_sensors(comparison: &trunkcal_engine::drift::CalibrationComparison) -> Vec<String> {
     comparison
         .sensors
         .iter()
@@ -341,13 +341,14 @@ pub async fn review(
         let trials = spec
             .test_trials
             .as_deref()
-            .map(crate::engine::session::TrialSet::parse)
+            .map(trunkcal_engine::session::TrialSet::parse)
             .transpose()
             .map_err(corrupt)?;
         match store.load_session(test).await {
             Ok(session) => {
                 for (slot, c) in metrics.iter_mut().zip([cand, active]) {
-                    *slot = crate::engine::calibration::evaluate(c, &session, trials.as_ref()).ok();
+                    *slot =
+                        trunkcal_engine::calibration::evaluate(c, &session, trials.as_ref()).ok();
                 }
             }
             Err(StoreError::NotFound { .. }) => {}
@@ -355,7 +356,7 @@ pub async fn review(
         }
     }
 
-    let comparison = crate::engine::drift::compare_calibrations(active, cand);
+    let comparison = trunkcal_engine::drift::compare_calibrations(active, cand);
     let moved_sensors = moved_sensors(&comparison);
 
     // Each kind of evidence votes better (-1), worse (+1) or nothing.

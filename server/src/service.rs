@@ -25,9 +25,9 @@ use crate::api::{
 };
 use crate::auth::{AuthLayer, AuthMode};
 use crate::config::Config;
-use crate::engine::fusion::MAX_SENSORS;
 use crate::jobs::{JobEvents, WorkerConfig, spawn_workers};
 use crate::store::{Store, StoreError};
+use trunkcal_engine::fusion::MAX_SENSORS;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {

@@ -8,12 +8,12 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use tonic::transport::Channel;
+use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
 use trunkcal_proto::v1::job_service_client::JobServiceClient;
 use trunkcal_proto::v1::recipient_service_client::RecipientServiceClient;
 use trunkcal_proto::v1::session_service_client::SessionServiceClient;
-use trunkcal_server::engine::simulate::{SimConfig, simulate};
 use trunkcal_server::store::Store;
 
 fn free_port() -> u16 {

@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 use tonic::transport::Channel;
+use trunkcal_engine::session::Session;
 use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::admin_service_client::AdminServiceClient;
 use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
@@ -19,7 +20,6 @@ use trunkcal_proto::v1::recipient_service_client::RecipientServiceClient;
 use trunkcal_proto::v1::session_service_client::SessionServiceClient;
 use trunkcal_server::auth::{generate_secret, hash_secret};
 use trunkcal_server::config::Config;
-use trunkcal_server::engine::session::Session;
 use trunkcal_server::service::Server;
 use trunkcal_server::store::{NewToken, Store, TokenScope};
 
@@ -107,26 +107,7 @@ pub struct Clients {
     pub channel: Channel,
 }
 
-/// The session's frames as the wire carries them.
-pub fn frames_pb(session: &Session) -> Vec<pb::Frame> {
-    (0..session.len())
-        .map(|i| pb::Frame {
-            t: session.t(i),
-            trial: session.trial(i),
-            label: session
-                .label(i)
-                .map(|p| p.as_str().to_string())
-                .unwrap_or_default(),
-            ref_pitch: session.ref_pitch(i),
-            ref_roll: session.ref_roll(i),
-            accel: session
-                .frame_readings(i)
-                .iter()
-                .flat_map(|v| [v.x, v.y, v.z])
-                .collect(),
-        })
-        .collect()
-}
+pub use trunkcal_proto::wire::frames_pb;
 
 /// An upload stream: the header, the frames in chunks of `chunk`, the end.
 pub fn upload_messages(

@@ -7,9 +7,9 @@ use std::time::Duration;
 
 use tonic::Code;
 use trunkcal_e2e::*;
+use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_proto::v1 as pb;
 use trunkcal_server::config::Config;
-use trunkcal_server::engine::simulate::{SimConfig, simulate};
 
 fn code<T>(r: Result<T, tonic::Status>) -> Code {
     match r {

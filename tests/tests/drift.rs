@@ -9,10 +9,10 @@
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use trunkcal_e2e::*;
+use trunkcal_engine::session::Session;
+use trunkcal_engine::simulate::longterm::{LongTermConfig, LongTermSim};
 use trunkcal_proto::v1 as pb;
 use trunkcal_server::config::Config;
-use trunkcal_server::engine::session::Session;
-use trunkcal_server::engine::simulate::longterm::{LongTermConfig, LongTermSim};
 
 /// Simulated day `d` starts `d` days after `t0`.
 fn day_time(t0: SystemTime, day: u32) -> prost_types::Timestamp {

@@ -7,10 +7,10 @@ use std::time::{Duration, Instant};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
 use trunkcal_e2e::*;
+use trunkcal_engine::session::Session;
+use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_proto::v1 as pb;
 use trunkcal_server::config::Config;
-use trunkcal_server::engine::session::Session;
-use trunkcal_server::engine::simulate::{SimConfig, simulate};
 use trunkcal_server::service::Server;
 
 fn recipient_with(code: &str, sensors: usize) -> pb::CreateRecipientRequest {

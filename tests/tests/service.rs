@@ -6,12 +6,12 @@ use std::time::Duration;
 use nalgebra::Vector3;
 use tonic::Code;
 use trunkcal_e2e::*;
+use trunkcal_engine::calibration::{Calibration, CalibrationOptions, calibrate, evaluate};
+use trunkcal_engine::fusion::{FusionKind, StreamState};
+use trunkcal_engine::session::{Session, TrialSet};
+use trunkcal_engine::simulate::{SimConfig, SimulatedRecipient, simulate};
 use trunkcal_proto::v1 as pb;
 use trunkcal_server::config::Config;
-use trunkcal_server::engine::calibration::{Calibration, CalibrationOptions, calibrate, evaluate};
-use trunkcal_server::engine::fusion::{FusionKind, StreamState};
-use trunkcal_server::engine::session::{Session, TrialSet};
-use trunkcal_server::engine::simulate::{SimConfig, SimulatedRecipient, simulate};
 
 fn recipient_sim(seed: u64) -> SimulatedRecipient {
     simulate(&SimConfig {
@@ -1149,7 +1149,7 @@ fn readings_vector_type_is_the_engines() {
     // Keeps the harness honest: frames_pb writes x, y, z per sensor in order.
     let s = Session::new(
         vec!["a".into(), "b".into()],
-        vec![trunkcal_server::engine::session::RawFrame {
+        vec![trunkcal_engine::session::RawFrame {
             t: 0.0,
             trial: 0,
             label: None,

@@ -7,11 +7,11 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use trunkcal::cli::{Output, RemoteCommand, ServerArgs};
 use trunkcal::local;
-use trunkcal_server::engine::calibration::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method};
-use trunkcal_server::engine::fit::Solver;
-use trunkcal_server::engine::replicate::{ReplicateOptions, summarise};
-use trunkcal_server::engine::session::TrialSet;
-use trunkcal_server::engine::simulate::longterm::LongTermConfig;
+use trunkcal_engine::calibration::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method};
+use trunkcal_engine::fit::Solver;
+use trunkcal_engine::replicate::{ReplicateOptions, summarise};
+use trunkcal_engine::session::TrialSet;
+use trunkcal_engine::simulate::longterm::LongTermConfig;
 
 #[derive(Parser, Debug)]
 #[command(

@@ -10,11 +10,11 @@ use super::convert::{
     parse_recipient, parse_session, solver,
 };
 use super::error::{internal, invalid, store_status};
-use crate::engine::calibration::{
+use crate::jobs::JobSpec;
+use trunkcal_engine::calibration::{
     CalibrationError, DEFAULT_HOLD_SECONDS, check_training_selection, evaluate,
 };
-use crate::engine::session::TrialSet;
-use crate::jobs::JobSpec;
+use trunkcal_engine::session::TrialSet;
 
 #[derive(Debug, Clone)]
 pub struct CalibrationsService {

@@ -4,122 +4,104 @@ use nalgebra::Vector3;
 use tonic::Status;
 use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::upload_session_request::Part as UploadPart;
+use trunkcal_proto::wire::{
+    self, CalibrationName, ClinicName, JobName, NameError, RecalibrationRequestName, RecipientName,
+    SessionName, TokenName,
+};
 
 use super::error::{internal, invalid};
-use crate::engine::calibration::{Evaluation, Method};
-use crate::engine::fit::Solver;
-use crate::engine::fusion::FusionKind;
-use crate::engine::fusion::MAX_SENSORS;
-use crate::engine::metrics::Metric;
-use crate::engine::session::{Posture, RawFrame, Session, SessionError};
 use crate::jobs::JobSpec;
 use crate::store::{
     CalibrationRecord, JobRecord, JobState, Recipient, SessionKind, SessionRecord, UnixMs,
 };
+use trunkcal_engine::calibration::{Evaluation, Method};
+use trunkcal_engine::fit::Solver;
+use trunkcal_engine::fusion::FusionKind;
+use trunkcal_engine::fusion::MAX_SENSORS;
+use trunkcal_engine::metrics::Metric;
+use trunkcal_engine::session::{RawFrame, Session, SessionError};
 
 // ---------------------------------------------------------------------------
-// Resource names
+// Resource names: the types are `trunkcal_proto::wire`'s; these name the
+// field a malformed one came in.
+
+fn parse_name<N: std::str::FromStr<Err = NameError>>(field: &str, name: &str) -> Result<N, Status> {
+    name.parse().map_err(|e: NameError| invalid(field, e))
+}
 
 pub(crate) fn recipient_name(id: &str) -> String {
-    format!("recipients/{id}")
+    RecipientName::new(id).to_string()
 }
 
 pub(crate) fn session_name(recipient: &str, id: &str) -> String {
-    format!("recipients/{recipient}/sessions/{id}")
+    SessionName {
+        recipient: recipient.to_string(),
+        id: id.to_string(),
+    }
+    .to_string()
 }
 
 pub(crate) fn calibration_name(recipient: &str, version: i64) -> String {
-    format!("recipients/{recipient}/calibrations/{version}")
+    CalibrationName {
+        recipient: recipient.to_string(),
+        version,
+    }
+    .to_string()
 }
 
 pub(crate) fn clinic_name(id: &str) -> String {
-    format!("clinics/{id}")
+    ClinicName { id: id.to_string() }.to_string()
 }
 
 pub(crate) fn token_name(id: &str) -> String {
-    format!("tokens/{id}")
+    TokenName { id: id.to_string() }.to_string()
+}
+
+pub(crate) fn job_name(id: &str) -> String {
+    JobName::new(id).to_string()
+}
+
+pub(crate) fn request_name(recipient: &str, id: &str) -> String {
+    RecalibrationRequestName {
+        recipient: recipient.to_string(),
+        id: id.to_string(),
+    }
+    .to_string()
 }
 
 /// `clinics/{id}` → id.
 pub(crate) fn parse_clinic(field: &str, name: &str) -> Result<String, Status> {
-    parse_simple(field, name, "clinics/", "a clinic name (clinics/{id})")
+    parse_name::<ClinicName>(field, name).map(|n| n.id)
 }
 
 /// `tokens/{id}` → id.
 pub(crate) fn parse_token_name(field: &str, name: &str) -> Result<String, Status> {
-    parse_simple(field, name, "tokens/", "a token name (tokens/{id})")
-}
-
-fn parse_simple(field: &str, name: &str, prefix: &str, what: &str) -> Result<String, Status> {
-    match name.strip_prefix(prefix) {
-        Some(id) if !id.is_empty() && id.bytes().all(|b| b.is_ascii_alphanumeric()) => {
-            Ok(id.to_string())
-        }
-        _ => Err(invalid(field, format!("{name:?} is not {what}"))),
-    }
-}
-
-pub(crate) fn job_name(id: &str) -> String {
-    format!("jobs/{id}")
-}
-
-fn segment_ok(s: &str) -> bool {
-    !s.is_empty()
-        && s.len() <= 128
-        && s.bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+    parse_name::<TokenName>(field, name).map(|n| n.id)
 }
 
 /// `recipients/{id}` → id.
 pub(crate) fn parse_recipient(field: &str, name: &str) -> Result<String, Status> {
-    match name.split('/').collect::<Vec<_>>().as_slice() {
-        ["recipients", id] if segment_ok(id) => Ok(id.to_string()),
-        _ => Err(invalid(
-            field,
-            format!("{name:?} is not a recipient name (recipients/{{id}})"),
-        )),
-    }
+    parse_name::<RecipientName>(field, name).map(|n| n.id)
 }
 
 /// `recipients/{r}/sessions/{s}` → (r, s).
 pub(crate) fn parse_session(field: &str, name: &str) -> Result<(String, String), Status> {
-    match name.split('/').collect::<Vec<_>>().as_slice() {
-        ["recipients", r, "sessions", s] if segment_ok(r) && segment_ok(s) => {
-            Ok((r.to_string(), s.to_string()))
-        }
-        _ => Err(invalid(
-            field,
-            format!("{name:?} is not a session name (recipients/{{id}}/sessions/{{id}})"),
-        )),
-    }
+    parse_name::<SessionName>(field, name).map(|n| (n.recipient, n.id))
 }
 
 /// `recipients/{r}/calibrations/{version}` → (r, version).
 pub(crate) fn parse_calibration(field: &str, name: &str) -> Result<(String, i64), Status> {
-    if let ["recipients", r, "calibrations", v] = name.split('/').collect::<Vec<_>>().as_slice() {
-        if let (true, Ok(v)) = (segment_ok(r), v.parse::<i64>()) {
-            if v >= 1 {
-                return Ok((r.to_string(), v));
-            }
-        }
-    }
-    Err(invalid(
-        field,
-        format!(
-            "{name:?} is not a calibration name (recipients/{{id}}/calibrations/{{version ≥ 1}})"
-        ),
-    ))
+    parse_name::<CalibrationName>(field, name).map(|n| (n.recipient, n.version))
 }
 
 /// `jobs/{id}` → id.
 pub(crate) fn parse_job(field: &str, name: &str) -> Result<String, Status> {
-    match name.split('/').collect::<Vec<_>>().as_slice() {
-        ["jobs", id] if segment_ok(id) => Ok(id.to_string()),
-        _ => Err(invalid(
-            field,
-            format!("{name:?} is not a job name (jobs/{{id}})"),
-        )),
-    }
+    parse_name::<JobName>(field, name).map(|n| n.id)
+}
+
+/// `recipients/{r}/recalibrationRequests/{q}` → (r, q).
+pub(crate) fn parse_request(field: &str, name: &str) -> Result<(String, String), Status> {
+    parse_name::<RecalibrationRequestName>(field, name).map(|n| (n.recipient, n.id))
 }
 
 pub(crate) fn page_size(field: &str, v: i32) -> Result<u32, Status> {
@@ -257,72 +239,9 @@ fn job_state_pb(s: JobState) -> pb::JobState {
 // ---------------------------------------------------------------------------
 // Frames
 
-pub(crate) fn label_pb(l: Option<Posture>) -> String {
-    l.map(|p| p.as_str().to_string()).unwrap_or_default()
-}
-
 /// One uploaded frame → raw frame, naming the frame in errors.
-/// No body-worn accelerometer reports more than this (in g); a larger or
-/// infinite value is corrupt input, not a measurement. NaN stays allowed: it
-/// is the session format's dropout.
-pub(crate) const MAX_ABS_ACCEL_G: f64 = 16.0;
-
-pub(crate) const ACCEL_RANGE_MESSAGE: &str =
-    "outside ±16 g (the largest acceleration a body-worn sensor reports); NaN marks a dropout";
-
-/// The first accel component that is infinite or beyond ±[`MAX_ABS_ACCEL_G`],
-/// as `accel[j]`.
-pub(crate) fn accel_out_of_range(accel: &[f64]) -> Option<String> {
-    accel
-        .iter()
-        .position(|v| !v.is_nan() && v.abs() > MAX_ABS_ACCEL_G)
-        .map(|j| format!("accel[{j}]"))
-}
-
 pub(crate) fn raw_frame(index: usize, f: &pb::Frame, sensors: usize) -> Result<RawFrame, Status> {
-    let field = || format!("frames[{index}]");
-    if f.accel.len() != 3 * sensors {
-        return Err(invalid(
-            &format!("{}.accel", field()),
-            format!(
-                "expected {} values ({sensors} sensors × x, y, z), got {}",
-                3 * sensors,
-                f.accel.len()
-            ),
-        ));
-    }
-    if let Some(e) = accel_out_of_range(&f.accel) {
-        return Err(invalid(&format!("{}.{e}", field()), ACCEL_RANGE_MESSAGE));
-    }
-    let label =
-        Posture::parse_label(&f.label).map_err(|e| invalid(&format!("{}.label", field()), e))?;
-    Ok(RawFrame {
-        t: f.t,
-        trial: f.trial,
-        label,
-        ref_pitch: f.ref_pitch,
-        ref_roll: f.ref_roll,
-        readings: f
-            .accel
-            .chunks_exact(3)
-            .map(|c| Vector3::new(c[0], c[1], c[2]))
-            .collect(),
-    })
-}
-
-pub(crate) fn frame_pb(s: &Session, i: usize) -> pb::Frame {
-    pb::Frame {
-        t: s.t(i),
-        trial: s.trial(i),
-        label: label_pb(s.label(i)),
-        ref_pitch: s.ref_pitch(i),
-        ref_roll: s.ref_roll(i),
-        accel: s
-            .frame_readings(i)
-            .iter()
-            .flat_map(|v| [v.x, v.y, v.z])
-            .collect(),
-    }
+    wire::raw_frame(index, f, sensors).map_err(|e| invalid(&e.field, e.message))
 }
 
 // ---------------------------------------------------------------------------
@@ -493,8 +412,8 @@ pub(crate) fn fuse_readings(
             f.accel.len()
         ));
     }
-    if let Some(e) = accel_out_of_range(&f.accel) {
-        return Err(format!("{e}: {ACCEL_RANGE_MESSAGE}"));
+    if let Some(e) = wire::accel_out_of_range(&f.accel) {
+        return Err(format!("{e}: {}", wire::ACCEL_RANGE_MESSAGE));
     }
     if !f.t.is_finite() {
         return Err(format!(

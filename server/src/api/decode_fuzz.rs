@@ -32,11 +32,12 @@ use tonic::Code;
 use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::upload_session_request::Part;
 
-use super::convert::{MAX_ABS_ACCEL_G, UploadFrames, fuse_readings, upload_header};
-use crate::engine::calibration::{CalibrationOptions, calibrate};
-use crate::engine::fusion::{Fuser, FusionKind, MAX_SENSORS, StreamState};
-use crate::engine::session::{Posture, Session};
-use crate::engine::simulate::{SimConfig, simulate};
+use super::convert::{UploadFrames, fuse_readings, upload_header};
+use trunkcal_engine::calibration::{CalibrationOptions, calibrate};
+use trunkcal_engine::fusion::{Fuser, FusionKind, MAX_SENSORS, StreamState};
+use trunkcal_engine::session::{Posture, Session};
+use trunkcal_engine::simulate::{SimConfig, simulate};
+use trunkcal_proto::wire::MAX_ABS_ACCEL_G;
 
 fn cases(default: u32) -> Config {
     let cases = std::env::var("PROPTEST_CASES")

@@ -11,23 +11,24 @@ use super::ApiState;
 use super::access::{Action, actor_label, caller};
 use super::convert::{
     calibration_name, fusion_pb, job_name, job_pb, method_pb, metrics_pb, optional_unix_ms,
-    page_size, page_token, parse_calibration, parse_recipient, session_name, timestamp,
+    page_size, page_token, parse_calibration, parse_recipient, parse_request, request_name,
+    session_name, timestamp,
 };
 use super::error::{internal, invalid, store_status};
 use crate::auth::Principal;
-use crate::engine::calibration::{
-    Calibration, Evaluation, MergeError, check_rotation_merge, evaluate,
-};
-use crate::engine::drift::{
-    CalibrationComparison, DriftStatus, DriftVerdict, SensorDrift, WeightChange,
-    compare_calibrations,
-};
-use crate::engine::fit::Solver;
-use crate::engine::fusion::{FusionKind, PerAxis};
-use crate::engine::session::TrialSet;
 use crate::jobs::{JobSpec, Reweight, RotationMerge};
 use crate::monitor::{self, MonitorError, Report};
 use crate::store::{CalibrationRecord, JobState, RecalibrationRequestRecord, TokenScope, UnixMs};
+use trunkcal_engine::calibration::{
+    Calibration, Evaluation, MergeError, check_rotation_merge, evaluate,
+};
+use trunkcal_engine::drift::{
+    CalibrationComparison, DriftStatus, DriftVerdict, SensorDrift, WeightChange,
+    compare_calibrations,
+};
+use trunkcal_engine::fit::Solver;
+use trunkcal_engine::fusion::{FusionKind, PerAxis};
+use trunkcal_engine::session::TrialSet;
 
 #[derive(Debug, Clone)]
 pub struct DriftsService {
@@ -46,26 +47,6 @@ fn monitor_status(e: MonitorError) -> Status {
         MonitorError::Corrupt(what) => internal("drift evidence", what),
         MonitorError::Drift(e) => Status::failed_precondition(format!("drift analysis: {e}")),
     }
-}
-
-fn request_name(recipient: &str, id: &str) -> String {
-    format!("recipients/{recipient}/recalibrationRequests/{id}")
-}
-
-fn parse_request(field: &str, name: &str) -> Result<(String, String), Status> {
-    let bad = || {
-        invalid(
-            field,
-            format!("{name:?} is not \"recipients/{{id}}/recalibrationRequests/{{id}}\""),
-        )
-    };
-    let rest = name.strip_prefix("recipients/").ok_or_else(bad)?;
-    let (r, q) = rest.split_once("/recalibrationRequests/").ok_or_else(bad)?;
-    parse_recipient(field, &format!("recipients/{r}"))?;
-    if q.is_empty() || !q.bytes().all(|b| b.is_ascii_alphanumeric()) {
-        return Err(bad());
-    }
-    Ok((r.to_string(), q.to_string()))
 }
 
 fn spec_of(c: &CalibrationRecord) -> Result<JobSpec, Status> {

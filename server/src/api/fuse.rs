@@ -15,10 +15,10 @@ use super::access::{Action, caller};
 use super::convert::{fuse_readings, fusion, fusion_pb, parse_recipient, session_name};
 use super::error::{invalid, oversize, store_status};
 use super::{ApiState, CompiledCalibration};
-use crate::engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
-use crate::engine::session::{RawFrame, Session};
 use crate::monitor::StreamMonitor;
 use crate::store::{NewSession, SessionFollowUp, SessionKind, UnixMs, WearSource, WearWindows};
+use trunkcal_engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
+use trunkcal_engine::session::{RawFrame, Session};
 
 #[derive(Debug, Clone)]
 pub struct FuseStreamService {

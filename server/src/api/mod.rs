@@ -22,11 +22,11 @@ use std::time::Instant;
 
 use tokio_util::sync::CancellationToken;
 
-use crate::engine::calibration::Calibration;
-use crate::engine::fusion::{Fuser, MAX_SENSORS};
 use crate::jobs::JobEvents;
 use crate::store::Store;
 use quota::{Gauge, GaugeFull, RateLimiter, Slot};
+use trunkcal_engine::calibration::Calibration;
+use trunkcal_engine::fusion::{Fuser, MAX_SENSORS};
 
 pub use admin::AdminsService;
 pub use calibrations::CalibrationsService;

@@ -7,8 +7,8 @@ use super::ApiState;
 use super::access::{Action, caller};
 use super::convert::{page_size, page_token, parse_clinic, parse_recipient, recipient_pb};
 use super::error::{invalid, store_status};
-use crate::engine::session::is_valid_sensor_name;
 use crate::store::{NewRecipient, TokenScope};
+use trunkcal_engine::session::is_valid_sensor_name;
 
 #[derive(Debug, Clone)]
 pub struct RecipientsService {

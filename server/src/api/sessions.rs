@@ -6,19 +6,20 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::{info, instrument};
 use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::session_service_server::SessionService;
+use trunkcal_proto::wire;
 
 use super::ApiState;
 use super::access::{Action, caller};
 use super::convert::{
-    UploadFrames, UploadHeader, frame_pb, optional_unix_ms, page_size, page_token, parse_recipient,
+    UploadFrames, UploadHeader, optional_unix_ms, page_size, page_token, parse_recipient,
     parse_session, session_kind, session_pb, upload_header,
 };
 use super::error::{internal, invalid, store_status};
-use crate::engine::calibration::{DEFAULT_HOLD_SECONDS, Method};
-use crate::engine::fit::Solver;
 use crate::jobs::JobSpec;
 use crate::monitor;
 use crate::store::{NewSession, SessionFollowUp, SessionKind, WearSource};
+use trunkcal_engine::calibration::{DEFAULT_HOLD_SECONDS, Method};
+use trunkcal_engine::fit::Solver;
 
 #[derive(Debug, Clone)]
 pub struct SessionsService {
@@ -229,7 +230,7 @@ impl SessionService for SessionsService {
         let stream = tokio_stream::iter((0..len).step_by(chunk)).map(move |start| {
             Ok(pb::ReadSessionFramesResponse {
                 frames: (start..(start + chunk).min(len))
-                    .map(|i| frame_pb(&session, i))
+                    .map(|i| wire::frame_pb(&session, i))
                     .collect(),
             })
         });

@@ -15,13 +15,13 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tracing::{Instrument, info, info_span, warn};
 
-use crate::engine::calibration::{
+use crate::store::{JobRecord, NewCalibration, Store, StoreError};
+use trunkcal_engine::calibration::{
     Calibration, CalibrationOptions, DEFAULT_HOLD_SECONDS, FitControl, Method, calibrate_with,
     evaluate, merge_rotations,
 };
-use crate::engine::fit::Solver;
-use crate::engine::session::{Session, TrialSet};
-use crate::store::{JobRecord, NewCalibration, Store, StoreError};
+use trunkcal_engine::fit::Solver;
+use trunkcal_engine::session::{Session, TrialSet};
 
 /// What a calibration job fits, as stored in `jobs.spec_json`. Validated by
 /// the api layer before it is queued.
@@ -293,7 +293,7 @@ async fn run_job(
             Some(t) => Some(evaluate(&cal, t, test_trials.as_ref())?),
             None => None,
         };
-        Ok::<_, crate::engine::calibration::CalibrationError>((cal, test_metrics))
+        Ok::<_, trunkcal_engine::calibration::CalibrationError>((cal, test_metrics))
     });
     tokio::pin!(fit);
     let mut heartbeat = tokio::time::interval(config.lease / 3);
@@ -330,7 +330,7 @@ async fn run_job(
     };
     match result {
         Err(join) => Outcome::Failed(format!("the fit crashed: {join}")),
-        Ok(Err(crate::engine::calibration::CalibrationError::Cancelled)) => {
+        Ok(Err(trunkcal_engine::calibration::CalibrationError::Cancelled)) => {
             if shutdown.is_cancelled() {
                 Outcome::Abandoned
             } else {
@@ -493,7 +493,7 @@ fn new_calibration(
     job: &JobRecord,
     spec: &JobSpec,
     cal: &Calibration,
-    test: Option<&crate::engine::calibration::Evaluation>,
+    test: Option<&trunkcal_engine::calibration::Evaluation>,
 ) -> Result<NewCalibration, String> {
     Ok(NewCalibration {
         recipient_id: job.recipient_id.clone(),

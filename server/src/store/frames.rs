@@ -20,7 +20,7 @@ use std::ops::Range;
 
 use nalgebra::Vector3;
 
-use crate::engine::session::{Posture, RawFrame, Session};
+use trunkcal_engine::session::{Posture, RawFrame, Session};
 
 /// Frames per stored chunk (the last chunk of a session may hold fewer).
 pub const CHUNK_FRAMES: usize = 4096;

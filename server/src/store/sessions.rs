@@ -12,7 +12,7 @@ use super::{
     Page, Store, StoreError, UnixMs, clamp_page_size, into_page, map_constraint, new_id,
     parse_token,
 };
-use crate::engine::session::Session;
+use trunkcal_engine::session::Session;
 
 /// The protocol a session was recorded with; stored as lowercase text.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

@@ -11,7 +11,7 @@ use tempfile::TempDir;
 
 use super::frames::{CHUNK_FRAMES, tests::assert_bit_identical};
 use super::*;
-use crate::engine::session::{Posture, RawFrame, Session};
+use trunkcal_engine::session::{Posture, RawFrame, Session};
 
 const LEASE: Duration = Duration::from_secs(30);
 

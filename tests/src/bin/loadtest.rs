@@ -18,9 +18,9 @@ use anyhow::{Context, Result, bail};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use trunkcal_e2e::{TestServer, create_recipient, upload, wait_for_job};
+use trunkcal_engine::session::Session;
+use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_proto::v1 as pb;
-use trunkcal_server::engine::session::Session;
-use trunkcal_server::engine::simulate::{SimConfig, simulate};
 
 #[derive(Debug)]
 struct Args {

@@ -4,11 +4,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
-use crate::engine::calibration::{CalibrationOptions, calibrate, evaluate};
-use crate::engine::rotation::SensorToTrunk;
-use crate::engine::session::{RawFrame, TrialSet};
-use crate::engine::simulate::longterm::{LongTermConfig, LongTermSim};
-use crate::engine::simulate::{SimConfig, Stream, goniometer_protocol, simulate, stream_rng};
+use crate::calibration::{CalibrationOptions, calibrate, evaluate};
+use crate::rotation::SensorToTrunk;
+use crate::session::{RawFrame, TrialSet};
+use crate::simulate::longterm::{LongTermConfig, LongTermSim};
+use crate::simulate::{SimConfig, Stream, goniometer_protocol, simulate, stream_rng};
 
 fn frames(sensors: usize, rows: impl IntoIterator<Item = (f64, Vec<Vector3<f64>>)>) -> Session {
     let frames = rows
@@ -243,7 +243,7 @@ fn without_sensors_refits_weights_and_ignores_the_reading() {
     }
     assert!(matches!(
         cal.without_sensors(&["nope".into()]),
-        Err(crate::engine::calibration::ReweightError::UnknownSensor(_))
+        Err(crate::calibration::ReweightError::UnknownSensor(_))
     ));
     let all: Vec<String> = cal.sensor_names();
     assert!(cal.without_sensors(&all).is_err());

@@ -1691,11 +1691,7 @@ mod tests {
     }
 
     fn reading(p: f64, r: f64) -> Vector3<f64> {
-        crate::engine::inclination::up_vector_deg(
-            crate::engine::units::Degrees(p),
-            crate::engine::units::Degrees(r),
-        )
-        .0
+        crate::inclination::up_vector_deg(crate::units::Degrees(p), crate::units::Degrees(r)).0
     }
 
     #[test]
@@ -1777,8 +1773,8 @@ mod tests {
     /// corner where roll falls back to `std`.
     #[test]
     fn sensor_angles_match_std_inclination() {
-        use crate::engine::inclination::{pitch_of, roll_of};
-        use crate::engine::rotation::EulerAngles;
+        use crate::inclination::{pitch_of, roll_of};
+        use crate::rotation::EulerAngles;
         let mut rng = ChaCha8Rng::seed_from_u64(12);
         let tau = std::f64::consts::TAU;
         for n in [1, 6, 7, 12, MAX_SENSORS] {

@@ -11,8 +11,8 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::{PeakAngles, SimConfig};
-use crate::engine::session::Posture;
-use crate::engine::units::TrunkAngles;
+use crate::session::Posture;
+use crate::units::TrunkAngles;
 
 /// One mocap trial (§2.3): each lean is separated by a return to upright.
 pub const MOCAP_SEQUENCE: [Posture; 9] = [

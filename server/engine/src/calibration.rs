@@ -435,8 +435,8 @@ fn check_posture_spread(
     let spread = refs
         .iter()
         .map(|r| {
-            let dp = crate::engine::units::wrap_degrees(r.pitch.0 - first.pitch.0).abs();
-            let dr = crate::engine::units::wrap_degrees(r.roll.0 - first.roll.0).abs();
+            let dp = crate::units::wrap_degrees(r.pitch.0 - first.pitch.0).abs();
+            let dr = crate::units::wrap_degrees(r.roll.0 - first.roll.0).abs();
             dp.max(dr)
         })
         .fold(0.0, f64::max);
@@ -982,8 +982,8 @@ pub fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::fit::Solver;
-    use crate::engine::simulate::{SimConfig, simulate};
+    use crate::fit::Solver;
+    use crate::simulate::{SimConfig, simulate};
 
     #[test]
     fn document_round_trips_through_json() {
@@ -1028,9 +1028,7 @@ mod tests {
                 let b = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| {
                     truth.rotation[i][j]
                 }));
-                let err = crate::engine::rotation::geodesic_angle(&a, &b)
-                    .to_degrees()
-                    .0;
+                let err = crate::rotation::geodesic_angle(&a, &b).to_degrees().0;
                 assert!(
                     err < 0.05,
                     "{}: {} off by {err}°",
@@ -1131,9 +1129,7 @@ mod tests {
     fn rotation_error_deg(s: &SensorCalibration, truth: &[[f64; 3]; 3]) -> f64 {
         let a = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| s.matrix[i][j]));
         let b = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| truth[i][j]));
-        crate::engine::rotation::geodesic_angle(&a, &b)
-            .to_degrees()
-            .0
+        crate::rotation::geodesic_angle(&a, &b).to_degrees().0
     }
 
     /// Issue 6, "when only some sensors moved, prefer keeping the rest":
@@ -1145,7 +1141,7 @@ mod tests {
     /// rotations closer to the truth than the biased fit's.
     #[test]
     fn merge_rotations_takes_only_the_moved_sensor() {
-        use crate::engine::simulate::longterm::{LongTermConfig, LongTermSim};
+        use crate::simulate::longterm::{LongTermConfig, LongTermSim};
         let lt = LongTermConfig::default();
         let jump = lt.migrations[1];
         let sim = LongTermSim::new(LongTermConfig {

@@ -1,7 +1,7 @@
 //! Months of one recipient's life: an initial calibration session, a short
 //! wear session every day, periodic goniometer sessions, and modules that
 //! migrate on a configurable schedule — for the drift engine
-//! ([`crate::engine::drift`]).
+//! ([`crate::drift`]).
 //!
 //! The body is the ordinary [`SimulatedBody`]; a migration rotates a
 //! sensor's true mounting in the trunk frame, `R_k(day) = ΔR_k(day) · R_k(0)`.
@@ -18,9 +18,9 @@ use super::{
     PeakAngles, SimConfig, SimError, SimulatedBody, Stream, Sway, goniometer_protocol,
     mocap_protocol, stream_rng,
 };
-use crate::engine::rotation::SensorToTrunk;
-use crate::engine::session::{Posture, Session};
-use crate::engine::units::TrunkAngles;
+use crate::rotation::SensorToTrunk;
+use crate::session::{Posture, Session};
+use crate::units::TrunkAngles;
 
 /// How a sensor's mounting changes over time.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -224,7 +224,7 @@ impl LongTermSim {
                 .collect(),
             migration_deg: (0..body.sensors.len())
                 .map(|k| {
-                    crate::engine::rotation::rotation_angle(&self.migration(day, k))
+                    crate::rotation::rotation_angle(&self.migration(day, k))
                         .to_degrees()
                         .0
                 })

@@ -936,9 +936,9 @@ pub fn fit_rotation_until(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::inclination::up_vector;
-    use crate::engine::rotation::geodesic_angle;
-    use crate::engine::units::{Degrees, Radians};
+    use crate::inclination::up_vector;
+    use crate::rotation::geodesic_angle;
+    use crate::units::{Degrees, Radians};
     use proptest::prelude::*;
 
     /// Readings that a sensor mounted with `truth` (trunk ← sensor) reports

@@ -6,8 +6,8 @@ use approx::assert_relative_eq;
 use nalgebra::{Matrix3, Vector3};
 
 use super::*;
-use crate::engine::inclination::inclination;
-use crate::engine::units::{SensorVector, TrunkAngles};
+use crate::inclination::inclination;
+use crate::units::{SensorVector, TrunkAngles};
 
 /// Sensor `k`'s reading of frame `i` rotated by its true mounting, as
 /// (pitch, roll) in degrees.
@@ -231,8 +231,8 @@ fn marker_reference_recovers_the_true_pitch() {
 #[test]
 fn trunk_from_world_lifts_z_onto_the_up_vector() {
     let a = TrunkAngles::new(25.0, -40.0);
-    let m = trunk_from_world(a, crate::engine::units::Radians(1.3));
-    let up = crate::engine::inclination::up_vector_deg(a.pitch, a.roll);
+    let m = trunk_from_world(a, crate::units::Radians(1.3));
+    let up = crate::inclination::up_vector_deg(a.pitch, a.roll);
     assert_relative_eq!(m * Vector3::z(), up.0, epsilon = 1e-14);
 }
 
@@ -339,7 +339,7 @@ fn truth_serialises_and_matches_the_body() {
     for (t, s) in back.sensors.iter().zip(&rec.body.sensors) {
         let m = Matrix3::from_fn(|i, j| t.rotation[i][j]);
         assert_relative_eq!(m, *s.trunk_from_sensor.matrix(), epsilon = 1e-12);
-        let e = crate::engine::rotation::EulerAngles::new(
+        let e = crate::rotation::EulerAngles::new(
             t.euler_deg[0].to_radians(),
             t.euler_deg[1].to_radians(),
             t.euler_deg[2].to_radians(),

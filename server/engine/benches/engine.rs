@@ -2,18 +2,18 @@
 //! fusion, all on the seeded simulator's mocap session (seed 1: 10 trials,
 //! 6 sensors, 100 Hz). Targets and results are in `BENCHMARKS.md`.
 //!
-//! Run with `cargo bench -p trunkcal-server --bench engine`.
+//! Run with `cargo bench -p trunkcal-engine --bench engine`.
 
 use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use trunkcal_server::engine::calibration::{Calibration, CalibrationOptions, calibrate};
-use trunkcal_server::engine::fit::{RotationSamples, Solver, fit_rotation};
-use trunkcal_server::engine::fusion::StreamState;
-use trunkcal_server::engine::inclination::Inclination;
-use trunkcal_server::engine::session::Session;
-use trunkcal_server::engine::simulate::{SimConfig, simulate};
+use trunkcal_engine::calibration::{Calibration, CalibrationOptions, calibrate};
+use trunkcal_engine::fit::{RotationSamples, Solver, fit_rotation};
+use trunkcal_engine::fusion::StreamState;
+use trunkcal_engine::inclination::Inclination;
+use trunkcal_engine::session::Session;
+use trunkcal_engine::simulate::{SimConfig, simulate};
 
 /// Frames timed per iteration of the fusion benchmark.
 const FUSE_FRAMES: usize = 10_000;

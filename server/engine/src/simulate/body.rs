@@ -11,9 +11,9 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::{Realism, STANDARD_GRAVITY, SoftTissue, Stream, Trajectory, stream_rng};
-use crate::engine::rotation::{SensorToTrunk, rx, ry, rz};
-use crate::engine::session::{MarkerFrame, RawFrame, Session, SessionError};
-use crate::engine::units::{Radians, TrunkAngles};
+use crate::rotation::{SensorToTrunk, rx, ry, rz};
+use crate::session::{MarkerFrame, RawFrame, Session, SessionError};
+use crate::units::{Radians, TrunkAngles};
 
 /// The six sensor sites of the paper's §2.2 (Figure 6 numbering).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -188,7 +188,7 @@ pub struct SimulatedBody {
 }
 
 /// Trunk-from-world rotation `A = Rx(−r) Ry(p) Rz(h)` (paper's passive
-/// matrices): `A ẑ` is [`crate::engine::inclination::up_vector`] of (p, r).
+/// matrices): `A ẑ` is [`crate::inclination::up_vector`] of (p, r).
 pub fn trunk_from_world(angles: TrunkAngles, heading: Radians) -> Matrix3<f64> {
     rx(Radians(-angles.roll.to_radians().0)) * ry(angles.pitch.to_radians()) * rz(heading)
 }
