@@ -1,17 +1,11 @@
-//! Authentication: bearer tokens checked by one tower layer in front of
-//! every service (health checking excepted). The layer only establishes
-//! *who* calls and puts a [`Principal`] into the request; *what* they may
-//! reach is decided per RPC in `api::access`, where the resource is known.
-
-use std::future::Future;
-use std::pin::Pin;
-use std::sync::Arc;
-use std::task::{Context, Poll};
+//! Authentication: who is calling. A bearer token's secret is hashed and
+//! looked up ([`AuthMode::authenticate`]); the tower layer in front of every
+//! service (`api::auth_layer`) puts the resulting [`Principal`] into the
+//! request. *What* a principal may reach is decided per RPC in
+//! `api::access`, where the resource is known.
 
 use rand::RngCore;
 use sha2::{Digest, Sha256};
-use tonic::Status;
-use tower::{Layer, Service};
 use tracing::debug;
 
 use crate::store::{Store, StoreError, TokenScope, UnixMs};
@@ -56,6 +50,25 @@ pub fn hash_secret(secret: &str) -> [u8; 32] {
     Sha256::digest(secret.as_bytes()).into()
 }
 
+/// Why a call is refused before it reaches a service.
+#[derive(Debug, thiserror::Error)]
+pub enum AuthError {
+    #[error("no bearer token")]
+    Missing,
+    #[error("authorization: expected \"Bearer <token>\"")]
+    Malformed,
+    #[error("unknown token")]
+    Unknown,
+    #[error("token revoked")]
+    Revoked,
+    #[error("token expired")]
+    Expired,
+    /// The token could not be looked up (the database failed): say so
+    /// rather than call a valid token unknown.
+    #[error("cannot check the token right now")]
+    Lookup(#[source] StoreError),
+}
+
 /// How requests are authenticated.
 #[derive(Clone, Debug)]
 pub enum AuthMode {
@@ -67,115 +80,36 @@ pub enum AuthMode {
 }
 
 impl AuthMode {
-    /// The principal for an `authorization` header value, or the status
-    /// that refuses the call.
-    pub async fn authenticate(&self, header: Option<&[u8]>) -> Result<Principal, Status> {
+    /// The principal for an `authorization` header value, or why the call
+    /// is refused.
+    pub async fn authenticate(&self, header: Option<&[u8]>) -> Result<Principal, AuthError> {
         let store = match self {
             AuthMode::InsecureLocal => return Ok(Principal::local()),
             AuthMode::Tokens(store) => store,
         };
-        let header = header.ok_or_else(|| Status::unauthenticated("no bearer token"))?;
+        let header = header.ok_or(AuthError::Missing)?;
         let value = std::str::from_utf8(header)
             .ok()
             .and_then(|v| v.strip_prefix("Bearer "))
             .map(str::trim)
             .filter(|t| !t.is_empty())
-            .ok_or_else(|| Status::unauthenticated("authorization: expected \"Bearer <token>\""))?;
+            .ok_or(AuthError::Malformed)?;
         let token = store
             .find_token(&hash_secret(value))
             .await
-            .map_err(|e: StoreError| {
-                tracing::error!(error = %e, "token lookup failed");
-                Status::unavailable("cannot check the token right now")
-            })?
-            .ok_or_else(|| Status::unauthenticated("unknown token"))?;
+            .map_err(AuthError::Lookup)?
+            .ok_or(AuthError::Unknown)?;
         let now = UnixMs::now();
         if token.revoked_at.is_some() {
-            return Err(Status::unauthenticated("token revoked"));
+            return Err(AuthError::Revoked);
         }
         if !token.is_valid_at(now) {
-            return Err(Status::unauthenticated("token expired"));
+            return Err(AuthError::Expired);
         }
         debug!(token = %token.id, role = token.scope.role().as_str(), "authenticated");
         Ok(Principal {
             actor: format!("token:{}", token.id),
             scope: token.scope,
-        })
-    }
-}
-
-/// Health checks stay open so load balancers and probes need no secret.
-fn is_exempt(path: &str) -> bool {
-    path.starts_with("/grpc.health.v1.Health/")
-}
-
-/// The tower layer that authenticates every request.
-#[derive(Clone, Debug)]
-pub struct AuthLayer {
-    mode: Arc<AuthMode>,
-}
-
-impl AuthLayer {
-    pub fn new(mode: AuthMode) -> Self {
-        AuthLayer {
-            mode: Arc::new(mode),
-        }
-    }
-}
-
-impl<S> Layer<S> for AuthLayer {
-    type Service = Authenticated<S>;
-    fn layer(&self, inner: S) -> Self::Service {
-        Authenticated {
-            inner,
-            mode: self.mode.clone(),
-        }
-    }
-}
-
-#[derive(Clone, Debug)]
-pub struct Authenticated<S> {
-    inner: S,
-    mode: Arc<AuthMode>,
-}
-
-type BoxFuture<T> = Pin<Box<dyn Future<Output = T> + Send>>;
-
-impl<S, B, R> Service<http::Request<B>> for Authenticated<S>
-where
-    S: Service<http::Request<B>, Response = http::Response<R>> + Clone + Send + 'static,
-    S::Future: Send,
-    B: Send + 'static,
-    R: Default + Send + 'static,
-{
-    type Response = S::Response;
-    type Error = S::Error;
-    type Future = BoxFuture<Result<Self::Response, Self::Error>>;
-
-    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
-        self.inner.poll_ready(cx)
-    }
-
-    fn call(&mut self, mut req: http::Request<B>) -> Self::Future {
-        // The clone that was driven to readiness serves this call.
-        let clone = self.inner.clone();
-        let mut inner = std::mem::replace(&mut self.inner, clone);
-        let mode = self.mode.clone();
-        Box::pin(async move {
-            if is_exempt(req.uri().path()) {
-                return inner.call(req).await;
-            }
-            let header = req
-                .headers()
-                .get(http::header::AUTHORIZATION)
-                .map(|v| v.as_bytes().to_vec());
-            match mode.authenticate(header.as_deref()).await {
-                Ok(principal) => {
-                    req.extensions_mut().insert(principal);
-                    inner.call(req).await
-                }
-                Err(status) => Ok(status.into_http()),
-            }
         })
     }
 }
@@ -198,6 +132,19 @@ mod tests {
         );
         assert_ne!(hash_secret(&a), hash_secret(&b));
         assert_eq!(hash_secret(&a), hash_secret(&a));
+    }
+
+    #[test]
+    fn the_stored_hash_is_sha256_of_the_secret() {
+        // FIPS 180-2, appendix B.1: SHA-256("abc").
+        let hex: String = hash_secret("abc")
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        assert_eq!(
+            hex,
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
     }
 
     #[tokio::test]

@@ -20,10 +20,10 @@ use trunkcal_proto::v1::admin_service_server::AdminServiceServer;
 use trunkcal_proto::v1::drift_service_server::DriftServiceServer;
 
 use crate::api::{
-    AdminsService, ApiState, CalibrationsService, DriftsService, FuseStreamService, JobsService,
-    Limits, RecipientsService, SessionsService, name_message_size_limit,
+    AdminsService, ApiState, AuthLayer, CalibrationsService, DriftsService, FuseStreamService,
+    JobsService, Limits, RecipientsService, SessionsService, name_message_size_limit,
 };
-use crate::auth::{AuthLayer, AuthMode};
+use crate::auth::AuthMode;
 use crate::config::Config;
 use crate::jobs::{JobEvents, WorkerConfig, spawn_workers};
 use crate::store::{Store, StoreError};

@@ -7,11 +7,11 @@
 //! clinic has. Inside its scope, an action its role may not take is
 //! `PERMISSION_DENIED`.
 
-use tonic::{Request, Status};
+use tonic::Request;
 
 use super::ApiState;
-use super::error::store_status;
-use crate::auth::Principal;
+use super::error::ApiError;
+use crate::auth::{AuthError, Principal};
 use crate::store::{Recipient, SessionKind, TokenScope};
 
 /// What a call does to a recipient's data.
@@ -33,11 +33,11 @@ pub(crate) enum Action {
 
 /// The caller the auth layer established. Without one (a service used
 /// without the layer) nothing is allowed.
-pub(crate) fn caller<T>(req: &Request<T>) -> Result<Principal, Status> {
+pub(crate) fn caller<T>(req: &Request<T>) -> Result<Principal, ApiError> {
     req.extensions()
         .get::<Principal>()
         .cloned()
-        .ok_or_else(|| Status::unauthenticated("no bearer token"))
+        .ok_or_else(|| AuthError::Missing.into())
 }
 
 /// The actor recorded for an action: the token, with the free-text name
@@ -53,19 +53,21 @@ pub(crate) fn actor_label(p: &Principal, given: &str) -> String {
     }
 }
 
-pub(crate) fn require_admin(p: &Principal) -> Result<(), Status> {
+pub(crate) fn require_admin(p: &Principal) -> Result<(), ApiError> {
     match p.scope {
         TokenScope::Admin => Ok(()),
-        _ => Err(Status::permission_denied("this call needs an admin token")),
+        _ => Err(ApiError::PermissionDenied(
+            "this call needs an admin token".into(),
+        )),
     }
 }
 
-fn hidden(r: &Recipient) -> Status {
-    Status::not_found(format!("recipient {} not found", r.id))
+fn hidden(r: &Recipient) -> ApiError {
+    ApiError::NotFound(format!("recipient {} not found", r.id))
 }
 
 /// May `p` do `action` to recipient `r`?
-pub(crate) fn authorize(p: &Principal, r: &Recipient, action: Action) -> Result<(), Status> {
+pub(crate) fn authorize(p: &Principal, r: &Recipient, action: Action) -> Result<(), ApiError> {
     match &p.scope {
         TokenScope::Admin => Ok(()),
         TokenScope::Clinic(c) => {
@@ -73,8 +75,8 @@ pub(crate) fn authorize(p: &Principal, r: &Recipient, action: Action) -> Result<
                 return Err(hidden(r));
             }
             if action == Action::Delete {
-                return Err(Status::permission_denied(
-                    "only an admin may delete a recipient",
+                return Err(ApiError::PermissionDenied(
+                    "only an admin may delete a recipient".into(),
                 ));
             }
             Ok(())
@@ -88,10 +90,11 @@ pub(crate) fn authorize(p: &Principal, r: &Recipient, action: Action) -> Result<
                 | Action::Fuse
                 | Action::ReadCalibration { active: true }
                 | Action::Recalibration => Ok(()),
-                _ => Err(Status::permission_denied(
+                _ => Err(ApiError::PermissionDenied(
                     "a device token may only upload wear and goniometer sessions, open Fuse \
                      streams, read the active calibration of its recipient and ask for \
-                     recalibration",
+                     recalibration"
+                        .into(),
                 )),
             }
         }
@@ -105,8 +108,8 @@ impl ApiState {
         p: &Principal,
         id: &str,
         action: Action,
-    ) -> Result<Recipient, Status> {
-        let r = self.store.get_recipient(id).await.map_err(store_status)?;
+    ) -> Result<Recipient, ApiError> {
+        let r = self.store.get_recipient(id).await?;
         authorize(p, &r, action)?;
         Ok(r)
     }
@@ -165,12 +168,12 @@ mod tests {
         let p = principal(TokenScope::Clinic("c1".into()));
         for a in ALL {
             let other = authorize(&p, &recipient("r", Some("c2")), a).unwrap_err();
-            assert_eq!(other.code(), tonic::Code::NotFound, "{a:?}");
+            assert!(matches!(other, ApiError::NotFound(_)), "{a:?}");
             let none = authorize(&p, &recipient("r", None), a).unwrap_err();
-            assert_eq!(none.code(), tonic::Code::NotFound, "{a:?}");
+            assert!(matches!(none, ApiError::NotFound(_)), "{a:?}");
             let own = authorize(&p, &recipient("r", Some("c1")), a);
             if a == Action::Delete {
-                assert_eq!(own.unwrap_err().code(), tonic::Code::PermissionDenied);
+                assert!(matches!(own, Err(ApiError::PermissionDenied(_))));
             } else {
                 assert!(own.is_ok(), "{a:?}");
             }
@@ -189,16 +192,12 @@ mod tests {
         ];
         for a in ALL {
             let other = authorize(&p, &recipient("r2", Some("c")), a).unwrap_err();
-            assert_eq!(other.code(), tonic::Code::NotFound, "{a:?}");
+            assert!(matches!(other, ApiError::NotFound(_)), "{a:?}");
             let own = authorize(&p, &recipient("r1", Some("c")), a);
             if allowed.contains(&a) {
                 assert!(own.is_ok(), "{a:?}");
             } else {
-                assert_eq!(
-                    own.unwrap_err().code(),
-                    tonic::Code::PermissionDenied,
-                    "{a:?}"
-                );
+                assert!(matches!(own, Err(ApiError::PermissionDenied(_))), "{a:?}");
             }
         }
     }

@@ -13,7 +13,7 @@ use super::convert::{
     clinic_name, page_size, page_token, parse_clinic, parse_recipient, parse_token_name,
     recipient_name, timestamp, token_name,
 };
-use super::error::{invalid, store_status};
+use super::error::invalid;
 use crate::auth::{generate_secret, hash_secret};
 use crate::store::{Clinic, NewToken, TokenRecord, TokenScope, UnixMs};
 
@@ -73,17 +73,9 @@ impl AdminService for AdminsService {
             .ok_or_else(|| invalid("clinic", "required"))?;
         let name = c.display_name.trim();
         if name.is_empty() || name.len() > 200 {
-            return Err(invalid(
-                "clinic.display_name",
-                "required, at most 200 characters",
-            ));
+            return Err(invalid("clinic.display_name", "required, at most 200 characters").into());
         }
-        let clinic = self
-            .state
-            .store
-            .insert_clinic(name, &p.actor)
-            .await
-            .map_err(store_status)?;
+        let clinic = self.state.store.insert_clinic(name, &p.actor).await?;
         Ok(Response::new(clinic_pb(&clinic)))
     }
 
@@ -102,8 +94,7 @@ impl AdminService for AdminsService {
                 page_size("page_size", req.page_size)?,
                 page_token(&req.page_token),
             )
-            .await
-            .map_err(store_status)?;
+            .await?;
         Ok(Response::new(pb::ListClinicsResponse {
             clinics: page.items.iter().map(clinic_pb).collect(),
             next_page_token: page.next_page_token.unwrap_or_default(),
@@ -133,13 +124,14 @@ impl AdminService for AdminsService {
                     )
                 })?,
             ),
-            _ => return Err(invalid("role", "admin, clinician or device")),
+            _ => return Err(invalid("role", "admin, clinician or device").into()),
         };
         if !(0..=MAX_TTL_SECONDS).contains(&req.ttl_seconds) {
             return Err(invalid(
                 "ttl_seconds",
                 format!("0 (no expiry) to {MAX_TTL_SECONDS} seconds"),
-            ));
+            )
+            .into());
         }
         let expires_at = (req.ttl_seconds > 0)
             .then(|| UnixMs::now().plus(Duration::from_secs(req.ttl_seconds as u64)));
@@ -156,8 +148,7 @@ impl AdminService for AdminsService {
                 },
                 &hash_secret(&secret),
             )
-            .await
-            .map_err(store_status)?;
+            .await?;
         info!(token = %token.id, role = token.scope.role().as_str(), "token created");
         Ok(Response::new(pb::CreateTokenResponse {
             token: Some(token_pb(&token)),
@@ -180,8 +171,7 @@ impl AdminService for AdminsService {
                 page_size("page_size", req.page_size)?,
                 page_token(&req.page_token),
             )
-            .await
-            .map_err(store_status)?;
+            .await?;
         Ok(Response::new(pb::ListTokensResponse {
             tokens: page.items.iter().map(token_pb).collect(),
             next_page_token: page.next_page_token.unwrap_or_default(),
@@ -196,12 +186,7 @@ impl AdminService for AdminsService {
         let p = caller(&req)?;
         require_admin(&p)?;
         let id = parse_token_name("name", &req.into_inner().name)?;
-        let t = self
-            .state
-            .store
-            .revoke_token(&id, &p.actor)
-            .await
-            .map_err(store_status)?;
+        let t = self.state.store.revoke_token(&id, &p.actor).await?;
         info!(token = %t.id, "token revoked");
         Ok(Response::new(token_pb(&t)))
     }
@@ -221,8 +206,7 @@ impl AdminService for AdminsService {
                 page_size("page_size", req.page_size)?,
                 page_token(&req.page_token),
             )
-            .await
-            .map_err(store_status)?;
+            .await?;
         Ok(Response::new(pb::ListAuditEventsResponse {
             events: page
                 .items

@@ -1,3 +1,6 @@
+//! CalibrationService: start a fit (a job), list, read, activate and
+//! evaluate calibration versions.
+
 use tonic::{Request, Response, Status};
 use tracing::{info, instrument};
 use trunkcal_proto::v1 as pb;
@@ -9,7 +12,7 @@ use super::convert::{
     calibration_pb, job_pb, method, metrics_pb, page_size, page_token, parse_calibration,
     parse_recipient, parse_session, solver,
 };
-use super::error::{internal, invalid, store_status};
+use super::error::{ApiError, internal, invalid};
 use crate::jobs::JobSpec;
 use trunkcal_engine::calibration::{
     CalibrationError, DEFAULT_HOLD_SECONDS, check_training_selection, evaluate,
@@ -33,7 +36,7 @@ impl CalibrationsService {
         field: &str,
         recipient: &str,
         name: &str,
-    ) -> Result<String, Status> {
+    ) -> Result<String, ApiError> {
         let (r, s) = parse_session(field, name)?;
         if r != recipient {
             return Err(invalid(
@@ -41,20 +44,15 @@ impl CalibrationsService {
                 format!("{name} is not a session of recipients/{recipient}"),
             ));
         }
-        let rec = self
-            .state
-            .store
-            .get_session(&s)
-            .await
-            .map_err(store_status)?;
+        let rec = self.state.store.get_session(&s).await?;
         if rec.recipient_id != recipient {
-            return Err(Status::not_found(format!("session {s} not found")));
+            return Err(ApiError::NotFound(format!("session {s} not found")));
         }
         Ok(s)
     }
 }
 
-fn trials(field: &str, s: &str) -> Result<Option<String>, Status> {
+fn trials(field: &str, s: &str) -> Result<Option<String>, ApiError> {
     if s.is_empty() {
         return Ok(None);
     }
@@ -78,17 +76,14 @@ impl CalibrationService for CalibrationsService {
             .await?;
         let spec = req.spec.ok_or_else(|| invalid("spec", "required"))?;
         if spec.training_session.is_empty() {
-            return Err(invalid("spec.training_session", "required"));
+            return Err(invalid("spec.training_session", "required").into());
         }
         let training_session = self
             .own_session("spec.training_session", &recipient, &spec.training_session)
             .await?;
         let test_session = if spec.test_session.is_empty() {
             if !spec.test_trials.is_empty() {
-                return Err(invalid(
-                    "spec.test_trials",
-                    "given without spec.test_session",
-                ));
+                return Err(invalid("spec.test_trials", "given without spec.test_session").into());
             }
             None
         } else {
@@ -101,7 +96,8 @@ impl CalibrationService for CalibrationsService {
             return Err(invalid(
                 "spec.hold_seconds",
                 "must be a non-negative number of seconds",
-            ));
+            )
+            .into());
         }
         let job_spec = JobSpec {
             training_session,
@@ -124,8 +120,7 @@ impl CalibrationService for CalibrationsService {
             .state
             .store
             .load_session(&job_spec.training_session)
-            .await
-            .map_err(store_status)?;
+            .await?;
         let opts = job_spec
             .options(String::new())
             .map_err(|e| invalid("spec.training_trials", e))?;
@@ -140,12 +135,7 @@ impl CalibrationService for CalibrationsService {
                 invalid(field, e)
             })?;
         let spec_json = serde_json::to_string(&job_spec).map_err(|e| internal("job spec", e))?;
-        let job = self
-            .state
-            .store
-            .enqueue_job(&recipient, &spec_json)
-            .await
-            .map_err(store_status)?;
+        let job = self.state.store.enqueue_job(&recipient, &spec_json).await?;
         tracing::Span::current().record("job_id", job.id.as_str());
         info!("calibration queued");
         self.state.events.queued(&job.id);
@@ -169,8 +159,7 @@ impl CalibrationService for CalibrationsService {
                 page_size("page_size", req.page_size)?,
                 page_token(&req.page_token),
             )
-            .await
-            .map_err(store_status)?;
+            .await?;
         Ok(Response::new(pb::ListCalibrationsResponse {
             calibrations: page
                 .items
@@ -192,13 +181,8 @@ impl CalibrationService for CalibrationsService {
         let recipient = self.state.recipient_for(&p, &r, Action::Read).await;
         let recipient = match recipient {
             Ok(rec) => rec,
-            Err(e) if e.code() == tonic::Code::PermissionDenied => {
-                let rec = self
-                    .state
-                    .store
-                    .get_recipient(&r)
-                    .await
-                    .map_err(store_status)?;
+            Err(ApiError::PermissionDenied(_)) => {
+                let rec = self.state.store.get_recipient(&r).await?;
                 super::access::authorize(
                     &p,
                     &rec,
@@ -208,15 +192,10 @@ impl CalibrationService for CalibrationsService {
                 )?;
                 rec
             }
-            Err(e) => return Err(e),
+            Err(e) => return Err(e.into()),
         };
         let _ = recipient;
-        let c = self
-            .state
-            .store
-            .get_calibration(&r, v)
-            .await
-            .map_err(store_status)?;
+        let c = self.state.store.get_calibration(&r, v).await?;
         Ok(Response::new(calibration_pb(&c)?))
     }
 
@@ -230,12 +209,7 @@ impl CalibrationService for CalibrationsService {
         let (r, v) = parse_calibration("name", &req.name)?;
         self.state.recipient_for(&p, &r, Action::Write).await?;
         let actor = actor_label(&p, &req.actor);
-        let c = self
-            .state
-            .store
-            .activate_calibration(&r, v, &actor)
-            .await
-            .map_err(store_status)?;
+        let c = self.state.store.activate_calibration(&r, v, &actor).await?;
         info!(recipient_id = %r, version = v, %actor, "calibration activated");
         Ok(Response::new(calibration_pb(&c)?))
     }
@@ -249,27 +223,17 @@ impl CalibrationService for CalibrationsService {
         let req = req.into_inner();
         let (r, v) = parse_calibration("name", &req.name)?;
         self.state.recipient_for(&p, &r, Action::Read).await?;
-        let c = self
-            .state
-            .store
-            .get_calibration(&r, v)
-            .await
-            .map_err(store_status)?;
+        let c = self.state.store.get_calibration(&r, v).await?;
         let s = self.own_session("session", &r, &req.session).await?;
         let trials = trials("trials", &req.trials)?.map(|t| TrialSet::parse(&t).expect("checked"));
         let compiled = self.state.compiled(&r, v, &c.document_json)?;
-        let session = self
-            .state
-            .store
-            .load_session(&s)
-            .await
-            .map_err(store_status)?;
+        let session = self.state.store.load_session(&s).await?;
         let metrics = tokio::task::spawn_blocking(move || {
             evaluate(&compiled.document, &session, trials.as_ref())
         })
         .await
         .map_err(|e| internal("evaluation", e))?
-        .map_err(|e| Status::failed_precondition(format!("session: {e}")))?;
+        .map_err(|e| ApiError::FailedPrecondition(format!("session: {e}")))?;
         Ok(Response::new(pb::EvaluateCalibrationResponse {
             metrics: Some(metrics_pb(&metrics)),
         }))

@@ -1,15 +1,14 @@
-//! Protobuf ⇄ domain conversions and field checks.
+//! Protobuf ⇄ domain conversions and field checks: resource names, page
+//! parameters, times, enums and the resources themselves. What arrives as
+//! frames (uploads, Fuse) is checked in [`super::decode`].
 
-use nalgebra::Vector3;
-use tonic::Status;
 use trunkcal_proto::v1 as pb;
-use trunkcal_proto::v1::upload_session_request::Part as UploadPart;
 use trunkcal_proto::wire::{
-    self, CalibrationName, ClinicName, JobName, NameError, RecalibrationRequestName, RecipientName,
+    CalibrationName, ClinicName, JobName, NameError, RecalibrationRequestName, RecipientName,
     SessionName, TokenName,
 };
 
-use super::error::{internal, invalid};
+use super::error::{ApiError, internal, invalid};
 use crate::jobs::JobSpec;
 use crate::store::{
     CalibrationRecord, JobRecord, JobState, Recipient, SessionKind, SessionRecord, UnixMs,
@@ -17,15 +16,16 @@ use crate::store::{
 use trunkcal_engine::calibration::{Evaluation, Method};
 use trunkcal_engine::fit::Solver;
 use trunkcal_engine::fusion::FusionKind;
-use trunkcal_engine::fusion::MAX_SENSORS;
 use trunkcal_engine::metrics::Metric;
-use trunkcal_engine::session::{RawFrame, Session, SessionError};
 
 // ---------------------------------------------------------------------------
 // Resource names: the types are `trunkcal_proto::wire`'s; these name the
 // field a malformed one came in.
 
-fn parse_name<N: std::str::FromStr<Err = NameError>>(field: &str, name: &str) -> Result<N, Status> {
+fn parse_name<N: std::str::FromStr<Err = NameError>>(
+    field: &str,
+    name: &str,
+) -> Result<N, ApiError> {
     name.parse().map_err(|e: NameError| invalid(field, e))
 }
 
@@ -70,41 +70,41 @@ pub(crate) fn request_name(recipient: &str, id: &str) -> String {
 }
 
 /// `clinics/{id}` → id.
-pub(crate) fn parse_clinic(field: &str, name: &str) -> Result<String, Status> {
+pub(crate) fn parse_clinic(field: &str, name: &str) -> Result<String, ApiError> {
     parse_name::<ClinicName>(field, name).map(|n| n.id)
 }
 
 /// `tokens/{id}` → id.
-pub(crate) fn parse_token_name(field: &str, name: &str) -> Result<String, Status> {
+pub(crate) fn parse_token_name(field: &str, name: &str) -> Result<String, ApiError> {
     parse_name::<TokenName>(field, name).map(|n| n.id)
 }
 
 /// `recipients/{id}` → id.
-pub(crate) fn parse_recipient(field: &str, name: &str) -> Result<String, Status> {
+pub(crate) fn parse_recipient(field: &str, name: &str) -> Result<String, ApiError> {
     parse_name::<RecipientName>(field, name).map(|n| n.id)
 }
 
 /// `recipients/{r}/sessions/{s}` → (r, s).
-pub(crate) fn parse_session(field: &str, name: &str) -> Result<(String, String), Status> {
+pub(crate) fn parse_session(field: &str, name: &str) -> Result<(String, String), ApiError> {
     parse_name::<SessionName>(field, name).map(|n| (n.recipient, n.id))
 }
 
 /// `recipients/{r}/calibrations/{version}` → (r, version).
-pub(crate) fn parse_calibration(field: &str, name: &str) -> Result<(String, i64), Status> {
+pub(crate) fn parse_calibration(field: &str, name: &str) -> Result<(String, i64), ApiError> {
     parse_name::<CalibrationName>(field, name).map(|n| (n.recipient, n.version))
 }
 
 /// `jobs/{id}` → id.
-pub(crate) fn parse_job(field: &str, name: &str) -> Result<String, Status> {
+pub(crate) fn parse_job(field: &str, name: &str) -> Result<String, ApiError> {
     parse_name::<JobName>(field, name).map(|n| n.id)
 }
 
 /// `recipients/{r}/recalibrationRequests/{q}` → (r, q).
-pub(crate) fn parse_request(field: &str, name: &str) -> Result<(String, String), Status> {
+pub(crate) fn parse_request(field: &str, name: &str) -> Result<(String, String), ApiError> {
     parse_name::<RecalibrationRequestName>(field, name).map(|n| (n.recipient, n.id))
 }
 
-pub(crate) fn page_size(field: &str, v: i32) -> Result<u32, Status> {
+pub(crate) fn page_size(field: &str, v: i32) -> Result<u32, ApiError> {
     if v < 0 {
         return Err(invalid(field, "must not be negative"));
     }
@@ -125,7 +125,7 @@ pub(crate) fn timestamp(t: UnixMs) -> prost_types::Timestamp {
     }
 }
 
-pub(crate) fn unix_ms(field: &str, t: &prost_types::Timestamp) -> Result<UnixMs, Status> {
+pub(crate) fn unix_ms(field: &str, t: &prost_types::Timestamp) -> Result<UnixMs, ApiError> {
     if !(0..1_000_000_000).contains(&t.nanos) {
         return Err(invalid(field, "nanos must be in [0, 1e9)"));
     }
@@ -140,14 +140,14 @@ pub(crate) fn unix_ms(field: &str, t: &prost_types::Timestamp) -> Result<UnixMs,
 pub(crate) fn optional_unix_ms(
     field: &str,
     t: Option<&prost_types::Timestamp>,
-) -> Result<Option<UnixMs>, Status> {
+) -> Result<Option<UnixMs>, ApiError> {
     t.map(|t| unix_ms(field, t)).transpose()
 }
 
 // ---------------------------------------------------------------------------
 // Enums
 
-pub(crate) fn session_kind(field: &str, k: i32) -> Result<SessionKind, Status> {
+pub(crate) fn session_kind(field: &str, k: i32) -> Result<SessionKind, ApiError> {
     match pb::SessionKind::try_from(k) {
         Ok(pb::SessionKind::Mocap) => Ok(SessionKind::Mocap),
         Ok(pb::SessionKind::Goniometer) => Ok(SessionKind::Goniometer),
@@ -164,7 +164,7 @@ pub(crate) fn session_kind_pb(k: SessionKind) -> pb::SessionKind {
     }
 }
 
-pub(crate) fn method(field: &str, m: i32) -> Result<Method, Status> {
+pub(crate) fn method(field: &str, m: i32) -> Result<Method, ApiError> {
     match pb::CalibrationMethod::try_from(m) {
         Ok(pb::CalibrationMethod::Mocap) => Ok(Method::Mocap),
         Ok(pb::CalibrationMethod::Goniometer) => Ok(Method::Goniometer),
@@ -183,7 +183,7 @@ pub(crate) fn method_pb(m: Method) -> pb::CalibrationMethod {
 /// full mocap session, so this bounds a job to hours, not days.
 pub(crate) const MAX_PAPER_STARTS: usize = 10_000;
 
-pub(crate) fn solver(field: &str, s: i32, starts: i32, seed: u64) -> Result<Solver, Status> {
+pub(crate) fn solver(field: &str, s: i32, starts: i32, seed: u64) -> Result<Solver, ApiError> {
     if starts < 0 {
         return Err(invalid("spec.starts", "must not be negative"));
     }
@@ -216,7 +216,7 @@ pub(crate) fn fusion_pb(k: FusionKind) -> pb::Fusion {
 }
 
 /// `None` = the calibration's default.
-pub(crate) fn fusion(field: &str, f: i32) -> Result<Option<FusionKind>, Status> {
+pub(crate) fn fusion(field: &str, f: i32) -> Result<Option<FusionKind>, ApiError> {
     match pb::Fusion::try_from(f) {
         Ok(pb::Fusion::Unspecified) => Ok(None),
         Ok(pb::Fusion::Weighted) => Ok(Some(FusionKind::Weighted)),
@@ -234,204 +234,6 @@ fn job_state_pb(s: JobState) -> pb::JobState {
         JobState::Failed => pb::JobState::Failed,
         JobState::Cancelled => pb::JobState::Cancelled,
     }
-}
-
-// ---------------------------------------------------------------------------
-// Frames
-
-/// One uploaded frame → raw frame, naming the frame in errors.
-pub(crate) fn raw_frame(index: usize, f: &pb::Frame, sensors: usize) -> Result<RawFrame, Status> {
-    wire::raw_frame(index, f, sensors).map_err(|e| invalid(&e.field, e.message))
-}
-
-// ---------------------------------------------------------------------------
-// Uploads and Fuse frames: what arrives on the wire, checked into frames.
-// Pure functions, so `decode_fuzz` drives exactly what the RPCs run.
-
-/// A validation failure of a whole session, as the field it concerns.
-pub(crate) fn session_error_status(e: SessionError) -> Status {
-    let field = match &e {
-        SessionError::NoSensors
-        | SessionError::BadSensorName(_)
-        | SessionError::DuplicateSensor(_) => "header.sensors".to_string(),
-        SessionError::Empty => "chunk".to_string(),
-        SessionError::TimeNotFinite { frame, .. } | SessionError::TimeBackwards { frame, .. } => {
-            format!("frames[{frame}].t")
-        }
-        SessionError::ReferenceNotFinite { frame, field, .. } => format!("frames[{frame}].{field}"),
-        SessionError::WrongSensorCount { frame, .. }
-        | SessionError::PartialReading { frame, .. } => {
-            format!("frames[{frame}].accel")
-        }
-        SessionError::UnknownLabel(_) => "label".to_string(),
-    };
-    invalid(&field, e)
-}
-
-/// An upload's first message, checked (all but the recipient's sensors,
-/// which need the recipient).
-#[derive(Debug)]
-pub(crate) struct UploadHeader {
-    pub(crate) recipient_id: String,
-    pub(crate) kind: SessionKind,
-    pub(crate) recorded_at: UnixMs,
-    pub(crate) header: pb::SessionHeader,
-}
-
-pub(crate) fn upload_header(
-    first: Option<pb::UploadSessionRequest>,
-) -> Result<UploadHeader, Status> {
-    let header = match first {
-        Some(pb::UploadSessionRequest {
-            part: Some(UploadPart::Header(h)),
-        }) => h,
-        _ => {
-            return Err(invalid(
-                "header",
-                "the first message must carry the session header",
-            ));
-        }
-    };
-    let recipient_id = parse_recipient("header.parent", &header.parent)?;
-    let kind = session_kind("header.kind", header.kind)?;
-    if !(header.sample_rate_hz.is_finite() && header.sample_rate_hz > 0.0) {
-        return Err(invalid(
-            "header.sample_rate_hz",
-            "must be a positive number of hertz",
-        ));
-    }
-    let recorded_at = match &header.recorded_at {
-        Some(t) => unix_ms("header.recorded_at", t)?,
-        None => UnixMs::now(),
-    };
-    Ok(UploadHeader {
-        recipient_id,
-        kind,
-        recorded_at,
-        header,
-    })
-}
-
-/// The frames of an upload as its messages arrive after the header: each
-/// frame checked on arrival ([`raw_frame`]), the whole session when the
-/// commit arrives ([`UploadFrames::finish`]).
-#[derive(Debug)]
-pub(crate) struct UploadFrames {
-    sensors: Vec<String>,
-    max_frames: usize,
-    frames: Vec<RawFrame>,
-    announced: Option<i64>,
-}
-
-impl UploadFrames {
-    /// For a session of `sensors`, holding at most `max_frames` frames.
-    pub(crate) fn new(sensors: Vec<String>, max_frames: usize) -> Self {
-        UploadFrames {
-            sensors,
-            max_frames,
-            frames: Vec::new(),
-            announced: None,
-        }
-    }
-
-    /// Frames the message carries (for rate limits, before [`Self::push`]).
-    pub(crate) fn frames_in(msg: &pb::UploadSessionRequest) -> usize {
-        match &msg.part {
-            Some(UploadPart::Chunk(c)) => c.frames.len(),
-            _ => 0,
-        }
-    }
-
-    /// One message after the header.
-    pub(crate) fn push(&mut self, msg: pb::UploadSessionRequest) -> Result<(), Status> {
-        if self.announced.is_some() {
-            return Err(invalid("end", "must be the last message of the upload"));
-        }
-        match msg.part {
-            Some(UploadPart::End(end)) => self.announced = Some(end.frame_count),
-            Some(UploadPart::Chunk(chunk)) => {
-                if chunk.frames.len() > self.max_frames - self.frames.len() {
-                    return Err(Status::resource_exhausted(format!(
-                        "max_session_frames: a session holds at most {} frames",
-                        self.max_frames
-                    )));
-                }
-                let n = self.sensors.len();
-                for f in &chunk.frames {
-                    self.frames.push(raw_frame(self.frames.len(), f, n)?);
-                }
-            }
-            Some(UploadPart::Header(_)) => return Err(invalid("header", "sent twice")),
-            None => return Err(invalid("part", "empty message")),
-        }
-        Ok(())
-    }
-
-    /// The stream ended: the session, if it was committed with the right
-    /// frame count and is valid as a whole.
-    pub(crate) fn finish(self) -> Result<Session, Status> {
-        match self.announced {
-            None => {
-                return Err(Status::aborted(
-                    "end: the upload stream ended without its end message; nothing was stored \
-                     (send UploadEnd with the frame count to commit)",
-                ));
-            }
-            Some(n) if n != self.frames.len() as i64 => {
-                return Err(invalid(
-                    "end.frame_count",
-                    format!(
-                        "{n} frames announced, {} received; nothing was stored",
-                        self.frames.len()
-                    ),
-                ));
-            }
-            Some(_) => {}
-        }
-        Session::new(self.sensors, self.frames).map_err(session_error_status)
-    }
-}
-
-/// A Fuse frame's readings for `sensors` sensors, checked: three values a
-/// sensor, each within ±16 g or NaN (a dropout), a finite time no earlier
-/// than `last_t`. The error is the frame's `error` text.
-pub(crate) fn fuse_readings(
-    f: &pb::FuseFrame,
-    sensors: usize,
-    last_t: f64,
-) -> Result<[Vector3<f64>; MAX_SENSORS], String> {
-    if sensors > MAX_SENSORS {
-        return Err(format!(
-            "{sensors} sensors: at most {MAX_SENSORS} are supported"
-        ));
-    }
-    if f.accel.len() != 3 * sensors {
-        return Err(format!(
-            "accel: expected {} values ({sensors} sensors × x, y, z), got {}",
-            3 * sensors,
-            f.accel.len()
-        ));
-    }
-    if let Some(e) = wire::accel_out_of_range(&f.accel) {
-        return Err(format!("{e}: {}", wire::ACCEL_RANGE_MESSAGE));
-    }
-    if !f.t.is_finite() {
-        return Err(format!(
-            "t: must be a finite number of seconds, got {}",
-            f.t
-        ));
-    }
-    if f.t < last_t {
-        return Err(format!(
-            "t: {} goes back in time (previous frame t = {last_t})",
-            f.t
-        ));
-    }
-    let mut readings = [Vector3::zeros(); MAX_SENSORS];
-    for (k, c) in f.accel.chunks_exact(3).enumerate() {
-        readings[k] = Vector3::new(c[0], c[1], c[2]);
-    }
-    Ok(readings)
 }
 
 // ---------------------------------------------------------------------------
@@ -553,7 +355,7 @@ pub(crate) fn spec_pb(recipient: &str, spec: &JobSpec) -> pb::CalibrationSpec {
     }
 }
 
-pub(crate) fn calibration_pb(c: &CalibrationRecord) -> Result<pb::Calibration, Status> {
+pub(crate) fn calibration_pb(c: &CalibrationRecord) -> Result<pb::Calibration, ApiError> {
     let spec: JobSpec =
         serde_json::from_str(&c.spec_json).map_err(|e| internal("calibration spec", e))?;
     let training: Evaluation = serde_json::from_str(&c.training_metrics_json)

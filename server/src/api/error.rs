@@ -1,47 +1,192 @@
-//! The only place that turns errors into gRPC statuses. Internal causes are
-//! logged and leave the server as a generic message.
+//! The only place that turns errors into gRPC statuses. Every layer below
+//! has its own error type; the api layer converts them into [`ApiError`]
+//! (what went wrong, for the caller), and [`From<ApiError> for Status`]
+//! picks the code. Internal causes are logged and leave the server as a
+//! generic message.
 
 use tonic::{Code, Status};
 use tracing::error;
 
+use crate::auth::AuthError;
+use crate::monitor::MonitorError;
 use crate::store::StoreError;
+use trunkcal_engine::session::SessionError;
 
-/// `INVALID_ARGUMENT` naming the field.
-pub(crate) fn invalid(field: &str, message: impl std::fmt::Display) -> Status {
-    Status::invalid_argument(format!("{field}: {message}"))
+/// An RPC's refusal or failure, by what the caller can do about it. Each
+/// variant is one gRPC code; the message is the status message.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum ApiError {
+    /// A request field is malformed or out of range.
+    #[error("{field}: {message}")]
+    InvalidArgument { field: String, message: String },
+    #[error("{0}")]
+    NotFound(String),
+    #[error("{0}")]
+    AlreadyExists(String),
+    /// Valid, but not in the current state (no active calibration yet, a
+    /// request already resolved).
+    #[error("{0}")]
+    FailedPrecondition(String),
+    #[error("{0}")]
+    PermissionDenied(String),
+    #[error("{0}")]
+    Unauthenticated(String),
+    /// A limit is reached; the message names it.
+    #[error("{0}")]
+    ResourceExhausted(String),
+    #[error("{0}")]
+    Aborted(String),
+    #[error("{0}")]
+    Unavailable(String),
+    /// Stored data failed its checksum or decoding.
+    #[error("stored data failed verification: {0}")]
+    DataLoss(String),
+    /// A fault of the server: `cause` is logged, `message` is all the
+    /// caller learns.
+    #[error("{message}")]
+    Internal { message: String, cause: String },
 }
 
-pub(crate) fn store_status(e: StoreError) -> Status {
-    match e {
-        StoreError::NotFound { what, id } => Status::not_found(format!("{what} {id} not found")),
-        StoreError::Conflict { field, message } => {
-            if field == "page_token" {
-                invalid(field, message)
-            } else {
-                Status::already_exists(format!("{field}: {message}"))
+/// `INVALID_ARGUMENT` naming the field.
+pub(crate) fn invalid(field: &str, message: impl std::fmt::Display) -> ApiError {
+    ApiError::InvalidArgument {
+        field: field.to_string(),
+        message: message.to_string(),
+    }
+}
+
+/// A server fault while doing `context`; `e` goes to the log only.
+pub(crate) fn internal(context: &str, e: impl std::fmt::Display) -> ApiError {
+    ApiError::Internal {
+        message: format!("internal error: {context}"),
+        cause: e.to_string(),
+    }
+}
+
+impl From<ApiError> for Status {
+    fn from(e: ApiError) -> Status {
+        let code = match &e {
+            ApiError::InvalidArgument { .. } => Code::InvalidArgument,
+            ApiError::NotFound(_) => Code::NotFound,
+            ApiError::AlreadyExists(_) => Code::AlreadyExists,
+            ApiError::FailedPrecondition(_) => Code::FailedPrecondition,
+            ApiError::PermissionDenied(_) => Code::PermissionDenied,
+            ApiError::Unauthenticated(_) => Code::Unauthenticated,
+            ApiError::ResourceExhausted(_) => Code::ResourceExhausted,
+            ApiError::Aborted(_) => Code::Aborted,
+            ApiError::Unavailable(_) => Code::Unavailable,
+            ApiError::DataLoss(what) => {
+                error!(%what, "stored data failed verification");
+                Code::DataLoss
             }
-        }
-        StoreError::InvalidPageToken { token } => invalid(
-            "page_token",
-            format!("{token:?} is not a token this server issued"),
-        ),
-        StoreError::Corrupt { what } => {
-            error!(%what, "stored data failed verification");
-            Status::data_loss(format!("stored data failed verification: {what}"))
-        }
-        StoreError::LeaseLost { job } => {
-            Status::aborted(format!("job {job} is owned by another worker"))
-        }
-        other => {
-            error!(error = %other, "database error");
-            Status::internal("internal database error")
+            ApiError::Internal { message, cause } => {
+                error!(error = %cause, "{message}");
+                Code::Internal
+            }
+        };
+        Status::new(code, e.to_string())
+    }
+}
+
+impl ApiError {
+    /// A stream the server's shutdown ends.
+    pub(crate) fn shutting_down() -> ApiError {
+        ApiError::Unavailable("server shutting down".into())
+    }
+
+    /// The status as an HTTP response, for a tower layer that refuses a
+    /// request before any service sees it.
+    pub(crate) fn into_http<B: Default>(self) -> http::Response<B> {
+        Status::from(self).into_http()
+    }
+}
+
+impl From<StoreError> for ApiError {
+    fn from(e: StoreError) -> ApiError {
+        match e {
+            StoreError::NotFound { what, id } => {
+                ApiError::NotFound(format!("{what} {id} not found"))
+            }
+            StoreError::AlreadyExists { field, message } => {
+                ApiError::AlreadyExists(format!("{field}: {message}"))
+            }
+            StoreError::FailedPrecondition { field, message } => {
+                ApiError::FailedPrecondition(format!("{field}: {message}"))
+            }
+            StoreError::InvalidArgument { field, message } => invalid(field, message),
+            StoreError::InvalidPageToken { token } => invalid(
+                "page_token",
+                format!("{token:?} is not a token this server issued"),
+            ),
+            StoreError::Corrupt { what } => ApiError::DataLoss(what),
+            StoreError::LeaseLost { job } => {
+                ApiError::Aborted(format!("job {job} is owned by another worker"))
+            }
+            other @ (StoreError::Invariant(_)
+            | StoreError::Database(_)
+            | StoreError::Migrate(_)) => ApiError::Internal {
+                message: "internal database error".into(),
+                cause: other.to_string(),
+            },
         }
     }
 }
 
-pub(crate) fn internal(context: &str, e: impl std::fmt::Display) -> Status {
-    error!(error = %e, context, "internal error");
-    Status::internal(format!("internal error: {context}"))
+impl From<MonitorError> for ApiError {
+    fn from(e: MonitorError) -> ApiError {
+        match e {
+            MonitorError::Store(e) => e.into(),
+            MonitorError::Corrupt(what) => internal("drift evidence", what),
+            MonitorError::Drift(e) => ApiError::FailedPrecondition(format!("drift analysis: {e}")),
+        }
+    }
+}
+
+/// A session that fails validation as a whole, as the field of the upload
+/// (`UploadSessionRequest`) it concerns.
+impl From<SessionError> for ApiError {
+    fn from(e: SessionError) -> ApiError {
+        let field = match &e {
+            SessionError::NoSensors
+            | SessionError::BadSensorName(_)
+            | SessionError::DuplicateSensor(_) => "header.sensors".to_string(),
+            SessionError::Empty => "chunk".to_string(),
+            SessionError::TimeNotFinite { frame, .. }
+            | SessionError::TimeBackwards { frame, .. } => format!("frames[{frame}].t"),
+            SessionError::ReferenceNotFinite { frame, field, .. } => {
+                format!("frames[{frame}].{field}")
+            }
+            SessionError::WrongSensorCount { frame, .. }
+            | SessionError::PartialReading { frame, .. } => format!("frames[{frame}].accel"),
+            SessionError::UnknownLabel(_) => "label".to_string(),
+        };
+        invalid(&field, e)
+    }
+}
+
+impl From<AuthError> for ApiError {
+    fn from(e: AuthError) -> ApiError {
+        if let AuthError::Lookup(cause) = &e {
+            error!(error = %cause, "token lookup failed");
+            return ApiError::Unavailable(e.to_string());
+        }
+        ApiError::Unauthenticated(e.to_string())
+    }
+}
+
+// Handlers return `Status` (the generated traits want it); these let them
+// use `?` on the lower layers' results directly.
+
+impl From<StoreError> for Status {
+    fn from(e: StoreError) -> Status {
+        ApiError::from(e).into()
+    }
+}
+
+impl From<MonitorError> for Status {
+    fn from(e: MonitorError) -> Status {
+        ApiError::from(e).into()
+    }
 }
 
 /// tonic refuses a message over `max_decoding_message_size` (or a response
@@ -64,10 +209,13 @@ pub(crate) fn oversize(s: &Status, max_message_bytes: usize) -> Option<Status> {
         .nth(1)
         .and_then(|r| r.split(' ').next())
         .unwrap_or("?");
-    Some(Status::resource_exhausted(format!(
-        "max_message_bytes: {which} of {found} bytes is over the limit of \
-         {max_message_bytes} bytes"
-    )))
+    Some(
+        ApiError::ResourceExhausted(format!(
+            "max_message_bytes: {which} of {found} bytes is over the limit of \
+             {max_message_bytes} bytes"
+        ))
+        .into(),
+    )
 }
 
 /// [`oversize`] for a status a response carries in its headers (a refused
@@ -113,5 +261,116 @@ mod tests {
         let res = name_message_size_limit(tonic.into_http::<()>(), 65536);
         let back = Status::from_header_map(res.headers()).unwrap();
         assert_eq!((back.code(), back.message()), (s.code(), s.message()));
+    }
+
+    #[test]
+    fn store_errors_keep_their_codes_and_messages() {
+        let cases = [
+            (
+                StoreError::NotFound {
+                    what: "session",
+                    id: "s1".into(),
+                },
+                Code::NotFound,
+                "session s1 not found",
+            ),
+            (
+                StoreError::AlreadyExists {
+                    field: "external_code",
+                    message: "taken".into(),
+                },
+                Code::AlreadyExists,
+                "external_code: taken",
+            ),
+            (
+                StoreError::FailedPrecondition {
+                    field: "name",
+                    message: "the request is already resolved".into(),
+                },
+                Code::FailedPrecondition,
+                "name: the request is already resolved",
+            ),
+            (
+                StoreError::InvalidArgument {
+                    field: "out",
+                    message: "not UTF-8".into(),
+                },
+                Code::InvalidArgument,
+                "out: not UTF-8",
+            ),
+            (
+                StoreError::Invariant("secret detail".into()),
+                Code::Internal,
+                "internal database error",
+            ),
+            (
+                StoreError::Database(sqlx::Error::PoolTimedOut),
+                Code::Internal,
+                "internal database error",
+            ),
+            (
+                StoreError::LeaseLost { job: "j".into() },
+                Code::Aborted,
+                "job j is owned by another worker",
+            ),
+            (
+                StoreError::Corrupt {
+                    what: "chunk 3".into(),
+                },
+                Code::DataLoss,
+                "stored data failed verification: chunk 3",
+            ),
+        ];
+        for (e, code, message) in cases {
+            let s = Status::from(e);
+            assert_eq!((s.code(), s.message()), (code, message));
+        }
+    }
+
+    #[test]
+    fn internal_causes_stay_in_the_log() {
+        let s = Status::from(internal("job spec", "key must be a string at line 1"));
+        assert_eq!(s.code(), Code::Internal);
+        assert_eq!(s.message(), "internal error: job spec");
+    }
+
+    /// The invariant the layering rests on: no module but this one builds a
+    /// status or names a code (a `Status` type in a signature is fine).
+    #[test]
+    fn statuses_are_built_only_here() {
+        fn rust_files(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+            for entry in std::fs::read_dir(dir).unwrap() {
+                let path = entry.unwrap().path();
+                if path.is_dir() {
+                    rust_files(&path, out);
+                } else if path.extension().is_some_and(|e| e == "rs") {
+                    out.push(path);
+                }
+            }
+        }
+        let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+        let this = src.join("api").join("error.rs");
+        let mut files = Vec::new();
+        rust_files(&src, &mut files);
+        assert!(files.len() > 10, "{files:?}");
+        let mut found = Vec::new();
+        for path in files.iter().filter(|p| **p != this) {
+            let text = std::fs::read_to_string(path).unwrap();
+            for (n, line) in text.lines().enumerate() {
+                for needle in ["Status::", "Code::"] {
+                    // A whole word: `ExitCode::` is another type.
+                    let hit = line.match_indices(needle).any(|(i, _)| {
+                        !line[..i]
+                            .chars()
+                            .next_back()
+                            .is_some_and(|c| c.is_alphanumeric() || c == '_')
+                    });
+                    if hit {
+                        found.push(format!("{}:{}: {line}", path.display(), n + 1));
+                    }
+                }
+            }
+        }
+        assert!(found.is_empty(), "{}", found.join("\n"));
     }
 }

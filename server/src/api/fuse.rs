@@ -1,3 +1,7 @@
+//! FuseService: a recipient's live stream of readings in, trunk pitch and
+//! roll out, with the drift monitor listening (and, on request, the stream
+//! recorded as a wear session).
+
 use std::pin::Pin;
 use std::sync::Arc;
 
@@ -12,10 +16,11 @@ use trunkcal_proto::v1::fuse_request::Msg;
 use trunkcal_proto::v1::fuse_service_server::FuseService;
 
 use super::access::{Action, caller};
-use super::convert::{fuse_readings, fusion, fusion_pb, parse_recipient, session_name};
-use super::error::{invalid, oversize, store_status};
+use super::convert::{fusion, fusion_pb, parse_recipient, session_name};
+use super::decode::fuse_readings;
+use super::error::{ApiError, internal, invalid, oversize};
 use super::{ApiState, CompiledCalibration};
-use crate::monitor::StreamMonitor;
+use crate::monitor::{self, StreamMonitor};
 use crate::store::{NewSession, SessionFollowUp, SessionKind, UnixMs, WearSource, WearWindows};
 use trunkcal_engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
 use trunkcal_engine::session::{RawFrame, Session};
@@ -147,7 +152,7 @@ impl FuseService for FuseStreamService {
             Some(pb::FuseRequest {
                 msg: Some(Msg::Open(o)),
             }) => o,
-            _ => return Err(invalid("open", "the first message must open the stream")),
+            _ => return Err(invalid("open", "the first message must open the stream").into()),
         };
         let recipient_id = parse_recipient("open.recipient", &open.recipient)?;
         tracing::Span::current().record("recipient_id", recipient_id.as_str());
@@ -157,22 +162,20 @@ impl FuseService for FuseStreamService {
             .await?;
         let slot = self.state.open_stream(&p.actor)?;
         if open.version < 0 {
-            return Err(invalid("open.version", "must not be negative"));
+            return Err(invalid("open.version", "must not be negative").into());
         }
         let record = if open.version > 0 {
             self.state
                 .store
                 .get_calibration(&recipient_id, open.version)
-                .await
-                .map_err(store_status)?
+                .await?
         } else {
             self.state
                 .store
                 .get_active_calibration(&recipient_id)
-                .await
-                .map_err(store_status)?
+                .await?
                 .ok_or_else(|| {
-                    Status::failed_precondition(format!(
+                    ApiError::FailedPrecondition(format!(
                         "recipients/{recipient_id} has no active calibration: run StartCalibration, then ActivateCalibration"
                     ))
                 })?
@@ -191,14 +194,16 @@ impl FuseService for FuseStreamService {
                         record.version,
                         k.name()
                     ),
-                ));
+                )
+                .into());
             }
         };
         if open.record && !(open.sample_rate_hz.is_finite() && open.sample_rate_hz > 0.0) {
             return Err(invalid(
                 "open.sample_rate_hz",
                 "required (positive) when record is set",
-            ));
+            )
+            .into());
         }
         let sensors: Vec<String> = recipient.sensors.iter().map(|s| s.name.clone()).collect();
         let mut fuser = StreamFuser {
@@ -213,7 +218,11 @@ impl FuseService for FuseStreamService {
             recording_truncated: false,
             monitor: StreamMonitor::new(sensors.clone(), MAX_STREAM_WINDOWS),
         };
-        let drifted = super::drift::drifted_sensors(&self.state, &record).await?;
+        // Which sensors the monitor flagged for this version; none when
+        // there is too little evidence.
+        let drifted = monitor::drift_report(&self.state.store, &record, None)
+            .await?
+            .drifted();
         let (tx, rx) = mpsc::channel(32);
         let opened = pb::FuseResponse {
             msg: Some(pb::fuse_response::Msg::Opened(pb::FuseOpened {
@@ -249,15 +258,15 @@ impl FuseService for FuseStreamService {
                 let ending: Option<Status> = loop {
                     let msg = tokio::select! {
                         m = inbound.message() => m,
-                        _ = state.shutdown.cancelled() => break Some(Status::unavailable("server shutting down")),
+                        _ = state.shutdown.cancelled() => break Some(ApiError::shutting_down().into()),
                     };
                     match msg {
                         Ok(Some(pb::FuseRequest { msg: Some(Msg::Batch(b)) })) => {
                             if b.frames.len() > state.limits.max_fuse_batch {
-                                break Some(Status::resource_exhausted(format!(
+                                break Some(ApiError::ResourceExhausted(format!(
                                     "max_fuse_batch: at most {} frames per batch",
                                     state.limits.max_fuse_batch
-                                )));
+                                )).into());
                             }
                             frames += b.frames.len();
                             let out: Vec<pb::FusedFrame> = b.frames.iter().map(|f| fuser.frame(f)).collect();
@@ -269,9 +278,9 @@ impl FuseService for FuseStreamService {
                             }
                         }
                         Ok(Some(pb::FuseRequest { msg: Some(Msg::Open(_)) })) => {
-                            break Some(invalid("open", "the stream is already open"));
+                            break Some(invalid("open", "the stream is already open").into());
                         }
-                        Ok(Some(pb::FuseRequest { msg: None })) => break Some(invalid("msg", "empty message")),
+                        Ok(Some(pb::FuseRequest { msg: None })) => break Some(invalid("msg", "empty message").into()),
                         Ok(None) => break None,
                         Err(status) => {
                             if let Some(s) = oversize(&status, state.limits.max_message_bytes) {
@@ -296,8 +305,8 @@ impl FuseService for FuseStreamService {
                                     }))
                                     .await;
                             }
-                            Err(status) => {
-                                let _ = tx.send(Err(status)).await;
+                            Err(e) => {
+                                let _ = tx.send(Err(e.into())).await;
                                 return;
                             }
                         }
@@ -328,9 +337,10 @@ async fn store_recording(
     sample_rate_hz: f64,
     frames: Vec<RawFrame>,
     windows: Option<WearWindows>,
-) -> Result<String, Status> {
-    let session = Session::new(sensors.to_vec(), frames)
-        .map_err(|e| Status::internal(format!("recording: {e}")))?;
+) -> Result<String, ApiError> {
+    // The frames were checked one by one as they arrived: a refusal here is
+    // a fault of this server.
+    let session = Session::new(sensors.to_vec(), frames).map_err(|e| internal("recording", e))?;
     let (rec, _) = state
         .store
         .insert_session_with(
@@ -347,8 +357,7 @@ async fn store_recording(
                 answer_open_request: None,
             },
         )
-        .await
-        .map_err(store_status)?;
+        .await?;
     info!(session_id = %rec.id, frames = session.len(), "recording stored");
     Ok(session_name(recipient_id, &rec.id))
 }

@@ -1,3 +1,5 @@
+//! JobService: read, list, cancel and watch calibration jobs.
+
 use std::pin::Pin;
 use std::time::Duration;
 
@@ -13,7 +15,7 @@ use trunkcal_proto::v1::job_service_server::JobService;
 use super::ApiState;
 use super::access::{Action, actor_label, caller};
 use super::convert::{job_pb, page_size, page_token, parse_job, parse_recipient};
-use super::error::store_status;
+use super::error::ApiError;
 
 #[derive(Debug, Clone)]
 pub struct JobsService {
@@ -36,13 +38,11 @@ impl JobsService {
         p: &crate::auth::Principal,
         id: &str,
         action: Action,
-    ) -> Result<crate::store::JobRecord, Status> {
-        let j = self.state.store.get_job(id).await.map_err(store_status)?;
+    ) -> Result<crate::store::JobRecord, ApiError> {
+        let j = self.state.store.get_job(id).await?;
         match self.state.recipient_for(p, &j.recipient_id, action).await {
             Ok(_) => Ok(j),
-            Err(e) if e.code() == tonic::Code::NotFound => {
-                Err(Status::not_found(format!("job {id} not found")))
-            }
+            Err(ApiError::NotFound(_)) => Err(ApiError::NotFound(format!("job {id} not found"))),
             Err(e) => Err(e),
         }
     }
@@ -67,7 +67,9 @@ impl JobService for JobsService {
         let req = req.into_inner();
         let recipient = if req.parent.is_empty() {
             super::access::require_admin(&p).map_err(|_| {
-                Status::permission_denied("parent: only an admin may list every recipient's jobs")
+                ApiError::PermissionDenied(
+                    "parent: only an admin may list every recipient's jobs".into(),
+                )
             })?;
             None
         } else {
@@ -83,8 +85,7 @@ impl JobService for JobsService {
                 page_size("page_size", req.page_size)?,
                 page_token(&req.page_token),
             )
-            .await
-            .map_err(store_status)?;
+            .await?;
         Ok(Response::new(pb::ListJobsResponse {
             jobs: page.items.iter().map(job_pb).collect(),
             next_page_token: page.next_page_token.unwrap_or_default(),
@@ -103,8 +104,7 @@ impl JobService for JobsService {
             .state
             .store
             .cancel_job(&id, &actor_label(&p, ""))
-            .await
-            .map_err(store_status)?;
+            .await?;
         self.state.events.changed(&id);
         Ok(Response::new(job_pb(&j)))
     }
@@ -142,14 +142,14 @@ impl JobService for JobsService {
                     _ = tick.tick() => {}
                     _ = tx.closed() => return,
                     _ = shutdown.cancelled() => {
-                        let _ = tx.send(Err(Status::unavailable("server shutting down"))).await;
+                        let _ = tx.send(Err(ApiError::shutting_down().into())).await;
                         return;
                     }
                 }
                 let job = match store.get_job(&id).await {
                     Ok(j) => job_pb(&j),
                     Err(e) => {
-                        let _ = tx.send(Err(store_status(e))).await;
+                        let _ = tx.send(Err(e.into())).await;
                         return;
                     }
                 };

@@ -1,13 +1,13 @@
 //! tonic service implementations: thin. Each checks and converts its request,
-//! calls the store, the engine or the job queue, and converts back; errors
-//! become statuses only in [`error`].
+//! calls the store, the monitor, the engine or the job queue, and converts
+//! back; errors become statuses only in [`error`].
 
 pub(crate) mod access;
 pub(crate) mod admin;
+pub(crate) mod auth_layer;
 pub(crate) mod calibrations;
 pub(crate) mod convert;
-#[cfg(test)]
-mod decode_fuzz;
+pub(crate) mod decode;
 pub(crate) mod drift;
 pub(crate) mod error;
 pub(crate) mod fuse;
@@ -24,11 +24,13 @@ use tokio_util::sync::CancellationToken;
 
 use crate::jobs::JobEvents;
 use crate::store::Store;
+use error::{ApiError, internal};
 use quota::{Gauge, GaugeFull, RateLimiter, Slot};
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::fusion::{Fuser, MAX_SENSORS};
 
 pub use admin::AdminsService;
+pub(crate) use auth_layer::AuthLayer;
 pub use calibrations::CalibrationsService;
 pub use drift::DriftsService;
 pub use error::name_message_size_limit;
@@ -123,9 +125,9 @@ impl ApiState {
     }
 
     /// Takes a Fuse stream slot for `actor`, or says which limit is reached.
-    pub(crate) fn open_stream(&self, actor: &str) -> Result<Slot, tonic::Status> {
+    pub(crate) fn open_stream(&self, actor: &str) -> Result<Slot, ApiError> {
         self.streams.take(actor).map_err(|full| {
-            tonic::Status::resource_exhausted(match full {
+            ApiError::ResourceExhausted(match full {
                 GaugeFull::Total => format!(
                     "max_fuse_streams: {} Fuse streams are open, the server's limit",
                     self.limits.max_fuse_streams
@@ -139,9 +141,9 @@ impl ApiState {
     }
 
     /// Takes an upload slot for `actor`, or says the limit is reached.
-    pub(crate) fn open_upload(&self, actor: &str) -> Result<Slot, tonic::Status> {
+    pub(crate) fn open_upload(&self, actor: &str) -> Result<Slot, ApiError> {
         self.uploads.take(actor).map_err(|_| {
-            tonic::Status::resource_exhausted(format!(
+            ApiError::ResourceExhausted(format!(
                 "max_uploads_per_token: this token already has {} uploads in progress",
                 self.limits.max_uploads_per_token
             ))
@@ -149,7 +151,7 @@ impl ApiState {
     }
 
     /// Counts `frames` more uploaded frames against `actor`'s rate.
-    pub(crate) fn upload_frames(&self, actor: &str, frames: usize) -> Result<(), tonic::Status> {
+    pub(crate) fn upload_frames(&self, actor: &str, frames: usize) -> Result<(), ApiError> {
         let per_minute = self.upload_rate.per_minute();
         self.upload_rate
             .take(actor, frames as u64, Instant::now())
@@ -158,7 +160,7 @@ impl ApiState {
                     Some(d) => format!("the next chunk fits in {:.1} s", d.as_secs_f64()),
                     None => "a chunk this large never fits".to_string(),
                 };
-                tonic::Status::resource_exhausted(format!(
+                ApiError::ResourceExhausted(format!(
                     "max_upload_frames_per_minute: this token may upload {per_minute} frames a \
                      minute; this upload went past it and nothing of it was stored ({retry})"
                 ))
@@ -172,7 +174,7 @@ impl ApiState {
         recipient: &str,
         version: i64,
         document_json: &str,
-    ) -> Result<Arc<CompiledCalibration>, tonic::Status> {
+    ) -> Result<Arc<CompiledCalibration>, ApiError> {
         let key = (recipient.to_string(), version);
         if let Some(c) = self
             .fusers
@@ -182,11 +184,11 @@ impl ApiState {
         {
             return Ok(c.clone());
         }
-        let document: Calibration = serde_json::from_str(document_json)
-            .map_err(|e| error::internal("calibration document", e))?;
+        let document: Calibration =
+            serde_json::from_str(document_json).map_err(|e| internal("calibration document", e))?;
         let fuser = document
             .fuser()
-            .map_err(|e| error::internal("calibration document", e))?;
+            .map_err(|e| internal("calibration document", e))?;
         let compiled = Arc::new(CompiledCalibration {
             version,
             document,

@@ -1,3 +1,5 @@
+//! RecipientService: the people who wear the sensors.
+
 use tonic::{Request, Response, Status};
 use tracing::instrument;
 use trunkcal_proto::v1 as pb;
@@ -6,7 +8,7 @@ use trunkcal_proto::v1::recipient_service_server::RecipientService;
 use super::ApiState;
 use super::access::{Action, caller};
 use super::convert::{page_size, page_token, parse_clinic, parse_recipient, recipient_pb};
-use super::error::{invalid, store_status};
+use super::error::{ApiError, invalid};
 use crate::store::{NewRecipient, TokenScope};
 use trunkcal_engine::session::is_valid_sensor_name;
 
@@ -43,52 +45,56 @@ impl RecipientService for RecipientsService {
             (TokenScope::Clinic(own), None) => Some(own.clone()),
             (TokenScope::Clinic(own), Some(c)) if &c == own => Some(c),
             (TokenScope::Clinic(_), Some(_)) => {
-                return Err(Status::permission_denied(
-                    "recipient.clinic: a clinician creates recipients in their own clinic only",
-                ));
+                return Err(ApiError::PermissionDenied(
+                    "recipient.clinic: a clinician creates recipients in their own clinic only"
+                        .into(),
+                )
+                .into());
             }
             (TokenScope::Recipient(_), _) => {
-                return Err(Status::permission_denied(
-                    "a device token cannot create recipients",
-                ));
+                return Err(ApiError::PermissionDenied(
+                    "a device token cannot create recipients".into(),
+                )
+                .into());
             }
         };
         if let Some(c) = &clinic_id {
-            self.state.store.get_clinic(c).await.map_err(store_status)?;
+            self.state.store.get_clinic(c).await?;
         }
         let code = r.external_code.trim();
         if code.is_empty() || code.len() > 200 {
             return Err(invalid(
                 "recipient.external_code",
                 "required, at most 200 characters",
-            ));
+            )
+            .into());
         }
         if r.sensors.is_empty() {
-            return Err(invalid(
-                "recipient.sensors",
-                "at least one sensor is required",
-            ));
+            return Err(invalid("recipient.sensors", "at least one sensor is required").into());
         }
         let max = self.state.limits.max_sensors_per_recipient;
         if r.sensors.len() > max {
-            return Err(Status::resource_exhausted(format!(
+            return Err(ApiError::ResourceExhausted(format!(
                 "max_sensors_per_recipient: recipient.sensors has {} sensors, this server \
                  allows at most {max}",
                 r.sensors.len()
-            )));
+            ))
+            .into());
         }
         for (i, s) in r.sensors.iter().enumerate() {
             if !is_valid_sensor_name(&s.name) {
                 return Err(invalid(
                     &format!("recipient.sensors[{i}].name"),
                     format!("{:?} must match [A-Za-z0-9-]+", s.name),
-                ));
+                )
+                .into());
             }
             if r.sensors[..i].iter().any(|o| o.name == s.name) {
                 return Err(invalid(
                     &format!("recipient.sensors[{i}].name"),
                     format!("{:?} appears twice", s.name),
-                ));
+                )
+                .into());
             }
         }
         let created = self
@@ -101,8 +107,7 @@ impl RecipientService for RecipientsService {
                 sensors: r.sensors.into_iter().map(|s| (s.name, s.site)).collect(),
                 notes: r.notes,
             })
-            .await
-            .map_err(store_status)?;
+            .await?;
         Ok(Response::new(recipient_pb(&created)))
     }
 
@@ -127,9 +132,10 @@ impl RecipientService for RecipientsService {
             TokenScope::Admin => None,
             TokenScope::Clinic(c) => Some(c.clone()),
             TokenScope::Recipient(_) => {
-                return Err(Status::permission_denied(
-                    "a device token cannot list recipients",
-                ));
+                return Err(ApiError::PermissionDenied(
+                    "a device token cannot list recipients".into(),
+                )
+                .into());
             }
         };
         let req = req.into_inner();
@@ -141,8 +147,7 @@ impl RecipientService for RecipientsService {
                 page_size("page_size", req.page_size)?,
                 page_token(&req.page_token),
             )
-            .await
-            .map_err(store_status)?;
+            .await?;
         Ok(Response::new(pb::ListRecipientsResponse {
             recipients: page.items.iter().map(recipient_pb).collect(),
             next_page_token: page.next_page_token.unwrap_or_default(),
@@ -173,7 +178,8 @@ impl RecipientService for RecipientsService {
                     return Err(invalid(
                         "update_mask",
                         format!("{other:?} cannot be updated (only notes, display_name)"),
-                    ));
+                    )
+                    .into());
                 }
             }
         }
@@ -181,8 +187,7 @@ impl RecipientService for RecipientsService {
             .state
             .store
             .update_recipient(&id, notes, display_name)
-            .await
-            .map_err(store_status)?;
+            .await?;
         Ok(Response::new(recipient_pb(&updated)))
     }
 
@@ -194,11 +199,7 @@ impl RecipientService for RecipientsService {
         let p = caller(&req)?;
         let id = parse_recipient("name", &req.into_inner().name)?;
         self.state.recipient_for(&p, &id, Action::Delete).await?;
-        self.state
-            .store
-            .delete_recipient(&id, &p.actor)
-            .await
-            .map_err(store_status)?;
+        self.state.store.delete_recipient(&id, &p.actor).await?;
         tracing::info!(recipient_id = %id, actor = %p.actor, "recipient deleted");
         Ok(Response::new(()))
     }

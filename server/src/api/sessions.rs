@@ -1,3 +1,6 @@
+//! SessionService: recorded sessions in (upload, checked whole before one
+//! commit) and out (metadata, frames).
+
 use std::pin::Pin;
 
 use futures::Stream;
@@ -11,10 +14,11 @@ use trunkcal_proto::wire;
 use super::ApiState;
 use super::access::{Action, caller};
 use super::convert::{
-    UploadFrames, UploadHeader, optional_unix_ms, page_size, page_token, parse_recipient,
-    parse_session, session_kind, session_pb, upload_header,
+    optional_unix_ms, page_size, page_token, parse_recipient, parse_session, session_kind,
+    session_pb,
 };
-use super::error::{internal, invalid, store_status};
+use super::decode::{UploadFrames, UploadHeader, upload_header};
+use super::error::{ApiError, internal, invalid};
 use crate::jobs::JobSpec;
 use crate::monitor;
 use crate::store::{NewSession, SessionFollowUp, SessionKind, WearSource};
@@ -66,7 +70,8 @@ impl SessionService for SessionsService {
                     "{:?} must be the recipient's sensors in order: {:?}",
                     header.sensors, expected
                 ),
-            ));
+            )
+            .into());
         }
         let _slot = self.state.open_upload(&p.actor)?;
         let mut upload = UploadFrames::new(header.sensors, self.state.limits.max_session_frames);
@@ -126,8 +131,7 @@ impl SessionService for SessionsService {
                     answer_open_request,
                 },
             )
-            .await
-            .map_err(store_status)?;
+            .await?;
         if let Some(a) = answered {
             info!(request = %a.request_id, job_id = %a.job.id, "goniometer session answers a recalibration request");
             self.state.events.queued(&a.job.id);
@@ -145,14 +149,9 @@ impl SessionService for SessionsService {
         let p = caller(&req)?;
         let (r, s) = parse_session("name", &req.into_inner().name)?;
         self.state.recipient_for(&p, &r, Action::Read).await?;
-        let rec = self
-            .state
-            .store
-            .get_session(&s)
-            .await
-            .map_err(store_status)?;
+        let rec = self.state.store.get_session(&s).await?;
         if rec.recipient_id != r {
-            return Err(Status::not_found(format!("session {s} not found")));
+            return Err(ApiError::NotFound(format!("session {s} not found")).into());
         }
         Ok(Response::new(session_pb(&rec)))
     }
@@ -184,8 +183,7 @@ impl SessionService for SessionsService {
                 page_size("page_size", req.page_size)?,
                 page_token(&req.page_token),
             )
-            .await
-            .map_err(store_status)?;
+            .await?;
         Ok(Response::new(pb::ListSessionsResponse {
             sessions: page.items.iter().map(session_pb).collect(),
             next_page_token: page.next_page_token.unwrap_or_default(),
@@ -204,28 +202,18 @@ impl SessionService for SessionsService {
         let (r, s) = parse_session("name", &req.name)?;
         self.state.recipient_for(&p, &r, Action::Read).await?;
         if req.chunk_frames < 0 {
-            return Err(invalid("chunk_frames", "must not be negative"));
+            return Err(invalid("chunk_frames", "must not be negative").into());
         }
         let chunk = if req.chunk_frames == 0 {
             1000
         } else {
             req.chunk_frames as usize
         };
-        let rec = self
-            .state
-            .store
-            .get_session(&s)
-            .await
-            .map_err(store_status)?;
+        let rec = self.state.store.get_session(&s).await?;
         if rec.recipient_id != r {
-            return Err(Status::not_found(format!("session {s} not found")));
+            return Err(ApiError::NotFound(format!("session {s} not found")).into());
         }
-        let session = self
-            .state
-            .store
-            .load_session(&s)
-            .await
-            .map_err(store_status)?;
+        let session = self.state.store.load_session(&s).await?;
         let len = session.len();
         let stream = tokio_stream::iter((0..len).step_by(chunk)).map(move |start| {
             Ok(pb::ReadSessionFramesResponse {

@@ -309,8 +309,8 @@ impl Store {
         Ok(gone)
     }
 
-    /// Opens a recalibration request. `Conflict` on `recipient` when one is
-    /// already open.
+    /// Opens a recalibration request. `AlreadyExists` on `recipient` when
+    /// one is already open (at most one open request per recipient).
     pub async fn insert_recalibration_request(
         &self,
         recipient_id: &str,
@@ -327,7 +327,7 @@ impl Store {
         .fetch_optional(&mut *tx)
         .await?;
         if let Some(open) = open {
-            return Err(StoreError::Conflict {
+            return Err(StoreError::AlreadyExists {
                 field: "recipient",
                 message: format!(
                     "recalibration request {open} is still open for this recipient; resolve it first"
@@ -419,7 +419,8 @@ impl Store {
 
     /// Closes a request, recording who and what; with `activate`, also makes
     /// the version its job produced the served one, in the same transaction.
-    /// `Conflict` when already resolved or when there is no version to activate.
+    /// `FailedPrecondition` when already resolved or when there is no
+    /// version to activate.
     pub async fn resolve_recalibration_request(
         &self,
         id: &str,
@@ -430,14 +431,14 @@ impl Store {
         let mut tx = self.begin_write().await?;
         let q = fetch_request(&mut tx, id).await?;
         if q.resolved_at.is_some() {
-            return Err(StoreError::Conflict {
+            return Err(StoreError::FailedPrecondition {
                 field: "name",
                 message: "the request is already resolved".into(),
             });
         }
         if activate {
             let Some(version) = q.job_version else {
-                return Err(StoreError::Conflict {
+                return Err(StoreError::FailedPrecondition {
                     field: "activate",
                     message: "the request has not produced a calibration version to activate"
                         .into(),

@@ -217,7 +217,7 @@ impl Store {
     /// Finishes a job with its calibration, in one transaction: the lease is
     /// checked, the recipient's next version inserted and the job marked
     /// succeeded, or nothing is written (`LeaseLost`). The calibration must
-    /// name this job and its recipient (`Conflict` otherwise). A cancel
+    /// name this job and its recipient (`Invariant` otherwise). A cancel
     /// requested meanwhile is overtaken: the work is done, the result is kept.
     pub async fn complete_job(
         &self,
@@ -239,22 +239,16 @@ impl Store {
             });
         };
         if calibration.job_id != job_id {
-            return Err(StoreError::Conflict {
-                field: "job_id",
-                message: format!(
-                    "calibration names job {:?}, not {job_id:?}",
-                    calibration.job_id
-                ),
-            });
+            return Err(StoreError::Invariant(format!(
+                "the calibration names job {:?}, not {job_id:?}",
+                calibration.job_id
+            )));
         }
         if calibration.recipient_id != recipient_id {
-            return Err(StoreError::Conflict {
-                field: "recipient_id",
-                message: format!(
-                    "job {job_id:?} belongs to recipient {recipient_id:?}, not {:?}",
-                    calibration.recipient_id
-                ),
-            });
+            return Err(StoreError::Invariant(format!(
+                "job {job_id:?} belongs to recipient {recipient_id:?}, not {:?}",
+                calibration.recipient_id
+            )));
         }
         let record = insert_calibration(&mut tx, &calibration).await?;
         sqlx::query(

@@ -54,11 +54,30 @@ const MAX_CONNECTIONS: u32 = 4;
 pub enum StoreError {
     #[error("{what} {id:?} not found")]
     NotFound { what: &'static str, id: String },
+    /// A unique constraint refused the write: `field` is what the caller
+    /// gave twice.
     #[error("{field}: {message}")]
-    Conflict {
+    AlreadyExists {
         field: &'static str,
         message: String,
     },
+    /// The write is not possible in the current state (a request already
+    /// resolved, nothing to activate yet).
+    #[error("{field}: {message}")]
+    FailedPrecondition {
+        field: &'static str,
+        message: String,
+    },
+    /// An argument the store cannot use, whatever the state.
+    #[error("{field}: {message}")]
+    InvalidArgument {
+        field: &'static str,
+        message: String,
+    },
+    /// The caller broke a rule of the store's own interface (a bug, not a
+    /// request to refuse).
+    #[error("invariant broken: {0}")]
+    Invariant(String),
     #[error("page_token {token:?} is not a token this listing returned")]
     InvalidPageToken { token: String },
     #[error("stored data is corrupt: {what}")]
@@ -81,6 +100,29 @@ impl StoreError {
 
     fn corrupt(what: impl Into<String>) -> Self {
         StoreError::Corrupt { what: what.into() }
+    }
+
+    /// A failure that may pass if the same call is made again later: the
+    /// database was busy or locked past the busy timeout, no connection came
+    /// free in time, or the file could not be reached.
+    pub fn is_transient(&self) -> bool {
+        const SQLITE_BUSY: i64 = 5;
+        const SQLITE_LOCKED: i64 = 6;
+        let StoreError::Database(e) = self else {
+            return false;
+        };
+        match e {
+            sqlx::Error::PoolTimedOut
+            | sqlx::Error::PoolClosed
+            | sqlx::Error::WorkerCrashed
+            | sqlx::Error::Io(_) => true,
+            sqlx::Error::Database(db) => db
+                .code()
+                .and_then(|c| c.parse::<i64>().ok())
+                // The extended code's low byte is the primary code.
+                .is_some_and(|c| matches!(c & 0xff, SQLITE_BUSY | SQLITE_LOCKED)),
+            _ => false,
+        }
     }
 }
 
@@ -117,7 +159,7 @@ fn map_constraint(err: sqlx::Error) -> StoreError {
             let msg = db.message();
             for &(columns, field, message) in UNIQUE_FIELDS {
                 if msg.ends_with(columns) {
-                    return StoreError::Conflict {
+                    return StoreError::AlreadyExists {
                         field,
                         message: message.to_string(),
                     };
@@ -282,7 +324,7 @@ impl Store {
     /// read transaction, so it is safe while the server writes). `out` must
     /// not exist yet.
     pub async fn backup_to(&self, out: &Path) -> Result<(), StoreError> {
-        let out = out.to_str().ok_or_else(|| StoreError::Conflict {
+        let out = out.to_str().ok_or_else(|| StoreError::InvalidArgument {
             field: "out",
             message: "the backup path must be valid UTF-8".into(),
         })?;

@@ -123,8 +123,8 @@ pub(super) async fn require_recipient(
 
 impl Store {
     /// Creates a recipient. A taken `external_code` is
-    /// `Conflict { field: "external_code" }`; repeated sensor names are
-    /// `Conflict { field: "sensors" }`.
+    /// `AlreadyExists { field: "external_code" }`; repeated sensor names are
+    /// `AlreadyExists { field: "sensors" }`.
     pub async fn insert_recipient(&self, new: NewRecipient) -> Result<Recipient, StoreError> {
         let id = new_id();
         let now = UnixMs::now();

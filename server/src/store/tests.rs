@@ -334,7 +334,7 @@ async fn duplicate_external_code_is_a_conflict_and_writes_nothing() {
     assert!(
         matches!(
             err,
-            StoreError::Conflict {
+            StoreError::AlreadyExists {
                 field: "external_code",
                 ..
             }
@@ -357,7 +357,7 @@ async fn duplicate_sensor_names_are_a_conflict() {
     assert!(
         matches!(
             err,
-            StoreError::Conflict {
+            StoreError::AlreadyExists {
                 field: "sensors",
                 ..
             }
@@ -999,13 +999,7 @@ async fn completing_with_a_wrong_owner_is_lease_lost_and_writes_nothing() {
         .await
         .unwrap_err();
     assert!(
-        matches!(
-            err,
-            StoreError::Conflict {
-                field: "job_id",
-                ..
-            }
-        ),
+        matches!(&err, StoreError::Invariant(m) if m.contains("job")),
         "{err:?}"
     );
     assert_eq!(count(&store, "SELECT COUNT(*) FROM calibrations").await, 0);
@@ -1050,7 +1044,7 @@ async fn completing_twice_makes_exactly_one_version() {
     .unwrap_err();
     assert!(matches!(
         map_constraint(raw),
-        StoreError::Conflict {
+        StoreError::AlreadyExists {
             field: "job_id",
             ..
         }
@@ -1433,7 +1427,7 @@ async fn a_recalibration_request_is_answered_by_a_goniometer_upload_and_resolved
     assert!(
         matches!(
             twice,
-            StoreError::Conflict {
+            StoreError::AlreadyExists {
                 field: "recipient",
                 ..
             }
@@ -1448,7 +1442,7 @@ async fn a_recalibration_request_is_answered_by_a_goniometer_upload_and_resolved
     assert!(
         matches!(
             early,
-            StoreError::Conflict {
+            StoreError::FailedPrecondition {
                 field: "activate",
                 ..
             }
@@ -1518,7 +1512,10 @@ async fn a_recalibration_request_is_answered_by_a_goniometer_upload_and_resolved
         .resolve_recalibration_request(&q.id, "clin", "", false)
         .await
         .unwrap_err();
-    assert!(matches!(again, StoreError::Conflict { .. }), "{again}");
+    assert!(
+        matches!(again, StoreError::FailedPrecondition { .. }),
+        "{again}"
+    );
     assert!(
         store
             .open_recalibration_request(&r.id)

@@ -23,16 +23,16 @@
 //!
 //! The default case counts keep this under a few seconds in CI;
 //! `PROPTEST_CASES=20000 cargo test --release -p trunkcal-server --lib
-//! decode_fuzz` runs a longer campaign.
+//! decode::fuzz` runs a longer campaign.
 
 use proptest::prelude::*;
 use proptest::test_runner::Config;
 use prost::Message;
-use tonic::Code;
 use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::upload_session_request::Part;
 
-use super::convert::{UploadFrames, fuse_readings, upload_header};
+use super::{UploadFrames, fuse_readings, upload_header};
+use crate::api::error::ApiError;
 use trunkcal_engine::calibration::{CalibrationOptions, calibrate};
 use trunkcal_engine::fusion::{Fuser, FusionKind, MAX_SENSORS, StreamState};
 use trunkcal_engine::session::{Posture, Session};
@@ -332,15 +332,17 @@ fn header_for(sensors: &[String]) -> pb::SessionHeader {
 
 /// What a refusal must look like: a code the API uses for bad input or a
 /// limit, and one printable line naming what is wrong.
-fn check_refusal(s: &tonic::Status) {
+fn check_refusal(s: &ApiError) {
     assert!(
         matches!(
-            s.code(),
-            Code::InvalidArgument | Code::ResourceExhausted | Code::Aborted
+            s,
+            ApiError::InvalidArgument { .. }
+                | ApiError::ResourceExhausted(_)
+                | ApiError::Aborted(_)
         ),
         "{s:?}"
     );
-    let m = s.message();
+    let m = s.to_string();
     let (field, why) = m.split_once(": ").unwrap_or_else(|| panic!("{m:?}"));
     assert!(!field.is_empty() && !why.is_empty(), "{m:?}");
     assert!(!m.contains('\n'), "{m:?}");
@@ -648,11 +650,11 @@ fn the_upload_header_is_checked_field_by_field() {
         ),
     ] {
         let e = upload_header(first(h)).unwrap_err();
-        assert_eq!(e.code(), Code::InvalidArgument);
-        assert!(e.message().starts_with(field), "{field}: {e:?}");
+        assert!(matches!(e, ApiError::InvalidArgument { .. }), "{e:?}");
+        assert!(e.to_string().starts_with(field), "{field}: {e:?}");
     }
     for m in [None, Some(pb::UploadSessionRequest { part: None })] {
         let e = upload_header(m).unwrap_err();
-        assert!(e.message().starts_with("header:"), "{e:?}");
+        assert!(e.to_string().starts_with("header:"), "{e:?}");
     }
 }

@@ -1,8 +1,18 @@
 //! The drift monitor: turns everyday wear into still-window summaries as it
 //! arrives (uploaded `wear` sessions, Fuse streams), and reads those
-//! summaries back for the drift verdict, recalibration advice and the review
-//! of a new version. The mathematics is in [`trunkcal_engine::drift`]; this
-//! module only moves summaries between the engine and the store.
+//! summaries back for the drift verdict, the recalibration advice
+//! ([`advice`]) and the review of a new version ([`review`]). The
+//! mathematics is in [`trunkcal_engine::drift`]; this module moves
+//! summaries between the engine and the store and decides what to advise.
+
+mod advice;
+mod review;
+
+pub(crate) use advice::{RecalibrationAction, advise};
+pub use review::{
+    MOVED_SENSOR_DEG, REVIEW_MARGIN_DEG, REVIEW_RECORDINGS, Review, ReviewVerdict, headline_rmse,
+    moved_sensors, review,
+};
 
 use std::collections::BTreeMap;
 
@@ -14,9 +24,8 @@ use crate::store::{
 };
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::drift::{
-    ConsistencyScore, DriftConfig, DriftError, DriftVerdict, SessionDisagreement, StillConfig,
-    StillDetector, StillWindow, assess_drift, consistency_score, leave_one_out_disagreement,
-    still_windows,
+    DriftConfig, DriftError, DriftStatus, DriftVerdict, SessionDisagreement, StillConfig,
+    StillDetector, StillWindow, assess_drift, leave_one_out_disagreement, still_windows,
 };
 use trunkcal_engine::session::Session;
 
@@ -225,6 +234,18 @@ pub struct Report {
     pub points: BTreeMap<String, Vec<(UnixMs, f64, usize)>>,
 }
 
+impl Report {
+    /// The sensors the verdict flags as moved, in sensor order.
+    pub fn drifted(&self) -> Vec<String> {
+        self.verdict
+            .sensors
+            .iter()
+            .filter(|s| s.status == DriftStatus::Drifted)
+            .map(|s| s.name.clone())
+            .collect()
+    }
+}
+
 pub fn document(record: &CalibrationRecord) -> Result<Calibration, MonitorError> {
     serde_json::from_str(&record.document_json)
         .map_err(|e| corrupt(format!("calibration version {}: {e}", record.version)))
@@ -259,179 +280,5 @@ pub async fn drift_report(
         recordings: ev.recordings.len(),
         still_windows: ev.windows,
         points,
-    })
-}
-
-/// Differences smaller than this (degrees) are noise for a review.
-pub const REVIEW_MARGIN_DEG: f64 = 0.5;
-/// A rotation that changed more than this between two versions moved.
-pub const MOVED_SENSOR_DEG: f64 = 3.0;
-/// A review's still-window evidence: the newest recordings.
-pub const REVIEW_RECORDINGS: u32 = 14;
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum ReviewVerdict {
-    Better,
-    Similar,
-    Worse,
-}
-
-/// A candidate version against the active one on the same evidence.
-#[derive(Debug)]
-pub struct Review {
-    pub verdict: ReviewVerdict,
-    pub summary: String,
-    /// Median leave-one-out disagreement, [candidate, active], degrees.
-    pub consistency: [f64; 2],
-    pub still_windows: usize,
-    /// Both on the candidate's held-out reference data, when it has some.
-    pub metrics: [Option<trunkcal_engine::calibration::Evaluation>; 2],
-    pub moved_sensors: Vec<String>,
-}
-
-fn headline(e: &trunkcal_engine::calibration::Evaluation) -> Option<f64> {
-    e.fusion
-        .get(&e.default_fusion)
-        .map(|m| (m.pitch.rmse_deg + m.roll.rmse_deg) / 2.0)
-}
-
-/// The sensors whose rotation changed by more than [`MOVED_SENSOR_DEG`]
-/// between the two compared versions, in sensor order.
-pub fn moved_sensors(comparison: &trunkcal_engine::drift::CalibrationComparison) -> Vec<String> {
-    comparison
-        .sensors
-        .iter()
-        .filter(|s| s.rotation_change_deg > MOVED_SENSOR_DEG)
-        .map(|s| s.name.clone())
-        .collect()
-}
-
-/// Newest is not best: scores `cand` and `active` on the recipient's recent
-/// still windows (inter-sensor consistency) and on the candidate's test
-/// session (never on its training session, which carries the operator's
-/// error it was fitted to), and says which is better.
-pub async fn review(
-    store: &Store,
-    recipient_id: &str,
-    cand_record: &CalibrationRecord,
-    cand: &Calibration,
-    active_record: &CalibrationRecord,
-    active: &Calibration,
-) -> Result<Review, MonitorError> {
-    let summaries = store
-        .list_wear_summaries(recipient_id, None, None, REVIEW_RECORDINGS)
-        .await?;
-    let mut windows = Vec::new();
-    for rec in &summaries {
-        if let Some(w) = decode_windows(cand, rec)? {
-            windows.extend(w);
-        }
-    }
-    let sc: ConsistencyScore = consistency_score(cand, &windows)?;
-    let sa = consistency_score(active, &windows)?;
-    let consistency = [
-        sc.median_deg.unwrap_or(f64::NAN),
-        sa.median_deg.unwrap_or(f64::NAN),
-    ];
-
-    let spec: crate::jobs::JobSpec = serde_json::from_str(&cand_record.spec_json)
-        .map_err(|e| corrupt(format!("calibration spec: {e}")))?;
-    let mut metrics = [None, None];
-    if let Some(test) = &spec.test_session {
-        let trials = spec
-            .test_trials
-            .as_deref()
-            .map(trunkcal_engine::session::TrialSet::parse)
-            .transpose()
-            .map_err(corrupt)?;
-        match store.load_session(test).await {
-            Ok(session) => {
-                for (slot, c) in metrics.iter_mut().zip([cand, active]) {
-                    *slot =
-                        trunkcal_engine::calibration::evaluate(c, &session, trials.as_ref()).ok();
-                }
-            }
-            Err(StoreError::NotFound { .. }) => {}
-            Err(e) => return Err(e.into()),
-        }
-    }
-
-    let comparison = trunkcal_engine::drift::compare_calibrations(active, cand);
-    let moved_sensors = moved_sensors(&comparison);
-
-    // Each kind of evidence votes better (-1), worse (+1) or nothing.
-    let vote = |delta: f64| {
-        if delta < -REVIEW_MARGIN_DEG {
-            -1
-        } else if delta > REVIEW_MARGIN_DEG {
-            1
-        } else {
-            0
-        }
-    };
-    let mut votes = Vec::new();
-    let mut said = Vec::new();
-    let (cv, av) = (cand_record.version, active_record.version);
-    if !windows.is_empty() && consistency.iter().all(|c| c.is_finite()) {
-        votes.push(vote(consistency[0] - consistency[1]));
-        said.push(format!(
-            "in {} recent still windows its sensors disagree by {:.1}° (median) against {:.1}° \
-             for the active version {av}",
-            windows.len(),
-            consistency[0],
-            consistency[1]
-        ));
-    } else {
-        said.push("there are no recent still windows to compare on".to_string());
-    }
-    match (
-        metrics[0].as_ref().and_then(headline),
-        metrics[1].as_ref().and_then(headline),
-    ) {
-        (Some(c), Some(a)) => {
-            votes.push(vote(c - a));
-            said.push(format!(
-                "on its held-out reference data its RMSE is {c:.1}° against {a:.1}°"
-            ));
-        }
-        _ => said.push(
-            "it has no held-out reference data (its own training session would flatter it)"
-                .to_string(),
-        ),
-    }
-    let worse = votes.contains(&1);
-    let better = votes.contains(&-1);
-    let verdict = match (better, worse) {
-        (true, false) => ReviewVerdict::Better,
-        (false, true) => ReviewVerdict::Worse,
-        _ => ReviewVerdict::Similar,
-    };
-    let head = match (better, worse) {
-        (true, false) => format!("version {cv} is better than the active version {av}"),
-        (false, true) => {
-            format!("version {cv} would make things worse than the active version {av}: keep {av}")
-        }
-        (true, true) => {
-            format!("the evidence conflicts: treat version {cv} as no better than version {av}")
-        }
-        (false, false) => format!("version {cv} and the active version {av} perform alike"),
-    };
-    let n = comparison.sensors.len() + comparison.only_in_b.len();
-    let advice = if !moved_sensors.is_empty() && moved_sensors.len() < n {
-        format!(
-            ". Only {} changed by more than {MOVED_SENSOR_DEG}°: prefer keeping the rest of \
-             version {av} and re-fitting or re-weighting just those",
-            moved_sensors.join(", ")
-        )
-    } else {
-        String::new()
-    };
-    Ok(Review {
-        verdict,
-        summary: format!("{head}: {}{advice}.", said.join("; ")),
-        consistency,
-        still_windows: windows.len(),
-        metrics,
-        moved_sensors,
     })
 }

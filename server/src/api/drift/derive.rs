@@ -1,0 +1,163 @@
+//! Versions derived from stored ones without a new rotation fit, each a job
+//! so it is durable and exactly-once like a fit: ReweightCalibration (leave
+//! drifted sensors out of the fusion) and RefitMovedSensors (take the moved
+//! sensors' rotations from a candidate, keep the rest).
+
+use tracing::info;
+use trunkcal_proto::v1 as pb;
+
+use super::{DriftsService, document_of, spec_of};
+use crate::api::access::Action;
+use crate::api::convert::{job_pb, session_name};
+use crate::api::error::{ApiError, internal, invalid};
+use crate::auth::Principal;
+use crate::jobs::{JobSpec, Reweight, RotationMerge};
+use crate::monitor;
+use crate::store::StoreError;
+use trunkcal_engine::calibration::{MergeError, check_rotation_merge};
+use trunkcal_engine::drift::compare_calibrations;
+
+impl DriftsService {
+    /// Queues the job that makes the derived version `spec` describes.
+    async fn enqueue(&self, recipient: &str, spec: &JobSpec) -> Result<pb::Job, ApiError> {
+        let spec_json = serde_json::to_string(spec).map_err(|e| internal("job spec", e))?;
+        let job = self.state.store.enqueue_job(recipient, &spec_json).await?;
+        tracing::Span::current().record("job_id", job.id.as_str());
+        self.state.events.queued(&job.id);
+        Ok(job_pb(&job))
+    }
+
+    pub(super) async fn reweight(
+        &self,
+        p: &Principal,
+        req: pb::ReweightCalibrationRequest,
+    ) -> Result<pb::Job, ApiError> {
+        let source = self
+            .calibration(p, "name", &req.name, Action::Write)
+            .await?;
+        let doc = document_of(&source)?;
+        let names = doc.sensor_names();
+        if req.exclude_sensors.is_empty() {
+            return Err(invalid(
+                "exclude_sensors",
+                "name at least one sensor to leave out",
+            ));
+        }
+        for (i, s) in req.exclude_sensors.iter().enumerate() {
+            if !names.contains(s) {
+                return Err(invalid(
+                    &format!("exclude_sensors[{i}]"),
+                    format!("{s:?} is not a sensor of this calibration: {names:?}"),
+                ));
+            }
+        }
+        // Check now, so a hopeless request is INVALID_ARGUMENT, not a failed job.
+        doc.without_sensors(&req.exclude_sensors)
+            .map_err(|e| invalid("exclude_sensors", e))?;
+        // The new version's spec is the source's (its sessions still
+        // describe where the rotations came from), marked as derived; a
+        // source that was itself re-weighted already lacks its sensors.
+        let mut spec = spec_of(&source)?;
+        let from_version = source.version;
+        spec.reweight = Some(Reweight {
+            from_version,
+            exclude: req.exclude_sensors.clone(),
+        });
+        let job = self.enqueue(&source.recipient_id, &spec).await?;
+        info!(from_version, excluded = ?req.exclude_sensors, "re-weighting queued");
+        Ok(job)
+    }
+
+    pub(super) async fn refit_moved(
+        &self,
+        p: &Principal,
+        req: pb::RefitMovedSensorsRequest,
+    ) -> Result<pb::Job, ApiError> {
+        if req.candidate.is_empty() {
+            return Err(invalid("candidate", "required"));
+        }
+        let cand = self
+            .calibration(p, "candidate", &req.candidate, Action::Write)
+            .await?;
+        let r = cand.recipient_id.clone();
+        let base = if req.base.is_empty() {
+            self.state
+                .store
+                .get_active_calibration(&r)
+                .await?
+                .ok_or_else(|| {
+                    ApiError::FailedPrecondition(format!(
+                        "base: recipients/{r} has no active calibration; name the version to keep"
+                    ))
+                })?
+        } else {
+            let b = self
+                .calibration(p, "base", &req.base, Action::Write)
+                .await?;
+            if b.recipient_id != r {
+                return Err(invalid(
+                    "base",
+                    "must be a version of the same recipient as candidate",
+                ));
+            }
+            b
+        };
+        if base.version == cand.version {
+            return Err(invalid("base", "must be another version than candidate"));
+        }
+        let (db, dc) = (document_of(&base)?, document_of(&cand)?);
+        let sensors = if req.sensors.is_empty() {
+            let moved = monitor::moved_sensors(&compare_calibrations(&db, &dc));
+            if moved.is_empty() {
+                return Err(ApiError::FailedPrecondition(format!(
+                    "sensors: no sensor's rotation changed by more than {}° between versions {} \
+                     and {}; name the sensors to take from the candidate",
+                    monitor::MOVED_SENSOR_DEG,
+                    base.version,
+                    cand.version
+                )));
+            }
+            moved
+        } else {
+            req.sensors.clone()
+        };
+        check_rotation_merge(&db, &dc, &sensors).map_err(|e| {
+            let field = match &e {
+                MergeError::SensorSetsDiffer { .. } => "candidate".to_string(),
+                MergeError::UnknownSensor(s) | MergeError::DuplicateSensor(s) => sensors
+                    .iter()
+                    .position(|n| n == s)
+                    .map_or("sensors".into(), |i| format!("sensors[{i}]")),
+                _ => "sensors".to_string(),
+            };
+            invalid(&field, e)
+        })?;
+        // The new version's spec is the candidate's (its training session
+        // refits the fusion, its test session scores it), marked as merged.
+        let mut spec = spec_of(&cand)?;
+        match self.state.store.get_session(&spec.training_session).await {
+            Ok(_) => {}
+            Err(StoreError::NotFound { .. }) => {
+                return Err(ApiError::FailedPrecondition(format!(
+                    "candidate: its training session {} is no longer stored",
+                    session_name(&r, &spec.training_session)
+                )));
+            }
+            Err(e) => return Err(e.into()),
+        }
+        spec.reweight = None;
+        spec.merge = Some(RotationMerge {
+            base_version: base.version,
+            candidate_version: cand.version,
+            sensors: sensors.clone(),
+        });
+        let job = self.enqueue(&r, &spec).await?;
+        info!(
+            base_version = base.version,
+            candidate_version = cand.version,
+            ?sensors,
+            "rotation merge queued"
+        );
+        Ok(job)
+    }
+}

@@ -1,0 +1,94 @@
+//! ListCalibrationHistory: every version of a recipient with how it was
+//! made and when it was served.
+
+use trunkcal_proto::v1 as pb;
+
+use super::{DriftsService, document_of, spec_of};
+use crate::api::access::Action;
+use crate::api::convert::{
+    calibration_name, method_pb, metrics_pb, optional_unix_ms, page_size, page_token,
+    parse_recipient, timestamp,
+};
+use crate::api::error::{ApiError, internal};
+use crate::auth::Principal;
+use trunkcal_engine::calibration::Evaluation;
+use trunkcal_engine::fit::Solver;
+
+fn evaluation_of(json: Option<&str>) -> Result<Option<Evaluation>, ApiError> {
+    json.map(serde_json::from_str)
+        .transpose()
+        .map_err(|e| internal("stored metrics", e))
+}
+
+impl DriftsService {
+    pub(super) async fn history(
+        &self,
+        p: &Principal,
+        req: pb::ListCalibrationHistoryRequest,
+    ) -> Result<pb::ListCalibrationHistoryResponse, ApiError> {
+        let r = parse_recipient("parent", &req.parent)?;
+        self.state.recipient_for(p, &r, Action::Read).await?;
+        let after = optional_unix_ms("created_after", req.created_after.as_ref())?;
+        let before = optional_unix_ms("created_before", req.created_before.as_ref())?;
+        let store = &self.state.store;
+        let page = store
+            .list_calibration_history(
+                &r,
+                after,
+                before,
+                page_size("page_size", req.page_size)?,
+                page_token(&req.page_token),
+            )
+            .await?;
+        // A version's active period ends at the next activation of any version.
+        let timeline = store.list_recipient_activations(&r).await?;
+        let mut entries = Vec::with_capacity(page.items.len());
+        for c in &page.items {
+            let spec = spec_of(c)?;
+            let doc = document_of(c)?;
+            let active_periods = timeline
+                .iter()
+                .enumerate()
+                .filter(|(_, (v, _))| *v == c.version)
+                .map(|(i, (_, a))| pb::ActivePeriod {
+                    start_time: Some(timestamp(a.activated_at)),
+                    end_time: timeline
+                        .get(i + 1)
+                        .map(|(_, next)| timestamp(next.activated_at)),
+                    actor: a.actor.clone(),
+                })
+                .collect();
+            entries.push(pb::CalibrationHistoryEntry {
+                name: calibration_name(&r, c.version),
+                version: c.version,
+                create_time: Some(timestamp(c.created_at)),
+                method: method_pb(doc.method) as i32,
+                solver: match spec.solver {
+                    Solver::Exact => pb::Solver::Exact,
+                    Solver::Paper { .. } => pb::Solver::Paper,
+                } as i32,
+                training_metrics: evaluation_of(Some(&c.training_metrics_json))?
+                    .as_ref()
+                    .map(metrics_pb),
+                test_metrics: evaluation_of(c.test_metrics_json.as_deref())?
+                    .as_ref()
+                    .map(metrics_pb),
+                active_periods,
+                active: c.active,
+                reweighted_from_version: spec.reweight.as_ref().map_or(0, |w| w.from_version),
+                excluded_sensors: spec
+                    .reweight
+                    .as_ref()
+                    .map(|w| w.exclude.clone())
+                    .unwrap_or_default(),
+                merged_base_version: spec.merge.as_ref().map_or(0, |m| m.base_version),
+                merged_candidate_version: spec.merge.as_ref().map_or(0, |m| m.candidate_version),
+                merged_sensors: spec.merge.map(|m| m.sensors).unwrap_or_default(),
+            });
+        }
+        Ok(pb::ListCalibrationHistoryResponse {
+            entries,
+            next_page_token: page.next_page_token.unwrap_or_default(),
+        })
+    }
+}

@@ -1,0 +1,137 @@
+//! Recalibration requests: the phone app asks (RequestRecalibration), the
+//! clinic lists and resolves them; a goniometer upload answers one (in
+//! `sessions`).
+
+use tracing::info;
+use trunkcal_proto::v1 as pb;
+
+use super::DriftsService;
+use crate::api::access::{Action, actor_label};
+use crate::api::convert::{
+    calibration_name, job_name, page_size, page_token, parse_recipient, parse_request,
+    request_name, session_name, timestamp,
+};
+use crate::api::error::{ApiError, invalid};
+use crate::auth::Principal;
+use crate::store::{JobState, RecalibrationRequestRecord, TokenScope};
+
+fn request_pb(q: &RecalibrationRequestRecord) -> pb::RecalibrationRequest {
+    use pb::RecalibrationRequestState as S;
+    let state = if q.resolved_at.is_some() {
+        S::Resolved
+    } else {
+        match q.job_state {
+            None => S::Open,
+            Some(JobState::Queued | JobState::Running) => S::Calibrating,
+            Some(_) => S::Review,
+        }
+    };
+    pb::RecalibrationRequest {
+        name: request_name(&q.recipient_id, &q.id),
+        state: state as i32,
+        reason: q.reason.clone(),
+        requested_by: q.requested_by.clone(),
+        create_time: Some(timestamp(q.created_at)),
+        session: q
+            .session_id
+            .as_deref()
+            .map(|s| session_name(&q.recipient_id, s))
+            .unwrap_or_default(),
+        job: q.job_id.as_deref().map(job_name).unwrap_or_default(),
+        calibration: q
+            .job_version
+            .map(|v| calibration_name(&q.recipient_id, v))
+            .unwrap_or_default(),
+        job_error: q.job_error.clone().unwrap_or_default(),
+        resolved_by: q.resolved_by.clone().unwrap_or_default(),
+        resolve_time: q.resolved_at.map(timestamp),
+        resolution: q.resolution.clone().unwrap_or_default(),
+    }
+}
+
+impl DriftsService {
+    pub(super) async fn request(
+        &self,
+        p: &Principal,
+        req: pb::RequestRecalibrationRequest,
+    ) -> Result<pb::RecalibrationRequest, ApiError> {
+        let r = parse_recipient("recipient", &req.recipient)?;
+        self.state
+            .recipient_for(p, &r, Action::Recalibration)
+            .await?;
+        if req.reason.len() > 2000 {
+            return Err(invalid("reason", "at most 2000 bytes"));
+        }
+        let q = self
+            .state
+            .store
+            .insert_recalibration_request(&r, req.reason.trim(), &actor_label(p, ""))
+            .await?;
+        info!(recipient_id = %r, request = %q.id, "recalibration requested");
+        Ok(request_pb(&q))
+    }
+
+    pub(super) async fn list_requests(
+        &self,
+        p: &Principal,
+        req: pb::ListRecalibrationRequestsRequest,
+    ) -> Result<pb::ListRecalibrationRequestsResponse, ApiError> {
+        let (recipient, clinic) = if req.parent.is_empty() {
+            match &p.scope {
+                TokenScope::Admin => (None, None),
+                TokenScope::Clinic(c) => (None, Some(c.clone())),
+                TokenScope::Recipient(_) => {
+                    return Err(ApiError::PermissionDenied(
+                        "a device token may not list recalibration requests".into(),
+                    ));
+                }
+            }
+        } else {
+            let r = parse_recipient("parent", &req.parent)?;
+            self.state.recipient_for(p, &r, Action::Read).await?;
+            (Some(r), None)
+        };
+        let page = self
+            .state
+            .store
+            .list_recalibration_requests(
+                recipient.as_deref(),
+                clinic.as_deref(),
+                req.open_only,
+                page_size("page_size", req.page_size)?,
+                page_token(&req.page_token),
+            )
+            .await?;
+        Ok(pb::ListRecalibrationRequestsResponse {
+            requests: page.items.iter().map(request_pb).collect(),
+            next_page_token: page.next_page_token.unwrap_or_default(),
+        })
+    }
+
+    pub(super) async fn resolve_request(
+        &self,
+        p: &Principal,
+        req: pb::ResolveRecalibrationRequestRequest,
+    ) -> Result<pb::RecalibrationRequest, ApiError> {
+        let (r, id) = parse_request("name", &req.name)?;
+        self.state.recipient_for(p, &r, Action::Write).await?;
+        let existing = self.state.store.get_recalibration_request(&id).await?;
+        if existing.recipient_id != r {
+            return Err(ApiError::NotFound(format!(
+                "recalibration request {id} not found"
+            )));
+        }
+        let q = self
+            .state
+            .store
+            .resolve_recalibration_request(
+                &id,
+                &actor_label(p, ""),
+                req.resolution.trim(),
+                req.activate,
+            )
+            .await?;
+        info!(recipient_id = %r, request = %id, activate = req.activate, "recalibration request resolved");
+        Ok(request_pb(&q))
+    }
+}
