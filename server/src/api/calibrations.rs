@@ -52,12 +52,12 @@ impl CalibrationsService {
     }
 }
 
-fn trials(field: &str, s: &str) -> Result<Option<String>, ApiError> {
+/// A trial selection, parsed once; empty is none (the method's default).
+fn trials(field: &str, s: &str) -> Result<Option<TrialSet>, ApiError> {
     if s.is_empty() {
         return Ok(None);
     }
-    TrialSet::parse(s).map_err(|e| invalid(field, e))?;
-    Ok(Some(s.to_string()))
+    TrialSet::parse(s).map(Some).map_err(|e| invalid(field, e))
 }
 
 #[tonic::async_trait]
@@ -121,9 +121,7 @@ impl CalibrationService for CalibrationsService {
             .store
             .load_session(&job_spec.training_session)
             .await?;
-        let opts = job_spec
-            .options(String::new())
-            .map_err(|e| invalid("spec.training_trials", e))?;
+        let opts = job_spec.options(String::new());
         tokio::task::spawn_blocking(move || check_training_selection(&training, &opts))
             .await
             .map_err(|e| internal("training selection", e))?
@@ -225,7 +223,7 @@ impl CalibrationService for CalibrationsService {
         self.state.recipient_for(&p, &r, Action::Read).await?;
         let c = self.state.store.get_calibration(&r, v).await?;
         let s = self.own_session("session", &r, &req.session).await?;
-        let trials = trials("trials", &req.trials)?.map(|t| TrialSet::parse(&t).expect("checked"));
+        let trials = trials("trials", &req.trials)?;
         let compiled = self.state.compiled(&r, v, &c.document_json)?;
         let session = self.state.store.load_session(&s).await?;
         let metrics = tokio::task::spawn_blocking(move || {

@@ -17,6 +17,7 @@ use trunkcal_engine::calibration::{Evaluation, Method};
 use trunkcal_engine::fit::Solver;
 use trunkcal_engine::fusion::FusionKind;
 use trunkcal_engine::metrics::Metric;
+use trunkcal_engine::session::TrialSet;
 
 // ---------------------------------------------------------------------------
 // Resource names: the types are `trunkcal_proto::wire`'s; these name the
@@ -321,6 +322,11 @@ pub(crate) fn metrics_pb(e: &Evaluation) -> pb::Metrics {
     }
 }
 
+/// A trial selection as the API writes it (`0-4,7`); none is empty.
+pub(crate) fn trials_text(t: Option<&TrialSet>) -> String {
+    t.map(ToString::to_string).unwrap_or_default()
+}
+
 pub(crate) fn spec_pb(recipient: &str, spec: &JobSpec) -> pb::CalibrationSpec {
     let (starts, solver) = match spec.solver {
         Solver::Exact => (0, pb::Solver::Exact),
@@ -328,13 +334,13 @@ pub(crate) fn spec_pb(recipient: &str, spec: &JobSpec) -> pb::CalibrationSpec {
     };
     pb::CalibrationSpec {
         training_session: session_name(recipient, &spec.training_session),
-        training_trials: spec.training_trials.clone().unwrap_or_default(),
+        training_trials: trials_text(spec.training_trials.as_ref()),
         test_session: spec
             .test_session
             .as_deref()
             .map(|s| session_name(recipient, s))
             .unwrap_or_default(),
-        test_trials: spec.test_trials.clone().unwrap_or_default(),
+        test_trials: trials_text(spec.test_trials.as_ref()),
         method: method_pb(spec.method) as i32,
         solver: solver as i32,
         starts,

@@ -9,7 +9,6 @@ use trunkcal_engine::calibration::{Calibration, Evaluation, evaluate};
 use trunkcal_engine::drift::{
     CalibrationComparison, ConsistencyScore, compare_calibrations, consistency_score,
 };
-use trunkcal_engine::session::TrialSet;
 
 /// Differences smaller than this (degrees) are noise for a review.
 pub const REVIEW_MARGIN_DEG: f64 = 0.5;
@@ -89,16 +88,10 @@ pub async fn review(
         .map_err(|e| corrupt(format!("calibration spec: {e}")))?;
     let mut metrics = [None, None];
     if let Some(test) = &spec.test_session {
-        let trials = spec
-            .test_trials
-            .as_deref()
-            .map(TrialSet::parse)
-            .transpose()
-            .map_err(corrupt)?;
         match store.load_session(test).await {
             Ok(session) => {
                 for (slot, c) in metrics.iter_mut().zip([cand, active]) {
-                    *slot = evaluate(c, &session, trials.as_ref()).ok();
+                    *slot = evaluate(c, &session, spec.test_trials.as_ref()).ok();
                 }
             }
             Err(StoreError::NotFound { .. }) => {}

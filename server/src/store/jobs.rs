@@ -90,6 +90,17 @@ pub struct ProgressAck {
     pub cancel_requested: bool,
 }
 
+/// What releasing a running job sets: back to the queue, or `cancelled`
+/// when a cancel was requested meanwhile (`?1` is now).
+macro_rules! release_set {
+    () => {
+        "state = CASE cancel_requested WHEN 1 THEN 'cancelled' ELSE 'queued' END, \
+         stage = CASE cancel_requested WHEN 1 THEN 'cancelled' ELSE 'queued' END, \
+         finished_at = CASE cancel_requested WHEN 1 THEN ?1 ELSE NULL END, \
+         progress = 0, lease_owner = NULL, lease_expires_at = NULL, lease_ms = NULL "
+    };
+}
+
 macro_rules! job_columns {
     () => {
         "seq, id, recipient_id, state, spec_json, progress, stage, error, calibration_version, \
@@ -313,6 +324,29 @@ impl Store {
         })
     }
 
+    /// Gives a running job back to the queue (its work failed for a reason
+    /// that may pass, such as a busy database): it is claimed again later,
+    /// or cancelled if a cancel was requested meanwhile. `LeaseLost` unless
+    /// it is running under `owner`.
+    pub async fn release_job(&self, job_id: &str, owner: &str) -> Result<JobRecord, StoreError> {
+        let mut tx = self.begin_write().await?;
+        let row = sqlx::query(concat!(
+            "UPDATE jobs SET ",
+            release_set!(),
+            "WHERE id = ?2 AND state = 'running' AND lease_owner = ?3 RETURNING ",
+            job_columns!()
+        ))
+        .bind(UnixMs::now().0)
+        .bind(job_id)
+        .bind(owner)
+        .fetch_optional(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        job(row)?.ok_or_else(|| StoreError::LeaseLost {
+            job: job_id.to_string(),
+        })
+    }
+
     /// A client's cancel: a queued job is cancelled at once; a running one gets
     /// `cancel_requested`, which its worker sees at its next progress report; a
     /// finished job is returned unchanged.
@@ -354,14 +388,11 @@ impl Store {
 
     async fn release_leases(&self, expired_before: Option<UnixMs>) -> Result<u64, StoreError> {
         let mut tx = self.begin_write().await?;
-        let released = sqlx::query(
-            "UPDATE jobs SET \
-               state = CASE cancel_requested WHEN 1 THEN 'cancelled' ELSE 'queued' END, \
-               stage = CASE cancel_requested WHEN 1 THEN 'cancelled' ELSE 'queued' END, \
-               finished_at = CASE cancel_requested WHEN 1 THEN ?1 ELSE NULL END, \
-               progress = 0, lease_owner = NULL, lease_expires_at = NULL, lease_ms = NULL \
-             WHERE state = 'running' AND (?2 IS NULL OR lease_expires_at < ?2)",
-        )
+        let released = sqlx::query(concat!(
+            "UPDATE jobs SET ",
+            release_set!(),
+            "WHERE state = 'running' AND (?2 IS NULL OR lease_expires_at < ?2)"
+        ))
         .bind(UnixMs::now().0)
         .bind(expired_before.map(|t| t.0))
         .execute(&mut *tx)

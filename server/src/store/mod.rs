@@ -31,7 +31,7 @@ pub mod recipients;
 pub mod sessions;
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
 pub use access::{AuditEvent, Clinic, NewToken, Role, TokenRecord, TokenScope};
 pub use calibrations::{ActivationRecord, CalibrationRecord, NewCalibration};

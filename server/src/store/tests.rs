@@ -13,9 +13,9 @@ use super::frames::{CHUNK_FRAMES, tests::assert_bit_identical};
 use super::*;
 use trunkcal_engine::session::{Posture, RawFrame, Session};
 
-const LEASE: Duration = Duration::from_secs(30);
+pub(crate) const LEASE: Duration = Duration::from_secs(30);
 
-async fn open() -> (TempDir, Store) {
+pub(crate) async fn open() -> (TempDir, Store) {
     let dir = tempfile::tempdir().unwrap();
     let store = Store::open(&dir.path().join("trunkcal.db")).await.unwrap();
     (dir, store)
@@ -35,7 +35,7 @@ fn new_recipient(code: &str) -> NewRecipient {
     }
 }
 
-async fn recipient(store: &Store, code: &str) -> Recipient {
+pub(crate) async fn recipient(store: &Store, code: &str) -> Recipient {
     store.insert_recipient(new_recipient(code)).await.unwrap()
 }
 
@@ -1212,6 +1212,64 @@ async fn requeue_expired_leases_only_touches_expired_ones() {
     let c = store.get_job(&cancelled.id).await.unwrap();
     assert_eq!(c.state, JobState::Cancelled);
     assert!(c.finished_at.is_some());
+}
+
+#[tokio::test]
+async fn a_released_job_is_queued_again_unless_cancelled_and_needs_the_lease() {
+    let (_dir, store) = open().await;
+    let r = recipient(&store, "A").await;
+    let job = store.enqueue_job(&r.id, "{}").await.unwrap();
+    store.claim_next_job("w1", LEASE).await.unwrap().unwrap();
+    let err = store.release_job(&job.id, "w2").await.unwrap_err();
+    assert!(matches!(err, StoreError::LeaseLost { .. }), "{err:?}");
+
+    let back = store.release_job(&job.id, "w1").await.unwrap();
+    assert_eq!(back.state, JobState::Queued);
+    assert_eq!(
+        (back.lease_owner, back.error, back.finished_at),
+        (None, None, None)
+    );
+    let again = store.claim_next_job("w2", LEASE).await.unwrap().unwrap();
+    assert_eq!((again.id.as_str(), again.attempts), (job.id.as_str(), 2));
+
+    // A cancel requested while it ran is honoured, not retried.
+    store.cancel_job(&job.id, "tester").await.unwrap();
+    let c = store.release_job(&job.id, "w2").await.unwrap();
+    assert_eq!(c.state, JobState::Cancelled);
+    assert!(c.finished_at.is_some());
+    assert!(store.claim_next_job("w3", LEASE).await.unwrap().is_none());
+}
+
+/// A real SQLITE_BUSY (another connection holds the write lock, this one
+/// does not wait) is transient; a refusal of the data is not.
+#[tokio::test]
+async fn a_busy_database_is_a_transient_error() {
+    use sqlx::ConnectOptions;
+    let (dir, store) = open().await;
+    let lock = store.pool().begin_with("BEGIN IMMEDIATE").await.unwrap();
+    let mut impatient = SqliteConnectOptions::new()
+        .filename(dir.path().join("trunkcal.db"))
+        .busy_timeout(Duration::ZERO)
+        .connect()
+        .await
+        .unwrap();
+    let busy = sqlx::query("BEGIN IMMEDIATE")
+        .execute(&mut impatient)
+        .await
+        .unwrap_err();
+    let busy = StoreError::from(busy);
+    assert!(busy.is_transient(), "{busy:?}");
+    assert!(StoreError::Database(sqlx::Error::PoolTimedOut).is_transient());
+    lock.rollback().await.unwrap();
+
+    recipient(&store, "A").await;
+    let taken = store
+        .insert_recipient(new_recipient("A"))
+        .await
+        .unwrap_err();
+    assert!(!taken.is_transient(), "{taken:?}");
+    assert!(!StoreError::not_found("session", "s").is_transient());
+    assert!(!StoreError::Database(sqlx::Error::RowNotFound).is_transient());
 }
 
 #[tokio::test]

@@ -6,7 +6,7 @@ use trunkcal_proto::v1 as pb;
 
 use super::{DriftsService, document_of, spec_of};
 use crate::api::access::Action;
-use crate::api::convert::{calibration_name, fusion_pb, metrics_pb, session_name};
+use crate::api::convert::{calibration_name, fusion_pb, metrics_pb, session_name, trials_text};
 use crate::api::error::{ApiError, internal, invalid};
 use crate::auth::Principal;
 use crate::monitor::{self, headline_rmse};
@@ -14,7 +14,6 @@ use crate::store::StoreError;
 use trunkcal_engine::calibration::evaluate;
 use trunkcal_engine::drift::{CalibrationComparison, WeightChange, compare_calibrations};
 use trunkcal_engine::fusion::{FusionKind, PerAxis};
-use trunkcal_engine::session::TrialSet;
 
 fn comparison_pb(c: &CalibrationComparison) -> Vec<pb::SensorComparison> {
     let change = |fusion: FusionKind, w: &PerAxis<WeightChange>| pb::FusionWeightChange {
@@ -66,17 +65,13 @@ impl DriftsService {
             Some(t) => (t.clone(), spec_b.test_trials.clone()),
             None => (spec_b.training_session.clone(), None),
         };
-        let trial_set = trials
-            .as_deref()
-            .map(TrialSet::parse)
-            .transpose()
-            .map_err(|e| internal("stored trials", e))?;
         let cross = match self.state.store.load_session(&session_id).await {
             Ok(session) => {
+                let selected = trials.clone();
                 let (ea, eb) = tokio::task::spawn_blocking(move || {
                     (
-                        evaluate(&da, &session, trial_set.as_ref()),
-                        evaluate(&db, &session, trial_set.as_ref()),
+                        evaluate(&da, &session, selected.as_ref()),
+                        evaluate(&db, &session, selected.as_ref()),
                     )
                 })
                 .await
@@ -84,7 +79,7 @@ impl DriftsService {
                 match (ea, eb) {
                     (Ok(ea), Ok(eb)) => Some(pb::CrossEvaluation {
                         session: session_name(&b.recipient_id, &session_id),
-                        trials: trials.unwrap_or_default(),
+                        trials: trials_text(trials.as_ref()),
                         cost_of_not_recalibrating_deg: headline_rmse(&ea).unwrap_or(f64::NAN)
                             - headline_rmse(&eb).unwrap_or(f64::NAN),
                         a_metrics: Some(metrics_pb(&ea)),
