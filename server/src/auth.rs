@@ -1,6 +1,6 @@
 //! Authentication: who is calling. A bearer token's secret is hashed and
-//! looked up ([`AuthMode::authenticate`]); the tower layer in front of every
-//! service (`api::auth_layer`) puts the resulting [`Principal`] into the
+//! looked up (`AuthMode::authenticate`); the tower layer in front of every
+//! service (`api::auth_layer`) puts the resulting `Principal` into the
 //! request. *What* a principal may reach is decided per RPC in
 //! `api::access`, where the resource is known.
 
@@ -12,19 +12,19 @@ use crate::store::{Store, StoreError, TokenScope, UnixMs};
 
 /// Every secret starts with this, so a leaked one is recognisable in logs
 /// and secret scanners.
-pub const SECRET_PREFIX: &str = "tcal_";
+const SECRET_PREFIX: &str = "tcal_";
 
 /// Who is calling, established from a valid token.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Principal {
+pub(crate) struct Principal {
     /// For audit records: `token:{id}` (or `local` without authentication).
-    pub actor: String,
-    pub scope: TokenScope,
+    pub(crate) actor: String,
+    pub(crate) scope: TokenScope,
 }
 
 impl Principal {
     /// The caller when the server runs with `--insecure-local`.
-    pub fn local() -> Principal {
+    pub(crate) fn local() -> Principal {
         Principal {
             actor: "local".into(),
             scope: TokenScope::Admin,
@@ -52,7 +52,7 @@ pub fn hash_secret(secret: &str) -> [u8; 32] {
 
 /// Why a call is refused before it reaches a service.
 #[derive(Debug, thiserror::Error)]
-pub enum AuthError {
+pub(crate) enum AuthError {
     #[error("no bearer token")]
     Missing,
     #[error("authorization: expected \"Bearer <token>\"")]
@@ -71,7 +71,7 @@ pub enum AuthError {
 
 /// How requests are authenticated.
 #[derive(Clone, Debug)]
-pub enum AuthMode {
+pub(crate) enum AuthMode {
     /// Every call needs a valid bearer token.
     Tokens(Store),
     /// No authentication: every caller is [`Principal::local`]. Only for a
@@ -82,7 +82,7 @@ pub enum AuthMode {
 impl AuthMode {
     /// The principal for an `authorization` header value, or why the call
     /// is refused.
-    pub async fn authenticate(&self, header: Option<&[u8]>) -> Result<Principal, AuthError> {
+    pub(crate) async fn authenticate(&self, header: Option<&[u8]>) -> Result<Principal, AuthError> {
         let store = match self {
             AuthMode::InsecureLocal => return Ok(Principal::local()),
             AuthMode::Tokens(store) => store,

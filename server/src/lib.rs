@@ -1,11 +1,15 @@
-//! trunkcal-server: the calibration engine (pure mathematics, no I/O), the
-//! SQLite store, the durable fit worker and the gRPC service around them.
+//! trunkcal-server: the gRPC service around the calibration engine
+//! (`trunkcal-engine`): the SQLite store ([`store`], the only module that
+//! writes SQL), the durable fit worker (`jobs`), the drift monitor
+//! (`monitor`), authentication ([`auth`]) and the services (`api`, the only
+//! module that turns errors into status codes). [`service::Server`]
+//! assembles and runs them.
 
-pub mod api;
+pub(crate) mod api;
 pub mod auth;
 pub mod config;
-pub mod jobs;
-pub mod monitor;
+pub(crate) mod jobs;
+pub(crate) mod monitor;
 pub mod service;
 pub mod store;
 pub mod telemetry;

@@ -18,12 +18,12 @@ use crate::auth::{generate_secret, hash_secret};
 use crate::store::{Clinic, NewToken, TokenRecord, TokenScope, UnixMs};
 
 #[derive(Debug, Clone)]
-pub struct AdminsService {
+pub(crate) struct AdminsService {
     state: ApiState,
 }
 
 impl AdminsService {
-    pub fn new(state: ApiState) -> Self {
+    pub(crate) fn new(state: ApiState) -> Self {
         Self { state }
     }
 }

@@ -20,12 +20,12 @@ use trunkcal_engine::calibration::{
 use trunkcal_engine::session::TrialSet;
 
 #[derive(Debug, Clone)]
-pub struct CalibrationsService {
+pub(crate) struct CalibrationsService {
     state: ApiState,
 }
 
 impl CalibrationsService {
-    pub fn new(state: ApiState) -> Self {
+    pub(crate) fn new(state: ApiState) -> Self {
         Self { state }
     }
 

@@ -405,10 +405,7 @@ pub(crate) fn job_pb(j: &JobRecord) -> pb::Job {
         name: job_name(&j.id),
         recipient: recipient_name(&j.recipient_id),
         state: state as i32,
-        done: matches!(
-            j.state,
-            JobState::Succeeded | JobState::Failed | JobState::Cancelled
-        ),
+        done: j.state.is_terminal(),
         progress: j.progress,
         stage: j.stage.clone(),
         create_time: Some(timestamp(j.created_at)),

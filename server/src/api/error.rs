@@ -220,7 +220,7 @@ pub(crate) fn oversize(s: &Status, max_message_bytes: usize) -> Option<Status> {
 
 /// [`oversize`] for a status a response carries in its headers (a refused
 /// request never reaches the handler, so this is where it is renamed).
-pub fn name_message_size_limit<B>(
+pub(crate) fn name_message_size_limit<B>(
     mut res: http::Response<B>,
     max_message_bytes: usize,
 ) -> http::Response<B> {

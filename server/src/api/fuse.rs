@@ -26,12 +26,12 @@ use trunkcal_engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
 use trunkcal_engine::session::{RawFrame, Session};
 
 #[derive(Debug, Clone)]
-pub struct FuseStreamService {
+pub(crate) struct FuseStreamService {
     state: ApiState,
 }
 
 impl FuseStreamService {
-    pub fn new(state: ApiState) -> Self {
+    pub(crate) fn new(state: ApiState) -> Self {
         Self { state }
     }
 }

@@ -18,12 +18,12 @@ use super::convert::{job_pb, page_size, page_token, parse_job, parse_recipient};
 use super::error::ApiError;
 
 #[derive(Debug, Clone)]
-pub struct JobsService {
+pub(crate) struct JobsService {
     state: ApiState,
 }
 
 impl JobsService {
-    pub fn new(state: ApiState) -> Self {
+    pub(crate) fn new(state: ApiState) -> Self {
         Self { state }
     }
 }

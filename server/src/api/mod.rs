@@ -29,36 +29,36 @@ use quota::{Gauge, GaugeFull, RateLimiter, Slot};
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::fusion::{Fuser, MAX_SENSORS};
 
-pub use admin::AdminsService;
+pub(crate) use admin::AdminsService;
 pub(crate) use auth_layer::AuthLayer;
-pub use calibrations::CalibrationsService;
-pub use drift::DriftsService;
-pub use error::name_message_size_limit;
-pub use fuse::FuseStreamService;
-pub use jobs::JobsService;
-pub use recipients::RecipientsService;
-pub use sessions::SessionsService;
+pub(crate) use calibrations::CalibrationsService;
+pub(crate) use drift::DriftsService;
+pub(crate) use error::name_message_size_limit;
+pub(crate) use fuse::FuseStreamService;
+pub(crate) use jobs::JobsService;
+pub(crate) use recipients::RecipientsService;
+pub(crate) use sessions::SessionsService;
 
 /// Limits that protect the server from oversized input.
 #[derive(Debug, Clone, Copy)]
-pub struct Limits {
+pub(crate) struct Limits {
     /// Frames per uploaded session.
-    pub max_session_frames: usize,
+    pub(crate) max_session_frames: usize,
     /// Frames kept when a Fuse stream records.
-    pub max_recorded_frames: usize,
+    pub(crate) max_recorded_frames: usize,
     /// Frames per Fuse batch.
-    pub max_fuse_batch: usize,
+    pub(crate) max_fuse_batch: usize,
     /// Open Fuse streams in total, and per token.
-    pub max_fuse_streams: usize,
-    pub max_fuse_streams_per_token: usize,
+    pub(crate) max_fuse_streams: usize,
+    pub(crate) max_fuse_streams_per_token: usize,
     /// Sensors per recipient, at most [`MAX_SENSORS`].
-    pub max_sensors_per_recipient: usize,
+    pub(crate) max_sensors_per_recipient: usize,
     /// Frames a token may upload per minute (token bucket).
-    pub max_upload_frames_per_minute: u64,
+    pub(crate) max_upload_frames_per_minute: u64,
     /// Uploads in progress per token.
-    pub max_uploads_per_token: usize,
+    pub(crate) max_uploads_per_token: usize,
     /// Largest gRPC message either way, bytes.
-    pub max_message_bytes: usize,
+    pub(crate) max_message_bytes: usize,
 }
 
 impl Default for Limits {
@@ -83,11 +83,11 @@ type FuserCache = HashMap<(String, i64), Arc<CompiledCalibration>>;
 
 /// What every service shares.
 #[derive(Debug, Clone)]
-pub struct ApiState {
-    pub store: Store,
-    pub events: JobEvents,
-    pub shutdown: CancellationToken,
-    pub limits: Limits,
+pub(crate) struct ApiState {
+    pub(crate) store: Store,
+    pub(crate) events: JobEvents,
+    pub(crate) shutdown: CancellationToken,
+    pub(crate) limits: Limits,
     fusers: Arc<Mutex<FuserCache>>,
     /// Open Fuse streams per actor (token).
     streams: Gauge,
@@ -106,7 +106,7 @@ pub(crate) struct CompiledCalibration {
 }
 
 impl ApiState {
-    pub fn new(
+    pub(crate) fn new(
         store: Store,
         events: JobEvents,
         shutdown: CancellationToken,

@@ -13,12 +13,12 @@ use crate::store::{NewRecipient, TokenScope};
 use trunkcal_engine::session::is_valid_sensor_name;
 
 #[derive(Debug, Clone)]
-pub struct RecipientsService {
+pub(crate) struct RecipientsService {
     state: ApiState,
 }
 
 impl RecipientsService {
-    pub fn new(state: ApiState) -> Self {
+    pub(crate) fn new(state: ApiState) -> Self {
         Self { state }
     }
 }

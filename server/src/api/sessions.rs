@@ -26,12 +26,12 @@ use trunkcal_engine::calibration::{DEFAULT_HOLD_SECONDS, Method};
 use trunkcal_engine::fit::Solver;
 
 #[derive(Debug, Clone)]
-pub struct SessionsService {
+pub(crate) struct SessionsService {
     state: ApiState,
 }
 
 impl SessionsService {
-    pub fn new(state: ApiState) -> Self {
+    pub(crate) fn new(state: ApiState) -> Self {
         Self { state }
     }
 }

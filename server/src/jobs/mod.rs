@@ -24,11 +24,11 @@ use tracing::{Instrument, error, info, info_span, warn};
 use crate::store::{JobRecord, Store, StoreError};
 use error::JobError;
 use run::{Outcome, run_job};
-pub use spec::{JobSpec, Reweight, RotationMerge};
+pub(crate) use spec::{JobSpec, Reweight, RotationMerge};
 
 /// Wakes idle workers and tells watchers that a job changed.
 #[derive(Debug, Clone)]
-pub struct JobEvents {
+pub(crate) struct JobEvents {
     wake: Arc<Notify>,
     changed: broadcast::Sender<String>,
 }
@@ -44,33 +44,33 @@ impl Default for JobEvents {
 
 impl JobEvents {
     /// A job was queued: wake a worker.
-    pub fn queued(&self, job_id: &str) {
+    pub(crate) fn queued(&self, job_id: &str) {
         self.wake.notify_one();
         self.changed(job_id);
     }
 
-    pub fn changed(&self, job_id: &str) {
+    pub(crate) fn changed(&self, job_id: &str) {
         let _ = self.changed.send(job_id.to_string());
     }
 
-    pub fn subscribe(&self) -> broadcast::Receiver<String> {
+    pub(crate) fn subscribe(&self) -> broadcast::Receiver<String> {
         self.changed.subscribe()
     }
 }
 
 /// Settings of the worker pool.
 #[derive(Debug, Clone)]
-pub struct WorkerConfig {
-    pub workers: usize,
-    pub lease: Duration,
+pub(crate) struct WorkerConfig {
+    pub(crate) workers: usize,
+    pub(crate) lease: Duration,
     /// Idle workers poll this often even without a wake-up.
-    pub poll: Duration,
+    pub(crate) poll: Duration,
 }
 
 /// Starts `config.workers` workers on `tracker`; they stop when `shutdown`
 /// is cancelled, abandoning (not finishing) a running fit: its lease lapses
 /// and the next start requeues it.
-pub fn spawn_workers(
+pub(crate) fn spawn_workers(
     store: Store,
     events: JobEvents,
     config: WorkerConfig,
@@ -117,7 +117,7 @@ async fn worker_loop(
 /// Claims and runs at most one job; `Ok(false)` when the queue was empty or
 /// the job went back to it to be retried (either way: wait before the next
 /// claim).
-pub async fn run_once(
+pub(crate) async fn run_once(
     store: &Store,
     events: &JobEvents,
     config: &WorkerConfig,

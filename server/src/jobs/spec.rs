@@ -10,48 +10,48 @@ use trunkcal_engine::session::TrialSet;
 
 /// What a calibration job fits.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct JobSpec {
-    pub training_session: String,
+pub(crate) struct JobSpec {
+    pub(crate) training_session: String,
     #[serde(default, with = "trials_text")]
-    pub training_trials: Option<TrialSet>,
-    pub test_session: Option<String>,
+    pub(crate) training_trials: Option<TrialSet>,
+    pub(crate) test_session: Option<String>,
     #[serde(default, with = "trials_text")]
-    pub test_trials: Option<TrialSet>,
-    pub method: Method,
-    pub solver: Solver,
-    pub hold_seconds: f64,
+    pub(crate) test_trials: Option<TrialSet>,
+    pub(crate) method: Method,
+    pub(crate) solver: Solver,
+    pub(crate) hold_seconds: f64,
     /// Set for a version derived from another without a new fit
     /// (DriftService.ReweightCalibration); the other fields are then copied
     /// from the source version's spec.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub reweight: Option<Reweight>,
+    pub(crate) reweight: Option<Reweight>,
     /// Set for a version merged from two without a new rotation fit
     /// (DriftService.RefitMovedSensors); the other fields are then copied
     /// from the candidate version's spec (its training session refits the
     /// fusion).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub merge: Option<RotationMerge>,
+    pub(crate) merge: Option<RotationMerge>,
 }
 
 /// A version with `sensors`' rotations from `candidate_version` and every
 /// other rotation, and the fusion, from `base_version`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RotationMerge {
-    pub base_version: i64,
-    pub candidate_version: i64,
-    pub sensors: Vec<String>,
+pub(crate) struct RotationMerge {
+    pub(crate) base_version: i64,
+    pub(crate) candidate_version: i64,
+    pub(crate) sensors: Vec<String>,
 }
 
 /// A version re-weighted from `from_version` without the `exclude` sensors.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Reweight {
-    pub from_version: i64,
-    pub exclude: Vec<String>,
+pub(crate) struct Reweight {
+    pub(crate) from_version: i64,
+    pub(crate) exclude: Vec<String>,
 }
 
 impl JobSpec {
     /// The engine's options for this spec's fit.
-    pub fn options(&self, created_at: String) -> CalibrationOptions {
+    pub(crate) fn options(&self, created_at: String) -> CalibrationOptions {
         CalibrationOptions {
             method: self.method,
             solver: self.solver,

@@ -1,7 +1,7 @@
 //! The drift monitor: turns everyday wear into still-window summaries as it
 //! arrives (uploaded `wear` sessions, Fuse streams), and reads those
 //! summaries back for the drift verdict, the recalibration advice
-//! ([`advice`]) and the review of a new version ([`review`]). The
+//! ([`advice`]) and the review of a new version ([`mod@review`]). The
 //! mathematics is in [`trunkcal_engine::drift`]; this module moves
 //! summaries between the engine and the store and decides what to advise.
 
@@ -9,10 +9,7 @@ mod advice;
 mod review;
 
 pub(crate) use advice::{RecalibrationAction, advise};
-pub use review::{
-    MOVED_SENSOR_DEG, REVIEW_MARGIN_DEG, REVIEW_RECORDINGS, Review, ReviewVerdict, headline_rmse,
-    moved_sensors, review,
-};
+pub(crate) use review::{MOVED_SENSOR_DEG, ReviewVerdict, headline_rmse, moved_sensors, review};
 
 use std::collections::BTreeMap;
 
@@ -31,10 +28,10 @@ use trunkcal_engine::session::Session;
 
 /// At most this many wear recordings are read for one analysis (about a
 /// year of daily wear); older evidence than that does not change a verdict.
-pub const MAX_RECORDINGS: u32 = 400;
+pub(crate) const MAX_RECORDINGS: u32 = 400;
 
 #[derive(Debug, thiserror::Error)]
-pub enum MonitorError {
+pub(crate) enum MonitorError {
     #[error(transparent)]
     Store(#[from] StoreError),
     #[error("stored data is corrupt: {0}")]
@@ -72,7 +69,7 @@ fn windows_of(
 
 /// The still-window summary of an uploaded wear session recorded at
 /// `recorded_at`.
-pub fn summarize_session(
+pub(crate) fn summarize_session(
     session: &Session,
     recorded_at: UnixMs,
 ) -> Result<WearWindows, MonitorError> {
@@ -92,7 +89,7 @@ pub fn summarize_session(
 
 /// Summarises a Fuse stream as its frames arrive: memory stays one window.
 #[derive(Debug)]
-pub struct StreamMonitor {
+pub(crate) struct StreamMonitor {
     detector: StillDetector,
     windows: Vec<StillWindow>,
     sensors: Vec<String>,
@@ -105,7 +102,7 @@ pub struct StreamMonitor {
 }
 
 impl StreamMonitor {
-    pub fn new(sensors: Vec<String>, max_windows: usize) -> Self {
+    pub(crate) fn new(sensors: Vec<String>, max_windows: usize) -> Self {
         StreamMonitor {
             detector: StillDetector::new(sensors.len(), StillConfig::default())
                 .expect("the default still-window config is valid"),
@@ -120,7 +117,7 @@ impl StreamMonitor {
     }
 
     /// One validated frame (`None` = that sensor dropped out).
-    pub fn push(&mut self, t: f64, readings: &[Option<Vector3<f64>>]) {
+    pub(crate) fn push(&mut self, t: f64, readings: &[Option<Vector3<f64>>]) {
         self.first_t.get_or_insert(t);
         self.last_t = t;
         self.frames += 1;
@@ -133,7 +130,7 @@ impl StreamMonitor {
     }
 
     /// The stream's summary, or `None` if no frame arrived.
-    pub fn finish(
+    pub(crate) fn finish(
         mut self,
         recipient_id: &str,
         session_id: Option<String>,
@@ -178,17 +175,17 @@ fn decode_windows(
 /// The evidence since a version was made: every recording's per-sensor
 /// disagreement, and the windows of the newest recordings.
 #[derive(Debug)]
-pub struct Evidence {
-    pub recordings: Vec<SessionDisagreement>,
+pub(crate) struct Evidence {
+    pub(crate) recordings: Vec<SessionDisagreement>,
     /// Still windows of the newest [`RECENT_RECORDINGS`] recordings.
-    pub recent: Vec<StillWindow>,
-    pub windows: usize,
+    pub(crate) recent: Vec<StillWindow>,
+    pub(crate) windows: usize,
 }
 
 /// Recordings whose windows estimate a drifted sensor's rotation change.
-pub const RECENT_RECORDINGS: usize = 7;
+pub(crate) const RECENT_RECORDINGS: usize = 7;
 
-pub async fn evidence_since(
+pub(crate) async fn evidence_since(
     store: &Store,
     recipient_id: &str,
     cal: &Calibration,
@@ -226,17 +223,17 @@ pub async fn evidence_since(
 
 /// The monitor's verdict on a stored version.
 #[derive(Debug)]
-pub struct Report {
-    pub verdict: DriftVerdict,
-    pub recordings: usize,
-    pub still_windows: usize,
+pub(crate) struct Report {
+    pub(crate) verdict: DriftVerdict,
+    pub(crate) recordings: usize,
+    pub(crate) still_windows: usize,
     /// Per sensor: (time, median disagreement, windows) of every recording.
-    pub points: BTreeMap<String, Vec<(UnixMs, f64, usize)>>,
+    pub(crate) points: BTreeMap<String, Vec<(UnixMs, f64, usize)>>,
 }
 
 impl Report {
     /// The sensors the verdict flags as moved, in sensor order.
-    pub fn drifted(&self) -> Vec<String> {
+    pub(crate) fn drifted(&self) -> Vec<String> {
         self.verdict
             .sensors
             .iter()
@@ -246,12 +243,12 @@ impl Report {
     }
 }
 
-pub fn document(record: &CalibrationRecord) -> Result<Calibration, MonitorError> {
+pub(crate) fn document(record: &CalibrationRecord) -> Result<Calibration, MonitorError> {
     serde_json::from_str(&record.document_json)
         .map_err(|e| corrupt(format!("calibration version {}: {e}", record.version)))
 }
 
-pub async fn drift_report(
+pub(crate) async fn drift_report(
     store: &Store,
     record: &CalibrationRecord,
     threshold_deg: Option<f64>,

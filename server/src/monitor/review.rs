@@ -11,14 +11,14 @@ use trunkcal_engine::drift::{
 };
 
 /// Differences smaller than this (degrees) are noise for a review.
-pub const REVIEW_MARGIN_DEG: f64 = 0.5;
+pub(crate) const REVIEW_MARGIN_DEG: f64 = 0.5;
 /// A rotation that changed more than this between two versions moved.
-pub const MOVED_SENSOR_DEG: f64 = 3.0;
+pub(crate) const MOVED_SENSOR_DEG: f64 = 3.0;
 /// A review's still-window evidence: the newest recordings.
-pub const REVIEW_RECORDINGS: u32 = 14;
+pub(crate) const REVIEW_RECORDINGS: u32 = 14;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum ReviewVerdict {
+pub(crate) enum ReviewVerdict {
     Better,
     Similar,
     Worse,
@@ -26,20 +26,20 @@ pub enum ReviewVerdict {
 
 /// A candidate version against the active one on the same evidence.
 #[derive(Debug)]
-pub struct Review {
-    pub verdict: ReviewVerdict,
-    pub summary: String,
+pub(crate) struct Review {
+    pub(crate) verdict: ReviewVerdict,
+    pub(crate) summary: String,
     /// Median leave-one-out disagreement, [candidate, active], degrees.
-    pub consistency: [f64; 2],
-    pub still_windows: usize,
+    pub(crate) consistency: [f64; 2],
+    pub(crate) still_windows: usize,
     /// Both on the candidate's held-out reference data, when it has some.
-    pub metrics: [Option<Evaluation>; 2],
-    pub moved_sensors: Vec<String>,
+    pub(crate) metrics: [Option<Evaluation>; 2],
+    pub(crate) moved_sensors: Vec<String>,
 }
 
 /// Mean of pitch and roll RMSE of the default fusion, degrees: one number
 /// to compare two versions by.
-pub fn headline_rmse(e: &Evaluation) -> Option<f64> {
+pub(crate) fn headline_rmse(e: &Evaluation) -> Option<f64> {
     e.fusion
         .get(&e.default_fusion)
         .map(|m| (m.pitch.rmse_deg + m.roll.rmse_deg) / 2.0)
@@ -47,7 +47,7 @@ pub fn headline_rmse(e: &Evaluation) -> Option<f64> {
 
 /// The sensors whose rotation changed by more than [`MOVED_SENSOR_DEG`]
 /// between the two compared versions, in sensor order.
-pub fn moved_sensors(comparison: &CalibrationComparison) -> Vec<String> {
+pub(crate) fn moved_sensors(comparison: &CalibrationComparison) -> Vec<String> {
     comparison
         .sensors
         .iter()
@@ -60,7 +60,7 @@ pub fn moved_sensors(comparison: &CalibrationComparison) -> Vec<String> {
 /// still windows (inter-sensor consistency) and on the candidate's test
 /// session (never on its training session, which carries the operator's
 /// error it was fitted to), and says which is better.
-pub async fn review(
+pub(crate) async fn review(
     store: &Store,
     recipient_id: &str,
     cand_record: &CalibrationRecord,

@@ -10,10 +10,10 @@ use super::{
 };
 
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Clinic {
-    pub id: String,
-    pub display_name: String,
-    pub created_at: UnixMs,
+pub(crate) struct Clinic {
+    pub(crate) id: String,
+    pub(crate) display_name: String,
+    pub(crate) created_at: UnixMs,
 }
 
 /// The three roles of issue 5.
@@ -33,7 +33,7 @@ impl Role {
         }
     }
 
-    pub fn parse(s: &str) -> Option<Role> {
+    pub(crate) fn parse(s: &str) -> Option<Role> {
         match s {
             "admin" => Some(Role::Admin),
             "clinician" => Some(Role::Clinician),
@@ -84,18 +84,18 @@ pub struct TokenRecord {
 
 impl TokenRecord {
     /// Neither revoked nor expired at `now`.
-    pub fn is_valid_at(&self, now: UnixMs) -> bool {
+    pub(crate) fn is_valid_at(&self, now: UnixMs) -> bool {
         self.revoked_at.is_none() && self.expires_at.is_none_or(|e| now < e)
     }
 }
 
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct AuditEvent {
-    pub at: UnixMs,
-    pub actor: String,
-    pub action: String,
-    pub target: String,
-    pub detail: String,
+pub(crate) struct AuditEvent {
+    pub(crate) at: UnixMs,
+    pub(crate) actor: String,
+    pub(crate) action: String,
+    pub(crate) target: String,
+    pub(crate) detail: String,
 }
 
 macro_rules! token_columns {
@@ -151,7 +151,7 @@ pub(super) async fn audit(
 }
 
 impl Store {
-    pub async fn insert_clinic(
+    pub(crate) async fn insert_clinic(
         &self,
         display_name: &str,
         actor: &str,
@@ -181,7 +181,7 @@ impl Store {
         Ok(clinic)
     }
 
-    pub async fn get_clinic(&self, id: &str) -> Result<Clinic, StoreError> {
+    pub(crate) async fn get_clinic(&self, id: &str) -> Result<Clinic, StoreError> {
         let row = sqlx::query("SELECT id, display_name, created_at FROM clinics WHERE id = ?")
             .bind(id)
             .fetch_optional(&self.pool)
@@ -194,7 +194,7 @@ impl Store {
         })
     }
 
-    pub async fn list_clinics(
+    pub(crate) async fn list_clinics(
         &self,
         page_size: u32,
         page_token: Option<&str>,
@@ -290,7 +290,7 @@ impl Store {
     }
 
     /// The token whose secret hashes to `secret_sha256`, valid or not.
-    pub async fn find_token(
+    pub(crate) async fn find_token(
         &self,
         secret_sha256: &[u8; 32],
     ) -> Result<Option<TokenRecord>, StoreError> {
@@ -305,21 +305,12 @@ impl Store {
         row.map(|r| token_from_row(&r).map(|(_, t)| t)).transpose()
     }
 
-    pub async fn get_token(&self, id: &str) -> Result<TokenRecord, StoreError> {
-        let row = sqlx::query(concat!(
-            "SELECT ",
-            token_columns!(),
-            " FROM tokens WHERE id = ?"
-        ))
-        .bind(id)
-        .fetch_optional(&self.pool)
-        .await?
-        .ok_or_else(|| StoreError::not_found("token", id))?;
-        Ok(token_from_row(&row)?.1)
-    }
-
     /// Revokes a token (idempotent: revoking twice keeps the first time); audited.
-    pub async fn revoke_token(&self, id: &str, actor: &str) -> Result<TokenRecord, StoreError> {
+    pub(crate) async fn revoke_token(
+        &self,
+        id: &str,
+        actor: &str,
+    ) -> Result<TokenRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         let changed =
             sqlx::query("UPDATE tokens SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ?")
@@ -344,7 +335,7 @@ impl Store {
         Ok(token_from_row(&row)?.1)
     }
 
-    pub async fn list_tokens(
+    pub(crate) async fn list_tokens(
         &self,
         page_size: u32,
         page_token: Option<&str>,
@@ -372,7 +363,7 @@ impl Store {
     }
 
     /// The audit trail, oldest first.
-    pub async fn list_audit_events(
+    pub(crate) async fn list_audit_events(
         &self,
         page_size: u32,
         page_token: Option<&str>,
@@ -409,23 +400,9 @@ impl Store {
         })
     }
 
-    /// Appends an audit row on its own (for actions whose write lives elsewhere).
-    pub async fn record_audit(
-        &self,
-        actor: &str,
-        action: &str,
-        target: &str,
-        detail: &str,
-    ) -> Result<(), StoreError> {
-        let mut tx = self.begin_write().await?;
-        audit(&mut tx, actor, action, target, detail).await?;
-        tx.commit().await?;
-        Ok(())
-    }
-
     /// Deletes a recipient with its sessions, frames, jobs, calibrations,
     /// activations and device tokens in one transaction; audited in it.
-    pub async fn delete_recipient(&self, id: &str, actor: &str) -> Result<(), StoreError> {
+    pub(crate) async fn delete_recipient(&self, id: &str, actor: &str) -> Result<(), StoreError> {
         let mut tx = self.begin_write().await?;
         super::recipients::require_recipient(&mut tx, id).await?;
         // The active-version reference points into calibrations, which the

@@ -12,41 +12,41 @@ use super::{
 
 /// A calibration to store; the version is assigned by the store.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct NewCalibration {
-    pub recipient_id: String,
+pub(crate) struct NewCalibration {
+    pub(crate) recipient_id: String,
     /// The job that produced it (at most one calibration per job).
-    pub job_id: String,
-    pub spec_json: String,
-    pub document_json: String,
-    pub default_fusion: String,
-    pub training_metrics_json: String,
-    pub test_metrics_json: Option<String>,
-    pub warnings_json: String,
+    pub(crate) job_id: String,
+    pub(crate) spec_json: String,
+    pub(crate) document_json: String,
+    pub(crate) default_fusion: String,
+    pub(crate) training_metrics_json: String,
+    pub(crate) test_metrics_json: Option<String>,
+    pub(crate) warnings_json: String,
 }
 
 /// One activation: when a version was made the served one, and by whom.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ActivationRecord {
-    pub activated_at: UnixMs,
-    pub actor: String,
+pub(crate) struct ActivationRecord {
+    pub(crate) activated_at: UnixMs,
+    pub(crate) actor: String,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct CalibrationRecord {
-    pub recipient_id: String,
-    pub version: i64,
-    pub job_id: String,
-    pub spec_json: String,
-    pub document_json: String,
-    pub default_fusion: String,
-    pub training_metrics_json: String,
-    pub test_metrics_json: Option<String>,
-    pub warnings_json: String,
-    pub created_at: UnixMs,
+pub(crate) struct CalibrationRecord {
+    pub(crate) recipient_id: String,
+    pub(crate) version: i64,
+    pub(crate) job_id: String,
+    pub(crate) spec_json: String,
+    pub(crate) document_json: String,
+    pub(crate) default_fusion: String,
+    pub(crate) training_metrics_json: String,
+    pub(crate) test_metrics_json: Option<String>,
+    pub(crate) warnings_json: String,
+    pub(crate) created_at: UnixMs,
     /// Whether this is the recipient's active version right now.
-    pub active: bool,
+    pub(crate) active: bool,
     /// Every time this version was activated, oldest first.
-    pub activations: Vec<ActivationRecord>,
+    pub(crate) activations: Vec<ActivationRecord>,
 }
 
 macro_rules! calibration_select {
@@ -163,7 +163,7 @@ pub(super) async fn insert_calibration(
 
 impl Store {
     /// A recipient's calibrations, newest version first. `NotFound` for an unknown recipient.
-    pub async fn list_calibrations(
+    pub(crate) async fn list_calibrations(
         &self,
         recipient_id: &str,
         page_size: u32,
@@ -196,7 +196,7 @@ impl Store {
 
     /// A recipient's calibrations for a history view: oldest version first,
     /// `created_after` inclusive and `created_before` exclusive.
-    pub async fn list_calibration_history(
+    pub(crate) async fn list_calibration_history(
         &self,
         recipient_id: &str,
         created_after: Option<UnixMs>,
@@ -235,7 +235,7 @@ impl Store {
 
     /// Every activation of any version of the recipient, oldest first: the
     /// timeline that says when each version stopped being served.
-    pub async fn list_recipient_activations(
+    pub(crate) async fn list_recipient_activations(
         &self,
         recipient_id: &str,
     ) -> Result<Vec<(i64, ActivationRecord)>, StoreError> {
@@ -260,7 +260,7 @@ impl Store {
             .map_err(StoreError::from)
     }
 
-    pub async fn get_calibration(
+    pub(crate) async fn get_calibration(
         &self,
         recipient_id: &str,
         version: i64,
@@ -273,7 +273,7 @@ impl Store {
 
     /// Makes `version` the served calibration and logs who did it, in one
     /// transaction. Re-activating the active version logs another activation.
-    pub async fn activate_calibration(
+    pub(crate) async fn activate_calibration(
         &self,
         recipient_id: &str,
         version: i64,
@@ -287,7 +287,7 @@ impl Store {
 
     /// The served calibration, `None` if none was ever activated. `NotFound`
     /// for an unknown recipient.
-    pub async fn get_active_calibration(
+    pub(crate) async fn get_active_calibration(
         &self,
         recipient_id: &str,
     ) -> Result<Option<CalibrationRecord>, StoreError> {

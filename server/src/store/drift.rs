@@ -19,7 +19,7 @@ use super::{
 
 /// Where a wear summary's frames came from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum WearSource {
+pub(crate) enum WearSource {
     /// An uploaded `wear` session.
     Upload,
     /// A Fuse stream, summarised as its frames arrived.
@@ -27,7 +27,7 @@ pub enum WearSource {
 }
 
 impl WearSource {
-    pub fn as_str(self) -> &'static str {
+    pub(crate) fn as_str(self) -> &'static str {
         match self {
             WearSource::Upload => "upload",
             WearSource::Fuse => "fuse",
@@ -46,32 +46,32 @@ impl WearSource {
 /// The still windows of one wear recording, already serialised by the caller
 /// (the store does not interpret them).
 #[derive(Clone, Debug, PartialEq)]
-pub struct WearWindows {
-    pub sensors: Vec<String>,
-    pub started_at: UnixMs,
-    pub ended_at: UnixMs,
-    pub frame_count: u64,
-    pub window_count: u64,
-    pub windows_json: String,
+pub(crate) struct WearWindows {
+    pub(crate) sensors: Vec<String>,
+    pub(crate) started_at: UnixMs,
+    pub(crate) ended_at: UnixMs,
+    pub(crate) frame_count: u64,
+    pub(crate) window_count: u64,
+    pub(crate) windows_json: String,
 }
 
 #[derive(Clone, Debug, PartialEq)]
-pub struct NewWearSummary {
-    pub recipient_id: String,
-    pub source: WearSource,
+pub(crate) struct NewWearSummary {
+    pub(crate) recipient_id: String,
+    pub(crate) source: WearSource,
     /// The stored session, when the recording was kept.
-    pub session_id: Option<String>,
-    pub windows: WearWindows,
+    pub(crate) session_id: Option<String>,
+    pub(crate) windows: WearWindows,
 }
 
 #[derive(Clone, Debug, PartialEq)]
-pub struct WearSummaryRecord {
-    pub id: String,
-    pub recipient_id: String,
-    pub source: WearSource,
-    pub session_id: Option<String>,
-    pub windows: WearWindows,
-    pub created_at: UnixMs,
+pub(crate) struct WearSummaryRecord {
+    pub(crate) id: String,
+    pub(crate) recipient_id: String,
+    pub(crate) source: WearSource,
+    pub(crate) session_id: Option<String>,
+    pub(crate) windows: WearWindows,
+    pub(crate) created_at: UnixMs,
 }
 
 fn summary_from_row(row: &SqliteRow) -> Result<WearSummaryRecord, StoreError> {
@@ -137,21 +137,21 @@ pub(super) async fn insert_summary(
 /// A recalibration request as stored; the state clients see also depends
 /// on its job (see [`RecalibrationRequestRecord::job_state`]).
 #[derive(Clone, Debug, PartialEq)]
-pub struct RecalibrationRequestRecord {
-    pub id: String,
-    pub recipient_id: String,
-    pub reason: String,
-    pub requested_by: String,
-    pub created_at: UnixMs,
-    pub session_id: Option<String>,
-    pub job_id: Option<String>,
-    pub resolved_at: Option<UnixMs>,
-    pub resolved_by: Option<String>,
-    pub resolution: Option<String>,
+pub(crate) struct RecalibrationRequestRecord {
+    pub(crate) id: String,
+    pub(crate) recipient_id: String,
+    pub(crate) reason: String,
+    pub(crate) requested_by: String,
+    pub(crate) created_at: UnixMs,
+    pub(crate) session_id: Option<String>,
+    pub(crate) job_id: Option<String>,
+    pub(crate) resolved_at: Option<UnixMs>,
+    pub(crate) resolved_by: Option<String>,
+    pub(crate) resolution: Option<String>,
     /// The job's state, version and error, read with the request.
-    pub job_state: Option<JobState>,
-    pub job_version: Option<i64>,
-    pub job_error: Option<String>,
+    pub(crate) job_state: Option<JobState>,
+    pub(crate) job_version: Option<i64>,
+    pub(crate) job_error: Option<String>,
 }
 
 macro_rules! request_select {
@@ -238,7 +238,10 @@ impl Store {
     /// Stores the summary of a wear recording that has no stored session (a
     /// Fuse stream that did not record). Uploaded sessions get theirs in
     /// [`Store::insert_session_with`].
-    pub async fn insert_wear_summary(&self, new: &NewWearSummary) -> Result<String, StoreError> {
+    pub(crate) async fn insert_wear_summary(
+        &self,
+        new: &NewWearSummary,
+    ) -> Result<String, StoreError> {
         let mut tx = self.begin_write().await?;
         require_recipient(&mut tx, &new.recipient_id).await?;
         let id = insert_summary(&mut tx, new).await?;
@@ -248,7 +251,7 @@ impl Store {
 
     /// A recipient's wear summaries that started in `[since, until)`, oldest
     /// first, at most `limit` (the newest ones when there are more).
-    pub async fn list_wear_summaries(
+    pub(crate) async fn list_wear_summaries(
         &self,
         recipient_id: &str,
         since: Option<UnixMs>,
@@ -276,7 +279,7 @@ impl Store {
 
     /// Retention of raw wear: deletes `wear` sessions recorded before
     /// `cutoff` (their summaries stay, unlinked). Returns how many went.
-    pub async fn prune_wear_sessions(&self, cutoff: UnixMs) -> Result<u64, StoreError> {
+    pub(crate) async fn prune_wear_sessions(&self, cutoff: UnixMs) -> Result<u64, StoreError> {
         // Old raw wear, except a session that trained or tests a calibration:
         // that is evidence for the version and stays.
         macro_rules! doomed {
@@ -311,7 +314,7 @@ impl Store {
 
     /// Opens a recalibration request. `AlreadyExists` on `recipient` when
     /// one is already open (at most one open request per recipient).
-    pub async fn insert_recalibration_request(
+    pub(crate) async fn insert_recalibration_request(
         &self,
         recipient_id: &str,
         reason: &str,
@@ -350,7 +353,7 @@ impl Store {
         Ok(r)
     }
 
-    pub async fn get_recalibration_request(
+    pub(crate) async fn get_recalibration_request(
         &self,
         id: &str,
     ) -> Result<RecalibrationRequestRecord, StoreError> {
@@ -359,7 +362,7 @@ impl Store {
     }
 
     /// The recipient's unresolved request, if any.
-    pub async fn open_recalibration_request(
+    pub(crate) async fn open_recalibration_request(
         &self,
         recipient_id: &str,
     ) -> Result<Option<RecalibrationRequestRecord>, StoreError> {
@@ -378,7 +381,7 @@ impl Store {
 
     /// Requests newest first: of one recipient, of one clinic's recipients,
     /// or (both `None`) of everyone.
-    pub async fn list_recalibration_requests(
+    pub(crate) async fn list_recalibration_requests(
         &self,
         recipient_id: Option<&str>,
         clinic_id: Option<&str>,
@@ -421,7 +424,7 @@ impl Store {
     /// the version its job produced the served one, in the same transaction.
     /// `FailedPrecondition` when already resolved or when there is no
     /// version to activate.
-    pub async fn resolve_recalibration_request(
+    pub(crate) async fn resolve_recalibration_request(
         &self,
         id: &str,
         actor: &str,

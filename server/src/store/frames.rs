@@ -23,7 +23,7 @@ use nalgebra::Vector3;
 use trunkcal_engine::session::{Posture, RawFrame, Session};
 
 /// Frames per stored chunk (the last chunk of a session may hold fewer).
-pub const CHUNK_FRAMES: usize = 4096;
+pub(crate) const CHUNK_FRAMES: usize = 4096;
 
 /// Bytes of the fixed part of a frame, before the readings.
 const HEADER_BYTES: usize = 8 + 4 + 1 + 1 + 8 + 8;
@@ -31,12 +31,12 @@ const FLAG_PITCH: u8 = 0b01;
 const FLAG_ROLL: u8 = 0b10;
 
 /// Bytes of one encoded frame with `n_sensors` readings.
-pub fn frame_size(n_sensors: usize) -> usize {
+pub(crate) fn frame_size(n_sensors: usize) -> usize {
     HEADER_BYTES + 24 * n_sensors
 }
 
 /// The frame ranges `0..4096, 4096..8192, …` covering `frames` frames.
-pub fn chunk_ranges(frames: usize) -> impl Iterator<Item = Range<usize>> {
+pub(crate) fn chunk_ranges(frames: usize) -> impl Iterator<Item = Range<usize>> {
     (0..frames)
         .step_by(CHUNK_FRAMES)
         .map(move |start| start..(start + CHUNK_FRAMES).min(frames))
@@ -44,7 +44,7 @@ pub fn chunk_ranges(frames: usize) -> impl Iterator<Item = Range<usize>> {
 
 /// Why bytes do not decode to frames. Checksums are checked by the caller.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum CodecError {
+pub(crate) enum CodecError {
     #[error("expected {expected} bytes ({frame_count} frames of {frame_size}), found {found}")]
     WrongLength {
         expected: usize,
@@ -73,7 +73,7 @@ fn label_code(label: Option<Posture>) -> u8 {
 
 /// Encodes frames `range` of `session`. Panics if the range is out of bounds
 /// (a caller bug, not a data condition).
-pub fn encode_chunk(session: &Session, range: Range<usize>) -> Vec<u8> {
+pub(crate) fn encode_chunk(session: &Session, range: Range<usize>) -> Vec<u8> {
     let n = session.sensor_count();
     let mut out = Vec::with_capacity(range.len() * frame_size(n));
     for i in range {
@@ -124,7 +124,7 @@ impl Reader<'_> {
 
 /// Decodes `frame_count` frames of `n_sensors` readings each. The length is
 /// checked before anything is read, so a truncated blob is an error, not a panic.
-pub fn decode_chunk(
+pub(crate) fn decode_chunk(
     bytes: &[u8],
     n_sensors: usize,
     frame_count: usize,

@@ -19,7 +19,7 @@ use super::{
 };
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum JobState {
+pub(crate) enum JobState {
     Queued,
     Running,
     Succeeded,
@@ -28,7 +28,7 @@ pub enum JobState {
 }
 
 impl JobState {
-    pub const ALL: [JobState; 5] = [
+    pub(crate) const ALL: [JobState; 5] = [
         JobState::Queued,
         JobState::Running,
         JobState::Succeeded,
@@ -36,7 +36,7 @@ impl JobState {
         JobState::Cancelled,
     ];
 
-    pub fn as_str(self) -> &'static str {
+    pub(crate) fn as_str(self) -> &'static str {
         match self {
             JobState::Queued => "queued",
             JobState::Running => "running",
@@ -46,12 +46,12 @@ impl JobState {
         }
     }
 
-    pub fn parse(s: &str) -> Option<JobState> {
+    pub(crate) fn parse(s: &str) -> Option<JobState> {
         JobState::ALL.into_iter().find(|k| k.as_str() == s)
     }
 
     /// Succeeded, failed or cancelled: the job will not change again.
-    pub fn is_terminal(self) -> bool {
+    pub(crate) fn is_terminal(self) -> bool {
         matches!(
             self,
             JobState::Succeeded | JobState::Failed | JobState::Cancelled
@@ -60,34 +60,34 @@ impl JobState {
 }
 
 #[derive(Clone, Debug, PartialEq)]
-pub struct JobRecord {
-    pub id: String,
-    pub recipient_id: String,
-    pub state: JobState,
-    pub spec_json: String,
+pub(crate) struct JobRecord {
+    pub(crate) id: String,
+    pub(crate) recipient_id: String,
+    pub(crate) state: JobState,
+    pub(crate) spec_json: String,
     /// 0..=1.
-    pub progress: f64,
-    pub stage: String,
-    pub error: Option<String>,
+    pub(crate) progress: f64,
+    pub(crate) stage: String,
+    pub(crate) error: Option<String>,
     /// Set when the job succeeded.
-    pub calibration_version: Option<i64>,
+    pub(crate) calibration_version: Option<i64>,
     /// How many times the job was claimed (a requeued job is claimed again).
-    pub attempts: i64,
+    pub(crate) attempts: i64,
     /// Set exactly while running.
-    pub lease_owner: Option<String>,
-    pub lease_expires_at: Option<UnixMs>,
-    pub cancel_requested: bool,
-    pub created_at: UnixMs,
+    pub(crate) lease_owner: Option<String>,
+    pub(crate) lease_expires_at: Option<UnixMs>,
+    pub(crate) cancel_requested: bool,
+    pub(crate) created_at: UnixMs,
     /// First claim.
-    pub started_at: Option<UnixMs>,
-    pub finished_at: Option<UnixMs>,
+    pub(crate) started_at: Option<UnixMs>,
+    pub(crate) finished_at: Option<UnixMs>,
 }
 
 /// What a worker learns when it reports progress.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ProgressAck {
+pub(crate) struct ProgressAck {
     /// A client asked to cancel: stop and call [`Store::finish_cancelled`].
-    pub cancel_requested: bool,
+    pub(crate) cancel_requested: bool,
 }
 
 /// What releasing a running job sets: back to the queue, or `cancelled`
@@ -148,7 +148,7 @@ fn job(row: Option<SqliteRow>) -> Result<Option<JobRecord>, StoreError> {
 
 impl Store {
     /// Adds a job at the back of the queue. `NotFound` for an unknown recipient.
-    pub async fn enqueue_job(
+    pub(crate) async fn enqueue_job(
         &self,
         recipient_id: &str,
         spec_json: &str,
@@ -163,7 +163,7 @@ impl Store {
     /// Takes the oldest queued job for `owner` with a lease of `lease`, or
     /// `None` if the queue is empty. One `UPDATE … RETURNING`: two workers can
     /// never claim the same job.
-    pub async fn claim_next_job(
+    pub(crate) async fn claim_next_job(
         &self,
         owner: &str,
         lease: Duration,
@@ -191,7 +191,7 @@ impl Store {
     /// Records progress (clamped to 0..=1; NaN counts as 0) and renews the lease
     /// by the length it was claimed with. `LeaseLost` unless the job is running
     /// under `owner`.
-    pub async fn report_progress(
+    pub(crate) async fn report_progress(
         &self,
         job_id: &str,
         owner: &str,
@@ -230,7 +230,7 @@ impl Store {
     /// succeeded, or nothing is written (`LeaseLost`). The calibration must
     /// name this job and its recipient (`Invariant` otherwise). A cancel
     /// requested meanwhile is overtaken: the work is done, the result is kept.
-    pub async fn complete_job(
+    pub(crate) async fn complete_job(
         &self,
         job_id: &str,
         owner: &str,
@@ -277,7 +277,7 @@ impl Store {
     }
 
     /// Ends a running job as failed with `error` (say what failed and why).
-    pub async fn fail_job(
+    pub(crate) async fn fail_job(
         &self,
         job_id: &str,
         owner: &str,
@@ -288,7 +288,7 @@ impl Store {
     }
 
     /// Ends a running job as cancelled (the worker stopped on a cancel request).
-    pub async fn finish_cancelled(
+    pub(crate) async fn finish_cancelled(
         &self,
         job_id: &str,
         owner: &str,
@@ -328,7 +328,11 @@ impl Store {
     /// that may pass, such as a busy database): it is claimed again later,
     /// or cancelled if a cancel was requested meanwhile. `LeaseLost` unless
     /// it is running under `owner`.
-    pub async fn release_job(&self, job_id: &str, owner: &str) -> Result<JobRecord, StoreError> {
+    pub(crate) async fn release_job(
+        &self,
+        job_id: &str,
+        owner: &str,
+    ) -> Result<JobRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         let row = sqlx::query(concat!(
             "UPDATE jobs SET ",
@@ -350,7 +354,11 @@ impl Store {
     /// A client's cancel: a queued job is cancelled at once; a running one gets
     /// `cancel_requested`, which its worker sees at its next progress report; a
     /// finished job is returned unchanged.
-    pub async fn cancel_job(&self, job_id: &str, actor: &str) -> Result<JobRecord, StoreError> {
+    pub(crate) async fn cancel_job(
+        &self,
+        job_id: &str,
+        actor: &str,
+    ) -> Result<JobRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         let row = sqlx::query(concat!(
             "UPDATE jobs SET \
@@ -375,14 +383,14 @@ impl Store {
     /// Releases every lease that expired before `now` (its worker is presumed
     /// dead): the job goes back to `queued`, or to `cancelled` if a cancel was
     /// requested meanwhile. Returns how many jobs were released.
-    pub async fn requeue_expired_leases(&self, now: UnixMs) -> Result<u64, StoreError> {
+    pub(crate) async fn requeue_expired_leases(&self, now: UnixMs) -> Result<u64, StoreError> {
         self.release_leases(Some(now)).await
     }
 
     /// At server start, before any worker runs: every `running` job belongs to
     /// the previous, dead process and is released as by
     /// [`Store::requeue_expired_leases`]. Returns how many.
-    pub async fn requeue_running_jobs(&self) -> Result<u64, StoreError> {
+    pub(crate) async fn requeue_running_jobs(&self) -> Result<u64, StoreError> {
         self.release_leases(None).await
     }
 
@@ -402,7 +410,7 @@ impl Store {
         Ok(released)
     }
 
-    pub async fn get_job(&self, id: &str) -> Result<JobRecord, StoreError> {
+    pub(crate) async fn get_job(&self, id: &str) -> Result<JobRecord, StoreError> {
         let row = sqlx::query(concat!(
             "SELECT ",
             job_columns!(),
@@ -416,7 +424,7 @@ impl Store {
 
     /// Jobs newest first, all of them or one recipient's (no check that the
     /// recipient exists: an unknown one simply has no jobs).
-    pub async fn list_jobs(
+    pub(crate) async fn list_jobs(
         &self,
         recipient_id: Option<&str>,
         page_size: u32,

@@ -2,7 +2,7 @@
 //!
 //! One SQLite file in WAL mode, opened through [`Store::open`]. Each aggregate
 //! has its own file (recipients, sessions, calibrations, jobs); session frames
-//! are stored as checksummed binary chunks ([`frames`]).
+//! are stored as checksummed binary chunks (`frames`).
 //!
 //! Rules every function here follows:
 //! - write transactions start with `BEGIN IMMEDIATE`, so concurrent writers
@@ -22,27 +22,26 @@ use sqlx::sqlite::{
 };
 use sqlx::{Sqlite, Transaction};
 
-pub mod access;
-pub mod calibrations;
-pub mod drift;
-pub mod frames;
-pub mod jobs;
-pub mod recipients;
-pub mod sessions;
+mod access;
+mod calibrations;
+mod drift;
+mod frames;
+mod jobs;
+mod recipients;
+mod sessions;
 
 #[cfg(test)]
 pub(crate) mod tests;
 
-pub use access::{AuditEvent, Clinic, NewToken, Role, TokenRecord, TokenScope};
-pub use calibrations::{ActivationRecord, CalibrationRecord, NewCalibration};
-pub use drift::{
+pub(crate) use access::Clinic;
+pub use access::{NewToken, Role, TokenRecord, TokenScope};
+pub(crate) use calibrations::{CalibrationRecord, NewCalibration};
+pub(crate) use drift::{
     NewWearSummary, RecalibrationRequestRecord, WearSource, WearSummaryRecord, WearWindows,
 };
-pub use jobs::{JobRecord, JobState, ProgressAck};
-pub use recipients::{NewRecipient, Recipient, SensorSite};
-pub use sessions::{
-    AnsweredRequest, NewSession, SessionFollowUp, SessionKind, SessionRecord, SessionStats,
-};
+pub(crate) use jobs::{JobRecord, JobState};
+pub(crate) use recipients::{NewRecipient, Recipient};
+pub(crate) use sessions::{NewSession, SessionFollowUp, SessionKind, SessionRecord};
 
 /// How long a connection waits for another writer before giving up.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
@@ -105,7 +104,7 @@ impl StoreError {
     /// A failure that may pass if the same call is made again later: the
     /// database was busy or locked past the busy timeout, no connection came
     /// free in time, or the file could not be reached.
-    pub fn is_transient(&self) -> bool {
+    pub(crate) fn is_transient(&self) -> bool {
         const SQLITE_BUSY: i64 = 5;
         const SQLITE_LOCKED: i64 = 6;
         let StoreError::Database(e) = self else {
@@ -200,18 +199,18 @@ fn new_id() -> String {
 /// One page of a listing. `next_page_token` is `None` on the last page; pass it
 /// back unchanged to get the next one.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Page<T> {
-    pub items: Vec<T>,
-    pub next_page_token: Option<String>,
+pub(crate) struct Page<T> {
+    pub(crate) items: Vec<T>,
+    pub(crate) next_page_token: Option<String>,
 }
 
 /// The page size used when the caller asks for 0.
-pub const DEFAULT_PAGE_SIZE: u32 = 50;
+const DEFAULT_PAGE_SIZE: u32 = 50;
 /// Larger requests are clamped to this.
-pub const MAX_PAGE_SIZE: u32 = 1000;
+const MAX_PAGE_SIZE: u32 = 1000;
 
 /// 0 → [`DEFAULT_PAGE_SIZE`], otherwise clamped to `1..=MAX_PAGE_SIZE`.
-pub fn clamp_page_size(page_size: u32) -> u32 {
+pub(crate) fn clamp_page_size(page_size: u32) -> u32 {
     match page_size {
         0 => DEFAULT_PAGE_SIZE,
         n => n.min(MAX_PAGE_SIZE),
@@ -307,8 +306,9 @@ impl Store {
         Ok(Store { pool })
     }
 
-    /// The pool, for tests and diagnostics; production code goes through the methods.
-    pub fn pool(&self) -> &SqlitePool {
+    /// The pool, for tests; production code goes through the methods.
+    #[cfg(test)]
+    pub(crate) fn pool(&self) -> &SqlitePool {
         &self.pool
     }
 

@@ -10,36 +10,36 @@ use super::{
 
 /// What a caller supplies to create a recipient (already validated by the api layer).
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct NewRecipient {
+pub(crate) struct NewRecipient {
     /// The clinic's own identifier; unique across recipients.
-    pub external_code: String,
-    pub display_name: String,
+    pub(crate) external_code: String,
+    pub(crate) display_name: String,
     /// `(name, site)` per sensor, in declaration order.
-    pub sensors: Vec<(String, String)>,
-    pub notes: String,
+    pub(crate) sensors: Vec<(String, String)>,
+    pub(crate) notes: String,
     /// The clinic it belongs to (`None`: reachable by admins only).
-    pub clinic_id: Option<String>,
+    pub(crate) clinic_id: Option<String>,
 }
 
 /// A sensor and where on the body it sits.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct SensorSite {
-    pub name: String,
-    pub site: String,
+pub(crate) struct SensorSite {
+    pub(crate) name: String,
+    pub(crate) site: String,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Recipient {
-    pub id: String,
-    pub external_code: String,
-    pub display_name: String,
-    pub sensors: Vec<SensorSite>,
-    pub notes: String,
-    pub created_at: UnixMs,
-    pub updated_at: UnixMs,
+pub(crate) struct Recipient {
+    pub(crate) id: String,
+    pub(crate) external_code: String,
+    pub(crate) display_name: String,
+    pub(crate) sensors: Vec<SensorSite>,
+    pub(crate) notes: String,
+    pub(crate) created_at: UnixMs,
+    pub(crate) updated_at: UnixMs,
     /// The calibration version served for this recipient, if one was activated.
-    pub active_version: Option<i64>,
-    pub clinic_id: Option<String>,
+    pub(crate) active_version: Option<i64>,
+    pub(crate) clinic_id: Option<String>,
 }
 
 /// The columns [`recipient_from_row`] reads, for `concat!` into static SQL.
@@ -125,7 +125,10 @@ impl Store {
     /// Creates a recipient. A taken `external_code` is
     /// `AlreadyExists { field: "external_code" }`; repeated sensor names are
     /// `AlreadyExists { field: "sensors" }`.
-    pub async fn insert_recipient(&self, new: NewRecipient) -> Result<Recipient, StoreError> {
+    pub(crate) async fn insert_recipient(
+        &self,
+        new: NewRecipient,
+    ) -> Result<Recipient, StoreError> {
         let id = new_id();
         let now = UnixMs::now();
         let mut tx = self.begin_write().await?;
@@ -175,42 +178,17 @@ impl Store {
         })
     }
 
-    pub async fn get_recipient(&self, id: &str) -> Result<Recipient, StoreError> {
+    pub(crate) async fn get_recipient(&self, id: &str) -> Result<Recipient, StoreError> {
         let mut conn = self.pool.acquire().await?;
         fetch_recipient(&mut conn, id)
             .await?
             .ok_or_else(|| StoreError::not_found("recipient", id))
     }
 
-    /// Looks a recipient up by its external code; `None` if there is none.
-    pub async fn find_recipient_by_code(
-        &self,
-        code: &str,
-    ) -> Result<Option<Recipient>, StoreError> {
-        let mut conn = self.pool.acquire().await?;
-        let id: Option<String> =
-            sqlx::query_scalar("SELECT id FROM recipients WHERE external_code = ?")
-                .bind(code)
-                .fetch_optional(&mut *conn)
-                .await?;
-        match id {
-            Some(id) => fetch_recipient(&mut conn, &id).await,
-            None => Ok(None),
-        }
-    }
-
-    /// Recipients in creation order. Reads run in one transaction so a page and
-    /// its sensors come from the same snapshot.
-    pub async fn list_recipients(
-        &self,
-        page_size: u32,
-        page_token: Option<&str>,
-    ) -> Result<Page<Recipient>, StoreError> {
-        self.list_recipients_in(None, page_size, page_token).await
-    }
-
-    /// [`Store::list_recipients`], limited to one clinic when `clinic_id` is given.
-    pub async fn list_recipients_in(
+    /// Recipients in creation order, of one clinic when `clinic_id` is
+    /// given. Reads run in one transaction so a page and its sensors come
+    /// from the same snapshot.
+    pub(crate) async fn list_recipients_in(
         &self,
         clinic_id: Option<&str>,
         page_size: u32,
@@ -245,7 +223,7 @@ impl Store {
     }
 
     /// Changes the fields given as `Some`; with neither, returns the recipient unchanged.
-    pub async fn update_recipient(
+    pub(crate) async fn update_recipient(
         &self,
         id: &str,
         notes: Option<String>,

@@ -16,20 +16,20 @@ use trunkcal_engine::session::Session;
 
 /// The protocol a session was recorded with; stored as lowercase text.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum SessionKind {
+pub(crate) enum SessionKind {
     Mocap,
     Goniometer,
     Wear,
 }
 
 impl SessionKind {
-    pub const ALL: [SessionKind; 3] = [
+    pub(crate) const ALL: [SessionKind; 3] = [
         SessionKind::Mocap,
         SessionKind::Goniometer,
         SessionKind::Wear,
     ];
 
-    pub fn as_str(self) -> &'static str {
+    pub(crate) fn as_str(self) -> &'static str {
         match self {
             SessionKind::Mocap => "mocap",
             SessionKind::Goniometer => "goniometer",
@@ -37,30 +37,30 @@ impl SessionKind {
         }
     }
 
-    pub fn parse(s: &str) -> Option<SessionKind> {
+    pub(crate) fn parse(s: &str) -> Option<SessionKind> {
         SessionKind::ALL.into_iter().find(|k| k.as_str() == s)
     }
 }
 
 /// Metadata of a session to insert; the frames come as a validated [`Session`].
 #[derive(Clone, Debug, PartialEq)]
-pub struct NewSession {
-    pub recipient_id: String,
-    pub kind: SessionKind,
-    pub sample_rate_hz: f64,
-    pub recorded_at: UnixMs,
-    pub notes: String,
+pub(crate) struct NewSession {
+    pub(crate) recipient_id: String,
+    pub(crate) kind: SessionKind,
+    pub(crate) sample_rate_hz: f64,
+    pub(crate) recorded_at: UnixMs,
+    pub(crate) notes: String,
 }
 
 /// What else an upload commits with its session.
 #[derive(Default)]
-pub struct SessionFollowUp {
+pub(crate) struct SessionFollowUp {
     /// The session's still-window summary (wear sessions) and where it came from.
-    pub wear_windows: Option<(WearSource, WearWindows)>,
+    pub(crate) wear_windows: Option<(WearSource, WearWindows)>,
     /// If the recipient has an unanswered recalibration request, queue the
     /// job whose spec this makes from the new session's id, and link both.
     #[allow(clippy::type_complexity)]
-    pub answer_open_request: Option<Box<dyn FnOnce(&str) -> String + Send>>,
+    pub(crate) answer_open_request: Option<Box<dyn FnOnce(&str) -> String + Send>>,
 }
 
 impl std::fmt::Debug for SessionFollowUp {
@@ -74,25 +74,25 @@ impl std::fmt::Debug for SessionFollowUp {
 
 /// The recalibration request an upload answered, and the job it queued.
 #[derive(Clone, Debug, PartialEq)]
-pub struct AnsweredRequest {
-    pub request_id: String,
-    pub job: JobRecord,
+pub(crate) struct AnsweredRequest {
+    pub(crate) request_id: String,
+    pub(crate) job: JobRecord,
 }
 
 /// Summary numbers computed once at insert.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct SessionStats {
-    pub frames: u64,
+pub(crate) struct SessionStats {
+    pub(crate) frames: u64,
     /// Distinct trial indices.
-    pub trials: u64,
+    pub(crate) trials: u64,
     /// Last `t` minus first `t`, seconds.
-    pub duration_s: f64,
+    pub(crate) duration_s: f64,
     /// Frames with both reference angles known.
-    pub reference_frames: u64,
+    pub(crate) reference_frames: u64,
 }
 
 impl SessionStats {
-    pub fn of(session: &Session) -> SessionStats {
+    pub(crate) fn of(session: &Session) -> SessionStats {
         let n = session.len();
         SessionStats {
             frames: n as u64,
@@ -108,17 +108,17 @@ impl SessionStats {
 }
 
 #[derive(Clone, Debug, PartialEq)]
-pub struct SessionRecord {
-    pub id: String,
-    pub recipient_id: String,
-    pub kind: SessionKind,
-    pub sample_rate_hz: f64,
+pub(crate) struct SessionRecord {
+    pub(crate) id: String,
+    pub(crate) recipient_id: String,
+    pub(crate) kind: SessionKind,
+    pub(crate) sample_rate_hz: f64,
     /// Sensor names in reading order.
-    pub sensors: Vec<String>,
-    pub recorded_at: UnixMs,
-    pub notes: String,
-    pub created_at: UnixMs,
-    pub stats: SessionStats,
+    pub(crate) sensors: Vec<String>,
+    pub(crate) recorded_at: UnixMs,
+    pub(crate) notes: String,
+    pub(crate) created_at: UnixMs,
+    pub(crate) stats: SessionStats,
 }
 
 macro_rules! session_columns {
@@ -164,23 +164,12 @@ fn session_from_row(row: &SqliteRow) -> Result<(i64, SessionRecord), StoreError>
 }
 
 impl Store {
-    /// Stores a session and all its frames in one transaction: readers see the
-    /// whole session or nothing. Frames are encoded before the write lock is taken.
-    pub async fn insert_session(
-        &self,
-        new: NewSession,
-        session: &Session,
-    ) -> Result<SessionRecord, StoreError> {
-        let (record, _) = self
-            .insert_session_with(new, session, SessionFollowUp::default())
-            .await?;
-        Ok(record)
-    }
-
-    /// [`Store::insert_session`] plus, in the same transaction, the
-    /// session's wear summary and the answer to the recipient's open
-    /// recalibration request (a queued calibration job), as `follow` asks.
-    pub async fn insert_session_with(
+    /// Stores a session and all its frames in one transaction (readers see
+    /// the whole session or nothing; frames are encoded before the write
+    /// lock is taken) and, in the same transaction, the session's wear
+    /// summary and the answer to the recipient's open recalibration request
+    /// (a queued calibration job), as `follow` asks.
+    pub(crate) async fn insert_session_with(
         &self,
         new: NewSession,
         session: &Session,
@@ -263,7 +252,7 @@ impl Store {
         Ok((record, answered))
     }
 
-    pub async fn get_session(&self, id: &str) -> Result<SessionRecord, StoreError> {
+    pub(crate) async fn get_session(&self, id: &str) -> Result<SessionRecord, StoreError> {
         let row = sqlx::query(concat!(
             "SELECT ",
             session_columns!(),
@@ -279,7 +268,7 @@ impl Store {
     /// A recipient's sessions, newest `recorded_at` first (ties: newest insert
     /// first). `recorded_after` is inclusive and `recorded_before` exclusive,
     /// so adjacent windows never share a session. `NotFound` for an unknown recipient.
-    pub async fn list_sessions(
+    pub(crate) async fn list_sessions(
         &self,
         recipient_id: &str,
         kind: Option<SessionKind>,
@@ -327,7 +316,7 @@ impl Store {
     /// Reads a session's frames back. Every chunk's length and CRC-32 are
     /// checked, chunks must be numbered 0, 1, 2, … and add up to the stored
     /// frame count; any mismatch is `Corrupt` naming the session and chunk.
-    pub async fn load_session(&self, id: &str) -> Result<Session, StoreError> {
+    pub(crate) async fn load_session(&self, id: &str) -> Result<Session, StoreError> {
         // One read transaction: metadata and chunks from the same snapshot.
         let mut tx = self.pool.begin().await?;
         let row = sqlx::query(concat!(

@@ -10,6 +10,8 @@ use sqlx::Row;
 use tempfile::TempDir;
 
 use super::frames::{CHUNK_FRAMES, tests::assert_bit_identical};
+use super::recipients::SensorSite;
+use super::sessions::SessionStats;
 use super::*;
 use trunkcal_engine::session::{Posture, RawFrame, Session};
 
@@ -32,6 +34,20 @@ fn new_recipient(code: &str) -> NewRecipient {
             ("s3".into(), "S1".into()),
         ],
         notes: String::new(),
+    }
+}
+
+impl Store {
+    /// A session without follow-ups (no wear summary, no request answered).
+    async fn insert_session(
+        &self,
+        new: NewSession,
+        session: &Session,
+    ) -> Result<SessionRecord, StoreError> {
+        let (record, _) = self
+            .insert_session_with(new, session, SessionFollowUp::default())
+            .await?;
+        Ok(record)
     }
 }
 
@@ -285,11 +301,6 @@ async fn recipients_crud() {
         ]
     );
     assert_eq!(store.get_recipient(&r.id).await.unwrap(), r);
-    assert_eq!(
-        store.find_recipient_by_code("A1").await.unwrap().as_ref(),
-        Some(&r)
-    );
-    assert_eq!(store.find_recipient_by_code("nope").await.unwrap(), None);
     assert!(matches!(
         store.get_recipient("missing").await,
         Err(StoreError::NotFound {
@@ -378,7 +389,10 @@ async fn recipient_pages_return_every_row_exactly_once() {
     let mut token: Option<String> = None;
     let mut pages = 0;
     loop {
-        let page = store.list_recipients(5, token.as_deref()).await.unwrap();
+        let page = store
+            .list_recipients_in(None, 5, token.as_deref())
+            .await
+            .unwrap();
         assert!(page.items.len() <= 5);
         pages += 1;
         seen.extend(page.items.into_iter().map(|r| r.id));
@@ -391,16 +405,16 @@ async fn recipient_pages_return_every_row_exactly_once() {
     assert_eq!(seen, ids, "creation order, no gaps, no repeats");
 
     // Exactly a page's worth: no empty trailing page.
-    let page = store.list_recipients(23, None).await.unwrap();
+    let page = store.list_recipients_in(None, 23, None).await.unwrap();
     assert_eq!(page.items.len(), 23);
     assert_eq!(page.next_page_token, None);
     // 0 means the default (50), huge is clamped, sensors are filled in.
-    let page = store.list_recipients(0, None).await.unwrap();
+    let page = store.list_recipients_in(None, 0, None).await.unwrap();
     assert_eq!(page.items.len(), 23);
     assert_eq!(page.items[0].sensors.len(), 3);
     assert_eq!(
         store
-            .list_recipients(1_000_000, None)
+            .list_recipients_in(None, 1_000_000, None)
             .await
             .unwrap()
             .items
@@ -409,7 +423,7 @@ async fn recipient_pages_return_every_row_exactly_once() {
     );
     assert_eq!(
         store
-            .list_recipients(10, Some(""))
+            .list_recipients_in(None, 10, Some(""))
             .await
             .unwrap()
             .items
@@ -432,7 +446,10 @@ async fn malformed_page_tokens_are_rejected() {
         "-",
         "1e3",
     ] {
-        let err = store.list_recipients(10, Some(bad)).await.unwrap_err();
+        let err = store
+            .list_recipients_in(None, 10, Some(bad))
+            .await
+            .unwrap_err();
         assert!(
             matches!(err, StoreError::InvalidPageToken { .. }),
             "{bad:?}: {err:?}"

@@ -1,6 +1,6 @@
 //! What arrives on the wire as frames, checked: an upload's header and
 //! messages into a session, a Fuse frame into readings. Pure functions, so
-//! the fuzz tests ([`fuzz`]) drive exactly what the RPCs run.
+//! the fuzz tests (`fuzz`) drive exactly what the RPCs run.
 
 use nalgebra::Vector3;
 use trunkcal_proto::v1 as pb;

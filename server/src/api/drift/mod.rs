@@ -1,11 +1,11 @@
 //! DriftService: calibration history and comparison ([`history`],
 //! [`compare`]), the drift monitor's verdict and advice ([`report`]),
 //! recalibration requests ([`requests`]), and versions derived without a
-//! new fit ([`derive`]). The trait is implemented here, each RPC in one line
+//! new fit ([`derived`]). The trait is implemented here, each RPC in one line
 //! that hands the caller and the request to its module.
 
 mod compare;
-mod derive;
+mod derived;
 mod history;
 mod report;
 mod requests;
@@ -26,12 +26,12 @@ use crate::store::CalibrationRecord;
 use trunkcal_engine::calibration::Calibration;
 
 #[derive(Debug, Clone)]
-pub struct DriftsService {
+pub(crate) struct DriftsService {
     state: ApiState,
 }
 
 impl DriftsService {
-    pub fn new(state: ApiState) -> Self {
+    pub(crate) fn new(state: ApiState) -> Self {
         Self { state }
     }
 
