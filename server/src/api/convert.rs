@@ -327,11 +327,26 @@ pub(crate) fn trials_text(t: Option<&TrialSet>) -> String {
     t.map(ToString::to_string).unwrap_or_default()
 }
 
+/// How a version was derived without a fit, in the API's fields
+/// (reweighted_from_version, excluded_sensors, merged_base_version,
+/// merged_candidate_version, merged_sensors): zero and empty for a fit.
+pub(crate) fn derivation(spec: &JobSpec) -> (i64, Vec<String>, i64, i64, Vec<String>) {
+    let (from, excluded) = spec
+        .reweight
+        .as_ref()
+        .map_or((0, vec![]), |r| (r.from_version, r.exclude.clone()));
+    let (base, candidate, merged) = spec.merge.as_ref().map_or((0, 0, vec![]), |m| {
+        (m.base_version, m.candidate_version, m.sensors.clone())
+    });
+    (from, excluded, base, candidate, merged)
+}
+
 pub(crate) fn spec_pb(recipient: &str, spec: &JobSpec) -> pb::CalibrationSpec {
     let (starts, solver) = match spec.solver {
         Solver::Exact => (0, pb::Solver::Exact),
         Solver::Paper { starts, .. } => (starts as i32, pb::Solver::Paper),
     };
+    let (from, excluded, base, candidate, merged) = derivation(spec);
     pb::CalibrationSpec {
         training_session: session_name(recipient, &spec.training_session),
         training_trials: trials_text(spec.training_trials.as_ref()),
@@ -345,19 +360,11 @@ pub(crate) fn spec_pb(recipient: &str, spec: &JobSpec) -> pb::CalibrationSpec {
         solver: solver as i32,
         starts,
         hold_seconds: spec.hold_seconds,
-        reweighted_from_version: spec.reweight.as_ref().map_or(0, |r| r.from_version),
-        excluded_sensors: spec
-            .reweight
-            .as_ref()
-            .map(|r| r.exclude.clone())
-            .unwrap_or_default(),
-        merged_base_version: spec.merge.as_ref().map_or(0, |m| m.base_version),
-        merged_candidate_version: spec.merge.as_ref().map_or(0, |m| m.candidate_version),
-        merged_sensors: spec
-            .merge
-            .as_ref()
-            .map(|m| m.sensors.clone())
-            .unwrap_or_default(),
+        reweighted_from_version: from,
+        excluded_sensors: excluded,
+        merged_base_version: base,
+        merged_candidate_version: candidate,
+        merged_sensors: merged,
     }
 }
 

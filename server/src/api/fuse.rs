@@ -161,25 +161,15 @@ impl FuseService for FuseStreamService {
             .recipient_for(&p, &recipient_id, Action::Fuse)
             .await?;
         let slot = self.state.open_stream(&p.actor)?;
-        if open.version < 0 {
-            return Err(invalid("open.version", "must not be negative").into());
-        }
-        let record = if open.version > 0 {
-            self.state
-                .store
-                .get_calibration(&recipient_id, open.version)
-                .await?
-        } else {
-            self.state
-                .store
-                .get_active_calibration(&recipient_id)
-                .await?
-                .ok_or_else(|| {
-                    ApiError::FailedPrecondition(format!(
-                        "recipients/{recipient_id} has no active calibration: run StartCalibration, then ActivateCalibration"
-                    ))
-                })?
-        };
+        let record = self
+            .state
+            .version_or_active("open.version", &recipient_id, open.version, || {
+                format!(
+                    "recipients/{recipient_id} has no active calibration: run StartCalibration, \
+                     then ActivateCalibration"
+                )
+            })
+            .await?;
         let compiled = self
             .state
             .compiled(&recipient_id, record.version, &record.document_json)?;

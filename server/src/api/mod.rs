@@ -23,8 +23,9 @@ use std::time::Instant;
 use tokio_util::sync::CancellationToken;
 
 use crate::jobs::JobEvents;
+use crate::store::CalibrationRecord;
 use crate::store::Store;
-use error::{ApiError, internal};
+use error::{ApiError, internal, invalid};
 use quota::{Gauge, GaugeFull, RateLimiter, Slot};
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::fusion::{Fuser, MAX_SENSORS};
@@ -165,6 +166,37 @@ impl ApiState {
                      minute; this upload went past it and nothing of it was stored ({retry})"
                 ))
             })
+    }
+
+    /// The recipient's active version; FAILED_PRECONDITION saying `none()`
+    /// when it has none.
+    pub(crate) async fn active_calibration(
+        &self,
+        recipient: &str,
+        none: impl FnOnce() -> String,
+    ) -> Result<CalibrationRecord, ApiError> {
+        self.store
+            .get_active_calibration(recipient)
+            .await?
+            .ok_or_else(|| ApiError::FailedPrecondition(none()))
+    }
+
+    /// Version `version` of `recipient` (a request's `field`), or its
+    /// active one for 0 (see [`Self::active_calibration`]).
+    pub(crate) async fn version_or_active(
+        &self,
+        field: &str,
+        recipient: &str,
+        version: i64,
+        none: impl FnOnce() -> String,
+    ) -> Result<CalibrationRecord, ApiError> {
+        if version < 0 {
+            return Err(invalid(field, "must not be negative"));
+        }
+        if version > 0 {
+            return Ok(self.store.get_calibration(recipient, version).await?);
+        }
+        self.active_calibration(recipient, none).await
     }
 
     /// Compiles (or reuses) a calibration version: versions are immutable,

@@ -41,41 +41,39 @@ async fn a_transient_failure_puts_the_job_back_in_the_queue() {
     assert_eq!((again.id.as_str(), again.attempts), (job.id.as_str(), 2));
 }
 
+/// Queues a job with `spec` and lets a worker run it once: the job as it
+/// ended.
+async fn run_one(store: &Store, recipient_id: &str, spec: &str) -> JobRecord {
+    let (events, shutdown) = (JobEvents::default(), CancellationToken::new());
+    let job = store.enqueue_job(recipient_id, spec).await.unwrap();
+    assert!(
+        run_once(store, &events, &config(), "w1", &shutdown)
+            .await
+            .unwrap()
+    );
+    store.get_job(&job.id).await.unwrap()
+}
+
 #[tokio::test]
 async fn a_permanent_failure_fails_the_job_with_the_callers_message_only() {
     let (_dir, store) = open().await;
     let r = recipient(&store, "A").await;
-    let (events, shutdown) = (JobEvents::default(), CancellationToken::new());
 
     // A spec the worker cannot read: the job fails, the parser's words stay
     // in the log.
-    let job = store
-        .enqueue_job(&r.id, "{\"training_session\":7}")
-        .await
-        .unwrap();
-    assert!(
-        run_once(&store, &events, &config(), "w1", &shutdown)
-            .await
-            .unwrap()
-    );
-    let j = store.get_job(&job.id).await.unwrap();
+    let j = run_one(&store, &r.id, "{\"training_session\":7}").await;
     assert_eq!(j.state, JobState::Failed);
     assert_eq!(j.error.as_deref(), Some("job spec is unreadable"));
 
     // A session that is gone is bad data: the caller is told which.
     let spec = r#"{"training_session":"gone","training_trials":null,"test_session":null,"test_trials":null,"method":"goniometer","solver":{"kind":"exact"},"hold_seconds":2.5}"#;
-    let job = store.enqueue_job(&r.id, spec).await.unwrap();
-    assert!(
-        run_once(&store, &events, &config(), "w1", &shutdown)
-            .await
-            .unwrap()
-    );
-    let j = store.get_job(&job.id).await.unwrap();
+    let j = run_one(&store, &r.id, spec).await;
     assert_eq!(j.state, JobState::Failed);
     assert_eq!(
         j.error.as_deref(),
         Some(r#"training_session gone: session "gone" not found"#)
     );
+    let (events, shutdown) = (JobEvents::default(), CancellationToken::new());
     assert!(
         !run_once(&store, &events, &config(), "w1", &shutdown)
             .await

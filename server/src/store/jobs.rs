@@ -9,8 +9,9 @@
 
 use std::time::Duration;
 
-use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::query::Query;
+use sqlx::sqlite::{SqliteArguments, SqliteRow};
+use sqlx::{Row, Sqlite};
 
 use super::calibrations::{CalibrationRecord, NewCalibration, insert_calibration};
 use super::recipients::require_recipient;
@@ -304,8 +305,7 @@ impl Store {
         state: JobState,
         error: Option<&str>,
     ) -> Result<JobRecord, StoreError> {
-        let mut tx = self.begin_write().await?;
-        let row = sqlx::query(concat!(
+        let update = sqlx::query(concat!(
             "UPDATE jobs SET state = ?1, stage = ?1, error = ?2, finished_at = ?3, \
              lease_owner = NULL, lease_expires_at = NULL, lease_ms = NULL \
              WHERE id = ?4 AND state = 'running' AND lease_owner = ?5 RETURNING ",
@@ -315,13 +315,8 @@ impl Store {
         .bind(error)
         .bind(UnixMs::now().0)
         .bind(job_id)
-        .bind(owner)
-        .fetch_optional(&mut *tx)
-        .await?;
-        tx.commit().await?;
-        job(row)?.ok_or_else(|| StoreError::LeaseLost {
-            job: job_id.to_string(),
-        })
+        .bind(owner);
+        self.update_leased(job_id, update).await
     }
 
     /// Gives a running job back to the queue (its work failed for a reason
@@ -333,8 +328,7 @@ impl Store {
         job_id: &str,
         owner: &str,
     ) -> Result<JobRecord, StoreError> {
-        let mut tx = self.begin_write().await?;
-        let row = sqlx::query(concat!(
+        let update = sqlx::query(concat!(
             "UPDATE jobs SET ",
             release_set!(),
             "WHERE id = ?2 AND state = 'running' AND lease_owner = ?3 RETURNING ",
@@ -342,9 +336,20 @@ impl Store {
         ))
         .bind(UnixMs::now().0)
         .bind(job_id)
-        .bind(owner)
-        .fetch_optional(&mut *tx)
-        .await?;
+        .bind(owner);
+        self.update_leased(job_id, update).await
+    }
+
+    /// Runs `update`, an `UPDATE … RETURNING` of job `job_id` conditional on
+    /// its lease, in a write transaction: the job as it is afterwards, or
+    /// `LeaseLost` when the condition matched nothing.
+    async fn update_leased(
+        &self,
+        job_id: &str,
+        update: Query<'_, Sqlite, SqliteArguments>,
+    ) -> Result<JobRecord, StoreError> {
+        let mut tx = self.begin_write().await?;
+        let row = update.fetch_optional(&mut *tx).await?;
         tx.commit().await?;
         job(row)?.ok_or_else(|| StoreError::LeaseLost {
             job: job_id.to_string(),

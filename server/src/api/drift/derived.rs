@@ -82,14 +82,12 @@ impl DriftsService {
         let r = cand.recipient_id.clone();
         let base = if req.base.is_empty() {
             self.state
-                .store
-                .get_active_calibration(&r)
-                .await?
-                .ok_or_else(|| {
-                    ApiError::FailedPrecondition(format!(
+                .active_calibration(&r, || {
+                    format!(
                         "base: recipients/{r} has no active calibration; name the version to keep"
-                    ))
-                })?
+                    )
+                })
+                .await?
         } else {
             let b = self
                 .calibration(p, "base", &req.base, Action::Write)

@@ -6,7 +6,7 @@ use trunkcal_proto::v1 as pb;
 use super::{DriftsService, document_of, spec_of};
 use crate::api::access::Action;
 use crate::api::convert::{
-    calibration_name, method_pb, metrics_pb, optional_unix_ms, page_size, page_token,
+    calibration_name, derivation, method_pb, metrics_pb, optional_unix_ms, page_size, page_token,
     parse_recipient, timestamp,
 };
 use crate::api::error::{ApiError, internal};
@@ -46,6 +46,7 @@ impl DriftsService {
         for c in &page.items {
             let spec = spec_of(c)?;
             let doc = document_of(c)?;
+            let (from, excluded, base, candidate, merged) = derivation(&spec);
             let active_periods = timeline
                 .iter()
                 .enumerate()
@@ -75,15 +76,11 @@ impl DriftsService {
                     .map(metrics_pb),
                 active_periods,
                 active: c.active,
-                reweighted_from_version: spec.reweight.as_ref().map_or(0, |w| w.from_version),
-                excluded_sensors: spec
-                    .reweight
-                    .as_ref()
-                    .map(|w| w.exclude.clone())
-                    .unwrap_or_default(),
-                merged_base_version: spec.merge.as_ref().map_or(0, |m| m.base_version),
-                merged_candidate_version: spec.merge.as_ref().map_or(0, |m| m.candidate_version),
-                merged_sensors: spec.merge.map(|m| m.sensors).unwrap_or_default(),
+                reweighted_from_version: from,
+                excluded_sensors: excluded,
+                merged_base_version: base,
+                merged_candidate_version: candidate,
+                merged_sensors: merged,
             });
         }
         Ok(pb::ListCalibrationHistoryResponse {

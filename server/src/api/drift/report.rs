@@ -74,21 +74,11 @@ fn sensors_pb(report: &Report) -> Vec<pb::SensorDrift> {
 impl DriftsService {
     /// The version a drift question is about: `version`, or the active one.
     async fn subject(&self, recipient: &str, version: i64) -> Result<CalibrationRecord, ApiError> {
-        if version < 0 {
-            return Err(invalid("version", "must not be negative"));
-        }
-        if version > 0 {
-            return Ok(self.state.store.get_calibration(recipient, version).await?);
-        }
         self.state
-            .store
-            .get_active_calibration(recipient)
-            .await?
-            .ok_or_else(|| {
-                ApiError::FailedPrecondition(format!(
-                    "recipients/{recipient} has no active calibration to monitor"
-                ))
+            .version_or_active("version", recipient, version, || {
+                format!("recipients/{recipient} has no active calibration to monitor")
             })
+            .await
     }
 
     pub(super) async fn drift_report(
