@@ -1,13 +1,13 @@
 //! tonic service implementations: thin. Each checks and converts its request,
-//! calls the store, the engine or the job queue, and converts back; errors
-//! become statuses only in [`error`].
+//! calls the store, the monitor, the engine or the job queue, and converts
+//! back; errors become statuses only in [`error`].
 
 pub(crate) mod access;
 pub(crate) mod admin;
+pub(crate) mod auth_layer;
 pub(crate) mod calibrations;
 pub(crate) mod convert;
-#[cfg(test)]
-mod decode_fuzz;
+pub(crate) mod decode;
 pub(crate) mod drift;
 pub(crate) mod error;
 pub(crate) mod fuse;
@@ -23,40 +23,43 @@ use std::time::Instant;
 use tokio_util::sync::CancellationToken;
 
 use crate::jobs::JobEvents;
+use crate::store::CalibrationRecord;
 use crate::store::Store;
+use error::{ApiError, internal, invalid};
 use quota::{Gauge, GaugeFull, RateLimiter, Slot};
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::fusion::{Fuser, MAX_SENSORS};
 
-pub use admin::AdminsService;
-pub use calibrations::CalibrationsService;
-pub use drift::DriftsService;
-pub use error::name_message_size_limit;
-pub use fuse::FuseStreamService;
-pub use jobs::JobsService;
-pub use recipients::RecipientsService;
-pub use sessions::SessionsService;
+pub(crate) use admin::AdminsService;
+pub(crate) use auth_layer::AuthLayer;
+pub(crate) use calibrations::CalibrationsService;
+pub(crate) use drift::DriftsService;
+pub(crate) use error::name_message_size_limit;
+pub(crate) use fuse::FuseStreamService;
+pub(crate) use jobs::JobsService;
+pub(crate) use recipients::RecipientsService;
+pub(crate) use sessions::SessionsService;
 
 /// Limits that protect the server from oversized input.
 #[derive(Debug, Clone, Copy)]
-pub struct Limits {
+pub(crate) struct Limits {
     /// Frames per uploaded session.
-    pub max_session_frames: usize,
+    pub(crate) max_session_frames: usize,
     /// Frames kept when a Fuse stream records.
-    pub max_recorded_frames: usize,
+    pub(crate) max_recorded_frames: usize,
     /// Frames per Fuse batch.
-    pub max_fuse_batch: usize,
+    pub(crate) max_fuse_batch: usize,
     /// Open Fuse streams in total, and per token.
-    pub max_fuse_streams: usize,
-    pub max_fuse_streams_per_token: usize,
+    pub(crate) max_fuse_streams: usize,
+    pub(crate) max_fuse_streams_per_token: usize,
     /// Sensors per recipient, at most [`MAX_SENSORS`].
-    pub max_sensors_per_recipient: usize,
+    pub(crate) max_sensors_per_recipient: usize,
     /// Frames a token may upload per minute (token bucket).
-    pub max_upload_frames_per_minute: u64,
+    pub(crate) max_upload_frames_per_minute: u64,
     /// Uploads in progress per token.
-    pub max_uploads_per_token: usize,
+    pub(crate) max_uploads_per_token: usize,
     /// Largest gRPC message either way, bytes.
-    pub max_message_bytes: usize,
+    pub(crate) max_message_bytes: usize,
 }
 
 impl Default for Limits {
@@ -81,11 +84,11 @@ type FuserCache = HashMap<(String, i64), Arc<CompiledCalibration>>;
 
 /// What every service shares.
 #[derive(Debug, Clone)]
-pub struct ApiState {
-    pub store: Store,
-    pub events: JobEvents,
-    pub shutdown: CancellationToken,
-    pub limits: Limits,
+pub(crate) struct ApiState {
+    pub(crate) store: Store,
+    pub(crate) events: JobEvents,
+    pub(crate) shutdown: CancellationToken,
+    pub(crate) limits: Limits,
     fusers: Arc<Mutex<FuserCache>>,
     /// Open Fuse streams per actor (token).
     streams: Gauge,
@@ -104,7 +107,7 @@ pub(crate) struct CompiledCalibration {
 }
 
 impl ApiState {
-    pub fn new(
+    pub(crate) fn new(
         store: Store,
         events: JobEvents,
         shutdown: CancellationToken,
@@ -123,9 +126,9 @@ impl ApiState {
     }
 
     /// Takes a Fuse stream slot for `actor`, or says which limit is reached.
-    pub(crate) fn open_stream(&self, actor: &str) -> Result<Slot, tonic::Status> {
+    pub(crate) fn open_stream(&self, actor: &str) -> Result<Slot, ApiError> {
         self.streams.take(actor).map_err(|full| {
-            tonic::Status::resource_exhausted(match full {
+            ApiError::ResourceExhausted(match full {
                 GaugeFull::Total => format!(
                     "max_fuse_streams: {} Fuse streams are open, the server's limit",
                     self.limits.max_fuse_streams
@@ -139,9 +142,9 @@ impl ApiState {
     }
 
     /// Takes an upload slot for `actor`, or says the limit is reached.
-    pub(crate) fn open_upload(&self, actor: &str) -> Result<Slot, tonic::Status> {
+    pub(crate) fn open_upload(&self, actor: &str) -> Result<Slot, ApiError> {
         self.uploads.take(actor).map_err(|_| {
-            tonic::Status::resource_exhausted(format!(
+            ApiError::ResourceExhausted(format!(
                 "max_uploads_per_token: this token already has {} uploads in progress",
                 self.limits.max_uploads_per_token
             ))
@@ -149,7 +152,7 @@ impl ApiState {
     }
 
     /// Counts `frames` more uploaded frames against `actor`'s rate.
-    pub(crate) fn upload_frames(&self, actor: &str, frames: usize) -> Result<(), tonic::Status> {
+    pub(crate) fn upload_frames(&self, actor: &str, frames: usize) -> Result<(), ApiError> {
         let per_minute = self.upload_rate.per_minute();
         self.upload_rate
             .take(actor, frames as u64, Instant::now())
@@ -158,11 +161,42 @@ impl ApiState {
                     Some(d) => format!("the next chunk fits in {:.1} s", d.as_secs_f64()),
                     None => "a chunk this large never fits".to_string(),
                 };
-                tonic::Status::resource_exhausted(format!(
+                ApiError::ResourceExhausted(format!(
                     "max_upload_frames_per_minute: this token may upload {per_minute} frames a \
                      minute; this upload went past it and nothing of it was stored ({retry})"
                 ))
             })
+    }
+
+    /// The recipient's active version; FAILED_PRECONDITION saying `none()`
+    /// when it has none.
+    pub(crate) async fn active_calibration(
+        &self,
+        recipient: &str,
+        none: impl FnOnce() -> String,
+    ) -> Result<CalibrationRecord, ApiError> {
+        self.store
+            .get_active_calibration(recipient)
+            .await?
+            .ok_or_else(|| ApiError::FailedPrecondition(none()))
+    }
+
+    /// Version `version` of `recipient` (a request's `field`), or its
+    /// active one for 0 (see [`Self::active_calibration`]).
+    pub(crate) async fn version_or_active(
+        &self,
+        field: &str,
+        recipient: &str,
+        version: i64,
+        none: impl FnOnce() -> String,
+    ) -> Result<CalibrationRecord, ApiError> {
+        if version < 0 {
+            return Err(invalid(field, "must not be negative"));
+        }
+        if version > 0 {
+            return Ok(self.store.get_calibration(recipient, version).await?);
+        }
+        self.active_calibration(recipient, none).await
     }
 
     /// Compiles (or reuses) a calibration version: versions are immutable,
@@ -172,7 +206,7 @@ impl ApiState {
         recipient: &str,
         version: i64,
         document_json: &str,
-    ) -> Result<Arc<CompiledCalibration>, tonic::Status> {
+    ) -> Result<Arc<CompiledCalibration>, ApiError> {
         let key = (recipient.to_string(), version);
         if let Some(c) = self
             .fusers
@@ -182,11 +216,11 @@ impl ApiState {
         {
             return Ok(c.clone());
         }
-        let document: Calibration = serde_json::from_str(document_json)
-            .map_err(|e| error::internal("calibration document", e))?;
+        let document: Calibration =
+            serde_json::from_str(document_json).map_err(|e| internal("calibration document", e))?;
         let fuser = document
             .fuser()
-            .map_err(|e| error::internal("calibration document", e))?;
+            .map_err(|e| internal("calibration document", e))?;
         let compiled = Arc::new(CompiledCalibration {
             version,
             document,

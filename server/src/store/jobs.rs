@@ -9,8 +9,9 @@
 
 use std::time::Duration;
 
-use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::query::Query;
+use sqlx::sqlite::{SqliteArguments, SqliteRow};
+use sqlx::{Row, Sqlite};
 
 use super::calibrations::{CalibrationRecord, NewCalibration, insert_calibration};
 use super::recipients::require_recipient;
@@ -19,7 +20,7 @@ use super::{
 };
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum JobState {
+pub(crate) enum JobState {
     Queued,
     Running,
     Succeeded,
@@ -28,7 +29,7 @@ pub enum JobState {
 }
 
 impl JobState {
-    pub const ALL: [JobState; 5] = [
+    pub(crate) const ALL: [JobState; 5] = [
         JobState::Queued,
         JobState::Running,
         JobState::Succeeded,
@@ -36,7 +37,7 @@ impl JobState {
         JobState::Cancelled,
     ];
 
-    pub fn as_str(self) -> &'static str {
+    pub(crate) fn as_str(self) -> &'static str {
         match self {
             JobState::Queued => "queued",
             JobState::Running => "running",
@@ -46,12 +47,12 @@ impl JobState {
         }
     }
 
-    pub fn parse(s: &str) -> Option<JobState> {
+    pub(crate) fn parse(s: &str) -> Option<JobState> {
         JobState::ALL.into_iter().find(|k| k.as_str() == s)
     }
 
     /// Succeeded, failed or cancelled: the job will not change again.
-    pub fn is_terminal(self) -> bool {
+    pub(crate) fn is_terminal(self) -> bool {
         matches!(
             self,
             JobState::Succeeded | JobState::Failed | JobState::Cancelled
@@ -60,34 +61,45 @@ impl JobState {
 }
 
 #[derive(Clone, Debug, PartialEq)]
-pub struct JobRecord {
-    pub id: String,
-    pub recipient_id: String,
-    pub state: JobState,
-    pub spec_json: String,
+pub(crate) struct JobRecord {
+    pub(crate) id: String,
+    pub(crate) recipient_id: String,
+    pub(crate) state: JobState,
+    pub(crate) spec_json: String,
     /// 0..=1.
-    pub progress: f64,
-    pub stage: String,
-    pub error: Option<String>,
+    pub(crate) progress: f64,
+    pub(crate) stage: String,
+    pub(crate) error: Option<String>,
     /// Set when the job succeeded.
-    pub calibration_version: Option<i64>,
+    pub(crate) calibration_version: Option<i64>,
     /// How many times the job was claimed (a requeued job is claimed again).
-    pub attempts: i64,
+    pub(crate) attempts: i64,
     /// Set exactly while running.
-    pub lease_owner: Option<String>,
-    pub lease_expires_at: Option<UnixMs>,
-    pub cancel_requested: bool,
-    pub created_at: UnixMs,
+    pub(crate) lease_owner: Option<String>,
+    pub(crate) lease_expires_at: Option<UnixMs>,
+    pub(crate) cancel_requested: bool,
+    pub(crate) created_at: UnixMs,
     /// First claim.
-    pub started_at: Option<UnixMs>,
-    pub finished_at: Option<UnixMs>,
+    pub(crate) started_at: Option<UnixMs>,
+    pub(crate) finished_at: Option<UnixMs>,
 }
 
 /// What a worker learns when it reports progress.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ProgressAck {
+pub(crate) struct ProgressAck {
     /// A client asked to cancel: stop and call [`Store::finish_cancelled`].
-    pub cancel_requested: bool,
+    pub(crate) cancel_requested: bool,
+}
+
+/// What releasing a running job sets: back to the queue, or `cancelled`
+/// when a cancel was requested meanwhile (`?1` is now).
+macro_rules! release_set {
+    () => {
+        "state = CASE cancel_requested WHEN 1 THEN 'cancelled' ELSE 'queued' END, \
+         stage = CASE cancel_requested WHEN 1 THEN 'cancelled' ELSE 'queued' END, \
+         finished_at = CASE cancel_requested WHEN 1 THEN ?1 ELSE NULL END, \
+         progress = 0, lease_owner = NULL, lease_expires_at = NULL, lease_ms = NULL "
+    };
 }
 
 macro_rules! job_columns {
@@ -137,7 +149,7 @@ fn job(row: Option<SqliteRow>) -> Result<Option<JobRecord>, StoreError> {
 
 impl Store {
     /// Adds a job at the back of the queue. `NotFound` for an unknown recipient.
-    pub async fn enqueue_job(
+    pub(crate) async fn enqueue_job(
         &self,
         recipient_id: &str,
         spec_json: &str,
@@ -152,7 +164,7 @@ impl Store {
     /// Takes the oldest queued job for `owner` with a lease of `lease`, or
     /// `None` if the queue is empty. One `UPDATE … RETURNING`: two workers can
     /// never claim the same job.
-    pub async fn claim_next_job(
+    pub(crate) async fn claim_next_job(
         &self,
         owner: &str,
         lease: Duration,
@@ -180,7 +192,7 @@ impl Store {
     /// Records progress (clamped to 0..=1; NaN counts as 0) and renews the lease
     /// by the length it was claimed with. `LeaseLost` unless the job is running
     /// under `owner`.
-    pub async fn report_progress(
+    pub(crate) async fn report_progress(
         &self,
         job_id: &str,
         owner: &str,
@@ -217,9 +229,9 @@ impl Store {
     /// Finishes a job with its calibration, in one transaction: the lease is
     /// checked, the recipient's next version inserted and the job marked
     /// succeeded, or nothing is written (`LeaseLost`). The calibration must
-    /// name this job and its recipient (`Conflict` otherwise). A cancel
+    /// name this job and its recipient (`Invariant` otherwise). A cancel
     /// requested meanwhile is overtaken: the work is done, the result is kept.
-    pub async fn complete_job(
+    pub(crate) async fn complete_job(
         &self,
         job_id: &str,
         owner: &str,
@@ -239,22 +251,16 @@ impl Store {
             });
         };
         if calibration.job_id != job_id {
-            return Err(StoreError::Conflict {
-                field: "job_id",
-                message: format!(
-                    "calibration names job {:?}, not {job_id:?}",
-                    calibration.job_id
-                ),
-            });
+            return Err(StoreError::Invariant(format!(
+                "the calibration names job {:?}, not {job_id:?}",
+                calibration.job_id
+            )));
         }
         if calibration.recipient_id != recipient_id {
-            return Err(StoreError::Conflict {
-                field: "recipient_id",
-                message: format!(
-                    "job {job_id:?} belongs to recipient {recipient_id:?}, not {:?}",
-                    calibration.recipient_id
-                ),
-            });
+            return Err(StoreError::Invariant(format!(
+                "job {job_id:?} belongs to recipient {recipient_id:?}, not {:?}",
+                calibration.recipient_id
+            )));
         }
         let record = insert_calibration(&mut tx, &calibration).await?;
         sqlx::query(
@@ -272,7 +278,7 @@ impl Store {
     }
 
     /// Ends a running job as failed with `error` (say what failed and why).
-    pub async fn fail_job(
+    pub(crate) async fn fail_job(
         &self,
         job_id: &str,
         owner: &str,
@@ -283,7 +289,7 @@ impl Store {
     }
 
     /// Ends a running job as cancelled (the worker stopped on a cancel request).
-    pub async fn finish_cancelled(
+    pub(crate) async fn finish_cancelled(
         &self,
         job_id: &str,
         owner: &str,
@@ -299,8 +305,7 @@ impl Store {
         state: JobState,
         error: Option<&str>,
     ) -> Result<JobRecord, StoreError> {
-        let mut tx = self.begin_write().await?;
-        let row = sqlx::query(concat!(
+        let update = sqlx::query(concat!(
             "UPDATE jobs SET state = ?1, stage = ?1, error = ?2, finished_at = ?3, \
              lease_owner = NULL, lease_expires_at = NULL, lease_ms = NULL \
              WHERE id = ?4 AND state = 'running' AND lease_owner = ?5 RETURNING ",
@@ -310,9 +315,41 @@ impl Store {
         .bind(error)
         .bind(UnixMs::now().0)
         .bind(job_id)
-        .bind(owner)
-        .fetch_optional(&mut *tx)
-        .await?;
+        .bind(owner);
+        self.update_leased(job_id, update).await
+    }
+
+    /// Gives a running job back to the queue (its work failed for a reason
+    /// that may pass, such as a busy database): it is claimed again later,
+    /// or cancelled if a cancel was requested meanwhile. `LeaseLost` unless
+    /// it is running under `owner`.
+    pub(crate) async fn release_job(
+        &self,
+        job_id: &str,
+        owner: &str,
+    ) -> Result<JobRecord, StoreError> {
+        let update = sqlx::query(concat!(
+            "UPDATE jobs SET ",
+            release_set!(),
+            "WHERE id = ?2 AND state = 'running' AND lease_owner = ?3 RETURNING ",
+            job_columns!()
+        ))
+        .bind(UnixMs::now().0)
+        .bind(job_id)
+        .bind(owner);
+        self.update_leased(job_id, update).await
+    }
+
+    /// Runs `update`, an `UPDATE … RETURNING` of job `job_id` conditional on
+    /// its lease, in a write transaction: the job as it is afterwards, or
+    /// `LeaseLost` when the condition matched nothing.
+    async fn update_leased(
+        &self,
+        job_id: &str,
+        update: Query<'_, Sqlite, SqliteArguments>,
+    ) -> Result<JobRecord, StoreError> {
+        let mut tx = self.begin_write().await?;
+        let row = update.fetch_optional(&mut *tx).await?;
         tx.commit().await?;
         job(row)?.ok_or_else(|| StoreError::LeaseLost {
             job: job_id.to_string(),
@@ -322,7 +359,11 @@ impl Store {
     /// A client's cancel: a queued job is cancelled at once; a running one gets
     /// `cancel_requested`, which its worker sees at its next progress report; a
     /// finished job is returned unchanged.
-    pub async fn cancel_job(&self, job_id: &str, actor: &str) -> Result<JobRecord, StoreError> {
+    pub(crate) async fn cancel_job(
+        &self,
+        job_id: &str,
+        actor: &str,
+    ) -> Result<JobRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         let row = sqlx::query(concat!(
             "UPDATE jobs SET \
@@ -347,27 +388,24 @@ impl Store {
     /// Releases every lease that expired before `now` (its worker is presumed
     /// dead): the job goes back to `queued`, or to `cancelled` if a cancel was
     /// requested meanwhile. Returns how many jobs were released.
-    pub async fn requeue_expired_leases(&self, now: UnixMs) -> Result<u64, StoreError> {
+    pub(crate) async fn requeue_expired_leases(&self, now: UnixMs) -> Result<u64, StoreError> {
         self.release_leases(Some(now)).await
     }
 
     /// At server start, before any worker runs: every `running` job belongs to
     /// the previous, dead process and is released as by
     /// [`Store::requeue_expired_leases`]. Returns how many.
-    pub async fn requeue_running_jobs(&self) -> Result<u64, StoreError> {
+    pub(crate) async fn requeue_running_jobs(&self) -> Result<u64, StoreError> {
         self.release_leases(None).await
     }
 
     async fn release_leases(&self, expired_before: Option<UnixMs>) -> Result<u64, StoreError> {
         let mut tx = self.begin_write().await?;
-        let released = sqlx::query(
-            "UPDATE jobs SET \
-               state = CASE cancel_requested WHEN 1 THEN 'cancelled' ELSE 'queued' END, \
-               stage = CASE cancel_requested WHEN 1 THEN 'cancelled' ELSE 'queued' END, \
-               finished_at = CASE cancel_requested WHEN 1 THEN ?1 ELSE NULL END, \
-               progress = 0, lease_owner = NULL, lease_expires_at = NULL, lease_ms = NULL \
-             WHERE state = 'running' AND (?2 IS NULL OR lease_expires_at < ?2)",
-        )
+        let released = sqlx::query(concat!(
+            "UPDATE jobs SET ",
+            release_set!(),
+            "WHERE state = 'running' AND (?2 IS NULL OR lease_expires_at < ?2)"
+        ))
         .bind(UnixMs::now().0)
         .bind(expired_before.map(|t| t.0))
         .execute(&mut *tx)
@@ -377,7 +415,7 @@ impl Store {
         Ok(released)
     }
 
-    pub async fn get_job(&self, id: &str) -> Result<JobRecord, StoreError> {
+    pub(crate) async fn get_job(&self, id: &str) -> Result<JobRecord, StoreError> {
         let row = sqlx::query(concat!(
             "SELECT ",
             job_columns!(),
@@ -391,7 +429,7 @@ impl Store {
 
     /// Jobs newest first, all of them or one recipient's (no check that the
     /// recipient exists: an unknown one simply has no jobs).
-    pub async fn list_jobs(
+    pub(crate) async fn list_jobs(
         &self,
         recipient_id: Option<&str>,
         page_size: u32,

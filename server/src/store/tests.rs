@@ -10,12 +10,14 @@ use sqlx::Row;
 use tempfile::TempDir;
 
 use super::frames::{CHUNK_FRAMES, tests::assert_bit_identical};
+use super::recipients::SensorSite;
+use super::sessions::SessionStats;
 use super::*;
 use trunkcal_engine::session::{Posture, RawFrame, Session};
 
-const LEASE: Duration = Duration::from_secs(30);
+pub(crate) const LEASE: Duration = Duration::from_secs(30);
 
-async fn open() -> (TempDir, Store) {
+pub(crate) async fn open() -> (TempDir, Store) {
     let dir = tempfile::tempdir().unwrap();
     let store = Store::open(&dir.path().join("trunkcal.db")).await.unwrap();
     (dir, store)
@@ -35,7 +37,21 @@ fn new_recipient(code: &str) -> NewRecipient {
     }
 }
 
-async fn recipient(store: &Store, code: &str) -> Recipient {
+impl Store {
+    /// A session without follow-ups (no wear summary, no request answered).
+    async fn insert_session(
+        &self,
+        new: NewSession,
+        session: &Session,
+    ) -> Result<SessionRecord, StoreError> {
+        let (record, _) = self
+            .insert_session_with(new, session, SessionFollowUp::default())
+            .await?;
+        Ok(record)
+    }
+}
+
+pub(crate) async fn recipient(store: &Store, code: &str) -> Recipient {
     store.insert_recipient(new_recipient(code)).await.unwrap()
 }
 
@@ -285,11 +301,6 @@ async fn recipients_crud() {
         ]
     );
     assert_eq!(store.get_recipient(&r.id).await.unwrap(), r);
-    assert_eq!(
-        store.find_recipient_by_code("A1").await.unwrap().as_ref(),
-        Some(&r)
-    );
-    assert_eq!(store.find_recipient_by_code("nope").await.unwrap(), None);
     assert!(matches!(
         store.get_recipient("missing").await,
         Err(StoreError::NotFound {
@@ -334,7 +345,7 @@ async fn duplicate_external_code_is_a_conflict_and_writes_nothing() {
     assert!(
         matches!(
             err,
-            StoreError::Conflict {
+            StoreError::AlreadyExists {
                 field: "external_code",
                 ..
             }
@@ -357,7 +368,7 @@ async fn duplicate_sensor_names_are_a_conflict() {
     assert!(
         matches!(
             err,
-            StoreError::Conflict {
+            StoreError::AlreadyExists {
                 field: "sensors",
                 ..
             }
@@ -378,7 +389,10 @@ async fn recipient_pages_return_every_row_exactly_once() {
     let mut token: Option<String> = None;
     let mut pages = 0;
     loop {
-        let page = store.list_recipients(5, token.as_deref()).await.unwrap();
+        let page = store
+            .list_recipients_in(None, 5, token.as_deref())
+            .await
+            .unwrap();
         assert!(page.items.len() <= 5);
         pages += 1;
         seen.extend(page.items.into_iter().map(|r| r.id));
@@ -391,16 +405,16 @@ async fn recipient_pages_return_every_row_exactly_once() {
     assert_eq!(seen, ids, "creation order, no gaps, no repeats");
 
     // Exactly a page's worth: no empty trailing page.
-    let page = store.list_recipients(23, None).await.unwrap();
+    let page = store.list_recipients_in(None, 23, None).await.unwrap();
     assert_eq!(page.items.len(), 23);
     assert_eq!(page.next_page_token, None);
     // 0 means the default (50), huge is clamped, sensors are filled in.
-    let page = store.list_recipients(0, None).await.unwrap();
+    let page = store.list_recipients_in(None, 0, None).await.unwrap();
     assert_eq!(page.items.len(), 23);
     assert_eq!(page.items[0].sensors.len(), 3);
     assert_eq!(
         store
-            .list_recipients(1_000_000, None)
+            .list_recipients_in(None, 1_000_000, None)
             .await
             .unwrap()
             .items
@@ -409,7 +423,7 @@ async fn recipient_pages_return_every_row_exactly_once() {
     );
     assert_eq!(
         store
-            .list_recipients(10, Some(""))
+            .list_recipients_in(None, 10, Some(""))
             .await
             .unwrap()
             .items
@@ -432,7 +446,10 @@ async fn malformed_page_tokens_are_rejected() {
         "-",
         "1e3",
     ] {
-        let err = store.list_recipients(10, Some(bad)).await.unwrap_err();
+        let err = store
+            .list_recipients_in(None, 10, Some(bad))
+            .await
+            .unwrap_err();
         assert!(
             matches!(err, StoreError::InvalidPageToken { .. }),
             "{bad:?}: {err:?}"
@@ -999,13 +1016,7 @@ async fn completing_with_a_wrong_owner_is_lease_lost_and_writes_nothing() {
         .await
         .unwrap_err();
     assert!(
-        matches!(
-            err,
-            StoreError::Conflict {
-                field: "job_id",
-                ..
-            }
-        ),
+        matches!(&err, StoreError::Invariant(m) if m.contains("job")),
         "{err:?}"
     );
     assert_eq!(count(&store, "SELECT COUNT(*) FROM calibrations").await, 0);
@@ -1050,7 +1061,7 @@ async fn completing_twice_makes_exactly_one_version() {
     .unwrap_err();
     assert!(matches!(
         map_constraint(raw),
-        StoreError::Conflict {
+        StoreError::AlreadyExists {
             field: "job_id",
             ..
         }
@@ -1218,6 +1229,64 @@ async fn requeue_expired_leases_only_touches_expired_ones() {
     let c = store.get_job(&cancelled.id).await.unwrap();
     assert_eq!(c.state, JobState::Cancelled);
     assert!(c.finished_at.is_some());
+}
+
+#[tokio::test]
+async fn a_released_job_is_queued_again_unless_cancelled_and_needs_the_lease() {
+    let (_dir, store) = open().await;
+    let r = recipient(&store, "A").await;
+    let job = store.enqueue_job(&r.id, "{}").await.unwrap();
+    store.claim_next_job("w1", LEASE).await.unwrap().unwrap();
+    let err = store.release_job(&job.id, "w2").await.unwrap_err();
+    assert!(matches!(err, StoreError::LeaseLost { .. }), "{err:?}");
+
+    let back = store.release_job(&job.id, "w1").await.unwrap();
+    assert_eq!(back.state, JobState::Queued);
+    assert_eq!(
+        (back.lease_owner, back.error, back.finished_at),
+        (None, None, None)
+    );
+    let again = store.claim_next_job("w2", LEASE).await.unwrap().unwrap();
+    assert_eq!((again.id.as_str(), again.attempts), (job.id.as_str(), 2));
+
+    // A cancel requested while it ran is honoured, not retried.
+    store.cancel_job(&job.id, "tester").await.unwrap();
+    let c = store.release_job(&job.id, "w2").await.unwrap();
+    assert_eq!(c.state, JobState::Cancelled);
+    assert!(c.finished_at.is_some());
+    assert!(store.claim_next_job("w3", LEASE).await.unwrap().is_none());
+}
+
+/// A real SQLITE_BUSY (another connection holds the write lock, this one
+/// does not wait) is transient; a refusal of the data is not.
+#[tokio::test]
+async fn a_busy_database_is_a_transient_error() {
+    use sqlx::ConnectOptions;
+    let (dir, store) = open().await;
+    let lock = store.pool().begin_with("BEGIN IMMEDIATE").await.unwrap();
+    let mut impatient = SqliteConnectOptions::new()
+        .filename(dir.path().join("trunkcal.db"))
+        .busy_timeout(Duration::ZERO)
+        .connect()
+        .await
+        .unwrap();
+    let busy = sqlx::query("BEGIN IMMEDIATE")
+        .execute(&mut impatient)
+        .await
+        .unwrap_err();
+    let busy = StoreError::from(busy);
+    assert!(busy.is_transient(), "{busy:?}");
+    assert!(StoreError::Database(sqlx::Error::PoolTimedOut).is_transient());
+    lock.rollback().await.unwrap();
+
+    recipient(&store, "A").await;
+    let taken = store
+        .insert_recipient(new_recipient("A"))
+        .await
+        .unwrap_err();
+    assert!(!taken.is_transient(), "{taken:?}");
+    assert!(!StoreError::not_found("session", "s").is_transient());
+    assert!(!StoreError::Database(sqlx::Error::RowNotFound).is_transient());
 }
 
 #[tokio::test]
@@ -1433,7 +1502,7 @@ async fn a_recalibration_request_is_answered_by_a_goniometer_upload_and_resolved
     assert!(
         matches!(
             twice,
-            StoreError::Conflict {
+            StoreError::AlreadyExists {
                 field: "recipient",
                 ..
             }
@@ -1448,7 +1517,7 @@ async fn a_recalibration_request_is_answered_by_a_goniometer_upload_and_resolved
     assert!(
         matches!(
             early,
-            StoreError::Conflict {
+            StoreError::FailedPrecondition {
                 field: "activate",
                 ..
             }
@@ -1518,7 +1587,10 @@ async fn a_recalibration_request_is_answered_by_a_goniometer_upload_and_resolved
         .resolve_recalibration_request(&q.id, "clin", "", false)
         .await
         .unwrap_err();
-    assert!(matches!(again, StoreError::Conflict { .. }), "{again}");
+    assert!(
+        matches!(again, StoreError::FailedPrecondition { .. }),
+        "{again}"
+    );
     assert!(
         store
             .open_recalibration_request(&r.id)
