@@ -1,18 +1,18 @@
-//! The trunkcal client: Session CSV files, the engine on local files, and a
-//! typed client of the gRPC service with the CLI commands built on it.
+//! The trunkcal client library, for a phone companion, a clinic dashboard or
+//! a lab script: Session CSV files ([`csv`]), a typed client of the gRPC
+//! service ([`remote`]) over a channel with TLS and a bearer token
+//! ([`transport`]), its errors ([`error`]) and the wire conversions of
+//! `trunkcal-proto` ([`wire`], [`pb`]). No server, database or command-line
+//! code comes along: the `trunkcal` CLI is the `trunkcal-cli` package.
 
-pub mod cli;
-pub mod companion;
 pub mod csv;
-pub mod demo;
-pub mod drift;
-pub mod fusing;
-pub mod local;
-pub mod plot;
-pub mod progress;
+pub mod error;
+pub mod names;
 pub mod remote;
-pub mod render;
 pub mod transport;
 
-pub use remote::{Client, ClientError};
+pub use error::{ClientError, Result};
+pub use remote::Client;
 pub use transport::{ConnectOptions, Token, TrustedCa};
+pub use trunkcal_proto::v1 as pb;
+pub use trunkcal_proto::wire;

@@ -3,7 +3,7 @@
 //! attached to every request.
 //!
 //! [`connect_channel`] opens a [`Channel`] by [`ConnectOptions`];
-//! [`BearerAuth`] is the interceptor that [`crate::Client`] puts on each of its
+//! `BearerAuth` is the interceptor that [`crate::Client`] puts on each of its
 //! service stubs. A token's text never appears in `Debug` output or in an
 //! error message.
 
@@ -19,10 +19,10 @@ use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 
-use crate::remote::{ClientError, Result};
+use crate::error::{ClientError, Result, error_chain};
 
 /// The default connect timeout.
-pub const DEFAULT_CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
+const DEFAULT_CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 
 // ---------------------------------------------------------------------------
 // Bearer tokens
@@ -35,11 +35,6 @@ pub struct Token(String);
 impl Token {
     pub fn new(token: impl Into<String>) -> Token {
         Token(token.into())
-    }
-
-    /// The token's text (to hand to something that needs it; never log it).
-    pub fn expose(&self) -> &str {
-        &self.0
     }
 
     /// Checks that the token can travel as gRPC metadata: non-empty visible
@@ -101,20 +96,20 @@ impl From<&str> for Token {
 
 /// The interceptor that adds `authorization: Bearer <token>` to every
 /// request (nothing without a token).
-#[derive(Clone, Default)]
-pub struct BearerAuth {
+#[derive(Clone)]
+pub(crate) struct BearerAuth {
     value: Option<MetadataValue<Ascii>>,
 }
 
 impl BearerAuth {
     /// Validates the token (see [`Token::validate`]).
-    pub fn new(token: Option<&Token>) -> Result<BearerAuth> {
+    pub(crate) fn new(token: Option<&Token>) -> Result<BearerAuth> {
         Ok(BearerAuth {
             value: token.map(Token::header_value).transpose()?,
         })
     }
 
-    pub fn has_token(&self) -> bool {
+    pub(crate) fn has_token(&self) -> bool {
         self.value.is_some()
     }
 }
@@ -189,7 +184,7 @@ impl TrustedCa {
     }
 
     /// Where the certificates came from (the file name).
-    pub fn source(&self) -> &str {
+    fn source(&self) -> &str {
         &self.source
     }
 
@@ -295,7 +290,7 @@ pub fn is_local_url(url: &str) -> bool {
 
 /// The endpoint for `url` with TLS set up for `https://` (the given CA, or
 /// the system's roots). Does not connect.
-pub fn endpoint(url: &str, opts: &ConnectOptions) -> Result<Endpoint> {
+fn endpoint(url: &str, opts: &ConnectOptions) -> Result<Endpoint> {
     let bad_url = |message: String| ClientError::BadUrl {
         url: url.to_string(),
         message,
@@ -427,21 +422,6 @@ fn tls_failure(cause: &tonic::transport::Error) -> Option<String> {
         src = e.source();
     }
     None
-}
-
-/// An error and its causes on one line.
-pub fn error_chain(e: &(dyn StdError + 'static)) -> String {
-    let mut out = e.to_string();
-    let mut src = e.source();
-    while let Some(s) = src {
-        let text = s.to_string();
-        if !out.ends_with(&text) {
-            out.push_str(": ");
-            out.push_str(&text);
-        }
-        src = s.source();
-    }
-    out
 }
 
 #[cfg(test)]

@@ -5,10 +5,10 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 use thiserror::Error;
+use trunkcal::csv::{CsvFileError, read_session_path, write_session_path};
 use trunkcal_engine::calibration::{
     Calibration, CalibrationError, CalibrationOptions, Evaluation, Method, calibrate, evaluate,
 };
-use trunkcal_engine::fit::Solver;
 use trunkcal_engine::fusion::FusionKind;
 use trunkcal_engine::metrics::Metric;
 use trunkcal_engine::replicate::{ReplicateError, ReplicateOptions, SubjectRun, Summary};
@@ -16,10 +16,10 @@ use trunkcal_engine::session::{Session, TrialSet};
 use trunkcal_engine::simulate::longterm::{LongTermConfig, LongTermSim, MigrationKind};
 use trunkcal_engine::simulate::{SimConfig, SimError, simulate};
 
-use crate::csv::{CsvFileError, read_session_path, write_session_path};
+use crate::output::{fixed, table};
 
 #[derive(Debug, Error)]
-pub enum LocalError {
+pub(crate) enum LocalError {
     #[error(transparent)]
     Csv(#[from] CsvFileError),
     #[error("{path}: {source}")]
@@ -52,7 +52,11 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> LocalError + '_ {
 }
 
 /// `local simulate`: writes mocap.csv, goniometer.csv and truth.json.
-pub fn simulate_to_dir(seed: u64, sensors: usize, out: &Path) -> Result<Vec<PathBuf>, LocalError> {
+pub(crate) fn simulate_to_dir(
+    seed: u64,
+    sensors: usize,
+    out: &Path,
+) -> Result<Vec<PathBuf>, LocalError> {
     let sim = simulate(&SimConfig {
         seed,
         sensors,
@@ -83,55 +87,55 @@ pub fn simulate_to_dir(seed: u64, sensors: usize, out: &Path) -> Result<Vec<Path
 /// `truth.json` of `local simulate --long-term`: the scenario, and each
 /// day's true mountings by sensor name.
 #[derive(Debug, Serialize)]
-pub struct LongTermTruth {
-    pub seed: u64,
-    pub days: u32,
-    pub wear_s: f64,
-    pub sample_rate_hz: f64,
-    pub sensors: Vec<String>,
+pub(crate) struct LongTermTruth {
+    pub(crate) seed: u64,
+    pub(crate) days: u32,
+    pub(crate) wear_s: f64,
+    pub(crate) sample_rate_hz: f64,
+    pub(crate) sensors: Vec<String>,
     /// The sensors that move, and how.
-    pub migrations: Vec<NamedMigration>,
-    pub goniometer_days: Vec<u32>,
+    pub(crate) migrations: Vec<NamedMigration>,
+    pub(crate) goniometer_days: Vec<u32>,
     /// Day 0 (the initial mocap session) to `days`.
-    pub truth: Vec<DayTruthByName>,
+    pub(crate) truth: Vec<DayTruthByName>,
 }
 
 #[derive(Debug, Serialize)]
-pub struct NamedMigration {
-    pub sensor: String,
+pub(crate) struct NamedMigration {
+    pub(crate) sensor: String,
     /// Trunk frame.
-    pub axis: [f64; 3],
-    pub kind: MigrationKind,
+    pub(crate) axis: [f64; 3],
+    pub(crate) kind: MigrationKind,
 }
 
 #[derive(Debug, Serialize)]
-pub struct DayTruthByName {
-    pub day: u32,
-    pub sensors: Vec<SensorDayTruth>,
+pub(crate) struct DayTruthByName {
+    pub(crate) day: u32,
+    pub(crate) sensors: Vec<SensorDayTruth>,
 }
 
 #[derive(Debug, Serialize)]
-pub struct SensorDayTruth {
-    pub name: String,
+pub(crate) struct SensorDayTruth {
+    pub(crate) name: String,
     /// The rotation away from the day-0 mounting, degrees.
-    pub migration_deg: f64,
+    pub(crate) migration_deg: f64,
     /// The true mounting (trunk ← sensor, `a_trunk = R a_raw`), row-major.
-    pub rotation: [[f64; 3]; 3],
+    pub(crate) rotation: [[f64; 3]; 3],
 }
 
 /// What `local simulate --long-term` wrote.
 #[derive(Debug)]
-pub struct LongTermFiles {
-    pub files: Vec<PathBuf>,
+pub(crate) struct LongTermFiles {
+    pub(crate) files: Vec<PathBuf>,
     /// Names of the sensors that migrate during the scenario.
-    pub migrating: Vec<String>,
+    pub(crate) migrating: Vec<String>,
 }
 
 /// `local simulate --long-term`: `initial_mocap.csv` (day 0),
 /// `wear_dayNNN.csv` for days 1..=days, `goniometer_dayNNN.csv` on the
 /// goniometer days, and `truth.json`. One day is in memory at a time;
 /// `on_file` hears of each file once it is written.
-pub fn simulate_long_term_to_dir(
+pub(crate) fn simulate_long_term_to_dir(
     config: LongTermConfig,
     out: &Path,
     mut on_file: impl FnMut(&Path),
@@ -228,7 +232,7 @@ pub fn simulate_long_term_to_dir(
 }
 
 /// `local fit`.
-pub fn fit_file(
+pub(crate) fn fit_file(
     train: &Path,
     opts: &CalibrationOptions,
     out: &Path,
@@ -240,7 +244,7 @@ pub fn fit_file(
     Ok(cal)
 }
 
-pub fn read_calibration(path: &Path) -> Result<Calibration, LocalError> {
+pub(crate) fn read_calibration(path: &Path) -> Result<Calibration, LocalError> {
     let text = std::fs::read_to_string(path).map_err(io_err(path))?;
     serde_json::from_str(&text).map_err(|source| LocalError::BadCalibration {
         path: path.to_path_buf(),
@@ -249,7 +253,7 @@ pub fn read_calibration(path: &Path) -> Result<Calibration, LocalError> {
 }
 
 /// `local evaluate`.
-pub fn evaluate_file(
+pub(crate) fn evaluate_file(
     calibration: &Path,
     test: &Path,
     trials: Option<&TrialSet>,
@@ -260,7 +264,7 @@ pub fn evaluate_file(
 }
 
 /// `local replicate`.
-pub fn replicate(
+pub(crate) fn replicate(
     opts: &ReplicateOptions,
     on_run: impl FnMut(&SubjectRun),
 ) -> Result<Vec<SubjectRun>, LocalError> {
@@ -271,52 +275,10 @@ pub fn replicate(
 // Human-readable output
 
 fn fmt_metric(m: &Metric) -> (String, String) {
-    let f = |v: f64, p: usize| {
-        if v.is_finite() {
-            format!("{v:.p$}")
-        } else {
-            "-".into()
-        }
-    };
-    (f(m.rmse_deg, 2), f(m.r, 3))
+    (fixed(m.rmse_deg, 2), fixed(m.r, 3))
 }
 
-/// A plain text table with right-aligned columns.
-pub fn table(header: &[&str], rows: &[Vec<String>]) -> String {
-    let cols = header.len();
-    let mut widths: Vec<usize> = header.iter().map(|h| h.chars().count()).collect();
-    for r in rows {
-        for (w, c) in widths.iter_mut().zip(r) {
-            *w = (*w).max(c.chars().count());
-        }
-    }
-    let mut out = String::new();
-    let line = |out: &mut String, cells: Vec<&str>| {
-        for (i, c) in cells.iter().enumerate() {
-            let pad = widths[i] - c.chars().count();
-            if i == 0 {
-                out.push_str(c);
-                out.push_str(&" ".repeat(pad));
-            } else {
-                out.push_str("  ");
-                out.push_str(&" ".repeat(pad));
-                out.push_str(c);
-            }
-        }
-        out.push('\n');
-    };
-    line(&mut out, header.to_vec());
-    let rule: Vec<String> = widths.iter().map(|w| "-".repeat(*w)).collect();
-    line(&mut out, rule.iter().map(String::as_str).collect());
-    for r in rows {
-        let mut cells: Vec<&str> = r.iter().map(String::as_str).collect();
-        cells.resize(cols, "");
-        line(&mut out, cells);
-    }
-    out
-}
-
-pub fn evaluation_table(e: &Evaluation) -> String {
+pub(crate) fn evaluation_table(e: &Evaluation) -> String {
     let mut rows = Vec::new();
     for (kind, m) in &e.fusion {
         let (pr, pc) = fmt_metric(&m.pitch);
@@ -348,7 +310,7 @@ pub fn evaluation_table(e: &Evaluation) -> String {
     )
 }
 
-pub fn calibration_summary(cal: &Calibration) -> String {
+pub(crate) fn calibration_summary(cal: &Calibration) -> String {
     let mut out = format!(
         "{} calibration, solver {}, trained on trials {} ({} rows)\n",
         cal.method.name(),
@@ -414,7 +376,7 @@ pub fn calibration_summary(cal: &Calibration) -> String {
 }
 
 /// The paper's Tables 2 (mocap) and 3 (goniometer), regenerated.
-pub fn replication_tables(runs: &[SubjectRun], summary: &Summary) -> String {
+pub(crate) fn replication_tables(runs: &[SubjectRun], summary: &Summary) -> String {
     let mut out = String::new();
     for (method, title) in [
         (
@@ -524,13 +486,4 @@ fn mean_sd(v: &[f64]) -> (f64, f64) {
         0.0
     };
     (mean, var.sqrt())
-}
-
-/// Parses `exact` / `paper`.
-pub fn parse_solver(name: &str, starts: usize, seed: u64) -> Option<Solver> {
-    match name {
-        "exact" => Some(Solver::Exact),
-        "paper" => Some(Solver::Paper { starts, seed }),
-        _ => None,
-    }
 }

@@ -14,17 +14,17 @@
 //!   ends, a BOM, comments and blank lines around it.
 //!
 //! The case counts are small by default so that the file runs in seconds;
-//! `PROPTEST_CASES=20000 cargo test --release -p trunkcal --test csv_fuzz`
+//! `PROPTEST_CASES=20000 cargo test --release -p trunkcal --lib csv::fuzz`
 //! runs a longer campaign.
 
 use nalgebra::Vector3;
 use proptest::prelude::*;
 use proptest::sample::Index;
 use proptest::test_runner::Config;
-use trunkcal::csv::{CsvError, SessionFile, read_session, write_session_with_comments};
 use trunkcal_engine::session::{MarkerFrame, Posture, RawFrame, Session};
 
-const MARKERS: [&str; 4] = ["C7", "SACR", "LASI", "RASI"];
+use super::header::MARKERS;
+use super::{CsvError, SessionFile, read_session, write_session_with_comments};
 
 fn cases(default: u32) -> Config {
     let cases = std::env::var("PROPTEST_CASES")

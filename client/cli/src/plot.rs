@@ -11,11 +11,12 @@ use std::sync::Once;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
+use trunkcal::pb;
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::fusion::townsend_weights;
 use trunkcal_engine::session::Session;
 
-use crate::remote::{fusion_name, pb};
+use crate::labels::fusion_name;
 
 const FONT: &str = "sans-serif";
 /// Points per drawn series at most (min/max per bucket keeps the peaks).
@@ -32,7 +33,7 @@ fn register_font() {
 }
 
 #[derive(Debug, thiserror::Error)]
-pub enum PlotError {
+pub(crate) enum PlotError {
     #[error("{path}: {message}")]
     Draw { path: PathBuf, message: String },
     #[error("{path}: {source}")]
@@ -47,30 +48,30 @@ pub enum PlotError {
 
 /// One drawn line: (t, value) with `None` breaking the line.
 #[derive(Clone, Debug)]
-pub struct Series {
-    pub label: String,
-    pub points: Vec<(f64, Option<f64>)>,
-    pub color: RGBColor,
-    pub width: u32,
+pub(crate) struct Series {
+    pub(crate) label: String,
+    pub(crate) points: Vec<(f64, Option<f64>)>,
+    pub(crate) color: RGBColor,
+    pub(crate) width: u32,
 }
 
 /// Per-sensor weights of one model and axis.
 #[derive(Clone, Debug)]
-pub struct WeightSet {
-    pub label: String,
-    pub values: Vec<f64>,
-    pub color: RGBColor,
+pub(crate) struct WeightSet {
+    pub(crate) label: String,
+    pub(crate) values: Vec<f64>,
+    pub(crate) color: RGBColor,
 }
 
 /// Everything the three figures show.
 #[derive(Clone, Debug)]
-pub struct Figures {
+pub(crate) struct Figures {
     /// e.g. "recipients/x/sessions/y, calibration v2".
-    pub subtitle: String,
-    pub pitch: Vec<Series>,
-    pub roll: Vec<Series>,
-    pub sensors: Vec<String>,
-    pub weights: Vec<WeightSet>,
+    pub(crate) subtitle: String,
+    pub(crate) pitch: Vec<Series>,
+    pub(crate) roll: Vec<Series>,
+    pub(crate) sensors: Vec<String>,
+    pub(crate) weights: Vec<WeightSet>,
 }
 
 const REFERENCE: RGBColor = RGBColor(0, 0, 0);
@@ -80,7 +81,7 @@ const WEIGHTED: RGBColor = RGBColor(255, 127, 14);
 /// The figures for `fused` (all fusions requested, frame i of `session` is
 /// frame i of `fused`) over the rows `rows`, with the weights of the
 /// calibration document.
-pub fn figures(
+pub(crate) fn figures(
     subtitle: String,
     session: &Session,
     fused: &[pb::FusedFrame],
@@ -195,7 +196,7 @@ pub fn figures(
 
 /// Writes pitch.{png,svg}, roll.{png,svg} and weights.{png,svg} into `dir`
 /// (created if needed); returns the files written.
-pub fn write_figures(dir: &Path, fig: &Figures) -> Result<Vec<PathBuf>, PlotError> {
+pub(crate) fn write_figures(dir: &Path, fig: &Figures) -> Result<Vec<PathBuf>, PlotError> {
     register_font();
     std::fs::create_dir_all(dir).map_err(|source| PlotError::Io {
         path: dir.to_path_buf(),
@@ -276,7 +277,7 @@ type Runs = Vec<Vec<(f64, f64)>>;
 
 /// Contiguous runs of known values, each thinned to at most `max` points by
 /// keeping the minimum and maximum of each bucket in time order.
-pub fn segments(points: &[(f64, Option<f64>)], max: usize) -> Runs {
+pub(crate) fn segments(points: &[(f64, Option<f64>)], max: usize) -> Runs {
     let mut runs: Runs = Vec::new();
     let mut cur = Vec::new();
     for &(t, v) in points {
@@ -582,12 +583,12 @@ mod tests {
 /// One sensor's drift evidence: (unix days, median disagreement °) per wear
 /// recording, and the level that counts as drift.
 #[derive(Clone, Debug)]
-pub struct DriftSeries {
-    pub sensor: String,
-    pub drifted: bool,
+pub(crate) struct DriftSeries {
+    pub(crate) sensor: String,
+    pub(crate) drifted: bool,
     /// Baseline + threshold, degrees.
-    pub limit_deg: f64,
-    pub points: Vec<(f64, f64)>,
+    pub(crate) limit_deg: f64,
+    pub(crate) points: Vec<(f64, f64)>,
 }
 
 const SENSOR_COLORS: [RGBColor; 8] = [
@@ -603,7 +604,7 @@ const SENSOR_COLORS: [RGBColor; 8] = [
 
 /// `drift.png` and `drift.svg`: each sensor's leave-one-out disagreement
 /// over time (days since the first recording), its threshold dashed.
-pub fn write_drift(
+pub(crate) fn write_drift(
     dir: &Path,
     subtitle: &str,
     series: &[DriftSeries],

@@ -15,13 +15,15 @@ use std::time::Duration;
 use rand_chacha::ChaCha8Rng;
 use rand_chacha::rand_core::SeedableRng;
 use tokio::time::{Instant, MissedTickBehavior};
+use trunkcal::names::recipient_name;
+use trunkcal::remote::{FuseEvent, FuseOptions, drive};
+use trunkcal::{Client, ClientError, pb};
 use trunkcal_engine::session::Session;
 use trunkcal_engine::simulate::{
     PeakAngles, SimConfig, SimulatedBody, Stream, mocap_protocol, stream_rng,
 };
 
 use crate::fusing::{Score, score};
-use crate::remote::{Client, ClientError, FuseEvent, FuseOptions, drive, pb, recipient_name};
 
 /// Random streams of the companion's own movement (beyond every
 /// `simulate::Stream`).
@@ -29,16 +31,16 @@ const MOVEMENT_STREAM: u64 = 0xC0_0001;
 const NOISE_STREAM: u64 = 0xC0_0002;
 
 #[derive(Clone, Debug)]
-pub struct CompanionOptions {
-    pub seed: u64,
-    pub duration: Duration,
-    pub rate_hz: f64,
+pub(crate) struct CompanionOptions {
+    pub(crate) seed: u64,
+    pub(crate) duration: Duration,
+    pub(crate) rate_hz: f64,
     /// Pin a calibration version (0: the active one).
-    pub version: i64,
+    pub(crate) version: i64,
     /// Ask the server to store the stream as a `wear` session.
-    pub record: bool,
+    pub(crate) record: bool,
     /// A fused frame arriving later than this after its sample time is late.
-    pub late_after: Duration,
+    pub(crate) late_after: Duration,
 }
 
 impl Default for CompanionOptions {
@@ -56,50 +58,50 @@ impl Default for CompanionOptions {
 
 /// What the live line shows.
 #[derive(Clone, Debug, Default)]
-pub struct LiveStatus {
-    pub t: f64,
-    pub estimate: Option<(f64, f64)>,
-    pub reference: Option<(f64, f64)>,
-    pub sensors_used: usize,
-    pub sensors: usize,
-    pub latency_ms: f64,
-    pub late: usize,
+pub(crate) struct LiveStatus {
+    pub(crate) t: f64,
+    pub(crate) estimate: Option<(f64, f64)>,
+    pub(crate) reference: Option<(f64, f64)>,
+    pub(crate) sensors_used: usize,
+    pub(crate) sensors: usize,
+    pub(crate) latency_ms: f64,
+    pub(crate) late: usize,
 }
 
 /// How the stream went.
 #[derive(Clone, Debug)]
-pub struct CompanionReport {
-    pub recipient: String,
-    pub version: i64,
-    pub fusion: pb::Fusion,
-    pub rate_hz: f64,
+pub(crate) struct CompanionReport {
+    pub(crate) recipient: String,
+    pub(crate) version: i64,
+    pub(crate) fusion: pb::Fusion,
+    pub(crate) rate_hz: f64,
     /// Frames the simulation made for the duration.
-    pub frames_planned: usize,
-    pub frames_sent: usize,
-    pub frames_fused: usize,
+    pub(crate) frames_planned: usize,
+    pub(crate) frames_sent: usize,
+    pub(crate) frames_fused: usize,
     /// Sent but never answered, or answered with an error.
-    pub dropped: usize,
-    pub errors: usize,
+    pub(crate) dropped: usize,
+    pub(crate) errors: usize,
     /// Answered later than `late_after` after their sample time.
-    pub late: usize,
+    pub(crate) late: usize,
     /// Handed to the stream more than one sample period after their time
     /// (the sender fell behind).
-    pub sent_behind: usize,
-    pub no_estimate: usize,
-    pub latency_ms_p50: f64,
-    pub latency_ms_p99: f64,
-    pub latency_ms_max: f64,
-    pub late_after_ms: f64,
+    pub(crate) sent_behind: usize,
+    pub(crate) no_estimate: usize,
+    pub(crate) latency_ms_p50: f64,
+    pub(crate) latency_ms_p99: f64,
+    pub(crate) latency_ms_max: f64,
+    pub(crate) late_after_ms: f64,
     /// Agreement with the simulated reference over the fused frames.
-    pub score: Score,
-    pub recorded_session: Option<String>,
+    pub(crate) score: Score,
+    pub(crate) recorded_session: Option<String>,
     /// Stopped early by Ctrl-C.
-    pub interrupted: bool,
+    pub(crate) interrupted: bool,
 }
 
 /// The companion's movement for a body of `sensors` sensors: at least
 /// `duration` of the mocap protocol, recorded with the seed's body.
-pub fn simulate_stream(
+pub(crate) fn simulate_stream(
     seed: u64,
     sensors: usize,
     duration: Duration,
@@ -152,7 +154,7 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 
 /// Streams `opts.duration` of simulated frames in real time. `on_status` is
 /// called for fused frames (at most about ten times a second).
-pub async fn run_companion(
+pub(crate) async fn run_companion(
     client: &Client,
     recipient: &str,
     opts: &CompanionOptions,
@@ -223,7 +225,7 @@ pub async fn run_companion(
                 }
                 frames.push(pb::FuseFrame {
                     t: session_ref.t(next),
-                    accel: trunkcal_proto::wire::flat_readings(session_ref.frame_readings(next)),
+                    accel: trunkcal::wire::flat_readings(session_ref.frame_readings(next)),
                 });
                 next += 1;
             }

@@ -743,7 +743,8 @@ fn sensor<'a>(report: &'a Value, name: &str) -> &'a Value {
 /// user types it.
 #[test]
 fn drift_commands_on_two_months_of_wear() {
-    use trunkcal::remote::{Client, UploadOptions, pb};
+    use trunkcal::remote::UploadOptions;
+    use trunkcal::{Client, pb};
     use trunkcal_engine::simulate::longterm::{LongTermConfig, LongTermSim};
 
     let started = std::time::Instant::now();

@@ -3,15 +3,17 @@
 
 use std::time::Duration;
 
+use anyhow::{Result, bail};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use trunkcal::{Client, pb};
 
-use crate::remote::{job_state_name, pb};
+use crate::labels::job_state_name;
 
 /// Below this many frames an upload or fuse shows no bar.
-pub const LARGE_FRAMES: usize = 20_000;
+pub(crate) const LARGE_FRAMES: usize = 20_000;
 
 /// A bar counting frames.
-pub fn frames_bar(total: usize, message: &str) -> ProgressBar {
+pub(crate) fn frames_bar(total: usize, message: &str) -> ProgressBar {
     let pb = ProgressBar::new(total as u64);
     pb.set_style(
         ProgressStyle::with_template(
@@ -25,7 +27,7 @@ pub fn frames_bar(total: usize, message: &str) -> ProgressBar {
 }
 
 /// A bar for a frames count, or a hidden one for small inputs.
-pub fn frames_bar_if_large(total: usize, message: &str) -> ProgressBar {
+pub(crate) fn frames_bar_if_large(total: usize, message: &str) -> ProgressBar {
     if total >= LARGE_FRAMES {
         frames_bar(total, message)
     } else {
@@ -34,7 +36,7 @@ pub fn frames_bar_if_large(total: usize, message: &str) -> ProgressBar {
 }
 
 /// A bar following a job's 0..1 progress and stage.
-pub fn job_bar(multi: Option<&MultiProgress>, label: &str) -> ProgressBar {
+pub(crate) fn job_bar(multi: Option<&MultiProgress>, label: &str) -> ProgressBar {
     let pb = ProgressBar::new(1000);
     pb.set_style(
         ProgressStyle::with_template("{prefix:>12} [{bar:30.green/white}] {percent:>3}% {msg}")
@@ -50,7 +52,7 @@ pub fn job_bar(multi: Option<&MultiProgress>, label: &str) -> ProgressBar {
 }
 
 /// Shows a job update on its bar.
-pub fn show_job(pb: &ProgressBar, j: &pb::Job) {
+pub(crate) fn show_job(pb: &ProgressBar, j: &pb::Job) {
     pb.set_position((j.progress.clamp(0.0, 1.0) * 1000.0) as u64);
     let state = job_state_name(j.state());
     if j.stage.is_empty() || j.stage == state {
@@ -61,9 +63,31 @@ pub fn show_job(pb: &ProgressBar, j: &pb::Job) {
 }
 
 /// A one-line live status (spinner and message).
-pub fn status_line() -> ProgressBar {
+pub(crate) fn status_line() -> ProgressBar {
     let pb = ProgressBar::new_spinner();
     pb.set_style(ProgressStyle::with_template("{spinner} {msg}").expect("valid template"));
     pb.enable_steady_tick(Duration::from_millis(100));
     pb
+}
+
+/// Follows a job with a progress bar; the calibration it made, or an error
+/// saying how it ended.
+pub(crate) async fn wait_for_calibration(client: &Client, job: &str) -> Result<pb::Calibration> {
+    let bar = job_bar(None, "calibrating");
+    let done = client.watch_job(job, |j| show_job(&bar, j)).await;
+    bar.finish_and_clear();
+    let job = done?;
+    match job.state() {
+        pb::JobState::Succeeded => Ok(client.get_calibration(&job.calibration).await?),
+        state => bail!(
+            "{} {}{}",
+            job.name,
+            job_state_name(state),
+            if job.error.is_empty() {
+                String::new()
+            } else {
+                format!(": {}", job.error)
+            }
+        ),
+    }
 }

@@ -7,30 +7,34 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use clap::{Args, Subcommand};
 use serde_json::{Value, json};
+use trunkcal::names::{calibration_name, job_name, recipient_name};
+use trunkcal::{Client, pb};
 
-use crate::cli::print_json;
-use crate::local::table;
+use crate::labels::{action_name, verdict_name};
+use crate::output::{fixed, print_json};
 use crate::plot;
-use crate::remote::{
-    Client, calibration_name, job_name, method_name, pb, recipient_name, solver_name,
-};
+use crate::progress::wait_for_calibration;
 use crate::render;
+use crate::render::drift::{
+    comparison_json, drift_table, history_json, history_table, request_json, requests_table,
+    sensor_comparison_json, sensor_drift_json, sensors_table,
+};
 
 #[derive(Args, Debug)]
-pub struct DriftArgs {
+pub(crate) struct DriftArgs {
     #[arg(long)]
-    pub recipient: String,
+    pub(crate) recipient: String,
     /// Calibration version to judge (default: the active one).
     #[arg(long, default_value_t = 0)]
-    pub version: i64,
+    pub(crate) version: i64,
     /// Degrees over a sensor's baseline that count as drift (default: the
     /// calibration's own error, at least 3°).
     #[arg(long, allow_negative_numbers = true)]
-    pub threshold: Option<f64>,
+    pub(crate) threshold: Option<f64>,
 }
 
 #[derive(Subcommand, Debug)]
-pub enum RecalibrationCommand {
+pub(crate) enum RecalibrationCommand {
     /// Should this recipient recalibrate, why, and how.
     Advice {
         #[arg(long)]
@@ -65,248 +69,18 @@ pub enum RecalibrationCommand {
 }
 
 #[derive(Args, Debug)]
-pub struct PlotDriftArgs {
+pub(crate) struct PlotDriftArgs {
     #[arg(long)]
-    pub recipient: String,
+    pub(crate) recipient: String,
     /// Calibration version (default: the active one).
     #[arg(long, default_value_t = 0)]
-    pub version: i64,
+    pub(crate) version: i64,
     /// As for `trunkcal drift`.
     #[arg(long, allow_negative_numbers = true)]
-    pub threshold: Option<f64>,
+    pub(crate) threshold: Option<f64>,
     /// Folder for drift.png and drift.svg.
     #[arg(long)]
-    pub out: PathBuf,
-}
-
-fn drift_state_name(s: pb::DriftState) -> &'static str {
-    match s {
-        pb::DriftState::Unspecified => "unspecified",
-        pb::DriftState::InsufficientData => "insufficient data",
-        pb::DriftState::Stable => "stable",
-        pb::DriftState::Drifted => "DRIFTED",
-        pb::DriftState::Ambiguous => "ambiguous",
-    }
-}
-
-fn action_name(a: pb::RecalibrationAction) -> &'static str {
-    match a {
-        pb::RecalibrationAction::Unspecified => "unspecified",
-        pb::RecalibrationAction::None => "none",
-        pb::RecalibrationAction::Goniometer => "goniometer",
-        pb::RecalibrationAction::MocapLab => "mocap lab",
-    }
-}
-
-fn request_state_name(s: pb::RecalibrationRequestState) -> &'static str {
-    match s {
-        pb::RecalibrationRequestState::Unspecified => "unspecified",
-        pb::RecalibrationRequestState::Open => "open",
-        pb::RecalibrationRequestState::Calibrating => "calibrating",
-        pb::RecalibrationRequestState::Review => "review",
-        pb::RecalibrationRequestState::Resolved => "resolved",
-    }
-}
-
-fn verdict_name(v: pb::ReviewVerdict) -> &'static str {
-    match v {
-        pb::ReviewVerdict::Unspecified => "unspecified",
-        pb::ReviewVerdict::Better => "better",
-        pb::ReviewVerdict::Similar => "similar",
-        pb::ReviewVerdict::Worse => "WORSE",
-        pb::ReviewVerdict::NoActive => "no active version",
-    }
-}
-
-fn f2(v: f64) -> String {
-    if v.is_finite() {
-        format!("{v:.2}")
-    } else {
-        "-".into()
-    }
-}
-
-pub fn history_json(h: &pb::CalibrationHistoryEntry) -> Value {
-    json!({
-        "name": h.name,
-        "version": h.version,
-        "created": render::time(h.create_time.as_ref()),
-        "method": method_name(h.method()),
-        "solver": solver_name(h.solver()),
-        "active": h.active,
-        "training_metrics": h.training_metrics.as_ref().map(render::metrics_json),
-        "test_metrics": h.test_metrics.as_ref().map(render::metrics_json),
-        "active_periods": h.active_periods.iter().map(|p| json!({
-            "start": render::time(p.start_time.as_ref()),
-            "end": p.end_time.as_ref().map(|t| render::time(Some(t))),
-            "actor": p.actor,
-        })).collect::<Vec<_>>(),
-        "reweighted_from_version": (h.reweighted_from_version > 0).then_some(h.reweighted_from_version),
-        "excluded_sensors": h.excluded_sensors,
-        "merged_base_version": (h.merged_base_version > 0).then_some(h.merged_base_version),
-        "merged_candidate_version": (h.merged_candidate_version > 0).then_some(h.merged_candidate_version),
-        "merged_sensors": h.merged_sensors,
-    })
-}
-
-pub fn history_table(hs: &[pb::CalibrationHistoryEntry]) -> String {
-    let rows: Vec<Vec<String>> = hs
-        .iter()
-        .map(|h| {
-            let m = h.test_metrics.as_ref().or(h.training_metrics.as_ref());
-            let (p, r) = m
-                .and_then(render::default_rmse)
-                .unwrap_or((f64::NAN, f64::NAN));
-            let periods = h
-                .active_periods
-                .iter()
-                .map(|p| {
-                    let end = p
-                        .end_time
-                        .as_ref()
-                        .map_or("now".to_string(), |t| day(&render::time(Some(t))));
-                    format!("{}..{end}", day(&render::time(p.start_time.as_ref())))
-                })
-                .collect::<Vec<_>>()
-                .join(", ");
-            let derived = if h.reweighted_from_version > 0 {
-                format!(
-                    "v{} without {}",
-                    h.reweighted_from_version,
-                    h.excluded_sensors.join(",")
-                )
-            } else if h.merged_base_version > 0 {
-                format!(
-                    "v{} with {} from v{}",
-                    h.merged_base_version,
-                    h.merged_sensors.join(","),
-                    h.merged_candidate_version
-                )
-            } else {
-                String::new()
-            };
-            vec![
-                h.version.to_string(),
-                if h.active { "*".into() } else { String::new() },
-                day(&render::time(h.create_time.as_ref())),
-                method_name(h.method()).into(),
-                solver_name(h.solver()).into(),
-                f2(p),
-                f2(r),
-                periods,
-                derived,
-            ]
-        })
-        .collect();
-    table(
-        &[
-            "version",
-            "active",
-            "created",
-            "method",
-            "solver",
-            "pitch RMSE°",
-            "roll RMSE°",
-            "active periods",
-            "derived",
-        ],
-        &rows,
-    )
-}
-
-fn day(rfc3339: &str) -> String {
-    rfc3339.chars().take(10).collect()
-}
-
-pub fn sensor_drift_json(s: &pb::SensorDrift) -> Value {
-    json!({
-        "sensor": s.sensor,
-        "state": drift_state_name(s.state()),
-        "baseline_deg": s.baseline_deg,
-        "threshold_deg": s.threshold_deg,
-        "latest_deg": s.latest_deg,
-        "excess_deg": s.excess_deg,
-        "trend_deg_per_day": s.trend_deg_per_day,
-        "since": s.since.as_ref().map(|t| render::time(Some(t))),
-        "estimated_rotation_change_deg": s.estimated_rotation_change_deg,
-        "points": s.points.iter().map(|p| json!({
-            "time": render::time(p.time.as_ref()),
-            "median_deg": p.median_deg,
-            "windows": p.windows,
-        })).collect::<Vec<_>>(),
-    })
-}
-
-pub fn drift_table(sensors: &[pb::SensorDrift]) -> String {
-    let rows: Vec<Vec<String>> = sensors
-        .iter()
-        .map(|s| {
-            vec![
-                s.sensor.clone(),
-                drift_state_name(s.state()).into(),
-                f2(s.latest_deg),
-                f2(s.baseline_deg),
-                f2(s.threshold_deg),
-                f2(s.trend_deg_per_day),
-                f2(s.estimated_rotation_change_deg),
-                s.since
-                    .as_ref()
-                    .map(|t| day(&render::time(Some(t))))
-                    .unwrap_or_default(),
-                s.points.len().to_string(),
-            ]
-        })
-        .collect();
-    table(
-        &[
-            "sensor",
-            "verdict",
-            "latest°",
-            "baseline°",
-            "threshold°",
-            "trend°/day",
-            "moved°",
-            "since",
-            "recordings",
-        ],
-        &rows,
-    )
-}
-
-fn request_json(q: &pb::RecalibrationRequest) -> Value {
-    json!({
-        "name": q.name,
-        "state": request_state_name(q.state()),
-        "reason": q.reason,
-        "requested_by": q.requested_by,
-        "created": render::time(q.create_time.as_ref()),
-        "session": q.session,
-        "job": q.job,
-        "calibration": q.calibration,
-        "job_error": q.job_error,
-        "resolved_by": q.resolved_by,
-        "resolved": q.resolve_time.as_ref().map(|t| render::time(Some(t))),
-        "resolution": q.resolution,
-    })
-}
-
-fn requests_table(qs: &[pb::RecalibrationRequest]) -> String {
-    let rows: Vec<Vec<String>> = qs
-        .iter()
-        .map(|q| {
-            vec![
-                q.name.clone(),
-                request_state_name(q.state()).into(),
-                render::time(q.create_time.as_ref()),
-                q.calibration.clone(),
-                q.reason.clone(),
-            ]
-        })
-        .collect();
-    table(
-        &["name", "state", "created", "calibration", "reason"],
-        &rows,
-    )
+    pub(crate) out: PathBuf,
 }
 
 /// `--threshold` on the wire, where 0 asks for the calibration's own.
@@ -319,7 +93,7 @@ fn threshold_deg(t: Option<f64>) -> Result<f64> {
 }
 
 /// `trunkcal drift`: the history, then the monitor's verdict per sensor.
-pub async fn drift(client: &Client, json_out: bool, a: DriftArgs) -> Result<()> {
+pub(crate) async fn drift(client: &Client, json_out: bool, a: DriftArgs) -> Result<()> {
     let history = client.calibration_history(&a.recipient).await?;
     let report = client
         .drift_report(&a.recipient, a.version, threshold_deg(a.threshold)?)
@@ -357,7 +131,11 @@ pub async fn drift(client: &Client, json_out: bool, a: DriftArgs) -> Result<()> 
     Ok(())
 }
 
-pub async fn recalibration(client: &Client, json_out: bool, c: RecalibrationCommand) -> Result<()> {
+pub(crate) async fn recalibration(
+    client: &Client,
+    json_out: bool,
+    c: RecalibrationCommand,
+) -> Result<()> {
     match c {
         RecalibrationCommand::Advice { recipient } => {
             let a = client.recalibration_advice(&recipient).await?;
@@ -430,7 +208,7 @@ pub async fn recalibration(client: &Client, json_out: bool, c: RecalibrationComm
 }
 
 /// `calibrations compare`.
-pub async fn compare(
+pub(crate) async fn compare(
     client: &Client,
     json_out: bool,
     a: &str,
@@ -465,90 +243,20 @@ pub async fn compare(
                 &x.trials
             },
             c.a,
-            f2(pa),
-            f2(ra),
+            fixed(pa, 2),
+            fixed(ra, 2),
             c.b,
-            f2(pb_),
-            f2(rb),
-            f2(x.cost_of_not_recalibrating_deg)
+            fixed(pb_, 2),
+            fixed(rb, 2),
+            fixed(x.cost_of_not_recalibrating_deg, 2)
         );
     }
     Ok(())
 }
 
-fn comparison_json(c: &pb::CalibrationComparison) -> Value {
-    json!({
-        "a": c.a,
-        "b": c.b,
-        "sensors": c.sensors.iter().map(sensor_comparison_json).collect::<Vec<_>>(),
-        "cross_evaluation": c.cross_evaluation.as_ref().map(|x| json!({
-            "session": x.session,
-            "trials": x.trials,
-            "a_metrics": x.a_metrics.as_ref().map(render::metrics_json),
-            "b_metrics": x.b_metrics.as_ref().map(render::metrics_json),
-            "cost_of_not_recalibrating_deg": x.cost_of_not_recalibrating_deg,
-        })),
-    })
-}
-
-fn sensor_comparison_json(s: &pb::SensorComparison) -> Value {
-    json!({
-        "sensor": s.sensor,
-        "in_both": s.in_both,
-        "rotation_change_deg": s.in_both.then_some(s.rotation_change_deg),
-        "excluded_in_a": s.excluded_in_a,
-        "excluded_in_b": s.excluded_in_b,
-        "weights": s.weights.iter().map(|w| json!({
-            "fusion": crate::remote::fusion_name(w.fusion()),
-            "pitch": [w.pitch_before, w.pitch_after],
-            "roll": [w.roll_before, w.roll_after],
-        })).collect::<Vec<_>>(),
-    })
-}
-
-fn sensors_table(ss: &[pb::SensorComparison]) -> String {
-    let rows: Vec<Vec<String>> = ss
-        .iter()
-        .map(|s| {
-            let w = s
-                .weights
-                .iter()
-                .find(|w| w.fusion() == pb::Fusion::Weighted);
-            vec![
-                s.sensor.clone(),
-                if s.in_both {
-                    f2(s.rotation_change_deg)
-                } else {
-                    "only in one".into()
-                },
-                w.map(|w| format!("{} → {}", f2(w.pitch_before), f2(w.pitch_after)))
-                    .unwrap_or_default(),
-                w.map(|w| format!("{} → {}", f2(w.roll_before), f2(w.roll_after)))
-                    .unwrap_or_default(),
-                match (s.excluded_in_a, s.excluded_in_b) {
-                    (false, false) => String::new(),
-                    (true, false) => "excluded in A".into(),
-                    (false, true) => "excluded in B".into(),
-                    (true, true) => "excluded in both".into(),
-                },
-            ]
-        })
-        .collect();
-    table(
-        &[
-            "sensor",
-            "rotation change°",
-            "weight pitch",
-            "weight roll",
-            "fusion",
-        ],
-        &rows,
-    )
-}
-
 /// `calibrations reweight`: queues the job and prints it (or, with
 /// `wait`, the new version).
-pub async fn reweight(
+pub(crate) async fn reweight(
     client: &Client,
     json_out: bool,
     name: &str,
@@ -564,16 +272,16 @@ pub async fn reweight(
 
 /// What `calibrations refit-moved` asks for.
 #[derive(Debug)]
-pub struct RefitMoved<'a> {
-    pub candidate: &'a str,
-    pub base: Option<&'a str>,
-    pub recipient: Option<&'a str>,
-    pub sensors: &'a [String],
+pub(crate) struct RefitMoved<'a> {
+    pub(crate) candidate: &'a str,
+    pub(crate) base: Option<&'a str>,
+    pub(crate) recipient: Option<&'a str>,
+    pub(crate) sensors: &'a [String],
 }
 
 /// `calibrations refit-moved`: queues the merge and prints the job (or,
 /// with `wait`, the new version and where its rotations came from).
-pub async fn refit_moved(
+pub(crate) async fn refit_moved(
     client: &Client,
     json_out: bool,
     r: RefitMoved<'_>,
@@ -608,7 +316,7 @@ async fn queued_version(
     how: &str,
 ) -> Result<()> {
     if wait {
-        let cal = crate::cli::wait_for_calibration(client, &job_name(&job.name)).await?;
+        let cal = wait_for_calibration(client, &job_name(&job.name)).await?;
         if json_out {
             return print_json(&render::calibration_json(&cal, false));
         }
@@ -623,7 +331,7 @@ async fn queued_version(
 }
 
 /// `calibrations review`.
-pub async fn review(
+pub(crate) async fn review(
     client: &Client,
     json_out: bool,
     name: &str,
@@ -654,7 +362,7 @@ pub async fn review(
 }
 
 /// `calibrations history`.
-pub async fn history(client: &Client, json_out: bool, recipient: &str) -> Result<()> {
+pub(crate) async fn history(client: &Client, json_out: bool, recipient: &str) -> Result<()> {
     let hs = client.calibration_history(recipient).await?;
     if json_out {
         return print_json(&Value::Array(hs.iter().map(history_json).collect()));
@@ -665,7 +373,7 @@ pub async fn history(client: &Client, json_out: bool, recipient: &str) -> Result
 
 /// `plot drift`: disagreement per sensor over the months, with each
 /// sensor's threshold line (baseline + threshold).
-pub async fn plot_drift(client: &Client, json_out: bool, a: PlotDriftArgs) -> Result<()> {
+pub(crate) async fn plot_drift(client: &Client, json_out: bool, a: PlotDriftArgs) -> Result<()> {
     let report = client
         .drift_report(&a.recipient, a.version, threshold_deg(a.threshold)?)
         .await?;

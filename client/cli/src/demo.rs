@@ -10,29 +10,30 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use indicatif::MultiProgress;
 use serde_json::{Value, json};
+use trunkcal::remote::{
+    FuseOptions, FuseResult, NewRecipient, UPLOAD_CHUNK_FRAMES, UploadOptions, fuse_frames_of,
+};
+use trunkcal::{Client, pb};
 use trunkcal_engine::session::{Session, TrialSet};
 use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_server::config::Config;
 use trunkcal_server::service::Server;
 
 use crate::fusing::{Score, fusion_label, score_all, score_table};
+use crate::labels::{fusion_name, job_state_name, method_name, session_kind_name};
 use crate::plot;
 use crate::progress;
-use crate::remote::{
-    Client, FuseOptions, NewRecipient, UploadOptions, fuse_frames_of, method_name, pb,
-    session_kind_name,
-};
 use crate::render::default_rmse;
 
 #[derive(Clone, Debug)]
-pub struct DemoOptions {
-    pub seed: u64,
-    pub sensors: usize,
+pub(crate) struct DemoOptions {
+    pub(crate) seed: u64,
+    pub(crate) sensors: usize,
     /// `None`: a temporary database, deleted at the end.
-    pub db: Option<PathBuf>,
+    pub(crate) db: Option<PathBuf>,
     /// Where the figures go; `None`: `trunkcal-demo-seed{seed}`.
-    pub out: Option<PathBuf>,
-    pub solver: pb::Solver,
+    pub(crate) out: Option<PathBuf>,
+    pub(crate) solver: pb::Solver,
 }
 
 impl Default for DemoOptions {
@@ -48,7 +49,7 @@ impl Default for DemoOptions {
 }
 
 /// The rows of `s` whose trial is in `trials`, as a session of their own.
-pub fn select_trials(s: &Session, trials: &TrialSet) -> Result<Session> {
+pub(crate) fn select_trials(s: &Session, trials: &TrialSet) -> Result<Session> {
     let frames: Vec<_> = (0..s.len())
         .filter(|&i| trials.contains(s.trial(i)))
         .map(|i| s.raw_frame(i))
@@ -65,11 +66,11 @@ struct Fitted {
     label: &'static str,
     calibration: pb::Calibration,
     scores: std::collections::BTreeMap<i32, Score>,
-    fused: crate::remote::FuseResult,
+    fused: FuseResult,
 }
 
 /// Runs the demo; `say` gets one line per step. Returns a JSON summary.
-pub async fn run_demo(opts: &DemoOptions, say: &mut dyn FnMut(String)) -> Result<Value> {
+pub(crate) async fn run_demo(opts: &DemoOptions, say: &mut dyn FnMut(String)) -> Result<Value> {
     let started = Instant::now();
     let steps = 8;
     let step = |k: usize, text: String| format!("[{k}/{steps}] {text}");
@@ -216,7 +217,7 @@ async fn demo_body(
         4,
         format!(
             "uploaded both sessions in chunks of {} frames: {mocap_name} (mocap), {gonio_name} (goniometer)",
-            crate::remote::UPLOAD_CHUNK_FRAMES
+            UPLOAD_CHUNK_FRAMES
         ),
     ));
 
@@ -273,7 +274,7 @@ async fn demo_body(
             bail!(
                 "the {label} calibration {} ended {}: {}",
                 job.name,
-                crate::remote::job_state_name(job.state()),
+                job_state_name(job.state()),
                 job.error
             );
         }
@@ -285,7 +286,7 @@ async fn demo_body(
             match cal.test_metrics.as_ref().and_then(default_rmse) {
                 Some((p, r)) => format!(
                     "test RMSE {p:.2}° pitch, {r:.2}° roll with the {} fusion",
-                    crate::remote::fusion_name(cal.default_fusion())
+                    fusion_name(cal.default_fusion())
                 ),
                 None => "no test metrics".into(),
             }
@@ -377,7 +378,7 @@ async fn demo_body(
         }
         let mut t = serde_json::Map::new();
         for (k, s) in &f.scores {
-            let name = crate::remote::fusion_name(pb::Fusion::try_from(*k).unwrap_or_default());
+            let name = fusion_name(pb::Fusion::try_from(*k).unwrap_or_default());
             if let Some(m) = &s.metrics {
                 t.insert(name.into(), serde_json::to_value(m)?);
             }
@@ -387,7 +388,7 @@ async fn demo_body(
             json!({
                 "calibration": f.calibration.name,
                 "method": method_name(f.calibration.spec.clone().unwrap_or_default().method()),
-                "default_fusion": crate::remote::fusion_name(f.calibration.default_fusion()),
+                "default_fusion": fusion_name(f.calibration.default_fusion()),
                 "fusion": t,
             }),
         );

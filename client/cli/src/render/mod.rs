@@ -1,16 +1,19 @@
 //! How the CLI shows server resources: plain-text tables for people, one JSON
 //! value per command for `--json`.
 
+pub(crate) mod drift;
+
 use std::fmt::Write as _;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use serde_json::{Value, json};
+use trunkcal::pb;
 
-use crate::local::table;
-use crate::remote::{fusion_name, job_state_name, method_name, pb, session_kind_name, solver_name};
+use crate::labels::{fusion_name, job_state_name, method_name, session_kind_name, solver_name};
+use crate::output::{fixed, table};
 
 /// RFC 3339 with milliseconds, UTC; empty for an absent time.
-pub fn time(t: Option<&prost_types::Timestamp>) -> String {
+pub(crate) fn time(t: Option<&prost_types::Timestamp>) -> String {
     let Some(t) = t else {
         return String::new();
     };
@@ -33,18 +36,10 @@ fn num(v: f64) -> Value {
     serde_json::Number::from_f64(v).map_or(Value::Null, Value::Number)
 }
 
-fn fixed(v: f64, p: usize) -> String {
-    if v.is_finite() {
-        format!("{v:.p$}")
-    } else {
-        "-".into()
-    }
-}
-
 // ---------------------------------------------------------------------------
 // Recipients
 
-pub fn recipient_json(r: &pb::Recipient) -> Value {
+pub(crate) fn recipient_json(r: &pb::Recipient) -> Value {
     json!({
         "name": r.name,
         "external_code": r.external_code,
@@ -57,7 +52,7 @@ pub fn recipient_json(r: &pb::Recipient) -> Value {
     })
 }
 
-pub fn recipient_text(r: &pb::Recipient) -> String {
+pub(crate) fn recipient_text(r: &pb::Recipient) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "{}", r.name);
     let _ = writeln!(out, "  code:      {}", r.external_code);
@@ -91,7 +86,7 @@ pub fn recipient_text(r: &pb::Recipient) -> String {
     out
 }
 
-pub fn recipients_table(rs: &[pb::Recipient]) -> String {
+pub(crate) fn recipients_table(rs: &[pb::Recipient]) -> String {
     let rows: Vec<Vec<String>> = rs
         .iter()
         .map(|r| {
@@ -125,7 +120,7 @@ pub fn recipients_table(rs: &[pb::Recipient]) -> String {
 // ---------------------------------------------------------------------------
 // Sessions
 
-pub fn session_json(s: &pb::Session) -> Value {
+pub(crate) fn session_json(s: &pb::Session) -> Value {
     let st = s.stats.unwrap_or_default();
     json!({
         "name": s.name,
@@ -145,7 +140,7 @@ pub fn session_json(s: &pb::Session) -> Value {
     })
 }
 
-pub fn session_text(s: &pb::Session) -> String {
+pub(crate) fn session_text(s: &pb::Session) -> String {
     let st = s.stats.unwrap_or_default();
     let mut out = String::new();
     let _ = writeln!(out, "{}", s.name);
@@ -169,7 +164,7 @@ pub fn session_text(s: &pb::Session) -> String {
     out
 }
 
-pub fn sessions_table(ss: &[pb::Session]) -> String {
+pub(crate) fn sessions_table(ss: &[pb::Session]) -> String {
     let rows: Vec<Vec<String>> = ss
         .iter()
         .map(|s| {
@@ -212,7 +207,7 @@ fn axis_json(m: Option<&pb::AxisMetrics>) -> Value {
 }
 
 /// The same shape as `local evaluate --json`.
-pub fn metrics_json(m: &pb::Metrics) -> Value {
+pub(crate) fn metrics_json(m: &pb::Metrics) -> Value {
     let fusion: serde_json::Map<String, Value> = m
         .fusions
         .iter()
@@ -249,7 +244,7 @@ fn axis_cells(m: Option<&pb::AxisMetrics>) -> Vec<String> {
 }
 
 /// The metrics as `local evaluate` prints them.
-pub fn metrics_table(m: &pb::Metrics) -> String {
+pub(crate) fn metrics_table(m: &pb::Metrics) -> String {
     let mut rows = Vec::new();
     for f in &m.fusions {
         let name = if f.fusion == m.default_fusion {
@@ -295,7 +290,7 @@ fn spec_json(s: Option<&pb::CalibrationSpec>) -> Value {
     })
 }
 
-pub fn calibration_json(c: &pb::Calibration, with_document: bool) -> Value {
+pub(crate) fn calibration_json(c: &pb::Calibration, with_document: bool) -> Value {
     let mut v = json!({
         "name": c.name,
         "version": c.version,
@@ -319,7 +314,7 @@ pub fn calibration_json(c: &pb::Calibration, with_document: bool) -> Value {
     v
 }
 
-pub fn calibration_text(c: &pb::Calibration) -> String {
+pub(crate) fn calibration_text(c: &pb::Calibration) -> String {
     let spec = c.spec.clone().unwrap_or_default();
     let mut out = String::new();
     let _ = writeln!(out, "{}{}", c.name, if c.active { " (active)" } else { "" });
@@ -378,13 +373,13 @@ pub fn calibration_text(c: &pb::Calibration) -> String {
 }
 
 /// Test (else training) RMSE of the default fusion, pitch and roll.
-pub fn default_rmse(m: &pb::Metrics) -> Option<(f64, f64)> {
+pub(crate) fn default_rmse(m: &pb::Metrics) -> Option<(f64, f64)> {
     let f = m.fusions.iter().find(|f| f.fusion == m.default_fusion)?;
     let a = f.metrics.as_ref()?;
     Some((a.pitch.as_ref()?.rmse_deg, a.roll.as_ref()?.rmse_deg))
 }
 
-pub fn calibrations_table(cs: &[pb::Calibration]) -> String {
+pub(crate) fn calibrations_table(cs: &[pb::Calibration]) -> String {
     let rows: Vec<Vec<String>> = cs
         .iter()
         .map(|c| {
@@ -428,7 +423,7 @@ pub fn calibrations_table(cs: &[pb::Calibration]) -> String {
 // ---------------------------------------------------------------------------
 // Jobs
 
-pub fn job_json(j: &pb::Job) -> Value {
+pub(crate) fn job_json(j: &pb::Job) -> Value {
     json!({
         "name": j.name,
         "recipient": j.recipient,
@@ -445,7 +440,7 @@ pub fn job_json(j: &pb::Job) -> Value {
     })
 }
 
-pub fn job_text(j: &pb::Job) -> String {
+pub(crate) fn job_text(j: &pb::Job) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "{}", j.name);
     let _ = writeln!(out, "  recipient: {}", j.recipient);
@@ -476,7 +471,7 @@ pub fn job_text(j: &pb::Job) -> String {
     out
 }
 
-pub fn jobs_table(js: &[pb::Job]) -> String {
+pub(crate) fn jobs_table(js: &[pb::Job]) -> String {
     let rows: Vec<Vec<String>> = js
         .iter()
         .map(|j| {

@@ -203,7 +203,7 @@ fn replicate_prints_the_paper_tables() {
 fn real_recordings_fit_and_evaluate() {
     let dir = std::env::var_os("TRUNKCAL_REAL_DATA")
         .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/real"));
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/real"));
     let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap_or_else(|e| {
             panic!(

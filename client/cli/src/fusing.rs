@@ -6,21 +6,22 @@ use std::fmt::Write as _;
 use std::io::{self, BufWriter, Write};
 use std::path::Path;
 
+use trunkcal::pb;
 use trunkcal_engine::metrics::{AxisMetrics, Metric, MetricAccumulator};
 use trunkcal_engine::session::Session;
 
-use crate::local::table;
-use crate::remote::{fusion_name, pb};
+use crate::labels::fusion_name;
+use crate::output::{fixed, table};
 
 /// Agreement of fused estimates with the reference.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Score {
+pub(crate) struct Score {
     /// Rows (among those selected) with a reference.
-    pub samples: usize,
+    pub(crate) samples: usize,
     /// Rows with a reference but no estimate.
-    pub no_estimate: usize,
+    pub(crate) no_estimate: usize,
     /// `None` when no row had both an estimate and a reference.
-    pub metrics: Option<AxisMetrics>,
+    pub(crate) metrics: Option<AxisMetrics>,
 }
 
 #[derive(Default)]
@@ -68,13 +69,17 @@ impl Acc {
 }
 
 /// Whether any frame has a reference angle.
-pub fn has_references(s: &Session) -> bool {
+pub(crate) fn has_references(s: &Session) -> bool {
     (0..s.len()).any(|i| s.ref_pitch(i).is_some() || s.ref_roll(i).is_some())
 }
 
 /// Scores the primary estimate of each fused frame (frame `i` of `fused`
 /// belongs to frame `i` of `session`) over the rows `select` keeps.
-pub fn score(session: &Session, fused: &[pb::FusedFrame], select: impl Fn(usize) -> bool) -> Score {
+pub(crate) fn score(
+    session: &Session,
+    fused: &[pb::FusedFrame],
+    select: impl Fn(usize) -> bool,
+) -> Score {
     let mut acc = Acc::default();
     for (i, f) in fused.iter().enumerate().take(session.len()) {
         if select(i) {
@@ -89,7 +94,7 @@ pub fn score(session: &Session, fused: &[pb::FusedFrame], select: impl Fn(usize)
 }
 
 /// Scores every fusion of `all_fusions` frames, keyed by fusion.
-pub fn score_all(
+pub(crate) fn score_all(
     session: &Session,
     fused: &[pb::FusedFrame],
     select: impl Fn(usize) -> bool,
@@ -118,17 +123,9 @@ pub fn score_all(
         .collect()
 }
 
-fn fixed(v: f64, p: usize) -> String {
-    if v.is_finite() {
-        format!("{v:.p$}")
-    } else {
-        "-".into()
-    }
-}
-
 /// One line per labelled score: r and RMSE of pitch and roll, as the
 /// paper's Tables 2 and 3 give them.
-pub fn score_table(rows: &[(String, &Score)]) -> String {
+pub(crate) fn score_table(rows: &[(String, &Score)]) -> String {
     let cells: Vec<Vec<String>> = rows
         .iter()
         .map(|(label, s)| match &s.metrics {
@@ -157,7 +154,7 @@ pub fn score_table(rows: &[(String, &Score)]) -> String {
 }
 
 /// The label of a fusion in tables.
-pub fn fusion_label(k: i32, default: i32) -> String {
+pub(crate) fn fusion_label(k: i32, default: i32) -> String {
     let f = pb::Fusion::try_from(k).unwrap_or_default();
     let base = match f {
         pb::Fusion::Weighted => "weighted (eq. 8)".to_string(),
@@ -173,7 +170,7 @@ pub fn fusion_label(k: i32, default: i32) -> String {
 
 /// Writes `t,pitch,roll,sensors_used` (sensor names separated by spaces;
 /// empty angles where there is no estimate).
-pub fn write_fused_csv(w: impl Write, fused: &[pb::FusedFrame]) -> io::Result<()> {
+pub(crate) fn write_fused_csv(w: impl Write, fused: &[pb::FusedFrame]) -> io::Result<()> {
     let mut w = BufWriter::with_capacity(1 << 16, w);
     let mut line = String::with_capacity(128);
     w.write_all(b"t,pitch,roll,sensors_used\n")?;
@@ -192,22 +189,22 @@ pub fn write_fused_csv(w: impl Write, fused: &[pb::FusedFrame]) -> io::Result<()
     w.flush()
 }
 
-pub fn write_fused_csv_path(path: &Path, fused: &[pb::FusedFrame]) -> io::Result<()> {
+pub(crate) fn write_fused_csv_path(path: &Path, fused: &[pb::FusedFrame]) -> io::Result<()> {
     let f = std::fs::File::create(path)?;
     write_fused_csv(f, fused)
 }
 
 /// Counts of a fused run that a person should hear about.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
-pub struct FuseCounts {
-    pub frames: usize,
-    pub no_estimate: usize,
-    pub errors: usize,
+pub(crate) struct FuseCounts {
+    pub(crate) frames: usize,
+    pub(crate) no_estimate: usize,
+    pub(crate) errors: usize,
     /// The first error message, if any.
-    pub first_error: Option<String>,
+    pub(crate) first_error: Option<String>,
 }
 
-pub fn counts(fused: &[pb::FusedFrame]) -> FuseCounts {
+pub(crate) fn counts(fused: &[pb::FusedFrame]) -> FuseCounts {
     let mut c = FuseCounts {
         frames: fused.len(),
         ..FuseCounts::default()

@@ -1,0 +1,76 @@
+//! The flags every server command shares, and connecting by them.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use trunkcal::Client;
+use trunkcal::transport::{ConnectOptions, Token, TrustedCa, is_https, is_local_url};
+
+/// The CLI's default server.
+pub(crate) const DEFAULT_SERVER: &str = "http://127.0.0.1:50051";
+
+/// Options every server command shares.
+#[derive(Args, Debug, Clone)]
+pub(crate) struct ServerArgs {
+    /// The trunkcal server: http://HOST:PORT, or https://HOST:PORT for TLS.
+    #[arg(long, global = true, env = "TRUNKCAL_SERVER", default_value = DEFAULT_SERVER)]
+    pub(crate) server: String,
+    /// How long to wait for the server to answer a connection.
+    #[arg(
+        long,
+        global = true,
+        alias = "timeout",
+        default_value = "5s",
+        value_parser = humantime::parse_duration
+    )]
+    pub(crate) connect_timeout: Duration,
+    /// Bearer token sent with every request (its value is never printed).
+    #[arg(
+        long,
+        global = true,
+        env = "TRUNKCAL_TOKEN",
+        hide_env_values = true,
+        value_name = "TOKEN"
+    )]
+    pub(crate) token: Option<Token>,
+    /// For an https:// server: trust this PEM CA (or self-signed server)
+    /// certificate instead of the system's roots.
+    #[arg(long, global = true, env = "TRUNKCAL_CA", value_name = "FILE")]
+    pub(crate) ca: Option<PathBuf>,
+    /// For an https:// server: the name its certificate must carry, when it
+    /// is not the URL's host (e.g. the URL has an IP address).
+    #[arg(long, global = true, env = "TRUNKCAL_TLS_DOMAIN", value_name = "NAME")]
+    pub(crate) tls_domain: Option<String>,
+}
+
+impl ServerArgs {
+    /// The connection options these flags give: the token checked, the CA
+    /// file read. Errors name the flag or the file, never the token.
+    pub(crate) fn connect_options(&self) -> Result<ConnectOptions> {
+        let mut opts = ConnectOptions::new().timeout(self.connect_timeout);
+        if let Some(t) = &self.token {
+            t.validate().context("--token (or TRUNKCAL_TOKEN)")?;
+            opts.token = Some(t.clone());
+        }
+        if let Some(path) = &self.ca {
+            opts.ca = Some(TrustedCa::from_file(path).context("--ca (or TRUNKCAL_CA)")?);
+        }
+        opts.tls_domain = self.tls_domain.clone();
+        Ok(opts)
+    }
+
+    /// Connects as the flags say. A token about to travel unencrypted off
+    /// this machine is warned about (once, on stderr).
+    pub(crate) async fn connect(&self) -> Result<Client> {
+        let opts = self.connect_options()?;
+        if opts.token.is_some() && !is_https(&self.server) && !is_local_url(&self.server) {
+            eprintln!(
+                "warning: the bearer token is sent unencrypted to {}: use an https:// server URL",
+                self.server
+            );
+        }
+        Ok(Client::connect_with(&self.server, &opts).await?)
+    }
+}

@@ -1,0 +1,48 @@
+//! `trunkcal jobs …`.
+
+use anyhow::Result;
+use clap::Subcommand;
+use serde_json::Value;
+use trunkcal::names::job_name;
+use trunkcal::{Client, pb};
+
+use crate::output::{Output, print_json};
+use crate::render;
+
+#[derive(Subcommand, Debug)]
+pub(crate) enum JobsCommand {
+    List {
+        #[arg(long)]
+        recipient: Option<String>,
+    },
+    Show {
+        name: String,
+    },
+    Cancel {
+        name: String,
+    },
+}
+
+pub(crate) async fn run(client: &Client, out: Output, c: JobsCommand) -> Result<()> {
+    let one = |j: &pb::Job| -> Result<()> {
+        if out.json {
+            print_json(&render::job_json(j))
+        } else {
+            print!("{}", render::job_text(j));
+            Ok(())
+        }
+    };
+    match c {
+        JobsCommand::List { recipient } => {
+            let js = client.list_jobs(recipient.as_deref()).await?;
+            if out.json {
+                print_json(&Value::Array(js.iter().map(render::job_json).collect()))?;
+            } else {
+                print!("{}", render::jobs_table(&js));
+            }
+        }
+        JobsCommand::Show { name } => one(&client.get_job(&job_name(&name)).await?)?,
+        JobsCommand::Cancel { name } => one(&client.cancel_job(&job_name(&name)).await?)?,
+    }
+    Ok(())
+}

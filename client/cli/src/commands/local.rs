@@ -1,0 +1,219 @@
+//! `trunkcal local …`: the engine on local CSV files, no server.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand, ValueEnum};
+use trunkcal_engine::calibration::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method};
+use trunkcal_engine::fit::Solver;
+use trunkcal_engine::replicate::{ReplicateOptions, summarise};
+use trunkcal_engine::session::TrialSet;
+use trunkcal_engine::simulate::longterm::LongTermConfig;
+
+use crate::local;
+
+#[derive(Subcommand, Debug)]
+pub(crate) enum LocalCommand {
+    /// Simulate a recipient: DIR/mocap.csv, DIR/goniometer.csv, DIR/truth.json
+    /// (with --long-term: months of daily wear with migrating modules).
+    Simulate {
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_t = 6)]
+        sensors: usize,
+        #[arg(long)]
+        out: PathBuf,
+        /// Months of one recipient: DIR/initial_mocap.csv (day 0),
+        /// DIR/wear_dayNNN.csv every day, DIR/goniometer_dayNNN.csv every 30
+        /// days, DIR/truth.json; the third sensor migrates slowly from day
+        /// 20, the fifth jumps 12° on day 45, the others stay put.
+        #[arg(long)]
+        long_term: bool,
+        /// With --long-term: days of wear after the calibration [default: 90].
+        #[arg(long, requires = "long_term", value_parser = clap::value_parser!(u32).range(1..=3650))]
+        days: Option<u32>,
+        /// With --long-term: length of each daily wear session [default: 150s].
+        #[arg(long, requires = "long_term", value_parser = humantime::parse_duration)]
+        wear: Option<std::time::Duration>,
+    },
+    /// Calibrate from a session CSV and write the calibration document.
+    Fit(FitArgs),
+    /// Score a calibration on a session CSV.
+    Evaluate {
+        #[arg(long)]
+        calibration: PathBuf,
+        #[arg(long)]
+        test: PathBuf,
+        /// Test trials, e.g. 5-9 (default: the second half of the file's trials).
+        #[arg(long)]
+        trials: Option<String>,
+    },
+    /// Regenerate the paper's Tables 2 and 3 on simulated recipients.
+    Replicate {
+        #[arg(long, default_value_t = 6)]
+        subjects: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// MultiStart starts of the paper solver.
+        #[arg(long, default_value_t = Solver::DEFAULT_STARTS)]
+        starts: usize,
+    },
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum MethodArg {
+    Mocap,
+    Goniometer,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum SolverArg {
+    Exact,
+    Paper,
+}
+
+#[derive(Args, Debug)]
+pub(crate) struct FitArgs {
+    #[arg(long)]
+    train: PathBuf,
+    #[arg(long, value_enum)]
+    method: MethodArg,
+    /// Training trials, e.g. 0-4 (mocap default: the first half; goniometer: all holds).
+    #[arg(long)]
+    trials: Option<String>,
+    #[arg(long, value_enum, default_value = "exact")]
+    solver: SolverArg,
+    /// MultiStart starts (paper solver).
+    #[arg(long, default_value_t = Solver::DEFAULT_STARTS)]
+    starts: usize,
+    /// Seed of the paper solver's random starts.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Goniometer: seconds of each hold used for training.
+    #[arg(long, default_value_t = DEFAULT_HOLD_SECONDS)]
+    hold_seconds: f64,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn parse_trials(s: Option<&str>) -> Result<Option<TrialSet>> {
+    s.map(|s| TrialSet::parse(s).context("--trials"))
+        .transpose()
+}
+
+/// Runs one local command; `json`: print one JSON value instead of text.
+pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
+    match cmd {
+        LocalCommand::Simulate {
+            seed,
+            sensors,
+            out,
+            long_term,
+            days,
+            wear,
+        } => {
+            let print = |path: &std::path::Path| {
+                if !json {
+                    println!("wrote {}", path.display());
+                }
+            };
+            let (files, migrating) = if long_term {
+                let mut config = LongTermConfig::default();
+                config.base.seed = seed;
+                config.base.sensors = sensors;
+                config.days = days.unwrap_or(config.days);
+                config.wear_s = wear.map_or(config.wear_s, |d| d.as_secs_f64());
+                let done = local::simulate_long_term_to_dir(config, &out, print)?;
+                (done.files, Some(done.migrating))
+            } else {
+                let files = local::simulate_to_dir(seed, sensors, &out)?;
+                files.iter().for_each(|p| print(p));
+                (files, None)
+            };
+            if json {
+                let mut v = serde_json::json!({
+                    "out": out.display().to_string(),
+                    "files": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+                });
+                if let Some(m) = migrating {
+                    v["migrating_sensors"] = m.into();
+                }
+                println!("{v}");
+            }
+        }
+        LocalCommand::Fit(a) => {
+            if a.starts == 0 {
+                bail!("--starts must be at least 1");
+            }
+            let opts = CalibrationOptions {
+                method: match a.method {
+                    MethodArg::Mocap => Method::Mocap,
+                    MethodArg::Goniometer => Method::Goniometer,
+                },
+                solver: match a.solver {
+                    SolverArg::Exact => Solver::Exact,
+                    SolverArg::Paper => Solver::Paper {
+                        starts: a.starts,
+                        seed: a.seed,
+                    },
+                },
+                trials: parse_trials(a.trials.as_deref())?,
+                hold_seconds: a.hold_seconds,
+                created_at: humantime::format_rfc3339_seconds(std::time::SystemTime::now())
+                    .to_string(),
+                ..CalibrationOptions::default()
+            };
+            let cal = local::fit_file(&a.train, &opts, &a.out)?;
+            for w in &cal.warnings {
+                eprintln!("warning: {w}");
+            }
+            print!("{}", local::calibration_summary(&cal));
+            println!("wrote {}", a.out.display());
+        }
+        LocalCommand::Evaluate {
+            calibration,
+            test,
+            trials,
+        } => {
+            let trials = parse_trials(trials.as_deref())?;
+            let e = local::evaluate_file(&calibration, &test, trials.as_ref())?;
+            if json {
+                println!("{}", serde_json::to_string(&e)?);
+            } else {
+                print!("{}", local::evaluation_table(&e));
+            }
+        }
+        LocalCommand::Replicate {
+            subjects,
+            seed,
+            starts,
+        } => {
+            if starts == 0 || subjects == 0 {
+                bail!("--subjects and --starts must be at least 1");
+            }
+            let opts = ReplicateOptions {
+                subjects,
+                seed,
+                starts,
+            };
+            let runs = local::replicate(&opts, |r| {
+                eprintln!(
+                    "subject {} of {subjects}: {} calibration, {} solver done",
+                    r.subject + 1,
+                    r.method.name(),
+                    r.solver
+                )
+            })?;
+            let summary = summarise(&runs);
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string(&serde_json::json!({"runs": runs, "summary": summary}))?
+                );
+            } else {
+                print!("{}", local::replication_tables(&runs, &summary));
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,104 @@
+//! The `trunkcal` command line.
+
+mod commands;
+mod companion;
+mod demo;
+mod fusing;
+mod labels;
+mod local;
+mod output;
+mod plot;
+mod progress;
+mod render;
+
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use crate::commands::local::LocalCommand;
+use crate::commands::{RemoteCommand, ServerArgs};
+use crate::output::Output;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "trunkcal",
+    version,
+    about = "Trunk pitch and roll from randomly oriented accelerometers"
+)]
+struct Cli {
+    /// Show error causes in full.
+    #[arg(long, global = true)]
+    verbose: bool,
+    /// Print one JSON value instead of tables.
+    #[arg(long, global = true)]
+    json: bool,
+    #[command(flatten)]
+    server: ServerArgs,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run the calibration engine on local CSV files (no server).
+    #[command(subcommand)]
+    Local(LocalCommand),
+    #[command(flatten)]
+    Remote(RemoteCommand),
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let json = cli.json;
+    match cli.command {
+        Command::Remote(cmd) => {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+                .context("starting the async runtime")?;
+            rt.block_on(commands::run(&cli.server, Output { json }, cmd))?;
+        }
+        Command::Local(cmd) => commands::local::run(cmd, json)?,
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let verbose = cli.verbose;
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            if verbose {
+                eprintln!("error: {e:?}");
+                if let Some(detail) = e
+                    .downcast_ref::<trunkcal::ClientError>()
+                    .and_then(trunkcal::ClientError::detail)
+                {
+                    eprintln!("detail: {detail}");
+                }
+            } else {
+                eprintln!("error: {}", one_line(&e));
+            }
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// The error and its causes on one line, as `{:#}` joins them, except a
+/// cause that its wrapper's message already ends with (an error that both
+/// prints and reports its source would otherwise say it twice).
+fn one_line(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let m = cause.to_string();
+        if out.ends_with(&m) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&m);
+    }
+    out
+}

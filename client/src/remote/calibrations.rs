@@ -1,0 +1,87 @@
+//! CalibrationService: fits as background jobs, versions, activation and
+//! evaluation.
+
+use super::client::{Client, all_pages};
+use crate::error::{ClientError, Result};
+use crate::names::recipient_name;
+use crate::pb;
+
+impl Client {
+    /// Queues a fit; returns its job at once.
+    pub async fn start_calibration(
+        &self,
+        recipient: &str,
+        spec: pb::CalibrationSpec,
+    ) -> Result<pb::Job> {
+        Ok(self
+            .calibrations
+            .clone()
+            .start_calibration(pb::StartCalibrationRequest {
+                parent: recipient_name(recipient),
+                spec: Some(spec),
+            })
+            .await?
+            .into_inner())
+    }
+
+    /// Every calibration of a recipient, newest first.
+    pub async fn list_calibrations(&self, recipient: &str) -> Result<Vec<pb::Calibration>> {
+        all_pages(|page_token| {
+            let mut client = self.calibrations.clone();
+            let req = pb::ListCalibrationsRequest {
+                parent: recipient_name(recipient),
+                page_size: 1000,
+                page_token,
+            };
+            async move {
+                let resp = client.list_calibrations(req).await?.into_inner();
+                Ok((resp.calibrations, resp.next_page_token))
+            }
+        })
+        .await
+    }
+
+    pub async fn get_calibration(&self, name: &str) -> Result<pb::Calibration> {
+        Ok(self
+            .calibrations
+            .clone()
+            .get_calibration(pb::GetCalibrationRequest {
+                name: name.to_string(),
+            })
+            .await?
+            .into_inner())
+    }
+
+    pub async fn activate_calibration(&self, name: &str, actor: &str) -> Result<pb::Calibration> {
+        Ok(self
+            .calibrations
+            .clone()
+            .activate_calibration(pb::ActivateCalibrationRequest {
+                name: name.to_string(),
+                actor: actor.to_string(),
+            })
+            .await?
+            .into_inner())
+    }
+
+    /// Scores a calibration on a stored session (`trials` empty: the second
+    /// half of its trials).
+    pub async fn evaluate_calibration(
+        &self,
+        name: &str,
+        session: &str,
+        trials: &str,
+    ) -> Result<pb::Metrics> {
+        self.calibrations
+            .clone()
+            .evaluate_calibration(pb::EvaluateCalibrationRequest {
+                name: name.to_string(),
+                session: session.to_string(),
+                trials: trials.to_string(),
+            })
+            .await?
+            .into_inner()
+            .metrics
+            .ok_or_else(|| ClientError::Protocol("EvaluateCalibration returned no metrics".into()))
+    }
+}

@@ -1,0 +1,34 @@
+//! A typed async client of the trunkcal gRPC service.
+//!
+//! [`Client`] wraps one [`tonic::transport::Channel`] and the generated
+//! service clients; each service's methods are in the file named after it.
+//! Methods return the protobuf messages of `trunkcal_proto::v1` (re-exported
+//! as [`crate::pb`]) or, where a Rust type is more useful (a [`Session`] read
+//! back), the engine's types. List methods follow `next_page_token` and
+//! return every item.
+//!
+//! Errors are [`crate::ClientError`]: an unreachable server, a refused TLS
+//! handshake, a gRPC status (with its canonical code name), a bad CSV file,
+//! or a reply that breaks the protocol.
+//!
+//! How the channel is opened (TLS, a trusted CA) and the bearer token sent
+//! with every request are [`crate::transport`]'s.
+//!
+//! [`Session`]: trunkcal_engine::session::Session
+
+mod calibrations;
+mod client;
+mod drift;
+mod fuse;
+mod jobs;
+mod recipients;
+mod sessions;
+
+pub use client::{Client, drive};
+pub use fuse::{
+    FuseEvent, FuseOptions, FuseReceiver, FuseResult, FuseSender, FuseStream, fuse_frames_of,
+};
+pub use recipients::NewRecipient;
+pub use sessions::{
+    AsSession, UPLOAD_CHUNK_FRAMES, UploadOptions, estimate_sample_rate, reorder_sensors,
+};

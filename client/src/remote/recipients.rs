@@ -1,0 +1,100 @@
+//! RecipientService: the people wearing sensors.
+
+use super::client::{Client, all_pages};
+use crate::error::Result;
+use crate::names::recipient_name;
+use crate::pb;
+
+/// A recipient to create.
+#[derive(Clone, Debug, Default)]
+pub struct NewRecipient {
+    pub external_code: String,
+    pub display_name: String,
+    /// (name, site) in order.
+    pub sensors: Vec<(String, String)>,
+    pub notes: String,
+}
+
+impl Client {
+    pub async fn create_recipient(&self, r: NewRecipient) -> Result<pb::Recipient> {
+        let req = pb::CreateRecipientRequest {
+            recipient: Some(pb::Recipient {
+                external_code: r.external_code,
+                display_name: r.display_name,
+                sensors: r
+                    .sensors
+                    .into_iter()
+                    .map(|(name, site)| pb::Sensor { name, site })
+                    .collect(),
+                notes: r.notes,
+                ..Default::default()
+            }),
+        };
+        Ok(self
+            .recipients
+            .clone()
+            .create_recipient(req)
+            .await?
+            .into_inner())
+    }
+
+    /// `name`: `recipients/{id}` or the bare id.
+    pub async fn get_recipient(&self, name: &str) -> Result<pb::Recipient> {
+        let req = pb::GetRecipientRequest {
+            name: recipient_name(name),
+        };
+        Ok(self
+            .recipients
+            .clone()
+            .get_recipient(req)
+            .await?
+            .into_inner())
+    }
+
+    /// Every recipient (all pages).
+    pub async fn list_recipients(&self) -> Result<Vec<pb::Recipient>> {
+        all_pages(|page_token| {
+            let mut client = self.recipients.clone();
+            let req = pb::ListRecipientsRequest {
+                page_size: 1000,
+                page_token,
+            };
+            async move {
+                let resp = client.list_recipients(req).await?.into_inner();
+                Ok((resp.recipients, resp.next_page_token))
+            }
+        })
+        .await
+    }
+
+    /// Updates the fields given (`None` leaves a field alone).
+    pub async fn update_recipient(
+        &self,
+        name: &str,
+        display_name: Option<String>,
+        notes: Option<String>,
+    ) -> Result<pb::Recipient> {
+        let mut paths = Vec::new();
+        if display_name.is_some() {
+            paths.push("display_name".to_string());
+        }
+        if notes.is_some() {
+            paths.push("notes".to_string());
+        }
+        let req = pb::UpdateRecipientRequest {
+            recipient: Some(pb::Recipient {
+                name: recipient_name(name),
+                display_name: display_name.unwrap_or_default(),
+                notes: notes.unwrap_or_default(),
+                ..Default::default()
+            }),
+            update_mask: Some(prost_types::FieldMask { paths }),
+        };
+        Ok(self
+            .recipients
+            .clone()
+            .update_recipient(req)
+            .await?
+            .into_inner())
+    }
+}
