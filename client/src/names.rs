@@ -7,45 +7,54 @@ use crate::error::{ClientError, Result};
 
 /// `x` or `recipients/x` → `recipients/x`.
 pub fn recipient_name(id_or_name: &str) -> String {
-    if id_or_name.starts_with("recipients/") {
-        id_or_name.to_string()
-    } else {
-        format!("recipients/{id_or_name}")
-    }
+    prefixed("recipients/", id_or_name)
 }
 
 /// A session name, or a session id of `recipient`.
 pub fn session_name(name: &str, recipient: Option<&str>) -> Result<String> {
-    if name.contains('/') {
-        return Ok(name.to_string());
-    }
-    match recipient {
-        Some(r) => Ok(format!("{}/sessions/{name}", recipient_name(r))),
-        None => Err(ClientError::Invalid(format!(
-            "{name:?}: give the full session name (recipients/ID/sessions/ID) or --recipient"
-        ))),
-    }
+    child_name(
+        name,
+        recipient,
+        "sessions",
+        "session name (recipients/ID/sessions/ID)",
+    )
 }
 
 /// A calibration name, or a version number of `recipient`.
 pub fn calibration_name(name: &str, recipient: Option<&str>) -> Result<String> {
-    if name.contains('/') {
-        return Ok(name.to_string());
-    }
-    match recipient {
-        Some(r) => Ok(format!("{}/calibrations/{name}", recipient_name(r))),
-        None => Err(ClientError::Invalid(format!(
-            "{name:?}: give the full calibration name (recipients/ID/calibrations/VERSION) or --recipient"
-        ))),
-    }
+    child_name(
+        name,
+        recipient,
+        "calibrations",
+        "calibration name (recipients/ID/calibrations/VERSION)",
+    )
 }
 
 /// `x` or `jobs/x` → `jobs/x`.
 pub fn job_name(id_or_name: &str) -> String {
-    if id_or_name.starts_with("jobs/") {
+    prefixed("jobs/", id_or_name)
+}
+
+/// `id_or_name`, with `prefix` in front unless it starts with it.
+fn prefixed(prefix: &str, id_or_name: &str) -> String {
+    if id_or_name.starts_with(prefix) {
         id_or_name.to_string()
     } else {
-        format!("jobs/{id_or_name}")
+        format!("{prefix}{id_or_name}")
+    }
+}
+
+/// `name` if it is a full name (it has a `/`), else `name` as an id in
+/// `recipient`'s `collection`; `full` says what a full name looks like.
+fn child_name(name: &str, recipient: Option<&str>, collection: &str, full: &str) -> Result<String> {
+    if name.contains('/') {
+        return Ok(name.to_string());
+    }
+    match recipient {
+        Some(r) => Ok(format!("{}/{collection}/{name}", recipient_name(r))),
+        None => Err(ClientError::Invalid(format!(
+            "{name:?}: give the full {full} or --recipient"
+        ))),
     }
 }
 

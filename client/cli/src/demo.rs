@@ -11,7 +11,7 @@ use anyhow::{Context, Result, bail};
 use indicatif::MultiProgress;
 use serde_json::{Value, json};
 use trunkcal::remote::{
-    FuseOptions, FuseResult, NewRecipient, UPLOAD_CHUNK_FRAMES, UploadOptions, fuse_frames_of,
+    FuseResult, NewRecipient, UPLOAD_CHUNK_FRAMES, UploadOptions, fuse_frames_of,
 };
 use trunkcal::{Client, pb};
 use trunkcal_engine::session::{Session, TrialSet};
@@ -19,7 +19,7 @@ use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_server::config::Config;
 use trunkcal_server::service::Server;
 
-use crate::fusing::{Score, fusion_label, score_all, score_table};
+use crate::fusing::{Score, fuse_every_fusion, fusion_label, score_all, score_table};
 use crate::labels::{fusion_name, job_state_name, method_name, session_kind_name};
 use crate::plot;
 use crate::progress;
@@ -323,22 +323,7 @@ async fn demo_body(
     let frames = fuse_frames_of(&test_session);
     let mut fitted = Vec::new();
     for (label, cal) in &calibrations {
-        let bar = progress::frames_bar_if_large(frames.len(), label);
-        let fused = client
-            .fuse_frames(
-                &rname,
-                &FuseOptions {
-                    version: cal.version,
-                    all_fusions: true,
-                    ..FuseOptions::default()
-                },
-                &frames,
-                2000,
-                None,
-                |done, _| bar.set_position(done as u64),
-            )
-            .await?;
-        bar.finish_and_clear();
+        let fused = fuse_every_fusion(&client, &rname, cal.version, &frames, label).await?;
         let scores = score_all(&test_session, &fused.frames, |_| true);
         fitted.push(Fitted {
             label,

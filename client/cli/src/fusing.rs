@@ -6,12 +6,43 @@ use std::fmt::Write as _;
 use std::io::{self, BufWriter, Write};
 use std::path::Path;
 
-use trunkcal::pb;
+use trunkcal::remote::{FuseOptions, FuseResult};
+use trunkcal::{Client, ClientError, pb};
 use trunkcal_engine::metrics::{AxisMetrics, Metric, MetricAccumulator};
 use trunkcal_engine::session::Session;
 
 use crate::labels::fusion_name;
 use crate::output::{fixed, table};
+use crate::progress;
+
+/// Fuses `frames` with every fusion of the recipient's calibration
+/// `version` (0: the active one), behind a progress bar saying `message`
+/// when the input is large.
+pub(crate) async fn fuse_every_fusion(
+    client: &Client,
+    recipient: &str,
+    version: i64,
+    frames: &[pb::FuseFrame],
+    message: &str,
+) -> Result<FuseResult, ClientError> {
+    let bar = progress::frames_bar_if_large(frames.len(), message);
+    let fused = client
+        .fuse_frames(
+            recipient,
+            &FuseOptions {
+                version,
+                all_fusions: true,
+                ..FuseOptions::default()
+            },
+            frames,
+            2000,
+            None,
+            |done, _| bar.set_position(done as u64),
+        )
+        .await?;
+    bar.finish_and_clear();
+    Ok(fused)
+}
 
 /// Agreement of fused estimates with the reference.
 #[derive(Clone, Debug, PartialEq)]

@@ -16,7 +16,7 @@ use trunkcal_engine::session::{Session, TrialSet};
 use trunkcal_engine::simulate::longterm::{LongTermConfig, LongTermSim, MigrationKind};
 use trunkcal_engine::simulate::{SimConfig, SimError, simulate};
 
-use crate::output::{fixed, table};
+use crate::output::{fixed, scores_table, table};
 
 #[derive(Debug, Error)]
 pub(crate) enum LocalError {
@@ -295,19 +295,7 @@ pub(crate) fn evaluation_table(e: &Evaluation) -> String {
         let (rr, rc) = fmt_metric(&s.roll);
         rows.push(vec![format!("sensor {}", s.name), pr, pc, rr, rc]);
     }
-    let mut out = format!("{} rows with a reference", e.samples);
-    if e.no_estimate > 0 {
-        let _ = write!(
-            out,
-            "; {} without an estimate (no usable sensor)",
-            e.no_estimate
-        );
-    }
-    out.push('\n');
-    out + &table(
-        &["", "pitch RMSE°", "pitch r", "roll RMSE°", "roll r"],
-        &rows,
-    )
+    scores_table(e.samples, e.no_estimate, &rows)
 }
 
 pub(crate) fn calibration_summary(cal: &Calibration) -> String {

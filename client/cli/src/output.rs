@@ -1,6 +1,7 @@
 //! What every command's output shares: `--json` (one value on one line),
 //! plain-text tables, and numbers that may be missing.
 
+use std::fmt::{Display, Write as _};
 use std::io::Write as _;
 
 use anyhow::Result;
@@ -62,4 +63,25 @@ pub(crate) fn table(header: &[&str], rows: &[Vec<String>]) -> String {
         line(&mut out, cells);
     }
     out
+}
+
+/// Metrics per fusion and per sensor (rows of label, pitch RMSE and r, roll
+/// RMSE and r) under a line counting the rows they were computed on.
+pub(crate) fn scores_table<N: Display + PartialOrd + Default>(
+    samples: N,
+    no_estimate: N,
+    rows: &[Vec<String>],
+) -> String {
+    let mut out = format!("{samples} rows with a reference");
+    if no_estimate > N::default() {
+        let _ = write!(
+            out,
+            "; {no_estimate} without an estimate (no usable sensor)"
+        );
+    }
+    out.push('\n');
+    out + &table(
+        &["", "pitch RMSE°", "pitch r", "roll RMSE°", "roll r"],
+        rows,
+    )
 }

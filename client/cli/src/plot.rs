@@ -203,7 +203,6 @@ pub(crate) fn write_figures(dir: &Path, fig: &Figures) -> Result<Vec<PathBuf>, P
         source,
     })?;
     let mut written = Vec::new();
-    let angle_size = (1400, 520);
     for (name, title, series) in [
         (
             "pitch",
@@ -217,59 +216,76 @@ pub(crate) fn write_figures(dir: &Path, fig: &Figures) -> Result<Vec<PathBuf>, P
         ),
     ] {
         let y_desc = format!("{name} (°)");
-        let png = dir.join(format!("{name}.png"));
-        draw_angle(
-            BitMapBackend::new(&png, angle_size).into_drawing_area(),
-            (title, &fig.subtitle),
-            &y_desc,
+        let angle = Angle {
+            caption: (title, &fig.subtitle),
+            y_desc: &y_desc,
             series,
-        )
-        .map_err(|message| PlotError::Draw {
-            path: png.clone(),
-            message,
-        })?;
-        written.push(png);
-        let svg = dir.join(format!("{name}.svg"));
-        draw_angle(
-            SVGBackend::new(&svg, angle_size).into_drawing_area(),
-            (title, &fig.subtitle),
-            &y_desc,
-            series,
-        )
-        .map_err(|message| PlotError::Draw {
-            path: svg.clone(),
-            message,
-        })?;
-        written.push(svg);
+        };
+        written.extend(write_png_and_svg(dir, name, (1400, 520), &angle)?);
     }
-    let caption = (
-        "Figure 6 — fusion weights per sensor",
-        fig.subtitle.as_str(),
-    );
-    let size = (1000, 540);
-    let png = dir.join("weights.png");
-    draw_weights(
-        BitMapBackend::new(&png, size).into_drawing_area(),
-        caption,
+    let weights = Weights {
+        caption: (
+            "Figure 6 — fusion weights per sensor",
+            fig.subtitle.as_str(),
+        ),
         fig,
-    )
-    .map_err(|message| PlotError::Draw {
-        path: png.clone(),
-        message,
-    })?;
-    written.push(png);
-    let svg = dir.join("weights.svg");
-    draw_weights(
-        SVGBackend::new(&svg, size).into_drawing_area(),
-        caption,
-        fig,
-    )
-    .map_err(|message| PlotError::Draw {
-        path: svg.clone(),
-        message,
-    })?;
-    written.push(svg);
+    };
+    written.extend(write_png_and_svg(dir, "weights", (1000, 540), &weights)?);
     Ok(written)
+}
+
+/// A figure that draws the same on every backend, so that it can be
+/// written as PNG and as SVG.
+trait Drawing {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String>;
+}
+
+/// Draws `figure` into `dir` as `{name}.png`, then `{name}.svg`; returns
+/// both paths in that order.
+fn write_png_and_svg(
+    dir: &Path,
+    name: &str,
+    size: (u32, u32),
+    figure: &impl Drawing,
+) -> Result<[PathBuf; 2], PlotError> {
+    let failed = |path: &Path| {
+        let path = path.to_path_buf();
+        move |message| PlotError::Draw { path, message }
+    };
+    let png = dir.join(format!("{name}.png"));
+    figure
+        .draw(BitMapBackend::new(&png, size).into_drawing_area())
+        .map_err(failed(&png))?;
+    let svg = dir.join(format!("{name}.svg"));
+    figure
+        .draw(SVGBackend::new(&svg, size).into_drawing_area())
+        .map_err(failed(&svg))?;
+    Ok([png, svg])
+}
+
+/// Figure 5 or 7.
+struct Angle<'a> {
+    caption: (&'a str, &'a str),
+    y_desc: &'a str,
+    series: &'a [Series],
+}
+
+impl Drawing for Angle<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        draw_angle(root, self.caption, self.y_desc, self.series)
+    }
+}
+
+/// Figure 6.
+struct Weights<'a> {
+    caption: (&'a str, &'a str),
+    fig: &'a Figures,
+}
+
+impl Drawing for Weights<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        draw_weights(root, self.caption, self.fig)
+    }
 }
 
 /// Polylines of one series.
@@ -520,66 +536,6 @@ fn draw_weights<DB: DrawingBackend>(
     root.present().map_err(err)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn segments_break_at_gaps_and_thin() {
-        let pts: Vec<(f64, Option<f64>)> = (0..10)
-            .map(|i| (i as f64, if i == 4 { None } else { Some(i as f64) }))
-            .collect();
-        let s = segments(&pts, 100);
-        assert_eq!(s.len(), 2);
-        assert_eq!(s[0].len(), 4);
-        assert_eq!(s[1].len(), 5);
-
-        let long: Vec<(f64, Option<f64>)> = (0..100_000)
-            .map(|i| (i as f64, Some(((i as f64) * 0.01).sin())))
-            .collect();
-        let s = segments(&long, 1000);
-        let n: usize = s.iter().map(Vec::len).sum();
-        assert!(n <= 1000, "{n}");
-        let max = s[0].iter().map(|p| p.1).fold(f64::MIN, f64::max);
-        assert!(max > 0.9999, "peaks survive thinning: {max}");
-    }
-
-    #[test]
-    fn draws_png_and_svg_without_system_fonts() {
-        let dir = tempfile::tempdir().unwrap();
-        let pts: Vec<(f64, Option<f64>)> = (0..500)
-            .map(|i| (i as f64 * 0.01, Some((i as f64 * 0.02).sin() * 30.0)))
-            .collect();
-        let series = vec![Series {
-            label: "reference".into(),
-            points: pts,
-            color: REFERENCE,
-            width: 2,
-        }];
-        let fig = Figures {
-            subtitle: "test".into(),
-            pitch: series.clone(),
-            roll: series,
-            sensors: vec!["s1".into(), "s2".into()],
-            weights: vec![WeightSet {
-                label: "weighted, pitch".into(),
-                values: vec![0.3, 0.7],
-                color: FUSED,
-            }],
-        };
-        let files = write_figures(dir.path(), &fig).unwrap();
-        assert_eq!(files.len(), 6);
-        for f in files {
-            let bytes = std::fs::read(&f).unwrap();
-            if f.extension().unwrap() == "png" {
-                assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
-            } else {
-                assert!(String::from_utf8(bytes).unwrap().contains("<svg"));
-            }
-        }
-    }
-}
-
 /// One sensor's drift evidence: (unix days, median disagreement °) per wear
 /// recording, and the level that counts as drift.
 #[derive(Clone, Debug)]
@@ -619,32 +575,26 @@ pub(crate) fn write_drift(
         path: dir.to_path_buf(),
         source,
     })?;
-    let caption = (
-        "Drift — disagreement with the other sensors in still periods",
-        subtitle,
-    );
-    let size = (1400, 620);
-    let png = dir.join("drift.png");
-    draw_drift(
-        BitMapBackend::new(&png, size).into_drawing_area(),
-        caption,
+    let drift = Drift {
+        caption: (
+            "Drift — disagreement with the other sensors in still periods",
+            subtitle,
+        ),
         series,
-    )
-    .map_err(|message| PlotError::Draw {
-        path: png.clone(),
-        message,
-    })?;
-    let svg = dir.join("drift.svg");
-    draw_drift(
-        SVGBackend::new(&svg, size).into_drawing_area(),
-        caption,
-        series,
-    )
-    .map_err(|message| PlotError::Draw {
-        path: svg.clone(),
-        message,
-    })?;
-    Ok(vec![png, svg])
+    };
+    Ok(write_png_and_svg(dir, "drift", (1400, 620), &drift)?.to_vec())
+}
+
+/// The drift figure.
+struct Drift<'a> {
+    caption: (&'a str, &'a str),
+    series: &'a [DriftSeries],
+}
+
+impl Drawing for Drift<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        draw_drift(root, self.caption, self.series)
+    }
 }
 
 fn draw_drift<DB: DrawingBackend>(
@@ -727,4 +677,64 @@ fn draw_drift<DB: DrawingBackend>(
         .draw()
         .map_err(err)?;
     root.present().map_err(err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn segments_break_at_gaps_and_thin() {
+        let pts: Vec<(f64, Option<f64>)> = (0..10)
+            .map(|i| (i as f64, if i == 4 { None } else { Some(i as f64) }))
+            .collect();
+        let s = segments(&pts, 100);
+        assert_eq!(s.len(), 2);
+        assert_eq!(s[0].len(), 4);
+        assert_eq!(s[1].len(), 5);
+
+        let long: Vec<(f64, Option<f64>)> = (0..100_000)
+            .map(|i| (i as f64, Some(((i as f64) * 0.01).sin())))
+            .collect();
+        let s = segments(&long, 1000);
+        let n: usize = s.iter().map(Vec::len).sum();
+        assert!(n <= 1000, "{n}");
+        let max = s[0].iter().map(|p| p.1).fold(f64::MIN, f64::max);
+        assert!(max > 0.9999, "peaks survive thinning: {max}");
+    }
+
+    #[test]
+    fn draws_png_and_svg_without_system_fonts() {
+        let dir = tempfile::tempdir().unwrap();
+        let pts: Vec<(f64, Option<f64>)> = (0..500)
+            .map(|i| (i as f64 * 0.01, Some((i as f64 * 0.02).sin() * 30.0)))
+            .collect();
+        let series = vec![Series {
+            label: "reference".into(),
+            points: pts,
+            color: REFERENCE,
+            width: 2,
+        }];
+        let fig = Figures {
+            subtitle: "test".into(),
+            pitch: series.clone(),
+            roll: series,
+            sensors: vec!["s1".into(), "s2".into()],
+            weights: vec![WeightSet {
+                label: "weighted, pitch".into(),
+                values: vec![0.3, 0.7],
+                color: FUSED,
+            }],
+        };
+        let files = write_figures(dir.path(), &fig).unwrap();
+        assert_eq!(files.len(), 6);
+        for f in files {
+            let bytes = std::fs::read(&f).unwrap();
+            if f.extension().unwrap() == "png" {
+                assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+            } else {
+                assert!(String::from_utf8(bytes).unwrap().contains("<svg"));
+            }
+        }
+    }
 }

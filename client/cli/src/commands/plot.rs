@@ -8,14 +8,13 @@ use clap::{Args, Subcommand};
 use serde_json::json;
 use trunkcal::Client;
 use trunkcal::names::{parent_recipient, session_name};
-use trunkcal::remote::{FuseOptions, fuse_frames_of};
+use trunkcal::remote::fuse_frames_of;
 use trunkcal_engine::session::TrialSet;
 
 use super::drift::{self, PlotDriftArgs};
-use crate::fusing::has_references;
+use crate::fusing::{fuse_every_fusion, has_references};
 use crate::output::{Output, print_json};
 use crate::plot;
-use crate::progress;
 
 #[derive(Args, Debug)]
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
@@ -72,22 +71,7 @@ pub(crate) async fn run(client: &Client, out: Output, a: PlotArgs) -> Result<()>
         }
     };
     let frames = fuse_frames_of(&session);
-    let bar = progress::frames_bar_if_large(frames.len(), "fusing");
-    let fused = client
-        .fuse_frames(
-            &recipient,
-            &FuseOptions {
-                version: a.version,
-                all_fusions: true,
-                ..FuseOptions::default()
-            },
-            &frames,
-            2000,
-            None,
-            |done, _| bar.set_position(done as u64),
-        )
-        .await?;
-    bar.finish_and_clear();
+    let fused = fuse_every_fusion(client, &recipient, a.version, &frames, "fusing").await?;
     let version = fused.opened.version;
     let cal = client
         .get_calibration(&format!("{recipient}/calibrations/{version}"))

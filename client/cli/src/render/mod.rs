@@ -10,7 +10,7 @@ use serde_json::{Value, json};
 use trunkcal::pb;
 
 use crate::labels::{fusion_name, job_state_name, method_name, session_kind_name, solver_name};
-use crate::output::{fixed, table};
+use crate::output::{fixed, scores_table, table};
 
 /// RFC 3339 with milliseconds, UTC; empty for an absent time.
 pub(crate) fn time(t: Option<&prost_types::Timestamp>) -> String {
@@ -261,19 +261,7 @@ pub(crate) fn metrics_table(m: &pb::Metrics) -> String {
         row.extend(axis_cells(s.metrics.as_ref()));
         rows.push(row);
     }
-    let mut out = format!("{} rows with a reference", m.samples);
-    if m.no_estimate > 0 {
-        let _ = write!(
-            out,
-            "; {} without an estimate (no usable sensor)",
-            m.no_estimate
-        );
-    }
-    out.push('\n');
-    out + &table(
-        &["", "pitch RMSE°", "pitch r", "roll RMSE°", "roll r"],
-        &rows,
-    )
+    scores_table(m.samples, m.no_estimate, &rows)
 }
 
 fn spec_json(s: Option<&pb::CalibrationSpec>) -> Value {
