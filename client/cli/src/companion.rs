@@ -101,7 +101,7 @@ pub(crate) struct CompanionReport {
 
 /// The companion's movement for a body of `sensors` sensors: at least
 /// `duration` of the mocap protocol, recorded with the seed's body.
-pub(crate) fn simulate_stream(
+fn simulate_stream(
     seed: u64,
     sensors: usize,
     duration: Duration,

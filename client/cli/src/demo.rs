@@ -49,7 +49,7 @@ impl Default for DemoOptions {
 }
 
 /// The rows of `s` whose trial is in `trials`, as a session of their own.
-pub(crate) fn select_trials(s: &Session, trials: &TrialSet) -> Result<Session> {
+fn select_trials(s: &Session, trials: &TrialSet) -> Result<Session> {
     let frames: Vec<_> = (0..s.len())
         .filter(|&i| trials.contains(s.trial(i)))
         .map(|i| s.raw_frame(i))

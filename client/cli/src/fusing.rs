@@ -201,7 +201,7 @@ pub(crate) fn fusion_label(k: i32, default: i32) -> String {
 
 /// Writes `t,pitch,roll,sensors_used` (sensor names separated by spaces;
 /// empty angles where there is no estimate).
-pub(crate) fn write_fused_csv(w: impl Write, fused: &[pb::FusedFrame]) -> io::Result<()> {
+fn write_fused_csv(w: impl Write, fused: &[pb::FusedFrame]) -> io::Result<()> {
     let mut w = BufWriter::with_capacity(1 << 16, w);
     let mut line = String::with_capacity(128);
     w.write_all(b"t,pitch,roll,sensors_used\n")?;

@@ -244,7 +244,7 @@ pub(crate) fn fit_file(
     Ok(cal)
 }
 
-pub(crate) fn read_calibration(path: &Path) -> Result<Calibration, LocalError> {
+fn read_calibration(path: &Path) -> Result<Calibration, LocalError> {
     let text = std::fs::read_to_string(path).map_err(io_err(path))?;
     serde_json::from_str(&text).map_err(|source| LocalError::BadCalibration {
         path: path.to_path_buf(),

@@ -293,7 +293,7 @@ type Runs = Vec<Vec<(f64, f64)>>;
 
 /// Contiguous runs of known values, each thinned to at most `max` points by
 /// keeping the minimum and maximum of each bucket in time order.
-pub(crate) fn segments(points: &[(f64, Option<f64>)], max: usize) -> Runs {
+fn segments(points: &[(f64, Option<f64>)], max: usize) -> Runs {
     let mut runs: Runs = Vec::new();
     let mut cur = Vec::new();
     for &(t, v) in points {

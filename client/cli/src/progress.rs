@@ -10,7 +10,7 @@ use trunkcal::{Client, pb};
 use crate::labels::job_state_name;
 
 /// Below this many frames an upload or fuse shows no bar.
-pub(crate) const LARGE_FRAMES: usize = 20_000;
+const LARGE_FRAMES: usize = 20_000;
 
 /// A bar counting frames.
 pub(crate) fn frames_bar(total: usize, message: &str) -> ProgressBar {

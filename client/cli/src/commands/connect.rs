@@ -9,14 +9,14 @@ use trunkcal::Client;
 use trunkcal::transport::{ConnectOptions, Token, TrustedCa, is_https, is_local_url};
 
 /// The CLI's default server.
-pub(crate) const DEFAULT_SERVER: &str = "http://127.0.0.1:50051";
+const DEFAULT_SERVER: &str = "http://127.0.0.1:50051";
 
 /// Options every server command shares.
 #[derive(Args, Debug, Clone)]
 pub(crate) struct ServerArgs {
     /// The trunkcal server: http://HOST:PORT, or https://HOST:PORT for TLS.
     #[arg(long, global = true, env = "TRUNKCAL_SERVER", default_value = DEFAULT_SERVER)]
-    pub(crate) server: String,
+    server: String,
     /// How long to wait for the server to answer a connection.
     #[arg(
         long,
@@ -25,7 +25,7 @@ pub(crate) struct ServerArgs {
         default_value = "5s",
         value_parser = humantime::parse_duration
     )]
-    pub(crate) connect_timeout: Duration,
+    connect_timeout: Duration,
     /// Bearer token sent with every request (its value is never printed).
     #[arg(
         long,
@@ -34,21 +34,21 @@ pub(crate) struct ServerArgs {
         hide_env_values = true,
         value_name = "TOKEN"
     )]
-    pub(crate) token: Option<Token>,
+    token: Option<Token>,
     /// For an https:// server: trust this PEM CA (or self-signed server)
     /// certificate instead of the system's roots.
     #[arg(long, global = true, env = "TRUNKCAL_CA", value_name = "FILE")]
-    pub(crate) ca: Option<PathBuf>,
+    ca: Option<PathBuf>,
     /// For an https:// server: the name its certificate must carry, when it
     /// is not the URL's host (e.g. the URL has an IP address).
     #[arg(long, global = true, env = "TRUNKCAL_TLS_DOMAIN", value_name = "NAME")]
-    pub(crate) tls_domain: Option<String>,
+    tls_domain: Option<String>,
 }
 
 impl ServerArgs {
     /// The connection options these flags give: the token checked, the CA
     /// file read. Errors name the flag or the file, never the token.
-    pub(crate) fn connect_options(&self) -> Result<ConnectOptions> {
+    fn connect_options(&self) -> Result<ConnectOptions> {
         let mut opts = ConnectOptions::new().timeout(self.connect_timeout);
         if let Some(t) = &self.token {
             t.validate().context("--token (or TRUNKCAL_TOKEN)")?;
