@@ -8,7 +8,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
-use plotters::coord::Shift;
+use plotters::coord::{CoordTranslate, Shift};
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use trunkcal::pb;
@@ -345,6 +345,23 @@ fn err<E: std::fmt::Debug>(e: E) -> String {
 }
 
 /// A title line with a smaller subtitle under it; the area below them.
+/// The legend of every figure: `size`-point labels in a light box at
+/// `position`.
+fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    size: i32,
+    position: SeriesLabelPosition,
+) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .label_font((FONT, size))
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(160, 160, 160))
+        .position(position)
+        .draw()
+        .map_err(err)
+}
+
 fn titled<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     (title, subtitle): (&str, &str),
@@ -440,14 +457,7 @@ fn draw_angle<DB: DrawingBackend>(
             }
         }
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 14))
-        .background_style(WHITE.mix(0.85))
-        .border_style(RGBColor(160, 160, 160))
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(err)?;
+    legend(&mut chart, 14, SeriesLabelPosition::UpperRight)?;
     root.present().map_err(err)
 }
 
@@ -525,14 +535,7 @@ fn draw_weights<DB: DrawingBackend>(
             BLACK.stroke_width(1),
         )))
         .map_err(err)?;
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 13))
-        .background_style(WHITE.mix(0.85))
-        .border_style(RGBColor(160, 160, 160))
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(err)?;
+    legend(&mut chart, 13, SeriesLabelPosition::UpperRight)?;
     root.present().map_err(err)
 }
 
@@ -668,14 +671,7 @@ fn draw_drift<DB: DrawingBackend>(
                 .map_err(err)?;
         }
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 14))
-        .background_style(WHITE.mix(0.85))
-        .border_style(RGBColor(160, 160, 160))
-        .position(SeriesLabelPosition::UpperLeft)
-        .draw()
-        .map_err(err)?;
+    legend(&mut chart, 14, SeriesLabelPosition::UpperLeft)?;
     root.present().map_err(err)
 }
 
