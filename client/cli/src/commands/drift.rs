@@ -377,10 +377,10 @@ pub(crate) async fn plot_drift(client: &Client, json_out: bool, a: PlotDriftArgs
     let report = client
         .drift_report(&a.recipient, a.version, threshold_deg(a.threshold)?)
         .await?;
-    let series: Vec<plot::DriftSeries> = report
+    let series: Vec<plot::drift::DriftSeries> = report
         .sensors
         .iter()
-        .map(|s| plot::DriftSeries {
+        .map(|s| plot::drift::DriftSeries {
             sensor: s.sensor.clone(),
             drifted: s.state() == pb::DriftState::Drifted,
             limit_deg: s.baseline_deg + s.threshold_deg,
@@ -396,7 +396,7 @@ pub(crate) async fn plot_drift(client: &Client, json_out: bool, a: PlotDriftArgs
         })
         .collect();
     // The error names the calibration (no data) or the file (drawing).
-    let files = plot::write_drift(&a.out, &report.calibration, &series)?;
+    let files = plot::drift::write_drift(&a.out, &report.calibration, &series)?;
     if json_out {
         return print_json(&json!({
             "out": a.out.display().to_string(),
