@@ -1,21 +1,25 @@
 //! The paper's figures, drawn with plotters to PNG and SVG: fused against
 //! reference pitch (Figure 5) and roll (Figure 7) over time, and each
-//! sensor's fusion weights (Figure 6).
+//! sensor's fusion weights (Figure 6). `drift` draws the drift monitor's
+//! evidence with the same machinery.
 //!
 //! Text is rendered with an embedded DejaVu Sans (the `dejavu` crate) through
 //! plotters' `ab_glyph` backend, so no system font or library is needed.
 
+pub(crate) mod drift;
+
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
-use plotters::coord::Shift;
+use plotters::coord::{CoordTranslate, Shift};
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
+use trunkcal::pb;
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::fusion::townsend_weights;
 use trunkcal_engine::session::Session;
 
-use crate::remote::{fusion_name, pb};
+use crate::labels::fusion_name;
 
 const FONT: &str = "sans-serif";
 /// Points per drawn series at most (min/max per bucket keeps the peaks).
@@ -32,7 +36,7 @@ fn register_font() {
 }
 
 #[derive(Debug, thiserror::Error)]
-pub enum PlotError {
+pub(crate) enum PlotError {
     #[error("{path}: {message}")]
     Draw { path: PathBuf, message: String },
     #[error("{path}: {source}")]
@@ -47,30 +51,30 @@ pub enum PlotError {
 
 /// One drawn line: (t, value) with `None` breaking the line.
 #[derive(Clone, Debug)]
-pub struct Series {
-    pub label: String,
-    pub points: Vec<(f64, Option<f64>)>,
-    pub color: RGBColor,
-    pub width: u32,
+pub(crate) struct Series {
+    pub(crate) label: String,
+    pub(crate) points: Vec<(f64, Option<f64>)>,
+    pub(crate) color: RGBColor,
+    pub(crate) width: u32,
 }
 
 /// Per-sensor weights of one model and axis.
 #[derive(Clone, Debug)]
-pub struct WeightSet {
-    pub label: String,
-    pub values: Vec<f64>,
-    pub color: RGBColor,
+pub(crate) struct WeightSet {
+    pub(crate) label: String,
+    pub(crate) values: Vec<f64>,
+    pub(crate) color: RGBColor,
 }
 
 /// Everything the three figures show.
 #[derive(Clone, Debug)]
-pub struct Figures {
+pub(crate) struct Figures {
     /// e.g. "recipients/x/sessions/y, calibration v2".
-    pub subtitle: String,
-    pub pitch: Vec<Series>,
-    pub roll: Vec<Series>,
-    pub sensors: Vec<String>,
-    pub weights: Vec<WeightSet>,
+    pub(crate) subtitle: String,
+    pub(crate) pitch: Vec<Series>,
+    pub(crate) roll: Vec<Series>,
+    pub(crate) sensors: Vec<String>,
+    pub(crate) weights: Vec<WeightSet>,
 }
 
 const REFERENCE: RGBColor = RGBColor(0, 0, 0);
@@ -80,7 +84,7 @@ const WEIGHTED: RGBColor = RGBColor(255, 127, 14);
 /// The figures for `fused` (all fusions requested, frame i of `session` is
 /// frame i of `fused`) over the rows `rows`, with the weights of the
 /// calibration document.
-pub fn figures(
+pub(crate) fn figures(
     subtitle: String,
     session: &Session,
     fused: &[pb::FusedFrame],
@@ -195,14 +199,13 @@ pub fn figures(
 
 /// Writes pitch.{png,svg}, roll.{png,svg} and weights.{png,svg} into `dir`
 /// (created if needed); returns the files written.
-pub fn write_figures(dir: &Path, fig: &Figures) -> Result<Vec<PathBuf>, PlotError> {
+pub(crate) fn write_figures(dir: &Path, fig: &Figures) -> Result<Vec<PathBuf>, PlotError> {
     register_font();
     std::fs::create_dir_all(dir).map_err(|source| PlotError::Io {
         path: dir.to_path_buf(),
         source,
     })?;
     let mut written = Vec::new();
-    let angle_size = (1400, 520);
     for (name, title, series) in [
         (
             "pitch",
@@ -216,59 +219,76 @@ pub fn write_figures(dir: &Path, fig: &Figures) -> Result<Vec<PathBuf>, PlotErro
         ),
     ] {
         let y_desc = format!("{name} (°)");
-        let png = dir.join(format!("{name}.png"));
-        draw_angle(
-            BitMapBackend::new(&png, angle_size).into_drawing_area(),
-            (title, &fig.subtitle),
-            &y_desc,
+        let angle = Angle {
+            caption: (title, &fig.subtitle),
+            y_desc: &y_desc,
             series,
-        )
-        .map_err(|message| PlotError::Draw {
-            path: png.clone(),
-            message,
-        })?;
-        written.push(png);
-        let svg = dir.join(format!("{name}.svg"));
-        draw_angle(
-            SVGBackend::new(&svg, angle_size).into_drawing_area(),
-            (title, &fig.subtitle),
-            &y_desc,
-            series,
-        )
-        .map_err(|message| PlotError::Draw {
-            path: svg.clone(),
-            message,
-        })?;
-        written.push(svg);
+        };
+        written.extend(write_png_and_svg(dir, name, (1400, 520), &angle)?);
     }
-    let caption = (
-        "Figure 6 — fusion weights per sensor",
-        fig.subtitle.as_str(),
-    );
-    let size = (1000, 540);
-    let png = dir.join("weights.png");
-    draw_weights(
-        BitMapBackend::new(&png, size).into_drawing_area(),
-        caption,
+    let weights = Weights {
+        caption: (
+            "Figure 6 — fusion weights per sensor",
+            fig.subtitle.as_str(),
+        ),
         fig,
-    )
-    .map_err(|message| PlotError::Draw {
-        path: png.clone(),
-        message,
-    })?;
-    written.push(png);
-    let svg = dir.join("weights.svg");
-    draw_weights(
-        SVGBackend::new(&svg, size).into_drawing_area(),
-        caption,
-        fig,
-    )
-    .map_err(|message| PlotError::Draw {
-        path: svg.clone(),
-        message,
-    })?;
-    written.push(svg);
+    };
+    written.extend(write_png_and_svg(dir, "weights", (1000, 540), &weights)?);
     Ok(written)
+}
+
+/// A figure that draws the same on every backend, so that it can be
+/// written as PNG and as SVG.
+trait Drawing {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String>;
+}
+
+/// Draws `figure` into `dir` as `{name}.png`, then `{name}.svg`; returns
+/// both paths in that order.
+fn write_png_and_svg(
+    dir: &Path,
+    name: &str,
+    size: (u32, u32),
+    figure: &impl Drawing,
+) -> Result<[PathBuf; 2], PlotError> {
+    let failed = |path: &Path| {
+        let path = path.to_path_buf();
+        move |message| PlotError::Draw { path, message }
+    };
+    let png = dir.join(format!("{name}.png"));
+    figure
+        .draw(BitMapBackend::new(&png, size).into_drawing_area())
+        .map_err(failed(&png))?;
+    let svg = dir.join(format!("{name}.svg"));
+    figure
+        .draw(SVGBackend::new(&svg, size).into_drawing_area())
+        .map_err(failed(&svg))?;
+    Ok([png, svg])
+}
+
+/// Figure 5 or 7.
+struct Angle<'a> {
+    caption: (&'a str, &'a str),
+    y_desc: &'a str,
+    series: &'a [Series],
+}
+
+impl Drawing for Angle<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        draw_angle(root, self.caption, self.y_desc, self.series)
+    }
+}
+
+/// Figure 6.
+struct Weights<'a> {
+    caption: (&'a str, &'a str),
+    fig: &'a Figures,
+}
+
+impl Drawing for Weights<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String> {
+        draw_weights(root, self.caption, self.fig)
+    }
 }
 
 /// Polylines of one series.
@@ -276,7 +296,7 @@ type Runs = Vec<Vec<(f64, f64)>>;
 
 /// Contiguous runs of known values, each thinned to at most `max` points by
 /// keeping the minimum and maximum of each bucket in time order.
-pub fn segments(points: &[(f64, Option<f64>)], max: usize) -> Runs {
+fn segments(points: &[(f64, Option<f64>)], max: usize) -> Runs {
     let mut runs: Runs = Vec::new();
     let mut cur = Vec::new();
     for &(t, v) in points {
@@ -328,6 +348,23 @@ fn err<E: std::fmt::Debug>(e: E) -> String {
 }
 
 /// A title line with a smaller subtitle under it; the area below them.
+/// The legend of every figure: `size`-point labels in a light box at
+/// `position`.
+fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    size: i32,
+    position: SeriesLabelPosition,
+) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .label_font((FONT, size))
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(160, 160, 160))
+        .position(position)
+        .draw()
+        .map_err(err)
+}
+
 fn titled<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     (title, subtitle): (&str, &str),
@@ -423,14 +460,7 @@ fn draw_angle<DB: DrawingBackend>(
             }
         }
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 14))
-        .background_style(WHITE.mix(0.85))
-        .border_style(RGBColor(160, 160, 160))
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(err)?;
+    legend(&mut chart, 14, SeriesLabelPosition::UpperRight)?;
     root.present().map_err(err)
 }
 
@@ -508,14 +538,7 @@ fn draw_weights<DB: DrawingBackend>(
             BLACK.stroke_width(1),
         )))
         .map_err(err)?;
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 13))
-        .background_style(WHITE.mix(0.85))
-        .border_style(RGBColor(160, 160, 160))
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(err)?;
+    legend(&mut chart, 13, SeriesLabelPosition::UpperRight)?;
     root.present().map_err(err)
 }
 
@@ -577,153 +600,4 @@ mod tests {
             }
         }
     }
-}
-
-/// One sensor's drift evidence: (unix days, median disagreement °) per wear
-/// recording, and the level that counts as drift.
-#[derive(Clone, Debug)]
-pub struct DriftSeries {
-    pub sensor: String,
-    pub drifted: bool,
-    /// Baseline + threshold, degrees.
-    pub limit_deg: f64,
-    pub points: Vec<(f64, f64)>,
-}
-
-const SENSOR_COLORS: [RGBColor; 8] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(127, 127, 127),
-];
-
-/// `drift.png` and `drift.svg`: each sensor's leave-one-out disagreement
-/// over time (days since the first recording), its threshold dashed.
-pub fn write_drift(
-    dir: &Path,
-    subtitle: &str,
-    series: &[DriftSeries],
-) -> Result<Vec<PathBuf>, PlotError> {
-    register_font();
-    if series.iter().all(|s| s.points.is_empty()) {
-        return Err(PlotError::Data(format!(
-            "{subtitle} has no wear recordings with still periods yet: nothing to plot"
-        )));
-    }
-    std::fs::create_dir_all(dir).map_err(|source| PlotError::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
-    let caption = (
-        "Drift — disagreement with the other sensors in still periods",
-        subtitle,
-    );
-    let size = (1400, 620);
-    let png = dir.join("drift.png");
-    draw_drift(
-        BitMapBackend::new(&png, size).into_drawing_area(),
-        caption,
-        series,
-    )
-    .map_err(|message| PlotError::Draw {
-        path: png.clone(),
-        message,
-    })?;
-    let svg = dir.join("drift.svg");
-    draw_drift(
-        SVGBackend::new(&svg, size).into_drawing_area(),
-        caption,
-        series,
-    )
-    .map_err(|message| PlotError::Draw {
-        path: svg.clone(),
-        message,
-    })?;
-    Ok(vec![png, svg])
-}
-
-fn draw_drift<DB: DrawingBackend>(
-    root: DrawingArea<DB, Shift>,
-    caption: (&str, &str),
-    series: &[DriftSeries],
-) -> Result<(), String> {
-    let area = titled(&root, caption)?;
-    let day0 = series
-        .iter()
-        .flat_map(|s| s.points.iter().map(|p| p.0))
-        .fold(f64::INFINITY, f64::min);
-    let day1 = series
-        .iter()
-        .flat_map(|s| s.points.iter().map(|p| p.0))
-        .fold(f64::NEG_INFINITY, f64::max);
-    let span = (day1 - day0).max(1.0);
-    let y1 = series
-        .iter()
-        .flat_map(|s| s.points.iter().map(|p| p.1).chain([s.limit_deg]))
-        .filter(|v| v.is_finite())
-        .fold(1.0_f64, f64::max)
-        * 1.1;
-    let mut chart = ChartBuilder::on(&area)
-        .margin(14)
-        .x_label_area_size(42)
-        .y_label_area_size(58)
-        .build_cartesian_2d(0.0..span, 0.0..y1)
-        .map_err(err)?;
-    chart
-        .configure_mesh()
-        .x_desc("days since the first recording")
-        .y_desc("median disagreement (°)")
-        .x_label_formatter(&|v| tick(*v, 0))
-        .y_label_formatter(&|v| tick(*v, 1))
-        .label_style((FONT, 14))
-        .axis_desc_style((FONT, 15))
-        .light_line_style(RGBColor(235, 235, 235))
-        .draw()
-        .map_err(err)?;
-    for (k, s) in series.iter().enumerate() {
-        let color = SENSOR_COLORS[k % SENSOR_COLORS.len()];
-        let pts: Vec<(f64, f64)> = s.points.iter().map(|&(d, v)| (d - day0, v)).collect();
-        let label = if s.drifted {
-            format!("{} (drifted)", s.sensor)
-        } else {
-            s.sensor.clone()
-        };
-        chart
-            .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
-            .map_err(err)?
-            .label(label)
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3))
-            });
-        chart
-            .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
-            .map_err(err)?;
-        if s.limit_deg.is_finite() {
-            // Dashed threshold: short segments across the span.
-            let dashes = 60;
-            let step = span / f64::from(dashes);
-            chart
-                .draw_series((0..dashes).step_by(2).map(|i| {
-                    let x = f64::from(i) * step;
-                    PathElement::new(
-                        vec![(x, s.limit_deg), (x + step, s.limit_deg)],
-                        color.mix(0.7).stroke_width(1),
-                    )
-                }))
-                .map_err(err)?;
-        }
-    }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 14))
-        .background_style(WHITE.mix(0.85))
-        .border_style(RGBColor(160, 160, 160))
-        .position(SeriesLabelPosition::UpperLeft)
-        .draw()
-        .map_err(err)?;
-    root.present().map_err(err)
 }
