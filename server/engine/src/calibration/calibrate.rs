@@ -1,0 +1,347 @@
+//! A whole calibration (paper Figure 4): fit each sensor's rotation, fit
+//! every fusion on the rows where all sensors are usable, and score it.
+
+use nalgebra::Matrix3;
+use rayon::prelude::*;
+
+use super::document::{
+    Calibration, ENGINE_VERSION, Evaluation, FORMAT, SensorCalibration, SolverInfo, TrainingInfo,
+    TrainingResidual,
+};
+use super::error::CalibrationError;
+use super::evaluate::score_training;
+use super::options::{CalibrationOptions, Method};
+use super::selection::{Selection, select_training};
+use crate::fit::{FitError, RotationSamples, WahbaDiagnostics, fit_rotation_until};
+use crate::fusion::{
+    FusionSet, FusionTrainingSet, MAX_SENSORS, SensorMask, StreamState, UsableRange, fit_fusions,
+    sensor_angles,
+};
+use crate::inclination::Inclination;
+use crate::rotation::EulerAngles;
+use crate::session::Session;
+
+/// Progress reports and cancellation, for long fits run by a service.
+pub trait FitControl: Sync {
+    /// `fraction` in [0, 1].
+    fn progress(&self, _fraction: f64, _stage: &str) {}
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// No progress, never cancelled.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct NoControl;
+impl FitControl for NoControl {}
+
+/// Calibrates a session.
+pub fn calibrate(
+    session: &Session,
+    opts: &CalibrationOptions,
+) -> Result<Calibration, CalibrationError> {
+    calibrate_with(session, opts, &NoControl)
+}
+
+/// Calibrates a session, reporting progress and honouring cancellation.
+pub fn calibrate_with(
+    session: &Session,
+    opts: &CalibrationOptions,
+    control: &dyn FitControl,
+) -> Result<Calibration, CalibrationError> {
+    let n = session.sensor_count();
+    if n > MAX_SENSORS {
+        return Err(CalibrationError::TooManySensors(n));
+    }
+    let sel = select_training(session, opts)?;
+    control.progress(0.0, "rotations");
+
+    // 1. Rotations, each sensor separately (paper §2.3), in parallel.
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let fits = (0..n)
+        .into_par_iter()
+        .map(|k| {
+            if control.cancelled() {
+                return Err(CalibrationError::Cancelled);
+            }
+            let samples =
+                RotationSamples::new(sel.frames.iter().zip(&sel.training).filter_map(|(&i, g)| {
+                    g.and(session.reference(i))
+                        .map(|r| (session.reading(i, k).0, Inclination::from_trunk_angles(r)))
+                }));
+            let fit = fit_rotation_until(&samples, opts.solver, &|| control.cancelled()).map_err(
+                |source| match source {
+                    FitError::Stopped => CalibrationError::Cancelled,
+                    source => CalibrationError::Fit {
+                        sensor: session.sensors()[k].clone(),
+                        source,
+                    },
+                },
+            )?;
+            let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            control.progress(0.8 * finished as f64 / n as f64, "rotations");
+            Ok(fit)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if control.cancelled() {
+        return Err(CalibrationError::Cancelled);
+    }
+    let rotations: Vec<Matrix3<f64>> = fits.iter().map(|f| *f.rotation.matrix()).collect();
+
+    // 2. Fusion on the rows where every sensor is usable.
+    control.progress(0.8, "fusion");
+    let (fusions, rows) = fit_fusion_on(session, &sel, &rotations, opts.usable)?;
+
+    let sensors: Vec<SensorCalibration> = fits
+        .iter()
+        .zip(session.sensors())
+        .map(|(f, name)| {
+            let e: EulerAngles = f.euler;
+            let m = f.rotation.matrix();
+            SensorCalibration {
+                name: name.clone(),
+                euler_deg: [
+                    e.phi.to_degrees().0,
+                    e.theta.to_degrees().0,
+                    e.psi.to_degrees().0,
+                ],
+                matrix: [
+                    [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
+                    [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
+                    [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
+                ],
+                training_rms_deg: TrainingResidual {
+                    pitch: f.pitch_rms_deg,
+                    roll: f.roll_rms_deg,
+                },
+                samples: f.samples,
+                wahba: f.wahba,
+                poorly_determined: f.wahba.is_poorly_determined(),
+            }
+        })
+        .collect();
+    let mut warnings = rotation_warnings(&sensors);
+    warnings.extend(cv_warning(&fusions));
+    let mut cal = Calibration {
+        format: FORMAT.into(),
+        engine_version: ENGINE_VERSION.into(),
+        created_at: opts.created_at.clone(),
+        method: opts.method,
+        solver: SolverInfo::of(opts.solver),
+        training: training_info(opts, &sel, rows),
+        sensors,
+        fusions,
+        usable: opts.usable,
+        training_metrics: Evaluation::empty(),
+        warnings,
+        reweighted: None,
+        rotations_from: None,
+    };
+    // 3. Training metrics, through the same run-time path as any evaluation.
+    score_training(&mut cal, session, &sel)?;
+    control.progress(1.0, "done");
+    Ok(cal)
+}
+
+/// Step 2 of a calibration, shared by [`calibrate_with`] and
+/// [`merge_rotations`]: every fusion model (eq. 8 on the simplex,
+/// eq. 9, the gain model) fitted on the selection's training rows where
+/// every sensor is usable under `rotations`. Returns the rows used too.
+fn fit_fusion_on(
+    session: &Session,
+    sel: &Selection,
+    rotations: &[Matrix3<f64>],
+    usable: UsableRange,
+) -> Result<(FusionSet, usize), CalibrationError> {
+    let n = session.sensor_count();
+    let mut set = FusionTrainingSet::new(n)?;
+    let mut state = StreamState::default();
+    let all = SensorMask::all(n);
+    for (&i, group) in sel.frames.iter().zip(&sel.training) {
+        let (mask, angles) = sensor_angles(rotations, usable, session.frame_readings(i));
+        let rate = state.update(session.t(i), mask, &angles);
+        if let (Some(g), Some(r)) = (group, session.reference(i)) {
+            if mask == all {
+                set.push(*g, &angles, rate, r);
+            }
+        }
+    }
+    if set.rows() == 0 {
+        return Err(CalibrationError::NoTrainingRows(
+            "no training row has every sensor present and near 1 g".into(),
+        ));
+    }
+    Ok((fit_fusions(&set, sel.fold_by)?, set.rows()))
+}
+
+pub(super) fn rotation_warnings(sensors: &[SensorCalibration]) -> Vec<String> {
+    sensors
+        .iter()
+        .filter(|s| s.poorly_determined)
+        .map(|s| {
+            format!(
+                "sensor {}: rotation poorly determined (Wahba conditioning s2/s1 = {:.4} < {}): the training postures barely tilt, so rotation about gravity is unconstrained; train on more distinct postures",
+                s.name,
+                s.wahba.conditioning,
+                WahbaDiagnostics::WARN_BELOW
+            )
+        })
+        .collect()
+}
+
+fn cv_warning(fusions: &FusionSet) -> Option<String> {
+    (fusions.cv_folds == 0).then(|| {
+        "cross-validation needs at least two trials or holds: only the paper's weighted and Townsend fusions were fitted"
+            .into()
+    })
+}
+
+pub(super) fn training_info(
+    opts: &CalibrationOptions,
+    sel: &Selection,
+    rows: usize,
+) -> TrainingInfo {
+    TrainingInfo {
+        trials: sel.trials.clone(),
+        hold_seconds: (opts.method == Method::Goniometer).then_some(opts.hold_seconds),
+        rows,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calibration::evaluate::evaluate;
+    use crate::fit::Solver;
+    use crate::fusion::FoldBy;
+    use crate::session::TrialSet;
+    use crate::simulate::{SimConfig, simulate};
+
+    #[test]
+    fn document_round_trips_through_json() {
+        let sim = simulate(&SimConfig::ideal(1)).unwrap();
+        let cal = calibrate(&sim.mocap, &CalibrationOptions::default()).unwrap();
+        let json = serde_json::to_string(&cal).unwrap();
+        let back: Calibration = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.sensors, cal.sensors);
+        assert_eq!(back.fusions.weighted, cal.fusions.weighted);
+        // And it fuses identically after the trip.
+        let a = evaluate(&cal, &sim.mocap, None).unwrap();
+        let b = evaluate(&back, &sim.mocap, None).unwrap();
+        assert_eq!(a.fusion, b.fusion);
+    }
+
+    /// The first acceptance line: a noise-free rigid simulation is
+    /// recovered within 0.05° per sensor and fused within 0.05° RMSE, by
+    /// both solvers.
+    #[test]
+    fn noise_free_rigid_simulation_is_recovered_by_both_solvers() {
+        let sim = simulate(&SimConfig::ideal(7)).unwrap();
+        for solver in [
+            Solver::Exact,
+            Solver::Paper {
+                starts: 50,
+                seed: 7,
+            },
+        ] {
+            let cal = calibrate(
+                &sim.mocap,
+                &CalibrationOptions {
+                    solver,
+                    trials: Some(TrialSet::parse("0-4").unwrap()),
+                    ..CalibrationOptions::default()
+                },
+            )
+            .unwrap();
+            for (fitted, truth) in cal.sensors.iter().zip(&sim.truth.sensors) {
+                let a = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| {
+                    fitted.matrix[i][j]
+                }));
+                let b = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| {
+                    truth.rotation[i][j]
+                }));
+                let err = crate::rotation::geodesic_angle(&a, &b).to_degrees().0;
+                assert!(
+                    err < 0.05,
+                    "{}: {} off by {err}°",
+                    solver.name(),
+                    fitted.name
+                );
+            }
+            let test = evaluate(&cal, &sim.mocap, Some(&TrialSet::parse("5-9").unwrap())).unwrap();
+            assert_eq!(test.fusion.len(), 3);
+            for (kind, m) in &test.fusion {
+                assert!(
+                    m.pitch.rmse_deg < 0.05 && m.roll.rmse_deg < 0.05,
+                    "{} {kind:?}: {m:?}",
+                    solver.name()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn goniometer_trains_on_the_first_seconds_of_each_hold() {
+        let sim = simulate(&SimConfig::ideal(3)).unwrap();
+        let opts = CalibrationOptions {
+            method: Method::Goniometer,
+            ..CalibrationOptions::default()
+        };
+        let cal = calibrate(&sim.goniometer, &opts).unwrap();
+        // Five holds × 2.5 s × 100 Hz.
+        assert!(
+            (1240..=1260).contains(&cal.training.rows),
+            "{}",
+            cal.training.rows
+        );
+        assert_eq!(cal.fusions.fold_by, FoldBy::Hold);
+        assert_eq!(cal.fusions.cv_folds, 5);
+        let longer = calibrate(
+            &sim.goniometer,
+            &CalibrationOptions {
+                hold_seconds: 5.0,
+                ..opts.clone()
+            },
+        )
+        .unwrap();
+        assert!(
+            (2490..=2510).contains(&longer.training.rows),
+            "{}",
+            longer.training.rows
+        );
+        assert!(matches!(
+            calibrate(
+                &sim.goniometer,
+                &CalibrationOptions {
+                    hold_seconds: 0.0,
+                    ..opts
+                }
+            ),
+            Err(CalibrationError::BadHoldSeconds(_))
+        ));
+    }
+
+    #[test]
+    fn bad_selections_are_clear_errors() {
+        let sim = simulate(&SimConfig::ideal(4)).unwrap();
+        let e = calibrate(
+            &sim.mocap,
+            &CalibrationOptions {
+                trials: Some(TrialSet::parse("12").unwrap()),
+                ..CalibrationOptions::default()
+            },
+        )
+        .unwrap_err();
+        assert_eq!(e.to_string(), "trials: 12 not in the session (it has 0-9)");
+        // A goniometer session has no trial 5-9 to test on.
+        let cal = calibrate(&sim.mocap, &CalibrationOptions::default()).unwrap();
+        assert!(
+            evaluate(
+                &cal,
+                &sim.goniometer,
+                Some(&TrialSet::parse("5-9").unwrap())
+            )
+            .is_err()
+        );
+    }
+}

@@ -1,0 +1,34 @@
+//! A whole calibration (paper Figure 4): choose the training rows, fit each
+//! sensor's rotation, fit every fusion, and score it — producing the
+//! versioned, serialisable [`Calibration`] document that the service stores
+//! and run-time fusion compiles ([`Calibration::fuser`]).
+
+//!
+//! Code map: `options` (how to calibrate), `selection` (which rows train),
+//! `calibrate` (the fit: rotations, then fusion, then training metrics),
+//! `evaluate` (scoring a calibration through run-time fusion), `document`
+//! (the stored [`Calibration`] and its parts), `reweight` (a document with
+//! sensors left out of the fusion), `merge` (rotations taken from two
+//! documents) and `error`.
+
+mod calibrate;
+mod document;
+mod error;
+mod evaluate;
+mod merge;
+mod options;
+mod reweight;
+mod selection;
+
+pub use calibrate::{FitControl, NoControl, calibrate, calibrate_with};
+pub use document::{
+    Calibration, ENGINE_VERSION, Evaluation, FORMAT, Reweighting, RotationOrigin, RotationSources,
+    SensorCalibration, SensorMetrics, SensorRotationSource, SolverInfo, TrainingInfo,
+    TrainingResidual,
+};
+pub use error::CalibrationError;
+pub use evaluate::evaluate;
+pub use merge::{MergeError, check_rotation_merge, merge_rotations};
+pub use options::{CalibrationOptions, DEFAULT_HOLD_SECONDS, MIN_POSTURE_SPREAD_DEG, Method};
+pub use reweight::ReweightError;
+pub use selection::check_training_selection;

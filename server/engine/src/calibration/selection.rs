@@ -1,0 +1,161 @@
+//! Which rows a calibration trains on: the trials, the goniometer holds,
+//! the cross-validation groups, and the checks that refuse a selection that
+//! cannot identify a rotation.
+
+use super::error::CalibrationError;
+use super::options::{CalibrationOptions, MIN_POSTURE_SPREAD_DEG, Method};
+use crate::fusion::FoldBy;
+use crate::session::{Session, TrialSet};
+use crate::units::TrunkAngles;
+
+/// The rows a calibration trains on.
+#[derive(Debug)]
+pub(super) struct Selection {
+    pub(super) trials: TrialSet,
+    /// Every frame of the selected trials, in order (history for rates).
+    pub(super) frames: Vec<usize>,
+    /// Per entry of `frames`: the CV group, if it is a training row.
+    pub(super) training: Vec<Option<u32>>,
+    pub(super) fold_by: FoldBy,
+}
+
+pub(super) fn check_trials(session: &Session, trials: &TrialSet) -> Result<(), CalibrationError> {
+    let have = session.trials();
+    for &t in trials.as_slice() {
+        if have.binary_search(&t).is_err() {
+            return Err(CalibrationError::UnknownTrial(t, TrialSet::new(have)));
+        }
+    }
+    Ok(())
+}
+
+pub(super) fn select_training(
+    session: &Session,
+    opts: &CalibrationOptions,
+) -> Result<Selection, CalibrationError> {
+    let all = session.trials();
+    let trials = match &opts.trials {
+        Some(t) => t.clone(),
+        None => match opts.method {
+            Method::Mocap => TrialSet::first_half(&all),
+            Method::Goniometer => TrialSet::new(all.clone()),
+        },
+    };
+    check_trials(session, &trials)?;
+    if opts.method == Method::Goniometer
+        && !(opts.hold_seconds.is_finite() && opts.hold_seconds > 0.0)
+    {
+        return Err(CalibrationError::BadHoldSeconds(opts.hold_seconds));
+    }
+    let frames: Vec<usize> = (0..session.len())
+        .filter(|&i| trials.contains(session.trial(i)))
+        .collect();
+    // Holds: maximal runs of one label within one trial.
+    let mut hold_index = 0u32;
+    let mut hold_start = f64::NAN;
+    let mut prev: Option<(u32, Option<crate::session::Posture>)> = None;
+    let mut holds = Vec::with_capacity(frames.len());
+    for &i in &frames {
+        let key = (session.trial(i), session.label(i));
+        if prev != Some(key) {
+            if key.1.is_some() {
+                hold_index += 1;
+            }
+            hold_start = session.t(i);
+            prev = Some(key);
+        }
+        holds.push((hold_index, key.1.is_some(), session.t(i) - hold_start));
+    }
+    let is_training = |pos: usize, i: usize| {
+        session.reference(i).is_some()
+            && match opts.method {
+                Method::Mocap => true,
+                Method::Goniometer => {
+                    let (_, labelled, since) = holds[pos];
+                    labelled && since < opts.hold_seconds
+                }
+            }
+    };
+    let training_trials: std::collections::BTreeSet<u32> = frames
+        .iter()
+        .enumerate()
+        .filter(|&(pos, &i)| is_training(pos, i))
+        .map(|(_, &i)| session.trial(i))
+        .collect();
+    let fold_by = if training_trials.len() >= 3 {
+        FoldBy::Trial
+    } else {
+        FoldBy::Hold
+    };
+    let training = frames
+        .iter()
+        .enumerate()
+        .map(|(pos, &i)| {
+            is_training(pos, i).then(|| match fold_by {
+                FoldBy::Trial => session.trial(i),
+                FoldBy::Hold => holds[pos].0,
+            })
+        })
+        .collect::<Vec<_>>();
+    if training.iter().all(Option::is_none) {
+        let why = match opts.method {
+            Method::Mocap => {
+                format!("trials {trials} have no rows with both ref_pitch and ref_roll")
+            }
+            Method::Goniometer => {
+                format!("trials {trials} have no labelled hold with a goniometer reference")
+            }
+        };
+        return Err(CalibrationError::NoTrainingRows(why));
+    }
+    check_posture_spread(session, &frames, &training)?;
+    Ok(Selection {
+        trials,
+        frames,
+        training,
+        fold_by,
+    })
+}
+
+/// With a single posture all gravity directions coincide and the rotation
+/// about gravity is free (Wahba's problem has rank one): refuse rather than
+/// return an arbitrary rotation.
+fn check_posture_spread(
+    session: &Session,
+    frames: &[usize],
+    training: &[Option<u32>],
+) -> Result<(), CalibrationError> {
+    let refs: Vec<TrunkAngles> = frames
+        .iter()
+        .zip(training)
+        .filter(|(_, g)| g.is_some())
+        .filter_map(|(&i, _)| session.reference(i))
+        .collect();
+    let Some(first) = refs.first() else {
+        return Ok(());
+    };
+    let spread = refs
+        .iter()
+        .map(|r| {
+            let dp = crate::units::wrap_degrees(r.pitch.0 - first.pitch.0).abs();
+            let dr = crate::units::wrap_degrees(r.roll.0 - first.roll.0).abs();
+            dp.max(dr)
+        })
+        .fold(0.0, f64::max);
+    if spread < MIN_POSTURE_SPREAD_DEG {
+        return Err(CalibrationError::NotIdentifiable(format!(
+            "the {} training references span only {spread:.1}° of pitch and roll",
+            refs.len()
+        )));
+    }
+    Ok(())
+}
+
+/// Checks a training selection without fitting: the errors
+/// [`calibrate`] would return for a bad selection, at once.
+pub fn check_training_selection(
+    session: &Session,
+    opts: &CalibrationOptions,
+) -> Result<(), CalibrationError> {
+    select_training(session, opts).map(|_| ())
+}

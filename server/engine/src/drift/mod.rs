@@ -1,0 +1,60 @@
+//! Longitudinal drift tracking from everyday wear data (no reference).
+//!
+//! Implanted modules migrate after surgery. Between calibrations only `wear`
+//! data exist, but during still periods every calibrated sensor should report
+//! the same trunk inclination: a sensor that moved disagrees with the others.
+//!
+//! Pipeline:
+//! 1. [`StillDetector`] / [`still_windows`]: compact summaries of still
+//!    windows ([`StillWindow`], serialisable; the only thing kept over months).
+//! 2. [`leave_one_out_disagreement`]: per sensor, the angle between its own
+//!    inclination (eqs. 5–7) and the calibration's fusion of the *other*
+//!    sensors (eqs. 8–9 or the gain model, refitted for that subset).
+//! 3. [`estimate_rotation_change`]: the rotation that best explains the
+//!    disagreement (Wahba's problem, as in the calibration fit).
+//! 4. [`rotation_angle_between`], [`compare_calibrations`].
+//! 5. [`assess_drift`]: flags sensors whose disagreement rose above their
+//!    own post-calibration baseline.
+//! 6. [`consistency_score`]: compares candidate calibrations on the same
+//!    still-window evidence.
+//!
+//! Frames: readings and means are in the sensor frame (g); "rotated" vectors
+//! and up-directions are in the trunk frame. Angles are degrees unless a name
+//! says otherwise.
+
+//!
+//! Code map: `still` (step 1), `leave_one_out` (2), `rotation_change` (3),
+//! `compare` (4), `assess` (5), `consistency` (6), `robust` (the median and
+//! the Theil–Sen slope) and `error`.
+
+mod assess;
+mod compare;
+mod consistency;
+mod error;
+mod leave_one_out;
+mod robust;
+mod rotation_change;
+mod still;
+#[cfg(test)]
+mod test_support;
+
+pub use assess::{
+    DriftConfig, DriftStatus, DriftVerdict, MIN_THRESHOLD_DEG, SensorDrift, SessionDisagreement,
+    assess_drift, default_threshold_deg,
+};
+pub use compare::{
+    CalibrationComparison, SensorComparison, WeightChange, compare_calibrations,
+    rotation_angle_between,
+};
+pub use consistency::{ConsistencyScore, consistency_score, rotated_mean};
+pub use error::DriftError;
+pub use leave_one_out::{
+    DisagreementStats, LeaveOneOut, REFERENCE_FUSION, SensorDisagreement,
+    leave_one_out_disagreement, leave_one_out_samples,
+};
+pub use robust::theil_sen_slope;
+pub use rotation_change::{RotationChange, estimate_rotation_change};
+pub use still::{SensorStill, StillConfig, StillDetector, StillWindow, still_windows};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,251 @@
+//! Fitting every model on a training set and choosing among them by
+//! leave-one-group-out cross-validation (groups = trials, or holds for a
+//! one-trial goniometer session).
+
+use std::collections::BTreeMap;
+
+use nalgebra::DVector;
+
+use super::gain::{GAIN_LAMBDAS, GainTerms, fit_gain, gain_axis_for, weighted_coefs};
+use super::set::{CvError, FoldBy, FusionSet};
+use super::simplex::fit_weights;
+use super::stats::{FusionTrainingSet, GramStats};
+use super::townsend::{townsend_sigma_for, townsend_weights};
+use super::types::{Axis, FusionError, FusionKind, PerAxis, SensorMask};
+
+/// Fits every fusion model on the training set.
+pub fn fit_fusions(set: &FusionTrainingSet, fold_by: FoldBy) -> Result<FusionSet, FusionError> {
+    let layout = set.layout;
+    let n = layout.n;
+    if set.rows() == 0 {
+        return Err(FusionError::NoRows);
+    }
+    let total = set.total();
+    let full = SensorMask::all(n);
+    let weighted = PerAxis::try_from_fn(|axis| fit_weights(&total, layout, axis, full))?;
+    let townsend = PerAxis::from_fn(|axis| townsend_sigma_for(weighted.get(axis).as_slice()));
+
+    let mut cv_rmse = BTreeMap::new();
+    let mut gain = None;
+    let folds = set.group_count();
+    if folds >= 2 {
+        // Per fold: training statistics and the weighted prior fitted on them.
+        let fold_data: Vec<(GramStats, &GramStats, PerAxis<DVector<f64>>)> = set
+            .groups
+            .values()
+            .map(|held| {
+                let train = total.combine(held, -1.0);
+                let w = PerAxis::try_from_fn(|axis| fit_weights(&train, layout, axis, full))?;
+                Ok((train, held, w))
+            })
+            .collect::<Result<_, FusionError>>()?;
+        let rows = total.rows as f64;
+        let mut weighted_cv = PerAxis::default();
+        let mut townsend_cv = PerAxis::default();
+        let mut chosen: PerAxis<(GainTerms, Option<f64>, f64)> =
+            PerAxis::default_with(GainTerms::Offset);
+        for axis in Axis::BOTH {
+            let base_idx = GainTerms::Offset.indices(layout, axis, full);
+            let mut sse_w = Vec::with_capacity(folds);
+            let mut sse_t = 0.0;
+            for (_, held, w) in &fold_data {
+                let wa = w.get(axis);
+                sse_w.push(held.sse(axis, &base_idx, &weighted_coefs(wa)));
+                let eff = townsend_weights(&townsend_sigma_for(wa.as_slice()))
+                    .ok_or_else(|| FusionError::Inconsistent("townsend weights".into()))?;
+                let eff = DVector::from_vec(eff);
+                sse_t += held.sse(axis, &base_idx, &weighted_coefs(&eff));
+            }
+            let w_rmse = (sse_w.iter().sum::<f64>() / rows).sqrt();
+            let t_rmse = (sse_t / rows).sqrt();
+            match axis {
+                Axis::Pitch => {
+                    weighted_cv.pitch = w_rmse;
+                    townsend_cv.pitch = t_rmse;
+                }
+                Axis::Roll => {
+                    weighted_cv.roll = w_rmse;
+                    townsend_cv.roll = t_rmse;
+                }
+            }
+            // The gain family, from most to least regularised: an infinite
+            // penalty (= the weighted model) first, then decreasing λ, and
+            // for each λ the fewest terms first.
+            let mut candidates: Vec<(GainTerms, Option<f64>, Vec<f64>)> =
+                vec![(GainTerms::Offset, None, sse_w.clone())];
+            for &lambda in GAIN_LAMBDAS.iter().rev() {
+                for terms in GainTerms::ALL {
+                    let idx = terms.indices(layout, axis, full);
+                    let fold_sse: Option<Vec<f64>> = fold_data
+                        .iter()
+                        .map(|(train, held, w)| {
+                            fit_gain(train, layout, axis, terms, full, lambda, w.get(axis))
+                                .map(|beta| held.sse(axis, &idx, &beta))
+                        })
+                        .collect();
+                    if let Some(fold_sse) = fold_sse {
+                        candidates.push((terms, Some(lambda), fold_sse));
+                    }
+                }
+            }
+            let best = one_standard_error_choice(&candidates, &fold_data, rows);
+            match axis {
+                Axis::Pitch => chosen.pitch = best,
+                Axis::Roll => chosen.roll = best,
+            }
+        }
+        cv_rmse.insert(FusionKind::Weighted, weighted_cv);
+        cv_rmse.insert(FusionKind::Townsend, townsend_cv);
+        cv_rmse.insert(
+            FusionKind::Gain,
+            PerAxis {
+                pitch: chosen.pitch.2,
+                roll: chosen.roll.2,
+            },
+        );
+        gain = Some(PerAxis::try_from_fn(|axis| {
+            let (terms, lambda, _) = *chosen.get(axis);
+            gain_axis_for(
+                &total,
+                layout,
+                axis,
+                full,
+                terms,
+                lambda,
+                weighted.get(axis),
+            )
+            .ok_or_else(|| FusionError::Inconsistent("gain model is singular".into()))
+        })?);
+    }
+    let score = |k: FusionKind| {
+        cv_rmse
+            .get(&k)
+            .map(|e: &CvError| e.pitch * e.pitch + e.roll * e.roll)
+    };
+    // Prefer the paper's weighted average unless another model cross-validates
+    // strictly better.
+    let mut default = FusionKind::Weighted;
+    if let Some(base) = score(FusionKind::Weighted) {
+        let mut best = base;
+        for k in [FusionKind::Gain] {
+            if let Some(s) = score(k) {
+                if s < best * (1.0 - 1e-9) {
+                    best = s;
+                    default = k;
+                }
+            }
+        }
+    }
+    Ok(FusionSet {
+        sensors: n,
+        weighted: PerAxis {
+            pitch: weighted.pitch.as_slice().to_vec(),
+            roll: weighted.roll.as_slice().to_vec(),
+        },
+        townsend,
+        gain,
+        cv_rmse_deg: cv_rmse,
+        cv_folds: if folds >= 2 { folds } else { 0 },
+        fold_by,
+        default,
+        stats: total,
+        excluded: SensorMask(0),
+    })
+}
+
+/// Model choice by cross-validation, conservative on purpose:
+/// 1. a candidate is eligible only if it beats the weighted model (always
+///    `candidates[0]`) fold by fold: the mean of the paired per-fold MSE
+///    differences must exceed their standard error — with five holds, one
+///    lucky fold must not replace the paper's model;
+/// 2. among the eligible, the one-standard-error rule (Hastie, Tibshirani &
+///    Friedman, ESL §7.10): from most to least regularised, the first whose
+///    pooled CV MSE is within one standard error of the best.
+fn one_standard_error_choice(
+    candidates: &[(GainTerms, Option<f64>, Vec<f64>)],
+    folds: &[(GramStats, &GramStats, PerAxis<DVector<f64>>)],
+    rows: f64,
+) -> (GainTerms, Option<f64>, f64) {
+    let fold_rows: Vec<f64> = folds
+        .iter()
+        .map(|(_, held, _)| held.rows.max(1) as f64)
+        .collect();
+    let k = fold_rows.len() as f64;
+    let per_fold =
+        |sse: &[f64]| -> Vec<f64> { sse.iter().zip(&fold_rows).map(|(s, r)| s / r).collect() };
+    let mean_se = |v: &[f64]| {
+        let mean = v.iter().sum::<f64>() / k;
+        let var = v.iter().map(|m| (m - mean) * (m - mean)).sum::<f64>() / (k - 1.0).max(1.0);
+        (mean, (var / k).sqrt())
+    };
+    let pooled = |sse: &[f64]| sse.iter().sum::<f64>() / rows;
+    let base = per_fold(&candidates[0].2);
+    let eligible: Vec<&(GainTerms, Option<f64>, Vec<f64>)> = candidates
+        .iter()
+        .enumerate()
+        .filter(|(i, c)| {
+            if *i == 0 {
+                return true;
+            }
+            let diff: Vec<f64> = base
+                .iter()
+                .zip(per_fold(&c.2))
+                .map(|(b, m)| b - m)
+                .collect();
+            let (mean, se) = mean_se(&diff);
+            mean > se
+        })
+        .map(|(_, c)| c)
+        .collect();
+    let best = eligible
+        .iter()
+        .min_by(|a, b| pooled(&a.2).total_cmp(&pooled(&b.2)))
+        .expect("the weighted model is always eligible");
+    let threshold = pooled(&best.2) + mean_se(&per_fold(&best.2)).1;
+    eligible
+        .iter()
+        .find(|c| pooled(&c.2) <= threshold)
+        .map(|c| (c.0, c.1, pooled(&c.2).sqrt()))
+        .expect("the best candidate satisfies its own threshold")
+}
+
+impl<T: Default> PerAxis<(GainTerms, Option<T>, f64)> {
+    fn default_with(terms: GainTerms) -> Self {
+        PerAxis {
+            pitch: (terms, None, f64::INFINITY),
+            roll: (terms, None, f64::INFINITY),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fusion::test_support::synthetic;
+
+    #[test]
+    fn gain_model_corrects_a_common_undershoot() {
+        let gains = [0.8, 0.85, 0.9];
+        let fusions = fit_fusions(&synthetic(3, &gains, 5, 1), FoldBy::Trial).unwrap();
+        let cv = &fusions.cv_rmse_deg;
+        let w = cv[&FusionKind::Weighted];
+        let g = cv[&FusionKind::Gain];
+        assert!(g.pitch < 0.5 * w.pitch, "gain {g:?} vs weighted {w:?}");
+        assert_eq!(fusions.default, FusionKind::Gain);
+        // Weights stay on the simplex.
+        for axis in Axis::BOTH {
+            let w = fusions.weighted.get(axis);
+            assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+            assert!(w.iter().all(|&v| (0.0..=1.0).contains(&v)));
+        }
+    }
+
+    #[test]
+    fn rigid_sensors_keep_the_paper_model() {
+        // Gains of one: nothing to correct, so the default stays weighted or
+        // the gain model is essentially the identity.
+        let fusions = fit_fusions(&synthetic(3, &[1.0, 1.0, 1.0], 5, 2), FoldBy::Trial).unwrap();
+        let cv = &fusions.cv_rmse_deg;
+        assert!(cv[&FusionKind::Gain].pitch <= cv[&FusionKind::Weighted].pitch);
+    }
+}

@@ -1,0 +1,204 @@
+//! The gain-corrected model (beyond the paper): an offset, free per-sensor
+//! gains and optional cross and rate terms, ridge-regularised toward the
+//! eq. (8) solution so that an infinite penalty gives back the paper's model.
+
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+
+use super::stats::{GramStats, Layout};
+use super::types::{Axis, SensorMask};
+
+/// Which terms the gain model uses besides intercept and own-axis sensors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GainTerms {
+    /// Intercept + one common gain on the weighted average: two parameters,
+    /// the model a five-hold goniometer session can support.
+    Common,
+    /// Intercept + free per-sensor weights.
+    Offset,
+    /// + the other axis' sensor angles.
+    Cross,
+    /// + cross-terms + the smoothed rate.
+    CrossRate,
+}
+
+impl GainTerms {
+    pub(super) const ALL: [GainTerms; 4] = [
+        GainTerms::Common,
+        GainTerms::Offset,
+        GainTerms::Cross,
+        GainTerms::CrossRate,
+    ];
+
+    pub(super) fn indices(self, layout: Layout, axis: Axis, mask: SensorMask) -> Vec<usize> {
+        let mut idx = vec![0];
+        idx.extend(
+            mask.indices()
+                .filter(|&k| k < layout.n)
+                .map(|k| layout.angle(axis, k)),
+        );
+        if matches!(self, GainTerms::Cross | GainTerms::CrossRate) {
+            idx.extend(
+                mask.indices()
+                    .filter(|&k| k < layout.n)
+                    .map(|k| layout.angle(axis.other(), k)),
+            );
+        }
+        if self == GainTerms::CrossRate {
+            idx.push(layout.rate(axis));
+        }
+        idx
+    }
+}
+
+/// The ridge penalties tried by cross-validation (dimensionless: relative to
+/// each feature's mean square), plus "infinite" = the weighted model.
+pub const GAIN_LAMBDAS: [f64; 11] = [1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0];
+
+/// Floors on a feature's RMS when scaling its penalty, so that a feature the
+/// training data never excites (rates in a goniometer hold, roll in a
+/// pitch-only session) stays pinned to its prior instead of going free.
+const ANGLE_FLOOR_DEG: f64 = 10.0;
+const RATE_FLOOR_DEG_S: f64 = 20.0;
+
+/// One axis of a fitted gain model, on the full sensor set.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GainAxis {
+    pub terms: GainTerms,
+    /// The chosen penalty; `None` means infinite: the weighted model.
+    pub lambda: Option<f64>,
+    pub intercept_deg: f64,
+    /// Per-sensor coefficient on the own-axis angle.
+    pub sensor: Vec<f64>,
+    /// Per-sensor coefficient on the other axis' angle (zeros without cross).
+    pub cross: Vec<f64>,
+    /// Coefficient on the smoothed rate, seconds (0 without the rate term).
+    pub rate_s: f64,
+}
+
+/// The weighted model as coefficients on the `GainTerms::Offset` features
+/// (intercept 0, then the weights).
+pub(super) fn weighted_coefs(w: &DVector<f64>) -> DVector<f64> {
+    let mut beta = DVector::zeros(1 + w.len());
+    for (a, v) in w.iter().enumerate() {
+        beta[1 + a] = *v;
+    }
+    beta
+}
+
+/// Ridge fit toward the weighted prior of the model `terms` on the sensors
+/// of `mask`; coefficients over `terms.indices(..)` (intercept first, then
+/// own-axis sensors in mask order, ...).
+pub(super) fn fit_gain(
+    stats: &GramStats,
+    layout: Layout,
+    axis: Axis,
+    terms: GainTerms,
+    mask: SensorMask,
+    lambda: f64,
+    prior_weights: &DVector<f64>,
+) -> Option<DVector<f64>> {
+    let idx = terms.indices(layout, axis, mask);
+    if terms != GainTerms::Common {
+        return fit_ridge(stats, layout, axis, &idx, lambda, prior_weights);
+    }
+    // ā = c + g · Σ w_k a_k: the coefficients are P θ with θ = (c, g) and
+    // P = [e_0, (0, w)]; the ridge pulls θ toward (0, 1).
+    let m = idx.len();
+    let mut p = DMatrix::zeros(m, 2);
+    p[(0, 0)] = 1.0;
+    for (a, w) in prior_weights.iter().enumerate() {
+        p[(1 + a, 1)] = *w;
+    }
+    let g = p.transpose() * stats.sub_matrix(&idx) * &p;
+    let c = p.transpose() * stats.sub_vector(axis, &idx);
+    let rows = stats.rows.max(1) as f64;
+    let floors = [rows, rows * ANGLE_FLOOR_DEG * ANGLE_FLOOR_DEG];
+    let prior = [0.0, 1.0];
+    let mut a = g.clone();
+    let mut rhs = c;
+    for i in 0..2 {
+        let d = lambda * g[(i, i)].max(floors[i]);
+        a[(i, i)] += d;
+        rhs[i] += d * prior[i];
+    }
+    let theta = a.cholesky()?.solve(&rhs);
+    Some(p * theta)
+}
+
+/// Ridge regression toward the weighted prior on features `idx` (intercept
+/// first, then own-axis sensors in `mask` order, ...).
+fn fit_ridge(
+    stats: &GramStats,
+    layout: Layout,
+    axis: Axis,
+    idx: &[usize],
+    lambda: f64,
+    prior_weights: &DVector<f64>,
+) -> Option<DVector<f64>> {
+    let m = idx.len();
+    let rows = stats.rows.max(1) as f64;
+    let g = stats.sub_matrix(idx);
+    let c = stats.sub_vector(axis, idx);
+    let mut prior = DVector::zeros(m);
+    for (a, v) in prior_weights.iter().enumerate() {
+        prior[1 + a] = *v;
+    }
+    let mut a = g;
+    let mut rhs = c;
+    for (p, &i) in idx.iter().enumerate() {
+        let floor = if i == 0 {
+            1.0
+        } else if i >= layout.rate(Axis::Pitch) {
+            RATE_FLOOR_DEG_S * RATE_FLOOR_DEG_S
+        } else {
+            ANGLE_FLOOR_DEG * ANGLE_FLOOR_DEG
+        };
+        let d = lambda * (stats.xtx[i * stats.dim + i]).max(rows * floor);
+        a[(p, p)] += d;
+        rhs[p] += d * prior[p];
+    }
+    a.cholesky().map(|ch| ch.solve(&rhs))
+}
+
+/// The gain model on sensor subset `mask`, as full-length coefficients.
+pub(super) fn gain_axis_for(
+    stats: &GramStats,
+    layout: Layout,
+    axis: Axis,
+    mask: SensorMask,
+    terms: GainTerms,
+    lambda: Option<f64>,
+    weights: &DVector<f64>,
+) -> Option<GainAxis> {
+    let n = layout.n;
+    let mut out = GainAxis {
+        terms,
+        lambda,
+        intercept_deg: 0.0,
+        sensor: vec![0.0; n],
+        cross: vec![0.0; n],
+        rate_s: 0.0,
+    };
+    let present: Vec<usize> = mask.indices().filter(|&k| k < n).collect();
+    let Some(lambda) = lambda else {
+        for (a, &k) in present.iter().enumerate() {
+            out.sensor[k] = weights[a];
+        }
+        return Some(out);
+    };
+    let beta = fit_gain(stats, layout, axis, terms, mask, lambda, weights)?;
+    out.intercept_deg = beta[0];
+    let m = present.len();
+    for (a, &k) in present.iter().enumerate() {
+        out.sensor[k] = beta[1 + a];
+        if matches!(terms, GainTerms::Cross | GainTerms::CrossRate) {
+            out.cross[k] = beta[1 + m + a];
+        }
+    }
+    if terms == GainTerms::CrossRate {
+        out.rate_s = beta[1 + 2 * m];
+    }
+    Some(out)
+}

@@ -1,0 +1,126 @@
+//! The fitted fusions of a calibration ([`FusionSet`], part of the stored
+//! document) and their refits when sensors are excluded.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use super::gain::{GainAxis, gain_axis_for};
+use super::simplex::fit_weights;
+use super::stats::{GramStats, Layout};
+use super::townsend::townsend_sigma_for;
+use super::types::{Axis, FusionError, FusionKind, PerAxis, SensorMask};
+
+/// Cross-validated RMSE per axis, degrees.
+pub type CvError = PerAxis<f64>;
+
+/// How the cross-validation folds were formed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FoldBy {
+    Trial,
+    Hold,
+}
+
+/// All fitted fusions of a calibration, with their cross-validated errors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FusionSet {
+    pub sensors: usize,
+    /// Eq. (8) weights on the full sensor set, normalised (Σ = 1).
+    pub weighted: PerAxis<Vec<f64>>,
+    /// Eq. (9) σ on the full sensor set.
+    pub townsend: PerAxis<Vec<f64>>,
+    /// The gain-corrected model; absent when there were too few groups to
+    /// cross-validate it.
+    pub gain: Option<PerAxis<GainAxis>>,
+    /// Leave-one-group-out RMSE of each model (absent without CV).
+    pub cv_rmse_deg: BTreeMap<FusionKind, CvError>,
+    pub cv_folds: usize,
+    pub fold_by: FoldBy,
+    /// The model run-time fusion uses unless asked otherwise.
+    pub default: FusionKind,
+    /// Training statistics over all rows: lets any sensor subset be refitted.
+    pub stats: GramStats,
+    /// Sensors taken out of the fusion after training (a module that moved):
+    /// their readings are ignored and every model is the optimal one on the
+    /// remaining sensors, refitted on `stats`. Absent (0) in ordinary
+    /// documents.
+    #[serde(default, skip_serializing_if = "mask_is_empty")]
+    pub excluded: SensorMask,
+}
+
+fn mask_is_empty(m: &SensorMask) -> bool {
+    m.is_empty()
+}
+
+impl FusionSet {
+    pub(super) fn layout(&self) -> Layout {
+        Layout { n: self.sensors }
+    }
+
+    /// The sensors the fusion may use: all but the excluded ones.
+    pub fn active(&self) -> SensorMask {
+        SensorMask(SensorMask::all(self.sensors).0 & !self.excluded.0)
+    }
+
+    /// The same fusion with `drop` excluded as well: every model refitted on
+    /// the remaining sensors from the training statistics (the optimal subset
+    /// solution, not renormalised weights). Cross-validated errors describe
+    /// the full set and are removed; the default model is kept.
+    pub fn without(&self, drop: SensorMask) -> Result<FusionSet, FusionError> {
+        self.with_excluded(SensorMask(self.excluded.0 | drop.0))
+    }
+
+    /// The same fusion with exactly `excluded` left out (an excluded sensor
+    /// can come back): every model refitted from the training statistics,
+    /// which hold every sensor, as [`Self::without`] does.
+    pub fn with_excluded(&self, excluded: SensorMask) -> Result<FusionSet, FusionError> {
+        let n = self.sensors;
+        let mut out = self.clone();
+        out.excluded = SensorMask(excluded.0 & SensorMask::all(n).0);
+        let active = out.active();
+        if active.is_empty() {
+            return Err(FusionError::Inconsistent(
+                "every sensor would be excluded".into(),
+            ));
+        }
+        let layout = self.layout();
+        let present: Vec<usize> = active.indices().collect();
+        let mut weighted = PerAxis::<Vec<f64>>::default();
+        let mut gain = PerAxis::<Option<GainAxis>>::default();
+        for axis in Axis::BOTH {
+            let w = fit_weights(&self.stats, layout, axis, active)?;
+            let mut full = vec![0.0; n];
+            for (a, &k) in present.iter().enumerate() {
+                full[k] = w[a];
+            }
+            if let Some(g) = &self.gain {
+                let ga = g.get(axis);
+                let fitted =
+                    gain_axis_for(&self.stats, layout, axis, active, ga.terms, ga.lambda, &w)
+                        .ok_or_else(|| {
+                            FusionError::Inconsistent("gain subset is singular".into())
+                        })?;
+                match axis {
+                    Axis::Pitch => gain.pitch = Some(fitted),
+                    Axis::Roll => gain.roll = Some(fitted),
+                }
+            }
+            match axis {
+                Axis::Pitch => weighted.pitch = full,
+                Axis::Roll => weighted.roll = full,
+            }
+        }
+        out.townsend = PerAxis {
+            pitch: townsend_sigma_for(&weighted.pitch),
+            roll: townsend_sigma_for(&weighted.roll),
+        };
+        out.weighted = weighted;
+        out.gain = match (gain.pitch, gain.roll) {
+            (Some(pitch), Some(roll)) => Some(PerAxis { pitch, roll }),
+            _ => None,
+        };
+        out.cv_rmse_deg.clear();
+        Ok(out)
+    }
+}

@@ -1,0 +1,123 @@
+//! The per-stream history behind the gain model's rate features: each
+//! sensor's smoothed angular rate.
+
+use super::types::{MAX_SENSORS, SensorMask};
+use crate::units::wrap_degrees;
+
+/// Time constant of the rate smoother, seconds.
+pub const RATE_TAU_S: f64 = 0.1;
+/// A sensor unseen for longer than this loses its rate history.
+pub const MAX_GAP_S: f64 = 0.25;
+/// Frames closer in time than this count as simultaneous for the rate (as
+/// equal times do): no accelerometer samples at a megahertz, and over a
+/// subnormal step 1/dt overflows and the rate, then the fused angle, would
+/// be infinite (found by `api::decode_fuzz`).
+pub const MIN_RATE_STEP_S: f64 = 1e-6;
+
+/// Per-stream history for the rate features: each sensor's last angles and
+/// smoothed rates. A sensor seen for the first time, or after a gap longer
+/// than [`MAX_GAP_S`], starts with no history and contributes no rate; a
+/// frame where no sensor has history has rate 0, so the gain model falls back
+/// to its static terms.
+#[derive(Clone, Debug)]
+pub struct StreamState {
+    last_t: [f64; MAX_SENSORS],
+    prev: [[f64; 2]; MAX_SENSORS],
+    rate: [[f64; 2]; MAX_SENSORS],
+    has_history: [bool; MAX_SENSORS],
+    seen: [bool; MAX_SENSORS],
+}
+
+impl Default for StreamState {
+    fn default() -> Self {
+        StreamState {
+            last_t: [f64::NEG_INFINITY; MAX_SENSORS],
+            prev: [[0.0; 2]; MAX_SENSORS],
+            rate: [[0.0; 2]; MAX_SENSORS],
+            has_history: [false; MAX_SENSORS],
+            seen: [false; MAX_SENSORS],
+        }
+    }
+}
+
+impl StreamState {
+    /// Feeds one frame's sensor angles (degrees; only sensors in `mask` are
+    /// read) and returns the mean smoothed rate (pitch, roll) in degrees/s.
+    pub fn update(
+        &mut self,
+        t: f64,
+        mask: SensorMask,
+        angles: &[[f64; 2]; MAX_SENSORS],
+    ) -> [f64; 2] {
+        let mut sum = [0.0; 2];
+        let mut count = 0usize;
+        // The smoother's step for the last `dt` seen: the sensors of a frame
+        // nearly always share it, so it costs two divisions per frame.
+        let mut step = (f64::NAN, 0.0, 0.0);
+        for k in mask.indices() {
+            let a = angles[k];
+            let dt = t - self.last_t[k];
+            if self.seen[k] && (MIN_RATE_STEP_S..=MAX_GAP_S).contains(&dt) {
+                if dt != step.0 {
+                    step = (dt, dt / (RATE_TAU_S + dt), 1.0 / dt);
+                }
+                let (_, alpha, inv_dt) = step;
+                for (c, &ac) in a.iter().enumerate() {
+                    let inst = wrap_degrees(ac - self.prev[k][c]) * inv_dt;
+                    self.rate[k][c] += alpha * (inst - self.rate[k][c]);
+                }
+                self.has_history[k] = true;
+            } else if !(self.seen[k] && (0.0..MIN_RATE_STEP_S).contains(&dt)) {
+                // First sight, a gap, or time going backwards: start over.
+                self.rate[k] = [0.0; 2];
+                self.has_history[k] = false;
+            }
+            self.seen[k] = true;
+            self.prev[k] = a;
+            self.last_t[k] = t;
+            if self.has_history[k] {
+                sum[0] += self.rate[k][0];
+                sum[1] += self.rate[k][1];
+                count += 1;
+            }
+        }
+        if count == 0 {
+            [0.0; 2]
+        } else {
+            [sum[0] / count as f64, sum[1] / count as f64]
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rate_state_falls_back_without_history() {
+        let mut s = StreamState::default();
+        let mut a = [[0.0; 2]; MAX_SENSORS];
+        assert_eq!(s.update(0.0, SensorMask(1), &a), [0.0, 0.0]);
+        a[0] = [1.0, 0.0];
+        let r = s.update(0.01, SensorMask(1), &a);
+        assert!(r[0] > 0.0);
+        // A gap: history is dropped.
+        assert_eq!(s.update(5.0, SensorMask(1), &a), [0.0, 0.0]);
+    }
+
+    /// `api::decode_fuzz` found this: a step of 6e-309 s made 1/dt infinite,
+    /// and the gain model's fused angle -inf.
+    #[test]
+    fn rate_over_a_subnormal_time_step_stays_finite() {
+        let mut s = StreamState::default();
+        let mut a = [[0.0; 2]; MAX_SENSORS];
+        s.update(-5e-324, SensorMask(1), &a);
+        a[0] = [30.0, -20.0];
+        let r = s.update(6.217495280438097e-309, SensorMask(1), &a);
+        assert!(r.iter().all(|v| v.is_finite()), "{r:?}");
+        // The history is kept: the next ordinary step has a rate.
+        a[0] = [31.0, -20.0];
+        let r = s.update(0.01, SensorMask(1), &a);
+        assert!(r[0].is_finite() && r[0] > 0.0, "{r:?}");
+    }
+}
