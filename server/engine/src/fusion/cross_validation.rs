@@ -242,10 +242,20 @@ mod tests {
 
     #[test]
     fn rigid_sensors_keep_the_paper_model() {
-        // Gains of one: nothing to correct, so the default stays weighted or
-        // the gain model is essentially the identity.
+        // Gains of one: nothing for the gain model to correct, so the
+        // calibration's default is the paper's weighted average (eq. 8), and
+        // the gain model chosen by cross-validation is that model itself: an
+        // infinite penalty, no offset, the weights as its gains.
         let fusions = fit_fusions(&synthetic(3, &[1.0, 1.0, 1.0], 5, 2), FoldBy::Trial).unwrap();
         let cv = &fusions.cv_rmse_deg;
+        assert_eq!(fusions.default, FusionKind::Weighted, "{cv:?}");
         assert!(cv[&FusionKind::Gain].pitch <= cv[&FusionKind::Weighted].pitch);
+        let gain = fusions.gain.as_ref().expect("five trials cross-validate");
+        for axis in Axis::BOTH {
+            let g = gain.get(axis);
+            assert_eq!(g.lambda, None, "{axis:?}: {g:?}");
+            assert_eq!(g.intercept_deg, 0.0, "{axis:?}: {g:?}");
+            assert_eq!(&g.sensor, fusions.weighted.get(axis), "{axis:?}");
+        }
     }
 }
