@@ -53,7 +53,7 @@ const ATAN2_MAX_ARG: f64 = f64::MAX / 4.0;
 /// `atan2(y, x)` in `[−π, π]`, as [`f64::atan2`] (see the module notes on
 /// accuracy).
 #[inline]
-pub fn atan2(y: f64, x: f64) -> f64 {
+pub(crate) fn atan2(y: f64, x: f64) -> f64 {
     let r = atan2_lane(y, x);
     if r.is_nan() { y.atan2(x) } else { r }
 }
@@ -61,7 +61,7 @@ pub fn atan2(y: f64, x: f64) -> f64 {
 /// `out[i] = atan2(y[i], x[i])`, batch by batch in vectorised stages (see
 /// [`atan2_batch`]), then `std` for the flagged special cases. Panics if the
 /// slices differ in length.
-pub fn atan2_slices(y: &[f64], x: &[f64], out: &mut [f64]) {
+pub(crate) fn atan2_slices(y: &[f64], x: &[f64], out: &mut [f64]) {
     assert!(y.len() == x.len() && x.len() == out.len());
     let (mut ys, mut xs) = (y.chunks_exact(BATCH), x.chunks_exact(BATCH));
     let mut outs = out.chunks_exact_mut(BATCH);
@@ -219,18 +219,19 @@ const PIO2_3: f64 = 5.390302858158119e-15;
 const ROUND_TO_INT: f64 = 6_755_399_441_055_744.0;
 /// Larger arguments are left to `std` (the reduction's accuracy is meant for
 /// angles, not for arguments of millions of radians).
-pub const SIN_COS_MAX: f64 = 65_536.0;
+pub(crate) const SIN_COS_MAX: f64 = 65_536.0;
 
 /// `(sin x, cos x)`, as [`f64::sin_cos`] (see the module notes on accuracy).
+#[cfg(test)]
 #[inline]
-pub fn sin_cos(x: f64) -> (f64, f64) {
+pub(crate) fn sin_cos(x: f64) -> (f64, f64) {
     let (s, c) = sin_cos_lane(x);
     if s.is_nan() { x.sin_cos() } else { (s, c) }
 }
 
 /// `(sin_out[i], cos_out[i]) = sin_cos(x[i])`: one vectorised pass, then
 /// `std` for the flagged lanes. Panics if the slices differ in length.
-pub fn sin_cos_slices(x: &[f64], sin_out: &mut [f64], cos_out: &mut [f64]) {
+pub(crate) fn sin_cos_slices(x: &[f64], sin_out: &mut [f64], cos_out: &mut [f64]) {
     assert!(x.len() == sin_out.len() && x.len() == cos_out.len());
     for ((s, c), &x) in sin_out.iter_mut().zip(cos_out.iter_mut()).zip(x) {
         (*s, *c) = sin_cos_lane(x);

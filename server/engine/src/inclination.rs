@@ -1,10 +1,12 @@
 //! Pitch and roll of a trunk-frame vector: the paper's eqs. (6)–(7), written
 //! with `atan2` for the right-handed trunk frame as `session-csv.md` fixes them.
 
-use nalgebra::{Matrix2x3, Vector3};
+use nalgebra::Vector3;
 
 use super::fastmath;
-use super::units::{Degrees, Radians, TrunkAngles, TrunkVector};
+#[cfg(test)]
+use super::units::Degrees;
+use super::units::{Radians, TrunkAngles, TrunkVector};
 
 /// Pitch and roll in radians: the working form inside the solvers.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -14,7 +16,8 @@ pub struct Inclination {
 }
 
 impl Inclination {
-    pub fn to_trunk_angles(self) -> TrunkAngles {
+    #[cfg(test)]
+    pub(crate) fn to_trunk_angles(self) -> TrunkAngles {
         TrunkAngles {
             pitch: self.pitch.to_degrees(),
             roll: self.roll.to_degrees(),
@@ -32,18 +35,19 @@ impl Inclination {
 /// Eq. (7): `pitch = atan2(−a_x, √(a_y² + a_z²))`, positive in flexion.
 /// ([`fastmath::atan2`]: within 2 ulp of `f64::atan2`, same special values.)
 #[inline]
-pub fn pitch_of(a: &Vector3<f64>) -> f64 {
+pub(crate) fn pitch_of(a: &Vector3<f64>) -> f64 {
     fastmath::atan2(-a.x, (a.y * a.y + a.z * a.z).sqrt())
 }
 
 /// Eq. (6): `roll = atan2(−a_y, a_z)`, positive in left lateral bending.
 #[inline]
-pub fn roll_of(a: &Vector3<f64>) -> f64 {
+pub(crate) fn roll_of(a: &Vector3<f64>) -> f64 {
     fastmath::atan2(-a.y, a.z)
 }
 
 /// Eqs. (6)–(7) together.
-pub fn inclination(a: &TrunkVector) -> Inclination {
+#[cfg(test)]
+pub(crate) fn inclination(a: &TrunkVector) -> Inclination {
     Inclination {
         pitch: Radians(pitch_of(&a.0)),
         roll: Radians(roll_of(&a.0)),
@@ -53,39 +57,41 @@ pub fn inclination(a: &TrunkVector) -> Inclination {
 /// The inverse of eqs. (6)–(7): the unit "up" vector (specific force at rest)
 /// that a trunk at these angles feels, in the trunk frame:
 /// `u = (−sin p, −sin r cos p, cos r cos p)`.
-pub fn up_vector(angles: Inclination) -> TrunkVector {
+pub(crate) fn up_vector(angles: Inclination) -> TrunkVector {
     let (sp, cp) = angles.pitch.0.sin_cos();
     let (sr, cr) = angles.roll.0.sin_cos();
     TrunkVector(Vector3::new(-sp, -sr * cp, cr * cp))
 }
 
 /// Convenience for degrees.
-pub fn up_vector_deg(pitch: Degrees, roll: Degrees) -> TrunkVector {
+#[cfg(test)]
+pub(crate) fn up_vector_deg(pitch: Degrees, roll: Degrees) -> TrunkVector {
     up_vector(Inclination {
         pitch: pitch.to_radians(),
         roll: roll.to_radians(),
     })
 }
 
-/// The Jacobian of (pitch, roll) with respect to the vector `a`, rows pitch
-/// and roll. Undefined where `a_y = a_z = 0` (pitch ±90°), where roll is
-/// meaningless anyway; there it returns zeros.
-pub fn inclination_jacobian(a: &Vector3<f64>) -> Matrix2x3<f64> {
-    let h2 = a.y * a.y + a.z * a.z;
-    let n2 = h2 + a.x * a.x;
-    if h2 < 1e-24 || n2 < 1e-24 {
-        return Matrix2x3::zeros();
-    }
-    let h = h2.sqrt();
-    let k = a.x / (h * n2);
-    Matrix2x3::new(-h / n2, k * a.y, k * a.z, 0.0, -a.z / h2, a.y / h2)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use approx::assert_relative_eq;
+    use nalgebra::Matrix2x3;
     use proptest::prelude::*;
+
+    /// The Jacobian of (pitch, roll) with respect to the vector `a`, rows pitch
+    /// and roll. Undefined where `a_y = a_z = 0` (pitch ±90°), where roll is
+    /// meaningless anyway; there it returns zeros.
+    fn inclination_jacobian(a: &Vector3<f64>) -> Matrix2x3<f64> {
+        let h2 = a.y * a.y + a.z * a.z;
+        let n2 = h2 + a.x * a.x;
+        if h2 < 1e-24 || n2 < 1e-24 {
+            return Matrix2x3::zeros();
+        }
+        let h = h2.sqrt();
+        let k = a.x / (h * n2);
+        Matrix2x3::new(-h / n2, k * a.y, k * a.z, 0.0, -a.z / h2, a.y / h2)
+    }
 
     #[test]
     fn contract_signs() {

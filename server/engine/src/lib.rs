@@ -7,7 +7,7 @@
 
 pub mod calibration;
 pub mod drift;
-pub mod fastmath;
+mod fastmath;
 pub mod fit;
 pub mod fusion;
 pub mod inclination;

@@ -45,10 +45,6 @@ impl MetricAccumulator {
         self.sum_sq_err += d * d;
     }
 
-    pub fn count(&self) -> usize {
-        self.n
-    }
-
     /// `None` when no pair was pushed.
     pub fn finish(&self) -> Option<Metric> {
         if self.n == 0 {
@@ -68,15 +64,6 @@ impl MetricAccumulator {
             r,
         })
     }
-}
-
-/// RMSE and r of two equally long series.
-pub fn metric(estimates: &[f64], references: &[f64]) -> Option<Metric> {
-    let mut acc = MetricAccumulator::default();
-    for (&e, &r) in estimates.iter().zip(references) {
-        acc.push(e, r);
-    }
-    acc.finish()
 }
 
 mod nan_as_null {
@@ -99,6 +86,15 @@ mod nan_as_null {
 mod tests {
     use super::*;
     use approx::assert_relative_eq;
+
+    /// RMSE and r of two equally long series.
+    fn metric(estimates: &[f64], references: &[f64]) -> Option<Metric> {
+        let mut acc = MetricAccumulator::default();
+        for (&e, &r) in estimates.iter().zip(references) {
+            acc.push(e, r);
+        }
+        acc.finish()
+    }
 
     #[test]
     fn known_values() {

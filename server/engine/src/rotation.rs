@@ -7,22 +7,24 @@
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::units::{Degrees, Radians, SensorVector, TrunkVector};
+use super::units::{Degrees, Radians};
+#[cfg(test)]
+use super::units::{SensorVector, TrunkVector};
 
 /// Eq. (1).
-pub fn rx(phi: Radians) -> Matrix3<f64> {
+pub(crate) fn rx(phi: Radians) -> Matrix3<f64> {
     let (s, c) = phi.0.sin_cos();
     Matrix3::new(1.0, 0.0, 0.0, 0.0, c, s, 0.0, -s, c)
 }
 
 /// Eq. (2).
-pub fn ry(theta: Radians) -> Matrix3<f64> {
+pub(crate) fn ry(theta: Radians) -> Matrix3<f64> {
     let (s, c) = theta.0.sin_cos();
     Matrix3::new(c, 0.0, -s, 0.0, 1.0, 0.0, s, 0.0, c)
 }
 
 /// Eq. (3).
-pub fn rz(psi: Radians) -> Matrix3<f64> {
+pub(crate) fn rz(psi: Radians) -> Matrix3<f64> {
     let (s, c) = psi.0.sin_cos();
     Matrix3::new(c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0)
 }
@@ -36,7 +38,7 @@ pub struct EulerAngles {
 }
 
 impl EulerAngles {
-    pub fn new(phi: f64, theta: f64, psi: f64) -> Self {
+    pub(crate) fn new(phi: f64, theta: f64, psi: f64) -> Self {
         Self {
             phi: Radians(phi),
             theta: Radians(theta),
@@ -45,12 +47,12 @@ impl EulerAngles {
     }
 
     /// Eq. (4): `R = Rx(φ) Ry(θ) Rz(ψ)`.
-    pub fn matrix(&self) -> Matrix3<f64> {
+    pub(crate) fn matrix(&self) -> Matrix3<f64> {
         rx(self.phi) * ry(self.theta) * rz(self.psi)
     }
 
     /// The partial derivatives of eq. (4) with respect to φ, θ and ψ.
-    pub fn matrix_partials(&self) -> [Matrix3<f64>; 3] {
+    pub(crate) fn matrix_partials(&self) -> [Matrix3<f64>; 3] {
         let (sp, cp) = self.phi.0.sin_cos();
         let (st, ct) = self.theta.0.sin_cos();
         let (ss, cs) = self.psi.0.sin_cos();
@@ -64,7 +66,7 @@ impl EulerAngles {
     /// Recovers (φ, θ, ψ) from a rotation matrix of the form of eq. (4), each
     /// in [0, 2π) like the paper's bounds. With `R = Rx Ry Rz` (passive
     /// matrices): `R13 = −sin θ`, `R12/R11 = tan ψ`, `R23/R33 = tan φ`.
-    pub fn from_matrix(r: &Matrix3<f64>) -> Self {
+    pub(crate) fn from_matrix(r: &Matrix3<f64>) -> Self {
         let theta = (-r[(0, 2)]).atan2(r[(0, 0)].hypot(r[(0, 1)]));
         let (phi, psi) = if r[(0, 0)].hypot(r[(0, 1)]) > 1e-12 {
             (r[(1, 2)].atan2(r[(2, 2)]), r[(0, 1)].atan2(r[(0, 0)]))
@@ -81,7 +83,7 @@ impl EulerAngles {
         Self::new(unit(phi), unit(theta), unit(psi))
     }
 
-    pub fn to_degrees(&self) -> [Degrees; 3] {
+    pub(crate) fn to_degrees(self) -> [Degrees; 3] {
         [
             self.phi.to_degrees(),
             self.theta.to_degrees(),
@@ -98,41 +100,28 @@ pub struct SensorToTrunk(Rotation3<f64>);
 impl SensorToTrunk {
     /// Projects any 3×3 matrix onto the nearest proper rotation (SVD), so a
     /// matrix read back from JSON cannot smuggle in a reflection or a scale.
-    pub fn from_matrix(m: &Matrix3<f64>) -> Self {
+    pub(crate) fn from_matrix(m: &Matrix3<f64>) -> Self {
         Self(nearest_rotation(m))
     }
 
-    pub fn from_rotation(r: Rotation3<f64>) -> Self {
+    pub(crate) fn from_rotation(r: Rotation3<f64>) -> Self {
         Self(r)
     }
 
-    pub fn from_euler(e: &EulerAngles) -> Self {
-        Self(Rotation3::from_matrix_unchecked(e.matrix()))
-    }
-
-    pub fn matrix(&self) -> &Matrix3<f64> {
+    pub(crate) fn matrix(&self) -> &Matrix3<f64> {
         self.0.matrix()
     }
 
-    pub fn euler(&self) -> EulerAngles {
-        EulerAngles::from_matrix(self.0.matrix())
-    }
-
     /// Eq. (5).
-    pub fn apply(&self, a: SensorVector) -> TrunkVector {
+    #[cfg(test)]
+    pub(crate) fn apply(&self, a: SensorVector) -> TrunkVector {
         TrunkVector(self.0 * a.0)
-    }
-
-    /// The geodesic angle between two mountings: the size of the rotation
-    /// that takes one onto the other.
-    pub fn angle_to(&self, other: &SensorToTrunk) -> Degrees {
-        geodesic_angle(&self.0, &other.0).to_degrees()
     }
 }
 
 /// The proper rotation nearest to `m` in the Frobenius norm (SVD projection,
 /// with the sign fix that excludes reflections).
-pub fn nearest_rotation(m: &Matrix3<f64>) -> Rotation3<f64> {
+pub(crate) fn nearest_rotation(m: &Matrix3<f64>) -> Rotation3<f64> {
     let svd = m.svd(true, true);
     let (u, v_t) = (svd.u.expect("requested"), svd.v_t.expect("requested"));
     let d = (u.determinant() * v_t.determinant()).signum();
@@ -141,12 +130,13 @@ pub fn nearest_rotation(m: &Matrix3<f64>) -> Rotation3<f64> {
 
 /// The geodesic distance between two rotations. (nalgebra's `angle_to`
 /// takes an `acos` that returns NaN when rounding pushes its argument past 1.)
-pub fn geodesic_angle(a: &Rotation3<f64>, b: &Rotation3<f64>) -> Radians {
+#[cfg(test)]
+pub(crate) fn geodesic_angle(a: &Rotation3<f64>, b: &Rotation3<f64>) -> Radians {
     rotation_angle(&(a.inverse() * b).into_inner())
 }
 
 /// The geodesic angle of a rotation matrix, robust near 0 and π.
-pub fn rotation_angle(r: &Matrix3<f64>) -> Radians {
+pub(crate) fn rotation_angle(r: &Matrix3<f64>) -> Radians {
     let skew = Vector3::new(
         r[(2, 1)] - r[(1, 2)],
         r[(0, 2)] - r[(2, 0)],

@@ -237,7 +237,8 @@ impl Session {
     pub fn trial(&self, i: usize) -> u32 {
         self.trial[i]
     }
-    pub fn trials_column(&self) -> &[u32] {
+    #[cfg(test)]
+    pub(crate) fn trials_column(&self) -> &[u32] {
         &self.trial
     }
     pub fn label(&self, i: usize) -> Option<Posture> {

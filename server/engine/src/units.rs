@@ -15,17 +15,13 @@ pub struct Degrees(pub f64);
 pub struct Radians(pub f64);
 
 impl Degrees {
-    pub fn to_radians(self) -> Radians {
+    pub(crate) fn to_radians(self) -> Radians {
         Radians(self.0.to_radians())
-    }
-    /// The same angle wrapped to (−180°, 180°].
-    pub fn wrapped(self) -> Degrees {
-        Degrees(wrap_degrees(self.0))
     }
 }
 
 impl Radians {
-    pub fn to_degrees(self) -> Degrees {
+    pub(crate) fn to_degrees(self) -> Degrees {
         Degrees(self.0.to_degrees())
     }
 }
@@ -38,7 +34,7 @@ impl Radians {
 /// that case returns `d` (with −0 as +0) without the `round` call, which is not an
 /// instruction on baseline x86-64 but a libm call.
 #[inline]
-pub fn wrap_degrees(d: f64) -> f64 {
+pub(crate) fn wrap_degrees(d: f64) -> f64 {
     if d > -180.0 && d <= 180.0 {
         return d + 0.0; // −0 becomes +0, as in the formula
     }
@@ -49,7 +45,7 @@ pub fn wrap_degrees(d: f64) -> f64 {
 /// Wraps an angle difference in radians to (−π, π] (in range: `d` itself,
 /// as for [`wrap_degrees`]).
 #[inline]
-pub fn wrap_radians(d: f64) -> f64 {
+pub(crate) fn wrap_radians(d: f64) -> f64 {
     use std::f64::consts::{PI, TAU};
     if d > -PI && d <= PI {
         return d + 0.0;
@@ -85,13 +81,15 @@ pub struct SensorVector(pub Vector3<f64>);
 pub struct TrunkVector(pub Vector3<f64>);
 
 impl SensorVector {
-    pub fn new(x: f64, y: f64, z: f64) -> Self {
+    #[cfg(test)]
+    pub(crate) fn new(x: f64, y: f64, z: f64) -> Self {
         Self(Vector3::new(x, y, z))
     }
 }
 
 impl TrunkVector {
-    pub fn new(x: f64, y: f64, z: f64) -> Self {
+    #[cfg(test)]
+    pub(crate) fn new(x: f64, y: f64, z: f64) -> Self {
         Self(Vector3::new(x, y, z))
     }
 }

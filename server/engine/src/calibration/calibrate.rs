@@ -32,7 +32,7 @@ pub trait FitControl: Sync {
 
 /// No progress, never cancelled.
 #[derive(Debug, Default, Clone, Copy)]
-pub struct NoControl;
+struct NoControl;
 impl FitControl for NoControl {}
 
 /// Calibrates a session.

@@ -14,9 +14,9 @@ use crate::rotation::SensorToTrunk;
 use crate::session::TrialSet;
 
 /// The document format written into every calibration.
-pub const FORMAT: &str = "trunkcal.calibration.v1";
+pub(super) const FORMAT: &str = "trunkcal.calibration.v1";
 /// The engine that made it.
-pub const ENGINE_VERSION: &str = env!("CARGO_PKG_VERSION");
+pub(super) const ENGINE_VERSION: &str = env!("CARGO_PKG_VERSION");
 
 /// One sensor's fitted mounting.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -210,7 +210,7 @@ impl Calibration {
     }
 
     /// The sensors the fusion uses (all but those excluded by re-weighting).
-    pub fn active_sensor_names(&self) -> Vec<String> {
+    pub(crate) fn active_sensor_names(&self) -> Vec<String> {
         let active = self.fusions.active();
         self.sensors
             .iter()

@@ -20,15 +20,14 @@ mod options;
 mod reweight;
 mod selection;
 
-pub use calibrate::{FitControl, NoControl, calibrate, calibrate_with};
+pub use calibrate::{FitControl, calibrate, calibrate_with};
 pub use document::{
-    Calibration, ENGINE_VERSION, Evaluation, FORMAT, Reweighting, RotationOrigin, RotationSources,
-    SensorCalibration, SensorMetrics, SensorRotationSource, SolverInfo, TrainingInfo,
-    TrainingResidual,
+    Calibration, Evaluation, Reweighting, RotationOrigin, RotationSources, SensorCalibration,
+    SensorMetrics, SensorRotationSource, SolverInfo, TrainingInfo, TrainingResidual,
 };
 pub use error::CalibrationError;
 pub use evaluate::evaluate;
 pub use merge::{MergeError, check_rotation_merge, merge_rotations};
-pub use options::{CalibrationOptions, DEFAULT_HOLD_SECONDS, MIN_POSTURE_SPREAD_DEG, Method};
+pub use options::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method};
 pub use reweight::ReweightError;
 pub use selection::check_training_selection;

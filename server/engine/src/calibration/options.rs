@@ -12,7 +12,7 @@ pub const DEFAULT_HOLD_SECONDS: f64 = 2.5;
 /// Training references must differ by at least this much in pitch or roll
 /// (below it the data hold one posture; a spread just above it is accepted
 /// with the Wahba conditioning warning, as for `broad_10`).
-pub const MIN_POSTURE_SPREAD_DEG: f64 = 5.0;
+pub(super) const MIN_POSTURE_SPREAD_DEG: f64 = 5.0;
 
 /// What the reference is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]

@@ -27,8 +27,8 @@ pub struct SessionDisagreement {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct DriftConfig {
-    /// Rise over the baseline that counts, degrees; `None`: per sensor,
-    /// [`default_threshold_deg`].
+    /// Rise over the baseline that counts, degrees; `None`: per sensor, the
+    /// larger of 3° and its RMS training residual (`default_threshold_deg`).
     pub threshold_deg: Option<f64>,
     /// Sessions in a row above baseline + threshold before flagging.
     pub consecutive: usize,
@@ -53,7 +53,7 @@ impl Default for DriftConfig {
 
 /// Floor of the default threshold, degrees: below this, day-to-day changes
 /// of posture mix and tissue state move the median disagreement by itself.
-pub const MIN_THRESHOLD_DEG: f64 = 3.0;
+const MIN_THRESHOLD_DEG: f64 = 3.0;
 
 /// The default threshold for sensor `k`: `max(3°, e_k)` where `e_k` is the
 /// sensor's own RMS training residual after its rotation,
@@ -64,7 +64,7 @@ pub const MIN_THRESHOLD_DEG: f64 = 3.0;
 /// posture mix does (in simulation the session medians vary by about half
 /// of it), and 3° is about what a goniometer can resolve. Twice the
 /// residual (6–12° with abdominal tissue) delayed a 12° jump past detection.
-pub fn default_threshold_deg(cal: &Calibration, k: usize) -> f64 {
+fn default_threshold_deg(cal: &Calibration, k: usize) -> f64 {
     let e = cal
         .sensors
         .get(k)

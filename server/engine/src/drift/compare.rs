@@ -12,7 +12,7 @@ use crate::units::Degrees;
 /// rotation between two mountings. atan2 of the skew-part norm and the
 /// trace form ([`rotation_angle`]), so it stays accurate near 0° and 180°
 /// where `acos` of the trace loses half the digits.
-pub fn rotation_angle_between(a: &Matrix3<f64>, b: &Matrix3<f64>) -> Degrees {
+pub(super) fn rotation_angle_between(a: &Matrix3<f64>, b: &Matrix3<f64>) -> Degrees {
     rotation_angle(&(a.transpose() * b)).to_degrees()
 }
 

@@ -8,7 +8,6 @@ use super::leave_one_out::{Loo, SensorDisagreement, leave_one_out_samples, per_s
 use super::robust::median;
 use super::still::StillWindow;
 use crate::calibration::Calibration;
-use crate::units::TrunkVector;
 
 /// How consistent a calibration's sensors are on some still windows.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -46,11 +45,4 @@ pub fn consistency_score(
         median_deg: median(&mut all),
         sensors,
     })
-}
-
-/// The rotated mean of sensor `k` in a window (trunk frame), for callers
-/// that want the raw evidence.
-pub fn rotated_mean(cal: &Calibration, w: &StillWindow, k: usize) -> Option<TrunkVector> {
-    let s = cal.sensors.get(k)?;
-    Some(TrunkVector(s.rotation() * w.mean(k)?))
 }

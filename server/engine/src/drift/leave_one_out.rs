@@ -15,14 +15,14 @@ use crate::units::{Radians, wrap_degrees};
 
 /// One sensor against the fusion of the others in one window.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LeaveOneOut {
+pub(super) struct LeaveOneOut {
     /// Angle between the two up-directions, degrees (≥ 0).
-    pub angle_deg: f64,
+    pub(super) angle_deg: f64,
     /// Sensor minus the others, wrapped, degrees.
-    pub pitch_diff_deg: f64,
-    pub roll_diff_deg: f64,
+    pub(super) pitch_diff_deg: f64,
+    pub(super) roll_diff_deg: f64,
     /// The others' fused inclination.
-    pub fused: [f64; 2],
+    pub(super) fused: [f64; 2],
 }
 
 /// Robust statistics of one sensor's disagreement over a session.
@@ -52,7 +52,7 @@ pub struct SensorDisagreement {
 /// sensor's error, amplified, into every other sensor's reference, so all
 /// sensors appear to drift; simplex weights bound a sensor's influence on
 /// the others' reference by its weight.
-pub const REFERENCE_FUSION: FusionKind = FusionKind::Weighted;
+const REFERENCE_FUSION: FusionKind = FusionKind::Weighted;
 
 /// The calibration compiled once, for leave-one-out fusion of window means.
 pub(super) struct Loo {
@@ -136,7 +136,7 @@ pub(super) fn angle_between(a: &Vector3<f64>, b: &Vector3<f64>) -> Radians {
 /// Every window × sensor leave-one-out comparison (`[window][sensor]`).
 /// Sensors excluded from the calibration's fusion are still compared with
 /// the others (that is how one sees whether an excluded module moved back).
-pub fn leave_one_out_samples(
+pub(super) fn leave_one_out_samples(
     cal: &Calibration,
     windows: &[StillWindow],
 ) -> Result<Vec<Vec<Option<LeaveOneOut>>>, DriftError> {

@@ -10,9 +10,10 @@
 //! 2. [`leave_one_out_disagreement`]: per sensor, the angle between its own
 //!    inclination (eqs. 5–7) and the calibration's fusion of the *other*
 //!    sensors (eqs. 8–9 or the gain model, refitted for that subset).
-//! 3. [`estimate_rotation_change`]: the rotation that best explains the
-//!    disagreement (Wahba's problem, as in the calibration fit).
-//! 4. [`rotation_angle_between`], [`compare_calibrations`].
+//! 3. [`RotationChange`] (of a flagged sensor): the rotation that best
+//!    explains the disagreement (Wahba's problem, as in the calibration fit).
+//! 4. [`compare_calibrations`]: two calibrations' mountings (the geodesic
+//!    angle between them) and weights side by side.
 //! 5. [`assess_drift`]: flags sensors whose disagreement rose above their
 //!    own post-calibration baseline.
 //! 6. [`consistency_score`]: compares candidate calibrations on the same
@@ -39,21 +40,13 @@ mod still;
 mod test_support;
 
 pub use assess::{
-    DriftConfig, DriftStatus, DriftVerdict, MIN_THRESHOLD_DEG, SensorDrift, SessionDisagreement,
-    assess_drift, default_threshold_deg,
+    DriftConfig, DriftStatus, DriftVerdict, SensorDrift, SessionDisagreement, assess_drift,
 };
-pub use compare::{
-    CalibrationComparison, SensorComparison, WeightChange, compare_calibrations,
-    rotation_angle_between,
-};
-pub use consistency::{ConsistencyScore, consistency_score, rotated_mean};
+pub use compare::{CalibrationComparison, SensorComparison, WeightChange, compare_calibrations};
+pub use consistency::{ConsistencyScore, consistency_score};
 pub use error::DriftError;
-pub use leave_one_out::{
-    DisagreementStats, LeaveOneOut, REFERENCE_FUSION, SensorDisagreement,
-    leave_one_out_disagreement, leave_one_out_samples,
-};
-pub use robust::theil_sen_slope;
-pub use rotation_change::{RotationChange, estimate_rotation_change};
+pub use leave_one_out::{DisagreementStats, SensorDisagreement, leave_one_out_disagreement};
+pub use rotation_change::RotationChange;
 pub use still::{SensorStill, StillConfig, StillDetector, StillWindow, still_windows};
 
 #[cfg(test)]

@@ -15,7 +15,7 @@ pub(super) fn median(v: &mut [f64]) -> Option<f64> {
 
 /// Theil–Sen slope: the median of the pairwise slopes (robust to a few
 /// outlying sessions). `None` with fewer than two distinct times.
-pub fn theil_sen_slope(points: &[(f64, f64)]) -> Option<f64> {
+pub(super) fn theil_sen_slope(points: &[(f64, f64)]) -> Option<f64> {
     let mut slopes = Vec::with_capacity(points.len() * points.len().saturating_sub(1) / 2);
     for (i, a) in points.iter().enumerate() {
         for b in &points[i + 1..] {

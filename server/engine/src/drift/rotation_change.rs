@@ -43,7 +43,7 @@ fn rows(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
 /// [`WahbaDiagnostics::WARN_BELOW`]) the rotation about gravity is free: the
 /// minimal rotation from the mean rotated direction to the mean target is
 /// returned with `tilt_only`.
-pub fn estimate_rotation_change(
+pub(super) fn estimate_rotation_change(
     cal: &Calibration,
     windows: &[StillWindow],
     sensor: &str,

@@ -84,7 +84,7 @@ pub struct StillWindow {
 
 impl StillWindow {
     /// Sensor `k`'s mean reading, if present.
-    pub fn mean(&self, k: usize) -> Option<Vector3<f64>> {
+    pub(super) fn mean(&self, k: usize) -> Option<Vector3<f64>> {
         self.sensors
             .get(k)
             .copied()
@@ -173,7 +173,7 @@ impl StillDetector {
 
     /// [`StillDetector::push`] with the session convention: a missing reading
     /// is NaN.
-    pub fn push_nan(
+    pub(super) fn push_nan(
         &mut self,
         t: f64,
         readings: &[Vector3<f64>],

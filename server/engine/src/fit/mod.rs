@@ -35,5 +35,7 @@ mod test_support;
 mod wahba;
 
 pub use samples::RotationSamples;
-pub use solver::{FitError, RotationFit, Solver, fit_rotation, fit_rotation_until};
-pub use wahba::{WahbaDiagnostics, wahba_rotation};
+pub(crate) use solver::fit_rotation_until;
+pub use solver::{FitError, RotationFit, Solver, fit_rotation};
+pub use wahba::WahbaDiagnostics;
+pub(crate) use wahba::wahba_rotation;

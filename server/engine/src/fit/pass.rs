@@ -147,7 +147,7 @@ struct BlockRows {
     tu: [f64; BLOCK],
     tw: [f64; BLOCK],
     /// 1, or 0 where the row has no gradient: pitch ±90° (`h ≈ 0`), where
-    /// roll is undefined (as `inclination_jacobian`), and in the padding.
+    /// roll is undefined, and in the padding.
     live: [f64; BLOCK],
     /// Scratch: the `atan2` arguments and results, pitch lanes then roll.
     y: [f64; 2 * BLOCK],

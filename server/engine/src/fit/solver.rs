@@ -68,7 +68,7 @@ pub fn fit_rotation(samples: &RotationSamples, solver: Solver) -> Result<Rotatio
 /// [`fit_rotation`], asking `stop` before each of the paper solver's starts
 /// (one start can take a tenth of a second on a long session, and a job of
 /// thousands of starts must still be cancellable).
-pub fn fit_rotation_until(
+pub(crate) fn fit_rotation_until(
     samples: &RotationSamples,
     solver: Solver,
     stop: &dyn Fn() -> bool,

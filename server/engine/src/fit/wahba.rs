@@ -23,9 +23,9 @@ pub struct WahbaDiagnostics {
 impl WahbaDiagnostics {
     /// Below this, the rotation about the mean gravity direction is poorly
     /// determined: ≈ an RMS tilt spread under 6° between training postures.
-    pub const WARN_BELOW: f64 = 0.01;
+    pub(crate) const WARN_BELOW: f64 = 0.01;
 
-    pub fn is_poorly_determined(&self) -> bool {
+    pub(crate) fn is_poorly_determined(&self) -> bool {
         self.conditioning < Self::WARN_BELOW
     }
 }
@@ -33,7 +33,7 @@ impl WahbaDiagnostics {
 /// Wahba's problem: the rotation `R` minimising `Σ |u_t − R â_t|²`, by SVD of
 /// `B = Σ u_t â_tᵀ` (Markley's solution, with the sign fix for a proper
 /// rotation).
-pub fn wahba_rotation(samples: &RotationSamples) -> (Rotation3<f64>, WahbaDiagnostics) {
+pub(crate) fn wahba_rotation(samples: &RotationSamples) -> (Rotation3<f64>, WahbaDiagnostics) {
     // B = Σ u dᵀ, two rows at a time (a last odd row pairs with zeros).
     let s = samples;
     let pair = |v: &[f64], i: usize| Pair([v[i], v.get(i + 1).copied().unwrap_or(0.0)]);

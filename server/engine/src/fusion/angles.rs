@@ -27,7 +27,7 @@ impl Default for UsableRange {
 
 /// Rotates and converts each sensor (eqs. 5–7), leaving out readings that
 /// are missing, non-finite or too far from 1 g; angles in degrees.
-pub fn sensor_angles(
+pub(crate) fn sensor_angles(
     rotations: &[Matrix3<f64>],
     usable: UsableRange,
     readings: &[Vector3<f64>],

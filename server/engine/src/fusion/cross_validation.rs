@@ -14,7 +14,10 @@ use super::townsend::{townsend_sigma_for, townsend_weights};
 use super::types::{Axis, FusionError, FusionKind, PerAxis, SensorMask};
 
 /// Fits every fusion model on the training set.
-pub fn fit_fusions(set: &FusionTrainingSet, fold_by: FoldBy) -> Result<FusionSet, FusionError> {
+pub(crate) fn fit_fusions(
+    set: &FusionTrainingSet,
+    fold_by: FoldBy,
+) -> Result<FusionSet, FusionError> {
     let layout = set.layout;
     let n = layout.n;
     if set.rows() == 0 {

@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex};
 
 use nalgebra::{Matrix3, Vector3};
 
-use super::angles::{UsableRange, sensor_angles, sensor_angles_into};
+use super::angles::{UsableRange, sensor_angles_into};
 use super::gain::{GainAxis, gain_axis_for};
 use super::set::FusionSet;
 use super::simplex::fit_weights;
@@ -19,7 +19,7 @@ use crate::units::TrunkAngles;
 /// Up to this many sensors, the optimal fusion for every subset is
 /// precomputed when a [`Fuser`] is built (1023 subsets); above it, subsets are
 /// solved on first use and cached.
-pub const SUBSET_TABLE_MAX_SENSORS: usize = 10;
+const SUBSET_TABLE_MAX_SENSORS: usize = 10;
 
 /// Fusion parameters for one sensor subset, all three models, both axes.
 #[derive(Clone, Debug)]
@@ -214,7 +214,7 @@ impl Deref for ParamsRef<'_> {
 }
 
 impl Fuser {
-    pub fn new(
+    pub(crate) fn new(
         rotations: Vec<Matrix3<f64>>,
         fusions: FusionSet,
         usable: UsableRange,
@@ -271,10 +271,6 @@ impl Fuser {
         })
     }
 
-    pub fn sensor_count(&self) -> usize {
-        self.n
-    }
-
     pub fn default_kind(&self) -> FusionKind {
         self.default
     }
@@ -294,14 +290,6 @@ impl Fuser {
         let p = Arc::new(self.fusions.subset_params(mask).ok()?);
         lazy.insert(mask.0, p.clone());
         Some(ParamsRef::Cached(p))
-    }
-
-    /// Each usable sensor's rotated pitch and roll (see [`sensor_angles`]).
-    pub fn sensor_angles(
-        &self,
-        readings: &[Vector3<f64>],
-    ) -> (SensorMask, [[f64; 2]; MAX_SENSORS]) {
-        sensor_angles(&self.rotations, self.usable, readings)
     }
 
     /// Fuses one frame. `state` carries the stream's history (rates); use a

@@ -54,7 +54,8 @@ impl GainTerms {
 
 /// The ridge penalties tried by cross-validation (dimensionless: relative to
 /// each feature's mean square), plus "infinite" = the weighted model.
-pub const GAIN_LAMBDAS: [f64; 11] = [1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0];
+pub(super) const GAIN_LAMBDAS: [f64; 11] =
+    [1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0];
 
 /// Floors on a feature's RMS when scaling its penalty, so that a feature the
 /// training data never excites (rates in a goniometer hold, roll in a

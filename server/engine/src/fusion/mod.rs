@@ -13,7 +13,7 @@
 //! - **weighted** (eq. 8): `ā = Σ w_k a_k / Σ w_k`, `w ∈ [0,1]`. Dividing by the
 //!   sum makes only the normalised weights matter, so this is least squares
 //!   over the simplex: a convex QP, solved to its exact optimum by an
-//!   active-set method ([`simplex_least_squares`]).
+//!   active-set method (`simplex::simplex_least_squares`).
 //! - **townsend** (eq. 9): the effective weight of sensor k is
 //!   `Π_{i≠k} σ_i² / Σ_i Π_{j≠i} σ_j²`, which equals `(1/σ_k²) / Σ_i 1/σ_i²`
 //!   when no σ is zero: inverse-variance weights. With σ ∈ [−1, 1] these reach
@@ -55,13 +55,14 @@ mod test_support;
 mod townsend;
 mod types;
 
-pub use angles::{UsableRange, sensor_angles};
-pub use cross_validation::fit_fusions;
-pub use fuser::{FusedFrame, Fuser, SUBSET_TABLE_MAX_SENSORS};
-pub use gain::{GAIN_LAMBDAS, GainAxis, GainTerms};
+pub use angles::UsableRange;
+pub(crate) use angles::sensor_angles;
+pub(crate) use cross_validation::fit_fusions;
+pub use fuser::{FusedFrame, Fuser};
+pub use gain::{GainAxis, GainTerms};
 pub use set::{CvError, FoldBy, FusionSet};
-pub use simplex::simplex_least_squares;
-pub use stats::{FusionTrainingSet, GramStats};
-pub use stream::{MAX_GAP_S, MIN_RATE_STEP_S, RATE_TAU_S, StreamState};
-pub use townsend::{townsend_sigma_for, townsend_weights};
-pub use types::{Axis, FusionError, FusionKind, MAX_SENSORS, PerAxis, SensorMask};
+pub(crate) use stats::FusionTrainingSet;
+pub use stats::GramStats;
+pub use stream::StreamState;
+pub use townsend::townsend_weights;
+pub use types::{FusionError, FusionKind, MAX_SENSORS, PerAxis, SensorMask};

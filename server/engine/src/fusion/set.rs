@@ -59,7 +59,7 @@ impl FusionSet {
     }
 
     /// The sensors the fusion may use: all but the excluded ones.
-    pub fn active(&self) -> SensorMask {
+    pub(crate) fn active(&self) -> SensorMask {
         SensorMask(SensorMask::all(self.sensors).0 & !self.excluded.0)
     }
 
@@ -67,14 +67,14 @@ impl FusionSet {
     /// the remaining sensors from the training statistics (the optimal subset
     /// solution, not renormalised weights). Cross-validated errors describe
     /// the full set and are removed; the default model is kept.
-    pub fn without(&self, drop: SensorMask) -> Result<FusionSet, FusionError> {
+    pub(crate) fn without(&self, drop: SensorMask) -> Result<FusionSet, FusionError> {
         self.with_excluded(SensorMask(self.excluded.0 | drop.0))
     }
 
     /// The same fusion with exactly `excluded` left out (an excluded sensor
     /// can come back): every model refitted from the training statistics,
     /// which hold every sensor, as [`Self::without`] does.
-    pub fn with_excluded(&self, excluded: SensorMask) -> Result<FusionSet, FusionError> {
+    pub(crate) fn with_excluded(&self, excluded: SensorMask) -> Result<FusionSet, FusionError> {
         let n = self.sensors;
         let mut out = self.clone();
         out.excluded = SensorMask(excluded.0 & SensorMask::all(n).0);

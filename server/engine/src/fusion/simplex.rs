@@ -12,10 +12,7 @@ use super::types::{Axis, FusionError, SensorMask};
 /// exact at a KKT point. A ridge of 1e-12·tr(G)/n keeps the subproblems
 /// nonsingular when sensors are identical (any split of their weight is then
 /// optimal anyway).
-pub fn simplex_least_squares(
-    g: &DMatrix<f64>,
-    c: &DVector<f64>,
-) -> Result<DVector<f64>, FusionError> {
+fn simplex_least_squares(g: &DMatrix<f64>, c: &DVector<f64>) -> Result<DVector<f64>, FusionError> {
     let n = c.len();
     assert!(n > 0 && g.nrows() == n && g.ncols() == n);
     let scale = (g.trace() / n as f64).abs().max(1e-300);

@@ -130,14 +130,14 @@ fn features(layout: Layout, angles: &[[f64; 2]; MAX_SENSORS], rate: [f64; 2], ou
 
 /// The fusion training rows, kept only as statistics per CV group.
 #[derive(Clone, Debug)]
-pub struct FusionTrainingSet {
+pub(crate) struct FusionTrainingSet {
     pub(super) layout: Layout,
     pub(super) groups: BTreeMap<u32, GramStats>,
     scratch: Vec<f64>,
 }
 
 impl FusionTrainingSet {
-    pub fn new(sensors: usize) -> Result<Self, FusionError> {
+    pub(crate) fn new(sensors: usize) -> Result<Self, FusionError> {
         if sensors == 0 || sensors > MAX_SENSORS {
             return Err(FusionError::TooManySensors(sensors));
         }
@@ -150,7 +150,7 @@ impl FusionTrainingSet {
 
     /// Adds one row: every sensor's (pitch, roll) in degrees, the stream's
     /// rate features, and the reference; `group` is its CV fold.
-    pub fn push(
+    pub(crate) fn push(
         &mut self,
         group: u32,
         angles: &[[f64; 2]; MAX_SENSORS],
@@ -171,11 +171,11 @@ impl FusionTrainingSet {
             );
     }
 
-    pub fn rows(&self) -> usize {
+    pub(crate) fn rows(&self) -> usize {
         self.groups.values().map(|g| g.rows).sum()
     }
 
-    pub fn group_count(&self) -> usize {
+    pub(super) fn group_count(&self) -> usize {
         self.groups.len()
     }
 

@@ -5,18 +5,18 @@ use super::types::{MAX_SENSORS, SensorMask};
 use crate::units::wrap_degrees;
 
 /// Time constant of the rate smoother, seconds.
-pub const RATE_TAU_S: f64 = 0.1;
+const RATE_TAU_S: f64 = 0.1;
 /// A sensor unseen for longer than this loses its rate history.
-pub const MAX_GAP_S: f64 = 0.25;
+const MAX_GAP_S: f64 = 0.25;
 /// Frames closer in time than this count as simultaneous for the rate (as
 /// equal times do): no accelerometer samples at a megahertz, and over a
 /// subnormal step 1/dt overflows and the rate, then the fused angle, would
 /// be infinite (found by `api::decode_fuzz`).
-pub const MIN_RATE_STEP_S: f64 = 1e-6;
+const MIN_RATE_STEP_S: f64 = 1e-6;
 
 /// Per-stream history for the rate features: each sensor's last angles and
 /// smoothed rates. A sensor seen for the first time, or after a gap longer
-/// than [`MAX_GAP_S`], starts with no history and contributes no rate; a
+/// than `MAX_GAP_S`, starts with no history and contributes no rate; a
 /// frame where no sensor has history has rate 0, so the gain model falls back
 /// to its static terms.
 #[derive(Clone, Debug)]
@@ -43,7 +43,7 @@ impl Default for StreamState {
 impl StreamState {
     /// Feeds one frame's sensor angles (degrees; only sensors in `mask` are
     /// read) and returns the mean smoothed rate (pitch, roll) in degrees/s.
-    pub fn update(
+    pub(crate) fn update(
         &mut self,
         t: f64,
         mask: SensorMask,

@@ -26,7 +26,7 @@ pub fn townsend_weights(sigma: &[f64]) -> Option<Vec<f64>> {
 /// Positive weights map to `σ_k² ∝ 1/w_k`; a zero weight cannot be reached
 /// exactly, so its σ is 1 while the others shrink by 1e-12, leaving it an
 /// effective weight below 1e-12.
-pub fn townsend_sigma_for(w: &[f64]) -> Vec<f64> {
+pub(super) fn townsend_sigma_for(w: &[f64]) -> Vec<f64> {
     let min_pos = w
         .iter()
         .copied()

@@ -37,13 +37,13 @@ impl FusionKind {
 
 /// Pitch (0) or roll (1).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Axis {
+pub(crate) enum Axis {
     Pitch = 0,
     Roll = 1,
 }
 
 impl Axis {
-    pub const BOTH: [Axis; 2] = [Axis::Pitch, Axis::Roll];
+    pub(crate) const BOTH: [Axis; 2] = [Axis::Pitch, Axis::Roll];
     pub(super) fn other(self) -> Axis {
         match self {
             Axis::Pitch => Axis::Roll,
@@ -60,7 +60,7 @@ pub struct PerAxis<T> {
 }
 
 impl<T> PerAxis<T> {
-    pub fn get(&self, axis: Axis) -> &T {
+    pub(crate) fn get(&self, axis: Axis) -> &T {
         match axis {
             Axis::Pitch => &self.pitch,
             Axis::Roll => &self.roll,
@@ -85,16 +85,13 @@ impl<T> PerAxis<T> {
 pub struct SensorMask(pub u16);
 
 impl SensorMask {
-    pub fn all(n: usize) -> Self {
+    pub(crate) fn all(n: usize) -> Self {
         SensorMask(((1u32 << n) - 1) as u16)
     }
-    pub fn contains(self, k: usize) -> bool {
+    pub(crate) fn contains(self, k: usize) -> bool {
         self.0 & (1 << k) != 0
     }
-    pub fn count(self) -> usize {
-        self.0.count_ones() as usize
-    }
-    pub fn is_empty(self) -> bool {
+    pub(crate) fn is_empty(self) -> bool {
         self.0 == 0
     }
     pub fn indices(self) -> impl Iterator<Item = usize> {

@@ -38,17 +38,17 @@ impl Site {
     ];
 
     /// Sensor `k` (0-based) sits at the `k mod 6`-th site.
-    pub fn for_index(k: usize) -> Site {
+    pub(crate) fn for_index(k: usize) -> Site {
         Self::ALL[k % Self::ALL.len()]
     }
 
     /// Chest tissue over the ribs is stiffer than the abdomen.
-    pub fn is_chest(self) -> bool {
+    pub(crate) fn is_chest(self) -> bool {
         matches!(self, Site::RightChest | Site::LeftChest)
     }
 
     /// Typical position relative to the hip pivot, trunk frame, metres.
-    pub fn base_lever_arm(self) -> Vector3<f64> {
+    pub(crate) fn base_lever_arm(self) -> Vector3<f64> {
         match self {
             Site::RightChest => Vector3::new(0.12, -0.08, 0.40),
             Site::LeftChest => Vector3::new(0.12, 0.08, 0.40),
@@ -78,7 +78,7 @@ pub struct TissueParams {
 
 impl TissueParams {
     /// Tissue that moves exactly with the trunk.
-    pub const RIGID: TissueParams = TissueParams {
+    pub(crate) const RIGID: TissueParams = TissueParams {
         gain_pitch: 1.0,
         gain_roll: 1.0,
         coupling_pitch: 0.0,
@@ -90,7 +90,7 @@ impl TissueParams {
 
     /// Draws a sensor's parameters; always 7 uniform draws. Disabled tissue
     /// gives [`TissueParams::RIGID`].
-    pub fn draw(site: Site, model: &SoftTissue, rng: &mut impl Rng) -> Self {
+    pub(crate) fn draw(site: Site, model: &SoftTissue, rng: &mut impl Rng) -> Self {
         let u: [f64; 7] = std::array::from_fn(|_| rng.random());
         let lerp = |r: [f64; 2], u: f64| r[0] + u * (r[1] - r[0]);
         let gains = if site.is_chest() {
@@ -112,7 +112,7 @@ impl TissueParams {
         }
     }
 
-    pub fn is_rigid(&self) -> bool {
+    pub(crate) fn is_rigid(&self) -> bool {
         *self == Self::RIGID
     }
 }
@@ -189,7 +189,7 @@ pub struct SimulatedBody {
 
 /// Trunk-from-world rotation `A = Rx(−r) Ry(p) Rz(h)` (paper's passive
 /// matrices): `A ẑ` is [`crate::inclination::up_vector`] of (p, r).
-pub fn trunk_from_world(angles: TrunkAngles, heading: Radians) -> Matrix3<f64> {
+pub(crate) fn trunk_from_world(angles: TrunkAngles, heading: Radians) -> Matrix3<f64> {
     rx(Radians(-angles.roll.to_radians().0)) * ry(angles.pitch.to_radians()) * rz(heading)
 }
 
@@ -319,7 +319,7 @@ impl SimulatedBody {
     /// (LASI left, RASI right) stays put. With these the contract's
     /// marker-derived pitch is the true pitch exactly. `rng` supplies the
     /// marker noise (12 draws per frame).
-    pub fn markers(&self, path: &Trajectory, rng: &mut impl Rng) -> Vec<MarkerFrame> {
+    pub(crate) fn markers(&self, path: &Trajectory, rng: &mut impl Rng) -> Vec<MarkerFrame> {
         let sd = self.realism.marker_noise_mm;
         let pelvis = rz(self.heading).transpose();
         let mm = |v: Vector3<f64>| (self.pivot_m + v) * 1000.0;

@@ -47,7 +47,7 @@ pub struct Migration {
 
 impl Migration {
     /// The migration angle on `day`, degrees.
-    pub fn angle_deg(&self, day: f64) -> f64 {
+    pub(crate) fn angle_deg(&self, day: f64) -> f64 {
         match self.kind {
             MigrationKind::Slow {
                 start_day,
@@ -189,7 +189,7 @@ impl LongTermSim {
     }
 
     /// Sensor `k`'s migration on `day` as a trunk-frame rotation.
-    pub fn migration(&self, day: u32, k: usize) -> Matrix3<f64> {
+    pub(crate) fn migration(&self, day: u32, k: usize) -> Matrix3<f64> {
         let mut r = Matrix3::identity();
         for m in self.config.migrations.iter().filter(|m| m.sensor == k) {
             let axis = Unit::new_normalize(Vector3::from(m.axis));
@@ -200,7 +200,7 @@ impl LongTermSim {
     }
 
     /// The body on `day`, mountings migrated.
-    pub fn body_at(&self, day: u32) -> SimulatedBody {
+    pub(crate) fn body_at(&self, day: u32) -> SimulatedBody {
         let mut body = self.body.clone();
         for (k, s) in body.sensors.iter_mut().enumerate() {
             let moved = self.migration(day, k) * s.trunk_from_sensor.matrix();

@@ -12,8 +12,8 @@
 //! [`Realism::default`] the sensors' estimates undershoot the trunk's tilt
 //! (soft tissue), drift during holds (tissue creep) and fluctuate during
 //! transitions (body acceleration), the effects the paper reports in §3.1 and
-//! §4. [`Realism::ideal`] turns every effect off; then each sensor rotated by
-//! its true mounting reads exactly the trunk's inclination.
+//! §4. With every effect off (`Realism::ideal`, the tests' preset) each
+//! sensor rotated by its true mounting reads exactly the trunk's inclination.
 //!
 //! Determinism: every random quantity comes from a ChaCha8 stream derived from
 //! the seed and a [`Stream`] id, so the mountings do not change when, say, the
@@ -23,11 +23,13 @@ mod body;
 pub mod longterm;
 mod protocol;
 
-pub use body::{SimulatedBody, SimulatedSensor, Site, TissueParams, trunk_from_world};
-pub use protocol::{
-    GONIOMETER_SEQUENCE, Hold, MOCAP_SEQUENCE, PoseFrame, Sway, Trajectory, goniometer_protocol,
-    goniometer_target, mocap_protocol,
-};
+#[cfg(test)]
+use body::trunk_from_world;
+pub use body::{SimulatedBody, SimulatedSensor, Site, TissueParams};
+pub(crate) use protocol::goniometer_protocol;
+#[cfg(test)]
+use protocol::{GONIOMETER_SEQUENCE, MOCAP_SEQUENCE, goniometer_target};
+pub use protocol::{Hold, PoseFrame, Sway, Trajectory, mocap_protocol};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -38,7 +40,7 @@ use super::rotation::EulerAngles;
 use super::session::{MarkerFrame, Posture, Session, SessionError};
 
 /// Standard gravity, m/s²: converts body acceleration into g.
-pub const STANDARD_GRAVITY: f64 = 9.806_65;
+pub(crate) const STANDARD_GRAVITY: f64 = 9.806_65;
 
 /// The physical effects, each one switchable (see the module docs).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -84,7 +86,8 @@ impl Default for Realism {
 
 impl Realism {
     /// Every effect off: rigid mounting, no noise, no sway, no errors.
-    pub fn ideal() -> Self {
+    #[cfg(test)]
+    pub(crate) fn ideal() -> Self {
         Self {
             body_acceleration: false,
             tissue: SoftTissue {
@@ -148,12 +151,12 @@ pub struct Timing {
 }
 
 impl Timing {
-    pub fn new(mean_s: f64, jitter_s: f64) -> Self {
+    pub(crate) fn new(mean_s: f64, jitter_s: f64) -> Self {
         Self { mean_s, jitter_s }
     }
 
     /// One draw; always consumes one random number so streams stay aligned.
-    pub fn draw(&self, rng: &mut impl Rng) -> f64 {
+    pub(crate) fn draw(&self, rng: &mut impl Rng) -> f64 {
         let u: f64 = rng.random();
         (self.mean_s + self.jitter_s * (2.0 * u - 1.0)).max(0.0)
     }
@@ -178,7 +181,7 @@ impl PeakAngles {
         left: 45.5,
     };
     /// The paper's §3.1 standard deviations across subjects.
-    pub const PAPER_SD: PeakAngles = PeakAngles {
+    pub(crate) const PAPER_SD: PeakAngles = PeakAngles {
         flexion: 7.1,
         extension: 10.9,
         right: 6.4,
@@ -201,7 +204,7 @@ impl PeakAngles {
     }
 
     /// The peak for a posture (upright is 0).
-    pub fn get(&self, posture: Posture) -> f64 {
+    pub(crate) fn get(&self, posture: Posture) -> f64 {
         match posture {
             Posture::Upright => 0.0,
             Posture::Flexion => self.flexion,
@@ -280,7 +283,8 @@ impl Default for SimConfig {
 
 impl SimConfig {
     /// The default protocol with every realism effect off.
-    pub fn ideal(seed: u64) -> Self {
+    #[cfg(test)]
+    pub(crate) fn ideal(seed: u64) -> Self {
         Self {
             seed,
             realism: Realism::ideal(),

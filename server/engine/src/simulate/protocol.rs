@@ -15,7 +15,7 @@ use crate::session::Posture;
 use crate::units::TrunkAngles;
 
 /// One mocap trial (§2.3): each lean is separated by a return to upright.
-pub const MOCAP_SEQUENCE: [Posture; 9] = [
+pub(crate) const MOCAP_SEQUENCE: [Posture; 9] = [
     Posture::Upright,
     Posture::Flexion,
     Posture::Upright,
@@ -28,7 +28,7 @@ pub const MOCAP_SEQUENCE: [Posture; 9] = [
 ];
 
 /// The clinical session (§2.4): each posture once.
-pub const GONIOMETER_SEQUENCE: [Posture; 5] = [
+pub(crate) const GONIOMETER_SEQUENCE: [Posture; 5] = [
     Posture::Upright,
     Posture::Flexion,
     Posture::Right,
@@ -84,7 +84,7 @@ pub struct Sway {
 
 impl Sway {
     /// Always consumes 18 uniform draws, whatever `rms_deg`.
-    pub fn draw(rms_deg: f64, rng: &mut impl Rng) -> Self {
+    pub(crate) fn draw(rms_deg: f64, rng: &mut impl Rng) -> Self {
         let components = std::array::from_fn(|_| {
             let raw: [(f64, f64, f64); 3] = std::array::from_fn(|_| {
                 let w = rng.random_range(0.5..1.0);
@@ -100,7 +100,7 @@ impl Sway {
     }
 
     /// Sway (pitch, roll) in degrees at time `t`.
-    pub fn at(&self, t: f64) -> (f64, f64) {
+    pub(crate) fn at(&self, t: f64) -> (f64, f64) {
         let axis = |c: &[(f64, f64, f64); 3]| {
             c.iter()
                 .map(|(a, f, ph)| a * (TAU * f * t + ph).sin())
@@ -271,7 +271,7 @@ pub fn mocap_protocol(cfg: &SimConfig, subject: &PeakAngles, rng: &mut impl Rng)
 }
 
 /// The goniometer target of a posture (§2.4): 0 or ±`deg` on its axis.
-pub fn goniometer_target(posture: Posture, deg: f64) -> TrunkAngles {
+pub(crate) fn goniometer_target(posture: Posture, deg: f64) -> TrunkAngles {
     match posture {
         Posture::Upright => TrunkAngles::new(0.0, 0.0),
         Posture::Flexion => TrunkAngles::new(deg, 0.0),
@@ -285,7 +285,7 @@ pub fn goniometer_target(posture: Posture, deg: f64) -> TrunkAngles {
 /// [`GONIOMETER_SEQUENCE`] at the goniometer target plus the person's error.
 /// Hold rows carry the label and the TARGET as reference; transition rows
 /// carry neither. All rows are trial 0.
-pub fn goniometer_protocol(cfg: &SimConfig, rng: &mut impl Rng) -> Trajectory {
+pub(crate) fn goniometer_protocol(cfg: &SimConfig, rng: &mut impl Rng) -> Trajectory {
     let (p, realism) = (&cfg.protocol, &cfg.realism);
     let mut plan = ChaCha8Rng::from_rng(rng);
     let mut sway_rng = ChaCha8Rng::from_rng(rng);
