@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 use nalgebra::{Matrix3, Vector3};
 
 use super::angles::{UsableRange, sensor_angles_into};
-use super::gain::{GainAxis, gain_axis_for};
+use super::gain::GainAxis;
 use super::set::FusionSet;
 use super::simplex::fit_weights;
 use super::stream::StreamState;
@@ -80,13 +80,7 @@ impl FusionSet {
                 weighted[axis as usize][k] = w[a];
                 townsend[axis as usize][k] = eff[a];
             }
-            if let Some(g) = &self.gain {
-                let ga = g.get(axis);
-                let fitted =
-                    gain_axis_for(&self.stats, layout, axis, mask, ga.terms, ga.lambda, &w)
-                        .ok_or_else(|| {
-                            FusionError::Inconsistent("gain subset is singular".into())
-                        })?;
+            if let Some(fitted) = self.refit_gain(axis, mask, &w)? {
                 gain_rows[axis as usize] = Some(gain_row(&fitted));
             }
         }

@@ -3,6 +3,7 @@
 
 use std::collections::BTreeMap;
 
+use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
 use super::gain::{GainAxis, gain_axis_for};
@@ -94,13 +95,7 @@ impl FusionSet {
             for (a, &k) in present.iter().enumerate() {
                 full[k] = w[a];
             }
-            if let Some(g) = &self.gain {
-                let ga = g.get(axis);
-                let fitted =
-                    gain_axis_for(&self.stats, layout, axis, active, ga.terms, ga.lambda, &w)
-                        .ok_or_else(|| {
-                            FusionError::Inconsistent("gain subset is singular".into())
-                        })?;
+            if let Some(fitted) = self.refit_gain(axis, active, &w)? {
                 match axis {
                     Axis::Pitch => gain.pitch = Some(fitted),
                     Axis::Roll => gain.roll = Some(fitted),
@@ -122,5 +117,30 @@ impl FusionSet {
         };
         out.cv_rmse_deg.clear();
         Ok(out)
+    }
+
+    /// The gain model, with its terms and penalty, refitted on the sensors
+    /// of `mask` around their eq. (8) weights `w`; `None` without one.
+    pub(super) fn refit_gain(
+        &self,
+        axis: Axis,
+        mask: SensorMask,
+        w: &DVector<f64>,
+    ) -> Result<Option<GainAxis>, FusionError> {
+        let Some(g) = &self.gain else {
+            return Ok(None);
+        };
+        let ga = g.get(axis);
+        gain_axis_for(
+            &self.stats,
+            self.layout(),
+            axis,
+            mask,
+            ga.terms,
+            ga.lambda,
+            w,
+        )
+        .map(Some)
+        .ok_or_else(|| FusionError::Inconsistent("gain subset is singular".into()))
     }
 }
