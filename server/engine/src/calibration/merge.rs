@@ -79,7 +79,7 @@ pub fn check_rotation_merge(
 /// candidate's error, diluted by its weight. Sensors `base` excluded from
 /// its fusion and not taken from the candidate stay excluded; a taken one
 /// is included again, the fusion refitted on the base's training statistics
-/// ([`FusionSet::with_excluded`]). Training metrics are scored on the rows
+/// (`FusionSet::with_excluded`). Training metrics are scored on the rows
 /// `opts` selects from `session` (the candidate's training session). The
 /// document records where each rotation came from
 /// ([`Calibration::rotations_from`]). Deterministic: no randomness, no clock.

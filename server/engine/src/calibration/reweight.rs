@@ -19,7 +19,7 @@ impl Calibration {
     /// A new document whose fusion ignores `excluded` (e.g. a module that
     /// migrated) and uses the optimal weights of the remaining sensors,
     /// refitted on this calibration's training statistics
-    /// ([`FusionSet::without`]). The excluded sensors stay in the document
+    /// (`FusionSet::without`). The excluded sensors stay in the document
     /// with their rotations and zero weight, so the sensor list, the Fuser's
     /// frame layout and `evaluate` are unchanged: a Fuse stream keeps sending
     /// every sensor and the excluded readings are ignored. Excluding sensors

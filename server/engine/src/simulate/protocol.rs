@@ -217,7 +217,7 @@ fn mocap_pose(posture: Posture, peaks: &PeakAngles, off: (f64, f64)) -> TrunkAng
 }
 
 /// The motion-capture protocol (§2.3): `cfg.mocap_trials` trials of
-/// [`MOCAP_SEQUENCE`], holds labelled, transitions unlabelled, reference
+/// `MOCAP_SEQUENCE`, holds labelled, transitions unlabelled, reference
 /// (truth plus mocap noise) on every row, `t` continuous across trials.
 /// Each trial's peaks vary around the `subject` peaks.
 pub fn mocap_protocol(cfg: &SimConfig, subject: &PeakAngles, rng: &mut impl Rng) -> Trajectory {
