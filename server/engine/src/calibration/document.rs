@@ -107,7 +107,7 @@ pub struct Calibration {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reweighted: Option<Reweighting>,
     /// Set when the rotations were taken from two calibrations
-    /// ([`merge_rotations`](super::merge_rotations)): where each sensor's came from.
+    /// (`merge_rotations`): where each sensor's came from.
     /// Absent in fitted documents (and in documents written before it existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rotations_from: Option<RotationSources>,

@@ -152,7 +152,7 @@ fn check_posture_spread(
 }
 
 /// Checks a training selection without fitting: the errors
-/// [`calibrate`](super::calibrate) would return for a bad selection, at once.
+/// `calibrate` would return for a bad selection, at once.
 pub fn check_training_selection(
     session: &Session,
     opts: &CalibrationOptions,

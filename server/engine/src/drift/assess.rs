@@ -19,7 +19,7 @@ pub struct SessionDisagreement {
     /// Session start, unix seconds.
     pub time_s: f64,
     /// Per sensor, in the calibration's sensor order
-    /// ([`leave_one_out_disagreement`](super::leave_one_out_disagreement)).
+    /// (`leave_one_out_disagreement`).
     pub sensors: Vec<SensorDisagreement>,
 }
 

@@ -10,7 +10,8 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::{Realism, STANDARD_GRAVITY, SoftTissue, Stream, Trajectory, stream_rng};
+use super::config::{Realism, STANDARD_GRAVITY, SoftTissue, Stream, stream_rng};
+use super::protocol::Trajectory;
 use crate::rotation::{SensorToTrunk, rx, ry, rz};
 use crate::session::{MarkerFrame, RawFrame, Session, SessionError};
 use crate::units::{Radians, TrunkAngles};

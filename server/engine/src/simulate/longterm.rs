@@ -1,7 +1,7 @@
 //! Months of one recipient's life: an initial calibration session, a short
 //! wear session every day, periodic goniometer sessions, and modules that
 //! migrate on a configurable schedule — for the drift engine
-//! ([`crate::drift`]).
+//! (`drift`).
 //!
 //! The body is the ordinary [`SimulatedBody`]; a migration rotates a
 //! sensor's true mounting in the trunk frame, `R_k(day) = ΔR_k(day) · R_k(0)`.
@@ -13,11 +13,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::protocol::Builder;
-use super::{
-    PeakAngles, SimConfig, SimError, SimulatedBody, Stream, Sway, goniometer_protocol,
-    mocap_protocol, stream_rng,
-};
+use super::body::SimulatedBody;
+use super::config::{PeakAngles, SimConfig, SimError, Stream, stream_rng};
+use super::protocol::{Builder, Sway, goniometer_protocol, mocap_protocol};
 use crate::rotation::SensorToTrunk;
 use crate::session::{Posture, Session};
 use crate::units::TrunkAngles;

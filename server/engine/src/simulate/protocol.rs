@@ -1,6 +1,6 @@
 //! What the person does: the protocols of the paper's §2.3 (motion capture)
 //! and §2.4 (goniometer), sampled into a [`Trajectory`] of true trunk angles.
-//! Nothing here knows about sensors; [`super::SimulatedBody::record`] turns a
+//! Nothing here knows about sensors; `SimulatedBody::record` turns a
 //! trajectory into readings.
 
 use std::f64::consts::TAU;
@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::{PeakAngles, SimConfig};
+use super::config::{PeakAngles, SimConfig};
 use crate::session::Posture;
 use crate::units::TrunkAngles;
 
