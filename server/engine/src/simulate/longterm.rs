@@ -1,7 +1,7 @@
 //! Months of one recipient's life: an initial calibration session, a short
 //! wear session every day, periodic goniometer sessions, and modules that
 //! migrate on a configurable schedule — for the drift engine
-//! ([`crate::drift`]).
+//! (`drift`).
 //!
 //! The body is the ordinary [`SimulatedBody`]; a migration rotates a
 //! sensor's true mounting in the trunk frame, `R_k(day) = ΔR_k(day) · R_k(0)`.
@@ -13,11 +13,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::protocol::Builder;
-use super::{
-    PeakAngles, SimConfig, SimError, SimulatedBody, Stream, Sway, goniometer_protocol,
-    mocap_protocol, stream_rng,
-};
+use super::body::SimulatedBody;
+use super::config::{PeakAngles, SimConfig, SimError, Stream, stream_rng};
+use super::protocol::{Builder, Sway, goniometer_protocol, mocap_protocol};
 use crate::rotation::SensorToTrunk;
 use crate::session::{Posture, Session};
 use crate::units::TrunkAngles;
@@ -47,7 +45,7 @@ pub struct Migration {
 
 impl Migration {
     /// The migration angle on `day`, degrees.
-    pub fn angle_deg(&self, day: f64) -> f64 {
+    pub(crate) fn angle_deg(&self, day: f64) -> f64 {
         match self.kind {
             MigrationKind::Slow {
                 start_day,
@@ -189,7 +187,7 @@ impl LongTermSim {
     }
 
     /// Sensor `k`'s migration on `day` as a trunk-frame rotation.
-    pub fn migration(&self, day: u32, k: usize) -> Matrix3<f64> {
+    pub(crate) fn migration(&self, day: u32, k: usize) -> Matrix3<f64> {
         let mut r = Matrix3::identity();
         for m in self.config.migrations.iter().filter(|m| m.sensor == k) {
             let axis = Unit::new_normalize(Vector3::from(m.axis));
@@ -200,7 +198,7 @@ impl LongTermSim {
     }
 
     /// The body on `day`, mountings migrated.
-    pub fn body_at(&self, day: u32) -> SimulatedBody {
+    pub(crate) fn body_at(&self, day: u32) -> SimulatedBody {
         let mut body = self.body.clone();
         for (k, s) in body.sensors.iter_mut().enumerate() {
             let moved = self.migration(day, k) * s.trunk_from_sensor.matrix();
