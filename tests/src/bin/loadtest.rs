@@ -15,9 +15,10 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
-use trunkcal_e2e::{TestServer, create_recipient, upload, wait_for_job};
+use trunkcal_e2e::{
+    TestServer, activate, create_recipient, fuse_batch, fuse_frame, open_fuse, start_calibration,
+    upload, wait_for_job,
+};
 use trunkcal_engine::session::Session;
 use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_proto::v1 as pb;
@@ -54,16 +55,9 @@ fn parse_args() -> Result<Args> {
     Ok(a)
 }
 
-fn fuse_frame(s: &Session, i: usize) -> pb::FuseFrame {
-    let i = i % s.len();
-    pb::FuseFrame {
-        t: 0.0,
-        accel: s
-            .frame_readings(i)
-            .iter()
-            .flat_map(|v| [v.x, v.y, v.z])
-            .collect(),
-    }
+/// Frame `i` of `s`, wrapping around; the caller sets its time.
+fn readings(s: &Session, i: usize) -> pb::FuseFrame {
+    fuse_frame(s, i % s.len())
 }
 
 fn percentile(sorted: &[Duration], p: f64) -> Duration {
@@ -76,39 +70,28 @@ fn percentile(sorted: &[Duration], p: f64) -> Duration {
 #[tokio::main]
 async fn main() -> Result<()> {
     let args = parse_args()?;
-    let dir = tempfile::tempdir()?;
     // Every stream stands for one phone, but without tokens they all come
     // from one caller: lift the per-caller stream limit to the streams asked.
-    let config = trunkcal_server::config::Config {
-        max_fuse_streams_per_token: args.streams.max(8),
-        max_fuse_streams: (args.streams + 1).max(1024),
-        ..trunkcal_server::config::Config::for_database(dir.path().join("load.db"))
-    };
-    let server = TestServer::start_with(config).await;
+    let server = TestServer::setup()
+        .config(|c| {
+            c.max_fuse_streams_per_token = args.streams.max(8);
+            c.max_fuse_streams = (args.streams + 1).max(1024);
+        })
+        .start()
+        .await;
     let mut c = server.clients().await;
     let sim = simulate(&SimConfig::default())?;
     let r = create_recipient(&mut c, "LOAD-1", sim.mocap.sensors()).await;
     let s = upload(&mut c, &r.name, pb::SessionKind::Mocap, &sim.mocap).await?;
-    let job = c
-        .calibrations
-        .start_calibration(pb::StartCalibrationRequest {
-            parent: r.name.clone(),
-            spec: Some(pb::CalibrationSpec {
-                training_session: s.name.clone(),
-                training_trials: "0-4".into(),
-                method: pb::CalibrationMethod::Mocap as i32,
-                ..Default::default()
-            }),
-        })
-        .await?
-        .into_inner();
+    let spec = pb::CalibrationSpec {
+        training_session: s.name.clone(),
+        training_trials: "0-4".into(),
+        method: pb::CalibrationMethod::Mocap as i32,
+        ..Default::default()
+    };
+    let job = start_calibration(&mut c, &r.name, spec).await;
     let job = wait_for_job(&mut c, &job.name).await;
-    c.calibrations
-        .activate_calibration(pb::ActivateCalibrationRequest {
-            name: job.calibration.clone(),
-            actor: "loadtest".into(),
-        })
-        .await?;
+    activate(&mut c, &job.calibration, "loadtest").await;
     println!(
         "machine: {} cores; server in-process; recipient with {} sensors",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
@@ -128,15 +111,11 @@ async fn main() -> Result<()> {
         let batch = args.batch;
         let rate = args.rate_hz;
         tasks.push(tokio::spawn(async move {
-            let (tx, rx) = mpsc::channel(64);
-            tx.send(pb::FuseRequest {
-                msg: Some(pb::fuse_request::Msg::Open(pb::FuseOpen {
-                    recipient,
-                    ..Default::default()
-                })),
-            })
-            .await?;
-            let mut inbound = fuse.fuse(ReceiverStream::new(rx)).await?.into_inner();
+            let open = pb::FuseOpen {
+                recipient,
+                ..Default::default()
+            };
+            let (tx, mut inbound) = open_fuse(&mut fuse, open, None, 64).await?;
             inbound.message().await?.context("opened")?;
             let mut latencies = Vec::with_capacity(batches);
             let mut late = 0usize;
@@ -154,15 +133,12 @@ async fn main() -> Result<()> {
                         let i = b * batch + j + k * 997;
                         pb::FuseFrame {
                             t: (b * batch + j) as f64 / rate,
-                            ..fuse_frame(&session, i)
+                            ..readings(&session, i)
                         }
                     })
                     .collect();
                 let sent = Instant::now();
-                tx.send(pb::FuseRequest {
-                    msg: Some(pb::fuse_request::Msg::Batch(pb::FuseBatch { frames })),
-                })
-                .await?;
+                tx.send(fuse_batch(frames)).await?;
                 let resp = inbound.message().await?.context("a response per batch")?;
                 latencies.push(sent.elapsed());
                 match resp.msg {
@@ -203,30 +179,25 @@ async fn main() -> Result<()> {
     // (2) Bulk throughput through one stream, pipelined.
     let bulk_batch = 5000;
     let n_batches = args.bulk_frames.div_ceil(bulk_batch);
-    let (tx, rx) = mpsc::channel(8);
-    let mut fuse = c.fuse.clone();
-    tx.send(pb::FuseRequest {
-        msg: Some(pb::fuse_request::Msg::Open(pb::FuseOpen {
-            recipient: r.name.clone(),
-            ..Default::default()
-        })),
-    })
-    .await?;
-    let mut inbound = fuse.fuse(ReceiverStream::new(rx)).await?.into_inner();
+    let open = pb::FuseOpen {
+        recipient: r.name.clone(),
+        ..Default::default()
+    };
+    let (tx, mut inbound) = open_fuse(&mut c.fuse, open, None, 8).await?;
     inbound.message().await?.context("opened")?;
     let prepared: Vec<pb::FuseRequest> = (0..n_batches)
-        .map(|b| pb::FuseRequest {
-            msg: Some(pb::fuse_request::Msg::Batch(pb::FuseBatch {
-                frames: (0..bulk_batch)
+        .map(|b| {
+            fuse_batch(
+                (0..bulk_batch)
                     .map(|j| {
                         let i = b * bulk_batch + j;
                         pb::FuseFrame {
                             t: i as f64 / 100.0,
-                            ..fuse_frame(&sim.mocap, i)
+                            ..readings(&sim.mocap, i)
                         }
                     })
                     .collect(),
-            })),
+            )
         })
         .collect();
     let t0 = Instant::now();

@@ -2,16 +2,14 @@
 //! upload rate and uploads in progress per token. Past each: a
 //! `RESOURCE_EXHAUSTED` naming it, nothing stored, and the server goes on.
 
-use std::time::{Duration, Instant};
-
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::Code;
 use trunkcal_e2e::*;
 use trunkcal_engine::session::Session;
 use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_proto::v1 as pb;
 use trunkcal_server::config::Config;
 use trunkcal_server::service::Server;
+
+use crate::support::{assert_exhausted, hold_upload};
 
 fn recipient_with(code: &str, sensors: usize) -> pb::CreateRecipientRequest {
     pb::CreateRecipientRequest {
@@ -26,11 +24,6 @@ fn recipient_with(code: &str, sensors: usize) -> pb::CreateRecipientRequest {
             ..Default::default()
         }),
     }
-}
-
-fn assert_exhausted(status: &tonic::Status, limit: &str) {
-    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
-    assert!(status.message().contains(limit), "{limit}: {status:?}");
 }
 
 async fn session_count(c: &mut Clients, recipient: &str, token: Option<&str>) -> usize {
@@ -212,56 +205,28 @@ async fn an_oversize_message_is_refused_by_every_service_and_the_server_stays_up
         .await
         .unwrap()
         .into_inner();
-    let job = c
-        .calibrations
-        .start_calibration(pb::StartCalibrationRequest {
-            parent: r.name.clone(),
-            spec: Some(pb::CalibrationSpec {
-                training_session: mocap.name,
-                training_trials: "0-4".into(),
-                method: pb::CalibrationMethod::Mocap as i32,
-                ..Default::default()
-            }),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    let done = wait_for_job(&mut c, &job.name).await;
-    c.calibrations
-        .activate_calibration(pb::ActivateCalibrationRequest {
-            name: done.calibration,
+    let job = start_calibration(
+        &mut c,
+        &r.name,
+        pb::CalibrationSpec {
+            training_session: mocap.name,
+            training_trials: "0-4".into(),
+            method: pb::CalibrationMethod::Mocap as i32,
             ..Default::default()
-        })
+        },
+    )
+    .await;
+    let done = wait_for_job(&mut c, &job.name).await;
+    activate(&mut c, &done.calibration, "").await;
+    let open = pb::FuseOpen {
+        recipient: r.name.clone(),
+        ..Default::default()
+    };
+    let (tx, mut out) = open_fuse(&mut c.fuse, open, None, 4).await.unwrap();
+    assert!(out.message().await.unwrap().is_some(), "opened");
+    tx.send(fuse_batch(fuse_frames(&sim.mocap, 0..1000)))
         .await
         .unwrap();
-    let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tx.send(pb::FuseRequest {
-        msg: Some(pb::fuse_request::Msg::Open(pb::FuseOpen {
-            recipient: r.name.clone(),
-            ..Default::default()
-        })),
-    })
-    .await
-    .unwrap();
-    let mut out = c
-        .fuse
-        .fuse(ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
-    assert!(out.message().await.unwrap().is_some(), "opened");
-    let frames: Vec<pb::FuseFrame> = frames_pb(&sim.mocap)[..1000]
-        .iter()
-        .map(|f| pb::FuseFrame {
-            t: f.t,
-            accel: f.accel.clone(),
-        })
-        .collect();
-    tx.send(pb::FuseRequest {
-        msg: Some(pb::fuse_request::Msg::Batch(pb::FuseBatch { frames })),
-    })
-    .await
-    .unwrap();
     let e = loop {
         match out.message().await {
             Ok(Some(_)) => continue,
@@ -352,47 +317,17 @@ async fn upload_rate_and_uploads_in_progress_are_limited_per_token() {
     assert_eq!(session_count(&mut c, &r, Some(&admin)).await, 1);
 
     // The other token has its own bucket, and its own upload slot: while
-    // one of its uploads is open, a second is refused.
-    let (tx, rx) = tokio::sync::mpsc::channel(8);
-    let mut held = upload_of(&r, s, 100).into_iter();
-    tx.send(held.next().unwrap()).await.unwrap(); // the header
-    let mut sessions = c.sessions.clone();
-    let token = other.clone();
-    let open = tokio::spawn(async move {
-        sessions
-            .upload_session(req(ReceiverStream::new(rx), Some(&token)))
-            .await
-    });
-    // Until the server has taken the held upload's slot, this probe (a
-    // header and an empty commit) is merely invalid; then it is refused.
-    let probe = vec![
-        upload_of(&r, s, 1).remove(0),
-        pb::UploadSessionRequest {
-            part: Some(pb::upload_session_request::Part::End(pb::UploadEnd {
-                frame_count: 0,
-            })),
-        },
-    ];
-    let deadline = Instant::now() + Duration::from_secs(10);
-    loop {
-        let e = c
-            .sessions
-            .upload_session(req(tokio_stream::iter(probe.clone()), Some(&other)))
-            .await
-            .unwrap_err();
-        if e.code() == Code::ResourceExhausted {
-            assert_exhausted(&e, "max_uploads_per_token");
-            break;
-        }
-        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
-        assert!(Instant::now() < deadline, "the held upload never started");
-        tokio::time::sleep(Duration::from_millis(20)).await;
+    // one of its uploads is open, a second is refused (the probe in
+    // hold_upload: a header and an empty commit, merely invalid until the
+    // server has taken the held upload's slot).
+    let mut rest = upload_of(&r, s, 100).into_iter();
+    let first = [rest.next().unwrap()]; // the header
+    let held = hold_upload(&c, &first, Some(&other)).await;
+    for m in rest {
+        held.tx.send(m).await.unwrap();
     }
-    for m in held {
-        tx.send(m).await.unwrap();
-    }
-    drop(tx);
-    open.await.unwrap().expect("the held upload commits");
+    drop(held.tx);
+    held.task.await.unwrap().expect("the held upload commits");
     upload(&mut c, &other, 800)
         .await
         .expect("the other token's rate is its own; its slot is free again");

@@ -1,0 +1,81 @@
+//! Jobs: a queued job is cancelled at once, a running fit soon after, and
+//! neither makes a version.
+
+use std::time::Duration;
+
+use tonic::Code;
+use trunkcal_e2e::*;
+use trunkcal_proto::v1 as pb;
+use trunkcal_server::config::Config;
+
+use crate::support::*;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn queued_and_running_jobs_can_be_cancelled() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start_with(Config {
+        workers: 1,
+        ..Config::for_database(dir.path().join("t.db"))
+    })
+    .await;
+    let mut c = server.clients().await;
+    let sim = recipient_sim(8);
+    let r = create_recipient(&mut c, "SCI-009", sim.mocap.sensors()).await;
+    let s = upload(&mut c, &r.name, pb::SessionKind::Mocap, &sim.mocap)
+        .await
+        .unwrap();
+    // The paper's solver with many starts keeps the only worker busy.
+    let slow = pb::CalibrationSpec {
+        solver: pb::Solver::Paper as i32,
+        starts: 10_000,
+        ..mocap_spec(&s.name)
+    };
+    let running = start_calibration(&mut c, &r.name, slow.clone()).await;
+    let queued = start_calibration(&mut c, &r.name, slow).await;
+    wait_until(Duration::from_secs(30), "the first job runs", async || {
+        let j = get_job(&mut c, &running.name).await;
+        if j.state == pb::JobState::Running as i32 {
+            Ok(())
+        } else {
+            Err(j)
+        }
+    })
+    .await;
+    let q = c
+        .jobs
+        .cancel_job(pb::CancelJobRequest {
+            name: queued.name.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        q.state,
+        pb::JobState::Cancelled as i32,
+        "a queued job is cancelled at once"
+    );
+    assert!(q.done);
+    c.jobs
+        .cancel_job(pb::CancelJobRequest {
+            name: running.name.clone(),
+        })
+        .await
+        .unwrap();
+    let done = tokio::time::timeout(Duration::from_secs(30), wait_for_job(&mut c, &running.name))
+        .await
+        .expect("a running fit stops soon after cancel");
+    assert_eq!(done.state, pb::JobState::Cancelled as i32, "{done:?}");
+    assert!(done.calibration.is_empty());
+    let e = c
+        .jobs
+        .cancel_job(pb::CancelJobRequest {
+            name: running.name.clone(),
+        })
+        .await;
+    if let Err(e) = e {
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+    }
+    let list = list_calibrations(&mut c, &r.name).await;
+    assert!(list.is_empty(), "a cancelled job makes no version");
+    server.stop().await;
+}

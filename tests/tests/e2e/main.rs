@@ -1,0 +1,27 @@
+//! The end-to-end tests, one binary: a real server on an ephemeral port, a
+//! real SQLite file, the generated gRPC clients over TCP (the harness is the
+//! `trunkcal_e2e` library). One module per area:
+//!
+//! - [`sessions`]: uploads, refusals naming the field, durability.
+//! - [`calibrations`]: fits as jobs, evaluation, activation and rollback.
+//! - [`jobs`]: cancelling queued and running jobs.
+//! - [`fuse`]: the Fuse stream's per-frame errors, recording and limits.
+//! - [`errors`]: codes for unknown ids, bad names, conflicts; pagination.
+//! - [`health`]: health checking and reflection.
+//! - [`access`]: tokens, roles and the same rule for every RPC.
+//! - [`limits`]: the configurable limits.
+//! - [`drift`]: months of wear through the drift monitor, re-weighting and
+//!   refitting moved modules.
+//!
+//! [`support`] holds what several areas share.
+
+mod access;
+mod calibrations;
+mod drift;
+mod errors;
+mod fuse;
+mod health;
+mod jobs;
+mod limits;
+mod sessions;
+mod support;
