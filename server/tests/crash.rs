@@ -14,6 +14,7 @@ use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
 use trunkcal_proto::v1::job_service_client::JobServiceClient;
 use trunkcal_proto::v1::recipient_service_client::RecipientServiceClient;
 use trunkcal_proto::v1::session_service_client::SessionServiceClient;
+use trunkcal_proto::wire::frames_pb;
 use trunkcal_server::store::Store;
 
 fn free_port() -> u16 {
@@ -41,22 +42,39 @@ fn spawn_server(db: &Path, port: u16, log: &Path) -> Child {
         .expect("the server binary starts")
 }
 
-async fn connect(port: u16) -> Channel {
-    let deadline = Instant::now() + Duration::from_secs(30);
+/// Runs `check` until it answers `Ok`, and returns that; panics naming
+/// `what` and the last `Err` once `within` has passed. A local copy of the
+/// e2e harness's `wait_until`: that crate depends on this one, so this
+/// crate's tests cannot depend on it.
+async fn wait_until<T>(
+    within: Duration,
+    what: &str,
+    mut check: impl AsyncFnMut() -> Result<T, String>,
+) -> T {
+    let deadline = Instant::now() + within;
     loop {
-        match Channel::from_shared(format!("http://127.0.0.1:{port}"))
-            .unwrap()
-            .connect()
-            .await
-        {
-            Ok(ch) => return ch,
-            Err(e) if Instant::now() < deadline => {
-                let _ = e;
-                tokio::time::sleep(Duration::from_millis(100)).await;
+        match check().await {
+            Ok(v) => return v,
+            Err(seen) if Instant::now() >= deadline => {
+                panic!("waited {within:?} until {what}; last saw: {seen}")
             }
-            Err(e) => panic!("server never came up: {e}"),
+            Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
         }
     }
+}
+
+/// A channel to the server on `port`, once the process accepts connections.
+async fn connect(port: u16) -> Channel {
+    let url = format!("http://127.0.0.1:{port}");
+    wait_until(
+        Duration::from_secs(30),
+        "the server accepts connections",
+        async || {
+            let endpoint = Channel::from_shared(url.clone()).unwrap();
+            endpoint.connect().await.map_err(|e| e.to_string())
+        },
+    )
+    .await
 }
 
 async fn create_recipient(ch: &Channel, code: &str, sensors: &[String]) -> pb::Recipient {
@@ -115,23 +133,7 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
             },
         )),
     }];
-    let frames: Vec<pb::Frame> = (0..session.len())
-        .map(|i| pb::Frame {
-            t: session.t(i),
-            trial: session.trial(i),
-            label: session
-                .label(i)
-                .map(|p| p.as_str().into())
-                .unwrap_or_default(),
-            ref_pitch: session.ref_pitch(i),
-            ref_roll: session.ref_roll(i),
-            accel: session
-                .frame_readings(i)
-                .iter()
-                .flat_map(|v| [v.x, v.y, v.z])
-                .collect(),
-        })
-        .collect();
+    let frames = frames_pb(session);
     for c in frames.chunks(4096) {
         msgs.push(pb::UploadSessionRequest {
             part: Some(pb::upload_session_request::Part::Chunk(pb::FrameChunk {
@@ -165,16 +167,22 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
         .await
         .unwrap()
         .into_inner();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let j = job(&ch, &started.name).await;
-        if j.state == pb::JobState::Running as i32 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the job never ran: {j:?}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // Killed once the fit is under way: the worker has reported a stage
+    // of the fit itself (rotations, then fusion), not merely its claim.
+    wait_until(
+        Duration::from_secs(60),
+        "the fit is under way",
+        async || {
+            let j = job(&ch, &started.name).await;
+            let fitting = matches!(j.stage.as_str(), "rotations" | "fusion");
+            if j.state == pb::JobState::Running as i32 && fitting {
+                Ok(())
+            } else {
+                Err(format!("{j:?}"))
+            }
+        },
+    )
+    .await;
     server.kill().expect("SIGKILL"); // Child::kill is SIGKILL on Unix.
     server.wait().unwrap();
     drop(ch);
@@ -183,18 +191,15 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
     let port = free_port();
     let mut server = spawn_server(&db, port, &log);
     let ch = connect(port).await;
-    let deadline = Instant::now() + Duration::from_secs(300);
-    let finished = loop {
-        let j = job(&ch, &started.name).await;
-        if j.done {
-            break j;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the requeued job never finished: {j:?}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
+    let finished = wait_until(
+        Duration::from_secs(300),
+        "the requeued job finishes",
+        async || {
+            let j = job(&ch, &started.name).await;
+            if j.done { Ok(j) } else { Err(format!("{j:?}")) }
+        },
+    )
+    .await;
     assert_eq!(
         finished.state,
         pb::JobState::Succeeded as i32,
@@ -423,12 +428,20 @@ async fn an_upload_killed_mid_stream_leaves_no_partial_session() {
             .collect();
         tx.send(chunk_msg(frames)).await.unwrap();
     }
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while tx.capacity() < tx.max_capacity() {
-        assert!(Instant::now() < deadline, "the server stopped reading");
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // Megabytes past any flow-control window: once the channel is empty the
+    // server has been reading the stream, and is in the middle of it.
+    wait_until(
+        Duration::from_secs(10),
+        "the server reads the stream",
+        async || {
+            if tx.capacity() == tx.max_capacity() {
+                Ok(())
+            } else {
+                Err("a chunk still waits to be sent".to_string())
+            }
+        },
+    )
+    .await;
     server.kill().expect("SIGKILL");
     server.wait().unwrap();
     let refused = large.await.unwrap();
