@@ -349,7 +349,8 @@ impl Drop for BlockingServer {
         server.shutdown.cancel();
         if let Some(task) = server.task.take() {
             // No panic here: this may run while a failed test unwinds.
-            let _ = rt.block_on(tokio::time::timeout(DROP_GRACE, task));
+            // The timer is made inside the runtime, which owns the clock.
+            let _ = rt.block_on(async { tokio::time::timeout(DROP_GRACE, task).await });
         }
         {
             // The store's pool closes its connections on the runtime.

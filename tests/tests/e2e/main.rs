@@ -8,6 +8,7 @@
 //! - [`fuse`]: the Fuse stream's per-frame errors, recording and limits.
 //! - [`errors`]: codes for unknown ids, bad names, conflicts; pagination.
 //! - [`health`]: health checking and reflection.
+//! - [`harness`]: the shared harness as the CLI's blocking tests use it.
 //! - [`access`]: tokens, roles and the same rule for every RPC.
 //! - [`limits`]: the configurable limits.
 //! - [`drift`]: months of wear through the drift monitor, re-weighting and
@@ -20,6 +21,7 @@ mod calibrations;
 mod drift;
 mod errors;
 mod fuse;
+mod harness;
 mod health;
 mod jobs;
 mod limits;
