@@ -7,39 +7,24 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use assert_cmd::Command;
 use serde_json::Value;
-use tokio_util::sync::CancellationToken;
 use trunkcal::csv::{read_session_path, write_session_path};
 use trunkcal_engine::session::Session;
-use trunkcal_server::config::Config;
-use trunkcal_server::service::Server;
 
-/// A server on 127.0.0.1:0 with a temporary database, stopped on drop.
+/// The shared harness's server, with the CLI's helpers.
 struct TestServer {
+    srv: trunkcal_e2e::BlockingServer,
     url: String,
-    token: CancellationToken,
-    rt: Option<tokio::runtime::Runtime>,
-    _dir: tempfile::TempDir,
 }
 
 impl TestServer {
     fn start() -> TestServer {
-        let dir = tempfile::tempdir().unwrap();
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .enable_all()
-            .build()
-            .unwrap();
-        let server = rt
-            .block_on(Server::build(Config::for_database(dir.path().join("t.db"))))
-            .unwrap();
-        let url = format!("http://{}", server.local_addr());
-        let token = server.shutdown_token();
-        rt.spawn(server.run());
+        Self::from(trunkcal_e2e::BlockingServer::start())
+    }
+
+    fn from(srv: trunkcal_e2e::BlockingServer) -> TestServer {
         TestServer {
-            url,
-            token,
-            rt: Some(rt),
-            _dir: dir,
+            url: srv.url(),
+            srv,
         }
     }
 
@@ -72,9 +57,8 @@ impl TestServer {
         serde_json::from_str(out.trim()).unwrap()
     }
 
-    /// Runs a future on the server's runtime (for the typed client).
     fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
-        self.rt.as_ref().expect("running").block_on(f)
+        self.srv.block_on(f)
     }
 
     /// stderr of a command that must fail.
@@ -82,15 +66,6 @@ impl TestServer {
         let out = self.cmd().args(args).output().unwrap();
         assert!(!out.status.success(), "trunkcal {args:?} should fail");
         String::from_utf8(out.stderr).unwrap()
-    }
-}
-
-impl Drop for TestServer {
-    fn drop(&mut self) {
-        self.token.cancel();
-        if let Some(rt) = self.rt.take() {
-            rt.shutdown_timeout(Duration::from_secs(5));
-        }
     }
 }
 
@@ -626,46 +601,9 @@ fn demo_runs_end_to_end_and_names_its_folder() {
 /// refused on one line, and the secret is printed nowhere.
 #[test]
 fn tokens_and_tls_against_the_real_server() {
-    use trunkcal_server::auth::{generate_secret, hash_secret};
-    use trunkcal_server::store::{NewToken, TokenScope};
-
-    let dir = tempfile::tempdir().unwrap();
-    let cert = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
-    let cert_file = dir.path().join("server.pem");
-    let key_file = dir.path().join("server.key");
-    std::fs::write(&cert_file, cert.cert.pem()).unwrap();
-    std::fs::write(&key_file, cert.signing_key.serialize_pem()).unwrap();
-
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let mut config = Config::for_database(dir.path().join("t.db"));
-    config.insecure_local = false;
-    config.tls_cert = Some(cert_file.clone());
-    config.tls_key = Some(key_file);
-    let server = rt.block_on(Server::build(config)).unwrap();
-    let secret = generate_secret();
-    rt.block_on(server.store().insert_token(
-        NewToken {
-            scope: TokenScope::Admin,
-            label: "remote_cli test".into(),
-            expires_at: None,
-            created_by: "test".into(),
-        },
-        &hash_secret(&secret),
-    ))
-    .unwrap();
-    let url = format!("https://localhost:{}", server.local_addr().port());
-    let stop = server.shutdown_token();
-    rt.spawn(server.run());
-    let srv = TestServer {
-        url,
-        token: stop,
-        rt: Some(rt),
-        _dir: dir,
-    };
+    let srv = TestServer::from(trunkcal_e2e::TestServer::setup().auth().tls().blocking());
+    let secret = srv.srv.admin_token();
+    let cert_file = srv.srv.ca_file().unwrap().to_path_buf();
     let ca = s(&cert_file).to_string();
 
     // With the token and the CA: the call goes through.
