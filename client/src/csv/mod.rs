@@ -1,4 +1,4 @@
-//! Reading and writing Session CSV v1 (`session-csv.md`).
+//! Reading and writing Session CSV v1 (`docs/session-csv.md`).
 //!
 //! The reader is strict: anything it cannot account for (an unknown column, a
 //! half-missing reading, a stray word in a number cell) is an error naming the

@@ -1,5 +1,5 @@
 //! Pitch and roll of a trunk-frame vector: the paper's eqs. (6)–(7), written
-//! with `atan2` for the right-handed trunk frame as `session-csv.md` fixes them.
+//! with `atan2` for the right-handed trunk frame as `docs/session-csv.md` fixes them.
 
 use nalgebra::Vector3;
 

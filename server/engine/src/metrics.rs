@@ -1,4 +1,4 @@
-//! RMSE and Pearson's r (paper §2.5; `session-csv.md`, Metrics).
+//! RMSE and Pearson's r (paper §2.5; `docs/session-csv.md`, Metrics).
 
 use serde::{Deserialize, Serialize};
 

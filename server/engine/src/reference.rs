@@ -1,4 +1,4 @@
-//! Reference trunk angles from optical markers (`session-csv.md`, "Reference
+//! Reference trunk angles from optical markers (`docs/session-csv.md`, "Reference
 //! angles from markers"): the trunk line SACR → C7, measured against lab up in
 //! the body's sagittal and frontal planes.
 //!

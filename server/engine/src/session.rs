@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::units::{SensorVector, TrunkAngles};
 
-/// A labelled posture of the protocols (`session-csv.md`).
+/// A labelled posture of the protocols (`docs/session-csv.md`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Posture {
@@ -444,7 +444,7 @@ mod tests {
 }
 
 /// Optical marker positions of one frame, millimetres, lab frame with Z up
-/// (`session-csv.md`). LASI/RASI are optional; without them the heading is
+/// (`docs/session-csv.md`). LASI/RASI are optional; without them the heading is
 /// taken as lab X.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MarkerFrame {

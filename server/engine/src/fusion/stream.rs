@@ -11,7 +11,7 @@ const MAX_GAP_S: f64 = 0.25;
 /// Frames closer in time than this count as simultaneous for the rate (as
 /// equal times do): no accelerometer samples at a megahertz, and over a
 /// subnormal step 1/dt overflows and the rate, then the fused angle, would
-/// be infinite (found by `api::decode_fuzz`).
+/// be infinite (found by the server's `api::decode::fuzz`).
 const MIN_RATE_STEP_S: f64 = 1e-6;
 
 /// Per-stream history for the rate features: each sensor's last angles and
@@ -105,7 +105,7 @@ mod tests {
         assert_eq!(s.update(5.0, SensorMask(1), &a), [0.0, 0.0]);
     }
 
-    /// `api::decode_fuzz` found this: a step of 6e-309 s made 1/dt infinite,
+    /// the server's `api::decode::fuzz` found this: a step of 6e-309 s made 1/dt infinite,
     /// and the gain model's fused angle -inf.
     #[test]
     fn rate_over_a_subnormal_time_step_stays_finite() {
