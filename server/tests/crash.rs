@@ -92,6 +92,7 @@ async fn create_recipient(ch: &Channel, code: &str, sensors: &[String]) -> pb::R
                     .collect(),
                 ..Default::default()
             }),
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -151,19 +152,22 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
         .await
         .expect("upload acknowledged")
         .into_inner();
-    // The paper solver with enough starts that the fit takes seconds.
+    // The paper solver with enough starts that the fit takes seconds; with a
+    // request id, so a retry after the kill can find it.
+    let start = pb::StartCalibrationRequest {
+        parent: r.name.clone(),
+        spec: Some(pb::CalibrationSpec {
+            training_session: uploaded.name.clone(),
+            training_trials: "0-1".into(),
+            method: pb::CalibrationMethod::Mocap as i32,
+            solver: pb::Solver::Paper as i32,
+            starts: 40,
+            ..Default::default()
+        }),
+        request_id: "7d3c2a9e-5b1f-4c8d-9e0a-crash0000001".into(),
+    };
     let started = CalibrationServiceClient::new(ch.clone())
-        .start_calibration(pb::StartCalibrationRequest {
-            parent: r.name.clone(),
-            spec: Some(pb::CalibrationSpec {
-                training_session: uploaded.name.clone(),
-                training_trials: "0-1".into(),
-                method: pb::CalibrationMethod::Mocap as i32,
-                solver: pb::Solver::Paper as i32,
-                starts: 40,
-                ..Default::default()
-            }),
-        })
+        .start_calibration(start.clone())
         .await
         .unwrap()
         .into_inner();
@@ -191,6 +195,17 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
     let port = free_port();
     let mut server = spawn_server(&db, port, &log);
     let ch = connect(port).await;
+    // A client that lost the reply to the kill retries with the same id:
+    // it gets the job the first call queued, not a second fit.
+    let retried = CalibrationServiceClient::new(ch.clone())
+        .start_calibration(start)
+        .await
+        .expect("the retry is answered")
+        .into_inner();
+    assert_eq!(
+        retried.name, started.name,
+        "the retry replays the first job"
+    );
     let finished = wait_until(
         Duration::from_secs(300),
         "the requeued job finishes",

@@ -80,6 +80,7 @@ pub fn header(recipient: &str, kind: pb::SessionKind, session: &Session) -> pb::
         sensors: session.sensors().to_vec(),
         recorded_at: None,
         notes: String::new(),
+        request_id: String::new(),
     }
 }
 
@@ -100,6 +101,7 @@ pub async fn create_recipient(c: &mut Clients, code: &str, sensors: &[String]) -
                 notes: "e2e".into(),
                 ..Default::default()
             }),
+            ..Default::default()
         })
         .await
         .expect("recipient created")
@@ -128,6 +130,7 @@ pub async fn start_calibration(
         .start_calibration(pb::StartCalibrationRequest {
             parent: recipient.into(),
             spec: Some(spec),
+            ..Default::default()
         })
         .await
         .expect("calibration accepted")
@@ -140,6 +143,7 @@ pub async fn activate(c: &mut Clients, version: &str, actor: &str) -> pb::Calibr
         .activate_calibration(pb::ActivateCalibrationRequest {
             name: version.into(),
             actor: actor.into(),
+            ..Default::default()
         })
         .await
         .expect("version activated")

@@ -7,21 +7,23 @@ use crate::names::recipient_name;
 use crate::pb;
 
 impl Client {
-    /// Queues a fit; returns its job at once.
+    /// Queues a fit, once (retried with one request id); returns its job at
+    /// once.
     pub async fn start_calibration(
         &self,
         recipient: &str,
         spec: pb::CalibrationSpec,
     ) -> Result<pb::Job> {
-        Ok(self
-            .calibrations
-            .clone()
-            .start_calibration(pb::StartCalibrationRequest {
+        self.once(|request_id| {
+            let mut client = self.calibrations.clone();
+            let req = pb::StartCalibrationRequest {
                 parent: recipient_name(recipient),
-                spec: Some(spec),
-            })
-            .await?
-            .into_inner())
+                spec: Some(spec.clone()),
+                request_id,
+            };
+            async move { Ok(client.start_calibration(req).await?.into_inner()) }
+        })
+        .await
     }
 
     /// Every calibration of a recipient, newest first.
@@ -52,16 +54,19 @@ impl Client {
             .into_inner())
     }
 
+    /// Activates a version, once (retried with one request id: one
+    /// activation recorded).
     pub async fn activate_calibration(&self, name: &str, actor: &str) -> Result<pb::Calibration> {
-        Ok(self
-            .calibrations
-            .clone()
-            .activate_calibration(pb::ActivateCalibrationRequest {
+        self.once(|request_id| {
+            let mut client = self.calibrations.clone();
+            let req = pb::ActivateCalibrationRequest {
                 name: name.to_string(),
                 actor: actor.to_string(),
-            })
-            .await?
-            .into_inner())
+                request_id,
+            };
+            async move { Ok(client.activate_calibration(req).await?.into_inner()) }
+        })
+        .await
     }
 
     /// Scores a calibration on a stored session (`trials` empty: the second

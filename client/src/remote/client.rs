@@ -14,6 +14,7 @@ use trunkcal_proto::v1::job_service_client::JobServiceClient;
 use trunkcal_proto::v1::recipient_service_client::RecipientServiceClient;
 use trunkcal_proto::v1::session_service_client::SessionServiceClient;
 
+use super::retry::{RetryPolicy, new_request_id};
 use crate::error::Result;
 use crate::transport::{BearerAuth, ConnectOptions, Token, connect_channel};
 
@@ -31,6 +32,7 @@ pub struct Client {
     url: String,
     channel: Channel,
     auth: BearerAuth,
+    retry: RetryPolicy,
     pub(super) recipients: RecipientServiceClient<AuthChannel>,
     pub(super) sessions: SessionServiceClient<AuthChannel>,
     pub(super) calibrations: CalibrationServiceClient<AuthChannel>,
@@ -61,7 +63,18 @@ impl Client {
     pub async fn connect_with(url: &str, opts: &ConnectOptions) -> Result<Client> {
         let auth = BearerAuth::new(opts.token.as_ref())?;
         let channel = connect_channel(url, opts).await?;
-        Ok(Self::build(url, channel, auth))
+        Ok(Self::build(url, channel, auth, RetryPolicy::default()))
+    }
+
+    /// The same connection retrying as `policy` says
+    /// ([`RetryPolicy::never`]: one attempt only).
+    pub fn with_retry(mut self, policy: RetryPolicy) -> Client {
+        self.retry = policy;
+        self
+    }
+
+    pub fn retry_policy(&self) -> RetryPolicy {
+        self.retry
     }
 
     /// The same connection with another token (`None`: none).
@@ -70,10 +83,11 @@ impl Client {
             &self.url,
             self.channel.clone(),
             BearerAuth::new(token)?,
+            self.retry,
         ))
     }
 
-    fn build(url: &str, channel: Channel, auth: BearerAuth) -> Client {
+    fn build(url: &str, channel: Channel, auth: BearerAuth, retry: RetryPolicy) -> Client {
         Client {
             url: url.to_string(),
             recipients: limited!(RecipientServiceClient, channel.clone(), auth),
@@ -84,7 +98,18 @@ impl Client {
             drift: limited!(DriftServiceClient, channel.clone(), auth),
             channel,
             auth,
+            retry,
         }
+    }
+
+    /// Sends `call(request_id)` with one fresh id, retried as the policy
+    /// says with that same id on every attempt.
+    pub(super) async fn once<T, Fut>(&self, mut call: impl FnMut(String) -> Fut) -> Result<T>
+    where
+        Fut: Future<Output = Result<T>>,
+    {
+        let id = new_request_id();
+        self.retry.run(|| call(id.clone())).await
     }
 
     /// The underlying channel (no token on it), e.g. for health checks.

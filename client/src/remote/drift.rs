@@ -64,36 +64,39 @@ impl Client {
             .into_inner())
     }
 
+    /// Queues a re-weighting, once (retried with one request id).
     pub async fn reweight_calibration(&self, name: &str, exclude: &[String]) -> Result<pb::Job> {
-        Ok(self
-            .drift
-            .clone()
-            .reweight_calibration(pb::ReweightCalibrationRequest {
+        self.once(|request_id| {
+            let mut client = self.drift.clone();
+            let req = pb::ReweightCalibrationRequest {
                 name: name.to_string(),
                 exclude_sensors: exclude.to_vec(),
-            })
-            .await?
-            .into_inner())
+                request_id,
+            };
+            async move { Ok(client.reweight_calibration(req).await?.into_inner()) }
+        })
+        .await
     }
 
     /// `base` empty: the active version; `sensors` empty: those whose
-    /// rotation changed by more than 3°.
+    /// rotation changed by more than 3°. Once (retried with one request id).
     pub async fn refit_moved_sensors(
         &self,
         candidate: &str,
         base: &str,
         sensors: &[String],
     ) -> Result<pb::Job> {
-        Ok(self
-            .drift
-            .clone()
-            .refit_moved_sensors(pb::RefitMovedSensorsRequest {
+        self.once(|request_id| {
+            let mut client = self.drift.clone();
+            let req = pb::RefitMovedSensorsRequest {
                 candidate: candidate.to_string(),
                 base: base.to_string(),
                 sensors: sensors.to_vec(),
-            })
-            .await?
-            .into_inner())
+                request_id,
+            };
+            async move { Ok(client.refit_moved_sensors(req).await?.into_inner()) }
+        })
+        .await
     }
 
     pub async fn recalibration_advice(&self, recipient: &str) -> Result<pb::RecalibrationAdvice> {
@@ -107,20 +110,23 @@ impl Client {
             .into_inner())
     }
 
+    /// Asks the clinic for a recalibration, once (retried with one request
+    /// id: a retry is not refused as a second open request).
     pub async fn request_recalibration(
         &self,
         recipient: &str,
         reason: &str,
     ) -> Result<pb::RecalibrationRequest> {
-        Ok(self
-            .drift
-            .clone()
-            .request_recalibration(pb::RequestRecalibrationRequest {
+        self.once(|request_id| {
+            let mut client = self.drift.clone();
+            let req = pb::RequestRecalibrationRequest {
                 recipient: recipient_name(recipient),
                 reason: reason.to_string(),
-            })
-            .await?
-            .into_inner())
+                request_id,
+            };
+            async move { Ok(client.request_recalibration(req).await?.into_inner()) }
+        })
+        .await
     }
 
     /// Requests newest first: one recipient's, or every one the caller may see.
@@ -145,22 +151,29 @@ impl Client {
         .await
     }
 
+    /// Resolves a request, once (retried with one request id).
     pub async fn resolve_recalibration_request(
         &self,
         name: &str,
         resolution: &str,
         activate: bool,
     ) -> Result<pb::RecalibrationRequest> {
-        Ok(self
-            .drift
-            .clone()
-            .resolve_recalibration_request(pb::ResolveRecalibrationRequestRequest {
+        self.once(|request_id| {
+            let mut client = self.drift.clone();
+            let req = pb::ResolveRecalibrationRequestRequest {
                 name: name.to_string(),
                 resolution: resolution.to_string(),
                 activate,
-            })
-            .await?
-            .into_inner())
+                request_id,
+            };
+            async move {
+                Ok(client
+                    .resolve_recalibration_request(req)
+                    .await?
+                    .into_inner())
+            }
+        })
+        .await
     }
 
     pub async fn review_calibration(&self, name: &str) -> Result<pb::CalibrationReview> {

@@ -11,6 +11,11 @@
 //! handshake, a gRPC status (with its canonical code name), a bad CSV file,
 //! or a reply that breaks the protocol.
 //!
+//! Mutating calls (create a recipient, upload, start, activate, the drift
+//! actions) send one request id per logical request and are retried on
+//! UNAVAILABLE with the same id, so a retry never acts twice
+//! ([`RetryPolicy`], [`Client::with_retry`]).
+//!
 //! How the channel is opened (TLS, a trusted CA) and the bearer token sent
 //! with every request are [`crate::transport`]'s.
 //!
@@ -22,6 +27,7 @@ mod drift;
 mod fuse;
 mod jobs;
 mod recipients;
+mod retry;
 mod sessions;
 
 pub use client::{Client, drive};
@@ -29,6 +35,7 @@ pub use fuse::{
     FuseEvent, FuseOptions, FuseReceiver, FuseResult, FuseSender, FuseStream, fuse_frames_of,
 };
 pub use recipients::NewRecipient;
+pub use retry::{RetryPolicy, new_request_id};
 pub use sessions::{
     AsSession, UPLOAD_CHUNK_FRAMES, UploadOptions, estimate_sample_rate, reorder_sensors,
 };

@@ -16,6 +16,7 @@ pub struct NewRecipient {
 }
 
 impl Client {
+    /// Creates a recipient, once: retried on UNAVAILABLE with one request id.
     pub async fn create_recipient(&self, r: NewRecipient) -> Result<pb::Recipient> {
         let req = pb::CreateRecipientRequest {
             recipient: Some(pb::Recipient {
@@ -29,13 +30,17 @@ impl Client {
                 notes: r.notes,
                 ..Default::default()
             }),
+            request_id: String::new(),
         };
-        Ok(self
-            .recipients
-            .clone()
-            .create_recipient(req)
-            .await?
-            .into_inner())
+        self.once(|request_id| {
+            let mut client = self.recipients.clone();
+            let req = pb::CreateRecipientRequest {
+                request_id,
+                ..req.clone()
+            };
+            async move { Ok(client.create_recipient(req).await?.into_inner()) }
+        })
+        .await
     }
 
     /// `name`: `recipients/{id}` or the bare id.

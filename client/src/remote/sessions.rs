@@ -7,6 +7,7 @@ use trunkcal_engine::session::{RawFrame, Session};
 use trunkcal_proto::wire::{self, frame_pb};
 
 use super::client::{Client, all_pages, drive};
+use super::retry::new_request_id;
 use crate::csv::SessionFile;
 use crate::error::{ClientError, Result};
 use crate::names::recipient_name;
@@ -24,6 +25,10 @@ pub struct UploadOptions {
     /// `None`: the server's now.
     pub recorded_at: Option<prost_types::Timestamp>,
     pub chunk_frames: usize,
+    /// The upload's request id; `None`: a fresh one. An app that keeps a
+    /// recording to send after a restart can keep its id with it, so an
+    /// upload that was stored before the restart is not stored twice.
+    pub request_id: Option<String>,
 }
 
 impl Default for UploadOptions {
@@ -33,6 +38,7 @@ impl Default for UploadOptions {
             sample_rate_hz: None,
             recorded_at: None,
             chunk_frames: UPLOAD_CHUNK_FRAMES,
+            request_id: None,
         }
     }
 }
@@ -131,13 +137,17 @@ impl Client {
     /// recipient's (in any order: they are put in the recipient's order).
     /// `progress(sent, total)` is called after each chunk is handed to the
     /// transport.
+    ///
+    /// The upload carries a request id: on UNAVAILABLE the whole stream is
+    /// sent again with the same id (as the client's [`crate::remote::RetryPolicy`]
+    /// says), and the server stores the session once.
     pub async fn upload_session(
         &self,
         recipient: &str,
         kind: pb::SessionKind,
         session: &impl AsSession,
         opts: &UploadOptions,
-        mut progress: impl FnMut(usize, usize),
+        progress: impl FnMut(usize, usize),
     ) -> Result<pb::Session> {
         let parent = recipient_name(recipient);
         let r = self.get_recipient(&parent).await?;
@@ -168,9 +178,25 @@ impl Client {
                     sensors: order,
                     recorded_at: opts.recorded_at,
                     notes: opts.notes.clone(),
+                    request_id: opts.request_id.clone().unwrap_or_else(new_request_id),
                 },
             )),
         };
+        // Shared by the attempts, which run one after the other.
+        let progress = std::sync::Mutex::new(progress);
+        self.retry_policy()
+            .run(|| self.upload_attempt(header.clone(), session, chunk, &progress))
+            .await
+    }
+
+    /// One attempt of [`Self::upload_session`]: the header, the chunks, the end.
+    async fn upload_attempt(
+        &self,
+        header: pb::UploadSessionRequest,
+        session: &Session,
+        chunk: usize,
+        progress: &std::sync::Mutex<impl FnMut(usize, usize)>,
+    ) -> Result<pb::Session> {
         let (tx, rx) = mpsc::channel(2);
         let total = session.len();
         let producer = async move {
@@ -189,7 +215,7 @@ impl Client {
                     // The call ended early; its status says why.
                     return;
                 }
-                progress(end, total);
+                (progress.lock().unwrap_or_else(|e| e.into_inner()))(end, total);
                 start = end;
             }
             // The explicit commit: without it the server stores nothing.

@@ -13,6 +13,7 @@ use super::convert::{
     parse_recipient, parse_session, solver,
 };
 use super::error::{ApiError, internal, invalid};
+use super::idempotency::{Once, request_key};
 use crate::jobs::JobSpec;
 use trunkcal_engine::calibration::{
     CalibrationError, DEFAULT_HOLD_SECONDS, check_training_selection, evaluate,
@@ -68,7 +69,9 @@ impl CalibrationService for CalibrationsService {
         req: Request<pb::StartCalibrationRequest>,
     ) -> Result<Response<pb::Job>, Status> {
         let p = caller(&req)?;
-        let req = req.into_inner();
+        let mut req = req.into_inner();
+        let request_id = std::mem::take(&mut req.request_id);
+        let key = request_key(&p, "StartCalibration", &request_id, &req)?;
         let recipient = parse_recipient("parent", &req.parent)?;
         tracing::Span::current().record("recipient_id", recipient.as_str());
         self.state
@@ -133,10 +136,19 @@ impl CalibrationService for CalibrationsService {
                 invalid(field, e)
             })?;
         let spec_json = serde_json::to_string(&job_spec).map_err(|e| internal("job spec", e))?;
-        let job = self.state.store.enqueue_job(&recipient, &spec_json).await?;
+        let enqueue = self
+            .state
+            .store
+            .enqueue_job_keyed(&recipient, &spec_json, key.as_ref());
+        let job = match self.state.once(key.as_ref(), enqueue).await? {
+            Once::Acted(job) => {
+                info!(job_id = %job.id, "calibration queued");
+                self.state.events.queued(&job.id);
+                job
+            }
+            Once::Replayed(name) => self.state.replayed_job(&name).await?,
+        };
         tracing::Span::current().record("job_id", job.id.as_str());
-        info!("calibration queued");
-        self.state.events.queued(&job.id);
         Ok(Response::new(job_pb(&job)))
     }
 
@@ -203,12 +215,23 @@ impl CalibrationService for CalibrationsService {
         req: Request<pb::ActivateCalibrationRequest>,
     ) -> Result<Response<pb::Calibration>, Status> {
         let p = caller(&req)?;
-        let req = req.into_inner();
+        let mut req = req.into_inner();
+        let request_id = std::mem::take(&mut req.request_id);
+        let key = request_key(&p, "ActivateCalibration", &request_id, &req)?;
         let (r, v) = parse_calibration("name", &req.name)?;
         self.state.recipient_for(&p, &r, Action::Write).await?;
         let actor = actor_label(&p, &req.actor);
-        let c = self.state.store.activate_calibration(&r, v, &actor).await?;
-        info!(recipient_id = %r, version = v, %actor, "calibration activated");
+        let activate = self
+            .state
+            .store
+            .activate_calibration_keyed(&r, v, &actor, key.as_ref());
+        let c = match self.state.once(key.as_ref(), activate).await? {
+            Once::Acted(c) => {
+                info!(recipient_id = %r, version = v, %actor, "calibration activated");
+                c
+            }
+            Once::Replayed(name) => self.state.replayed_calibration(&name).await?,
+        };
         Ok(Response::new(calibration_pb(&c)?))
     }
 

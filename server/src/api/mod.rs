@@ -11,6 +11,7 @@ pub(crate) mod decode;
 pub(crate) mod drift;
 pub(crate) mod error;
 pub(crate) mod fuse;
+pub(crate) mod idempotency;
 pub(crate) mod jobs;
 pub(crate) mod quota;
 pub(crate) mod recipients;

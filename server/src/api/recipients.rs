@@ -9,6 +9,7 @@ use super::ApiState;
 use super::access::{Action, caller};
 use super::convert::{page_size, page_token, parse_clinic, parse_recipient, recipient_pb};
 use super::error::{ApiError, invalid};
+use super::idempotency::{Once, request_key};
 use crate::store::{NewRecipient, TokenScope};
 use trunkcal_engine::session::is_valid_sensor_name;
 
@@ -31,8 +32,10 @@ impl RecipientService for RecipientsService {
         req: Request<pb::CreateRecipientRequest>,
     ) -> Result<Response<pb::Recipient>, Status> {
         let p = caller(&req)?;
+        let mut req = req.into_inner();
+        let request_id = std::mem::take(&mut req.request_id);
+        let key = request_key(&p, "CreateRecipient", &request_id, &req)?;
         let r = req
-            .into_inner()
             .recipient
             .ok_or_else(|| invalid("recipient", "required"))?;
         let requested_clinic = if r.clinic.is_empty() {
@@ -97,17 +100,18 @@ impl RecipientService for RecipientsService {
                 .into());
             }
         }
-        let created = self
-            .state
-            .store
-            .insert_recipient(NewRecipient {
-                clinic_id,
-                external_code: code.to_string(),
-                display_name: r.display_name,
-                sensors: r.sensors.into_iter().map(|s| (s.name, s.site)).collect(),
-                notes: r.notes,
-            })
-            .await?;
+        let new = NewRecipient {
+            clinic_id,
+            external_code: code.to_string(),
+            display_name: r.display_name,
+            sensors: r.sensors.into_iter().map(|s| (s.name, s.site)).collect(),
+            notes: r.notes,
+        };
+        let insert = self.state.store.insert_recipient_keyed(new, key.as_ref());
+        let created = match self.state.once(key.as_ref(), insert).await? {
+            Once::Acted(r) => r,
+            Once::Replayed(name) => self.state.replayed_recipient(&name).await?,
+        };
         Ok(Response::new(recipient_pb(&created)))
     }
 

@@ -19,6 +19,7 @@ use super::convert::{
 };
 use super::decode::{UploadFrames, UploadHeader, upload_header};
 use super::error::{ApiError, internal, invalid};
+use super::idempotency::{Once, RequestHash, check_request_id};
 use crate::jobs::JobSpec;
 use crate::monitor;
 use crate::store::{NewSession, SessionFollowUp, SessionKind, WearSource};
@@ -55,8 +56,10 @@ impl SessionService for SessionsService {
             recipient_id,
             kind,
             recorded_at,
-            header,
+            mut header,
         } = upload_header(stream.message().await?)?;
+        let request_id = std::mem::take(&mut header.request_id);
+        check_request_id("header.request_id", &request_id)?;
         tracing::Span::current().record("recipient_id", recipient_id.as_str());
         let recipient = self
             .state
@@ -73,13 +76,27 @@ impl SessionService for SessionsService {
             )
             .into());
         }
+        // A retry must send the same upload: the header and every message
+        // after it are its fingerprint (only hashed when an id is given).
+        let mut fingerprint = (!request_id.is_empty()).then(|| {
+            let mut h = RequestHash::new("UploadSession");
+            h.add(&header);
+            h
+        });
         let _slot = self.state.open_upload(&p.actor)?;
         let mut upload = UploadFrames::new(header.sensors, self.state.limits.max_session_frames);
         while let Some(msg) = stream.message().await? {
             self.state
                 .upload_frames(&p.actor, UploadFrames::frames_in(&msg))?;
+            if let Some(h) = &mut fingerprint {
+                h.add(&msg);
+            }
             upload.push(msg)?;
         }
+        let key = match fingerprint {
+            Some(h) => h.key(&p, "header.request_id", &request_id)?,
+            None => None,
+        };
         let session = upload.finish()?;
         // Wear feeds the drift monitor: its still-window summary commits with it.
         let (session, wear_windows) = if kind == SessionKind::Wear {
@@ -114,30 +131,36 @@ impl SessionService for SessionsService {
                 .expect("a job spec serialises")
             }) as Box<dyn FnOnce(&str) -> String + Send>
         });
-        let (record, answered) = self
-            .state
-            .store
-            .insert_session_with(
-                NewSession {
-                    recipient_id: recipient_id.clone(),
-                    kind,
-                    sample_rate_hz: header.sample_rate_hz,
-                    recorded_at,
-                    notes: header.notes,
-                },
-                &session,
-                SessionFollowUp {
-                    wear_windows,
-                    answer_open_request,
-                },
-            )
-            .await?;
-        if let Some(a) = answered {
-            info!(request = %a.request_id, job_id = %a.job.id, "goniometer session answers a recalibration request");
-            self.state.events.queued(&a.job.id);
-        }
+        let insert = self.state.store.insert_session_keyed(
+            NewSession {
+                recipient_id: recipient_id.clone(),
+                kind,
+                sample_rate_hz: header.sample_rate_hz,
+                recorded_at,
+                notes: header.notes,
+            },
+            &session,
+            SessionFollowUp {
+                wear_windows,
+                answer_open_request,
+            },
+            key.as_ref(),
+        );
+        let record = match self.state.once(key.as_ref(), insert).await? {
+            Once::Acted((record, answered)) => {
+                if let Some(a) = answered {
+                    info!(request = %a.request_id, job_id = %a.job.id, "goniometer session answers a recalibration request");
+                    self.state.events.queued(&a.job.id);
+                }
+                info!(frames = session.len(), "session stored");
+                record
+            }
+            Once::Replayed(name) => {
+                info!("a retried upload: the session its first attempt stored");
+                self.state.replayed_session(&name).await?
+            }
+        };
         tracing::Span::current().record("session_id", record.id.as_str());
-        info!(frames = session.len(), "session stored");
         Ok(Response::new(session_pb(&record)))
     }
 

@@ -6,6 +6,7 @@ use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteConnection};
 
 use super::recipients::require_recipient;
+use super::requests::{self, RequestKey};
 use super::{
     Page, Store, StoreError, UnixMs, clamp_page_size, into_page, map_constraint, parse_token,
 };
@@ -273,14 +274,18 @@ impl Store {
 
     /// Makes `version` the served calibration and logs who did it, in one
     /// transaction. Re-activating the active version logs another activation.
-    pub(crate) async fn activate_calibration(
+    /// `key` (a request id) is recorded in the same transaction.
+    pub(crate) async fn activate_calibration_keyed(
         &self,
         recipient_id: &str,
         version: i64,
         actor: &str,
+        key: Option<&RequestKey>,
     ) -> Result<CalibrationRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         let c = activate_in(&mut tx, recipient_id, version, actor).await?;
+        let name = format!("recipients/{recipient_id}/calibrations/{version}");
+        requests::record(&mut tx, key, &name).await?;
         tx.commit().await?;
         Ok(c)
     }

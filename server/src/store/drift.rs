@@ -12,6 +12,7 @@ use sqlx::{Row, SqliteConnection};
 use super::calibrations::activate_in;
 use super::jobs::JobState;
 use super::recipients::require_recipient;
+use super::requests::{self, RequestKey};
 use super::{
     Page, Store, StoreError, UnixMs, clamp_page_size, into_page, map_constraint, new_id,
     parse_token,
@@ -313,12 +314,14 @@ impl Store {
     }
 
     /// Opens a recalibration request. `AlreadyExists` on `recipient` when
-    /// one is already open (at most one open request per recipient).
-    pub(crate) async fn insert_recalibration_request(
+    /// one is already open (at most one open request per recipient). `key`
+    /// (a request id) is recorded in the same transaction.
+    pub(crate) async fn insert_recalibration_request_keyed(
         &self,
         recipient_id: &str,
         reason: &str,
         requested_by: &str,
+        key: Option<&RequestKey>,
     ) -> Result<RecalibrationRequestRecord, StoreError> {
         let id = new_id();
         let mut tx = self.begin_write().await?;
@@ -348,6 +351,8 @@ impl Store {
         .bind(UnixMs::now().0)
         .execute(&mut *tx)
         .await?;
+        let name = format!("recipients/{recipient_id}/recalibrationRequests/{id}");
+        requests::record(&mut tx, key, &name).await?;
         let r = fetch_request(&mut tx, &id).await?;
         tx.commit().await?;
         Ok(r)
@@ -423,13 +428,15 @@ impl Store {
     /// Closes a request, recording who and what; with `activate`, also makes
     /// the version its job produced the served one, in the same transaction.
     /// `FailedPrecondition` when already resolved or when there is no
-    /// version to activate.
-    pub(crate) async fn resolve_recalibration_request(
+    /// version to activate. `key` (a request id) is recorded in the same
+    /// transaction.
+    pub(crate) async fn resolve_recalibration_request_keyed(
         &self,
         id: &str,
         actor: &str,
         resolution: &str,
         activate: bool,
+        key: Option<&RequestKey>,
     ) -> Result<RecalibrationRequestRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         let q = fetch_request(&mut tx, id).await?;
@@ -459,14 +466,16 @@ impl Store {
         .bind(id)
         .execute(&mut *tx)
         .await?;
+        let name = format!("recipients/{}/recalibrationRequests/{id}", q.recipient_id);
         super::access::audit(
             &mut tx,
             actor,
             "resolve_recalibration_request",
-            &format!("recipients/{}/recalibrationRequests/{id}", q.recipient_id),
+            &name,
             resolution,
         )
         .await?;
+        requests::record(&mut tx, key, &name).await?;
         let q = fetch_request(&mut tx, id).await?;
         tx.commit().await?;
         Ok(q)

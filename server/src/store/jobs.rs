@@ -15,6 +15,7 @@ use sqlx::{Row, Sqlite};
 
 use super::calibrations::{CalibrationRecord, NewCalibration, insert_calibration};
 use super::recipients::require_recipient;
+use super::requests::{self, RequestKey};
 use super::{
     Page, Store, StoreError, UnixMs, clamp_page_size, duration_ms, into_page, new_id, parse_token,
 };
@@ -148,15 +149,18 @@ fn job(row: Option<SqliteRow>) -> Result<Option<JobRecord>, StoreError> {
 }
 
 impl Store {
-    /// Adds a job at the back of the queue. `NotFound` for an unknown recipient.
-    pub(crate) async fn enqueue_job(
+    /// Adds a job at the back of the queue. `NotFound` for an unknown
+    /// recipient. `key` (a request id) is recorded in the same transaction.
+    pub(crate) async fn enqueue_job_keyed(
         &self,
         recipient_id: &str,
         spec_json: &str,
+        key: Option<&RequestKey>,
     ) -> Result<JobRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         require_recipient(&mut tx, recipient_id).await?;
         let job = enqueue_in(&mut tx, recipient_id, spec_json).await?;
+        requests::record(&mut tx, key, &format!("jobs/{}", job.id)).await?;
         tx.commit().await?;
         Ok(job)
     }

@@ -28,6 +28,7 @@ mod drift;
 mod frames;
 mod jobs;
 mod recipients;
+mod requests;
 mod sessions;
 
 #[cfg(test)]
@@ -41,6 +42,7 @@ pub(crate) use drift::{
 };
 pub(crate) use jobs::{JobRecord, JobState};
 pub(crate) use recipients::{NewRecipient, Recipient};
+pub(crate) use requests::RequestKey;
 pub(crate) use sessions::{NewSession, SessionFollowUp, SessionKind, SessionRecord};
 
 /// How long a connection waits for another writer before giving up.
@@ -146,6 +148,11 @@ fn map_constraint(err: sqlx::Error) -> StoreError {
             "clinics.display_name",
             "display_name",
             "a clinic with this name already exists",
+        ),
+        (
+            "request_ids.caller, request_ids.request_id",
+            "request_id",
+            "a request with this request_id committed while this one ran",
         ),
         (
             "calibrations.job_id",

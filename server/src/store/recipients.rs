@@ -3,6 +3,7 @@
 use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteConnection};
 
+use super::requests::{self, RequestKey};
 use super::{
     Page, Store, StoreError, UnixMs, clamp_page_size, into_page, map_constraint, new_id,
     parse_token,
@@ -124,10 +125,12 @@ pub(super) async fn require_recipient(
 impl Store {
     /// Creates a recipient. A taken `external_code` is
     /// `AlreadyExists { field: "external_code" }`; repeated sensor names are
-    /// `AlreadyExists { field: "sensors" }`.
-    pub(crate) async fn insert_recipient(
+    /// `AlreadyExists { field: "sensors" }`. `key` (a request id) is
+    /// recorded in the same transaction.
+    pub(crate) async fn insert_recipient_keyed(
         &self,
         new: NewRecipient,
+        key: Option<&RequestKey>,
     ) -> Result<Recipient, StoreError> {
         let id = new_id();
         let now = UnixMs::now();
@@ -160,6 +163,7 @@ impl Store {
             .await
             .map_err(map_constraint)?;
         }
+        requests::record(&mut tx, key, &format!("recipients/{id}")).await?;
         tx.commit().await?;
         Ok(Recipient {
             id,

@@ -8,6 +8,7 @@ use super::drift::{self, NewWearSummary, WearSource, WearWindows};
 use super::frames::{self, CHUNK_FRAMES};
 use super::jobs::{JobRecord, enqueue_in};
 use super::recipients::require_recipient;
+use super::requests::{self, RequestKey};
 use super::{
     Page, Store, StoreError, UnixMs, clamp_page_size, into_page, map_constraint, new_id,
     parse_token,
@@ -175,6 +176,18 @@ impl Store {
         session: &Session,
         follow: SessionFollowUp,
     ) -> Result<(SessionRecord, Option<AnsweredRequest>), StoreError> {
+        self.insert_session_keyed(new, session, follow, None).await
+    }
+
+    /// [`Self::insert_session_with`], recording `key` with it in the same
+    /// transaction.
+    pub(crate) async fn insert_session_keyed(
+        &self,
+        new: NewSession,
+        session: &Session,
+        follow: SessionFollowUp,
+        key: Option<&RequestKey>,
+    ) -> Result<(SessionRecord, Option<AnsweredRequest>), StoreError> {
         let id = new_id();
         let now = UnixMs::now();
         let stats = SessionStats::of(session);
@@ -237,6 +250,8 @@ impl Store {
                 answered = Some(AnsweredRequest { request_id, job });
             }
         }
+        let name = format!("recipients/{}/sessions/{id}", new.recipient_id);
+        requests::record(&mut tx, key, &name).await?;
         tx.commit().await?;
         let record = SessionRecord {
             id,

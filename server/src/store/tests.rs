@@ -37,7 +37,54 @@ fn new_recipient(code: &str) -> NewRecipient {
     }
 }
 
+/// The writes without a request id, as most tests make them.
 impl Store {
+    pub(crate) async fn insert_recipient(
+        &self,
+        new: NewRecipient,
+    ) -> Result<Recipient, StoreError> {
+        self.insert_recipient_keyed(new, None).await
+    }
+
+    pub(crate) async fn enqueue_job(
+        &self,
+        recipient_id: &str,
+        spec_json: &str,
+    ) -> Result<JobRecord, StoreError> {
+        self.enqueue_job_keyed(recipient_id, spec_json, None).await
+    }
+
+    pub(crate) async fn activate_calibration(
+        &self,
+        recipient_id: &str,
+        version: i64,
+        actor: &str,
+    ) -> Result<CalibrationRecord, StoreError> {
+        self.activate_calibration_keyed(recipient_id, version, actor, None)
+            .await
+    }
+
+    pub(crate) async fn insert_recalibration_request(
+        &self,
+        recipient_id: &str,
+        reason: &str,
+        requested_by: &str,
+    ) -> Result<RecalibrationRequestRecord, StoreError> {
+        self.insert_recalibration_request_keyed(recipient_id, reason, requested_by, None)
+            .await
+    }
+
+    pub(crate) async fn resolve_recalibration_request(
+        &self,
+        id: &str,
+        actor: &str,
+        resolution: &str,
+        activate: bool,
+    ) -> Result<RecalibrationRequestRecord, StoreError> {
+        self.resolve_recalibration_request_keyed(id, actor, resolution, activate, None)
+            .await
+    }
+
     /// A session without follow-ups (no wear summary, no request answered).
     async fn insert_session(
         &self,

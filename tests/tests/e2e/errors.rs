@@ -30,6 +30,7 @@ async fn unknown_ids_bad_names_and_conflicts_get_proper_codes() {
                 }],
                 ..Default::default()
             }),
+            ..Default::default()
         })
         .await
         .unwrap_err();
@@ -104,6 +105,7 @@ async fn unknown_ids_bad_names_and_conflicts_get_proper_codes() {
         .start_calibration(pb::StartCalibrationRequest {
             parent: other.name.clone(),
             spec: Some(mocap_spec(&s.name)),
+            ..Default::default()
         })
         .await
         .unwrap_err();
@@ -116,6 +118,7 @@ async fn unknown_ids_bad_names_and_conflicts_get_proper_codes() {
                 method: 0,
                 ..mocap_spec(&s.name)
             }),
+            ..Default::default()
         })
         .await
         .unwrap_err();
@@ -128,6 +131,7 @@ async fn unknown_ids_bad_names_and_conflicts_get_proper_codes() {
                 training_trials: "4-x".into(),
                 ..mocap_spec(&s.name)
             }),
+            ..Default::default()
         })
         .await
         .unwrap_err();
@@ -142,6 +146,7 @@ async fn unknown_ids_bad_names_and_conflicts_get_proper_codes() {
                 training_trials: "40-44".into(),
                 ..mocap_spec(&s.name)
             }),
+            ..Default::default()
         })
         .await
         .unwrap_err();
@@ -171,6 +176,7 @@ async fn unknown_ids_bad_names_and_conflicts_get_proper_codes() {
                 method: pb::CalibrationMethod::Goniometer as i32,
                 ..Default::default()
             }),
+            ..Default::default()
         })
         .await
         .unwrap_err();

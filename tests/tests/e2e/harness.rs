@@ -63,6 +63,7 @@ fn a_blocking_server_with_tokens_and_tls_answers_each_minted_role() {
                         }],
                         ..Default::default()
                     }),
+                    ..Default::default()
                 },
                 Some(&admin),
             ))

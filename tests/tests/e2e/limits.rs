@@ -23,6 +23,7 @@ fn recipient_with(code: &str, sensors: usize) -> pb::CreateRecipientRequest {
                 .collect(),
             ..Default::default()
         }),
+        ..Default::default()
     }
 }
 
@@ -124,6 +125,7 @@ async fn an_oversize_message_is_refused_by_every_service_and_the_server_stays_up
                     notes: big.clone(),
                     ..recipient_with("BIG", 1).recipient.unwrap()
                 }),
+                ..Default::default()
             })
             .await
             .map(|_| ()),
@@ -290,6 +292,7 @@ async fn upload_rate_and_uploads_in_progress_are_limited_per_token() {
                         .collect(),
                     ..Default::default()
                 }),
+                ..Default::default()
             },
             Some(&admin),
         ))

@@ -13,6 +13,7 @@
 //! - [`limits`]: the configurable limits.
 //! - [`drift`]: months of wear through the drift monitor, re-weighting and
 //!   refitting moved modules.
+//! - [`retries`]: request ids (AIP-155): a retry acts once, per caller.
 //!
 //! [`support`] holds what several areas share.
 
@@ -25,5 +26,6 @@ mod harness;
 mod health;
 mod jobs;
 mod limits;
+mod retries;
 mod sessions;
 mod support;

@@ -6,6 +6,7 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use clap::Args;
 use trunkcal::Client;
+use trunkcal::remote::RetryPolicy;
 use trunkcal::transport::{ConnectOptions, Token, TrustedCa, is_https, is_local_url};
 
 /// The CLI's default server.
@@ -43,6 +44,21 @@ pub(crate) struct ServerArgs {
     /// is not the URL's host (e.g. the URL has an IP address).
     #[arg(long, global = true, env = "TRUNKCAL_TLS_DOMAIN", value_name = "NAME")]
     tls_domain: Option<String>,
+    /// Times a call that changes something (create, upload, start,
+    /// activate, the drift actions) is sent again after UNAVAILABLE, with
+    /// the same request id so the server acts once; 0: never.
+    #[arg(long, global = true, env = "TRUNKCAL_RETRIES", default_value_t = 4)]
+    retries: u32,
+    /// The wait before the first retry; it doubles (with jitter) each retry,
+    /// up to 8 s.
+    #[arg(
+        long,
+        global = true,
+        env = "TRUNKCAL_RETRY_BACKOFF",
+        default_value = "250ms",
+        value_parser = humantime::parse_duration
+    )]
+    retry_backoff: Duration,
 }
 
 impl ServerArgs {
@@ -71,6 +87,13 @@ impl ServerArgs {
                 self.server
             );
         }
-        Ok(Client::connect_with(&self.server, &opts).await?)
+        let retry = RetryPolicy {
+            max_attempts: self.retries.saturating_add(1),
+            initial_backoff: self.retry_backoff,
+            ..RetryPolicy::default()
+        };
+        Ok(Client::connect_with(&self.server, &opts)
+            .await?
+            .with_retry(retry))
     }
 }

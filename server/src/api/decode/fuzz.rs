@@ -327,6 +327,7 @@ fn header_for(sensors: &[String]) -> pb::SessionHeader {
         sensors: sensors.to_vec(),
         recorded_at: None,
         notes: String::new(),
+        request_id: String::new(),
     }
 }
 

@@ -10,28 +10,46 @@ use super::{DriftsService, document_of, spec_of};
 use crate::api::access::Action;
 use crate::api::convert::{job_pb, session_name};
 use crate::api::error::{ApiError, internal, invalid};
+use crate::api::idempotency::{Once, request_key};
 use crate::auth::Principal;
 use crate::jobs::{JobSpec, Reweight, RotationMerge};
 use crate::monitor;
-use crate::store::StoreError;
+use crate::store::{RequestKey, StoreError};
 use trunkcal_engine::calibration::{MergeError, check_rotation_merge};
 use trunkcal_engine::drift::compare_calibrations;
 
 impl DriftsService {
-    /// Queues the job that makes the derived version `spec` describes.
-    async fn enqueue(&self, recipient: &str, spec: &JobSpec) -> Result<pb::Job, ApiError> {
+    /// Queues the job that makes the derived version `spec` describes,
+    /// once per request id.
+    async fn enqueue(
+        &self,
+        recipient: &str,
+        spec: &JobSpec,
+        key: Option<&RequestKey>,
+    ) -> Result<(pb::Job, bool), ApiError> {
         let spec_json = serde_json::to_string(spec).map_err(|e| internal("job spec", e))?;
-        let job = self.state.store.enqueue_job(recipient, &spec_json).await?;
+        let enqueue = self
+            .state
+            .store
+            .enqueue_job_keyed(recipient, &spec_json, key);
+        let (job, acted) = match self.state.once(key, enqueue).await? {
+            Once::Acted(job) => {
+                self.state.events.queued(&job.id);
+                (job, true)
+            }
+            Once::Replayed(name) => (self.state.replayed_job(&name).await?, false),
+        };
         tracing::Span::current().record("job_id", job.id.as_str());
-        self.state.events.queued(&job.id);
-        Ok(job_pb(&job))
+        Ok((job_pb(&job), acted))
     }
 
     pub(super) async fn reweight(
         &self,
         p: &Principal,
-        req: pb::ReweightCalibrationRequest,
+        mut req: pb::ReweightCalibrationRequest,
     ) -> Result<pb::Job, ApiError> {
+        let request_id = std::mem::take(&mut req.request_id);
+        let key = request_key(p, "ReweightCalibration", &request_id, &req)?;
         let source = self
             .calibration(p, "name", &req.name, Action::Write)
             .await?;
@@ -63,16 +81,22 @@ impl DriftsService {
             from_version,
             exclude: req.exclude_sensors.clone(),
         });
-        let job = self.enqueue(&source.recipient_id, &spec).await?;
-        info!(from_version, excluded = ?req.exclude_sensors, "re-weighting queued");
+        let (job, acted) = self
+            .enqueue(&source.recipient_id, &spec, key.as_ref())
+            .await?;
+        if acted {
+            info!(from_version, excluded = ?req.exclude_sensors, "re-weighting queued");
+        }
         Ok(job)
     }
 
     pub(super) async fn refit_moved(
         &self,
         p: &Principal,
-        req: pb::RefitMovedSensorsRequest,
+        mut req: pb::RefitMovedSensorsRequest,
     ) -> Result<pb::Job, ApiError> {
+        let request_id = std::mem::take(&mut req.request_id);
+        let key = request_key(p, "RefitMovedSensors", &request_id, &req)?;
         if req.candidate.is_empty() {
             return Err(invalid("candidate", "required"));
         }
@@ -149,13 +173,15 @@ impl DriftsService {
             candidate_version: cand.version,
             sensors: sensors.clone(),
         });
-        let job = self.enqueue(&r, &spec).await?;
-        info!(
-            base_version = base.version,
-            candidate_version = cand.version,
-            ?sensors,
-            "rotation merge queued"
-        );
+        let (job, acted) = self.enqueue(&r, &spec, key.as_ref()).await?;
+        if acted {
+            info!(
+                base_version = base.version,
+                candidate_version = cand.version,
+                ?sensors,
+                "rotation merge queued"
+            );
+        }
         Ok(job)
     }
 }

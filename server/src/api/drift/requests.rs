@@ -12,6 +12,7 @@ use crate::api::convert::{
     request_name, session_name, timestamp,
 };
 use crate::api::error::{ApiError, invalid};
+use crate::api::idempotency::{Once, request_key};
 use crate::auth::Principal;
 use crate::store::{JobState, RecalibrationRequestRecord, TokenScope};
 
@@ -53,8 +54,10 @@ impl DriftsService {
     pub(super) async fn request(
         &self,
         p: &Principal,
-        req: pb::RequestRecalibrationRequest,
+        mut req: pb::RequestRecalibrationRequest,
     ) -> Result<pb::RecalibrationRequest, ApiError> {
+        let request_id = std::mem::take(&mut req.request_id);
+        let key = request_key(p, "RequestRecalibration", &request_id, &req)?;
         let r = parse_recipient("recipient", &req.recipient)?;
         self.state
             .recipient_for(p, &r, Action::Recalibration)
@@ -62,12 +65,20 @@ impl DriftsService {
         if req.reason.len() > 2000 {
             return Err(invalid("reason", "at most 2000 bytes"));
         }
-        let q = self
-            .state
-            .store
-            .insert_recalibration_request(&r, req.reason.trim(), &actor_label(p, ""))
-            .await?;
-        info!(recipient_id = %r, request = %q.id, "recalibration requested");
+        let requested_by = actor_label(p, "");
+        let insert = self.state.store.insert_recalibration_request_keyed(
+            &r,
+            req.reason.trim(),
+            &requested_by,
+            key.as_ref(),
+        );
+        let q = match self.state.once(key.as_ref(), insert).await? {
+            Once::Acted(q) => {
+                info!(recipient_id = %r, request = %q.id, "recalibration requested");
+                q
+            }
+            Once::Replayed(name) => self.state.replayed_recalibration_request(&name).await?,
+        };
         Ok(request_pb(&q))
     }
 
@@ -111,8 +122,10 @@ impl DriftsService {
     pub(super) async fn resolve_request(
         &self,
         p: &Principal,
-        req: pb::ResolveRecalibrationRequestRequest,
+        mut req: pb::ResolveRecalibrationRequestRequest,
     ) -> Result<pb::RecalibrationRequest, ApiError> {
+        let request_id = std::mem::take(&mut req.request_id);
+        let key = request_key(p, "ResolveRecalibrationRequest", &request_id, &req)?;
         let (r, id) = parse_request("name", &req.name)?;
         self.state.recipient_for(p, &r, Action::Write).await?;
         let existing = self.state.store.get_recalibration_request(&id).await?;
@@ -121,17 +134,21 @@ impl DriftsService {
                 "recalibration request {id} not found"
             )));
         }
-        let q = self
-            .state
-            .store
-            .resolve_recalibration_request(
-                &id,
-                &actor_label(p, ""),
-                req.resolution.trim(),
-                req.activate,
-            )
-            .await?;
-        info!(recipient_id = %r, request = %id, activate = req.activate, "recalibration request resolved");
+        let actor = actor_label(p, "");
+        let resolve = self.state.store.resolve_recalibration_request_keyed(
+            &id,
+            &actor,
+            req.resolution.trim(),
+            req.activate,
+            key.as_ref(),
+        );
+        let q = match self.state.once(key.as_ref(), resolve).await? {
+            Once::Acted(q) => {
+                info!(recipient_id = %r, request = %id, activate = req.activate, "recalibration request resolved");
+                q
+            }
+            Once::Replayed(name) => self.state.replayed_recalibration_request(&name).await?,
+        };
         Ok(request_pb(&q))
     }
 }

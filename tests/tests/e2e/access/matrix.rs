@@ -33,6 +33,7 @@ async fn every_rpc(w: &World, token: Option<&str>) -> Vec<(&'static str, Code)> 
                             }],
                             ..Default::default()
                         }),
+                        ..Default::default()
                     },
                     token,
                 ))
@@ -145,6 +146,7 @@ async fn every_rpc(w: &World, token: Option<&str>) -> Vec<(&'static str, Code)> 
                             method: pb::CalibrationMethod::Mocap as i32,
                             ..Default::default()
                         }),
+                        ..Default::default()
                     },
                     token,
                 ))
@@ -199,6 +201,7 @@ async fn every_rpc(w: &World, token: Option<&str>) -> Vec<(&'static str, Code)> 
                     pb::ActivateCalibrationRequest {
                         name: w.active.clone(),
                         actor: "matrix".into(),
+                        ..Default::default()
                     },
                     token,
                 ))
@@ -375,6 +378,7 @@ async fn open_request(w: &World) -> String {
             pb::RequestRecalibrationRequest {
                 recipient: w.recipient_a.clone(),
                 reason: "fixture".into(),
+                ..Default::default()
             },
             Some(&w.admin),
         ))
@@ -394,6 +398,7 @@ async fn close_request(w: &World, name: &str) {
                 name: name.into(),
                 resolution: "fixture".into(),
                 activate: false,
+                ..Default::default()
             },
             Some(&w.admin),
         ))
@@ -456,6 +461,7 @@ async fn drift_rpcs(w: &World, token: Option<&str>) -> Vec<(&'static str, Code)>
                     pb::ReweightCalibrationRequest {
                         name: w.active.clone(),
                         exclude_sensors: vec!["s1".into()],
+                        ..Default::default()
                     },
                     token,
                 ))
@@ -471,6 +477,7 @@ async fn drift_rpcs(w: &World, token: Option<&str>) -> Vec<(&'static str, Code)>
                         candidate: w.inactive.clone(),
                         base: w.active.clone(),
                         sensors: vec!["s1".into()],
+                        ..Default::default()
                     },
                     token,
                 ))
@@ -496,6 +503,7 @@ async fn drift_rpcs(w: &World, token: Option<&str>) -> Vec<(&'static str, Code)>
             pb::RequestRecalibrationRequest {
                 recipient: ra.clone(),
                 reason: "matrix".into(),
+                ..Default::default()
             },
             token,
         ))
@@ -526,6 +534,7 @@ async fn drift_rpcs(w: &World, token: Option<&str>) -> Vec<(&'static str, Code)>
                     name: q.clone(),
                     resolution: "matrix".into(),
                     activate: false,
+                    ..Default::default()
                 },
                 token,
             ))

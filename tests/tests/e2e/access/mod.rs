@@ -84,6 +84,7 @@ async fn world(server: &TestServer, admin: String) -> World {
                             .collect(),
                         ..Default::default()
                     }),
+                    ..Default::default()
                 },
                 a,
             ))
@@ -119,6 +120,7 @@ async fn world(server: &TestServer, admin: String) -> World {
                         method: pb::CalibrationMethod::Mocap as i32,
                         ..Default::default()
                     }),
+                    ..Default::default()
                 },
                 a,
             ))
@@ -150,6 +152,7 @@ async fn world(server: &TestServer, admin: String) -> World {
             pb::ActivateCalibrationRequest {
                 name: versions[0].clone(),
                 actor: "setup".into(),
+                ..Default::default()
             },
             a,
         ))

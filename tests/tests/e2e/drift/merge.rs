@@ -109,6 +109,7 @@ async fn refitting_only_the_moved_sensor_keeps_the_rest_of_the_active_version() 
                 candidate: v2.clone(),
                 base: v2.clone(),
                 sensors: vec![moved.clone()],
+                ..Default::default()
             },
             "base",
         ),
@@ -125,6 +126,7 @@ async fn refitting_only_the_moved_sensor_keeps_the_rest_of_the_active_version() 
             candidate: v2.clone(),
             base: String::new(),
             sensors: vec![moved.clone()],
+            ..Default::default()
         })
         .await
         .unwrap()

@@ -136,6 +136,7 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
         .reweight_calibration(pb::ReweightCalibrationRequest {
             name: v1.clone(),
             exclude_sensors: expected.clone(),
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -178,6 +179,7 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
         .request_recalibration(pb::RequestRecalibrationRequest {
             recipient: r.name.clone(),
             reason: advice.reason.clone(),
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -188,6 +190,7 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
         .request_recalibration(pb::RequestRecalibrationRequest {
             recipient: r.name.clone(),
             reason: "twice".into(),
+            ..Default::default()
         })
         .await
         .unwrap_err();
@@ -241,6 +244,7 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
             name: q.name.clone(),
             resolution: "reviewed, activated".into(),
             activate: true,
+            ..Default::default()
         })
         .await
         .unwrap()
