@@ -34,6 +34,17 @@ fn new_recipient(code: &str, sensors: &[String], request_id: &str) -> pb::Create
     }
 }
 
+/// Sends `req` to `client.rpc` twice, as a client whose first reply was
+/// lost: both replies.
+macro_rules! twice {
+    ($client:expr, $rpc:ident, $req:expr) => {{
+        let req = $req;
+        let first = $client.$rpc(req.clone()).await.expect("first call");
+        let retry = $client.$rpc(req).await.expect("retry");
+        (first.into_inner(), retry.into_inner())
+    }};
+}
+
 /// INVALID_ARGUMENT naming `field`, saying the id was used for another request.
 fn assert_reused(r: Result<impl std::fmt::Debug, tonic::Status>, field: &str) {
     let s = r.expect_err("a reused id with another request is refused");
@@ -70,18 +81,7 @@ async fn a_repeated_request_id_acts_once_and_returns_the_first_result() {
 
     // CreateRecipient: without the id the retry would be ALREADY_EXISTS.
     let create = new_recipient("RETRY-1", &sensors, "9b1e6c2a-rec");
-    let r = c
-        .recipients
-        .create_recipient(create.clone())
-        .await
-        .unwrap()
-        .into_inner();
-    let again = c
-        .recipients
-        .create_recipient(create)
-        .await
-        .unwrap()
-        .into_inner();
+    let (r, again) = twice!(c.recipients, create_recipient, create);
     assert_eq!(again, r);
     let all = c
         .recipients
@@ -152,18 +152,7 @@ async fn a_repeated_request_id_acts_once_and_returns_the_first_result() {
         spec: Some(mocap_spec(&s.name)),
         request_id: "9b1e6c2a-fit".into(),
     };
-    let job = c
-        .calibrations
-        .start_calibration(start.clone())
-        .await
-        .unwrap()
-        .into_inner();
-    let job2 = c
-        .calibrations
-        .start_calibration(start.clone())
-        .await
-        .unwrap()
-        .into_inner();
+    let (job, job2) = twice!(c.calibrations, start_calibration, start.clone());
     assert_eq!(job2.name, job.name);
     assert_eq!(jobs(&mut c, &r.name).await.len(), 1);
     let mut other = start;
@@ -178,18 +167,7 @@ async fn a_repeated_request_id_acts_once_and_returns_the_first_result() {
         actor: "Dr Retry".into(),
         request_id: "9b1e6c2a-activate".into(),
     };
-    let a = c
-        .calibrations
-        .activate_calibration(activate.clone())
-        .await
-        .unwrap()
-        .into_inner();
-    let a2 = c
-        .calibrations
-        .activate_calibration(activate)
-        .await
-        .unwrap()
-        .into_inner();
+    let (a, a2) = twice!(c.calibrations, activate_calibration, activate);
     assert_eq!(a2, a);
     assert_eq!(a.activations.len(), 1);
     let audit = c
@@ -210,18 +188,7 @@ async fn a_repeated_request_id_acts_once_and_returns_the_first_result() {
         exclude_sensors: vec![sensors[0].clone()],
         request_id: "9b1e6c2a-reweight".into(),
     };
-    let rw = c
-        .drift
-        .reweight_calibration(reweight.clone())
-        .await
-        .unwrap()
-        .into_inner();
-    let rw2 = c
-        .drift
-        .reweight_calibration(reweight)
-        .await
-        .unwrap()
-        .into_inner();
+    let (rw, rw2) = twice!(c.drift, reweight_calibration, reweight);
     assert_eq!(rw2.name, rw.name);
     assert_eq!(jobs(&mut c, &r.name).await.len(), 2);
     let ask = pb::RequestRecalibrationRequest {
@@ -229,18 +196,7 @@ async fn a_repeated_request_id_acts_once_and_returns_the_first_result() {
         reason: "module slipped".into(),
         request_id: "9b1e6c2a-ask".into(),
     };
-    let q = c
-        .drift
-        .request_recalibration(ask.clone())
-        .await
-        .unwrap()
-        .into_inner();
-    let q2 = c
-        .drift
-        .request_recalibration(ask)
-        .await
-        .unwrap()
-        .into_inner();
+    let (q, q2) = twice!(c.drift, request_recalibration, ask);
     assert_eq!(q2, q);
     let resolve = pb::ResolveRecalibrationRequestRequest {
         name: q.name.clone(),
@@ -248,18 +204,7 @@ async fn a_repeated_request_id_acts_once_and_returns_the_first_result() {
         activate: false,
         request_id: "9b1e6c2a-resolve".into(),
     };
-    let done_q = c
-        .drift
-        .resolve_recalibration_request(resolve.clone())
-        .await
-        .unwrap()
-        .into_inner();
-    let done_q2 = c
-        .drift
-        .resolve_recalibration_request(resolve)
-        .await
-        .unwrap()
-        .into_inner();
+    let (done_q, done_q2) = twice!(c.drift, resolve_recalibration_request, resolve);
     assert_eq!(done_q2, done_q);
     assert_eq!(done_q.state(), pb::RecalibrationRequestState::Resolved);
     let requests = c
