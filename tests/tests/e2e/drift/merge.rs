@@ -119,18 +119,27 @@ async fn refitting_only_the_moved_sensor_keeps_the_rest_of_the_active_version() 
         assert!(e.message().starts_with(field), "{field}: {e:?}");
     }
 
-    // Take only the moved sensor from the goniometer fit (base: the active).
+    // Take only the moved sensor from the goniometer fit (base: the active),
+    // sent twice with one request id as a retry would: one job.
+    let refit = pb::RefitMovedSensorsRequest {
+        candidate: v2.clone(),
+        base: String::new(),
+        sensors: vec![moved.clone()],
+        request_id: "0e9d8c7b-refit".into(),
+    };
     let job = c
         .drift
-        .refit_moved_sensors(pb::RefitMovedSensorsRequest {
-            candidate: v2.clone(),
-            base: String::new(),
-            sensors: vec![moved.clone()],
-            ..Default::default()
-        })
+        .refit_moved_sensors(refit.clone())
         .await
         .unwrap()
         .into_inner();
+    let retried = c
+        .drift
+        .refit_moved_sensors(refit)
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(retried.name, job.name, "the retry replays the first job");
     let v3 = succeeded_version(&mut c, &job.name).await;
     let spec = spec_of(&mut c, &v3).await;
     assert_eq!(
