@@ -3,17 +3,18 @@
 //! result; another caller's same id acts on its own; the same id with
 //! another request is refused.
 
+use std::pin::Pin;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use tokio_stream::Stream;
 use tokio_stream::wrappers::TcpListenerStream;
-use tonic::transport::Channel;
-use tonic::{Code, Request, Response, Status};
+use tonic::{Code, Request, Response, Status, Streaming};
 use trunkcal::remote::RetryPolicy;
 use trunkcal_e2e::*;
 use trunkcal_proto::v1 as pb;
-use trunkcal_proto::v1::recipient_service_client::RecipientServiceClient;
 use trunkcal_proto::v1::recipient_service_server::{RecipientService, RecipientServiceServer};
+use trunkcal_proto::v1::session_service_server::{SessionService, SessionServiceServer};
 
 use crate::support::*;
 
@@ -262,25 +263,21 @@ async fn another_callers_request_id_acts_separately() {
     server.stop().await;
 }
 
-/// A RecipientService in front of the real server that forwards
-/// CreateRecipient and then loses the first `lose` replies (UNAVAILABLE, as
-/// a connection that broke after the server committed), recording every
-/// attempt's request id.
-struct LossyRecipients {
-    upstream: RecipientServiceClient<Channel>,
+/// RecipientService and SessionService in front of the real server: they
+/// forward CreateRecipient and UploadSession, then lose the first `lose`
+/// replies (UNAVAILABLE, as a connection that broke after the server
+/// committed), recording every attempt's request id; GetRecipient is
+/// forwarded as is.
+#[derive(Clone)]
+struct Lossy {
+    upstream: Clients,
     lose: Arc<Mutex<u32>>,
     seen: Arc<Mutex<Vec<String>>>,
 }
 
-#[tonic::async_trait]
-impl RecipientService for LossyRecipients {
-    async fn create_recipient(
-        &self,
-        req: Request<pb::CreateRecipientRequest>,
-    ) -> Result<Response<pb::Recipient>, Status> {
-        let req = req.into_inner();
-        self.seen.lock().unwrap().push(req.request_id.clone());
-        let reply = self.upstream.clone().create_recipient(req).await?;
+impl Lossy {
+    /// `reply`, unless a loss is due.
+    fn deliver<T>(&self, reply: Response<T>) -> Result<Response<T>, Status> {
         let mut lose = self.lose.lock().unwrap();
         if *lose > 0 {
             *lose -= 1;
@@ -288,33 +285,106 @@ impl RecipientService for LossyRecipients {
         }
         Ok(reply)
     }
+}
+
+fn unimplemented<T>() -> Result<Response<T>, Status> {
+    Err(Status::unimplemented("test proxy"))
+}
+
+#[tonic::async_trait]
+impl RecipientService for Lossy {
+    async fn create_recipient(
+        &self,
+        req: Request<pb::CreateRecipientRequest>,
+    ) -> Result<Response<pb::Recipient>, Status> {
+        let req = req.into_inner();
+        self.seen.lock().unwrap().push(req.request_id.clone());
+        let reply = self
+            .upstream
+            .recipients
+            .clone()
+            .create_recipient(req)
+            .await?;
+        self.deliver(reply)
+    }
 
     async fn get_recipient(
         &self,
-        _: Request<pb::GetRecipientRequest>,
+        req: Request<pb::GetRecipientRequest>,
     ) -> Result<Response<pb::Recipient>, Status> {
-        Err(Status::unimplemented("test proxy"))
+        let req = req.into_inner();
+        self.upstream.recipients.clone().get_recipient(req).await
     }
 
     async fn list_recipients(
         &self,
         _: Request<pb::ListRecipientsRequest>,
     ) -> Result<Response<pb::ListRecipientsResponse>, Status> {
-        Err(Status::unimplemented("test proxy"))
+        unimplemented()
     }
 
     async fn update_recipient(
         &self,
         _: Request<pb::UpdateRecipientRequest>,
     ) -> Result<Response<pb::Recipient>, Status> {
-        Err(Status::unimplemented("test proxy"))
+        unimplemented()
     }
 
     async fn delete_recipient(
         &self,
         _: Request<pb::DeleteRecipientRequest>,
     ) -> Result<Response<()>, Status> {
-        Err(Status::unimplemented("test proxy"))
+        unimplemented()
+    }
+}
+
+type FrameStream =
+    Pin<Box<dyn Stream<Item = Result<pb::ReadSessionFramesResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl SessionService for Lossy {
+    async fn upload_session(
+        &self,
+        req: Request<Streaming<pb::UploadSessionRequest>>,
+    ) -> Result<Response<pb::Session>, Status> {
+        use pb::upload_session_request::Part;
+        let mut inbound = req.into_inner();
+        let mut msgs = Vec::new();
+        while let Some(m) = inbound.message().await? {
+            msgs.push(m);
+        }
+        if let Some(Part::Header(h)) = msgs.first().and_then(|m| m.part.as_ref()) {
+            self.seen.lock().unwrap().push(h.request_id.clone());
+        }
+        let upstream = self.upstream.sessions.clone();
+        let reply = upstream
+            .clone()
+            .upload_session(tokio_stream::iter(msgs))
+            .await?;
+        self.deliver(reply)
+    }
+
+    async fn get_session(
+        &self,
+        _: Request<pb::GetSessionRequest>,
+    ) -> Result<Response<pb::Session>, Status> {
+        unimplemented()
+    }
+
+    async fn list_sessions(
+        &self,
+        _: Request<pb::ListSessionsRequest>,
+    ) -> Result<Response<pb::ListSessionsResponse>, Status> {
+        unimplemented()
+    }
+
+    type ReadSessionFramesStream = FrameStream;
+
+    async fn read_session_frames(
+        &self,
+        _: Request<pb::ReadSessionFramesRequest>,
+    ) -> Result<Response<FrameStream>, Status> {
+        unimplemented()
     }
 }
 
@@ -328,8 +398,8 @@ async fn the_client_retries_unavailable_with_the_same_request_id() {
     let mut c = server.clients().await;
     let seen = Arc::new(Mutex::new(Vec::new()));
     let lose = Arc::new(Mutex::new(2));
-    let proxy = LossyRecipients {
-        upstream: c.recipients.clone(),
+    let proxy = Lossy {
+        upstream: c.clone(),
         lose: lose.clone(),
         seen: seen.clone(),
     };
@@ -337,7 +407,8 @@ async fn the_client_retries_unavailable_with_the_same_request_id() {
     let url = format!("http://{}", listener.local_addr().unwrap());
     let serving = tokio::spawn(
         tonic::transport::Server::builder()
-            .add_service(RecipientServiceServer::new(proxy))
+            .add_service(RecipientServiceServer::new(proxy.clone()))
+            .add_service(SessionServiceServer::new(proxy))
             .serve_with_incoming(TcpListenerStream::new(listener)),
     );
     let client = trunkcal::Client::connect(&url, Duration::from_secs(5))
@@ -392,6 +463,54 @@ async fn the_client_retries_unavailable_with_the_same_request_id() {
         .collect();
     assert_eq!(codes.len(), 2, "{codes:?}");
     assert!(codes.contains(&"LOSSY-2".to_string()), "{codes:?}");
+
+    // An upload whose reply is lost is sent again whole, with the same id:
+    // one session.
+    let sim = recipient_sim(7);
+    let sensors: Vec<(String, String)> = sim
+        .mocap
+        .sensors()
+        .iter()
+        .map(|s| (s.clone(), String::new()))
+        .collect();
+    let r = client
+        .create_recipient(trunkcal::remote::NewRecipient {
+            external_code: "LOSSY-3".into(),
+            sensors,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    seen.lock().unwrap().clear();
+    *lose.lock().unwrap() = 1;
+    let opts = trunkcal::remote::UploadOptions {
+        sample_rate_hz: Some(100.0),
+        ..Default::default()
+    };
+    let uploaded = client
+        .upload_session(
+            &r.name,
+            pb::SessionKind::Mocap,
+            &sim.mocap,
+            &opts,
+            |_, _| {},
+        )
+        .await
+        .unwrap();
+    let ids: Vec<String> = std::mem::take(&mut *seen.lock().unwrap());
+    assert_eq!(ids.len(), 2, "{ids:?}");
+    assert!(!ids[0].is_empty() && ids[1] == ids[0], "{ids:?}");
+    let stored = c
+        .sessions
+        .list_sessions(pb::ListSessionsRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions;
+    assert_eq!(stored, vec![uploaded]);
     serving.abort();
     server.stop().await;
 }
