@@ -50,6 +50,14 @@ pub fn hash_secret(secret: &str) -> [u8; 32] {
     Sha256::digest(secret.as_bytes()).into()
 }
 
+/// The token of an `authorization: Bearer <token>` value. The scheme is
+/// case-insensitive (RFC 7235 §2.1), so `bearer` and `BEARER` work too.
+fn bearer_token(header: &[u8]) -> Option<&str> {
+    let (scheme, token) = std::str::from_utf8(header).ok()?.split_once(' ')?;
+    let token = token.trim();
+    (scheme.eq_ignore_ascii_case("bearer") && !token.is_empty()).then_some(token)
+}
+
 /// Why a call is refused before it reaches a service.
 #[derive(Debug, thiserror::Error)]
 pub(crate) enum AuthError {
@@ -88,12 +96,7 @@ impl AuthMode {
             AuthMode::Tokens(store) => store,
         };
         let header = header.ok_or(AuthError::Missing)?;
-        let value = std::str::from_utf8(header)
-            .ok()
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .map(str::trim)
-            .filter(|t| !t.is_empty())
-            .ok_or(AuthError::Malformed)?;
+        let value = bearer_token(header).ok_or(AuthError::Malformed)?;
         let token = store
             .find_token(&hash_secret(value))
             .await
@@ -145,6 +148,24 @@ mod tests {
             hex,
             "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
         );
+    }
+
+    #[test]
+    fn the_bearer_scheme_is_matched_case_insensitively() {
+        for ok in ["Bearer t1", "bearer t1", "BEARER t1", "bEaReR   t1 "] {
+            assert_eq!(bearer_token(ok.as_bytes()), Some("t1"), "{ok}");
+        }
+        for bad in [
+            "Basic t1",
+            "Bearer",
+            "Bearer ",
+            "Bearert1",
+            "Bearer\tt1",
+            "t1",
+        ] {
+            assert_eq!(bearer_token(bad.as_bytes()), None, "{bad:?}");
+        }
+        assert_eq!(bearer_token(&[0xff, b' ', b'x']), None);
     }
 
     #[tokio::test]

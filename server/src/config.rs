@@ -8,6 +8,10 @@ use clap::{Parser, ValueEnum};
 
 use trunkcal_engine::fusion::MAX_SENSORS;
 
+/// The default of `--max-recording-skew-seconds`: five minutes, more than
+/// a phone's clock drifts between syncs.
+pub const DEFAULT_RECORDING_SKEW_SECONDS: u64 = 300;
+
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
     #[default]
@@ -81,6 +85,11 @@ pub struct Config {
     /// Uploads in progress per token.
     #[arg(long, env = "TRUNKCAL_MAX_UPLOADS_PER_TOKEN", default_value_t = 4)]
     pub max_uploads_per_token: usize,
+    /// How far ahead of the server's clock an upload's `recorded_at` may be,
+    /// in seconds (clock skew); later is INVALID_ARGUMENT. Raise it only to
+    /// replay simulated months ahead of today.
+    #[arg(long, env = "TRUNKCAL_MAX_RECORDING_SKEW_SECONDS", default_value_t = DEFAULT_RECORDING_SKEW_SECONDS)]
+    pub max_recording_skew_seconds: u64,
 }
 
 impl Config {
@@ -106,6 +115,7 @@ impl Config {
             max_sensors_per_recipient: MAX_SENSORS,
             max_upload_frames_per_minute: 6_000_000,
             max_uploads_per_token: 4,
+            max_recording_skew_seconds: DEFAULT_RECORDING_SKEW_SECONDS,
         }
     }
 

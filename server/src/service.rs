@@ -21,7 +21,7 @@ use trunkcal_proto::v1::drift_service_server::DriftServiceServer;
 
 use crate::api::{
     AdminsService, ApiState, AuthLayer, CalibrationsService, DriftsService, FuseStreamService,
-    JobsService, Limits, RecipientsService, SessionsService, name_message_size_limit,
+    JobsService, Limits, PageTokens, RecipientsService, SessionsService, name_message_size_limit,
 };
 use crate::auth::AuthMode;
 use crate::config::Config;
@@ -101,6 +101,7 @@ fn limits(config: &Config) -> Result<Limits, ServerError> {
         max_upload_frames_per_minute: config.max_upload_frames_per_minute,
         max_uploads_per_token: config.max_uploads_per_token,
         max_message_bytes: config.max_message_bytes,
+        max_recording_skew: Duration::from_secs(config.max_recording_skew_seconds),
         ..Limits::default()
     })
 }
@@ -147,8 +148,20 @@ impl Server {
                     addr: config.listen,
                     source,
                 })?;
+        let page_tokens = PageTokens::new(&store.page_token_key().await.map_err(|source| {
+            ServerError::Store {
+                path: config.db.display().to_string(),
+                source,
+            }
+        })?);
         let shutdown = CancellationToken::new();
-        let state = ApiState::new(store, JobEvents::default(), shutdown.clone(), limits);
+        let state = ApiState::new(
+            store,
+            JobEvents::default(),
+            shutdown.clone(),
+            limits,
+            page_tokens,
+        );
         Ok(Server {
             config,
             listener,

@@ -686,7 +686,13 @@ fn drift_commands_on_two_months_of_wear() {
     use trunkcal_engine::simulate::longterm::{LongTermConfig, LongTermSim};
 
     let started = std::time::Instant::now();
-    let srv = TestServer::start();
+    // The simulated months lie ahead of today (wear counts only after the
+    // version it is judged against), so recording times may be 100 days ahead.
+    let srv = TestServer::from(
+        trunkcal_e2e::TestServer::setup()
+            .config(|c| c.max_recording_skew_seconds = 100 * 86_400)
+            .blocking(),
+    );
     let dir = tempfile::tempdir().unwrap();
     let lt = LongTermConfig {
         days: 60,

@@ -10,10 +10,11 @@ use trunkcal_proto::v1::admin_service_server::AdminService;
 use super::ApiState;
 use super::access::{caller, require_admin};
 use super::convert::{
-    clinic_name, page_size, page_token, parse_clinic, parse_recipient, parse_token_name,
-    recipient_name, timestamp, token_name,
+    clinic_name, page_size, parse_clinic, parse_recipient, parse_token_name, recipient_name,
+    timestamp, token_name,
 };
 use super::error::invalid;
+use super::text_limits::NAME;
 use crate::auth::{generate_secret, hash_secret};
 use crate::store::{Clinic, NewToken, TokenRecord, TokenScope, UnixMs};
 
@@ -72,8 +73,9 @@ impl AdminService for AdminsService {
             .clinic
             .ok_or_else(|| invalid("clinic", "required"))?;
         let name = c.display_name.trim();
-        if name.is_empty() || name.len() > 200 {
-            return Err(invalid("clinic.display_name", "required, at most 200 characters").into());
+        NAME.check("clinic.display_name", name)?;
+        if name.is_empty() {
+            return Err(invalid("clinic.display_name", "required").into());
         }
         let clinic = self.state.store.insert_clinic(name, &p.actor).await?;
         Ok(Response::new(clinic_pb(&clinic)))
@@ -87,17 +89,16 @@ impl AdminService for AdminsService {
         let p = caller(&req)?;
         require_admin(&p)?;
         let req = req.into_inner();
+        const LIST: &str = "ListClinics";
+        let position = self.state.page_tokens.open(LIST, &req.page_token)?;
         let page = self
             .state
             .store
-            .list_clinics(
-                page_size("page_size", req.page_size)?,
-                page_token(&req.page_token),
-            )
+            .list_clinics(page_size("page_size", req.page_size)?, position.as_deref())
             .await?;
         Ok(Response::new(pb::ListClinicsResponse {
             clinics: page.items.iter().map(clinic_pb).collect(),
-            next_page_token: page.next_page_token.unwrap_or_default(),
+            next_page_token: self.state.page_tokens.seal(LIST, page.next_page_token)?,
         }))
     }
 
@@ -109,6 +110,7 @@ impl AdminService for AdminsService {
         let p = caller(&req)?;
         require_admin(&p)?;
         let req = req.into_inner();
+        NAME.check("label", req.label.trim())?;
         let scope = match pb::Role::try_from(req.role) {
             Ok(pb::Role::Admin) => TokenScope::Admin,
             Ok(pb::Role::Clinician) => {
@@ -164,17 +166,16 @@ impl AdminService for AdminsService {
         let p = caller(&req)?;
         require_admin(&p)?;
         let req = req.into_inner();
+        const LIST: &str = "ListTokens";
+        let position = self.state.page_tokens.open(LIST, &req.page_token)?;
         let page = self
             .state
             .store
-            .list_tokens(
-                page_size("page_size", req.page_size)?,
-                page_token(&req.page_token),
-            )
+            .list_tokens(page_size("page_size", req.page_size)?, position.as_deref())
             .await?;
         Ok(Response::new(pb::ListTokensResponse {
             tokens: page.items.iter().map(token_pb).collect(),
-            next_page_token: page.next_page_token.unwrap_or_default(),
+            next_page_token: self.state.page_tokens.seal(LIST, page.next_page_token)?,
         }))
     }
 
@@ -199,13 +200,12 @@ impl AdminService for AdminsService {
         let p = caller(&req)?;
         require_admin(&p)?;
         let req = req.into_inner();
+        const LIST: &str = "ListAuditEvents";
+        let position = self.state.page_tokens.open(LIST, &req.page_token)?;
         let page = self
             .state
             .store
-            .list_audit_events(
-                page_size("page_size", req.page_size)?,
-                page_token(&req.page_token),
-            )
+            .list_audit_events(page_size("page_size", req.page_size)?, position.as_deref())
             .await?;
         Ok(Response::new(pb::ListAuditEventsResponse {
             events: page
@@ -219,7 +219,7 @@ impl AdminService for AdminsService {
                     detail: e.detail.clone(),
                 })
                 .collect(),
-            next_page_token: page.next_page_token.unwrap_or_default(),
+            next_page_token: self.state.page_tokens.seal(LIST, page.next_page_token)?,
         }))
     }
 }

@@ -9,10 +9,11 @@ use trunkcal_proto::v1::calibration_service_server::CalibrationService;
 use super::ApiState;
 use super::access::{Action, actor_label, caller};
 use super::convert::{
-    calibration_pb, job_pb, method, metrics_pb, page_size, page_token, parse_calibration,
-    parse_recipient, parse_session, solver,
+    calibration_pb, job_pb, method, metrics_pb, page_size, parse_calibration, parse_recipient,
+    parse_session, solver,
 };
 use super::error::{ApiError, internal, invalid};
+use super::text_limits::{ACTOR, TRIALS};
 use crate::jobs::JobSpec;
 use trunkcal_engine::calibration::{
     CalibrationError, DEFAULT_HOLD_SECONDS, check_training_selection, evaluate,
@@ -57,6 +58,7 @@ fn trials(field: &str, s: &str) -> Result<Option<TrialSet>, ApiError> {
     if s.is_empty() {
         return Ok(None);
     }
+    TRIALS.check(field, s)?;
     TrialSet::parse(s).map(Some).map_err(|e| invalid(field, e))
 }
 
@@ -149,13 +151,15 @@ impl CalibrationService for CalibrationsService {
         let req = req.into_inner();
         let r = parse_recipient("parent", &req.parent)?;
         self.state.recipient_for(&p, &r, Action::Read).await?;
+        let list = format!("ListCalibrations|{r}");
+        let position = self.state.page_tokens.open(&list, &req.page_token)?;
         let page = self
             .state
             .store
             .list_calibrations(
                 &r,
                 page_size("page_size", req.page_size)?,
-                page_token(&req.page_token),
+                position.as_deref(),
             )
             .await?;
         Ok(Response::new(pb::ListCalibrationsResponse {
@@ -164,7 +168,7 @@ impl CalibrationService for CalibrationsService {
                 .iter()
                 .map(calibration_pb)
                 .collect::<Result<_, _>>()?,
-            next_page_token: page.next_page_token.unwrap_or_default(),
+            next_page_token: self.state.page_tokens.seal(&list, page.next_page_token)?,
         }))
     }
 
@@ -205,6 +209,8 @@ impl CalibrationService for CalibrationsService {
         let p = caller(&req)?;
         let req = req.into_inner();
         let (r, v) = parse_calibration("name", &req.name)?;
+        // Checked before anything is written: a refused activation changes nothing.
+        ACTOR.check("actor", req.actor.trim())?;
         self.state.recipient_for(&p, &r, Action::Write).await?;
         let actor = actor_label(&p, &req.actor);
         let c = self.state.store.activate_calibration(&r, v, &actor).await?;

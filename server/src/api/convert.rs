@@ -8,7 +8,8 @@ use trunkcal_proto::wire::{
     SessionName, TokenName,
 };
 
-use super::error::{ApiError, internal, invalid};
+use super::error::{ApiError, echo, internal, invalid};
+use super::text_limits::RESOURCE_NAME;
 use crate::jobs::JobSpec;
 use crate::store::{
     CalibrationRecord, JobRecord, JobState, Recipient, SessionKind, SessionRecord, UnixMs,
@@ -27,7 +28,9 @@ fn parse_name<N: std::str::FromStr<Err = NameError>>(
     field: &str,
     name: &str,
 ) -> Result<N, ApiError> {
-    name.parse().map_err(|e: NameError| invalid(field, e))
+    RESOURCE_NAME.check(field, name)?;
+    name.parse()
+        .map_err(|e: NameError| invalid(field, format!("{} is not {}", echo(&e.name), e.expected)))
 }
 
 pub(crate) fn recipient_name(id: &str) -> String {
@@ -112,10 +115,6 @@ pub(crate) fn page_size(field: &str, v: i32) -> Result<u32, ApiError> {
     Ok(v as u32)
 }
 
-pub(crate) fn page_token(v: &str) -> Option<&str> {
-    (!v.is_empty()).then_some(v)
-}
-
 // ---------------------------------------------------------------------------
 // Times
 
@@ -126,15 +125,51 @@ pub(crate) fn timestamp(t: UnixMs) -> prost_types::Timestamp {
     }
 }
 
+/// The first second a `google.protobuf.Timestamp` may hold,
+/// 0001-01-01T00:00:00Z, as unix seconds (its definition's valid range);
+/// JSON clients cannot render a time outside it.
+pub(crate) const MIN_TIMESTAMP_SECONDS: i64 = -62_135_596_800;
+/// The last second, 9999-12-31T23:59:59Z.
+pub(crate) const MAX_TIMESTAMP_SECONDS: i64 = 253_402_300_799;
+
 pub(crate) fn unix_ms(field: &str, t: &prost_types::Timestamp) -> Result<UnixMs, ApiError> {
     if !(0..1_000_000_000).contains(&t.nanos) {
         return Err(invalid(field, "nanos must be in [0, 1e9)"));
     }
-    t.seconds
-        .checked_mul(1000)
-        .and_then(|ms| ms.checked_add(i64::from(t.nanos / 1_000_000)))
-        .map(UnixMs)
-        .ok_or_else(|| invalid(field, "out of range"))
+    if !(MIN_TIMESTAMP_SECONDS..=MAX_TIMESTAMP_SECONDS).contains(&t.seconds) {
+        return Err(invalid(
+            field,
+            format!(
+                "seconds {} is outside the Timestamp range 0001-01-01T00:00:00Z to \
+                 9999-12-31T23:59:59Z",
+                t.seconds
+            ),
+        ));
+    }
+    // In range, so this cannot overflow.
+    Ok(UnixMs(t.seconds * 1000 + i64::from(t.nanos / 1_000_000)))
+}
+
+/// A recording time no later than `now + skew` (`Limits::max_recording_skew`:
+/// the phone's and the server's clocks may disagree by that much).
+pub(crate) fn not_in_future(
+    field: &str,
+    at: UnixMs,
+    now: UnixMs,
+    skew: std::time::Duration,
+) -> Result<(), ApiError> {
+    if at > now.plus(skew) {
+        return Err(invalid(
+            field,
+            format!(
+                "{:.0} s in the future; a recording time may be at most {} s ahead of the \
+                 server's clock (max_recording_skew_seconds)",
+                (at.0 - now.0) as f64 / 1000.0,
+                skew.as_secs()
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// [`unix_ms`] of a timestamp the request may leave unset.

@@ -47,6 +47,63 @@ pub(crate) enum ApiError {
     Internal { message: String, cause: String },
 }
 
+/// How many characters of a caller's value an error message repeats.
+pub(crate) const ECHO_CHARS: usize = 80;
+
+/// The longest status message this server sends, in bytes. grpc-core
+/// clients drop a status whose metadata passes 16 KB and report
+/// RESOURCE_EXHAUSTED instead of the real code; one KB is far below that.
+pub(crate) const MAX_STATUS_MESSAGE_BYTES: usize = 1024;
+
+/// A caller's value as an error message repeats it: quoted, and cut to
+/// [`ECHO_CHARS`] characters with an ellipsis and the full length, so a
+/// 1 MB label gives a one-line message. Every message that echoes input
+/// goes through this (or [`echo_list`]).
+pub(crate) fn echo(value: &str) -> String {
+    let mut chars = value.chars();
+    let head: String = chars.by_ref().take(ECHO_CHARS).collect();
+    if chars.next().is_none() {
+        format!("{head:?}")
+    } else {
+        format!("{head:?}… ({} bytes)", value.len())
+    }
+}
+
+/// A list of the caller's values, as [`echo`] cuts one: at most a few
+/// items, and the count.
+pub(crate) fn echo_list<S: AsRef<str>>(values: &[S]) -> String {
+    const ITEMS: usize = 4;
+    let shown: Vec<String> = values
+        .iter()
+        .take(ITEMS)
+        .map(|v| echo(v.as_ref()))
+        .collect();
+    if values.len() > ITEMS {
+        format!("[{}, … ({} in all)]", shown.join(", "), values.len())
+    } else {
+        format!("[{}]", shown.join(", "))
+    }
+}
+
+/// The backstop behind [`echo`]: a message longer than
+/// [`MAX_STATUS_MESSAGE_BYTES`] (a lower layer's error that repeats its
+/// input) keeps its start and its end, where the reason usually is.
+fn bounded_message(m: String) -> String {
+    if m.len() <= MAX_STATUS_MESSAGE_BYTES {
+        return m;
+    }
+    let keep = MAX_STATUS_MESSAGE_BYTES / 2 - 8;
+    let mut head_end = keep;
+    while !m.is_char_boundary(head_end) {
+        head_end -= 1;
+    }
+    let mut tail_start = m.len() - keep;
+    while !m.is_char_boundary(tail_start) {
+        tail_start += 1;
+    }
+    format!("{} … {}", &m[..head_end], &m[tail_start..])
+}
+
 /// `INVALID_ARGUMENT` naming the field.
 pub(crate) fn invalid(field: &str, message: impl std::fmt::Display) -> ApiError {
     ApiError::InvalidArgument {
@@ -84,7 +141,7 @@ impl From<ApiError> for Status {
                 Code::Internal
             }
         };
-        Status::new(code, e.to_string())
+        Status::new(code, bounded_message(e.to_string()))
     }
 }
 
@@ -116,7 +173,7 @@ impl From<StoreError> for ApiError {
             StoreError::InvalidArgument { field, message } => invalid(field, message),
             StoreError::InvalidPageToken { token } => invalid(
                 "page_token",
-                format!("{token:?} is not a token this server issued"),
+                format!("{} is not a token this server issued", echo(&token)),
             ),
             StoreError::Corrupt { what } => ApiError::DataLoss(what),
             StoreError::LeaseLost { job } => {
@@ -325,6 +382,31 @@ mod tests {
             let s = Status::from(e);
             assert_eq!((s.code(), s.message()), (code, message));
         }
+    }
+
+    #[test]
+    fn echoed_values_are_cut_and_every_message_is_bounded() {
+        assert_eq!(echo("s1"), "\"s1\"");
+        let long = "é".repeat(1_000_000);
+        let e = echo(&long);
+        assert!(e.chars().count() < ECHO_CHARS + 30, "{e}");
+        assert!(e.ends_with("… (2000000 bytes)"), "{e}");
+        let names: Vec<String> = (0..100_000).map(|i| format!("s{i}")).collect();
+        let l = echo_list(&names);
+        assert!(l.len() < 100 && l.ends_with("… (100000 in all)]"), "{l}");
+        // A lower layer's message that repeats a megabyte keeps its ends.
+        let s = Status::from(invalid(
+            "frames[3].label",
+            format!("unknown label {long:?} (expected upright, …)"),
+        ));
+        assert_eq!(s.code(), Code::InvalidArgument);
+        assert!(
+            s.message().len() <= MAX_STATUS_MESSAGE_BYTES,
+            "{}",
+            s.message().len()
+        );
+        assert!(s.message().starts_with("frames[3].label: unknown label"));
+        assert!(s.message().ends_with("(expected upright, …)"));
     }
 
     #[test]

@@ -14,7 +14,7 @@ use trunkcal_proto::v1::job_service_server::JobService;
 
 use super::ApiState;
 use super::access::{Action, actor_label, caller};
-use super::convert::{job_pb, page_size, page_token, parse_job, parse_recipient};
+use super::convert::{job_pb, page_size, parse_job, parse_recipient};
 use super::error::ApiError;
 
 #[derive(Debug, Clone)]
@@ -77,18 +77,20 @@ impl JobService for JobsService {
             self.state.recipient_for(&p, &r, Action::Read).await?;
             Some(r)
         };
+        let list = format!("ListJobs|{}", recipient.as_deref().unwrap_or("*"));
+        let position = self.state.page_tokens.open(&list, &req.page_token)?;
         let page = self
             .state
             .store
             .list_jobs(
                 recipient.as_deref(),
                 page_size("page_size", req.page_size)?,
-                page_token(&req.page_token),
+                position.as_deref(),
             )
             .await?;
         Ok(Response::new(pb::ListJobsResponse {
             jobs: page.items.iter().map(job_pb).collect(),
-            next_page_token: page.next_page_token.unwrap_or_default(),
+            next_page_token: self.state.page_tokens.seal(&list, page.next_page_token)?,
         }))
     }
 

@@ -12,20 +12,24 @@ pub(crate) mod drift;
 pub(crate) mod error;
 pub(crate) mod fuse;
 pub(crate) mod jobs;
+pub(crate) mod page_tokens;
 pub(crate) mod quota;
 pub(crate) mod recipients;
 pub(crate) mod sessions;
+pub(crate) mod text_limits;
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tokio_util::sync::CancellationToken;
 
+use crate::config::DEFAULT_RECORDING_SKEW_SECONDS;
 use crate::jobs::JobEvents;
 use crate::store::CalibrationRecord;
 use crate::store::Store;
 use error::{ApiError, internal, invalid};
+pub(crate) use page_tokens::PageTokens;
 use quota::{Gauge, GaugeFull, RateLimiter, Slot};
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::fusion::{Fuser, MAX_SENSORS};
@@ -60,6 +64,8 @@ pub(crate) struct Limits {
     pub(crate) max_uploads_per_token: usize,
     /// Largest gRPC message either way, bytes.
     pub(crate) max_message_bytes: usize,
+    /// How far ahead of the server's clock a recording time may be.
+    pub(crate) max_recording_skew: Duration,
 }
 
 impl Default for Limits {
@@ -74,6 +80,7 @@ impl Default for Limits {
             max_upload_frames_per_minute: 6_000_000,
             max_uploads_per_token: 4,
             max_message_bytes: 16 * 1024 * 1024,
+            max_recording_skew: Duration::from_secs(DEFAULT_RECORDING_SKEW_SECONDS),
         }
     }
 }
@@ -89,6 +96,8 @@ pub(crate) struct ApiState {
     pub(crate) events: JobEvents,
     pub(crate) shutdown: CancellationToken,
     pub(crate) limits: Limits,
+    /// Seals and opens every listing's page tokens.
+    pub(crate) page_tokens: PageTokens,
     fusers: Arc<Mutex<FuserCache>>,
     /// Open Fuse streams per actor (token).
     streams: Gauge,
@@ -112,12 +121,14 @@ impl ApiState {
         events: JobEvents,
         shutdown: CancellationToken,
         limits: Limits,
+        page_tokens: PageTokens,
     ) -> Self {
         ApiState {
             store,
             events,
             shutdown,
             limits,
+            page_tokens,
             fusers: Arc::default(),
             streams: Gauge::new(limits.max_fuse_streams_per_token, limits.max_fuse_streams),
             uploads: Gauge::new(limits.max_uploads_per_token, usize::MAX),

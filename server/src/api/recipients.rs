@@ -7,8 +7,9 @@ use trunkcal_proto::v1::recipient_service_server::RecipientService;
 
 use super::ApiState;
 use super::access::{Action, caller};
-use super::convert::{page_size, page_token, parse_clinic, parse_recipient, recipient_pb};
-use super::error::{ApiError, invalid};
+use super::convert::{page_size, parse_clinic, parse_recipient, recipient_pb};
+use super::error::{ApiError, echo, invalid};
+use super::text_limits::{NAME, NOTES, SENSOR_NAME};
 use crate::store::{NewRecipient, TokenScope};
 use trunkcal_engine::session::is_valid_sensor_name;
 
@@ -58,16 +59,15 @@ impl RecipientService for RecipientsService {
                 .into());
             }
         };
+        let code = r.external_code.trim();
+        NAME.check("recipient.external_code", code)?;
+        if code.is_empty() {
+            return Err(invalid("recipient.external_code", "required").into());
+        }
+        NAME.check("recipient.display_name", &r.display_name)?;
+        NOTES.check("recipient.notes", &r.notes)?;
         if let Some(c) = &clinic_id {
             self.state.store.get_clinic(c).await?;
-        }
-        let code = r.external_code.trim();
-        if code.is_empty() || code.len() > 200 {
-            return Err(invalid(
-                "recipient.external_code",
-                "required, at most 200 characters",
-            )
-            .into());
         }
         if r.sensors.is_empty() {
             return Err(invalid("recipient.sensors", "at least one sensor is required").into());
@@ -82,20 +82,19 @@ impl RecipientService for RecipientsService {
             .into());
         }
         for (i, s) in r.sensors.iter().enumerate() {
+            let field = format!("recipient.sensors[{i}].name");
+            SENSOR_NAME.check(&field, &s.name)?;
             if !is_valid_sensor_name(&s.name) {
                 return Err(invalid(
-                    &format!("recipient.sensors[{i}].name"),
-                    format!("{:?} must match [A-Za-z0-9-]+", s.name),
+                    &field,
+                    format!("{} must match [A-Za-z0-9-]+", echo(&s.name)),
                 )
                 .into());
             }
             if r.sensors[..i].iter().any(|o| o.name == s.name) {
-                return Err(invalid(
-                    &format!("recipient.sensors[{i}].name"),
-                    format!("{:?} appears twice", s.name),
-                )
-                .into());
+                return Err(invalid(&field, format!("{} appears twice", echo(&s.name))).into());
             }
+            NAME.check(&format!("recipient.sensors[{i}].site"), &s.site)?;
         }
         let created = self
             .state
@@ -139,18 +138,20 @@ impl RecipientService for RecipientsService {
             }
         };
         let req = req.into_inner();
+        let list = format!("ListRecipients|{}", clinic.as_deref().unwrap_or("*"));
+        let position = self.state.page_tokens.open(&list, &req.page_token)?;
         let page = self
             .state
             .store
             .list_recipients_in(
                 clinic.as_deref(),
                 page_size("page_size", req.page_size)?,
-                page_token(&req.page_token),
+                position.as_deref(),
             )
             .await?;
         Ok(Response::new(pb::ListRecipientsResponse {
             recipients: page.items.iter().map(recipient_pb).collect(),
-            next_page_token: page.next_page_token.unwrap_or_default(),
+            next_page_token: self.state.page_tokens.seal(&list, page.next_page_token)?,
         }))
     }
 
@@ -172,12 +173,21 @@ impl RecipientService for RecipientsService {
         let (mut notes, mut display_name) = (None, None);
         for path in &mask.paths {
             match path.as_str() {
-                "notes" => notes = Some(r.notes.clone()),
-                "display_name" => display_name = Some(r.display_name.clone()),
+                "notes" => {
+                    NOTES.check("recipient.notes", &r.notes)?;
+                    notes = Some(r.notes.clone());
+                }
+                "display_name" => {
+                    NAME.check("recipient.display_name", &r.display_name)?;
+                    display_name = Some(r.display_name.clone());
+                }
                 other => {
                     return Err(invalid(
                         "update_mask",
-                        format!("{other:?} cannot be updated (only notes, display_name)"),
+                        format!(
+                            "{} cannot be updated (only notes, display_name)",
+                            echo(other)
+                        ),
                     )
                     .into());
                 }

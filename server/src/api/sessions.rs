@@ -14,14 +14,14 @@ use trunkcal_proto::wire;
 use super::ApiState;
 use super::access::{Action, caller};
 use super::convert::{
-    optional_unix_ms, page_size, page_token, parse_recipient, parse_session, session_kind,
+    not_in_future, optional_unix_ms, page_size, parse_recipient, parse_session, session_kind,
     session_pb,
 };
 use super::decode::{UploadFrames, UploadHeader, upload_header};
-use super::error::{ApiError, internal, invalid};
+use super::error::{ApiError, echo_list, internal, invalid};
 use crate::jobs::JobSpec;
 use crate::monitor;
-use crate::store::{NewSession, SessionFollowUp, SessionKind, WearSource};
+use crate::store::{NewSession, SessionFollowUp, SessionKind, UnixMs, WearSource};
 use trunkcal_engine::calibration::{DEFAULT_HOLD_SECONDS, Method};
 use trunkcal_engine::fit::Solver;
 
@@ -58,6 +58,12 @@ impl SessionService for SessionsService {
             header,
         } = upload_header(stream.message().await?)?;
         tracing::Span::current().record("recipient_id", recipient_id.as_str());
+        not_in_future(
+            "header.recorded_at",
+            recorded_at,
+            UnixMs::now(),
+            self.state.limits.max_recording_skew,
+        )?;
         let recipient = self
             .state
             .recipient_for(&p, &recipient_id, Action::Upload(kind))
@@ -67,8 +73,9 @@ impl SessionService for SessionsService {
             return Err(invalid(
                 "header.sensors",
                 format!(
-                    "{:?} must be the recipient's sensors in order: {:?}",
-                    header.sensors, expected
+                    "{} must be the recipient's sensors in order: {}",
+                    echo_list(&header.sensors),
+                    echo_list(&expected)
                 ),
             )
             .into());
@@ -172,6 +179,8 @@ impl SessionService for SessionsService {
         };
         let after = optional_unix_ms("recorded_after", req.recorded_after.as_ref())?;
         let before = optional_unix_ms("recorded_before", req.recorded_before.as_ref())?;
+        let list = format!("ListSessions|{r}|{}|{after:?}|{before:?}", req.kind);
+        let position = self.state.page_tokens.open(&list, &req.page_token)?;
         let page = self
             .state
             .store
@@ -181,12 +190,12 @@ impl SessionService for SessionsService {
                 after,
                 before,
                 page_size("page_size", req.page_size)?,
-                page_token(&req.page_token),
+                position.as_deref(),
             )
             .await?;
         Ok(Response::new(pb::ListSessionsResponse {
             sessions: page.items.iter().map(session_pb).collect(),
-            next_page_token: page.next_page_token.unwrap_or_default(),
+            next_page_token: self.state.page_tokens.seal(&list, page.next_page_token)?,
         }))
     }
 

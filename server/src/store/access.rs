@@ -305,32 +305,33 @@ impl Store {
         row.map(|r| token_from_row(&r).map(|(_, t)| t)).transpose()
     }
 
-    /// Revokes a token (idempotent: revoking twice keeps the first time); audited.
+    /// Revokes a token, audited. Idempotent: revoking a revoked token keeps
+    /// the first time and writes no second audit event (nothing happened).
     pub(crate) async fn revoke_token(
         &self,
         id: &str,
         actor: &str,
     ) -> Result<TokenRecord, StoreError> {
         let mut tx = self.begin_write().await?;
-        let changed =
-            sqlx::query("UPDATE tokens SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ?")
+        let revoked =
+            sqlx::query("UPDATE tokens SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
                 .bind(UnixMs::now().0)
                 .bind(id)
                 .execute(&mut *tx)
                 .await?
                 .rows_affected();
-        if changed == 0 {
-            return Err(StoreError::not_found("token", id));
+        if revoked == 1 {
+            audit(&mut tx, actor, "revoke_token", &format!("tokens/{id}"), "").await?;
         }
-        audit(&mut tx, actor, "revoke_token", &format!("tokens/{id}"), "").await?;
         let row = sqlx::query(concat!(
             "SELECT ",
             token_columns!(),
             " FROM tokens WHERE id = ?"
         ))
         .bind(id)
-        .fetch_one(&mut *tx)
-        .await?;
+        .fetch_optional(&mut *tx)
+        .await?
+        .ok_or_else(|| StoreError::not_found("token", id))?;
         tx.commit().await?;
         Ok(token_from_row(&row)?.1)
     }

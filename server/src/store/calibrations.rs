@@ -79,20 +79,32 @@ fn calibration_id(recipient_id: &str, version: i64) -> String {
     format!("{recipient_id} version {version}")
 }
 
+/// A calibration carries its whole document (59 KB for 16 sensors), so its
+/// pages are smaller than other listings': 50 of the largest stay under
+/// 8 MB, half the default message limit (`api::text_limits`).
+pub(crate) const MAX_CALIBRATION_PAGE_SIZE: u32 = 50;
+
+/// The activations a calibration record carries: the newest this many, so
+/// a version re-activated without end cannot grow every read of it past
+/// the message limit (the audit trail keeps them all).
+pub(crate) const MAX_ACTIVATIONS_SHOWN: i64 = 100;
+
 async fn load_activations(
     conn: &mut SqliteConnection,
     c: &mut CalibrationRecord,
 ) -> Result<(), StoreError> {
     let rows = sqlx::query(
         "SELECT activated_at, actor FROM calibration_activations \
-         WHERE recipient_id = ? AND version = ? ORDER BY seq",
+         WHERE recipient_id = ? AND version = ? ORDER BY seq DESC LIMIT ?",
     )
     .bind(&c.recipient_id)
     .bind(c.version)
+    .bind(MAX_ACTIVATIONS_SHOWN)
     .fetch_all(&mut *conn)
     .await?;
     c.activations = rows
         .iter()
+        .rev()
         .map(|r| {
             Ok(ActivationRecord {
                 activated_at: UnixMs(r.try_get("activated_at")?),
@@ -169,7 +181,7 @@ impl Store {
         page_size: u32,
         page_token: Option<&str>,
     ) -> Result<Page<CalibrationRecord>, StoreError> {
-        let page_size = clamp_page_size(page_size);
+        let page_size = clamp_page_size(page_size).min(MAX_CALIBRATION_PAGE_SIZE);
         let before = parse_token::<1>(page_token)?.map_or(i64::MAX, |[v]| v);
         let mut tx = self.pool.begin().await?;
         require_recipient(&mut tx, recipient_id).await?;
@@ -204,7 +216,7 @@ impl Store {
         page_size: u32,
         page_token: Option<&str>,
     ) -> Result<Page<CalibrationRecord>, StoreError> {
-        let page_size = clamp_page_size(page_size);
+        let page_size = clamp_page_size(page_size).min(MAX_CALIBRATION_PAGE_SIZE);
         let after_version = parse_token::<1>(page_token)?.map_or(0, |[v]| v);
         let mut tx = self.pool.begin().await?;
         require_recipient(&mut tx, recipient_id).await?;

@@ -20,22 +20,25 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::{Sqlite, Transaction};
+use sqlx::{ConnectOptions, Connection, Sqlite, Transaction};
 
 mod access;
 mod calibrations;
 mod drift;
 mod frames;
 mod jobs;
+mod keys;
 mod recipients;
 mod sessions;
 
+#[cfg(test)]
+mod migration_tests;
 #[cfg(test)]
 pub(crate) mod tests;
 
 pub(crate) use access::Clinic;
 pub use access::{NewToken, Role, TokenRecord, TokenScope};
-pub(crate) use calibrations::{CalibrationRecord, NewCalibration};
+pub(crate) use calibrations::{CalibrationRecord, MAX_ACTIVATIONS_SHOWN, NewCalibration};
 pub(crate) use drift::{
     NewWearSummary, RecalibrationRequestRecord, WearSource, WearSummaryRecord, WearWindows,
 };
@@ -133,9 +136,10 @@ impl StoreError {
 fn map_constraint(err: sqlx::Error) -> StoreError {
     const UNIQUE_FIELDS: &[(&str, &str, &str)] = &[
         (
-            "recipients.external_code",
+            // 0004: unique per clinic (an expression index, named so).
+            "index 'recipients_clinic_code_key'",
             "external_code",
-            "a recipient with this external code already exists",
+            "this clinic already has a recipient with this external code",
         ),
         (
             "recipient_sensors.recipient_id, recipient_sensors.name",
@@ -298,11 +302,16 @@ impl Store {
             .synchronous(SqliteSynchronous::Full)
             .foreign_keys(true)
             .busy_timeout(BUSY_TIMEOUT);
+        // Migrations run on a connection of their own, closed after: one
+        // (0004) turns foreign keys off while it rebuilds a table, and that
+        // setting must never reach a connection that serves requests.
+        let mut conn = options.connect().await?;
+        MIGRATOR.run(&mut conn).await?;
+        conn.close().await?;
         let pool = SqlitePoolOptions::new()
             .max_connections(MAX_CONNECTIONS)
             .connect_with(options)
             .await?;
-        MIGRATOR.run(&pool).await?;
         Ok(Store { pool })
     }
 

@@ -11,6 +11,8 @@
 //! - [`harness`]: the shared harness as the CLI's blocking tests use it.
 //! - [`access`]: tokens, roles and the same rule for every RPC.
 //! - [`limits`]: the configurable limits.
+//! - [`hostile_input`]: every free-text field bounded, short errors
+//!   whatever was sent, recording times in range.
 //! - [`drift`]: months of wear through the drift monitor, re-weighting and
 //!   refitting moved modules.
 //!
@@ -23,6 +25,7 @@ mod errors;
 mod fuse;
 mod harness;
 mod health;
+mod hostile_input;
 mod jobs;
 mod limits;
 mod sessions;

@@ -9,6 +9,7 @@ use trunkcal_proto::wire;
 
 use super::convert::{parse_recipient, session_kind, unix_ms};
 use super::error::{ApiError, invalid};
+use super::text_limits::{NOTES, SENSOR_NAME};
 use crate::store::{SessionKind, UnixMs};
 use trunkcal_engine::fusion::MAX_SENSORS;
 use trunkcal_engine::session::{RawFrame, Session};
@@ -53,10 +54,14 @@ pub(crate) fn upload_header(
             "must be a positive number of hertz",
         ));
     }
+    // Within the Timestamp range here; not in the future is checked
+    // against the configured clock skew by the RPC.
     let recorded_at = match &header.recorded_at {
         Some(t) => unix_ms("header.recorded_at", t)?,
         None => UnixMs::now(),
     };
+    NOTES.check("header.notes", &header.notes)?;
+    SENSOR_NAME.check_each("header.sensors", &header.sensors, MAX_SENSORS)?;
     Ok(UploadHeader {
         recipient_id,
         kind,

@@ -9,13 +9,15 @@ use trunkcal_proto::v1 as pb;
 use super::{DriftsService, document_of, spec_of};
 use crate::api::access::Action;
 use crate::api::convert::{job_pb, session_name};
-use crate::api::error::{ApiError, internal, invalid};
+use crate::api::error::{ApiError, echo, echo_list, internal, invalid};
+use crate::api::text_limits::SENSOR_NAME;
 use crate::auth::Principal;
 use crate::jobs::{JobSpec, Reweight, RotationMerge};
 use crate::monitor;
 use crate::store::StoreError;
 use trunkcal_engine::calibration::{MergeError, check_rotation_merge};
 use trunkcal_engine::drift::compare_calibrations;
+use trunkcal_engine::fusion::MAX_SENSORS;
 
 impl DriftsService {
     /// Queues the job that makes the derived version `spec` describes.
@@ -43,16 +45,35 @@ impl DriftsService {
                 "name at least one sensor to leave out",
             ));
         }
+        // Bounded by what the recipient wears, then each name once: the
+        // spec stores the list, so 100 000 copies of one name would be
+        // stored (and served in every listing) as given.
+        let worn = self
+            .state
+            .store
+            .get_recipient(&source.recipient_id)
+            .await?
+            .sensors
+            .len();
+        SENSOR_NAME.check_each("exclude_sensors", &req.exclude_sensors, worn)?;
+        let mut exclude: Vec<String> = Vec::with_capacity(req.exclude_sensors.len());
         for (i, s) in req.exclude_sensors.iter().enumerate() {
             if !names.contains(s) {
                 return Err(invalid(
                     &format!("exclude_sensors[{i}]"),
-                    format!("{s:?} is not a sensor of this calibration: {names:?}"),
+                    format!(
+                        "{} is not a sensor of this calibration: {}",
+                        echo(s),
+                        echo_list(&names)
+                    ),
                 ));
+            }
+            if !exclude.contains(s) {
+                exclude.push(s.clone());
             }
         }
         // Check now, so a hopeless request is INVALID_ARGUMENT, not a failed job.
-        doc.without_sensors(&req.exclude_sensors)
+        doc.without_sensors(&exclude)
             .map_err(|e| invalid("exclude_sensors", e))?;
         // The new version's spec is the source's (its sessions still
         // describe where the rotations came from), marked as derived; a
@@ -61,10 +82,10 @@ impl DriftsService {
         let from_version = source.version;
         spec.reweight = Some(Reweight {
             from_version,
-            exclude: req.exclude_sensors.clone(),
+            exclude: exclude.clone(),
         });
         let job = self.enqueue(&source.recipient_id, &spec).await?;
-        info!(from_version, excluded = ?req.exclude_sensors, "re-weighting queued");
+        info!(from_version, excluded = ?exclude, "re-weighting queued");
         Ok(job)
     }
 
@@ -76,6 +97,7 @@ impl DriftsService {
         if req.candidate.is_empty() {
             return Err(invalid("candidate", "required"));
         }
+        SENSOR_NAME.check_each("sensors", &req.sensors, MAX_SENSORS)?;
         let cand = self
             .calibration(p, "candidate", &req.candidate, Action::Write)
             .await?;

@@ -6,11 +6,12 @@ use trunkcal_proto::v1 as pb;
 use super::{DriftsService, document_of, spec_of};
 use crate::api::access::Action;
 use crate::api::convert::{
-    calibration_name, derivation, method_pb, metrics_pb, optional_unix_ms, page_size, page_token,
+    calibration_name, derivation, method_pb, metrics_pb, optional_unix_ms, page_size,
     parse_recipient, timestamp,
 };
 use crate::api::error::{ApiError, internal};
 use crate::auth::Principal;
+use crate::store::MAX_ACTIVATIONS_SHOWN;
 use trunkcal_engine::calibration::Evaluation;
 use trunkcal_engine::fit::Solver;
 
@@ -31,13 +32,15 @@ impl DriftsService {
         let after = optional_unix_ms("created_after", req.created_after.as_ref())?;
         let before = optional_unix_ms("created_before", req.created_before.as_ref())?;
         let store = &self.state.store;
+        let list = format!("ListCalibrationHistory|{r}|{after:?}|{before:?}");
+        let position = self.state.page_tokens.open(&list, &req.page_token)?;
         let page = store
             .list_calibration_history(
                 &r,
                 after,
                 before,
                 page_size("page_size", req.page_size)?,
-                page_token(&req.page_token),
+                position.as_deref(),
             )
             .await?;
         // A version's active period ends at the next activation of any version.
@@ -58,7 +61,12 @@ impl DriftsService {
                         .map(|(_, next)| timestamp(next.activated_at)),
                     actor: a.actor.clone(),
                 })
-                .collect();
+                .collect::<Vec<_>>();
+            // The newest periods only, as a calibration's activations: a
+            // version re-activated without end must not grow its entry
+            // past the message limit (the audit trail keeps them all).
+            let shown = active_periods.len().min(MAX_ACTIVATIONS_SHOWN as usize);
+            let active_periods = active_periods[active_periods.len() - shown..].to_vec();
             entries.push(pb::CalibrationHistoryEntry {
                 name: calibration_name(&r, c.version),
                 version: c.version,
@@ -85,7 +93,7 @@ impl DriftsService {
         }
         Ok(pb::ListCalibrationHistoryResponse {
             entries,
-            next_page_token: page.next_page_token.unwrap_or_default(),
+            next_page_token: self.state.page_tokens.seal(&list, page.next_page_token)?,
         })
     }
 }

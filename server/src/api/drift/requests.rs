@@ -8,10 +8,11 @@ use trunkcal_proto::v1 as pb;
 use super::DriftsService;
 use crate::api::access::{Action, actor_label};
 use crate::api::convert::{
-    calibration_name, job_name, page_size, page_token, parse_recipient, parse_request,
-    request_name, session_name, timestamp,
+    calibration_name, job_name, page_size, parse_recipient, parse_request, request_name,
+    session_name, timestamp,
 };
-use crate::api::error::{ApiError, invalid};
+use crate::api::error::ApiError;
+use crate::api::text_limits::REASON;
 use crate::auth::Principal;
 use crate::store::{JobState, RecalibrationRequestRecord, TokenScope};
 
@@ -56,12 +57,10 @@ impl DriftsService {
         req: pb::RequestRecalibrationRequest,
     ) -> Result<pb::RecalibrationRequest, ApiError> {
         let r = parse_recipient("recipient", &req.recipient)?;
+        REASON.check("reason", req.reason.trim())?;
         self.state
             .recipient_for(p, &r, Action::Recalibration)
             .await?;
-        if req.reason.len() > 2000 {
-            return Err(invalid("reason", "at most 2000 bytes"));
-        }
         let q = self
             .state
             .store
@@ -91,6 +90,11 @@ impl DriftsService {
             self.state.recipient_for(p, &r, Action::Read).await?;
             (Some(r), None)
         };
+        let list = format!(
+            "ListRecalibrationRequests|{recipient:?}|{clinic:?}|{}",
+            req.open_only
+        );
+        let position = self.state.page_tokens.open(&list, &req.page_token)?;
         let page = self
             .state
             .store
@@ -99,12 +103,12 @@ impl DriftsService {
                 clinic.as_deref(),
                 req.open_only,
                 page_size("page_size", req.page_size)?,
-                page_token(&req.page_token),
+                position.as_deref(),
             )
             .await?;
         Ok(pb::ListRecalibrationRequestsResponse {
             requests: page.items.iter().map(request_pb).collect(),
-            next_page_token: page.next_page_token.unwrap_or_default(),
+            next_page_token: self.state.page_tokens.seal(&list, page.next_page_token)?,
         })
     }
 
@@ -114,6 +118,7 @@ impl DriftsService {
         req: pb::ResolveRecalibrationRequestRequest,
     ) -> Result<pb::RecalibrationRequest, ApiError> {
         let (r, id) = parse_request("name", &req.name)?;
+        REASON.check("resolution", req.resolution.trim())?;
         self.state.recipient_for(p, &r, Action::Write).await?;
         let existing = self.state.store.get_recalibration_request(&id).await?;
         if existing.recipient_id != r {

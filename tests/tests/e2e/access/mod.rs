@@ -3,13 +3,15 @@
 //! `--insecure-local`); the first admin token is made on the database as
 //! `trunkcal-server token create` does. [`world`] builds the fixture both
 //! areas run against: [`matrix`] calls every RPC as each kind of caller,
-//! [`tokens`] follows tokens and recipients through their lives.
+//! [`tokens`] follows tokens and recipients through their lives, [`tenants`]
+//! checks that one clinic learns nothing of another's codes or row counts.
 
 use trunkcal_e2e::*;
 use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_proto::v1 as pb;
 
 mod matrix;
+mod tenants;
 mod tokens;
 
 /// The fixture every case runs against: two clinics, a recipient in each,

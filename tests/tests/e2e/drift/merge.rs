@@ -30,7 +30,11 @@ fn biased(session: &Session, pitch: f64, roll: f64) -> Session {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn refitting_only_the_moved_sensor_keeps_the_rest_of_the_active_version() {
     let dir = tempfile::tempdir().unwrap();
-    let server = TestServer::start_with(Config::for_database(dir.path().join("merge.db"))).await;
+    let server = TestServer::start_with(Config {
+        max_recording_skew_seconds: REPLAY_SKEW_SECONDS,
+        ..Config::for_database(dir.path().join("merge.db"))
+    })
+    .await;
     let mut c = server.clients().await;
 
     let lt = LongTermConfig::default();

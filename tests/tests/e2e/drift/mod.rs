@@ -16,6 +16,11 @@ use trunkcal_proto::v1 as pb;
 mod merge;
 mod monitor;
 
+/// The simulated months start now and lie ahead (the monitor reads only
+/// wear recorded after the version it judges, made today), so these servers
+/// accept recording times up to 200 days ahead instead of 5 minutes.
+const REPLAY_SKEW_SECONDS: u64 = 200 * 86_400;
+
 /// Simulated day `d` starts `d` days after `t0`.
 fn day_time(t0: SystemTime, day: u32) -> prost_types::Timestamp {
     let t = t0 + Duration::from_secs(u64::from(day) * 86_400);

@@ -15,6 +15,7 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
     let dir = tempfile::tempdir().unwrap();
     let mut config = Config::for_database(dir.path().join("drift.db"));
     config.wear_retention_days = 0;
+    config.max_recording_skew_seconds = REPLAY_SKEW_SECONDS;
     let server = TestServer::start_with(config).await;
     let mut c = server.clients().await;
 
