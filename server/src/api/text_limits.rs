@@ -164,6 +164,193 @@ mod tests {
         assert!(m.starts_with("sensors[1]: at most 64 bytes"), "{m}");
     }
 
+    /// Every string field a request message can carry (walked from the
+    /// API's own descriptors, nested messages included), with what bounds
+    /// it. A new string field fails this test until it is given a limit.
+    #[test]
+    fn every_string_a_request_carries_is_bounded() {
+        use prost::Message;
+        use prost_types::field_descriptor_proto::{Label, Type};
+        use prost_types::{DescriptorProto, FileDescriptorSet};
+        use std::collections::{BTreeMap, BTreeSet};
+
+        // (path, what bounds it). `[]`: a repeated field, also bounded
+        // in count (sensors to 16, or to the recipient's count).
+        let audited: &[(&str, &str)] = &[
+            ("ActivateCalibrationRequest.actor", "ACTOR"),
+            ("ActivateCalibrationRequest.name", "RESOURCE_NAME"),
+            ("CancelJobRequest.name", "RESOURCE_NAME"),
+            ("CompareCalibrationsRequest.a", "RESOURCE_NAME"),
+            ("CompareCalibrationsRequest.b", "RESOURCE_NAME"),
+            ("CreateClinicRequest.clinic.display_name", "NAME"),
+            ("CreateClinicRequest.clinic.name", "ignored: output only"),
+            ("CreateRecipientRequest.recipient.clinic", "RESOURCE_NAME"),
+            ("CreateRecipientRequest.recipient.display_name", "NAME"),
+            ("CreateRecipientRequest.recipient.external_code", "NAME"),
+            (
+                "CreateRecipientRequest.recipient.name",
+                "ignored: output only",
+            ),
+            ("CreateRecipientRequest.recipient.notes", "NOTES"),
+            (
+                "CreateRecipientRequest.recipient.sensors[].name",
+                "SENSOR_NAME, 16 at most",
+            ),
+            ("CreateRecipientRequest.recipient.sensors[].site", "NAME"),
+            ("CreateTokenRequest.clinic", "RESOURCE_NAME"),
+            ("CreateTokenRequest.label", "NAME"),
+            ("CreateTokenRequest.recipient", "RESOURCE_NAME"),
+            ("DeleteRecipientRequest.name", "RESOURCE_NAME"),
+            ("EvaluateCalibrationRequest.name", "RESOURCE_NAME"),
+            ("EvaluateCalibrationRequest.session", "RESOURCE_NAME"),
+            ("EvaluateCalibrationRequest.trials", "TRIALS"),
+            ("FuseRequest.open.recipient", "RESOURCE_NAME"),
+            ("GetCalibrationRequest.name", "RESOURCE_NAME"),
+            ("GetDriftReportRequest.recipient", "RESOURCE_NAME"),
+            ("GetJobRequest.name", "RESOURCE_NAME"),
+            ("GetRecalibrationAdviceRequest.recipient", "RESOURCE_NAME"),
+            ("GetRecipientRequest.name", "RESOURCE_NAME"),
+            ("GetSessionRequest.name", "RESOURCE_NAME"),
+            ("ListAuditEventsRequest.page_token", "PAGE_TOKEN"),
+            ("ListCalibrationHistoryRequest.page_token", "PAGE_TOKEN"),
+            ("ListCalibrationHistoryRequest.parent", "RESOURCE_NAME"),
+            ("ListCalibrationsRequest.page_token", "PAGE_TOKEN"),
+            ("ListCalibrationsRequest.parent", "RESOURCE_NAME"),
+            ("ListClinicsRequest.page_token", "PAGE_TOKEN"),
+            ("ListJobsRequest.page_token", "PAGE_TOKEN"),
+            ("ListJobsRequest.parent", "RESOURCE_NAME"),
+            ("ListRecalibrationRequestsRequest.page_token", "PAGE_TOKEN"),
+            ("ListRecalibrationRequestsRequest.parent", "RESOURCE_NAME"),
+            ("ListRecipientsRequest.page_token", "PAGE_TOKEN"),
+            ("ListSessionsRequest.page_token", "PAGE_TOKEN"),
+            ("ListSessionsRequest.parent", "RESOURCE_NAME"),
+            ("ListTokensRequest.page_token", "PAGE_TOKEN"),
+            ("ReadSessionFramesRequest.name", "RESOURCE_NAME"),
+            ("RefitMovedSensorsRequest.base", "RESOURCE_NAME"),
+            ("RefitMovedSensorsRequest.candidate", "RESOURCE_NAME"),
+            (
+                "RefitMovedSensorsRequest.sensors[]",
+                "SENSOR_NAME, 16 at most",
+            ),
+            ("RequestRecalibrationRequest.reason", "REASON"),
+            ("RequestRecalibrationRequest.recipient", "RESOURCE_NAME"),
+            ("ResolveRecalibrationRequestRequest.name", "RESOURCE_NAME"),
+            ("ResolveRecalibrationRequestRequest.resolution", "REASON"),
+            ("ReviewCalibrationRequest.name", "RESOURCE_NAME"),
+            ("RevokeTokenRequest.name", "RESOURCE_NAME"),
+            (
+                "ReweightCalibrationRequest.exclude_sensors[]",
+                "SENSOR_NAME, the recipient's count at most, stored once each",
+            ),
+            ("ReweightCalibrationRequest.name", "RESOURCE_NAME"),
+            ("StartCalibrationRequest.parent", "RESOURCE_NAME"),
+            (
+                "StartCalibrationRequest.spec.excluded_sensors[]",
+                "ignored: output only",
+            ),
+            (
+                "StartCalibrationRequest.spec.merged_sensors[]",
+                "ignored: output only",
+            ),
+            ("StartCalibrationRequest.spec.test_session", "RESOURCE_NAME"),
+            ("StartCalibrationRequest.spec.test_trials", "TRIALS"),
+            (
+                "StartCalibrationRequest.spec.training_session",
+                "RESOURCE_NAME",
+            ),
+            ("StartCalibrationRequest.spec.training_trials", "TRIALS"),
+            (
+                "UpdateRecipientRequest.recipient.clinic",
+                "ignored: not in the update mask's paths",
+            ),
+            ("UpdateRecipientRequest.recipient.display_name", "NAME"),
+            (
+                "UpdateRecipientRequest.recipient.external_code",
+                "ignored: not in the update mask's paths",
+            ),
+            ("UpdateRecipientRequest.recipient.name", "RESOURCE_NAME"),
+            ("UpdateRecipientRequest.recipient.notes", "NOTES"),
+            (
+                "UpdateRecipientRequest.recipient.sensors[].name",
+                "ignored: not in the update mask's paths",
+            ),
+            (
+                "UpdateRecipientRequest.recipient.sensors[].site",
+                "ignored: not in the update mask's paths",
+            ),
+            (
+                "UpdateRecipientRequest.update_mask.paths[]",
+                "compared with notes and display_name, never stored; echoed cut",
+            ),
+            (
+                "UploadSessionRequest.chunk.frames[].label",
+                "one of the posture labels, else refused; echoed cut",
+            ),
+            ("UploadSessionRequest.header.notes", "NOTES"),
+            ("UploadSessionRequest.header.parent", "RESOURCE_NAME"),
+            (
+                "UploadSessionRequest.header.sensors[]",
+                "SENSOR_NAME, 16 at most, must be the recipient's",
+            ),
+            ("WatchJobRequest.name", "RESOURCE_NAME"),
+        ];
+        let fds = FileDescriptorSet::decode(trunkcal_proto::FILE_DESCRIPTOR_SET).unwrap();
+        let messages: BTreeMap<String, &DescriptorProto> = fds
+            .file
+            .iter()
+            .flat_map(|f| {
+                let package = f.package().to_string();
+                f.message_type
+                    .iter()
+                    .map(move |m| (format!(".{package}.{}", m.name()), m))
+            })
+            .collect();
+        fn walk(
+            messages: &BTreeMap<String, &DescriptorProto>,
+            type_name: &str,
+            path: &str,
+            depth: usize,
+            out: &mut BTreeSet<String>,
+        ) {
+            let Some(m) = messages.get(type_name) else {
+                return; // google.protobuf.* (timestamps, masks): no free text
+            };
+            for f in &m.field {
+                let repeated = if f.label() == Label::Repeated {
+                    "[]"
+                } else {
+                    ""
+                };
+                let p = format!("{path}.{}{repeated}", f.name());
+                match f.r#type() {
+                    Type::String => {
+                        out.insert(p);
+                    }
+                    Type::Message if depth < 4 => walk(messages, f.type_name(), &p, depth + 1, out),
+                    _ => {}
+                }
+            }
+        }
+        let mut found = BTreeSet::new();
+        for file in &fds.file {
+            for service in &file.service {
+                for method in &service.method {
+                    let input = method.input_type();
+                    let short = input.rsplit('.').next().unwrap();
+                    walk(&messages, input, short, 0, &mut found);
+                }
+            }
+        }
+        let listed: BTreeSet<String> = audited.iter().map(|(p, _)| p.to_string()).collect();
+        assert!(audited.iter().all(|(_, bound)| !bound.is_empty()));
+        let missing: Vec<_> = found.difference(&listed).collect();
+        let stale: Vec<_> = listed.difference(&found).collect();
+        assert!(
+            missing.is_empty() && stale.is_empty(),
+            "request strings without a listed limit: {missing:#?}\nlisted but gone: {stale:#?}"
+        );
+    }
+
     /// The arithmetic in the module comment, for the largest listings.
     #[test]
     fn a_full_page_of_the_largest_items_stays_far_below_the_message_limit() {
