@@ -9,11 +9,12 @@ use trunkcal_proto::v1::calibration_service_server::CalibrationService;
 use super::ApiState;
 use super::access::{Action, actor_label, caller};
 use super::convert::{
-    calibration_pb, job_pb, method, metrics_pb, page_size, page_token, parse_calibration,
-    parse_recipient, parse_session, solver,
+    calibration_pb, job_pb, method, metrics_pb, page_size, parse_calibration, parse_recipient,
+    parse_session, solver,
 };
 use super::error::{ApiError, internal, invalid};
 use super::idempotency::{Once, request_key};
+use super::text_limits::{ACTOR, TRIALS};
 use crate::jobs::JobSpec;
 use trunkcal_engine::calibration::{
     CalibrationError, DEFAULT_HOLD_SECONDS, check_training_selection, evaluate,
@@ -58,6 +59,7 @@ fn trials(field: &str, s: &str) -> Result<Option<TrialSet>, ApiError> {
     if s.is_empty() {
         return Ok(None);
     }
+    TRIALS.check(field, s)?;
     TrialSet::parse(s).map(Some).map_err(|e| invalid(field, e))
 }
 
@@ -161,13 +163,15 @@ impl CalibrationService for CalibrationsService {
         let req = req.into_inner();
         let r = parse_recipient("parent", &req.parent)?;
         self.state.recipient_for(&p, &r, Action::Read).await?;
+        let list = format!("ListCalibrations|{r}");
+        let position = self.state.page_tokens.open(&list, &req.page_token)?;
         let page = self
             .state
             .store
             .list_calibrations(
                 &r,
                 page_size("page_size", req.page_size)?,
-                page_token(&req.page_token),
+                position.as_deref(),
             )
             .await?;
         Ok(Response::new(pb::ListCalibrationsResponse {
@@ -176,7 +180,7 @@ impl CalibrationService for CalibrationsService {
                 .iter()
                 .map(calibration_pb)
                 .collect::<Result<_, _>>()?,
-            next_page_token: page.next_page_token.unwrap_or_default(),
+            next_page_token: self.state.page_tokens.seal(&list, page.next_page_token)?,
         }))
     }
 
@@ -219,6 +223,8 @@ impl CalibrationService for CalibrationsService {
         let request_id = std::mem::take(&mut req.request_id);
         let key = request_key(&p, "ActivateCalibration", &request_id, &req)?;
         let (r, v) = parse_calibration("name", &req.name)?;
+        // Checked before anything is written: a refused activation changes nothing.
+        ACTOR.check("actor", req.actor.trim())?;
         self.state.recipient_for(&p, &r, Action::Write).await?;
         let actor = actor_label(&p, &req.actor);
         let activate = self
