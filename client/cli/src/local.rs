@@ -15,6 +15,7 @@ use trunkcal_engine::replicate::{ReplicateError, ReplicateOptions, SubjectRun, S
 use trunkcal_engine::session::{Session, TrialSet};
 use trunkcal_engine::simulate::longterm::{LongTermConfig, LongTermSim, MigrationKind};
 use trunkcal_engine::simulate::{SimConfig, SimError, simulate};
+use trunkcal_engine::sweep::{SweepError, SweepOptions, SweepRun, VariantSummary};
 
 use crate::output::{fixed, scores_table, table};
 
@@ -42,6 +43,8 @@ pub(crate) enum LocalError {
     Simulate(#[from] SimError),
     #[error(transparent)]
     Replicate(#[from] ReplicateError),
+    #[error(transparent)]
+    Sweep(#[from] SweepError),
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> LocalError + '_ {
@@ -271,8 +274,60 @@ pub(crate) fn replicate(
     Ok(trunkcal_engine::replicate::replicate(opts, on_run)?)
 }
 
+/// `local replicate --variant …`.
+pub(crate) fn sweep(
+    opts: &SweepOptions,
+    on_run: impl Fn(&SweepRun) + Sync,
+) -> Result<Vec<SweepRun>, LocalError> {
+    Ok(trunkcal_engine::sweep::sweep(opts, on_run)?)
+}
+
 // ---------------------------------------------------------------------------
 // Human-readable output
+
+/// The variant sweep: default vs weighted per variant and method, with the
+/// worst subject.
+pub(crate) fn sweep_table(summary: &[VariantSummary]) -> String {
+    let rows: Vec<Vec<String>> = summary
+        .iter()
+        .map(|s| {
+            let w = &s.worst;
+            vec![
+                s.variant.name().to_string(),
+                s.method.name().to_string(),
+                s.subjects.to_string(),
+                fixed(s.weighted_mean_rmse_deg, 2),
+                fixed(s.default_mean_rmse_deg, 2),
+                fixed(s.ratio, 3),
+                format!("{}/{}", s.subjects_not_worse, s.subjects),
+                format!("{}/{}", s.gain_chosen, s.subjects),
+                format!(
+                    "seed {}: {} vs {} ({:+.2})",
+                    w.seed,
+                    fixed(w.default_rmse_deg, 2),
+                    fixed(w.weighted_rmse_deg, 2),
+                    w.default_rmse_deg - w.weighted_rmse_deg
+                ),
+            ]
+        })
+        .collect();
+    let mut out = table(
+        &[
+            "variant",
+            "method",
+            "subjects",
+            "weighted RMSE°",
+            "default RMSE°",
+            "default/weighted",
+            "default not worse",
+            "gain chosen",
+            "worst subject (default vs weighted)",
+        ],
+        &rows,
+    );
+    out += "RMSE: mean over subjects of the mean of pitch and roll test RMSE (mocap trials 5-9); exact solver; weighted = the paper's eq. 8 average.\n";
+    out
+}
 
 fn fmt_metric(m: &Metric) -> (String, String) {
     (fixed(m.rmse_deg, 2), fixed(m.r, 3))

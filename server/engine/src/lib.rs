@@ -17,4 +17,5 @@ pub mod replicate;
 pub mod rotation;
 pub mod session;
 pub mod simulate;
+pub mod sweep;
 pub mod units;

@@ -8,7 +8,9 @@ use trunkcal_engine::calibration::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Met
 use trunkcal_engine::fit::Solver;
 use trunkcal_engine::replicate::{ReplicateOptions, summarise};
 use trunkcal_engine::session::TrialSet;
+use trunkcal_engine::simulate::TissueVariant;
 use trunkcal_engine::simulate::longterm::LongTermConfig;
+use trunkcal_engine::sweep::{SweepOptions, summarise_sweep};
 
 use crate::local;
 
@@ -48,16 +50,43 @@ pub(crate) enum LocalCommand {
         #[arg(long)]
         trials: Option<String>,
     },
-    /// Regenerate the paper's Tables 2 and 3 on simulated recipients.
+    /// Regenerate the paper's Tables 2 and 3 on simulated recipients; with
+    /// --variant, sweep tissue variants instead (default vs weighted, exact
+    /// solver, mean and worst subject).
     Replicate {
-        #[arg(long, default_value_t = 6)]
-        subjects: usize,
+        /// Simulated recipients [default: 6; 30 per variant with --variant].
+        #[arg(long)]
+        subjects: Option<usize>,
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// MultiStart starts of the paper solver.
         #[arg(long, default_value_t = Solver::DEFAULT_STARTS)]
         starts: usize,
+        /// Tissue variants to sweep (repeatable, or `all`): standard,
+        /// directional_gain, hysteresis, slow_creep, angle_dependent_gain,
+        /// propulsion.
+        #[arg(long = "variant", value_parser = parse_variant)]
+        variants: Vec<VariantArg>,
     },
+}
+
+/// One `--variant` value: a variant, or every one.
+#[derive(Clone, Debug)]
+pub(crate) enum VariantArg {
+    One(TissueVariant),
+    All,
+}
+
+fn parse_variant(s: &str) -> Result<VariantArg, String> {
+    if s == "all" {
+        return Ok(VariantArg::All);
+    }
+    TissueVariant::from_name(s)
+        .map(VariantArg::One)
+        .ok_or_else(|| {
+            let names: Vec<&str> = TissueVariant::ALL.iter().map(|v| v.name()).collect();
+            format!("unknown variant {s:?} (expected all, {})", names.join(", "))
+        })
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
@@ -187,7 +216,12 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
             subjects,
             seed,
             starts,
+            variants,
         } => {
+            if !variants.is_empty() {
+                return run_sweep(&variants, subjects.unwrap_or(30), seed, json);
+            }
+            let subjects = subjects.unwrap_or(6);
             if starts == 0 || subjects == 0 {
                 bail!("--subjects and --starts must be at least 1");
             }
@@ -214,6 +248,48 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
                 print!("{}", local::replication_tables(&runs, &summary));
             }
         }
+    }
+    Ok(())
+}
+
+/// `local replicate --variant …`.
+fn run_sweep(variants: &[VariantArg], subjects: usize, seed: u64, json: bool) -> Result<()> {
+    if subjects == 0 {
+        bail!("--subjects must be at least 1");
+    }
+    let mut chosen: Vec<TissueVariant> = Vec::new();
+    for v in variants {
+        match v {
+            VariantArg::All => chosen = TissueVariant::ALL.to_vec(),
+            VariantArg::One(v) if !chosen.contains(v) => chosen.push(*v),
+            VariantArg::One(_) => {}
+        }
+    }
+    let opts = SweepOptions {
+        variants: chosen,
+        subjects,
+        seed,
+    };
+    let total = opts.variants.len() * subjects;
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let runs = local::sweep(&opts, |r| {
+        if r.method == trunkcal_engine::calibration::Method::Goniometer {
+            let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            eprintln!(
+                "{n} of {total} subjects done ({}, seed {})",
+                r.variant.name(),
+                r.seed
+            );
+        }
+    })?;
+    let summary = summarise_sweep(&runs);
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string(&serde_json::json!({"runs": runs, "summary": summary}))?
+        );
+    } else {
+        print!("{}", local::sweep_table(&summary));
     }
     Ok(())
 }

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{Realism, STANDARD_GRAVITY, SoftTissue, Stream, stream_rng};
 use super::protocol::Trajectory;
+use super::variant::{Propulsion, TissueVariant, VariantParams, VariantState};
 use crate::rotation::{SensorToTrunk, rx, ry, rz};
 use crate::session::{MarkerFrame, RawFrame, Session, SessionError};
 use crate::units::{Radians, TrunkAngles};
@@ -173,6 +174,9 @@ pub struct SimulatedSensor {
     pub bias_g: Vector3<f64>,
     /// Scale factor per axis.
     pub scale: Vector3<f64>,
+    /// This sensor's draw of the structural tissue variants (only
+    /// `realism.variant` is applied).
+    pub variant: VariantParams,
 }
 
 /// A recipient's body with its sensors.
@@ -184,6 +188,8 @@ pub struct SimulatedBody {
     /// The hip pivot the trunk leans about, lab frame, metres.
     pub pivot_m: Vector3<f64>,
     pub sensors: Vec<SimulatedSensor>,
+    /// The push pattern of [`TissueVariant::Propulsion`].
+    pub propulsion: Propulsion,
     /// The effects applied when recording.
     pub realism: Realism,
 }
@@ -213,6 +219,8 @@ impl SimulatedBody {
         let mut mount = stream_rng(seed, Stream::Mounting);
         let mut tissue = stream_rng(seed, Stream::Tissue);
         let mut errors = stream_rng(seed, Stream::SensorErrors);
+        let mut variant = stream_rng(seed, Stream::Variant);
+        let propulsion = Propulsion::draw(&mut variant);
         let sensors = (0..sensors)
             .map(|k| {
                 let site = Site::for_index(k);
@@ -232,6 +240,7 @@ impl SimulatedBody {
                     tissue: TissueParams::draw(site, &realism.tissue, &mut tissue),
                     bias_g: bias,
                     scale,
+                    variant: VariantParams::draw(&mut variant),
                 }
             })
             .collect();
@@ -239,6 +248,7 @@ impl SimulatedBody {
             heading,
             pivot_m,
             sensors,
+            propulsion,
             realism: realism.clone(),
         }
     }
@@ -274,12 +284,21 @@ impl SimulatedBody {
             accel[0] = accel[1];
             accel[n - 1] = accel[n - 2];
         }
-        let mut lags: Vec<Lag> = self
+        let mut lags: Vec<(Lag, VariantState)> = self
             .sensors
             .iter()
-            .map(|s| Lag::new(&s.tissue, dt))
+            .map(|s| {
+                (
+                    Lag::new(&s.tissue, dt),
+                    VariantState::new(self.realism.variant, s.variant, dt),
+                )
+            })
             .collect();
         let heading = rz(self.heading);
+        // Propulsion pushes along the person's heading (the trunk frame's x
+        // axis at zero tilt), in the lab frame.
+        let forward = heading.transpose() * Vector3::x();
+        let propelled = self.realism.variant == TissueVariant::Propulsion;
         let noise_g = self.realism.noise_g;
         let mut frames = Vec::with_capacity(n);
         for (f, acc) in path.frames.iter().zip(&accel) {
@@ -288,17 +307,21 @@ impl SimulatedBody {
                 .sensors
                 .iter()
                 .zip(&mut lags)
-                .map(|(s, lag)| {
+                .map(|(s, (lag, variant))| {
                     let tissue_from_world = if s.tissue.is_rigid() {
                         trunk_from_world(f.truth, self.heading)
                     } else {
-                        let [lp, lr] = lag.step(trunk);
+                        let drive = variant.drive(trunk);
+                        let [lp, lr] = variant.shape(drive, lag.step(drive));
                         let t = &s.tissue;
                         let pk = t.gain_pitch * lp + t.coupling_pitch * lr;
                         let rk = t.gain_roll * lr + t.coupling_roll * lp;
                         rx(Radians(-rk)) * ry(Radians(pk)) * heading
                     };
-                    let f_w = Vector3::z() + acc * s.lever_arm_m;
+                    let mut f_w = Vector3::z() + acc * s.lever_arm_m;
+                    if propelled {
+                        f_w += forward * self.propulsion.forward_g(f.t);
+                    }
                     let v = s.trunk_from_sensor.matrix().transpose() * tissue_from_world * f_w;
                     s.scale.component_mul(&v) + s.bias_g + normal3(rng) * noise_g
                 })

@@ -7,6 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+use super::variant::TissueVariant;
 use crate::session::{Posture, SessionError};
 
 /// Standard gravity, m/s²: converts body acceleration into g.
@@ -36,6 +37,9 @@ pub struct Realism {
     /// How far the person really is from the goniometer target in a clinical
     /// hold (operator and person error), standard deviation per axis, degrees.
     pub goniometer_error_deg: f64,
+    /// A structural effect beyond the standard tissue model (robustness
+    /// tests; `standard` adds nothing).
+    pub variant: TissueVariant,
 }
 
 impl Default for Realism {
@@ -50,6 +54,7 @@ impl Default for Realism {
             reference_noise_deg: 0.3,
             marker_noise_mm: 1.0,
             goniometer_error_deg: 3.0,
+            variant: TissueVariant::Standard,
         }
     }
 }
@@ -71,6 +76,7 @@ impl Realism {
             reference_noise_deg: 0.0,
             marker_noise_mm: 0.0,
             goniometer_error_deg: 0.0,
+            variant: TissueVariant::Standard,
         }
     }
 }
@@ -358,6 +364,8 @@ pub enum Stream {
     MocapRecording = 8,
     GoniometerRecording = 9,
     Markers = 10,
+    /// Parameters of the structural tissue variants and of propulsion.
+    Variant = 11,
 }
 
 /// The ChaCha8 generator of one stream of a seed.

@@ -23,6 +23,7 @@ mod body;
 mod config;
 pub mod longterm;
 mod protocol;
+mod variant;
 
 #[cfg(test)]
 use body::trunk_from_world;
@@ -35,6 +36,7 @@ pub(crate) use protocol::goniometer_protocol;
 #[cfg(test)]
 use protocol::{GONIOMETER_SEQUENCE, MOCAP_SEQUENCE, goniometer_target};
 pub use protocol::{Hold, PoseFrame, Sway, Trajectory, mocap_protocol};
+pub use variant::{Propulsion, TissueVariant, VariantParams};
 
 use serde::{Deserialize, Serialize};
 
@@ -87,6 +89,9 @@ pub struct SensorTruth {
     pub tissue: TissueParams,
     pub bias_g: [f64; 3],
     pub scale: [f64; 3],
+    /// The sensor's variant parameters (only `config.realism.variant`'s apply).
+    #[serde(default)]
+    pub variant: VariantParams,
 }
 
 impl SensorTruth {
@@ -102,6 +107,7 @@ impl SensorTruth {
             tissue: s.tissue,
             bias_g: s.bias_g.into(),
             scale: s.scale.into(),
+            variant: s.variant,
         }
     }
 }

@@ -375,3 +375,31 @@ fn invalid_configs_are_rejected() {
     cfg.realism.noise_g = -1.0;
     assert!(cfg.validate().is_err());
 }
+
+/// A structural variant changes the sensors' readings, and nothing else:
+/// the same bodies, protocols and references as the standard simulator.
+#[test]
+fn each_variant_changes_only_the_readings() {
+    let base = simulate(&small(5)).unwrap();
+    assert_eq!(base.truth.config.realism.variant, TissueVariant::Standard);
+    for v in TissueVariant::ALL.into_iter().skip(1) {
+        let mut cfg = small(5);
+        cfg.realism.variant = v;
+        let sim = simulate(&cfg).unwrap();
+        assert_eq!(sim.truth.sensors, base.truth.sensors, "{v:?}");
+        assert_eq!(sim.truth.mocap_holds, base.truth.mocap_holds, "{v:?}");
+        let mut max_diff: f64 = 0.0;
+        for i in 0..sim.mocap.len() {
+            assert_eq!(sim.mocap.reference(i), base.mocap.reference(i));
+            for k in 0..6 {
+                let (p, r) = rotated(&sim.body, &sim.mocap, i, k);
+                let (bp, br) = rotated(&base.body, &base.mocap, i, k);
+                max_diff = max_diff.max((p - bp).abs()).max((r - br).abs());
+            }
+        }
+        assert!(
+            max_diff > 0.5,
+            "{v:?} changes the readings by only {max_diff}°"
+        );
+    }
+}

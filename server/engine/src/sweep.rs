@@ -1,0 +1,248 @@
+//! Robustness sweeps (issue 11): the default fusion against the paper's
+//! weighted average (eq. 8) on many simulated recipients of each tissue
+//! variant ([`TissueVariant`]), with the worst subject, not only the mean.
+//!
+//! Both fusions come from the same `exact` calibration (the paper solver
+//! finds the same rotations within 1e-3°, see [`crate::replicate`], at
+//! ~2000× the cost), trained and tested the paper's way: mocap trials 0–4 or
+//! the goniometer holds, tested on mocap trials 5–9.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::calibration::{
+    CalibrationError, CalibrationOptions, Evaluation, Method, calibrate, evaluate,
+};
+use super::fit::Solver;
+use super::fusion::FusionKind;
+use super::session::TrialSet;
+use super::simulate::{SimConfig, SimError, TissueVariant, simulate};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SweepOptions {
+    pub variants: Vec<TissueVariant>,
+    /// Subjects per variant; subject i has seed `seed + i` (the same bodies
+    /// and protocols in every variant).
+    pub subjects: usize,
+    pub seed: u64,
+}
+
+impl Default for SweepOptions {
+    fn default() -> Self {
+        SweepOptions {
+            variants: TissueVariant::ALL.to_vec(),
+            subjects: 30,
+            seed: 1,
+        }
+    }
+}
+
+/// One calibration of one simulated subject, scored on mocap trials 5–9.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SweepRun {
+    pub variant: TissueVariant,
+    pub method: Method,
+    pub subject: usize,
+    pub seed: u64,
+    pub default_fusion: FusionKind,
+    /// Mean of the pitch and roll test RMSE, degrees.
+    pub default_rmse_deg: f64,
+    pub weighted_rmse_deg: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SweepError {
+    #[error("simulation ({variant}, seed {seed}): {source}")]
+    Simulate {
+        variant: &'static str,
+        seed: u64,
+        #[source]
+        source: SimError,
+    },
+    #[error("calibration ({variant}, seed {seed}, {method}): {source}")]
+    Calibrate {
+        variant: &'static str,
+        seed: u64,
+        method: &'static str,
+        #[source]
+        source: CalibrationError,
+    },
+}
+
+fn mean_rmse(e: &Evaluation, kind: FusionKind) -> f64 {
+    e.fusion
+        .get(&kind)
+        .map_or(f64::NAN, |m| 0.5 * (m.pitch.rmse_deg + m.roll.rmse_deg))
+}
+
+/// Both calibrations of one subject.
+fn subject_runs(
+    variant: TissueVariant,
+    subject: usize,
+    seed: u64,
+) -> Result<[SweepRun; 2], SweepError> {
+    let mut config = SimConfig {
+        seed,
+        ..SimConfig::default()
+    };
+    config.realism.variant = variant;
+    let sim = simulate(&config).map_err(|source| SweepError::Simulate {
+        variant: variant.name(),
+        seed,
+        source,
+    })?;
+    let test_trials = TrialSet::parse("5-9").expect("valid");
+    let run = |method: Method| {
+        let err = |source| SweepError::Calibrate {
+            variant: variant.name(),
+            seed,
+            method: method.name(),
+            source,
+        };
+        let (train, trials) = match method {
+            Method::Mocap => (&sim.mocap, Some(TrialSet::parse("0-4").expect("valid"))),
+            Method::Goniometer => (&sim.goniometer, None),
+        };
+        let cal = calibrate(
+            train,
+            &CalibrationOptions {
+                method,
+                solver: Solver::Exact,
+                trials,
+                ..CalibrationOptions::default()
+            },
+        )
+        .map_err(err)?;
+        let test = evaluate(&cal, &sim.mocap, Some(&test_trials)).map_err(err)?;
+        Ok(SweepRun {
+            variant,
+            method,
+            subject,
+            seed,
+            default_fusion: test.default_fusion,
+            default_rmse_deg: mean_rmse(&test, test.default_fusion),
+            weighted_rmse_deg: mean_rmse(&test, FusionKind::Weighted),
+        })
+    };
+    Ok([run(Method::Mocap)?, run(Method::Goniometer)?])
+}
+
+/// Runs every variant × subject (in parallel); `on_run` hears of each
+/// subject as it finishes (in any order).
+pub fn sweep(
+    opts: &SweepOptions,
+    on_run: impl Fn(&SweepRun) + Sync,
+) -> Result<Vec<SweepRun>, SweepError> {
+    let jobs: Vec<(TissueVariant, usize)> = opts
+        .variants
+        .iter()
+        .flat_map(|&v| (0..opts.subjects).map(move |s| (v, s)))
+        .collect();
+    let done: Vec<[SweepRun; 2]> = jobs
+        .par_iter()
+        .map(|&(v, s)| {
+            let runs = subject_runs(v, s, opts.seed + s as u64)?;
+            runs.iter().for_each(&on_run);
+            Ok(runs)
+        })
+        .collect::<Result<_, SweepError>>()?;
+    Ok(done.into_iter().flatten().collect())
+}
+
+/// A variant's result for one calibration method.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VariantSummary {
+    pub variant: TissueVariant,
+    pub method: Method,
+    pub subjects: usize,
+    pub default_mean_rmse_deg: f64,
+    pub weighted_mean_rmse_deg: f64,
+    /// Mean default / mean weighted.
+    pub ratio: f64,
+    /// Subjects where the default is not worse than the weighted average
+    /// (within [`crate::replicate::EQUAL_WITHIN_DEG`]).
+    pub subjects_not_worse: usize,
+    /// Subjects whose default fusion is the gain model.
+    pub gain_chosen: usize,
+    /// The subject where default − weighted is largest.
+    pub worst: SweepRun,
+}
+
+/// One summary per (variant, method) present in `runs`, in the order of
+/// [`TissueVariant::ALL`], mocap first.
+pub fn summarise_sweep(runs: &[SweepRun]) -> Vec<VariantSummary> {
+    let mut out = Vec::new();
+    for variant in TissueVariant::ALL {
+        for method in [Method::Mocap, Method::Goniometer] {
+            let sel: Vec<&SweepRun> = runs
+                .iter()
+                .filter(|r| r.variant == variant && r.method == method)
+                .collect();
+            let Some(worst) = sel.iter().copied().max_by(|a, b| {
+                (a.default_rmse_deg - a.weighted_rmse_deg)
+                    .total_cmp(&(b.default_rmse_deg - b.weighted_rmse_deg))
+            }) else {
+                continue;
+            };
+            let n = sel.len() as f64;
+            let d = sel.iter().map(|r| r.default_rmse_deg).sum::<f64>() / n;
+            let w = sel.iter().map(|r| r.weighted_rmse_deg).sum::<f64>() / n;
+            out.push(VariantSummary {
+                variant,
+                method,
+                subjects: sel.len(),
+                default_mean_rmse_deg: d,
+                weighted_mean_rmse_deg: w,
+                ratio: d / w,
+                subjects_not_worse: sel
+                    .iter()
+                    .filter(|r| {
+                        r.default_rmse_deg
+                            <= r.weighted_rmse_deg + crate::replicate::EQUAL_WITHIN_DEG
+                    })
+                    .count(),
+                gain_chosen: sel
+                    .iter()
+                    .filter(|r| r.default_fusion == FusionKind::Gain)
+                    .count(),
+                worst: worst.clone(),
+            });
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two subjects of two variants: every run is scored, the summary has
+    /// one row per variant and method, and its worst subject is one of the
+    /// runs with the largest default − weighted gap.
+    #[test]
+    fn a_small_sweep_scores_and_summarises_every_run() {
+        let opts = SweepOptions {
+            variants: vec![TissueVariant::Hysteresis, TissueVariant::Propulsion],
+            subjects: 2,
+            seed: 3,
+        };
+        let runs = sweep(&opts, |_| {}).unwrap();
+        assert_eq!(runs.len(), 2 * 2 * 2);
+        for r in &runs {
+            assert!(r.default_rmse_deg.is_finite() && r.weighted_rmse_deg.is_finite());
+            assert!((0.1..20.0).contains(&r.weighted_rmse_deg), "{r:?}");
+        }
+        let s = summarise_sweep(&runs);
+        assert_eq!(s.len(), 4);
+        for v in &s {
+            assert_eq!(v.subjects, 2);
+            let gap = |r: &SweepRun| r.default_rmse_deg - r.weighted_rmse_deg;
+            let max = runs
+                .iter()
+                .filter(|r| r.variant == v.variant && r.method == v.method)
+                .map(gap)
+                .fold(f64::NEG_INFINITY, f64::max);
+            assert_eq!(gap(&v.worst), max);
+        }
+    }
+}
