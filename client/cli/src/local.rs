@@ -301,6 +301,7 @@ pub(crate) fn sweep_table(summary: &[VariantSummary]) -> String {
                 fixed(s.ratio, 3),
                 format!("{}/{}", s.subjects_not_worse, s.subjects),
                 format!("{}/{}", s.gain_chosen, s.subjects),
+                format!("{}/{}", s.filter_chosen, s.subjects),
                 format!(
                     "seed {}: {} vs {} ({:+.2})",
                     w.seed,
@@ -321,6 +322,7 @@ pub(crate) fn sweep_table(summary: &[VariantSummary]) -> String {
             "default/weighted",
             "default not worse",
             "gain chosen",
+            "filter chosen",
             "worst subject (default vs weighted)",
         ],
         &rows,

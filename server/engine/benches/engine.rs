@@ -8,7 +8,7 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use trunkcal_engine::calibration::{Calibration, CalibrationOptions, calibrate};
+use trunkcal_engine::calibration::{Calibration, CalibrationOptions, PreFilterSearch, calibrate};
 use trunkcal_engine::fit::{RotationSamples, Solver, fit_rotation};
 use trunkcal_engine::fusion::StreamState;
 use trunkcal_engine::inclination::Inclination;
@@ -88,13 +88,31 @@ fn bench_calibrate(c: &mut Criterion) {
     group.bench_function("mocap_exact", |b| {
         b.iter(|| calibrate(black_box(&session), &opts).expect("calibrates"))
     });
+    // Issue 11: the same calibration with the pre-filter search (no filter
+    // and four cut-offs, each a whole fusion fit with its CV).
+    let search = CalibrationOptions {
+        prefilter: PreFilterSearch::CrossValidated,
+        ..CalibrationOptions::default()
+    };
+    group.bench_function("mocap_exact_prefilter_cv", |b| {
+        b.iter(|| calibrate(black_box(&session), &search).expect("calibrates"))
+    });
     group.finish();
 }
 
 fn bench_fuse(c: &mut Criterion) {
     let session = session();
-    let cal: Calibration = calibrate(&session, &CalibrationOptions::default()).expect("calibrates");
-    let fuser = cal.fuser().expect("compiles");
+    let plain: Calibration =
+        calibrate(&session, &CalibrationOptions::default()).expect("calibrates");
+    // Issue 11: the same frames through a calibration with a 4 Hz pre-filter.
+    let filtered: Calibration = calibrate(
+        &session,
+        &CalibrationOptions {
+            prefilter: PreFilterSearch::Fixed { cutoff_hz: 4.0 },
+            ..CalibrationOptions::default()
+        },
+    )
+    .expect("calibrates");
     // Real consecutive frames from the test half (trials 5–9), so the rate
     // smoother sees a genuine stream.
     let start = (0..session.len())
@@ -103,23 +121,26 @@ fn bench_fuse(c: &mut Criterion) {
     let frames = start..(start + FUSE_FRAMES).min(session.len());
     let mut group = c.benchmark_group("fuse");
     group.throughput(Throughput::Elements(frames.len() as u64));
-    group.bench_function("6_sensors", |b| {
-        b.iter(|| {
-            let mut state = StreamState::default();
-            let mut sum = 0.0;
-            for i in frames.clone() {
-                let f = fuser.fuse(
-                    session.t(i),
-                    black_box(session.frame_readings(i)),
-                    &mut state,
-                );
-                if let Some(e) = f.estimate(fuser.default_kind()) {
-                    sum += e.pitch.0 + e.roll.0;
+    for (name, cal) in [("6_sensors", &plain), ("6_sensors_prefilter", &filtered)] {
+        let fuser = cal.fuser().expect("compiles");
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                let mut state = StreamState::default();
+                let mut sum = 0.0;
+                for i in frames.clone() {
+                    let f = fuser.fuse(
+                        session.t(i),
+                        black_box(session.frame_readings(i)),
+                        &mut state,
+                    );
+                    if let Some(e) = f.estimate(fuser.default_kind()) {
+                        sum += e.pitch.0 + e.roll.0;
+                    }
                 }
-            }
-            sum
-        })
-    });
+                sum
+            })
+        });
+    }
     group.finish();
 }
 

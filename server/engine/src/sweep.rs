@@ -11,7 +11,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::calibration::{
-    CalibrationError, CalibrationOptions, Evaluation, Method, calibrate, evaluate,
+    CalibrationError, CalibrationOptions, Evaluation, Method, PreFilterSearch, calibrate, evaluate,
 };
 use super::fit::Solver;
 use super::fusion::FusionKind;
@@ -25,6 +25,7 @@ pub struct SweepOptions {
     /// and protocols in every variant).
     pub subjects: usize,
     pub seed: u64,
+    pub prefilter: PreFilterSearch,
 }
 
 impl Default for SweepOptions {
@@ -33,6 +34,7 @@ impl Default for SweepOptions {
             variants: TissueVariant::ALL.to_vec(),
             subjects: 30,
             seed: 1,
+            prefilter: PreFilterSearch::default(),
         }
     }
 }
@@ -48,6 +50,8 @@ pub struct SweepRun {
     /// Mean of the pitch and roll test RMSE, degrees.
     pub default_rmse_deg: f64,
     pub weighted_rmse_deg: f64,
+    /// The pre-filter's cut-off the calibration chose (`None`: no filter).
+    pub prefilter_hz: Option<f64>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -80,6 +84,7 @@ fn subject_runs(
     variant: TissueVariant,
     subject: usize,
     seed: u64,
+    prefilter: PreFilterSearch,
 ) -> Result<[SweepRun; 2], SweepError> {
     let mut config = SimConfig {
         seed,
@@ -109,6 +114,7 @@ fn subject_runs(
                 method,
                 solver: Solver::Exact,
                 trials,
+                prefilter,
                 ..CalibrationOptions::default()
             },
         )
@@ -122,6 +128,7 @@ fn subject_runs(
             default_fusion: test.default_fusion,
             default_rmse_deg: mean_rmse(&test, test.default_fusion),
             weighted_rmse_deg: mean_rmse(&test, FusionKind::Weighted),
+            prefilter_hz: cal.fusions.prefilter.map(|f| f.cutoff_hz),
         })
     };
     Ok([run(Method::Mocap)?, run(Method::Goniometer)?])
@@ -141,7 +148,7 @@ pub fn sweep(
     let done: Vec<[SweepRun; 2]> = jobs
         .par_iter()
         .map(|&(v, s)| {
-            let runs = subject_runs(v, s, opts.seed + s as u64)?;
+            let runs = subject_runs(v, s, opts.seed + s as u64, opts.prefilter)?;
             runs.iter().for_each(&on_run);
             Ok(runs)
         })
@@ -164,6 +171,8 @@ pub struct VariantSummary {
     pub subjects_not_worse: usize,
     /// Subjects whose default fusion is the gain model.
     pub gain_chosen: usize,
+    /// Subjects whose calibration chose a pre-filter.
+    pub filter_chosen: usize,
     /// The subject where default − weighted is largest.
     pub worst: SweepRun,
 }
@@ -205,6 +214,7 @@ pub fn summarise_sweep(runs: &[SweepRun]) -> Vec<VariantSummary> {
                     .iter()
                     .filter(|r| r.default_fusion == FusionKind::Gain)
                     .count(),
+                filter_chosen: sel.iter().filter(|r| r.prefilter_hz.is_some()).count(),
                 worst: worst.clone(),
             });
         }
@@ -225,6 +235,7 @@ mod tests {
             variants: vec![TissueVariant::Hysteresis, TissueVariant::Propulsion],
             subjects: 2,
             seed: 3,
+            ..SweepOptions::default()
         };
         let runs = sweep(&opts, |_| {}).unwrap();
         assert_eq!(runs.len(), 2 * 2 * 2);

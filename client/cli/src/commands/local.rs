@@ -4,7 +4,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand, ValueEnum};
-use trunkcal_engine::calibration::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method};
+use trunkcal_engine::calibration::{
+    CalibrationOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch,
+};
 use trunkcal_engine::fit::Solver;
 use trunkcal_engine::replicate::{ReplicateOptions, summarise};
 use trunkcal_engine::session::TrialSet;
@@ -67,6 +69,10 @@ pub(crate) enum LocalCommand {
         /// propulsion.
         #[arg(long = "variant", value_parser = parse_variant)]
         variants: Vec<VariantArg>,
+        /// With --variant: the calibrations' pre-filter: auto
+        /// (cross-validated), off, or a cut-off in Hz.
+        #[arg(long, default_value = "off", value_parser = parse_prefilter, requires = "variants")]
+        prefilter: PreFilterSearch,
     },
 }
 
@@ -95,6 +101,23 @@ enum MethodArg {
     Goniometer,
 }
 
+/// `--prefilter`: `auto` (cross-validation chooses a low-pass of the
+/// readings, or none), `off` (never filter), or a cut-off in Hz.
+fn parse_prefilter(s: &str) -> Result<PreFilterSearch, String> {
+    match s {
+        "auto" => Ok(PreFilterSearch::CrossValidated),
+        "off" => Ok(PreFilterSearch::Off),
+        hz => match hz.parse::<f64>() {
+            Ok(cutoff_hz) if cutoff_hz.is_finite() && cutoff_hz > 0.0 => {
+                Ok(PreFilterSearch::Fixed { cutoff_hz })
+            }
+            _ => Err(format!(
+                "expected auto, off or a cut-off in Hz (a positive number), got {s:?}"
+            )),
+        },
+    }
+}
+
 #[derive(Copy, Clone, Debug, ValueEnum)]
 enum SolverArg {
     Exact,
@@ -121,6 +144,10 @@ pub(crate) struct FitArgs {
     /// Goniometer: seconds of each hold used for training.
     #[arg(long, default_value_t = DEFAULT_HOLD_SECONDS)]
     hold_seconds: f64,
+    /// Pre-filter of the readings: auto (cross-validation chooses a
+    /// low-pass or none), off, or a cut-off in Hz.
+    #[arg(long, default_value = "off", value_parser = parse_prefilter)]
+    prefilter: PreFilterSearch,
     #[arg(long)]
     out: PathBuf,
 }
@@ -188,6 +215,7 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
                 },
                 trials: parse_trials(a.trials.as_deref())?,
                 hold_seconds: a.hold_seconds,
+                prefilter: a.prefilter,
                 created_at: humantime::format_rfc3339_seconds(std::time::SystemTime::now())
                     .to_string(),
                 ..CalibrationOptions::default()
@@ -217,9 +245,10 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
             seed,
             starts,
             variants,
+            prefilter,
         } => {
             if !variants.is_empty() {
-                return run_sweep(&variants, subjects.unwrap_or(30), seed, json);
+                return run_sweep(&variants, subjects.unwrap_or(30), seed, prefilter, json);
             }
             let subjects = subjects.unwrap_or(6);
             if starts == 0 || subjects == 0 {
@@ -253,7 +282,13 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
 }
 
 /// `local replicate --variant …`.
-fn run_sweep(variants: &[VariantArg], subjects: usize, seed: u64, json: bool) -> Result<()> {
+fn run_sweep(
+    variants: &[VariantArg],
+    subjects: usize,
+    seed: u64,
+    prefilter: PreFilterSearch,
+    json: bool,
+) -> Result<()> {
     if subjects == 0 {
         bail!("--subjects must be at least 1");
     }
@@ -269,6 +304,7 @@ fn run_sweep(variants: &[VariantArg], subjects: usize, seed: u64, json: bool) ->
         variants: chosen,
         subjects,
         seed,
+        prefilter,
     };
     let total = opts.variants.len() * subjects;
     let done = std::sync::atomic::AtomicUsize::new(0);

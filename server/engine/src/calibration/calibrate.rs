@@ -10,12 +10,13 @@ use super::document::{
 };
 use super::error::CalibrationError;
 use super::evaluate::score_training;
-use super::options::{CalibrationOptions, Method};
+use super::options::{CalibrationOptions, Method, PreFilterSearch};
 use super::selection::{Selection, select_training};
 use crate::fit::{FitError, RotationSamples, WahbaDiagnostics, fit_rotation_until};
 use crate::fusion::{
-    FusionSet, FusionTrainingSet, MAX_SENSORS, SensorMask, StreamState, UsableRange, fit_fusions,
-    sensor_angles,
+    CANDIDATE_CUTOFFS_HZ, CvError, FoldScores, FusionError, FusionKind, FusionSet,
+    FusionTrainingSet, MAX_SENSORS, PreFilter, PreFilterScore, SensorMask, StreamState,
+    UsableRange, beats_fold_by_fold, fit_fusions_scored, frame_features,
 };
 use crate::inclination::Inclination;
 use crate::rotation::EulerAngles;
@@ -90,7 +91,12 @@ pub fn calibrate_with(
 
     // 2. Fusion on the rows where every sensor is usable.
     control.progress(0.8, "fusion");
-    let (fusions, rows) = fit_fusion_on(session, &sel, &rotations, opts.usable)?;
+    // Holds cannot show a filter's lag (see `PreFilterSearch`).
+    let search = match (opts.method, opts.prefilter) {
+        (Method::Goniometer, PreFilterSearch::CrossValidated) => PreFilterSearch::Off,
+        (_, search) => search,
+    };
+    let (fusions, rows) = fit_fusion_on(session, &sel, &rotations, opts.usable, search)?;
 
     let sensors: Vec<SensorCalibration> = fits
         .iter()
@@ -143,23 +149,110 @@ pub fn calibrate_with(
     Ok(cal)
 }
 
-/// Step 2 of a calibration, shared by [`calibrate_with`] and
-/// [`merge_rotations`]: every fusion model (eq. 8 on the simplex,
+/// Step 2 of a calibration: every fusion model (eq. 8 on the simplex,
 /// eq. 9, the gain model) fitted on the selection's training rows where
-/// every sensor is usable under `rotations`. Returns the rows used too.
+/// every sensor is usable under `rotations`, with the pre-filter chosen by
+/// the same leave-one-group-out cross-validation. Returns the rows used too.
+///
+/// The filter choice, as conservative as the gain model's: each candidate
+/// (no filter first) is a whole fusion fit; a filter replaces "no filter"
+/// only if its default model beats no filter's *fold by fold* (the rule
+/// that admits a gain model, [`beats_fold_by_fold`]) and its weighted
+/// model (eq. 8) does not cross-validate worse: the paper's model fitted by
+/// trunkcal must not pay for a filter that only the gain model's rate term
+/// can compensate. Among those, the lowest pooled CV error wins.
 fn fit_fusion_on(
     session: &Session,
     sel: &Selection,
     rotations: &[Matrix3<f64>],
     usable: UsableRange,
+    search: PreFilterSearch,
 ) -> Result<(FusionSet, usize), CalibrationError> {
+    if let PreFilterSearch::Fixed { cutoff_hz } = search {
+        if !(cutoff_hz.is_finite() && cutoff_hz > 0.0) {
+            return Err(FusionError::Inconsistent(format!(
+                "prefilter cutoff_hz must be a positive number of hertz, got {cutoff_hz}"
+            ))
+            .into());
+        }
+        let (f, rows, _) = fit_fusion_with(
+            session,
+            sel,
+            rotations,
+            usable,
+            Some(PreFilter { cutoff_hz }),
+        )?;
+        return Ok((f, rows));
+    }
+    let (base, rows, base_folds) = fit_fusion_with(session, sel, rotations, usable, None)?;
+    let Some(base_folds) = base_folds.filter(|_| search != PreFilterSearch::Off) else {
+        return Ok((base, rows));
+    };
+    let score = |f: &FusionSet, cutoff_hz: Option<f64>| {
+        let cv = |k: FusionKind| f.cv_rmse_deg.get(&k).copied();
+        let (weighted, default) = (cv(FusionKind::Weighted)?, cv(f.default)?);
+        Some(PreFilterScore {
+            cutoff_hz,
+            weighted,
+            default,
+            default_kind: f.default,
+        })
+    };
+    let ss = |e: &CvError| e.pitch * e.pitch + e.roll * e.roll;
+    let Some(base_score) = score(&base, None) else {
+        return Ok((base, rows));
+    };
+    let mut scores = vec![base_score.clone()];
+    let mut best = (base, rows, ss(&base_score.default));
+    for cutoff_hz in CANDIDATE_CUTOFFS_HZ {
+        let filter = PreFilter { cutoff_hz };
+        // A candidate that leaves no complete training row is no candidate.
+        let Ok((fusions, rows, Some(folds))) =
+            fit_fusion_with(session, sel, rotations, usable, Some(filter))
+        else {
+            continue;
+        };
+        let Some(s) = score(&fusions, Some(cutoff_hz)) else {
+            continue;
+        };
+        let better = ss(&s.default) < best.2 * (1.0 - 1e-9)
+            && ss(&s.weighted) <= ss(&base_score.weighted)
+            && beats_fold_by_fold(&base_folds, &folds);
+        if better {
+            best = (fusions, rows, ss(&s.default));
+        }
+        scores.push(s);
+    }
+    let (mut fusions, rows, _) = best;
+    fusions.prefilter_cv = scores;
+    Ok((fusions, rows))
+}
+
+/// The fusion fit for one pre-filter: the training rows' features through
+/// [`frame_features`], the very function run-time fusion uses.
+fn fit_fusion_with(
+    session: &Session,
+    sel: &Selection,
+    rotations: &[Matrix3<f64>],
+    usable: UsableRange,
+    prefilter: Option<PreFilter>,
+) -> Result<(FusionSet, usize, Option<FoldScores>), CalibrationError> {
     let n = session.sensor_count();
     let mut set = FusionTrainingSet::new(n)?;
     let mut state = StreamState::default();
     let all = SensorMask::all(n);
     for (&i, group) in sel.frames.iter().zip(&sel.training) {
-        let (mask, angles) = sensor_angles(rotations, usable, session.frame_readings(i));
-        let rate = state.update(session.t(i), mask, &angles);
+        let mut angles = [[0.0; 2]; MAX_SENSORS];
+        let (mask, rate) = frame_features(
+            rotations,
+            usable,
+            prefilter,
+            SensorMask(0),
+            &mut state,
+            session.t(i),
+            session.frame_readings(i),
+            &mut angles,
+        );
         if let (Some(g), Some(r)) = (group, session.reference(i)) {
             if mask == all {
                 set.push(*g, &angles, rate, r);
@@ -171,7 +264,9 @@ fn fit_fusion_on(
             "no training row has every sensor present and near 1 g".into(),
         ));
     }
-    Ok((fit_fusions(&set, sel.fold_by)?, set.rows()))
+    let (mut fusions, folds) = fit_fusions_scored(&set, sel.fold_by)?;
+    fusions.prefilter = prefilter;
+    Ok((fusions, set.rows(), folds))
 }
 
 pub(super) fn rotation_warnings(sensors: &[SensorCalibration]) -> Vec<String> {

@@ -17,6 +17,8 @@ mod error;
 mod evaluate;
 mod merge;
 mod options;
+#[cfg(test)]
+mod prefilter_tests;
 mod reweight;
 mod selection;
 
@@ -28,6 +30,6 @@ pub use document::{
 pub use error::CalibrationError;
 pub use evaluate::evaluate;
 pub use merge::{MergeError, check_rotation_merge, merge_rotations};
-pub use options::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method};
+pub use options::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch};
 pub use reweight::ReweightError;
 pub use selection::check_training_selection;

@@ -33,6 +33,25 @@ impl Method {
     }
 }
 
+/// Whether cross-validation may choose a low-pass pre-filter of the
+/// readings (issue 11).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PreFilterSearch {
+    /// "No filter" and each candidate cut-off, by the fusion's
+    /// leave-one-group-out cross-validation; motion-capture sessions only
+    /// (a goniometer session's static holds show a filter's noise
+    /// reduction but never its lag, so it gets no filter).
+    CrossValidated,
+    /// Never filter: the calibration of engines before the pre-filter. The
+    /// default, because cross-validation on the training half did not pick
+    /// filters that held up on held-out data (docs/accuracy.md, step 2).
+    #[default]
+    Off,
+    /// Always this cut-off, Hz (experiments and tests).
+    Fixed { cutoff_hz: f64 },
+}
+
 /// How to calibrate.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CalibrationOptions {
@@ -45,6 +64,7 @@ pub struct CalibrationOptions {
     pub usable: UsableRange,
     /// RFC 3339 time stamp written into the document (the engine reads no clock).
     pub created_at: String,
+    pub prefilter: PreFilterSearch,
 }
 
 impl Default for CalibrationOptions {
@@ -56,6 +76,7 @@ impl Default for CalibrationOptions {
             hold_seconds: DEFAULT_HOLD_SECONDS,
             usable: UsableRange::default(),
             created_at: String::new(),
+            prefilter: PreFilterSearch::default(),
         }
     }
 }

@@ -26,7 +26,9 @@ impl Default for UsableRange {
 }
 
 /// Rotates and converts each sensor (eqs. 5–7), leaving out readings that
-/// are missing, non-finite or too far from 1 g; angles in degrees.
+/// are missing, non-finite or too far from 1 g; angles in degrees (the
+/// tests' form of [`sensor_angles_into`]).
+#[cfg(test)]
 pub(crate) fn sensor_angles(
     rotations: &[Matrix3<f64>],
     usable: UsableRange,

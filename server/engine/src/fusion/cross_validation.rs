@@ -13,11 +13,33 @@ use super::stats::{FusionTrainingSet, GramStats};
 use super::townsend::{townsend_sigma_for, townsend_weights};
 use super::types::{Axis, FusionError, FusionKind, PerAxis, SensorMask};
 
-/// Fits every fusion model on the training set.
+/// Per cross-validation fold (in group order): its held-out rows and the
+/// held-out SSE (pitch + roll) of the model the fit defaults to. Lets a
+/// caller compare two fits of the same groups fold by fold (the pre-filter
+/// choice).
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct FoldScores {
+    pub(crate) groups: Vec<u32>,
+    pub(crate) rows: Vec<f64>,
+    pub(crate) default_sse: Vec<f64>,
+}
+
+/// Fits every fusion model on the training set (the tests' form of
+/// [`fit_fusions_scored`]).
+#[cfg(test)]
 pub(crate) fn fit_fusions(
     set: &FusionTrainingSet,
     fold_by: FoldBy,
 ) -> Result<FusionSet, FusionError> {
+    fit_fusions_scored(set, fold_by).map(|(f, _)| f)
+}
+
+/// [`fit_fusions`], with the default model's per-fold errors (`None`
+/// without cross-validation).
+pub(crate) fn fit_fusions_scored(
+    set: &FusionTrainingSet,
+    fold_by: FoldBy,
+) -> Result<(FusionSet, Option<FoldScores>), FusionError> {
     let layout = set.layout;
     let n = layout.n;
     if set.rows() == 0 {
@@ -31,6 +53,8 @@ pub(crate) fn fit_fusions(
     let mut cv_rmse = BTreeMap::new();
     let mut gain = None;
     let folds = set.group_count();
+    // Per axis: the weighted and the chosen gain model's per-fold SSE.
+    let mut fold_sse: PerAxis<(Vec<f64>, Vec<f64>)> = PerAxis::default();
     if folds >= 2 {
         // Per fold: training statistics and the weighted prior fitted on them.
         let fold_data: Vec<(GramStats, &GramStats, PerAxis<DVector<f64>>)> = set
@@ -91,10 +115,16 @@ pub(crate) fn fit_fusions(
                     }
                 }
             }
-            let best = one_standard_error_choice(&candidates, &fold_data, rows);
+            let (best, best_sse) = one_standard_error_choice(&candidates, &fold_data, rows);
             match axis {
-                Axis::Pitch => chosen.pitch = best,
-                Axis::Roll => chosen.roll = best,
+                Axis::Pitch => {
+                    chosen.pitch = best;
+                    fold_sse.pitch = (sse_w, best_sse);
+                }
+                Axis::Roll => {
+                    chosen.roll = best;
+                    fold_sse.roll = (sse_w, best_sse);
+                }
             }
         }
         cv_rmse.insert(FusionKind::Weighted, weighted_cv);
@@ -139,7 +169,22 @@ pub(crate) fn fit_fusions(
             }
         }
     }
-    Ok(FusionSet {
+    let scores = (folds >= 2).then(|| {
+        let pick = |a: &(Vec<f64>, Vec<f64>)| {
+            if default == FusionKind::Gain {
+                a.1.clone()
+            } else {
+                a.0.clone()
+            }
+        };
+        let (p, r) = (pick(&fold_sse.pitch), pick(&fold_sse.roll));
+        FoldScores {
+            groups: set.groups.keys().copied().collect(),
+            rows: set.groups.values().map(|g| g.rows as f64).collect(),
+            default_sse: p.iter().zip(&r).map(|(a, b)| a + b).collect(),
+        }
+    });
+    let fusions = FusionSet {
         sensors: n,
         weighted: PerAxis {
             pitch: weighted.pitch.as_slice().to_vec(),
@@ -153,7 +198,10 @@ pub(crate) fn fit_fusions(
         default,
         stats: total,
         excluded: SensorMask(0),
-    })
+        prefilter: None,
+        prefilter_cv: Vec::new(),
+    };
+    Ok((fusions, scores))
 }
 
 /// Model choice by cross-validation, conservative on purpose:
@@ -164,23 +212,20 @@ pub(crate) fn fit_fusions(
 /// 2. among the eligible, the one-standard-error rule (Hastie, Tibshirani &
 ///    Friedman, ESL §7.10): from most to least regularised, the first whose
 ///    pooled CV MSE is within one standard error of the best.
+///
+/// Returns the choice and its per-fold SSE.
 fn one_standard_error_choice(
     candidates: &[(GainTerms, Option<f64>, Vec<f64>)],
     folds: &[(GramStats, &GramStats, PerAxis<DVector<f64>>)],
     rows: f64,
-) -> (GainTerms, Option<f64>, f64) {
+) -> ((GainTerms, Option<f64>, f64), Vec<f64>) {
     let fold_rows: Vec<f64> = folds
         .iter()
         .map(|(_, held, _)| held.rows.max(1) as f64)
         .collect();
-    let k = fold_rows.len() as f64;
     let per_fold =
         |sse: &[f64]| -> Vec<f64> { sse.iter().zip(&fold_rows).map(|(s, r)| s / r).collect() };
-    let mean_se = |v: &[f64]| {
-        let mean = v.iter().sum::<f64>() / k;
-        let var = v.iter().map(|m| (m - mean) * (m - mean)).sum::<f64>() / (k - 1.0).max(1.0);
-        (mean, (var / k).sqrt())
-    };
+    let mean_se = mean_and_se;
     let pooled = |sse: &[f64]| sse.iter().sum::<f64>() / rows;
     let base = per_fold(&candidates[0].2);
     let eligible: Vec<&(GainTerms, Option<f64>, Vec<f64>)> = candidates
@@ -208,8 +253,40 @@ fn one_standard_error_choice(
     eligible
         .iter()
         .find(|c| pooled(&c.2) <= threshold)
-        .map(|c| (c.0, c.1, pooled(&c.2).sqrt()))
+        .map(|c| ((c.0, c.1, pooled(&c.2).sqrt()), c.2.clone()))
         .expect("the best candidate satisfies its own threshold")
+}
+
+/// Mean and standard error of per-fold values.
+fn mean_and_se(v: &[f64]) -> (f64, f64) {
+    let k = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / k;
+    let var = v.iter().map(|m| (m - mean) * (m - mean)).sum::<f64>() / (k - 1.0).max(1.0);
+    (mean, (var / k).sqrt())
+}
+
+/// The rule that lets a gain model replace the weighted one, for two whole
+/// fits on the same folds: `candidate` beats `base` fold by fold when the
+/// mean of the paired per-fold MSE differences exceeds their standard
+/// error. Fits on different folds never do.
+pub(crate) fn beats_fold_by_fold(base: &FoldScores, candidate: &FoldScores) -> bool {
+    if base.groups != candidate.groups || base.groups.len() < 2 {
+        return false;
+    }
+    let mse = |f: &FoldScores| -> Vec<f64> {
+        f.default_sse
+            .iter()
+            .zip(&f.rows)
+            .map(|(s, r)| s / r.max(1.0))
+            .collect()
+    };
+    let diff: Vec<f64> = mse(base)
+        .iter()
+        .zip(mse(candidate))
+        .map(|(b, c)| b - c)
+        .collect();
+    let (mean, se) = mean_and_se(&diff);
+    mean > se
 }
 
 impl<T: Default> PerAxis<(GainTerms, Option<T>, f64)> {

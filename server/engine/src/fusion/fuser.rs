@@ -9,6 +9,7 @@ use nalgebra::{Matrix3, Vector3};
 
 use super::angles::{UsableRange, sensor_angles_into};
 use super::gain::GainAxis;
+use super::prefilter::PreFilter;
 use super::set::FusionSet;
 use super::simplex::fit_weights;
 use super::stream::StreamState;
@@ -147,6 +148,39 @@ impl FusionSet {
             gain,
         })
     }
+}
+
+/// One frame's features exactly as run-time fusion computes them, shared by
+/// [`Fuser::fuse`] and the training of a calibration so that both see the
+/// same numbers: the pre-filter (if any) on the raw readings, eqs. (5)–(7)
+/// into `angles` (all zeros on entry), then the smoothed rate. Excluded
+/// sensors are read (the stream sends every sensor) but never used, not even
+/// for the rate. Returns the sensors used and the rate (pitch, roll).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn frame_features(
+    rotations: &[Matrix3<f64>],
+    usable: UsableRange,
+    prefilter: Option<PreFilter>,
+    excluded: SensorMask,
+    state: &mut StreamState,
+    t: f64,
+    readings: &[Vector3<f64>],
+    angles: &mut [[f64; 2]; MAX_SENSORS],
+) -> (SensorMask, [f64; 2]) {
+    // Initialised only when used: the unfiltered path stays as fast as it was.
+    let mut filtered;
+    let readings = match prefilter {
+        Some(f) => {
+            filtered = [Vector3::zeros(); MAX_SENSORS];
+            state.prefilter(t, f, usable, readings, &mut filtered);
+            &filtered[..readings.len().min(MAX_SENSORS)]
+        }
+        None => readings,
+    };
+    let mask = sensor_angles_into(rotations, usable, readings, angles);
+    let mask = SensorMask(mask.0 & !excluded.0);
+    let rate = state.update(t, mask, angles);
+    (mask, rate)
 }
 
 /// The fused estimate of one frame.
@@ -295,17 +329,17 @@ impl Fuser {
         if readings.len() != self.n {
             return out;
         }
-        let mask = sensor_angles_into(
+        let (mask, rate) = frame_features(
             &self.rotations,
             self.usable,
+            self.fusions.prefilter,
+            self.fusions.excluded,
+            state,
+            t,
             readings,
             &mut out.sensor_angles,
         );
-        // Excluded sensors are read (the stream sends every sensor) but never
-        // used, not even for the rate.
-        let mask = SensorMask(mask.0 & !self.fusions.excluded.0);
         let angles = &out.sensor_angles;
-        let rate = state.update(t, mask, angles);
         if mask.is_empty() {
             return out;
         }

@@ -46,6 +46,7 @@ mod angles;
 mod cross_validation;
 mod fuser;
 mod gain;
+mod prefilter;
 mod set;
 mod simplex;
 mod stats;
@@ -56,11 +57,14 @@ mod townsend;
 mod types;
 
 pub use angles::UsableRange;
-pub(crate) use angles::sensor_angles;
-pub(crate) use cross_validation::fit_fusions;
+
+pub(crate) use cross_validation::{FoldScores, beats_fold_by_fold, fit_fusions_scored};
+pub(crate) use fuser::frame_features;
 pub use fuser::{FusedFrame, Fuser};
 pub use gain::{GainAxis, GainTerms};
-pub use set::{CvError, FoldBy, FusionSet};
+pub(crate) use prefilter::CANDIDATE_CUTOFFS_HZ;
+pub use prefilter::PreFilter;
+pub use set::{CvError, FoldBy, FusionSet, PreFilterScore};
 pub(crate) use stats::FusionTrainingSet;
 pub use stats::GramStats;
 pub use stream::StreamState;

@@ -7,6 +7,7 @@ use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
 use super::gain::{GainAxis, gain_axis_for};
+use super::prefilter::PreFilter;
 use super::simplex::fit_weights;
 use super::stats::{GramStats, Layout};
 use super::townsend::townsend_sigma_for;
@@ -48,6 +49,27 @@ pub struct FusionSet {
     /// documents.
     #[serde(default, skip_serializing_if = "mask_is_empty")]
     pub excluded: SensorMask,
+    /// The low-pass applied to every reading before rotation, chosen by
+    /// cross-validation; absent: none (and in documents written before it
+    /// existed, which therefore fuse exactly as they always did).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prefilter: Option<PreFilter>,
+    /// The cross-validation behind that choice: one entry per candidate
+    /// ("no filter" first). Empty when no choice was made.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub prefilter_cv: Vec<PreFilterScore>,
+}
+
+/// One pre-filter candidate's leave-one-group-out errors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PreFilterScore {
+    /// `None`: no filter.
+    pub cutoff_hz: Option<f64>,
+    /// The weighted model's (eq. 8) CV RMSE with this filter.
+    pub weighted: CvError,
+    /// The CV RMSE of the model the calibration would default to with it.
+    pub default: CvError,
+    pub default_kind: FusionKind,
 }
 
 fn mask_is_empty(m: &SensorMask) -> bool {

@@ -1,6 +1,10 @@
 //! The per-stream history behind the gain model's rate features: each
 //! sensor's smoothed angular rate.
 
+use nalgebra::Vector3;
+
+use super::angles::UsableRange;
+use super::prefilter::{Biquad, PreFilter};
 use super::types::{MAX_SENSORS, SensorMask};
 use crate::units::wrap_degrees;
 
@@ -26,6 +30,14 @@ pub struct StreamState {
     rate: [[f64; 2]; MAX_SENSORS],
     has_history: [bool; MAX_SENSORS],
     seen: [bool; MAX_SENSORS],
+    /// The pre-filter's history per sensor: last time fed (−∞: none), the
+    /// state of each axis, the last output.
+    filter_t: [f64; MAX_SENSORS],
+    filter_z: [[[f64; 2]; 3]; MAX_SENSORS],
+    filter_out: [Vector3<f64>; MAX_SENSORS],
+    filter_fresh: [bool; MAX_SENSORS],
+    /// The pre-filter's coefficients for the last `dt` (and cut-off) seen.
+    filter_step: Option<(f64, f64, Option<Biquad>)>,
 }
 
 impl Default for StreamState {
@@ -36,11 +48,83 @@ impl Default for StreamState {
             rate: [[0.0; 2]; MAX_SENSORS],
             has_history: [false; MAX_SENSORS],
             seen: [false; MAX_SENSORS],
+            filter_t: [f64::NEG_INFINITY; MAX_SENSORS],
+            filter_z: [[[0.0; 2]; 3]; MAX_SENSORS],
+            filter_out: [Vector3::zeros(); MAX_SENSORS],
+            filter_fresh: [true; MAX_SENSORS],
+            filter_step: None,
         }
     }
 }
 
 impl StreamState {
+    /// Applies the calibration's pre-filter to one frame's raw readings:
+    /// `out[k]` is sensor k's filtered reading, or NaN when its raw reading
+    /// is unusable (missing, non-finite, too far from 1 g: it is then not
+    /// fed to the filter either). The gap rules are the rate's: a sensor
+    /// seen for the first time, after more than `MAX_GAP_S` or with time
+    /// going backwards starts at rest on its reading; frames closer than
+    /// `MIN_RATE_STEP_S` repeat the last output.
+    pub(crate) fn prefilter(
+        &mut self,
+        t: f64,
+        filter: PreFilter,
+        usable: UsableRange,
+        readings: &[Vector3<f64>],
+        out: &mut [Vector3<f64>; MAX_SENSORS],
+    ) {
+        let (lo, hi) = (usable.min_g * usable.min_g, usable.max_g * usable.max_g);
+        for (k, a) in readings.iter().enumerate().take(MAX_SENSORS) {
+            let norm2 = a.norm_squared();
+            // NaN fails both comparisons.
+            if !(norm2 >= lo && norm2 <= hi) {
+                out[k] = Vector3::repeat(f64::NAN);
+                continue;
+            }
+            let dt = t - self.filter_t[k];
+            if (0.0..MIN_RATE_STEP_S).contains(&dt) {
+                out[k] = self.filter_out[k];
+                continue;
+            }
+            self.filter_t[k] = t;
+            let biquad = if (MIN_RATE_STEP_S..=MAX_GAP_S).contains(&dt) {
+                match self.filter_step {
+                    Some((d, c, b)) if d == dt && c == filter.cutoff_hz => b,
+                    _ => {
+                        let b = Biquad::low_pass(filter.cutoff_hz, dt);
+                        self.filter_step = Some((dt, filter.cutoff_hz, b));
+                        b
+                    }
+                }
+            } else {
+                // First sight, a gap, or time going backwards: at rest.
+                None
+            };
+            let z = &mut self.filter_z[k];
+            let y = match biquad {
+                Some(b) => {
+                    // The rest state depends on the coefficients, so a
+                    // fresh history is set at rest on the last output
+                    // when the first step's dt is known.
+                    if self.filter_fresh[k] {
+                        let prev = self.filter_out[k];
+                        for c in 0..3 {
+                            z[c] = b.rest(prev[c]);
+                        }
+                        self.filter_fresh[k] = false;
+                    }
+                    Vector3::from_fn(|c, _| b.step(a[c], &mut z[c]))
+                }
+                None => {
+                    self.filter_fresh[k] = true;
+                    *a
+                }
+            };
+            self.filter_out[k] = y;
+            out[k] = y;
+        }
+    }
+
     /// Feeds one frame's sensor angles (degrees; only sensors in `mask` are
     /// read) and returns the mean smoothed rate (pitch, roll) in degrees/s.
     pub(crate) fn update(
