@@ -197,6 +197,30 @@ fn replicate_prints_the_paper_tables() {
     );
 }
 
+/// `local replicate --variant`: one subject of one variant, exact solver;
+/// the table names the variant, both methods and the worst subject, and an
+/// unknown variant is refused with the list of names.
+#[test]
+fn replicate_sweeps_a_tissue_variant() {
+    let out = run_ok(&[
+        "local",
+        "replicate",
+        "--variant",
+        "hysteresis",
+        "--subjects",
+        "1",
+    ]);
+    assert!(out.contains("hysteresis"), "{out}");
+    assert!(out.contains("mocap") && out.contains("goniometer"), "{out}");
+    assert!(out.contains("worst subject"), "{out}");
+    assert!(out.contains("seed 1:"), "{out}");
+    let err = run_err(&["local", "replicate", "--variant", "jelly"]);
+    assert!(
+        err.contains("unknown variant") && err.contains("slow_creep"),
+        "{err}"
+    );
+}
+
 /// The public BROAD recordings (`../shared/real`, see its README): fit on the
 /// first half of each file's trials, evaluate on the rest, unchanged.
 #[test]

@@ -6,12 +6,13 @@
 use serde::{Deserialize, Serialize};
 
 use super::calibration::{
-    CalibrationError, CalibrationOptions, Evaluation, Method, calibrate, evaluate,
+    Calibration, CalibrationError, CalibrationOptions, Evaluation, Method, PreFilterSearch,
+    calibrate, evaluate,
 };
 use super::fit::Solver;
 use super::fusion::FusionKind;
 use super::session::TrialSet;
-use super::simulate::{SimConfig, SimError, simulate};
+use super::simulate::{SimConfig, SimError, SimulatedRecipient, simulate};
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ReplicateOptions {
@@ -63,7 +64,6 @@ pub fn replicate(
     mut on_run: impl FnMut(&SubjectRun),
 ) -> Result<Vec<SubjectRun>, ReplicateError> {
     let mut runs = Vec::new();
-    let test_trials = TrialSet::parse("5-9").expect("valid");
     for subject in 0..opts.subjects {
         let seed = opts.seed + subject as u64;
         let config = SimConfig {
@@ -85,21 +85,8 @@ pub fn replicate(
                     solver: solver.name(),
                     source,
                 };
-                let (train, trials) = match method {
-                    Method::Mocap => (&sim.mocap, Some(TrialSet::parse("0-4").expect("valid"))),
-                    Method::Goniometer => (&sim.goniometer, None),
-                };
-                let cal = calibrate(
-                    train,
-                    &CalibrationOptions {
-                        method,
-                        solver,
-                        trials,
-                        ..CalibrationOptions::default()
-                    },
-                )
-                .map_err(err)?;
-                let test = evaluate(&cal, &sim.mocap, Some(&test_trials)).map_err(err)?;
+                let (_, test) =
+                    paper_split(&sim, method, solver, PreFilterSearch::Off).map_err(err)?;
                 let run = SubjectRun {
                     subject,
                     seed,
@@ -113,6 +100,36 @@ pub fn replicate(
         }
     }
     Ok(runs)
+}
+
+/// One calibration of a simulated recipient the paper's way (mocap trials
+/// 0–4, or the goniometer holds), and its score on mocap trials 5–9.
+pub(crate) fn paper_split(
+    sim: &SimulatedRecipient,
+    method: Method,
+    solver: Solver,
+    prefilter: PreFilterSearch,
+) -> Result<(Calibration, Evaluation), CalibrationError> {
+    let (train, trials) = match method {
+        Method::Mocap => (&sim.mocap, Some(TrialSet::parse("0-4").expect("valid"))),
+        Method::Goniometer => (&sim.goniometer, None),
+    };
+    let cal = calibrate(
+        train,
+        &CalibrationOptions {
+            method,
+            solver,
+            trials,
+            prefilter,
+            ..CalibrationOptions::default()
+        },
+    )?;
+    let test = evaluate(
+        &cal,
+        &sim.mocap,
+        Some(&TrialSet::parse("5-9").expect("valid")),
+    )?;
+    Ok((cal, test))
 }
 
 /// Test RMSEs closer than this count as equal: the paper solver stops at

@@ -10,12 +10,10 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::calibration::{
-    CalibrationError, CalibrationOptions, Evaluation, Method, PreFilterSearch, calibrate, evaluate,
-};
+use super::calibration::{CalibrationError, Evaluation, Method, PreFilterSearch};
 use super::fit::Solver;
 use super::fusion::FusionKind;
-use super::session::TrialSet;
+use super::replicate::paper_split;
 use super::simulate::{SimConfig, SimError, TissueVariant, simulate};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -96,30 +94,16 @@ fn subject_runs(
         seed,
         source,
     })?;
-    let test_trials = TrialSet::parse("5-9").expect("valid");
     let run = |method: Method| {
-        let err = |source| SweepError::Calibrate {
-            variant: variant.name(),
-            seed,
-            method: method.name(),
-            source,
-        };
-        let (train, trials) = match method {
-            Method::Mocap => (&sim.mocap, Some(TrialSet::parse("0-4").expect("valid"))),
-            Method::Goniometer => (&sim.goniometer, None),
-        };
-        let cal = calibrate(
-            train,
-            &CalibrationOptions {
-                method,
-                solver: Solver::Exact,
-                trials,
-                prefilter,
-                ..CalibrationOptions::default()
-            },
-        )
-        .map_err(err)?;
-        let test = evaluate(&cal, &sim.mocap, Some(&test_trials)).map_err(err)?;
+        let (cal, test) =
+            paper_split(&sim, method, Solver::Exact, prefilter).map_err(|source| {
+                SweepError::Calibrate {
+                    variant: variant.name(),
+                    seed,
+                    method: method.name(),
+                    source,
+                }
+            })?;
         Ok(SweepRun {
             variant,
             method,
