@@ -4,11 +4,15 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand, ValueEnum};
-use trunkcal_engine::calibration::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method};
+use trunkcal_engine::calibration::{
+    CalibrationOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch,
+};
 use trunkcal_engine::fit::Solver;
 use trunkcal_engine::replicate::{ReplicateOptions, summarise};
 use trunkcal_engine::session::TrialSet;
+use trunkcal_engine::simulate::TissueVariant;
 use trunkcal_engine::simulate::longterm::LongTermConfig;
+use trunkcal_engine::sweep::{SweepOptions, summarise_sweep};
 
 use crate::local;
 
@@ -48,22 +52,70 @@ pub(crate) enum LocalCommand {
         #[arg(long)]
         trials: Option<String>,
     },
-    /// Regenerate the paper's Tables 2 and 3 on simulated recipients.
+    /// Regenerate the paper's Tables 2 and 3 on simulated recipients; with
+    /// --variant, sweep tissue variants instead (default vs weighted, exact
+    /// solver, mean and worst subject).
     Replicate {
-        #[arg(long, default_value_t = 6)]
-        subjects: usize,
+        /// Simulated recipients [default: 6; 30 per variant with --variant].
+        #[arg(long)]
+        subjects: Option<usize>,
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// MultiStart starts of the paper solver.
         #[arg(long, default_value_t = Solver::DEFAULT_STARTS)]
         starts: usize,
+        /// Tissue variants to sweep (repeatable, or `all`): standard,
+        /// directional_gain, hysteresis, slow_creep, angle_dependent_gain,
+        /// propulsion.
+        #[arg(long = "variant", value_parser = parse_variant)]
+        variants: Vec<VariantArg>,
+        /// With --variant: the calibrations' pre-filter: auto
+        /// (cross-validated), off, or a cut-off in Hz.
+        #[arg(long, default_value = "off", value_parser = parse_prefilter, requires = "variants")]
+        prefilter: PreFilterSearch,
     },
+}
+
+/// One `--variant` value: a variant, or every one.
+#[derive(Clone, Debug)]
+pub(crate) enum VariantArg {
+    One(TissueVariant),
+    All,
+}
+
+fn parse_variant(s: &str) -> Result<VariantArg, String> {
+    if s == "all" {
+        return Ok(VariantArg::All);
+    }
+    TissueVariant::from_name(s)
+        .map(VariantArg::One)
+        .ok_or_else(|| {
+            let names: Vec<&str> = TissueVariant::ALL.iter().map(|v| v.name()).collect();
+            format!("unknown variant {s:?} (expected all, {})", names.join(", "))
+        })
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
 enum MethodArg {
     Mocap,
     Goniometer,
+}
+
+/// `--prefilter`: `auto` (cross-validation chooses a low-pass of the
+/// readings, or none), `off` (never filter), or a cut-off in Hz.
+fn parse_prefilter(s: &str) -> Result<PreFilterSearch, String> {
+    match s {
+        "auto" => Ok(PreFilterSearch::CrossValidated),
+        "off" => Ok(PreFilterSearch::Off),
+        hz => match hz.parse::<f64>() {
+            Ok(cutoff_hz) if cutoff_hz.is_finite() && cutoff_hz > 0.0 => {
+                Ok(PreFilterSearch::Fixed { cutoff_hz })
+            }
+            _ => Err(format!(
+                "expected auto, off or a cut-off in Hz (a positive number), got {s:?}"
+            )),
+        },
+    }
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
@@ -92,6 +144,10 @@ pub(crate) struct FitArgs {
     /// Goniometer: seconds of each hold used for training.
     #[arg(long, default_value_t = DEFAULT_HOLD_SECONDS)]
     hold_seconds: f64,
+    /// Pre-filter of the readings: auto (cross-validation chooses a
+    /// low-pass or none), off, or a cut-off in Hz.
+    #[arg(long, default_value = "off", value_parser = parse_prefilter)]
+    prefilter: PreFilterSearch,
     #[arg(long)]
     out: PathBuf,
 }
@@ -159,6 +215,7 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
                 },
                 trials: parse_trials(a.trials.as_deref())?,
                 hold_seconds: a.hold_seconds,
+                prefilter: a.prefilter,
                 created_at: humantime::format_rfc3339_seconds(std::time::SystemTime::now())
                     .to_string(),
                 ..CalibrationOptions::default()
@@ -187,7 +244,13 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
             subjects,
             seed,
             starts,
+            variants,
+            prefilter,
         } => {
+            if !variants.is_empty() {
+                return run_sweep(&variants, subjects.unwrap_or(30), seed, prefilter, json);
+            }
+            let subjects = subjects.unwrap_or(6);
             if starts == 0 || subjects == 0 {
                 bail!("--subjects and --starts must be at least 1");
             }
@@ -214,6 +277,55 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
                 print!("{}", local::replication_tables(&runs, &summary));
             }
         }
+    }
+    Ok(())
+}
+
+/// `local replicate --variant …`.
+fn run_sweep(
+    variants: &[VariantArg],
+    subjects: usize,
+    seed: u64,
+    prefilter: PreFilterSearch,
+    json: bool,
+) -> Result<()> {
+    if subjects == 0 {
+        bail!("--subjects must be at least 1");
+    }
+    let mut chosen: Vec<TissueVariant> = Vec::new();
+    for v in variants {
+        match v {
+            VariantArg::All => chosen = TissueVariant::ALL.to_vec(),
+            VariantArg::One(v) if !chosen.contains(v) => chosen.push(*v),
+            VariantArg::One(_) => {}
+        }
+    }
+    let opts = SweepOptions {
+        variants: chosen,
+        subjects,
+        seed,
+        prefilter,
+    };
+    let total = opts.variants.len() * subjects;
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let runs = local::sweep(&opts, |r| {
+        if r.method == trunkcal_engine::calibration::Method::Goniometer {
+            let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            eprintln!(
+                "{n} of {total} subjects done ({}, seed {})",
+                r.variant.name(),
+                r.seed
+            );
+        }
+    })?;
+    let summary = summarise_sweep(&runs);
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string(&serde_json::json!({"runs": runs, "summary": summary}))?
+        );
+    } else {
+        print!("{}", local::sweep_table(&summary));
     }
     Ok(())
 }
