@@ -81,6 +81,34 @@ pub struct Config {
     /// Uploads in progress per token.
     #[arg(long, env = "TRUNKCAL_MAX_UPLOADS_PER_TOKEN", default_value_t = 4)]
     pub max_uploads_per_token: usize,
+    /// Bytes of frames the server holds for uploads and Fuse recordings in
+    /// progress, all callers together (each frame is charged for its staged
+    /// form and its copy at commit; see the README's limits table).
+    #[arg(long, env = "TRUNKCAL_MAX_STAGED_BYTES", default_value_t = 2 * 1024 * 1024 * 1024)]
+    pub max_staged_bytes: u64,
+    /// Frames one Fuse stream with `record: true` records; past it the
+    /// recording is stored and the stream ends.
+    #[arg(
+        long,
+        env = "TRUNKCAL_MAX_RECORDED_FRAMES",
+        default_value_t = 2_000_000
+    )]
+    pub max_recorded_frames: usize,
+    /// Frames one token may send through Fuse per minute (a token bucket
+    /// holding a minute's worth).
+    #[arg(
+        long,
+        env = "TRUNKCAL_MAX_FUSE_FRAMES_PER_MINUTE",
+        default_value_t = 600_000
+    )]
+    pub max_fuse_frames_per_minute: u64,
+    /// Longest wait for an upload's next message, seconds: an upload may take
+    /// as long as it needs while it keeps sending.
+    #[arg(long, env = "TRUNKCAL_UPLOAD_IDLE_SECONDS", default_value_t = 60)]
+    pub upload_idle_seconds: u64,
+    /// Longest a call other than an upload or a stream may take, seconds.
+    #[arg(long, env = "TRUNKCAL_REQUEST_TIMEOUT_SECONDS", default_value_t = 300)]
+    pub request_timeout_seconds: u64,
 }
 
 impl Config {
@@ -106,7 +134,21 @@ impl Config {
             max_sensors_per_recipient: MAX_SENSORS,
             max_upload_frames_per_minute: 6_000_000,
             max_uploads_per_token: 4,
+            max_staged_bytes: 2 * 1024 * 1024 * 1024,
+            max_recorded_frames: 2_000_000,
+            max_fuse_frames_per_minute: 600_000,
+            upload_idle_seconds: 60,
+            request_timeout_seconds: 300,
         }
+    }
+
+    /// At least a second: a zero idle limit would refuse every upload.
+    pub fn upload_idle(&self) -> Duration {
+        Duration::from_secs(self.upload_idle_seconds.max(1))
+    }
+
+    pub fn request_timeout(&self) -> Duration {
+        Duration::from_secs(self.request_timeout_seconds.max(1))
     }
 
     pub fn job_lease(&self) -> Duration {

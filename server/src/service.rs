@@ -20,9 +20,11 @@ use trunkcal_proto::v1::admin_service_server::AdminServiceServer;
 use trunkcal_proto::v1::drift_service_server::DriftServiceServer;
 
 use crate::api::{
-    AdminsService, ApiState, AuthLayer, CalibrationsService, DriftsService, FuseStreamService,
-    JobsService, Limits, RecipientsService, SessionsService, name_message_size_limit,
+    AdminsService, ApiState, AuthLayer, CalibrationsService, DeadlineLayer, DriftsService,
+    FuseStreamService, JobsService, Limits, RecipientsService, SessionsService,
+    name_message_size_limit,
 };
+pub use crate::api::{BudgetMeter, staged_frame_bytes};
 use crate::auth::AuthMode;
 use crate::config::Config;
 use crate::jobs::{JobEvents, WorkerConfig, spawn_workers};
@@ -85,6 +87,15 @@ fn limits(config: &Config) -> Result<Limits, ServerError> {
     if config.max_upload_frames_per_minute == 0 {
         return Err(bad("max-upload-frames-per-minute", 0, "must be at least 1"));
     }
+    if config.max_fuse_frames_per_minute == 0 {
+        return Err(bad("max-fuse-frames-per-minute", 0, "must be at least 1"));
+    }
+    if config.max_recorded_frames == 0 {
+        return Err(bad("max-recorded-frames", 0, "must be at least 1"));
+    }
+    if config.max_staged_bytes == 0 {
+        return Err(bad("max-staged-bytes", 0, "must be at least 1"));
+    }
     if config.max_upload_frames_per_minute < config.max_session_frames as u64 {
         warn!(
             max_upload_frames_per_minute = config.max_upload_frames_per_minute,
@@ -101,7 +112,10 @@ fn limits(config: &Config) -> Result<Limits, ServerError> {
         max_upload_frames_per_minute: config.max_upload_frames_per_minute,
         max_uploads_per_token: config.max_uploads_per_token,
         max_message_bytes: config.max_message_bytes,
-        ..Limits::default()
+        max_staged_bytes: config.max_staged_bytes,
+        max_recorded_frames: config.max_recorded_frames,
+        max_fuse_frames_per_minute: config.max_fuse_frames_per_minute,
+        upload_idle: config.upload_idle(),
     })
 }
 
@@ -170,6 +184,12 @@ impl Server {
 
     pub fn store(&self) -> &Store {
         &self.state.store
+    }
+
+    /// Bytes of frames held for uploads and Fuse recordings in progress,
+    /// now and at most (`--max-staged-bytes` bounds both).
+    pub fn staged_meter(&self) -> BudgetMeter {
+        self.state.staged_meter()
     }
 
     /// Serves until the shutdown token is cancelled, then: health goes
@@ -272,13 +292,11 @@ impl Server {
         }
         info!(addr = ?addr, db = %config.db.display(), workers = config.workers, "serving");
         builder
-            // Unary calls and the response to a whole upload must finish in
-            // this time; streaming responses are not cut by it.
-            .timeout(Duration::from_secs(300))
             .max_concurrent_streams(Some(1024))
             .tcp_nodelay(true)
             .http2_keepalive_interval(Some(Duration::from_secs(30)))
             .trace_fn(|req| info_span!("rpc", path = %req.uri().path()))
+            .layer(DeadlineLayer::new(config.request_timeout()))
             .layer(AuthLayer::new(auth))
             .layer(tower::util::MapResponseLayer::new(
                 move |res: http::Response<tonic::body::Body>| name_message_size_limit(res, max),

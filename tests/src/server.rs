@@ -15,7 +15,7 @@ use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 use trunkcal_proto::wire::{ClinicName, RecipientName};
 use trunkcal_server::auth::{generate_secret, hash_secret};
 use trunkcal_server::config::Config;
-use trunkcal_server::service::Server;
+use trunkcal_server::service::{BudgetMeter, Server};
 use trunkcal_server::store::{NewToken, Store, TokenScope};
 
 use crate::rpc::Clients;
@@ -33,6 +33,7 @@ pub struct TestServer {
     pub db: PathBuf,
     tls: Option<PathBuf>,
     store: Store,
+    staged: BudgetMeter,
     shutdown: CancellationToken,
     task: Option<JoinHandle<()>>,
     /// The directory a [`Setup`] made; removed when the server is dropped.
@@ -64,12 +65,14 @@ impl TestServer {
         let addr = server.local_addr();
         let shutdown = server.shutdown_token();
         let store = server.store().clone();
+        let staged = server.staged_meter();
         let task = tokio::spawn(async move { server.run().await.expect("server runs") });
         TestServer {
             addr,
             db,
             tls,
             store,
+            staged,
             shutdown,
             task: Some(task),
             _dir: dir,
@@ -93,6 +96,12 @@ impl TestServer {
     /// The server's own store (the same pool it serves from).
     pub fn store(&self) -> &Store {
         &self.store
+    }
+
+    /// Bytes of frames the server holds for uploads and recordings in
+    /// progress, now and at most (bounded by `--max-staged-bytes`).
+    pub fn staged(&self) -> &BudgetMeter {
+        &self.staged
     }
 
     /// A connected channel; over TLS trusting [`TestServer::ca_file`].

@@ -36,8 +36,12 @@ pub(crate) enum ApiError {
     ResourceExhausted(String),
     #[error("{0}")]
     Aborted(String),
+    /// Overload or shutdown: the call may be retried (the message says so).
     #[error("{0}")]
     Unavailable(String),
+    /// The call took longer than the limit the message names.
+    #[error("{0}")]
+    DeadlineExceeded(String),
     /// Stored data failed its checksum or decoding.
     #[error("stored data failed verification: {0}")]
     DataLoss(String),
@@ -75,6 +79,7 @@ impl From<ApiError> for Status {
             ApiError::ResourceExhausted(_) => Code::ResourceExhausted,
             ApiError::Aborted(_) => Code::Aborted,
             ApiError::Unavailable(_) => Code::Unavailable,
+            ApiError::DeadlineExceeded(_) => Code::DeadlineExceeded,
             ApiError::DataLoss(what) => {
                 error!(%what, "stored data failed verification");
                 Code::DataLoss
@@ -121,6 +126,14 @@ impl From<StoreError> for ApiError {
             StoreError::Corrupt { what } => ApiError::DataLoss(what),
             StoreError::LeaseLost { job } => {
                 ApiError::Aborted(format!("job {job} is owned by another worker"))
+            }
+            StoreError::Overloaded(cause) => {
+                tracing::warn!(error = %cause, "database overloaded");
+                ApiError::Unavailable(
+                    "the server is overloaded (its database is busy); nothing was changed: \
+                     retry with backoff"
+                        .into(),
+                )
             }
             other @ (StoreError::Invariant(_)
             | StoreError::Database(_)
@@ -304,7 +317,13 @@ mod tests {
                 "internal database error",
             ),
             (
-                StoreError::Database(sqlx::Error::PoolTimedOut),
+                StoreError::from(sqlx::Error::PoolTimedOut),
+                Code::Unavailable,
+                "the server is overloaded (its database is busy); nothing was changed: retry \
+                 with backoff",
+            ),
+            (
+                StoreError::Database(sqlx::Error::Protocol("secret detail".into())),
                 Code::Internal,
                 "internal database error",
             ),

@@ -15,11 +15,13 @@ use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::fuse_request::Msg;
 use trunkcal_proto::v1::fuse_service_server::FuseService;
 
+use super::access::authorize;
 use super::access::{Action, caller};
 use super::convert::{fusion, fusion_pb, parse_recipient, session_name};
 use super::decode::fuse_readings;
 use super::error::{ApiError, internal, invalid, oversize};
-use super::{ApiState, CompiledCalibration};
+use super::quota::Reservation;
+use super::{ApiState, CompiledCalibration, FuseOpening};
 use crate::monitor::{self, StreamMonitor};
 use crate::store::{NewSession, SessionFollowUp, SessionKind, UnixMs, WearSource, WearWindows};
 use trunkcal_engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
@@ -47,8 +49,8 @@ struct StreamFuser {
     state: StreamState,
     last_t: f64,
     record: Option<Vec<RawFrame>>,
-    max_recorded: usize,
-    recording_truncated: bool,
+    /// The recording's hold on `--max-staged-bytes`.
+    staged: Reservation,
     /// Still-window summaries for the drift monitor, kept whether or not
     /// the stream records.
     monitor: StreamMonitor,
@@ -103,37 +105,50 @@ impl StreamFuser {
                 })
                 .collect();
         }
+        // Room was checked and reserved for the whole batch (`make_room`).
         if let Some(rec) = &mut self.record {
-            if rec.len() < self.max_recorded {
-                // A reading that is not three finite numbers is stored as a
-                // dropout, the session format's only way to say "missing".
-                let clean = readings
-                    .iter()
-                    .map(|v| {
-                        if v.iter().all(|x| x.is_finite()) {
-                            *v
-                        } else {
-                            Vector3::repeat(f64::NAN)
-                        }
-                    })
-                    .collect();
-                rec.push(RawFrame {
-                    t: f.t,
-                    trial: 0,
-                    label: None,
-                    ref_pitch: None,
-                    ref_roll: None,
-                    readings: clean,
-                });
-            } else if !self.recording_truncated {
-                self.recording_truncated = true;
-                warn!(
-                    max = self.max_recorded,
-                    "recording full: later frames are fused but not stored"
-                );
-            }
+            // A reading that is not three finite numbers is stored as a
+            // dropout, the session format's only way to say "missing".
+            let clean = readings
+                .iter()
+                .map(|v| {
+                    if v.iter().all(|x| x.is_finite()) {
+                        *v
+                    } else {
+                        Vector3::repeat(f64::NAN)
+                    }
+                })
+                .collect();
+            rec.push(RawFrame {
+                t: f.t,
+                trial: 0,
+                label: None,
+                ref_pitch: None,
+                ref_roll: None,
+                readings: clean,
+            });
         }
         out
+    }
+
+    /// Before a batch of `frames` is fused: room for it in the recording
+    /// (`--max-recorded-frames`, and the server-wide `--max-staged-bytes`),
+    /// or the refusal that ends the stream; the batch is then neither fused
+    /// nor recorded, and what was recorded before it is stored.
+    fn make_room(&mut self, state: &ApiState, frames: usize) -> Result<(), ApiError> {
+        let Some(rec) = &self.record else {
+            return Ok(());
+        };
+        const AFTER: &str = "this batch was neither fused nor recorded; the recording so far is \
+                             stored (the recorded_session message names it): open a new stream \
+                             to record more";
+        let max = state.limits.max_recorded_frames;
+        if frames > max - rec.len().min(max) {
+            return Err(ApiError::ResourceExhausted(format!(
+                "max_recorded_frames: a Fuse stream records at most {max} frames; {AFTER}"
+            )));
+        }
+        state.stage_frames(&mut self.staged, frames, self.sensors.len(), AFTER)
     }
 }
 
@@ -156,23 +171,43 @@ impl FuseService for FuseStreamService {
         };
         let recipient_id = parse_recipient("open.recipient", &open.recipient)?;
         tracing::Span::current().record("recipient_id", recipient_id.as_str());
-        let recipient = self
-            .state
-            .recipient_for(&p, &recipient_id, Action::Fuse)
-            .await?;
-        let slot = self.state.open_stream(&p.actor)?;
-        let record = self
-            .state
-            .version_or_active("open.version", &recipient_id, open.version, || {
-                format!(
-                    "recipients/{recipient_id} has no active calibration: run StartCalibration, \
-                     then ActivateCalibration"
-                )
-            })
-            .await?;
-        let compiled = self
-            .state
-            .compiled(&recipient_id, record.version, &record.document_json)?;
+        // The active version's opening is cached: a burst of opens (phones
+        // reconnecting) must not queue on the database.
+        let generation = self.state.store.generation(&recipient_id);
+        let cached = match open.version {
+            0 => self.state.cached_opening(&recipient_id),
+            _ => None,
+        };
+        // Access first (outside its scope a recipient does not exist), then
+        // the stream limits, then the calibration.
+        let (opening, slot) = match cached {
+            Some(o) => {
+                authorize(&p, &o.recipient, Action::Fuse)?;
+                (o, self.state.open_stream(&p.actor)?)
+            }
+            None => {
+                let recipient = self
+                    .state
+                    .recipient_for(&p, &recipient_id, Action::Fuse)
+                    .await?;
+                let slot = self.state.open_stream(&p.actor)?;
+                let opening = self
+                    .load_opening(generation, recipient, open.version)
+                    .await?;
+                if open.version == 0 {
+                    self.state.cache_opening(opening.clone());
+                }
+                (opening, slot)
+            }
+        };
+        let FuseOpening {
+            recipient,
+            record,
+            compiled,
+            drifted,
+            ..
+        } = &*opening;
+        let drifted = drifted.clone();
         let kind = match fusion("open.fusion", open.fusion)? {
             None => compiled.fuser.default_kind(),
             Some(k) if compiled.fuser.has(k) => k,
@@ -204,15 +239,10 @@ impl FuseService for FuseStreamService {
             state: StreamState::default(),
             last_t: f64::NEG_INFINITY,
             record: open.record.then(Vec::new),
-            max_recorded: self.state.limits.max_recorded_frames,
-            recording_truncated: false,
+            staged: self.state.stage(),
             monitor: StreamMonitor::new(sensors.clone(), MAX_STREAM_WINDOWS),
         };
-        // Which sensors the monitor flagged for this version; none when
-        // there is too little evidence.
-        let drifted = monitor::drift_report(&self.state.store, &record, None)
-            .await?
-            .drifted();
+        let version = record.version;
         let (tx, rx) = mpsc::channel(32);
         let opened = pb::FuseResponse {
             msg: Some(pb::fuse_response::Msg::Opened(pb::FuseOpened {
@@ -226,7 +256,7 @@ impl FuseService for FuseStreamService {
                         "the drift monitor flagged {} as moved since version {}: the angles may \
                          be off; recalibrate, or use a version re-weighted without {}",
                         drifted.join(", "),
-                        record.version,
+                        version,
                         if drifted.len() == 1 { "it" } else { "them" }
                     )
                 },
@@ -234,9 +264,9 @@ impl FuseService for FuseStreamService {
             })),
         };
         let state = self.state.clone();
+        let actor = p.actor.clone();
         let sample_rate = open.sample_rate_hz;
-        let span =
-            info_span!("fuse_stream", recipient_id = %recipient_id, version = record.version);
+        let span = info_span!("fuse_stream", recipient_id = %recipient_id, version);
         tokio::spawn(
             async move {
                 let _slot = slot;
@@ -257,6 +287,12 @@ impl FuseService for FuseStreamService {
                                     "max_fuse_batch: at most {} frames per batch",
                                     state.limits.max_fuse_batch
                                 )).into());
+                            }
+                            if let Err(e) = state
+                                .fuse_frames(&actor, b.frames.len())
+                                .and_then(|()| fuser.make_room(&state, b.frames.len()))
+                            {
+                                break Some(e.into());
                             }
                             frames += b.frames.len();
                             let out: Vec<pb::FusedFrame> = b.frames.iter().map(|f| fuser.frame(f)).collect();
@@ -282,12 +318,15 @@ impl FuseService for FuseStreamService {
                     }
                 };
                 let recording = fuser.record.take().filter(|r| !r.is_empty());
+                let staged = std::mem::replace(&mut fuser.staged, state.stage());
                 let summary = std::mem::replace(&mut fuser.monitor, StreamMonitor::new(Vec::new(), 0))
                     .finish(&recipient_id, None);
                 match recording {
                     Some(rec) => {
                         let windows = summary.map(|s| s.windows);
-                        match store_recording(&state, &recipient_id, &fuser.sensors, sample_rate, rec, windows).await {
+                        let stored = store_recording(&state, &recipient_id, &fuser.sensors, sample_rate, rec, windows).await;
+                        drop(staged);
+                        match stored {
                             Ok(name) => {
                                 let _ = tx
                                     .send(Ok(pb::FuseResponse {
@@ -317,6 +356,43 @@ impl FuseService for FuseStreamService {
             .instrument(span),
         );
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}
+
+impl FuseStreamService {
+    /// Reads what opening a stream on `version` (0: the active one) of
+    /// `recipient` needs, at the store's `generation` of it (read before).
+    async fn load_opening(
+        &self,
+        generation: u64,
+        recipient: crate::store::Recipient,
+        version: i64,
+    ) -> Result<Arc<FuseOpening>, ApiError> {
+        let id = recipient.id.clone();
+        let record = self
+            .state
+            .version_or_active("open.version", &id, version, || {
+                format!(
+                    "recipients/{id} has no active calibration: run StartCalibration, then \
+                     ActivateCalibration"
+                )
+            })
+            .await?;
+        let compiled = self
+            .state
+            .compiled(&id, record.version, &record.document_json)?;
+        // Which sensors the monitor flagged for this version; none when
+        // there is too little evidence.
+        let drifted = monitor::drift_report(&self.state.store, &record, None)
+            .await?
+            .drifted();
+        Ok(Arc::new(FuseOpening {
+            generation,
+            recipient,
+            record,
+            compiled,
+            drifted,
+        }))
     }
 }
 

@@ -7,6 +7,7 @@ pub(crate) mod admin;
 pub(crate) mod auth_layer;
 pub(crate) mod calibrations;
 pub(crate) mod convert;
+pub(crate) mod deadline_layer;
 pub(crate) mod decode;
 pub(crate) mod drift;
 pub(crate) mod error;
@@ -18,7 +19,7 @@ pub(crate) mod sessions;
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tokio_util::sync::CancellationToken;
 
@@ -26,17 +27,20 @@ use crate::jobs::JobEvents;
 use crate::store::CalibrationRecord;
 use crate::store::Store;
 use error::{ApiError, internal, invalid};
-use quota::{Gauge, GaugeFull, RateLimiter, Slot};
+use quota::{Budget, Gauge, GaugeFull, RateLimiter, Reservation, Slot};
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::fusion::{Fuser, MAX_SENSORS};
 
 pub(crate) use admin::AdminsService;
 pub(crate) use auth_layer::AuthLayer;
 pub(crate) use calibrations::CalibrationsService;
+pub(crate) use deadline_layer::DeadlineLayer;
+pub use decode::staged_frame_bytes;
 pub(crate) use drift::DriftsService;
 pub(crate) use error::name_message_size_limit;
 pub(crate) use fuse::FuseStreamService;
 pub(crate) use jobs::JobsService;
+pub use quota::BudgetMeter;
 pub(crate) use recipients::RecipientsService;
 pub(crate) use sessions::SessionsService;
 
@@ -60,6 +64,12 @@ pub(crate) struct Limits {
     pub(crate) max_uploads_per_token: usize,
     /// Largest gRPC message either way, bytes.
     pub(crate) max_message_bytes: usize,
+    /// Bytes of frames held for uploads and recordings, all callers.
+    pub(crate) max_staged_bytes: u64,
+    /// Frames a token may send through Fuse per minute (token bucket).
+    pub(crate) max_fuse_frames_per_minute: u64,
+    /// Longest wait for an upload's next message.
+    pub(crate) upload_idle: Duration,
 }
 
 impl Default for Limits {
@@ -74,6 +84,9 @@ impl Default for Limits {
             max_upload_frames_per_minute: 6_000_000,
             max_uploads_per_token: 4,
             max_message_bytes: 16 * 1024 * 1024,
+            max_staged_bytes: 2 * 1024 * 1024 * 1024,
+            max_fuse_frames_per_minute: 600_000,
+            upload_idle: Duration::from_secs(60),
         }
     }
 }
@@ -96,6 +109,27 @@ pub(crate) struct ApiState {
     uploads: Gauge,
     /// Uploaded frames per actor.
     upload_rate: RateLimiter,
+    /// Fused frames per actor.
+    fuse_rate: RateLimiter,
+    /// Bytes of frames held for uploads and recordings in progress.
+    staged: Budget,
+    /// What a Fuse stream needs at open, by recipient (see [`FuseOpening`]).
+    openings: Arc<Mutex<HashMap<String, Arc<FuseOpening>>>>,
+}
+
+/// What opening a Fuse stream on a recipient's active version needs: the
+/// recipient (for the access check and its sensors), the active version,
+/// compiled, and the sensors the drift monitor flags. Cached so a burst of
+/// opens does not queue on the database; valid while the store's
+/// generation of the recipient is the one it was read at (activation,
+/// re-weighting, new wear evidence, edits and deletion move it).
+#[derive(Debug)]
+pub(crate) struct FuseOpening {
+    pub(crate) generation: u64,
+    pub(crate) recipient: crate::store::Recipient,
+    pub(crate) record: CalibrationRecord,
+    pub(crate) compiled: Arc<CompiledCalibration>,
+    pub(crate) drifted: Vec<String>,
 }
 
 /// A calibration version compiled for run-time fusion.
@@ -122,7 +156,86 @@ impl ApiState {
             streams: Gauge::new(limits.max_fuse_streams_per_token, limits.max_fuse_streams),
             uploads: Gauge::new(limits.max_uploads_per_token, usize::MAX),
             upload_rate: RateLimiter::new(limits.max_upload_frames_per_minute),
+            fuse_rate: RateLimiter::new(limits.max_fuse_frames_per_minute),
+            staged: Budget::new(limits.max_staged_bytes),
+            openings: Arc::default(),
         }
+    }
+
+    /// What the staged-frames budget holds (for tests and operators).
+    pub(crate) fn staged_meter(&self) -> BudgetMeter {
+        self.staged.meter()
+    }
+
+    /// An empty hold on the staged-frames budget.
+    pub(crate) fn stage(&self) -> Reservation {
+        self.staged.reserve()
+    }
+
+    /// Charges `frames` frames of `sensors` sensors to `held`, or says that
+    /// the server-wide budget is spent; `after` tells the caller what became
+    /// of its data.
+    pub(crate) fn stage_frames(
+        &self,
+        held: &mut Reservation,
+        frames: usize,
+        sensors: usize,
+        after: &str,
+    ) -> Result<(), ApiError> {
+        let bytes = (frames as u64).saturating_mul(decode::staged_frame_bytes(sensors));
+        let limit = self.staged.limit();
+        held.grow(bytes).map_err(|others| {
+            let why = if held.bytes().saturating_add(bytes) > limit {
+                format!(
+                    "this one alone would hold {} bytes ({} per frame of {sensors} sensors);                      send fewer frames per session",
+                    held.bytes().saturating_add(bytes),
+                    decode::staged_frame_bytes(sensors)
+                )
+            } else {
+                format!(
+                    "{others} bytes are held now; retry when other uploads have finished"
+                )
+            };
+            ApiError::ResourceExhausted(format!(
+                "max_staged_bytes: the server holds at most {limit} bytes of frames for uploads                  and recordings in progress, all callers together; {why}; {after}"
+            ))
+        })
+    }
+
+    /// Counts `frames` more fused frames against `actor`'s rate.
+    pub(crate) fn fuse_frames(&self, actor: &str, frames: usize) -> Result<(), ApiError> {
+        let per_minute = self.fuse_rate.per_minute();
+        self.fuse_rate
+            .take(actor, frames as u64, Instant::now())
+            .map_err(|wait| {
+                let retry = match wait {
+                    Some(d) => format!("this batch fits in {:.1} s", d.as_secs_f64()),
+                    None => "a batch this large never fits".to_string(),
+                };
+                ApiError::ResourceExhausted(format!(
+                    "max_fuse_frames_per_minute: this token may send {per_minute} frames a                      minute through Fuse; the stream ends ({retry})"
+                ))
+            })
+    }
+
+    /// The cached [`FuseOpening`] of `recipient`, if the store has not
+    /// changed it since.
+    pub(crate) fn cached_opening(&self, recipient: &str) -> Option<Arc<FuseOpening>> {
+        let now = self.store.generation(recipient);
+        let cache = self.openings.lock().unwrap_or_else(|e| e.into_inner());
+        cache
+            .get(recipient)
+            .filter(|o| o.generation == now)
+            .cloned()
+    }
+
+    /// Keeps `opening` for the next streams (read at its generation).
+    pub(crate) fn cache_opening(&self, opening: Arc<FuseOpening>) {
+        let mut cache = self.openings.lock().unwrap_or_else(|e| e.into_inner());
+        if cache.len() > 4096 {
+            cache.clear();
+        }
+        cache.insert(opening.recipient.id.clone(), opening);
     }
 
     /// Takes a Fuse stream slot for `actor`, or says which limit is reached.

@@ -1,10 +1,12 @@
 //! Per-caller quotas: counts of things a caller has open (Fuse streams,
-//! uploads in progress) and a token bucket for the upload rate. Both are
-//! keyed by the caller's actor (`token:{id}`), behind a std mutex held for a
-//! few instructions, and forget a caller that has nothing open or has been
-//! idle long enough to refill.
+//! uploads in progress) and token buckets for the upload and Fuse rates. Both
+//! are keyed by the caller's actor (`token:{id}`), behind a std mutex held for
+//! a few instructions, and forget a caller that has nothing open or has been
+//! idle long enough to refill. One server-wide [`Budget`] bounds the bytes
+//! of frames held for uploads and recordings in progress.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -147,9 +149,129 @@ impl RateLimiter {
     }
 }
 
+/// A server-wide budget of bytes, shared by every holder: a holder reserves
+/// before it allocates, and its [`Reservation`] gives the bytes back when
+/// dropped, so the sum held can never pass the limit.
+#[derive(Debug, Clone)]
+pub(crate) struct Budget {
+    limit: u64,
+    meter: Arc<Meter>,
+}
+
+/// What a [`Budget`] holds now and the most it ever held: tests read it to
+/// check a flood stayed within the limit.
+#[derive(Debug, Default)]
+struct Meter {
+    held: AtomicU64,
+    peak: AtomicU64,
+}
+
+/// A view of a [`Budget`]'s use, for tests and operators.
+#[derive(Debug, Clone)]
+pub struct BudgetMeter(Arc<Meter>);
+
+impl BudgetMeter {
+    /// Bytes reserved now.
+    pub fn held(&self) -> u64 {
+        self.0.held.load(Ordering::SeqCst)
+    }
+
+    /// The most bytes ever reserved at once.
+    pub fn peak(&self) -> u64 {
+        self.0.peak.load(Ordering::SeqCst)
+    }
+}
+
+/// Bytes taken from a [`Budget`]; it can grow, and gives all back on drop.
+#[derive(Debug)]
+pub(crate) struct Reservation {
+    meter: Arc<Meter>,
+    limit: u64,
+    bytes: u64,
+}
+
+impl Budget {
+    pub(crate) fn new(limit: u64) -> Self {
+        Budget {
+            limit,
+            meter: Arc::default(),
+        }
+    }
+
+    pub(crate) fn limit(&self) -> u64 {
+        self.limit
+    }
+
+    pub(crate) fn meter(&self) -> BudgetMeter {
+        BudgetMeter(self.meter.clone())
+    }
+
+    /// An empty reservation, to [`Reservation::grow`].
+    pub(crate) fn reserve(&self) -> Reservation {
+        Reservation {
+            meter: self.meter.clone(),
+            limit: self.limit,
+            bytes: 0,
+        }
+    }
+}
+
+impl Reservation {
+    /// Takes `n` more bytes, or nothing if that would pass the limit
+    /// (the error is what all holders together hold).
+    pub(crate) fn grow(&mut self, n: u64) -> Result<(), u64> {
+        let m = &self.meter;
+        let mut held = m.held.load(Ordering::SeqCst);
+        loop {
+            let want = held.saturating_add(n);
+            if want > self.limit {
+                return Err(held);
+            }
+            match m
+                .held
+                .compare_exchange(held, want, Ordering::SeqCst, Ordering::SeqCst)
+            {
+                Ok(_) => {
+                    m.peak.fetch_max(want, Ordering::SeqCst);
+                    self.bytes += n;
+                    return Ok(());
+                }
+                Err(now) => held = now,
+            }
+        }
+    }
+
+    pub(crate) fn bytes(&self) -> u64 {
+        self.bytes
+    }
+}
+
+impl Drop for Reservation {
+    fn drop(&mut self) {
+        self.meter.held.fetch_sub(self.bytes, Ordering::SeqCst);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_budget_never_holds_more_than_its_limit_and_frees_on_drop() {
+        let b = Budget::new(100);
+        let mut r1 = b.reserve();
+        let mut r2 = b.reserve();
+        r1.grow(60).unwrap();
+        assert_eq!(r2.grow(41), Err(60), "refused whole, nothing taken");
+        r2.grow(40).unwrap();
+        assert_eq!((b.meter().held(), b.meter().peak()), (100, 100));
+        drop(r1);
+        assert_eq!(b.meter().held(), 40);
+        r2.grow(60).unwrap();
+        assert_eq!(r2.bytes(), 100);
+        drop(r2);
+        assert_eq!((b.meter().held(), b.meter().peak()), (0, 100));
+    }
 
     #[test]
     fn a_gauge_counts_per_key_and_in_total_and_forgets_idle_keys() {

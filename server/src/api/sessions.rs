@@ -2,6 +2,7 @@
 //! commit) and out (metadata, frames).
 
 use std::pin::Pin;
+use std::time::Duration;
 
 use futures::Stream;
 use tokio_stream::StreamExt;
@@ -36,6 +37,25 @@ impl SessionsService {
     }
 }
 
+/// The upload's next message (`None`: the client closed its stream), or
+/// the refusal naming the idle limit when none arrives within `idle`.
+async fn next_message(
+    stream: &mut Streaming<pb::UploadSessionRequest>,
+    idle: Duration,
+) -> Result<Option<pb::UploadSessionRequest>, Status> {
+    match tokio::time::timeout(idle, stream.message()).await {
+        Ok(msg) => msg,
+        Err(_) => Err(ApiError::DeadlineExceeded(format!(
+            "upload_idle_seconds: no message of the upload arrived for {} s, the server's \
+             limit between messages; nothing was stored (an upload may take as long as it \
+             needs while it keeps sending, and ends when the client closes its stream after \
+             UploadEnd)",
+            idle.as_secs()
+        ))
+        .into()),
+    }
+}
+
 type FrameStream =
     Pin<Box<dyn Stream<Item = Result<pb::ReadSessionFramesResponse, Status>> + Send>>;
 
@@ -43,7 +63,10 @@ type FrameStream =
 impl SessionService for SessionsService {
     /// Reads the whole stream, validates it, then stores it in one
     /// transaction: nothing is written before the client has sent
-    /// everything, so a broken stream leaves nothing behind.
+    /// everything, so a broken stream leaves nothing behind. The upload may
+    /// take as long as it keeps sending (each message within
+    /// `--upload-idle-seconds`); the frames it holds count against the
+    /// server-wide `--max-staged-bytes` until it is stored or refused.
     #[instrument(skip_all, fields(rpc = "UploadSession", recipient_id, session_id))]
     async fn upload_session(
         &self,
@@ -51,12 +74,13 @@ impl SessionService for SessionsService {
     ) -> Result<Response<pb::Session>, Status> {
         let p = caller(&req)?;
         let mut stream = req.into_inner();
+        let idle = self.state.limits.upload_idle;
         let UploadHeader {
             recipient_id,
             kind,
             recorded_at,
             header,
-        } = upload_header(stream.message().await?)?;
+        } = upload_header(next_message(&mut stream, idle).await?)?;
         tracing::Span::current().record("recipient_id", recipient_id.as_str());
         let recipient = self
             .state
@@ -74,10 +98,18 @@ impl SessionService for SessionsService {
             .into());
         }
         let _slot = self.state.open_upload(&p.actor)?;
+        let sensor_count = header.sensors.len();
+        let mut staged = self.state.stage();
         let mut upload = UploadFrames::new(header.sensors, self.state.limits.max_session_frames);
-        while let Some(msg) = stream.message().await? {
-            self.state
-                .upload_frames(&p.actor, UploadFrames::frames_in(&msg))?;
+        while let Some(msg) = next_message(&mut stream, idle).await? {
+            let frames = UploadFrames::frames_in(&msg);
+            self.state.upload_frames(&p.actor, frames)?;
+            self.state.stage_frames(
+                &mut staged,
+                frames,
+                sensor_count,
+                "nothing of this upload was stored",
+            )?;
             upload.push(msg)?;
         }
         let session = upload.finish()?;
@@ -138,6 +170,8 @@ impl SessionService for SessionsService {
         }
         tracing::Span::current().record("session_id", record.id.as_str());
         info!(frames = session.len(), "session stored");
+        // The session's bytes are given back with it.
+        drop((session, staged));
         Ok(Response::new(session_pb(&record)))
     }
 

@@ -428,6 +428,7 @@ impl Store {
         )
         .await?;
         tx.commit().await?;
+        self.touch(id);
         Ok(())
     }
 }

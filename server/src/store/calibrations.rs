@@ -282,6 +282,7 @@ impl Store {
         let mut tx = self.begin_write().await?;
         let c = activate_in(&mut tx, recipient_id, version, actor).await?;
         tx.commit().await?;
+        self.touch(recipient_id);
         Ok(c)
     }
 

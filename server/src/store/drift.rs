@@ -246,6 +246,7 @@ impl Store {
         require_recipient(&mut tx, &new.recipient_id).await?;
         let id = insert_summary(&mut tx, new).await?;
         tx.commit().await?;
+        self.touch(&new.recipient_id);
         Ok(id)
     }
 
@@ -469,6 +470,9 @@ impl Store {
         .await?;
         let q = fetch_request(&mut tx, id).await?;
         tx.commit().await?;
+        if activate {
+            self.touch(&q.recipient_id);
+        }
         Ok(q)
     }
 }

@@ -12,9 +12,11 @@
 //!   calibration) is one transaction, so readers see it whole or not at all;
 //! - queries are runtime-checked (`sqlx::query`), there is no build-time database.
 
+use std::collections::HashMap;
 use std::fmt;
 use std::path::Path;
 use std::str::FromStr;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use sqlx::sqlite::{
@@ -83,10 +85,41 @@ pub enum StoreError {
     Corrupt { what: String },
     #[error("job {job:?} is not running under this worker's lease")]
     LeaseLost { job: String },
+    /// The database could not take the call now: no connection came free
+    /// in time, or another writer held the lock past the busy timeout.
+    /// Nothing was written; the same call may pass later.
+    #[error("database overloaded: {0}")]
+    Overloaded(sqlx::Error),
     #[error("database error: {0}")]
-    Database(#[from] sqlx::Error),
+    Database(sqlx::Error),
     #[error("migration failed: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
+}
+
+/// Overload (a pool timeout, `SQLITE_BUSY`/`SQLITE_LOCKED`) becomes
+/// [`StoreError::Overloaded`], everything else [`StoreError::Database`].
+impl From<sqlx::Error> for StoreError {
+    fn from(e: sqlx::Error) -> StoreError {
+        if is_overload(&e) {
+            StoreError::Overloaded(e)
+        } else {
+            StoreError::Database(e)
+        }
+    }
+}
+
+fn is_overload(e: &sqlx::Error) -> bool {
+    const SQLITE_BUSY: i64 = 5;
+    const SQLITE_LOCKED: i64 = 6;
+    match e {
+        sqlx::Error::PoolTimedOut => true,
+        sqlx::Error::Database(db) => db
+            .code()
+            .and_then(|c| c.parse::<i64>().ok())
+            // The extended code's low byte is the primary code.
+            .is_some_and(|c| matches!(c & 0xff, SQLITE_BUSY | SQLITE_LOCKED)),
+        _ => false,
+    }
 }
 
 impl StoreError {
@@ -105,21 +138,15 @@ impl StoreError {
     /// database was busy or locked past the busy timeout, no connection came
     /// free in time, or the file could not be reached.
     pub(crate) fn is_transient(&self) -> bool {
-        const SQLITE_BUSY: i64 = 5;
-        const SQLITE_LOCKED: i64 = 6;
-        let StoreError::Database(e) = self else {
-            return false;
-        };
-        match e {
-            sqlx::Error::PoolTimedOut
-            | sqlx::Error::PoolClosed
-            | sqlx::Error::WorkerCrashed
-            | sqlx::Error::Io(_) => true,
-            sqlx::Error::Database(db) => db
-                .code()
-                .and_then(|c| c.parse::<i64>().ok())
-                // The extended code's low byte is the primary code.
-                .is_some_and(|c| matches!(c & 0xff, SQLITE_BUSY | SQLITE_LOCKED)),
+        match self {
+            StoreError::Overloaded(_) => true,
+            StoreError::Database(e) => {
+                is_overload(e)
+                    || matches!(
+                        e,
+                        sqlx::Error::PoolClosed | sqlx::Error::WorkerCrashed | sqlx::Error::Io(_)
+                    )
+            }
             _ => false,
         }
     }
@@ -166,7 +193,7 @@ fn map_constraint(err: sqlx::Error) -> StoreError {
             }
         }
     }
-    StoreError::Database(err)
+    err.into()
 }
 
 /// A point in time as unix milliseconds, the only time representation stored.
@@ -275,6 +302,10 @@ pub(crate) static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrati
 #[derive(Clone)]
 pub struct Store {
     pool: SqlitePool,
+    /// Per recipient, how many committed writes changed what a Fuse stream
+    /// opens on (active version, wear evidence, the recipient itself):
+    /// caches above the store compare it to know they are current.
+    generations: Arc<Mutex<HashMap<String, u64>>>,
 }
 
 impl fmt::Debug for Store {
@@ -303,7 +334,23 @@ impl Store {
             .connect_with(options)
             .await?;
         MIGRATOR.run(&pool).await?;
-        Ok(Store { pool })
+        Ok(Store {
+            pool,
+            generations: Arc::default(),
+        })
+    }
+
+    /// The recipient's generation: read it *before* reading what it
+    /// guards, and a value cached with it is current while it is unchanged.
+    pub(crate) fn generation(&self, recipient_id: &str) -> u64 {
+        let g = self.generations.lock().unwrap_or_else(|e| e.into_inner());
+        g.get(recipient_id).copied().unwrap_or(0)
+    }
+
+    /// After a commit that changed what [`Self::generation`] guards.
+    fn touch(&self, recipient_id: &str) {
+        let mut g = self.generations.lock().unwrap_or_else(|e| e.into_inner());
+        *g.entry(recipient_id.to_string()).or_insert(0) += 1;
     }
 
     /// The pool, for tests; production code goes through the methods.

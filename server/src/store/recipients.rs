@@ -251,6 +251,7 @@ impl Store {
             .await?
             .ok_or_else(|| StoreError::not_found("recipient", id))?;
         tx.commit().await?;
+        self.touch(id);
         Ok(r)
     }
 }

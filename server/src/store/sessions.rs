@@ -220,6 +220,7 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         }
+        let new_evidence = follow.wear_windows.is_some();
         if let Some((source, windows)) = follow.wear_windows {
             let summary = NewWearSummary {
                 recipient_id: new.recipient_id.clone(),
@@ -238,6 +239,9 @@ impl Store {
             }
         }
         tx.commit().await?;
+        if new_evidence {
+            self.touch(&new.recipient_id);
+        }
         let record = SessionRecord {
             id,
             recipient_id: new.recipient_id,

@@ -1276,6 +1276,12 @@ async fn a_busy_database_is_a_transient_error() {
         .unwrap_err();
     let busy = StoreError::from(busy);
     assert!(busy.is_transient(), "{busy:?}");
+    // Overload has its own variant, which the api layer answers UNAVAILABLE.
+    assert!(matches!(busy, StoreError::Overloaded(_)), "{busy:?}");
+    assert!(matches!(
+        StoreError::from(sqlx::Error::PoolTimedOut),
+        StoreError::Overloaded(_)
+    ));
     assert!(StoreError::Database(sqlx::Error::PoolTimedOut).is_transient());
     lock.rollback().await.unwrap();
 

@@ -71,11 +71,13 @@ fn percentile(sorted: &[Duration], p: f64) -> Duration {
 async fn main() -> Result<()> {
     let args = parse_args()?;
     // Every stream stands for one phone, but without tokens they all come
-    // from one caller: lift the per-caller stream limit to the streams asked.
+    // from one caller: lift the per-caller stream limit and frame rate to
+    // what the streams asked for need.
     let server = TestServer::setup()
         .config(|c| {
             c.max_fuse_streams_per_token = args.streams.max(8);
             c.max_fuse_streams = (args.streams + 1).max(1024);
+            c.max_fuse_frames_per_minute = u64::MAX;
         })
         .start()
         .await;

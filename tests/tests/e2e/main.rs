@@ -11,6 +11,8 @@
 //! - [`harness`]: the shared harness as the CLI's blocking tests use it.
 //! - [`access`]: tokens, roles and the same rule for every RPC.
 //! - [`limits`]: the configurable limits.
+//! - [`overload`]: memory in flight, the Fuse rate and recording bounds,
+//!   the upload idle limit, stream opens without the database.
 //! - [`drift`]: months of wear through the drift monitor, re-weighting and
 //!   refitting moved modules.
 //!
@@ -25,5 +27,6 @@ mod harness;
 mod health;
 mod jobs;
 mod limits;
+mod overload;
 mod sessions;
 mod support;

@@ -65,6 +65,20 @@ pub(crate) fn upload_header(
     })
 }
 
+/// What the server may hold for one staged frame of `sensors` sensors,
+/// counted against `--max-staged-bytes`: the [`RawFrame`] with its readings
+/// (and an allocator's overhead for them) as the frame waits for the commit,
+/// and as much again for its copy at the commit (the columns of the
+/// [`Session`], then its encoded chunks), when both briefly exist. For 16
+/// sensors: 2 × (72 + 16 + 16 × 24) = 944 bytes.
+pub fn staged_frame_bytes(sensors: usize) -> u64 {
+    const ALLOCATION_OVERHEAD: usize = 16;
+    let raw = std::mem::size_of::<RawFrame>()
+        + ALLOCATION_OVERHEAD
+        + sensors * std::mem::size_of::<Vector3<f64>>();
+    2 * raw as u64
+}
+
 /// The frames of an upload as its messages arrive after the header: each
 /// frame checked on arrival ([`raw_frame`]), the whole session when the
 /// commit arrives ([`UploadFrames::finish`]).
@@ -186,4 +200,16 @@ pub(crate) fn fuse_readings(
         readings[k] = Vector3::new(c[0], c[1], c[2]);
     }
     Ok(readings)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_staged_frame_is_charged_for_both_of_its_forms() {
+        // The README's limits table quotes these.
+        assert_eq!(staged_frame_bytes(16), 944);
+        assert_eq!(staged_frame_bytes(6), 464);
+    }
 }
