@@ -172,12 +172,18 @@ impl FuseService for FuseStreamService {
         let recipient_id = parse_recipient("open.recipient", &open.recipient)?;
         tracing::Span::current().record("recipient_id", recipient_id.as_str());
         // The active version's opening is cached: a burst of opens (phones
-        // reconnecting) must not queue on the database.
+        // reconnecting) must not queue on the database. On a miss, one open
+        // per recipient reads it while the others wait for the cache.
+        let mut cached = None;
+        let mut _loading = None;
+        if open.version == 0 {
+            cached = self.state.cached_opening(&recipient_id);
+            if cached.is_none() {
+                _loading = Some(self.state.opening_gate(&recipient_id).lock_owned().await);
+                cached = self.state.cached_opening(&recipient_id);
+            }
+        }
         let generation = self.state.store.generation(&recipient_id);
-        let cached = match open.version {
-            0 => self.state.cached_opening(&recipient_id),
-            _ => None,
-        };
         // Access first (outside its scope a recipient does not exist), then
         // the stream limits, then the calibration.
         let (opening, slot) = match cached {

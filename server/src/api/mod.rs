@@ -115,6 +115,8 @@ pub(crate) struct ApiState {
     staged: Budget,
     /// What a Fuse stream needs at open, by recipient (see [`FuseOpening`]).
     openings: Arc<Mutex<HashMap<String, Arc<FuseOpening>>>>,
+    /// Per recipient, held by the one open that reads its opening.
+    opening_gates: Arc<Mutex<HashMap<String, Arc<tokio::sync::Mutex<()>>>>>,
 }
 
 /// What opening a Fuse stream on a recipient's active version needs: the
@@ -159,6 +161,7 @@ impl ApiState {
             fuse_rate: RateLimiter::new(limits.max_fuse_frames_per_minute),
             staged: Budget::new(limits.max_staged_bytes),
             openings: Arc::default(),
+            opening_gates: Arc::default(),
         }
     }
 
@@ -227,6 +230,16 @@ impl ApiState {
             .get(recipient)
             .filter(|o| o.generation == now)
             .cloned()
+    }
+
+    /// The gate the open that reads `recipient`'s opening holds.
+    pub(crate) fn opening_gate(&self, recipient: &str) -> Arc<tokio::sync::Mutex<()>> {
+        let mut gates = self.opening_gates.lock().unwrap_or_else(|e| e.into_inner());
+        if gates.len() > 4096 {
+            // Gates are cheap to remake: at worst two opens read at once.
+            gates.retain(|_, g| Arc::strong_count(g) > 1);
+        }
+        gates.entry(recipient.to_string()).or_default().clone()
     }
 
     /// Keeps `opening` for the next streams (read at its generation).
