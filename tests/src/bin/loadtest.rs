@@ -22,6 +22,7 @@ use trunkcal_e2e::{
 use trunkcal_engine::session::Session;
 use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_proto::v1 as pb;
+use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
 
 #[derive(Debug)]
 struct Args {
@@ -104,10 +105,17 @@ async fn main() -> Result<()> {
     let period = Duration::from_secs_f64(args.batch as f64 / args.rate_hz);
     let batches = (args.seconds / period.as_secs_f64()).round() as usize;
     let session = std::sync::Arc::new(sim.mocap.clone());
+    // A connection per 500 streams: the server allows 1024 concurrent
+    // streams per HTTP/2 connection (phones each have their own), and a
+    // client queues streams past that until others end.
+    let mut connections = Vec::new();
+    for _ in 0..args.streams.div_ceil(500) {
+        connections.push(FuseServiceClient::new(server.channel().await));
+    }
     let mut tasks = Vec::new();
     let t0 = Instant::now();
     for k in 0..args.streams {
-        let mut fuse = c.fuse.clone();
+        let mut fuse = connections[k / 500].clone();
         let session = session.clone();
         let recipient = r.name.clone();
         let batch = args.batch;
