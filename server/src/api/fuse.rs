@@ -139,16 +139,19 @@ impl StreamFuser {
         let Some(rec) = &self.record else {
             return Ok(());
         };
-        const AFTER: &str = "this batch was neither fused nor recorded; the recording so far is \
-                             stored (the recorded_session message names it): open a new stream \
-                             to record more";
+        let after = if rec.is_empty() {
+            "this batch was neither fused nor recorded, and nothing was recorded before it"
+        } else {
+            "this batch was neither fused nor recorded; the recording so far is stored (the \
+             recorded_session message names it): open a new stream to record more"
+        };
         let max = state.limits.max_recorded_frames;
         if frames > max - rec.len().min(max) {
             return Err(ApiError::ResourceExhausted(format!(
-                "max_recorded_frames: a Fuse stream records at most {max} frames; {AFTER}"
+                "max_recorded_frames: a Fuse stream records at most {max} frames; {after}"
             )));
         }
-        state.stage_frames(&mut self.staged, frames, self.sensors.len(), AFTER)
+        state.stage_frames(&mut self.staged, frames, self.sensors.len(), after)
     }
 }
 

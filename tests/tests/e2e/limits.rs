@@ -26,7 +26,7 @@ fn recipient_with(code: &str, sensors: usize) -> pb::CreateRecipientRequest {
     }
 }
 
-async fn session_count(c: &mut Clients, recipient: &str, token: Option<&str>) -> usize {
+pub(crate) async fn session_count(c: &mut Clients, recipient: &str, token: Option<&str>) -> usize {
     c.sessions
         .list_sessions(req(
             pb::ListSessionsRequest {

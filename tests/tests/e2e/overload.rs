@@ -15,6 +15,7 @@ use trunkcal_proto::v1 as pb;
 use trunkcal_server::config::Config;
 use trunkcal_server::service::staged_frame_bytes;
 
+use crate::limits::session_count;
 use crate::support::*;
 
 const WAIT: Duration = Duration::from_secs(30);
@@ -270,16 +271,6 @@ async fn a_slow_but_steady_upload_outlives_the_call_timeout_and_an_idle_one_is_r
     assert!(e.message().starts_with("upload_idle_seconds: "), "{e:?}");
     assert!(e.message().contains("nothing was stored"), "{e:?}");
     drop(tx);
-    let listed = c
-        .sessions
-        .list_sessions(pb::ListSessionsRequest {
-            parent: r.name.clone(),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .sessions;
-    assert_eq!(listed.len(), 1);
+    assert_eq!(session_count(&mut c, &r.name, None).await, 1);
     server.stop().await;
 }
