@@ -429,6 +429,7 @@ impl Store {
         )
         .await?;
         tx.commit().await?;
+        self.touch(id);
         Ok(())
     }
 }

@@ -299,6 +299,7 @@ impl Store {
         let name = format!("recipients/{recipient_id}/calibrations/{version}");
         requests::record(&mut tx, key, &name).await?;
         tx.commit().await?;
+        self.touch(recipient_id);
         Ok(c)
     }
 

@@ -233,6 +233,7 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         }
+        let new_evidence = follow.wear_windows.is_some();
         if let Some((source, windows)) = follow.wear_windows {
             let summary = NewWearSummary {
                 recipient_id: new.recipient_id.clone(),
@@ -253,6 +254,9 @@ impl Store {
         let name = format!("recipients/{}/sessions/{id}", new.recipient_id);
         requests::record(&mut tx, key, &name).await?;
         tx.commit().await?;
+        if new_evidence {
+            self.touch(&new.recipient_id);
+        }
         let record = SessionRecord {
             id,
             recipient_id: new.recipient_id,

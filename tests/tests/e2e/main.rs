@@ -13,6 +13,8 @@
 //! - [`limits`]: the configurable limits.
 //! - [`hostile_input`]: every free-text field bounded, short errors
 //!   whatever was sent, recording times in range.
+//! - [`overload`]: memory in flight, the Fuse rate and recording bounds,
+//!   the upload idle limit, stream opens without the database.
 //! - [`drift`]: months of wear through the drift monitor, re-weighting and
 //!   refitting moved modules.
 //! - [`retries`]: request ids (AIP-155): a retry acts once, per caller.
@@ -29,6 +31,7 @@ mod health;
 mod hostile_input;
 mod jobs;
 mod limits;
+mod overload;
 mod retries;
 mod sessions;
 mod support;
