@@ -95,6 +95,15 @@ pub struct Config {
     /// form and its copy at commit; see the README's limits table).
     #[arg(long, env = "TRUNKCAL_MAX_STAGED_BYTES", default_value_t = 2 * 1024 * 1024 * 1024)]
     pub max_staged_bytes: u64,
+    /// Of `--max-staged-bytes`, the most one token holds at once (all its
+    /// uploads and recordings together), so one caller can never take the
+    /// whole budget from the others.
+    #[arg(
+        long,
+        env = "TRUNKCAL_MAX_STAGED_BYTES_PER_TOKEN",
+        default_value_t = 1024 * 1024 * 1024
+    )]
+    pub max_staged_bytes_per_token: u64,
     /// Frames one Fuse stream with `record: true` records; past it the
     /// recording is stored and the stream ends.
     #[arg(
@@ -145,6 +154,7 @@ impl Config {
             max_uploads_per_token: 4,
             max_recording_skew_seconds: DEFAULT_RECORDING_SKEW_SECONDS,
             max_staged_bytes: 2 * 1024 * 1024 * 1024,
+            max_staged_bytes_per_token: 1024 * 1024 * 1024,
             max_recorded_frames: 2_000_000,
             max_fuse_frames_per_minute: 600_000,
             upload_idle_seconds: 60,

@@ -96,6 +96,16 @@ fn limits(config: &Config) -> Result<Limits, ServerError> {
     if config.max_staged_bytes == 0 {
         return Err(bad("max-staged-bytes", 0, "must be at least 1"));
     }
+    if config.max_staged_bytes_per_token == 0 {
+        return Err(bad("max-staged-bytes-per-token", 0, "must be at least 1"));
+    }
+    if config.max_staged_bytes_per_token > config.max_staged_bytes {
+        return Err(bad(
+            "max-staged-bytes-per-token",
+            usize::try_from(config.max_staged_bytes_per_token).unwrap_or(usize::MAX),
+            "must not exceed --max-staged-bytes",
+        ));
+    }
     if config.max_upload_frames_per_minute < config.max_session_frames as u64 {
         warn!(
             max_upload_frames_per_minute = config.max_upload_frames_per_minute,
@@ -113,6 +123,7 @@ fn limits(config: &Config) -> Result<Limits, ServerError> {
         max_uploads_per_token: config.max_uploads_per_token,
         max_message_bytes: config.max_message_bytes,
         max_staged_bytes: config.max_staged_bytes,
+        max_staged_bytes_per_token: config.max_staged_bytes_per_token,
         max_recorded_frames: config.max_recorded_frames,
         max_fuse_frames_per_minute: config.max_fuse_frames_per_minute,
         upload_idle: config.upload_idle(),

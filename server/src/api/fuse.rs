@@ -248,7 +248,7 @@ impl FuseService for FuseStreamService {
             state: StreamState::default(),
             last_t: f64::NEG_INFINITY,
             record: open.record.then(Vec::new),
-            staged: self.state.stage(),
+            staged: self.state.stage(&p.actor),
             monitor: StreamMonitor::new(sensors.clone(), MAX_STREAM_WINDOWS),
         };
         let version = record.version;
@@ -327,7 +327,7 @@ impl FuseService for FuseStreamService {
                     }
                 };
                 let recording = fuser.record.take().filter(|r| !r.is_empty());
-                let staged = std::mem::replace(&mut fuser.staged, state.stage());
+                let staged = std::mem::replace(&mut fuser.staged, state.stage(&actor));
                 let summary = std::mem::replace(&mut fuser.monitor, StreamMonitor::new(Vec::new(), 0))
                     .finish(&recipient_id, None);
                 match recording {

@@ -32,7 +32,7 @@ use crate::store::CalibrationRecord;
 use crate::store::Store;
 use error::{ApiError, internal, invalid};
 pub(crate) use page_tokens::PageTokens;
-use quota::{Budget, Gauge, GaugeFull, RateLimiter, Reservation, Slot};
+use quota::{Budget, BudgetFull, Gauge, GaugeFull, RateLimiter, Reservation, Slot};
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::fusion::{Fuser, MAX_SENSORS};
 
@@ -73,6 +73,8 @@ pub(crate) struct Limits {
     pub(crate) max_recording_skew: Duration,
     /// Bytes of frames held for uploads and recordings, all callers.
     pub(crate) max_staged_bytes: u64,
+    /// Of those, the most one caller (token) may hold.
+    pub(crate) max_staged_bytes_per_token: u64,
     /// Frames a token may send through Fuse per minute (token bucket).
     pub(crate) max_fuse_frames_per_minute: u64,
     /// Longest wait for an upload's next message.
@@ -93,6 +95,7 @@ impl Default for Limits {
             max_message_bytes: 16 * 1024 * 1024,
             max_recording_skew: Duration::from_secs(DEFAULT_RECORDING_SKEW_SECONDS),
             max_staged_bytes: 2 * 1024 * 1024 * 1024,
+            max_staged_bytes_per_token: 1024 * 1024 * 1024,
             max_fuse_frames_per_minute: 600_000,
             upload_idle: Duration::from_secs(60),
         }
@@ -171,7 +174,7 @@ impl ApiState {
             uploads: Gauge::new(limits.max_uploads_per_token, usize::MAX),
             upload_rate: RateLimiter::new(limits.max_upload_frames_per_minute),
             fuse_rate: RateLimiter::new(limits.max_fuse_frames_per_minute),
-            staged: Budget::new(limits.max_staged_bytes),
+            staged: Budget::new(limits.max_staged_bytes, limits.max_staged_bytes_per_token),
             openings: Arc::default(),
             opening_gates: Arc::default(),
         }
@@ -182,14 +185,14 @@ impl ApiState {
         self.staged.meter()
     }
 
-    /// An empty hold on the staged-frames budget.
-    pub(crate) fn stage(&self) -> Reservation {
-        self.staged.reserve()
+    /// An empty hold on the staged-frames budget, counted against `actor`'s share.
+    pub(crate) fn stage(&self, actor: &str) -> Reservation {
+        self.staged.reserve(actor)
     }
 
     /// Charges `frames` frames of `sensors` sensors to `held`, or says that
-    /// the server-wide budget is spent; `after` tells the caller what became
-    /// of its data.
+    /// the server-wide budget or the caller's share of it is spent; `after`
+    /// tells the caller what became of its data.
     pub(crate) fn stage_frames(
         &self,
         held: &mut Reservation,
@@ -199,20 +202,47 @@ impl ApiState {
     ) -> Result<(), ApiError> {
         let bytes = (frames as u64).saturating_mul(decode::staged_frame_bytes(sensors));
         let limit = self.staged.limit();
-        held.grow(bytes).map_err(|others| {
-            let why = if held.bytes().saturating_add(bytes) > limit {
-                format!(
-                    "this one alone would hold {} bytes ({} per frame of {sensors} sensors);                      send fewer frames per session",
-                    held.bytes().saturating_add(bytes),
-                    decode::staged_frame_bytes(sensors)
-                )
-            } else {
-                format!(
-                    "{others} bytes are held now; retry when other uploads have finished"
-                )
+        held.grow(bytes).map_err(|full| {
+            let alone = held.bytes().saturating_add(bytes);
+            let per_frame = decode::staged_frame_bytes(sensors);
+            let share = self.staged.per_key_limit();
+            let (name, why) = match full {
+                BudgetFull::PerKey(_) if alone > share => (
+                    "max_staged_bytes_per_token",
+                    format!(
+                        "one caller holds at most {share} bytes of frames in flight; this \
+                         one alone would hold {alone} bytes ({per_frame} per frame of \
+                         {sensors} sensors): send fewer frames per session"
+                    ),
+                ),
+                BudgetFull::PerKey(mine) => (
+                    "max_staged_bytes_per_token",
+                    format!(
+                        "one caller holds at most {share} bytes of frames in flight and \
+                         this caller holds {mine} now; retry when its other uploads or \
+                         recordings have finished"
+                    ),
+                ),
+                BudgetFull::Total(_) if alone > limit => (
+                    "max_staged_bytes",
+                    format!(
+                        "the server holds at most {limit} bytes of frames in flight, all \
+                         callers together; this one alone would hold {alone} bytes \
+                         ({per_frame} per frame of {sensors} sensors): send fewer frames \
+                         per session"
+                    ),
+                ),
+                BudgetFull::Total(others) => (
+                    "max_staged_bytes",
+                    format!(
+                        "the server holds at most {limit} bytes of frames in flight, all \
+                         callers together, and {others} are held now; retry when other \
+                         uploads have finished"
+                    ),
+                ),
             };
             ApiError::ResourceExhausted(format!(
-                "max_staged_bytes: the server holds at most {limit} bytes of frames for uploads                  and recordings in progress, all callers together; {why}; {after}"
+                "{name}: frames of uploads and recordings in progress; {why}; {after}"
             ))
         })
     }

@@ -3,7 +3,8 @@
 //! are keyed by the caller's actor (`token:{id}`), behind a std mutex held for
 //! a few instructions, and forget a caller that has nothing open or has been
 //! idle long enough to refill. One server-wide [`Budget`] bounds the bytes
-//! of frames held for uploads and recordings in progress.
+//! of frames held for uploads and recordings in progress, with a share per
+//! caller so that one token can never hold it all.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -155,7 +156,19 @@ impl RateLimiter {
 #[derive(Debug, Clone)]
 pub(crate) struct Budget {
     limit: u64,
+    per_key_limit: u64,
     meter: Arc<Meter>,
+    /// Bytes each key (a caller) holds now; a key holding nothing has no entry.
+    by_key: Arc<Mutex<HashMap<String, u64>>>,
+}
+
+/// Why a [`Reservation`] could not grow, with what is held now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum BudgetFull {
+    /// This caller's share: what the caller holds now.
+    PerKey(u64),
+    /// All callers together: what they hold now.
+    Total(u64),
 }
 
 /// What a [`Budget`] holds now and the most it ever held: tests read it to
@@ -186,15 +199,22 @@ impl BudgetMeter {
 #[derive(Debug)]
 pub(crate) struct Reservation {
     meter: Arc<Meter>,
+    by_key: Arc<Mutex<HashMap<String, u64>>>,
+    key: String,
     limit: u64,
+    per_key_limit: u64,
     bytes: u64,
 }
 
 impl Budget {
-    pub(crate) fn new(limit: u64) -> Self {
+    /// A budget of `limit` bytes of which one key may hold `per_key_limit`
+    /// at most, so one caller can never take it all from the others.
+    pub(crate) fn new(limit: u64, per_key_limit: u64) -> Self {
         Budget {
             limit,
+            per_key_limit: per_key_limit.min(limit),
             meter: Arc::default(),
+            by_key: Arc::default(),
         }
     }
 
@@ -202,30 +222,50 @@ impl Budget {
         self.limit
     }
 
+    pub(crate) fn per_key_limit(&self) -> u64 {
+        self.per_key_limit
+    }
+
+    /// Keys holding bytes now (a key that holds nothing leaves no entry).
+    #[cfg(test)]
+    fn keys(&self) -> usize {
+        self.by_key.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
+
     pub(crate) fn meter(&self) -> BudgetMeter {
         BudgetMeter(self.meter.clone())
     }
 
-    /// An empty reservation, to [`Reservation::grow`].
-    pub(crate) fn reserve(&self) -> Reservation {
+    /// An empty reservation held for `key`, to [`Reservation::grow`].
+    pub(crate) fn reserve(&self, key: &str) -> Reservation {
         Reservation {
             meter: self.meter.clone(),
+            by_key: self.by_key.clone(),
+            key: key.to_string(),
             limit: self.limit,
+            per_key_limit: self.per_key_limit,
             bytes: 0,
         }
     }
 }
 
 impl Reservation {
-    /// Takes `n` more bytes, or nothing if that would pass the limit
-    /// (the error is what all holders together hold).
-    pub(crate) fn grow(&mut self, n: u64) -> Result<(), u64> {
+    /// Takes `n` more bytes, or nothing if that would pass this key's share
+    /// or the limit of all keys together.
+    pub(crate) fn grow(&mut self, n: u64) -> Result<(), BudgetFull> {
+        // The key's entry is locked for the whole step, so two reservations
+        // of one key cannot both pass its share.
+        let mut by_key = self.by_key.lock().unwrap_or_else(|e| e.into_inner());
+        let mine = by_key.get(&self.key).copied().unwrap_or(0);
+        if mine.saturating_add(n) > self.per_key_limit {
+            return Err(BudgetFull::PerKey(mine));
+        }
         let m = &self.meter;
         let mut held = m.held.load(Ordering::SeqCst);
         loop {
             let want = held.saturating_add(n);
             if want > self.limit {
-                return Err(held);
+                return Err(BudgetFull::Total(held));
             }
             match m
                 .held
@@ -233,6 +273,9 @@ impl Reservation {
             {
                 Ok(_) => {
                     m.peak.fetch_max(want, Ordering::SeqCst);
+                    if n > 0 {
+                        by_key.insert(self.key.clone(), mine + n);
+                    }
                     self.bytes += n;
                     return Ok(());
                 }
@@ -248,6 +291,16 @@ impl Reservation {
 
 impl Drop for Reservation {
     fn drop(&mut self) {
+        if self.bytes == 0 {
+            return;
+        }
+        let mut by_key = self.by_key.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(mine) = by_key.get_mut(&self.key) {
+            *mine = mine.saturating_sub(self.bytes);
+            if *mine == 0 {
+                by_key.remove(&self.key);
+            }
+        }
         self.meter.held.fetch_sub(self.bytes, Ordering::SeqCst);
     }
 }
@@ -258,11 +311,15 @@ mod tests {
 
     #[test]
     fn a_budget_never_holds_more_than_its_limit_and_frees_on_drop() {
-        let b = Budget::new(100);
-        let mut r1 = b.reserve();
-        let mut r2 = b.reserve();
+        let b = Budget::new(100, 100);
+        let mut r1 = b.reserve("a");
+        let mut r2 = b.reserve("b");
         r1.grow(60).unwrap();
-        assert_eq!(r2.grow(41), Err(60), "refused whole, nothing taken");
+        assert_eq!(
+            r2.grow(41),
+            Err(BudgetFull::Total(60)),
+            "refused whole, nothing taken"
+        );
         r2.grow(40).unwrap();
         assert_eq!((b.meter().held(), b.meter().peak()), (100, 100));
         drop(r1);
@@ -271,6 +328,32 @@ mod tests {
         assert_eq!(r2.bytes(), 100);
         drop(r2);
         assert_eq!((b.meter().held(), b.meter().peak()), (0, 100));
+    }
+
+    #[test]
+    fn one_key_never_holds_more_than_its_share_so_others_still_fit() {
+        let b = Budget::new(100, 40);
+        let mut a1 = b.reserve("device-a");
+        let mut a2 = b.reserve("device-a");
+        a1.grow(30).unwrap();
+        assert_eq!(
+            a2.grow(11),
+            Err(BudgetFull::PerKey(30)),
+            "a second upload of the same caller counts against the same share"
+        );
+        a2.grow(10).unwrap();
+        assert_eq!(a1.grow(1), Err(BudgetFull::PerKey(40)));
+        // However many reservations device-a opens, the rest stays for others.
+        let mut other = b.reserve("clinic-b");
+        other.grow(40).unwrap();
+        let mut third = b.reserve("device-c");
+        third.grow(20).unwrap();
+        assert_eq!(third.grow(1), Err(BudgetFull::Total(100)));
+        drop((a1, a2));
+        assert_eq!(b.keys(), 2, "a key that holds nothing leaves no entry");
+        assert_eq!(b.meter().held(), 60);
+        drop((other, third));
+        assert_eq!((b.keys(), b.meter().held()), (0, 0));
     }
 
     #[test]

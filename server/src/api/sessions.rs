@@ -116,7 +116,7 @@ impl SessionService for SessionsService {
         });
         let _slot = self.state.open_upload(&p.actor)?;
         let sensor_count = header.sensors.len();
-        let mut staged = self.state.stage();
+        let mut staged = self.state.stage(&p.actor);
         let mut upload = UploadFrames::new(header.sensors, self.state.limits.max_session_frames);
         while let Some(msg) = next_message(&mut stream, idle).await? {
             let frames = UploadFrames::frames_in(&msg);

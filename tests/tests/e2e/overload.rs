@@ -71,6 +71,9 @@ async fn a_flood_of_uploads_and_recordings_stays_within_the_staged_budget() {
     first.stop().await;
     let server = TestServer::start_with(Config {
         max_staged_bytes: budget,
+        // Every caller here is the one unauthenticated caller: its share is
+        // the whole budget (the share itself is the quota's unit test).
+        max_staged_bytes_per_token: budget,
         max_uploads_per_token: 16,
         ..Config::for_database(db)
     })
@@ -272,5 +275,114 @@ async fn a_slow_but_steady_upload_outlives_the_call_timeout_and_an_idle_one_is_r
     assert!(e.message().contains("nothing was stored"), "{e:?}");
     drop(tx);
     assert_eq!(session_count(&mut c, &r.name, None).await, 1);
+    server.stop().await;
+}
+
+/// The staged budget has a share per token: one device holding uploads open
+/// cannot take the whole budget, and another caller's upload still fits.
+/// Without the share the second device upload would fit and the other
+/// caller's would be refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_token_cannot_take_the_whole_staged_budget() {
+    let sim = recipient_sim(23);
+    let per_frame = staged_frame_bytes(sim.goniometer.sensors().len());
+    let server = TestServer::setup()
+        .auth()
+        .config(|c| {
+            c.max_staged_bytes = 1_000 * per_frame;
+            c.max_staged_bytes_per_token = 700 * per_frame;
+        })
+        .start()
+        .await;
+    let admin = server.admin_token().await;
+    let c = server.clients().await;
+    let recipient = |code: &'static str| {
+        let mut c = c.clone();
+        let admin = admin.clone();
+        let sensors = sim.goniometer.sensors().to_vec();
+        async move {
+            c.recipients
+                .create_recipient(req(
+                    pb::CreateRecipientRequest {
+                        recipient: Some(pb::Recipient {
+                            external_code: code.into(),
+                            sensors: sensors
+                                .into_iter()
+                                .map(|name| pb::Sensor {
+                                    name,
+                                    site: "trunk".into(),
+                                })
+                                .collect(),
+                            ..Default::default()
+                        }),
+                        ..Default::default()
+                    },
+                    Some(&admin),
+                ))
+                .await
+                .unwrap()
+                .into_inner()
+                .name
+        }
+    };
+    let (ra, rb) = (recipient("SHARE-A").await, recipient("SHARE-B").await);
+    let device = server.mint_token(TokenFor::Device(&ra)).await;
+    let mut frames = frames_pb(&sim.goniometer);
+    frames.truncate(500);
+    assert_eq!(frames.len(), 500);
+    let messages = |r: &str| {
+        upload_messages(
+            header(r, pb::SessionKind::Goniometer, &sim.goniometer),
+            frames.clone(),
+            500,
+        )
+    };
+    // Opens an upload as `token` and sends all but its end.
+    let open_upload = |r: &str, token: &str| {
+        let msgs = messages(r);
+        let mut sessions = c.sessions.clone();
+        let token = token.to_string();
+        let (tx, rx) = mpsc::channel(4);
+        let task = tokio::spawn(async move {
+            sessions
+                .upload_session(req(ReceiverStream::new(rx), Some(&token)))
+                .await
+        });
+        (tx, task, msgs)
+    };
+    let (tx1, first, msgs1) = open_upload(&ra, &device);
+    for m in &msgs1[..2] {
+        tx1.send(m.clone()).await.unwrap();
+    }
+    wait_until(WAIT, "the device's first upload is held", async || {
+        server.staged().held() == 500 * per_frame
+    })
+    .await;
+    // The device's second upload would pass its share: refused, naming it.
+    let (tx2, second, msgs2) = open_upload(&ra, &device);
+    for m in &msgs2[..2] {
+        tx2.send(m.clone()).await.unwrap();
+    }
+    let refused = second.await.unwrap().unwrap_err();
+    assert_exhausted(&refused, "max_staged_bytes_per_token");
+    assert!(
+        refused.message().contains("nothing of this upload"),
+        "{refused:?}"
+    );
+    drop(tx2);
+    // Another caller's upload still fits in what the device could not take.
+    let stored = c
+        .sessions
+        .clone()
+        .upload_session(req(tokio_stream::iter(messages(&rb)), Some(&admin)))
+        .await
+        .expect("another caller's upload fits");
+    assert_eq!(stored.into_inner().stats.unwrap().frames, 500);
+    // The device's first upload completes.
+    tx1.send(msgs1[2].clone()).await.unwrap();
+    drop(tx1);
+    first.await.unwrap().expect("the first upload is stored");
+    assert_eq!(server.staged().held(), 0);
+    assert_eq!(server.staged().peak(), 1_000 * per_frame);
     server.stop().await;
 }

@@ -116,8 +116,21 @@ pub(crate) async fn run_fuse(
     c: &mut Clients,
     msgs: Vec<pb::FuseRequest>,
 ) -> Result<FuseOutcome, tonic::Status> {
+    run_fuse_as(c, msgs, None).await
+}
+
+/// [`run_fuse`] as the caller `token`.
+pub(crate) async fn run_fuse_as(
+    c: &mut Clients,
+    msgs: Vec<pb::FuseRequest>,
+    token: Option<&str>,
+) -> Result<FuseOutcome, tonic::Status> {
     use pb::fuse_response::Msg;
-    let mut stream = c.fuse.fuse(tokio_stream::iter(msgs)).await?.into_inner();
+    let mut stream = c
+        .fuse
+        .fuse(req(tokio_stream::iter(msgs), token))
+        .await?
+        .into_inner();
     let mut out = FuseOutcome::default();
     loop {
         match stream.message().await {

@@ -1,5 +1,5 @@
 //! Tokens and recipients through their lives: a clinician's listing, the
-//! per-token Fuse stream limit, expiry and revocation on the next call,
+//! per-token Fuse stream limit and frame rate, expiry and revocation on the next call,
 //! deletion (admin only, everything at once), and the audit trail.
 
 use std::time::Duration;
@@ -10,7 +10,8 @@ use trunkcal_proto::v1 as pb;
 use trunkcal_server::config::Config;
 
 use super::{create_token, world};
-use crate::support::code;
+use crate::support::{assert_exhausted, code, fuse_requests, run_fuse_as};
+use trunkcal_engine::simulate::{SimConfig, simulate};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn listing_revocation_expiry_deletion_and_the_audit_trail() {
@@ -238,5 +239,47 @@ async fn listing_revocation_expiry_deletion_and_the_audit_trail() {
         .unwrap();
     assert!(deletion.actor.starts_with("token:"), "{deletion:?}");
     assert_eq!(deletion.target, w.recipient_a);
+    server.stop().await;
+}
+
+/// The Fuse frame rate is each token's own: a device that spends its minute
+/// leaves its clinician's stream on the same recipient untouched.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_fuse_frame_rate_is_each_tokens_own() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("rate.db");
+    let admin = bootstrap_admin(&db).await;
+    let server = TestServer::start_with(Config {
+        insecure_local: false,
+        max_fuse_frames_per_minute: 1000,
+        ..Config::for_database(db.clone())
+    })
+    .await;
+    let mut w = world(&server, admin).await;
+    let sim = simulate(&SimConfig::default()).unwrap();
+    let open = pb::FuseOpen {
+        recipient: w.recipient_a.clone(),
+        sample_rate_hz: 100.0,
+        ..Default::default()
+    };
+    let batch = |n: usize| fuse_requests(open.clone(), fuse_frames(&sim.mocap, 0..n), n);
+    let (device, clinician) = (w.device_a.clone(), w.clinician_a.clone());
+    let fused = run_fuse_as(&mut w.c, batch(900), Some(&device))
+        .await
+        .unwrap();
+    assert!(fused.end.is_none(), "{:?}", fused.end);
+    assert_eq!(fused.frames.len(), 900);
+    // The device's minute is spent (it refills at about 17 frames a second).
+    let refused = run_fuse_as(&mut w.c, batch(900), Some(&device))
+        .await
+        .unwrap();
+    assert!(refused.frames.is_empty());
+    assert_exhausted(&refused.end.unwrap(), "max_fuse_frames_per_minute");
+    // The clinician's stream on the same recipient has a minute of its own.
+    let other = run_fuse_as(&mut w.c, batch(900), Some(&clinician))
+        .await
+        .unwrap();
+    assert!(other.end.is_none(), "{:?}", other.end);
+    assert_eq!(other.frames.len(), 900);
     server.stop().await;
 }
