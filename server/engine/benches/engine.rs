@@ -10,7 +10,7 @@ use std::time::Duration;
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use trunkcal_engine::calibration::{Calibration, CalibrationOptions, PreFilterSearch, calibrate};
 use trunkcal_engine::fit::{RotationSamples, Solver, fit_rotation};
-use trunkcal_engine::fusion::StreamState;
+use trunkcal_engine::fusion::{ModelSearch, StreamState};
 use trunkcal_engine::inclination::Inclination;
 use trunkcal_engine::session::Session;
 use trunkcal_engine::simulate::{SimConfig, simulate};
@@ -80,19 +80,34 @@ fn bench_fit(c: &mut Criterion) {
     group.finish();
 }
 
+/// The calibration of engines before issue 11's model search: one common
+/// rate term, the conservative rule.
+fn conservative() -> CalibrationOptions {
+    CalibrationOptions {
+        model_search: Some(ModelSearch::Conservative),
+        ..CalibrationOptions::default()
+    }
+}
+
 fn bench_calibrate(c: &mut Criterion) {
     let session = session();
-    let opts = CalibrationOptions::default();
+    let opts = conservative();
     let mut group = c.benchmark_group("calibrate");
     group.sample_size(20);
     group.bench_function("mocap_exact", |b| {
         b.iter(|| calibrate(black_box(&session), &opts).expect("calibrates"))
     });
-    // Issue 11: the same calibration with the pre-filter search (no filter
-    // and four cut-offs, each a whole fusion fit with its CV).
+    // Issue 11, round 2: today's default, per-sensor rate terms chosen by
+    // the plain CV minimum, with the nested CV of that choice.
+    let default = CalibrationOptions::default();
+    group.bench_function("mocap_exact_cv_minimum", |b| {
+        b.iter(|| calibrate(black_box(&session), &default).expect("calibrates"))
+    });
+    // Issue 11: the conservative calibration with the pre-filter search (no
+    // filter and four cut-offs, each a whole fusion fit with its CV).
     let search = CalibrationOptions {
         prefilter: PreFilterSearch::CrossValidated,
-        ..CalibrationOptions::default()
+        ..conservative()
     };
     group.bench_function("mocap_exact_prefilter_cv", |b| {
         b.iter(|| calibrate(black_box(&session), &search).expect("calibrates"))
@@ -102,17 +117,20 @@ fn bench_calibrate(c: &mut Criterion) {
 
 fn bench_fuse(c: &mut Criterion) {
     let session = session();
-    let plain: Calibration =
-        calibrate(&session, &CalibrationOptions::default()).expect("calibrates");
+    let plain: Calibration = calibrate(&session, &conservative()).expect("calibrates");
     // Issue 11: the same frames through a calibration with a 4 Hz pre-filter.
     let filtered: Calibration = calibrate(
         &session,
         &CalibrationOptions {
             prefilter: PreFilterSearch::Fixed { cutoff_hz: 4.0 },
-            ..CalibrationOptions::default()
+            ..conservative()
         },
     )
     .expect("calibrates");
+    // Issue 11, round 2: today's default calibration, whose gain model has
+    // per-sensor rate terms on this session.
+    let rates: Calibration =
+        calibrate(&session, &CalibrationOptions::default()).expect("calibrates");
     // Real consecutive frames from the test half (trials 5–9), so the rate
     // smoother sees a genuine stream.
     let start = (0..session.len())
@@ -121,7 +139,11 @@ fn bench_fuse(c: &mut Criterion) {
     let frames = start..(start + FUSE_FRAMES).min(session.len());
     let mut group = c.benchmark_group("fuse");
     group.throughput(Throughput::Elements(frames.len() as u64));
-    for (name, cal) in [("6_sensors", &plain), ("6_sensors_prefilter", &filtered)] {
+    for (name, cal) in [
+        ("6_sensors", &plain),
+        ("6_sensors_prefilter", &filtered),
+        ("6_sensors_sensor_rates", &rates),
+    ] {
         let fuser = cal.fuser().expect("compiles");
         group.bench_function(name, |b| {
             b.iter(|| {

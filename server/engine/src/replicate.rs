@@ -10,7 +10,7 @@ use super::calibration::{
     calibrate, evaluate,
 };
 use super::fit::Solver;
-use super::fusion::FusionKind;
+use super::fusion::{FusionKind, ModelSearch};
 use super::session::TrialSet;
 use super::simulate::{SimConfig, SimError, SimulatedRecipient, simulate};
 
@@ -86,7 +86,7 @@ pub fn replicate(
                     source,
                 };
                 let (_, test) =
-                    paper_split(&sim, method, solver, PreFilterSearch::Off).map_err(err)?;
+                    paper_split(&sim, method, solver, PreFilterSearch::Off, None).map_err(err)?;
                 let run = SubjectRun {
                     subject,
                     seed,
@@ -109,6 +109,7 @@ pub(crate) fn paper_split(
     method: Method,
     solver: Solver,
     prefilter: PreFilterSearch,
+    model_search: Option<ModelSearch>,
 ) -> Result<(Calibration, Evaluation), CalibrationError> {
     let (train, trials) = match method {
         Method::Mocap => (&sim.mocap, Some(TrialSet::parse("0-4").expect("valid"))),
@@ -121,6 +122,7 @@ pub(crate) fn paper_split(
             solver,
             trials,
             prefilter,
+            model_search,
             ..CalibrationOptions::default()
         },
     )?;

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use super::calibration::{CalibrationError, Evaluation, Method, PreFilterSearch};
 use super::fit::Solver;
-use super::fusion::FusionKind;
+use super::fusion::{FusionKind, ModelSearch};
 use super::replicate::paper_split;
 use super::simulate::{SimConfig, SimError, TissueVariant, simulate};
 
@@ -24,6 +24,7 @@ pub struct SweepOptions {
     pub subjects: usize,
     pub seed: u64,
     pub prefilter: PreFilterSearch,
+    pub model_search: Option<ModelSearch>,
 }
 
 impl Default for SweepOptions {
@@ -33,6 +34,7 @@ impl Default for SweepOptions {
             subjects: 30,
             seed: 1,
             prefilter: PreFilterSearch::default(),
+            model_search: None,
         }
     }
 }
@@ -83,6 +85,7 @@ fn subject_runs(
     subject: usize,
     seed: u64,
     prefilter: PreFilterSearch,
+    model_search: Option<ModelSearch>,
 ) -> Result<[SweepRun; 2], SweepError> {
     let mut config = SimConfig {
         seed,
@@ -95,14 +98,12 @@ fn subject_runs(
         source,
     })?;
     let run = |method: Method| {
-        let (cal, test) =
-            paper_split(&sim, method, Solver::Exact, prefilter).map_err(|source| {
-                SweepError::Calibrate {
-                    variant: variant.name(),
-                    seed,
-                    method: method.name(),
-                    source,
-                }
+        let (cal, test) = paper_split(&sim, method, Solver::Exact, prefilter, model_search)
+            .map_err(|source| SweepError::Calibrate {
+                variant: variant.name(),
+                seed,
+                method: method.name(),
+                source,
             })?;
         Ok(SweepRun {
             variant,
@@ -132,7 +133,13 @@ pub fn sweep(
     let done: Vec<[SweepRun; 2]> = jobs
         .par_iter()
         .map(|&(v, s)| {
-            let runs = subject_runs(v, s, opts.seed + s as u64, opts.prefilter)?;
+            let runs = subject_runs(
+                v,
+                s,
+                opts.seed + s as u64,
+                opts.prefilter,
+                opts.model_search,
+            )?;
             runs.iter().for_each(&on_run);
             Ok(runs)
         })

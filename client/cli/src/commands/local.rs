@@ -8,6 +8,7 @@ use trunkcal_engine::calibration::{
     CalibrationOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch,
 };
 use trunkcal_engine::fit::Solver;
+use trunkcal_engine::fusion::ModelSearch;
 use trunkcal_engine::replicate::{ReplicateOptions, summarise};
 use trunkcal_engine::session::TrialSet;
 use trunkcal_engine::simulate::TissueVariant;
@@ -73,7 +74,43 @@ pub(crate) enum LocalCommand {
         /// (cross-validated), off, or a cut-off in Hz.
         #[arg(long, default_value = "off", value_parser = parse_prefilter, requires = "variants")]
         prefilter: PreFilterSearch,
+        /// With --variant: how the calibrations choose the gain model.
+        #[arg(long, value_enum, default_value_t = ModelSearchArg::Default, requires = "variants")]
+        model_search: ModelSearchArg,
     },
+}
+
+/// `--model-search`: how a calibration chooses the gain model's terms and
+/// penalty.
+#[derive(Copy, Clone, Debug, ValueEnum)]
+pub(crate) enum ModelSearchArg {
+    /// The engine's default.
+    Default,
+    /// One common rate term; beat the weighted model fold by fold, then
+    /// the one-standard-error rule.
+    Conservative,
+    /// Conservative, and the gain model kept only where its nested CV
+    /// beats the weighted model's CV.
+    ConservativeGated,
+    /// Also per-sensor rate terms; the plain minimum of the CV error.
+    CvMinimum,
+    /// cv-minimum with the nested-CV gate.
+    CvMinimumGated,
+    /// The gain model fitted conservatively, the weighted model the default.
+    WeightedDefault,
+}
+
+impl ModelSearchArg {
+    fn search(self) -> Option<ModelSearch> {
+        match self {
+            ModelSearchArg::Default => None,
+            ModelSearchArg::Conservative => Some(ModelSearch::Conservative),
+            ModelSearchArg::ConservativeGated => Some(ModelSearch::ConservativeGated),
+            ModelSearchArg::CvMinimum => Some(ModelSearch::CvMinimum),
+            ModelSearchArg::CvMinimumGated => Some(ModelSearch::CvMinimumGated),
+            ModelSearchArg::WeightedDefault => Some(ModelSearch::WeightedDefault),
+        }
+    }
 }
 
 /// One `--variant` value: a variant, or every one.
@@ -148,6 +185,9 @@ pub(crate) struct FitArgs {
     /// low-pass or none), off, or a cut-off in Hz.
     #[arg(long, default_value = "off", value_parser = parse_prefilter)]
     prefilter: PreFilterSearch,
+    /// How the gain model's terms and penalty are chosen.
+    #[arg(long, value_enum, default_value_t = ModelSearchArg::Default)]
+    model_search: ModelSearchArg,
     #[arg(long)]
     out: PathBuf,
 }
@@ -216,6 +256,7 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
                 trials: parse_trials(a.trials.as_deref())?,
                 hold_seconds: a.hold_seconds,
                 prefilter: a.prefilter,
+                model_search: a.model_search.search(),
                 created_at: humantime::format_rfc3339_seconds(std::time::SystemTime::now())
                     .to_string(),
                 ..CalibrationOptions::default()
@@ -246,9 +287,18 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
             starts,
             variants,
             prefilter,
+            model_search,
         } => {
             if !variants.is_empty() {
-                return run_sweep(&variants, subjects.unwrap_or(30), seed, prefilter, json);
+                let search = model_search.search();
+                return run_sweep(
+                    &variants,
+                    subjects.unwrap_or(30),
+                    seed,
+                    prefilter,
+                    search,
+                    json,
+                );
             }
             let subjects = subjects.unwrap_or(6);
             if starts == 0 || subjects == 0 {
@@ -287,6 +337,7 @@ fn run_sweep(
     subjects: usize,
     seed: u64,
     prefilter: PreFilterSearch,
+    model_search: Option<ModelSearch>,
     json: bool,
 ) -> Result<()> {
     if subjects == 0 {
@@ -305,6 +356,7 @@ fn run_sweep(
         subjects,
         seed,
         prefilter,
+        model_search,
     };
     let total = opts.variants.len() * subjects;
     let done = std::sync::atomic::AtomicUsize::new(0);

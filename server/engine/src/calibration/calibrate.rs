@@ -10,13 +10,13 @@ use super::document::{
 };
 use super::error::CalibrationError;
 use super::evaluate::score_training;
-use super::options::{CalibrationOptions, Method, PreFilterSearch};
+use super::options::{CalibrationOptions, Method, PreFilterSearch, default_model_search};
 use super::selection::{Selection, select_training};
 use crate::fit::{FitError, RotationSamples, WahbaDiagnostics, fit_rotation_until};
 use crate::fusion::{
     CANDIDATE_CUTOFFS_HZ, CvError, FoldScores, FusionError, FusionKind, FusionSet,
-    FusionTrainingSet, MAX_SENSORS, PreFilter, PreFilterScore, SensorMask, StreamState,
-    UsableRange, beats_fold_by_fold, fit_fusions_scored, frame_features,
+    FusionTrainingSet, MAX_SENSORS, ModelSearch, PreFilter, PreFilterScore, SensorMask,
+    StreamState, UsableRange, beats_fold_by_fold, fit_fusions_scored, frame_features,
 };
 use crate::inclination::Inclination;
 use crate::rotation::EulerAngles;
@@ -96,7 +96,15 @@ pub fn calibrate_with(
         (Method::Goniometer, PreFilterSearch::CrossValidated) => PreFilterSearch::Off,
         (_, search) => search,
     };
-    let (fusions, rows) = fit_fusion_on(session, &sel, &rotations, opts.usable, search)?;
+    let (fusions, rows) = fit_fusion_on(
+        session,
+        &sel,
+        &rotations,
+        opts.usable,
+        search,
+        opts.model_search
+            .unwrap_or_else(|| default_model_search(opts.method)),
+    )?;
 
     let sensors: Vec<SensorCalibration> = fits
         .iter()
@@ -167,7 +175,9 @@ fn fit_fusion_on(
     rotations: &[Matrix3<f64>],
     usable: UsableRange,
     search: PreFilterSearch,
+    model_search: ModelSearch,
 ) -> Result<(FusionSet, usize), CalibrationError> {
+    let fit = |prefilter| fit_fusion_with(session, sel, rotations, usable, prefilter, model_search);
     if let PreFilterSearch::Fixed { cutoff_hz } = search {
         if !(cutoff_hz.is_finite() && cutoff_hz > 0.0) {
             return Err(FusionError::Inconsistent(format!(
@@ -175,16 +185,10 @@ fn fit_fusion_on(
             ))
             .into());
         }
-        let (f, rows, _) = fit_fusion_with(
-            session,
-            sel,
-            rotations,
-            usable,
-            Some(PreFilter { cutoff_hz }),
-        )?;
+        let (f, rows, _) = fit(Some(PreFilter { cutoff_hz }))?;
         return Ok((f, rows));
     }
-    let (base, rows, base_folds) = fit_fusion_with(session, sel, rotations, usable, None)?;
+    let (base, rows, base_folds) = fit(None)?;
     let Some(base_folds) = base_folds.filter(|_| search != PreFilterSearch::Off) else {
         return Ok((base, rows));
     };
@@ -207,9 +211,7 @@ fn fit_fusion_on(
     for cutoff_hz in CANDIDATE_CUTOFFS_HZ {
         let filter = PreFilter { cutoff_hz };
         // A candidate that leaves no complete training row is no candidate.
-        let Ok((fusions, rows, Some(folds))) =
-            fit_fusion_with(session, sel, rotations, usable, Some(filter))
-        else {
+        let Ok((fusions, rows, Some(folds))) = fit(Some(filter)) else {
             continue;
         };
         let Some(s) = score(&fusions, Some(cutoff_hz)) else {
@@ -236,9 +238,10 @@ fn fit_fusion_with(
     rotations: &[Matrix3<f64>],
     usable: UsableRange,
     prefilter: Option<PreFilter>,
+    model_search: ModelSearch,
 ) -> Result<(FusionSet, usize, Option<FoldScores>), CalibrationError> {
     let n = session.sensor_count();
-    let mut set = FusionTrainingSet::new(n)?;
+    let mut set = FusionTrainingSet::new(n, model_search.sensor_rates())?;
     let mut state = StreamState::default();
     let all = SensorMask::all(n);
     for (&i, group) in sel.frames.iter().zip(&sel.training) {
@@ -255,7 +258,7 @@ fn fit_fusion_with(
         );
         if let (Some(g), Some(r)) = (group, session.reference(i)) {
             if mask == all {
-                set.push(*g, &angles, rate, r);
+                set.push(*g, &angles, rate, &state.sensor_rates(mask), r);
             }
         }
     }
@@ -264,7 +267,7 @@ fn fit_fusion_with(
             "no training row has every sensor present and near 1 g".into(),
         ));
     }
-    let (mut fusions, folds) = fit_fusions_scored(&set, sel.fold_by)?;
+    let (mut fusions, folds) = fit_fusions_scored(&set, sel.fold_by, model_search)?;
     fusions.prefilter = prefilter;
     Ok((fusions, set.rows(), folds))
 }

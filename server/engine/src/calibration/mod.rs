@@ -16,6 +16,8 @@ mod document;
 mod error;
 mod evaluate;
 mod merge;
+#[cfg(test)]
+mod model_search_tests;
 mod options;
 #[cfg(test)]
 mod prefilter_tests;
@@ -30,6 +32,8 @@ pub use document::{
 pub use error::CalibrationError;
 pub use evaluate::evaluate;
 pub use merge::{MergeError, check_rotation_merge, merge_rotations};
-pub use options::{CalibrationOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch};
+pub use options::{
+    CalibrationOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch, default_model_search,
+};
 pub use reweight::ReweightError;
 pub use selection::check_training_selection;

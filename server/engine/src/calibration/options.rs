@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::fit::Solver;
-use crate::fusion::UsableRange;
+use crate::fusion::{ModelSearch, UsableRange};
 use crate::session::TrialSet;
 
 /// Default length of a goniometer hold used for training (paper §2.4).
@@ -65,6 +65,9 @@ pub struct CalibrationOptions {
     /// RFC 3339 time stamp written into the document (the engine reads no clock).
     pub created_at: String,
     pub prefilter: PreFilterSearch,
+    /// How the gain model's terms and penalty are chosen; `None`: the
+    /// method's default ([`default_model_search`]).
+    pub model_search: Option<ModelSearch>,
 }
 
 impl Default for CalibrationOptions {
@@ -77,6 +80,16 @@ impl Default for CalibrationOptions {
             usable: UsableRange::default(),
             created_at: String::new(),
             prefilter: PreFilterSearch::default(),
+            model_search: None,
         }
+    }
+}
+
+/// The model search a calibration uses unless told otherwise
+/// (docs/accuracy.md, section 4).
+pub fn default_model_search(method: Method) -> ModelSearch {
+    match method {
+        Method::Mocap => ModelSearch::CvMinimum,
+        Method::Goniometer => ModelSearch::WeightedDefault,
     }
 }

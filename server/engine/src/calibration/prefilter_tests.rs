@@ -5,7 +5,7 @@
 use nalgebra::Vector3;
 
 use super::*;
-use crate::fusion::{FusionKind, PreFilter, StreamState};
+use crate::fusion::{FusionKind, ModelSearch, PreFilter, StreamState};
 use crate::session::{RawFrame, Session, TrialSet};
 use crate::simulate::{SimConfig, TissueVariant, simulate};
 
@@ -17,7 +17,8 @@ fn trials(s: &str) -> Option<TrialSet> {
 /// pre-filter existed (`local fit` on `local simulate --seed 2 --sensors 3`,
 /// trials 0-4) still loads, has no filter, and scores exactly what that
 /// engine's `local evaluate --json` printed on trials 5-9, bit for bit; a
-/// fresh calibration with the search off is the same document's fusion.
+/// fresh calibration with the search off and the conservative model search
+/// (the engine of that time) is the same document's fusion.
 #[test]
 fn a_document_from_before_the_prefilter_fuses_bit_identically() {
     let doc: Calibration =
@@ -38,6 +39,7 @@ fn a_document_from_before_the_prefilter_fuses_bit_identically() {
         &CalibrationOptions {
             trials: trials("0-4"),
             prefilter: PreFilterSearch::Off,
+            model_search: Some(ModelSearch::Conservative),
             ..CalibrationOptions::default()
         },
     )

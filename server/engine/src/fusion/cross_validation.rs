@@ -6,7 +6,8 @@ use std::collections::BTreeMap;
 
 use nalgebra::DVector;
 
-use super::gain::{GAIN_LAMBDAS, GainTerms, fit_gain, gain_axis_for, weighted_coefs};
+use super::gain::{GainTerms, gain_axis_for, weighted_coefs};
+use super::model_search::{ModelSearch, candidates, choose, folds_of, mean_and_se, nested_cv};
 use super::set::{CvError, FoldBy, FusionSet};
 use super::simplex::fit_weights;
 use super::stats::{FusionTrainingSet, GramStats};
@@ -24,21 +25,22 @@ pub(crate) struct FoldScores {
     pub(crate) default_sse: Vec<f64>,
 }
 
-/// Fits every fusion model on the training set (the tests' form of
-/// [`fit_fusions_scored`]).
+/// Fits every fusion model on the training set with today's conservative
+/// search (the tests' form of [`fit_fusions_scored`]).
 #[cfg(test)]
 pub(crate) fn fit_fusions(
     set: &FusionTrainingSet,
     fold_by: FoldBy,
 ) -> Result<FusionSet, FusionError> {
-    fit_fusions_scored(set, fold_by).map(|(f, _)| f)
+    fit_fusions_scored(set, fold_by, ModelSearch::Conservative).map(|(f, _)| f)
 }
 
-/// [`fit_fusions`], with the default model's per-fold errors (`None`
-/// without cross-validation).
+/// [`fit_fusions`] under `search`, with the default model's per-fold errors
+/// (`None` without cross-validation).
 pub(crate) fn fit_fusions_scored(
     set: &FusionTrainingSet,
     fold_by: FoldBy,
+    search: ModelSearch,
 ) -> Result<(FusionSet, Option<FoldScores>), FusionError> {
     let layout = set.layout;
     let n = layout.n;
@@ -52,92 +54,68 @@ pub(crate) fn fit_fusions_scored(
 
     let mut cv_rmse = BTreeMap::new();
     let mut gain = None;
+    let mut nested = None;
     let folds = set.group_count();
     // Per axis: the weighted and the chosen gain model's per-fold SSE.
     let mut fold_sse: PerAxis<(Vec<f64>, Vec<f64>)> = PerAxis::default();
     if folds >= 2 {
-        // Per fold: training statistics and the weighted prior fitted on them.
-        let fold_data: Vec<(GramStats, &GramStats, PerAxis<DVector<f64>>)> = set
-            .groups
-            .values()
-            .map(|held| {
-                let train = total.combine(held, -1.0);
-                let w = PerAxis::try_from_fn(|axis| fit_weights(&train, layout, axis, full))?;
-                Ok((train, held, w))
-            })
-            .collect::<Result<_, FusionError>>()?;
+        let fold_data = folds_of(&total, set.groups.values(), layout)?;
         let rows = total.rows as f64;
-        let mut weighted_cv = PerAxis::default();
-        let mut townsend_cv = PerAxis::default();
-        let mut chosen: PerAxis<(GainTerms, Option<f64>, f64)> =
-            PerAxis::default_with(GainTerms::Offset);
+        let mut weighted_cv = [0.0; 2];
+        let mut townsend_cv = [0.0; 2];
+        let mut chosen = [(GainTerms::Offset, None, f64::INFINITY); 2];
         for axis in Axis::BOTH {
             let base_idx = GainTerms::Offset.indices(layout, axis, full);
-            let mut sse_w = Vec::with_capacity(folds);
             let mut sse_t = 0.0;
-            for (_, held, w) in &fold_data {
-                let wa = w.get(axis);
-                sse_w.push(held.sse(axis, &base_idx, &weighted_coefs(wa)));
-                let eff = townsend_weights(&townsend_sigma_for(wa.as_slice()))
+            for f in &fold_data {
+                let eff = townsend_weights(&townsend_sigma_for(f.w.get(axis).as_slice()))
                     .ok_or_else(|| FusionError::Inconsistent("townsend weights".into()))?;
                 let eff = DVector::from_vec(eff);
-                sse_t += held.sse(axis, &base_idx, &weighted_coefs(&eff));
+                sse_t += f.held.sse(axis, &base_idx, &weighted_coefs(&eff));
             }
-            let w_rmse = (sse_w.iter().sum::<f64>() / rows).sqrt();
-            let t_rmse = (sse_t / rows).sqrt();
+            let cands = candidates(&fold_data, layout, axis, search);
+            let sse_w = cands[0].fold_sse.clone();
+            weighted_cv[axis as usize] = (sse_w.iter().sum::<f64>() / rows).sqrt();
+            townsend_cv[axis as usize] = (sse_t / rows).sqrt();
+            let best = &cands[choose(search, &cands, &fold_data)];
+            let best_rmse = (best.fold_sse.iter().sum::<f64>() / rows).sqrt();
+            chosen[axis as usize] = (best.terms, best.lambda, best_rmse);
+            let pair = (sse_w, best.fold_sse.clone());
             match axis {
-                Axis::Pitch => {
-                    weighted_cv.pitch = w_rmse;
-                    townsend_cv.pitch = t_rmse;
-                }
-                Axis::Roll => {
-                    weighted_cv.roll = w_rmse;
-                    townsend_cv.roll = t_rmse;
-                }
+                Axis::Pitch => fold_sse.pitch = pair,
+                Axis::Roll => fold_sse.roll = pair,
             }
-            // The gain family, from most to least regularised: an infinite
-            // penalty (= the weighted model) first, then decreasing λ, and
-            // for each λ the fewest terms first.
-            let mut candidates: Vec<(GainTerms, Option<f64>, Vec<f64>)> =
-                vec![(GainTerms::Offset, None, sse_w.clone())];
-            for &lambda in GAIN_LAMBDAS.iter().rev() {
-                for terms in GainTerms::ALL {
-                    let idx = terms.indices(layout, axis, full);
-                    let fold_sse: Option<Vec<f64>> = fold_data
-                        .iter()
-                        .map(|(train, held, w)| {
-                            fit_gain(train, layout, axis, terms, full, lambda, w.get(axis))
-                                .map(|beta| held.sse(axis, &idx, &beta))
-                        })
-                        .collect();
-                    if let Some(fold_sse) = fold_sse {
-                        candidates.push((terms, Some(lambda), fold_sse));
+        }
+        let groups: Vec<&GramStats> = set.groups.values().collect();
+        // Not for the conservative search: its documents stay exactly
+        // those of engines before the nested CV existed.
+        if search != ModelSearch::Conservative {
+            nested = nested_cv(&groups, &total, layout, search)?;
+        }
+        // The gate: a choice whose nested CV (the honest estimate of the
+        // whole selection) does not beat the weighted model's CV falls back
+        // to the weighted model on that axis.
+        if let (true, Some(nested)) = (search.gated(), nested) {
+            for axis in Axis::BOTH {
+                let a = axis as usize;
+                if *nested.get(axis) >= weighted_cv[a] {
+                    chosen[a] = (GainTerms::Offset, None, weighted_cv[a]);
+                    match axis {
+                        Axis::Pitch => fold_sse.pitch.1 = fold_sse.pitch.0.clone(),
+                        Axis::Roll => fold_sse.roll.1 = fold_sse.roll.0.clone(),
                     }
                 }
             }
-            let (best, best_sse) = one_standard_error_choice(&candidates, &fold_data, rows);
-            match axis {
-                Axis::Pitch => {
-                    chosen.pitch = best;
-                    fold_sse.pitch = (sse_w, best_sse);
-                }
-                Axis::Roll => {
-                    chosen.roll = best;
-                    fold_sse.roll = (sse_w, best_sse);
-                }
-            }
         }
-        cv_rmse.insert(FusionKind::Weighted, weighted_cv);
-        cv_rmse.insert(FusionKind::Townsend, townsend_cv);
-        cv_rmse.insert(
-            FusionKind::Gain,
-            PerAxis {
-                pitch: chosen.pitch.2,
-                roll: chosen.roll.2,
-            },
-        );
+        let per_axis = |v: [f64; 2]| PerAxis {
+            pitch: v[0],
+            roll: v[1],
+        };
+        cv_rmse.insert(FusionKind::Weighted, per_axis(weighted_cv));
+        cv_rmse.insert(FusionKind::Townsend, per_axis(townsend_cv));
+        cv_rmse.insert(FusionKind::Gain, per_axis(chosen.map(|c| c.2)));
         gain = Some(PerAxis::try_from_fn(|axis| {
-            let (terms, lambda, _) = *chosen.get(axis);
+            let (terms, lambda, _) = chosen[axis as usize];
             gain_axis_for(
                 &total,
                 layout,
@@ -158,7 +136,7 @@ pub(crate) fn fit_fusions_scored(
     // Prefer the paper's weighted average unless another model cross-validates
     // strictly better.
     let mut default = FusionKind::Weighted;
-    if let Some(base) = score(FusionKind::Weighted) {
+    if let (true, Some(base)) = (search.gain_may_default(), score(FusionKind::Weighted)) {
         let mut best = base;
         for k in [FusionKind::Gain] {
             if let Some(s) = score(k) {
@@ -200,69 +178,10 @@ pub(crate) fn fit_fusions_scored(
         excluded: SensorMask(0),
         prefilter: None,
         prefilter_cv: Vec::new(),
+        model_search: search,
+        nested_cv_rmse_deg: nested,
     };
     Ok((fusions, scores))
-}
-
-/// Model choice by cross-validation, conservative on purpose:
-/// 1. a candidate is eligible only if it beats the weighted model (always
-///    `candidates[0]`) fold by fold: the mean of the paired per-fold MSE
-///    differences must exceed their standard error — with five holds, one
-///    lucky fold must not replace the paper's model;
-/// 2. among the eligible, the one-standard-error rule (Hastie, Tibshirani &
-///    Friedman, ESL §7.10): from most to least regularised, the first whose
-///    pooled CV MSE is within one standard error of the best.
-///
-/// Returns the choice and its per-fold SSE.
-fn one_standard_error_choice(
-    candidates: &[(GainTerms, Option<f64>, Vec<f64>)],
-    folds: &[(GramStats, &GramStats, PerAxis<DVector<f64>>)],
-    rows: f64,
-) -> ((GainTerms, Option<f64>, f64), Vec<f64>) {
-    let fold_rows: Vec<f64> = folds
-        .iter()
-        .map(|(_, held, _)| held.rows.max(1) as f64)
-        .collect();
-    let per_fold =
-        |sse: &[f64]| -> Vec<f64> { sse.iter().zip(&fold_rows).map(|(s, r)| s / r).collect() };
-    let mean_se = mean_and_se;
-    let pooled = |sse: &[f64]| sse.iter().sum::<f64>() / rows;
-    let base = per_fold(&candidates[0].2);
-    let eligible: Vec<&(GainTerms, Option<f64>, Vec<f64>)> = candidates
-        .iter()
-        .enumerate()
-        .filter(|(i, c)| {
-            if *i == 0 {
-                return true;
-            }
-            let diff: Vec<f64> = base
-                .iter()
-                .zip(per_fold(&c.2))
-                .map(|(b, m)| b - m)
-                .collect();
-            let (mean, se) = mean_se(&diff);
-            mean > se
-        })
-        .map(|(_, c)| c)
-        .collect();
-    let best = eligible
-        .iter()
-        .min_by(|a, b| pooled(&a.2).total_cmp(&pooled(&b.2)))
-        .expect("the weighted model is always eligible");
-    let threshold = pooled(&best.2) + mean_se(&per_fold(&best.2)).1;
-    eligible
-        .iter()
-        .find(|c| pooled(&c.2) <= threshold)
-        .map(|c| ((c.0, c.1, pooled(&c.2).sqrt()), c.2.clone()))
-        .expect("the best candidate satisfies its own threshold")
-}
-
-/// Mean and standard error of per-fold values.
-fn mean_and_se(v: &[f64]) -> (f64, f64) {
-    let k = v.len() as f64;
-    let mean = v.iter().sum::<f64>() / k;
-    let var = v.iter().map(|m| (m - mean) * (m - mean)).sum::<f64>() / (k - 1.0).max(1.0);
-    (mean, (var / k).sqrt())
 }
 
 /// The rule that lets a gain model replace the weighted one, for two whole
@@ -287,15 +206,6 @@ pub(crate) fn beats_fold_by_fold(base: &FoldScores, candidate: &FoldScores) -> b
         .collect();
     let (mean, se) = mean_and_se(&diff);
     mean > se
-}
-
-impl<T: Default> PerAxis<(GainTerms, Option<T>, f64)> {
-    fn default_with(terms: GainTerms) -> Self {
-        PerAxis {
-            pitch: (terms, None, f64::INFINITY),
-            roll: (terms, None, f64::INFINITY),
-        }
-    }
 }
 
 #[cfg(test)]
@@ -336,6 +246,99 @@ mod tests {
             assert_eq!(g.lambda, None, "{axis:?}: {g:?}");
             assert_eq!(g.intercept_deg, 0.0, "{axis:?}: {g:?}");
             assert_eq!(&g.sensor, fusions.weighted.get(axis), "{axis:?}");
+        }
+    }
+
+    /// A sensor that reads the trunk angle τ late (soft-tissue lag,
+    /// `a(t) = θ(t − τ)`): with its own smoothed rate ρ ≈ θ̇ as a term,
+    /// `θ ≈ a + τ ρ`, so the fitted rate coefficient over the angle's is the
+    /// lag; and the cross-validated choice takes a rate term and more than
+    /// halves the weighted model's error.
+    #[test]
+    fn a_known_lag_is_recovered_by_the_sensor_rate_term() {
+        use crate::fusion::StreamState;
+        use crate::fusion::gain::gain_axis_for;
+        use crate::fusion::types::MAX_SENSORS;
+        use crate::units::TrunkAngles;
+        let tau = 0.2;
+        let mut set = FusionTrainingSet::new(1, true).unwrap();
+        for g in 0..5u32 {
+            let mut state = StreamState::default();
+            // Broadband motion: three tones, different in every trial.
+            let th = |t: f64| {
+                let g = g as f64;
+                20.0 * (0.7 * t + g).sin()
+                    + 10.0 * (1.9 * t + 2.0 * g).sin()
+                    + 5.0 * (0.3 * t).cos()
+            };
+            for i in 0..3000 {
+                let t = i as f64 * 0.01;
+                let mut angles = [[0.0; 2]; MAX_SENSORS];
+                angles[0] = [th(t - tau), 0.5 * th(t - tau - 7.0)];
+                let rate = state.update(t, SensorMask(1), &angles);
+                let own = state.sensor_rates(SensorMask(1));
+                set.push(
+                    g,
+                    &angles,
+                    rate,
+                    &own,
+                    TrunkAngles::new(th(t), 0.5 * th(t - 7.0)),
+                );
+            }
+        }
+        let total = set.total();
+        let w = DVector::from_vec(vec![1.0]);
+        let fit = gain_axis_for(
+            &total,
+            set.layout,
+            Axis::Pitch,
+            SensorMask(1),
+            GainTerms::SensorRate,
+            Some(1e-4),
+            &w,
+        )
+        .unwrap();
+        let lag = fit.sensor_rate_s[0] / fit.sensor[0];
+        assert!((lag - tau).abs() < 0.1 * tau, "lag {lag} s, fit {fit:?}");
+        let (fusions, _) = fit_fusions_scored(&set, FoldBy::Trial, ModelSearch::CvMinimum).unwrap();
+        let cv = &fusions.cv_rmse_deg;
+        let (g, wt) = (cv[&FusionKind::Gain], cv[&FusionKind::Weighted]);
+        assert!(g.pitch < 0.5 * wt.pitch, "gain {g:?} vs weighted {wt:?}");
+        assert_eq!(fusions.default, FusionKind::Gain);
+        let chosen = fusions.gain.as_ref().unwrap();
+        assert!(
+            matches!(
+                chosen.pitch.terms,
+                GainTerms::CrossRate | GainTerms::SensorRate | GainTerms::CrossSensorRate
+            ),
+            "{:?}",
+            chosen.pitch
+        );
+        // The nested CV of that choice is reported, and close to the CV of
+        // the choice itself (the selection costs little here).
+        let nested = fusions.nested_cv_rmse_deg.expect("five groups");
+        assert!(nested.pitch < 0.5 * wt.pitch, "{nested:?} vs {wt:?}");
+    }
+
+    /// The conservative search on data without per-sensor rates is today's:
+    /// no nested CV, no per-sensor rate terms, statistics of dimension
+    /// 2n + 3.
+    #[test]
+    fn the_conservative_search_keeps_the_old_layout() {
+        let fusions = fit_fusions(&synthetic(3, &[0.8, 0.85, 0.9], 5, 1), FoldBy::Trial).unwrap();
+        assert_eq!(fusions.stats.dim, 2 * 3 + 3);
+        assert_eq!(fusions.nested_cv_rmse_deg, None);
+        assert_eq!(fusions.model_search, ModelSearch::Conservative);
+        for axis in Axis::BOTH {
+            assert!(
+                fusions
+                    .gain
+                    .as_ref()
+                    .unwrap()
+                    .get(axis)
+                    .sensor_rate_s
+                    .is_empty()
+            );
         }
     }
 }

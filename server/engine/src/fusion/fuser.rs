@@ -36,6 +36,9 @@ struct GainRow {
     sensor: [f64; MAX_SENSORS],
     cross: [f64; MAX_SENSORS],
     rate: f64,
+    /// Coefficients on each sensor's own rate; `None` without those terms
+    /// (the fusion then never reads them: old documents fuse bit for bit).
+    sensor_rate: Option<[f64; MAX_SENSORS]>,
 }
 
 fn to_array(v: &[f64]) -> [f64; MAX_SENSORS] {
@@ -50,6 +53,7 @@ fn gain_row(g: &GainAxis) -> GainRow {
         sensor: to_array(&g.sensor),
         cross: to_array(&g.cross),
         rate: g.rate_s,
+        sensor_rate: (!g.sensor_rate_s.is_empty()).then(|| to_array(&g.sensor_rate_s)),
     }
 }
 
@@ -58,7 +62,7 @@ impl FusionSet {
     /// excluded ones): refitted on the training statistics, not merely
     /// renormalised.
     fn subset_params(&self, mask: SensorMask) -> Result<SubsetParams, FusionError> {
-        let layout = self.layout();
+        let layout = self.layout()?;
         let n = self.sensors;
         let mask = SensorMask(mask.0 & self.active().0);
         if mask.is_empty() {
@@ -137,6 +141,9 @@ impl FusionSet {
                     let ga = g.get(axis);
                     check(&ga.sensor, "gain sensor coefficients")?;
                     check(&ga.cross, "gain cross coefficients")?;
+                    if !ga.sensor_rate_s.is_empty() {
+                        check(&ga.sensor_rate_s, "gain sensor rate coefficients")?;
+                    }
                 }
                 Some([gain_row(&g.pitch), gain_row(&g.roll)])
             }
@@ -364,6 +371,16 @@ impl Fuser {
                     gain[c] += g[c].sensor[k] * a[c] + g[c].cross[k] * a[1 - c];
                 }
             }
+            if g.iter().any(|row| row.sensor_rate.is_some()) {
+                let rates = state.sensor_rates(mask);
+                for (c, row) in g.iter().enumerate() {
+                    if let Some(coef) = &row.sensor_rate {
+                        for (k, r) in rates[..self.n].iter().enumerate() {
+                            gain[c] += coef[k] * r[c];
+                        }
+                    }
+                }
+            }
         }
         let est = [weighted, townsend, gain];
         let angle = |e: [f64; 2]| Some(TrunkAngles::new(e[0], e[1]));
@@ -433,7 +450,7 @@ mod tests {
         let f = fuser.fuse(0.0, &readings, &mut state);
         assert_eq!(f.used, SensorMask(0b101));
         // The weights used are the simplex optimum of sensors {0, 2}.
-        let layout = Layout { n: 3 };
+        let layout = Layout::of(3, stats.dim).unwrap();
         let w = fit_weights(&stats, layout, Axis::Pitch, SensorMask(0b101)).unwrap();
         let expected = w[0] * f.sensor_angles[0][0] + w[1] * f.sensor_angles[2][0];
         assert_relative_eq!(

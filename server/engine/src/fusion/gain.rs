@@ -21,15 +21,47 @@ pub enum GainTerms {
     Cross,
     /// + cross-terms + the smoothed rate.
     CrossRate,
+    /// Intercept + free per-sensor weights + each sensor's own smoothed
+    /// rate (tissue lags each site differently: `a_k ≈ g_k(θ − τ_k θ̇)`).
+    SensorRate,
+    /// + the other axis' sensor angles + each sensor's own smoothed rate.
+    CrossSensorRate,
 }
 
 impl GainTerms {
-    pub(super) const ALL: [GainTerms; 4] = [
+    /// The term sets of calibrations before per-sensor rates.
+    pub(super) const LEGACY: [GainTerms; 4] = [
         GainTerms::Common,
         GainTerms::Offset,
         GainTerms::Cross,
         GainTerms::CrossRate,
     ];
+    /// Every term set, fewest terms first within each family.
+    pub(super) const ALL: [GainTerms; 6] = [
+        GainTerms::Common,
+        GainTerms::Offset,
+        GainTerms::Cross,
+        GainTerms::CrossRate,
+        GainTerms::SensorRate,
+        GainTerms::CrossSensorRate,
+    ];
+
+    pub(super) fn has_cross(self) -> bool {
+        matches!(
+            self,
+            GainTerms::Cross | GainTerms::CrossRate | GainTerms::CrossSensorRate
+        )
+    }
+
+    /// Whether the terms need each sensor's own rates as features.
+    pub(super) fn has_sensor_rates(self) -> bool {
+        matches!(self, GainTerms::SensorRate | GainTerms::CrossSensorRate)
+    }
+
+    /// Whether statistics of `layout` can fit these terms.
+    pub(super) fn fits(self, layout: Layout) -> bool {
+        layout.sensor_rates || !self.has_sensor_rates()
+    }
 
     pub(super) fn indices(self, layout: Layout, axis: Axis, mask: SensorMask) -> Vec<usize> {
         let mut idx = vec![0];
@@ -38,7 +70,7 @@ impl GainTerms {
                 .filter(|&k| k < layout.n)
                 .map(|k| layout.angle(axis, k)),
         );
-        if matches!(self, GainTerms::Cross | GainTerms::CrossRate) {
+        if self.has_cross() {
             idx.extend(
                 mask.indices()
                     .filter(|&k| k < layout.n)
@@ -47,6 +79,13 @@ impl GainTerms {
         }
         if self == GainTerms::CrossRate {
             idx.push(layout.rate(axis));
+        }
+        if self.has_sensor_rates() {
+            idx.extend(
+                mask.indices()
+                    .filter(|&k| k < layout.n)
+                    .map(|k| layout.sensor_rate(axis, k)),
+            );
         }
         idx
     }
@@ -76,6 +115,11 @@ pub struct GainAxis {
     pub cross: Vec<f64>,
     /// Coefficient on the smoothed rate, seconds (0 without the rate term).
     pub rate_s: f64,
+    /// Per-sensor coefficient on that sensor's own smoothed rate, seconds;
+    /// empty without per-sensor rate terms (and in documents written before
+    /// them, which therefore fuse exactly as they always did).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sensor_rate_s: Vec<f64>,
 }
 
 /// The weighted model as coefficients on the `GainTerms::Offset` features
@@ -100,6 +144,9 @@ pub(super) fn fit_gain(
     lambda: f64,
     prior_weights: &DVector<f64>,
 ) -> Option<DVector<f64>> {
+    if !terms.fits(layout) {
+        return None;
+    }
     let idx = terms.indices(layout, axis, mask);
     if terms != GainTerms::Common {
         return fit_ridge(stats, layout, axis, &idx, lambda, prior_weights);
@@ -181,6 +228,11 @@ pub(super) fn gain_axis_for(
         sensor: vec![0.0; n],
         cross: vec![0.0; n],
         rate_s: 0.0,
+        sensor_rate_s: if terms.has_sensor_rates() {
+            vec![0.0; n]
+        } else {
+            Vec::new()
+        },
     };
     let present: Vec<usize> = mask.indices().filter(|&k| k < n).collect();
     let Some(lambda) = lambda else {
@@ -194,12 +246,19 @@ pub(super) fn gain_axis_for(
     let m = present.len();
     for (a, &k) in present.iter().enumerate() {
         out.sensor[k] = beta[1 + a];
-        if matches!(terms, GainTerms::Cross | GainTerms::CrossRate) {
+        if terms.has_cross() {
             out.cross[k] = beta[1 + m + a];
         }
     }
+    let mut next = if terms.has_cross() { 1 + 2 * m } else { 1 + m };
     if terms == GainTerms::CrossRate {
-        out.rate_s = beta[1 + 2 * m];
+        out.rate_s = beta[next];
+        next += 1;
+    }
+    if terms.has_sensor_rates() {
+        for (a, &k) in present.iter().enumerate() {
+            out.sensor_rate_s[k] = beta[next + a];
+        }
     }
     Some(out)
 }

@@ -46,6 +46,7 @@ mod angles;
 mod cross_validation;
 mod fuser;
 mod gain;
+mod model_search;
 mod prefilter;
 mod set;
 mod simplex;
@@ -62,6 +63,7 @@ pub(crate) use cross_validation::{FoldScores, beats_fold_by_fold, fit_fusions_sc
 pub(crate) use fuser::frame_features;
 pub use fuser::{FusedFrame, Fuser};
 pub use gain::{GainAxis, GainTerms};
+pub use model_search::ModelSearch;
 pub(crate) use prefilter::CANDIDATE_CUTOFFS_HZ;
 pub use prefilter::PreFilter;
 pub use set::{CvError, FoldBy, FusionSet, PreFilterScore};

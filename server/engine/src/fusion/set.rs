@@ -7,6 +7,7 @@ use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
 use super::gain::{GainAxis, gain_axis_for};
+use super::model_search::ModelSearch;
 use super::prefilter::PreFilter;
 use super::simplex::fit_weights;
 use super::stats::{GramStats, Layout};
@@ -58,6 +59,20 @@ pub struct FusionSet {
     /// ("no filter" first). Empty when no choice was made.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub prefilter_cv: Vec<PreFilterScore>,
+    /// How the gain model was chosen (absent: the conservative search of
+    /// documents written before issue 11's second round).
+    #[serde(default, skip_serializing_if = "is_conservative")]
+    pub model_search: ModelSearch,
+    /// Nested leave-one-group-out RMSE of the gain model's whole selection
+    /// (terms and penalty chosen again inside each outer fold): compared
+    /// with `cv_rmse_deg.gain`, what the choice itself costs. Absent with
+    /// fewer than three groups and in older documents.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nested_cv_rmse_deg: Option<CvError>,
+}
+
+fn is_conservative(s: &ModelSearch) -> bool {
+    *s == ModelSearch::Conservative
 }
 
 /// One pre-filter candidate's leave-one-group-out errors.
@@ -77,8 +92,19 @@ fn mask_is_empty(m: &SensorMask) -> bool {
 }
 
 impl FusionSet {
-    pub(super) fn layout(&self) -> Layout {
-        Layout { n: self.sensors }
+    /// The feature layout of the stored statistics.
+    pub(super) fn layout(&self) -> Result<Layout, FusionError> {
+        let st = &self.stats;
+        let d = st.dim;
+        let sized = st.xtx.len() == d * d && st.xty.pitch.len() == d && st.xty.roll.len() == d;
+        Layout::of(self.sensors, d)
+            .filter(|_| sized)
+            .ok_or_else(|| {
+                FusionError::Inconsistent(format!(
+                    "training statistics of dimension {} do not fit {} sensors",
+                    self.stats.dim, self.sensors
+                ))
+            })
     }
 
     /// The sensors the fusion may use: all but the excluded ones.
@@ -107,7 +133,7 @@ impl FusionSet {
                 "every sensor would be excluded".into(),
             ));
         }
-        let layout = self.layout();
+        let layout = self.layout()?;
         let present: Vec<usize> = active.indices().collect();
         let mut weighted = PerAxis::<Vec<f64>>::default();
         let mut gain = PerAxis::<Option<GainAxis>>::default();
@@ -155,7 +181,7 @@ impl FusionSet {
         let ga = g.get(axis);
         gain_axis_for(
             &self.stats,
-            self.layout(),
+            self.layout()?,
             axis,
             mask,
             ga.terms,

@@ -1,6 +1,10 @@
 //! The feature vector of a training row, `z = [1, P_1..P_n, R_1..R_n, ρ_P,
-//! ρ_R]`, and the sufficient statistics of many rows ([`GramStats`]), from
-//! which every model is fitted without touching the rows again.
+//! ρ_R]` — and, in calibrations that may use per-sensor rates, each sensor's
+//! own smoothed rates appended, `[.., ρP_1..ρP_n, ρR_1..ρR_n]` — and the
+//! sufficient statistics of many rows ([`GramStats`]), from which every model
+//! is fitted without touching the rows again. Appending keeps every earlier
+//! feature at its index, so a document without per-sensor rates (dim
+//! `2n + 3`) is read exactly as before.
 
 use std::collections::BTreeMap;
 
@@ -10,15 +14,35 @@ use serde::{Deserialize, Serialize};
 use super::types::{Axis, FusionError, MAX_SENSORS, PerAxis};
 use crate::units::TrunkAngles;
 
-/// Index arithmetic of the feature vector `[1, P.., R.., ρ_P, ρ_R]`.
+/// Index arithmetic of the feature vector `[1, P.., R.., ρ_P, ρ_R
+/// (, ρP.., ρR..)]`.
 #[derive(Clone, Copy, Debug)]
 pub(super) struct Layout {
     pub(super) n: usize,
+    /// Whether each sensor's own rates are features.
+    pub(super) sensor_rates: bool,
 }
 
 impl Layout {
+    /// The layout of statistics of dimension `dim` for `n` sensors (`None`:
+    /// neither layout).
+    pub(super) fn of(n: usize, dim: usize) -> Option<Layout> {
+        [false, true]
+            .into_iter()
+            .map(|sensor_rates| Layout { n, sensor_rates })
+            .find(|l| l.dim() == dim)
+    }
     pub(super) fn dim(self) -> usize {
-        2 * self.n + 3
+        if self.sensor_rates {
+            4 * self.n + 3
+        } else {
+            2 * self.n + 3
+        }
+    }
+    /// Sensor k's own smoothed rate about `axis` (per-sensor layouts only).
+    pub(super) fn sensor_rate(self, axis: Axis, k: usize) -> usize {
+        debug_assert!(self.sensor_rates);
+        3 + 2 * self.n + axis as usize * self.n + k
     }
     pub(super) fn angle(self, axis: Axis, k: usize) -> usize {
         1 + axis as usize * self.n + k
@@ -116,7 +140,13 @@ impl GramStats {
 }
 
 /// Builds the feature vector of one row.
-fn features(layout: Layout, angles: &[[f64; 2]; MAX_SENSORS], rate: [f64; 2], out: &mut Vec<f64>) {
+fn features(
+    layout: Layout,
+    angles: &[[f64; 2]; MAX_SENSORS],
+    rate: [f64; 2],
+    sensor_rates: &[[f64; 2]; MAX_SENSORS],
+    out: &mut Vec<f64>,
+) {
     out.clear();
     out.resize(layout.dim(), 0.0);
     out[0] = 1.0;
@@ -126,6 +156,12 @@ fn features(layout: Layout, angles: &[[f64; 2]; MAX_SENSORS], rate: [f64; 2], ou
     }
     out[layout.rate(Axis::Pitch)] = rate[0];
     out[layout.rate(Axis::Roll)] = rate[1];
+    if layout.sensor_rates {
+        for (k, r) in sensor_rates.iter().enumerate().take(layout.n) {
+            out[layout.sensor_rate(Axis::Pitch, k)] = r[0];
+            out[layout.sensor_rate(Axis::Roll, k)] = r[1];
+        }
+    }
 }
 
 /// The fusion training rows, kept only as statistics per CV group.
@@ -137,27 +173,34 @@ pub(crate) struct FusionTrainingSet {
 }
 
 impl FusionTrainingSet {
-    pub(crate) fn new(sensors: usize) -> Result<Self, FusionError> {
+    /// `sensor_rates`: whether each sensor's own rates are features (they
+    /// enlarge the stored statistics, so only searches that use them do).
+    pub(crate) fn new(sensors: usize, sensor_rates: bool) -> Result<Self, FusionError> {
         if sensors == 0 || sensors > MAX_SENSORS {
             return Err(FusionError::TooManySensors(sensors));
         }
         Ok(FusionTrainingSet {
-            layout: Layout { n: sensors },
+            layout: Layout {
+                n: sensors,
+                sensor_rates,
+            },
             groups: BTreeMap::new(),
             scratch: Vec::new(),
         })
     }
 
     /// Adds one row: every sensor's (pitch, roll) in degrees, the stream's
-    /// rate features, and the reference; `group` is its CV fold.
+    /// mean rate and each sensor's own rates, and the reference; `group` is
+    /// its CV fold.
     pub(crate) fn push(
         &mut self,
         group: u32,
         angles: &[[f64; 2]; MAX_SENSORS],
         rate: [f64; 2],
+        sensor_rates: &[[f64; 2]; MAX_SENSORS],
         reference: TrunkAngles,
     ) {
-        features(self.layout, angles, rate, &mut self.scratch);
+        features(self.layout, angles, rate, sensor_rates, &mut self.scratch);
         let dim = self.layout.dim();
         self.groups
             .entry(group)

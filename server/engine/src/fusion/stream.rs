@@ -174,6 +174,19 @@ impl StreamState {
         }
     }
 
+    /// Each sensor's own smoothed rate (pitch, roll) in degrees/s after the
+    /// last [`Self::update`], 0 for a sensor outside `mask` or without
+    /// history (as the mean rate falls back to 0).
+    pub(crate) fn sensor_rates(&self, mask: SensorMask) -> [[f64; 2]; MAX_SENSORS] {
+        let mut out = [[0.0; 2]; MAX_SENSORS];
+        for k in mask.indices() {
+            if self.has_history[k] {
+                out[k] = self.rate[k];
+            }
+        }
+        out
+    }
+
     /// Feeds one frame's sensor angles (degrees; only sensors in `mask` are
     /// read) and returns the mean smoothed rate (pitch, roll) in degrees/s.
     pub(crate) fn update(

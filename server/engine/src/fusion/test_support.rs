@@ -11,7 +11,7 @@ use crate::units::TrunkAngles;
 /// identity rotation per sensor.
 pub(super) fn synthetic(n: usize, gains: &[f64], groups: u32, seed: u64) -> FusionTrainingSet {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut set = FusionTrainingSet::new(n).unwrap();
+    let mut set = FusionTrainingSet::new(n, false).unwrap();
     for g in 0..groups {
         for t in 0..400 {
             let s = (t as f64 * 0.02 + g as f64).sin();
@@ -23,7 +23,13 @@ pub(super) fn synthetic(n: usize, gains: &[f64], groups: u32, seed: u64) -> Fusi
                     gains[k] * r + rng.random_range(-0.5..0.5),
                 ];
             }
-            set.push(g, &angles, [0.0, 0.0], TrunkAngles::new(p, r));
+            set.push(
+                g,
+                &angles,
+                [0.0, 0.0],
+                &[[0.0; 2]; MAX_SENSORS],
+                TrunkAngles::new(p, r),
+            );
         }
     }
     set
