@@ -124,6 +124,11 @@ pub struct Config {
     /// as long as it needs while it keeps sending.
     #[arg(long, env = "TRUNKCAL_UPLOAD_IDLE_SECONDS", default_value_t = 60)]
     pub upload_idle_seconds: u64,
+    /// How often a Fuse stream commits its still-window summary (the drift
+    /// monitor's evidence), seconds of stream time or of wall time, whichever
+    /// comes first: a crash loses at most this much of a stream's evidence.
+    #[arg(long, env = "TRUNKCAL_WEAR_CHECKPOINT_SECONDS", default_value_t = 300)]
+    pub wear_checkpoint_seconds: u64,
     /// Longest a call other than an upload or a stream may take, seconds.
     #[arg(long, env = "TRUNKCAL_REQUEST_TIMEOUT_SECONDS", default_value_t = 300)]
     pub request_timeout_seconds: u64,
@@ -159,6 +164,7 @@ impl Config {
             max_fuse_frames_per_minute: 600_000,
             upload_idle_seconds: 60,
             request_timeout_seconds: 300,
+            wear_checkpoint_seconds: 300,
         }
     }
 
@@ -169,6 +175,12 @@ impl Config {
 
     pub fn request_timeout(&self) -> Duration {
         Duration::from_secs(self.request_timeout_seconds.max(1))
+    }
+
+    /// At least a second: checkpointing on every batch would make every
+    /// stream a stream of writes.
+    pub fn wear_checkpoint(&self) -> Duration {
+        Duration::from_secs(self.wear_checkpoint_seconds.max(1))
     }
 
     pub fn job_lease(&self) -> Duration {

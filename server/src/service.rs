@@ -127,6 +127,7 @@ fn limits(config: &Config) -> Result<Limits, ServerError> {
         max_recorded_frames: config.max_recorded_frames,
         max_fuse_frames_per_minute: config.max_fuse_frames_per_minute,
         upload_idle: config.upload_idle(),
+        wear_checkpoint: config.wear_checkpoint(),
         max_recording_skew: Duration::from_secs(config.max_recording_skew_seconds),
     })
 }

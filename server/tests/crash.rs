@@ -26,6 +26,11 @@ fn free_port() -> u16 {
 }
 
 fn spawn_server(db: &Path, port: u16, log: &Path) -> Child {
+    spawn_server_with(db, port, log, &[])
+}
+
+/// [`spawn_server`] with more flags.
+fn spawn_server_with(db: &Path, port: u16, log: &Path, extra: &[&str]) -> Child {
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -35,6 +40,7 @@ fn spawn_server(db: &Path, port: u16, log: &Path) -> Child {
         .args(["--db", db.to_str().unwrap()])
         .args(["--listen", &format!("127.0.0.1:{port}")])
         .args(["--workers", "1", "--insecure-local"])
+        .args(extra)
         .env("RUST_LOG", "info")
         .stdout(Stdio::from(log.try_clone().unwrap()))
         .stderr(Stdio::from(log))
@@ -501,6 +507,227 @@ async fn an_upload_killed_mid_stream_leaves_no_partial_session() {
         assert_eq!(bits(a), bits(b), "frame {i}");
         assert_eq!(a.label, b.label);
     }
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let store = Store::open(&db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+/// Uploads `session` (mocap) for a new recipient, fits it with the exact
+/// solver and activates the version: a recipient a Fuse stream can open on.
+async fn calibrated_recipient(
+    ch: &Channel,
+    code: &str,
+    session: &trunkcal_engine::session::Session,
+) -> pb::Recipient {
+    use pb::upload_session_request::Part;
+    let r = create_recipient(ch, code, session.sensors()).await;
+    let mut msgs = vec![pb::UploadSessionRequest {
+        part: Some(Part::Header(pb::SessionHeader {
+            parent: r.name.clone(),
+            kind: pb::SessionKind::Mocap as i32,
+            sample_rate_hz: 100.0,
+            sensors: session.sensors().to_vec(),
+            ..Default::default()
+        })),
+    }];
+    let frames = frames_pb(session);
+    msgs.extend(frames.chunks(4096).map(|c| chunk_msg(c.to_vec())));
+    msgs.push(pb::UploadSessionRequest {
+        part: Some(Part::End(pb::UploadEnd {
+            frame_count: frames.len() as i64,
+        })),
+    });
+    let uploaded = SessionServiceClient::new(ch.clone())
+        .upload_session(tokio_stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let started = CalibrationServiceClient::new(ch.clone())
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_session: uploaded.name,
+                training_trials: "0-1".into(),
+                method: pb::CalibrationMethod::Mocap as i32,
+                ..Default::default()
+            }),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let done = wait_until(Duration::from_secs(120), "the fit finishes", async || {
+        let j = job(ch, &started.name).await;
+        if j.done { Ok(j) } else { Err(format!("{j:?}")) }
+    })
+    .await;
+    assert_eq!(done.state, pb::JobState::Succeeded as i32, "{done:?}");
+    CalibrationServiceClient::new(ch.clone())
+        .activate_calibration(pb::ActivateCalibrationRequest {
+            name: done.calibration,
+            actor: "crash test".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    r
+}
+
+/// Still-window evidence the drift monitor counts for `recipient`'s active
+/// version: (recordings, still windows).
+async fn drift_evidence(ch: &Channel, recipient: &str) -> (i32, i64) {
+    use trunkcal_proto::v1::drift_service_client::DriftServiceClient;
+    let report = DriftServiceClient::new(ch.clone())
+        .get_drift_report(pb::GetDriftReportRequest {
+            recipient: recipient.into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    (report.recordings, report.still_windows)
+}
+
+/// A Fuse stream of a recipient lying still: `seconds` of frames at 100 Hz,
+/// in one-second batches, each sent once the previous one's reply is back.
+/// Returns the stream's sender (kept open) and how many still windows the
+/// engine's detector closes by each whole second of stream time.
+async fn stream_still(
+    ch: &Channel,
+    open: pb::FuseOpen,
+    still: &[f64],
+    seconds: usize,
+) -> (
+    tokio::sync::mpsc::Sender<pb::FuseRequest>,
+    tonic::Streaming<pb::FuseResponse>,
+    Vec<usize>,
+) {
+    use pb::fuse_request::Msg;
+    use trunkcal_engine::drift::{StillConfig, StillDetector};
+    use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(pb::FuseRequest {
+        msg: Some(Msg::Open(open)),
+    })
+    .await
+    .unwrap();
+    let mut replies = FuseServiceClient::new(ch.clone())
+        .fuse(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let opened = replies.message().await.unwrap().unwrap();
+    assert!(
+        matches!(opened.msg, Some(pb::fuse_response::Msg::Opened(_))),
+        "{opened:?}"
+    );
+    let sensors = still.len() / 3;
+    let mut detector = StillDetector::new(sensors, StillConfig::default()).unwrap();
+    let mut closed = 0;
+    let mut closed_by = Vec::new();
+    for second in 0..seconds {
+        let frames: Vec<pb::FuseFrame> = (0..100)
+            .map(|i| pb::FuseFrame {
+                t: (second * 100 + i) as f64 * 0.01,
+                accel: still.to_vec(),
+            })
+            .collect();
+        for f in &frames {
+            let readings: Vec<_> = still
+                .chunks(3)
+                .map(|c| Some(nalgebra::Vector3::new(c[0], c[1], c[2])))
+                .collect();
+            if detector.push(f.t, &readings).unwrap().is_some() {
+                closed += 1;
+            }
+        }
+        closed_by.push(closed);
+        tx.send(pb::FuseRequest {
+            msg: Some(Msg::Batch(pb::FuseBatch { frames })),
+        })
+        .await
+        .unwrap();
+        let reply = replies.message().await.unwrap().unwrap();
+        match reply.msg {
+            Some(pb::fuse_response::Msg::Batch(b)) => {
+                assert_eq!(b.frames.len(), 100);
+                assert!(b.frames.iter().all(|f| f.has_estimate), "{b:?}");
+            }
+            other => panic!("expected a fused batch, got {other:?}"),
+        }
+    }
+    (tx, replies, closed_by)
+}
+
+/// The readings of `session`'s first frame without a dropout: a posture
+/// held still.
+fn held_posture(session: &trunkcal_engine::session::Session) -> Vec<f64> {
+    let i = (0..session.len())
+        .find(|&i| {
+            session
+                .frame_readings(i)
+                .iter()
+                .all(|v| v.iter().all(|x| x.is_finite()))
+        })
+        .expect("a frame without dropouts");
+    session
+        .frame_readings(i)
+        .iter()
+        .flat_map(|v| [v.x, v.y, v.z])
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fuse_stream_killed_mid_day_keeps_its_checkpointed_evidence() {
+    const CHECKPOINT_S: usize = 10;
+    const SECONDS: usize = 45;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("fuse-crash.db");
+    let log = dir.path().join("server.log");
+    let every = CHECKPOINT_S.to_string();
+    let flags = ["--wear-checkpoint-seconds", every.as_str()];
+    let sim = simulate(&SimConfig {
+        seed: 4,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+    let r = calibrated_recipient(&ch, "CRASH-FUSE", &sim.mocap).await;
+    assert_eq!(drift_evidence(&ch, &r.name).await, (0, 0));
+
+    let open = pb::FuseOpen {
+        recipient: r.name.clone(),
+        ..Default::default()
+    };
+    let (tx, replies, closed_by) =
+        stream_still(&ch, open, &held_posture(&sim.mocap), SECONDS).await;
+    // Killed with the stream open: nothing ends it, so only checkpoints can
+    // have kept its evidence.
+    server.kill().expect("SIGKILL");
+    server.wait().unwrap();
+    drop((tx, replies, ch));
+
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+    let (recordings, windows) = drift_evidence(&ch, &r.name).await;
+    // A checkpoint falls due at most CHECKPOINT_S of stream time after the
+    // previous one (checked at each one-second batch): everything closed
+    // by then is committed; nothing the stream had not closed can be.
+    let at_least = closed_by[SECONDS - CHECKPOINT_S - 2] as i64;
+    let at_most = closed_by[SECONDS - 1] as i64;
+    assert!(
+        at_least >= 10,
+        "the stream is long enough to test: {closed_by:?}"
+    );
+    assert_eq!(recordings, 1, "the stream is one recording");
+    assert!(
+        (at_least..=at_most).contains(&windows),
+        "{windows} still windows survived the kill; between {at_least} and {at_most} expected"
+    );
     server.kill().unwrap();
     server.wait().unwrap();
     let store = Store::open(&db).await.unwrap();

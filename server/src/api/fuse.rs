@@ -4,6 +4,7 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use futures::Stream;
 use nalgebra::Vector3;
@@ -54,12 +55,68 @@ struct StreamFuser {
     /// Still-window summaries for the drift monitor, kept whether or not
     /// the stream records.
     monitor: StreamMonitor,
+    /// What of `monitor` is committed so far.
+    checkpoint: Checkpoint,
+}
+
+/// The last commit of a stream's still-window summary.
+struct Checkpoint {
+    /// The summary's row, once the first checkpoint wrote it.
+    id: Option<String>,
+    windows: usize,
+    stream_s: f64,
+    at: Instant,
+}
+
+impl Checkpoint {
+    fn new() -> Self {
+        Checkpoint {
+            id: None,
+            windows: 0,
+            stream_s: 0.0,
+            at: Instant::now(),
+        }
+    }
 }
 
 /// Still windows kept per stream (a 2 s window each: hours of stillness).
 const MAX_STREAM_WINDOWS: usize = 20_000;
 
 impl StreamFuser {
+    /// A checkpoint is due when a window closed since the last one and
+    /// `every` has passed in stream time or in wall time: a stream sent
+    /// faster than real time (a replay) is checkpointed by its own clock,
+    /// a slow one by the server's.
+    fn checkpoint_due(&self, every: Duration) -> bool {
+        let c = &self.checkpoint;
+        let stream_s = self.monitor.stream_seconds().unwrap_or(0.0);
+        self.monitor.window_count() > c.windows
+            && (stream_s - c.stream_s >= every.as_secs_f64() || c.at.elapsed() >= every)
+    }
+
+    /// Commits the summary so far. A failure (a full disk, say) is logged
+    /// and the stream goes on: fusion must not stop because evidence could
+    /// not be kept, and the next checkpoint tries again.
+    async fn checkpoint(&mut self, state: &ApiState, recipient_id: &str) {
+        let Some(summary) = self.monitor.snapshot(recipient_id, None) else {
+            return;
+        };
+        let c = &mut self.checkpoint;
+        match state
+            .store
+            .checkpoint_wear_summary(c.id.as_deref(), &summary)
+            .await
+        {
+            Ok(id) => {
+                c.id = Some(id);
+                c.windows = summary.windows.window_count as usize;
+                c.stream_s = self.monitor.stream_seconds().unwrap_or(0.0);
+                c.at = Instant::now();
+            }
+            Err(e) => warn!(error = %e, "checkpointing the stream's still-window summary failed"),
+        }
+    }
+
     fn frame(&mut self, f: &pb::FuseFrame) -> pb::FusedFrame {
         let n = self.sensors.len();
         let mut out = pb::FusedFrame {
@@ -250,6 +307,7 @@ impl FuseService for FuseStreamService {
             record: open.record.then(Vec::new),
             staged: self.state.stage(&p.actor),
             monitor: StreamMonitor::new(sensors.clone(), MAX_STREAM_WINDOWS),
+            checkpoint: Checkpoint::new(),
         };
         let version = record.version;
         let (tx, rx) = mpsc::channel(32);
@@ -305,6 +363,11 @@ impl FuseService for FuseStreamService {
                             }
                             frames += b.frames.len();
                             let out: Vec<pb::FusedFrame> = b.frames.iter().map(|f| fuser.frame(f)).collect();
+                            // Before the reply: a client that has a batch's
+                            // reply knows the checkpoints due by then are in.
+                            if fuser.checkpoint_due(state.limits.wear_checkpoint) {
+                                fuser.checkpoint(&state, &recipient_id).await;
+                            }
                             let resp = pb::FuseResponse {
                                 msg: Some(pb::fuse_response::Msg::Batch(pb::FusedBatch { frames: out })),
                             };
@@ -333,7 +396,8 @@ impl FuseService for FuseStreamService {
                 match recording {
                     Some(rec) => {
                         let windows = summary.map(|s| s.windows);
-                        let stored = store_recording(&state, &recipient_id, &fuser.sensors, sample_rate, rec, windows).await;
+                        let replaces = fuser.checkpoint.id.take();
+                        let stored = store_recording(&state, &recipient_id, &fuser.sensors, sample_rate, rec, windows, replaces).await;
                         drop(staged);
                         match stored {
                             Ok(name) => {
@@ -350,8 +414,9 @@ impl FuseService for FuseStreamService {
                         }
                     }
                     None => {
-                        if let Some(summary) = summary.filter(|s| s.windows.window_count > 0) {
-                            if let Err(e) = state.store.insert_wear_summary(&summary).await {
+                        let existing = fuser.checkpoint.id.as_deref();
+                        if let Some(summary) = summary.filter(|s| existing.is_some() || s.windows.window_count > 0) {
+                            if let Err(e) = state.store.checkpoint_wear_summary(existing, &summary).await {
                                 warn!(error = %e, "storing the stream's still-window summary failed");
                             }
                         }
@@ -412,6 +477,7 @@ async fn store_recording(
     sample_rate_hz: f64,
     frames: Vec<RawFrame>,
     windows: Option<WearWindows>,
+    replaces_summary: Option<String>,
 ) -> Result<String, ApiError> {
     // The frames were checked one by one as they arrived: a refusal here is
     // a fault of this server.
@@ -430,6 +496,7 @@ async fn store_recording(
             SessionFollowUp {
                 wear_windows: windows.map(|w| (WearSource::Fuse, w)),
                 answer_open_request: None,
+                replaces_summary,
             },
         )
         .await?;

@@ -79,6 +79,9 @@ pub(crate) struct Limits {
     pub(crate) max_fuse_frames_per_minute: u64,
     /// Longest wait for an upload's next message.
     pub(crate) upload_idle: Duration,
+    /// How often a Fuse stream commits its still-window summary, in stream
+    /// time or wall time, whichever comes first.
+    pub(crate) wear_checkpoint: Duration,
 }
 
 impl Default for Limits {
@@ -98,6 +101,7 @@ impl Default for Limits {
             max_staged_bytes_per_token: 1024 * 1024 * 1024,
             max_fuse_frames_per_minute: 600_000,
             upload_idle: Duration::from_secs(60),
+            wear_checkpoint: Duration::from_secs(300),
         }
     }
 }

@@ -182,6 +182,7 @@ impl SessionService for SessionsService {
             SessionFollowUp {
                 wear_windows,
                 answer_open_request,
+                replaces_summary: None,
             },
             key.as_ref(),
         );

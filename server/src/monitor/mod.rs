@@ -135,12 +135,34 @@ impl StreamMonitor {
         recipient_id: &str,
         session_id: Option<String>,
     ) -> Option<NewWearSummary> {
-        let first = self.first_t?;
         if let Some(w) = self.detector.finish() {
             if self.windows.len() < self.max_windows {
                 self.windows.push(w);
             }
         }
+        self.snapshot(recipient_id, session_id)
+    }
+
+    /// Still windows closed so far.
+    pub(crate) fn window_count(&self) -> usize {
+        self.windows.len()
+    }
+
+    /// Stream time of the latest frame (seconds since the first), or `None`
+    /// before any frame.
+    pub(crate) fn stream_seconds(&self) -> Option<f64> {
+        self.first_t.map(|first| self.last_t - first)
+    }
+
+    /// The summary of the windows closed so far, for a checkpoint while the
+    /// stream goes on (the window still open is not in it); `None` if no
+    /// frame arrived.
+    pub(crate) fn snapshot(
+        &self,
+        recipient_id: &str,
+        session_id: Option<String>,
+    ) -> Option<NewWearSummary> {
+        let first = self.first_t?;
         let windows = windows_of(
             &self.sensors,
             self.started_at,

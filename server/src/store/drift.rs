@@ -251,6 +251,44 @@ impl Store {
         Ok(id)
     }
 
+    /// A checkpoint of a Fuse stream's summary while the stream goes on:
+    /// the first inserts a row (returning its id), the next ones rewrite that
+    /// row (`existing`) with everything summarised so far, so a crash loses
+    /// only what came after the last checkpoint and the stream stays one
+    /// recording to the monitor.
+    pub(crate) async fn checkpoint_wear_summary(
+        &self,
+        existing: Option<&str>,
+        new: &NewWearSummary,
+    ) -> Result<String, StoreError> {
+        let Some(id) = existing else {
+            return self.insert_wear_summary(new).await;
+        };
+        let w = &new.windows;
+        let mut tx = self.begin_write().await?;
+        let updated = sqlx::query(
+            "UPDATE wear_summaries SET ended_at = ?, frame_count = ?, window_count = ?, \
+             windows_json = ? WHERE id = ? AND recipient_id = ?",
+        )
+        .bind(w.ended_at.0)
+        .bind(w.frame_count as i64)
+        .bind(w.window_count as i64)
+        .bind(&w.windows_json)
+        .bind(id)
+        .bind(&new.recipient_id)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if updated == 0 {
+            // The recipient was deleted while it streamed (the cascade took
+            // the row): say so rather than write evidence for no one.
+            return Err(StoreError::not_found("wear summary", id));
+        }
+        tx.commit().await?;
+        self.touch(&new.recipient_id);
+        Ok(id.to_string())
+    }
+
     /// A recipient's wear summaries that started in `[since, until)`, oldest
     /// first, at most `limit` (the newest ones when there are more).
     pub(crate) async fn list_wear_summaries(

@@ -58,6 +58,9 @@ pub(crate) struct NewSession {
 pub(crate) struct SessionFollowUp {
     /// The session's still-window summary (wear sessions) and where it came from.
     pub(crate) wear_windows: Option<(WearSource, WearWindows)>,
+    /// A checkpointed summary of the same recording (a Fuse stream's, see
+    /// [`Store::checkpoint_wear_summary`]) that `wear_windows` replaces.
+    pub(crate) replaces_summary: Option<String>,
     /// If the recipient has an unanswered recalibration request, queue the
     /// job whose spec this makes from the new session's id, and link both.
     #[allow(clippy::type_complexity)]
@@ -68,6 +71,7 @@ impl std::fmt::Debug for SessionFollowUp {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("SessionFollowUp")
             .field("wear_windows", &self.wear_windows)
+            .field("replaces_summary", &self.replaces_summary)
             .field("answer_open_request", &self.answer_open_request.is_some())
             .finish()
     }
@@ -234,6 +238,13 @@ impl Store {
             .await?;
         }
         let new_evidence = follow.wear_windows.is_some();
+        if let Some(old) = &follow.replaces_summary {
+            sqlx::query("DELETE FROM wear_summaries WHERE id = ? AND recipient_id = ?")
+                .bind(old)
+                .bind(&new.recipient_id)
+                .execute(&mut *tx)
+                .await?;
+        }
         if let Some((source, windows)) = follow.wear_windows {
             let summary = NewWearSummary {
                 recipient_id: new.recipient_id.clone(),

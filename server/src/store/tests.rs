@@ -1404,7 +1404,59 @@ fn wear_follow_up(started_at: i64) -> SessionFollowUp {
     SessionFollowUp {
         wear_windows: Some((WearSource::Upload, windows_at(&["s1", "s2"], started_at, 2))),
         answer_open_request: None,
+        replaces_summary: None,
     }
+}
+
+#[tokio::test]
+async fn a_stream_checkpoint_rewrites_one_row_that_its_recording_replaces() {
+    let (_dir, store) = open().await;
+    let r = recipient(&store, "CP1").await;
+    let fuse = |count| NewWearSummary {
+        recipient_id: r.id.clone(),
+        source: WearSource::Fuse,
+        session_id: None,
+        windows: windows_at(&["s1", "s2"], 5_000, count),
+    };
+    let id = store.checkpoint_wear_summary(None, &fuse(2)).await.unwrap();
+    let again = store
+        .checkpoint_wear_summary(Some(&id), &fuse(5))
+        .await
+        .unwrap();
+    assert_eq!(again, id, "a checkpoint rewrites the stream's row");
+    let all = store
+        .list_wear_summaries(&r.id, None, None, 100)
+        .await
+        .unwrap();
+    assert_eq!(all.len(), 1, "the stream stays one recording");
+    assert_eq!(all[0].windows.window_count, 5);
+    assert_eq!(all[0].windows.windows_json, fuse(5).windows.windows_json);
+
+    // The recording, stored at the stream's end, takes the checkpoint's place.
+    let (session, _) = store
+        .insert_session_with(
+            new_session(&r.id, SessionKind::Wear, 5_000),
+            &small_session(),
+            SessionFollowUp {
+                wear_windows: Some((WearSource::Fuse, windows_at(&["s1", "s2"], 5_000, 6))),
+                answer_open_request: None,
+                replaces_summary: Some(id.clone()),
+            },
+        )
+        .await
+        .unwrap();
+    let all = store
+        .list_wear_summaries(&r.id, None, None, 100)
+        .await
+        .unwrap();
+    assert_eq!(all.len(), 1, "{all:?}");
+    assert_eq!(all[0].session_id.as_deref(), Some(session.id.as_str()));
+    assert_eq!(all[0].windows.window_count, 6);
+
+    // A checkpoint whose row is gone (its recipient deleted mid-stream)
+    // writes nothing.
+    let gone = store.checkpoint_wear_summary(Some(&id), &fuse(7)).await;
+    assert!(matches!(gone, Err(StoreError::NotFound { .. })), "{gone:?}");
 }
 
 #[tokio::test]
@@ -1581,6 +1633,7 @@ async fn a_recalibration_request_is_answered_by_a_goniometer_upload_and_resolved
     let follow = |spec: &'static str| SessionFollowUp {
         wear_windows: None,
         answer_open_request: Some(Box::new(move |id: &str| spec.replace("ID", id))),
+        replaces_summary: None,
     };
     let (s, answered) = store
         .insert_session_with(
