@@ -129,6 +129,17 @@ pub struct Config {
     /// comes first: a crash loses at most this much of a stream's evidence.
     #[arg(long, env = "TRUNKCAL_WEAR_CHECKPOINT_SECONDS", default_value_t = 300)]
     pub wear_checkpoint_seconds: u64,
+    /// Directory for scheduled online backups (made if missing); none: no
+    /// scheduled backups. A backup is written at start and every
+    /// --backup-every, checked, and renamed into place only when whole.
+    #[arg(long, env = "TRUNKCAL_BACKUP_DIR")]
+    pub backup_dir: Option<PathBuf>,
+    /// How often to back up into --backup-dir, e.g. `6h`, `1day`.
+    #[arg(long, env = "TRUNKCAL_BACKUP_EVERY", value_parser = humantime::parse_duration, default_value = "1day")]
+    pub backup_every: Duration,
+    /// Backups kept in --backup-dir (the newest); older ones are deleted.
+    #[arg(long, env = "TRUNKCAL_BACKUP_KEEP", default_value_t = 7)]
+    pub backup_keep: usize,
     /// Longest a call other than an upload or a stream may take, seconds.
     #[arg(long, env = "TRUNKCAL_REQUEST_TIMEOUT_SECONDS", default_value_t = 300)]
     pub request_timeout_seconds: u64,
@@ -165,6 +176,9 @@ impl Config {
             upload_idle_seconds: 60,
             request_timeout_seconds: 300,
             wear_checkpoint_seconds: 300,
+            backup_dir: None,
+            backup_every: Duration::from_secs(86_400),
+            backup_keep: 7,
         }
     }
 

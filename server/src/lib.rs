@@ -7,6 +7,7 @@
 
 pub(crate) mod api;
 pub mod auth;
+pub mod backup;
 pub mod config;
 pub(crate) mod jobs;
 pub(crate) mod monitor;

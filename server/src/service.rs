@@ -26,6 +26,7 @@ use crate::api::{
 };
 pub use crate::api::{BudgetMeter, staged_frame_bytes};
 use crate::auth::AuthMode;
+use crate::backup::{self, BackupPlan};
 use crate::config::Config;
 use crate::jobs::{JobEvents, WorkerConfig, spawn_workers};
 use crate::store::{Store, StoreError};
@@ -59,6 +60,8 @@ pub enum ServerError {
         value: u64,
         why: String,
     },
+    #[error("--backup-dir: {0}")]
+    BackupDir(#[from] backup::BackupError),
     #[error("TLS: {path}: {source}")]
     TlsFile {
         path: String,
@@ -113,6 +116,12 @@ fn limits(config: &Config) -> Result<Limits, ServerError> {
             "sessions larger than the per-minute upload rate can never be uploaded"
         );
     }
+    if config.backup_every < Duration::from_secs(1) {
+        return Err(bad("backup-every", 0, "must be at least 1s"));
+    }
+    if config.backup_keep == 0 {
+        return Err(bad("backup-keep", 0, "must be at least 1"));
+    }
     Ok(Limits {
         max_session_frames: config.max_session_frames,
         max_fuse_batch: config.max_fuse_batch,
@@ -152,6 +161,9 @@ impl Server {
                 path: config.db.display().to_string(),
                 source,
             })?;
+        if let Some(dir) = &config.backup_dir {
+            backup::prepare(dir)?;
+        }
         let requeued = store
             .requeue_running_jobs()
             .await
@@ -241,6 +253,14 @@ impl Server {
             shutdown.clone(),
             &tracker,
         );
+        if let Some(dir) = &config.backup_dir {
+            let plan = BackupPlan {
+                dir: dir.clone(),
+                every: config.backup_every,
+                keep: config.backup_keep,
+            };
+            tracker.spawn(backup::run(state.store.clone(), plan, shutdown.clone()));
+        }
         if let Some(keep) = config.wear_retention() {
             tracker.spawn(prune_wear(state.store.clone(), keep, shutdown.clone()));
         }

@@ -733,3 +733,152 @@ async fn a_fuse_stream_killed_mid_day_keeps_its_checkpointed_evidence() {
     let store = Store::open(&db).await.unwrap();
     assert_eq!(store.integrity_check().await.unwrap(), "ok");
 }
+
+/// Every frame of a stored session, as read back over the API.
+async fn read_frames(ch: &Channel, name: &str) -> Vec<pb::Frame> {
+    let mut stream = SessionServiceClient::new(ch.clone())
+        .read_session_frames(pb::ReadSessionFramesRequest {
+            name: name.into(),
+            chunk_frames: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut back = Vec::new();
+    while let Some(m) = stream.message().await.unwrap() {
+        back.extend(m.frames);
+    }
+    back
+}
+
+/// A frame as bits (NaN payloads and signed zeros included).
+fn frame_bits(f: &pb::Frame) -> (Vec<u64>, String) {
+    let mut v = vec![f.t.to_bits(), u64::from(f.trial)];
+    v.extend([f.ref_pitch, f.ref_roll].map(|r| r.map(f64::to_bits).unwrap_or(1)));
+    v.extend(f.accel.iter().map(|a| a.to_bits()));
+    (v, f.label.clone())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn restore_drill_a_scheduled_backup_serves_every_acknowledged_session() {
+    use pb::upload_session_request::Part;
+    const SENSORS: usize = 3;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("live.db");
+    let backups = dir.path().join("backups");
+    let log = dir.path().join("server.log");
+    let flags = [
+        "--backup-dir",
+        backups.to_str().unwrap(),
+        "--backup-every",
+        "1s",
+        "--backup-keep",
+        "2",
+    ];
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+    let sensors: Vec<String> = (1..=SENSORS).map(|k| format!("s{k}")).collect();
+    let r = create_recipient(&ch, "DRILL", &sensors).await;
+    let mut acknowledged = Vec::new();
+    for (n, frames) in [3_000usize, 7_000, 500].into_iter().enumerate() {
+        let sent: Vec<pb::Frame> = (0..frames)
+            .map(|i| synthetic_frame(i + n, SENSORS))
+            .collect();
+        let mut msgs = vec![pb::UploadSessionRequest {
+            part: Some(Part::Header(pb::SessionHeader {
+                parent: r.name.clone(),
+                kind: pb::SessionKind::Wear as i32,
+                sample_rate_hz: 100.0,
+                sensors: sensors.clone(),
+                notes: format!("drill {n}"),
+                ..Default::default()
+            })),
+        }];
+        msgs.extend(sent.chunks(2000).map(|c| chunk_msg(c.to_vec())));
+        msgs.push(pb::UploadSessionRequest {
+            part: Some(Part::End(pb::UploadEnd {
+                frame_count: sent.len() as i64,
+            })),
+        });
+        let ack = SessionServiceClient::new(ch.clone())
+            .upload_session(tokio_stream::iter(msgs))
+            .await
+            .expect("acknowledged")
+            .into_inner();
+        acknowledged.push((ack, sent));
+    }
+    // A backup that started after the last acknowledgement (names are the
+    // start time in ms) holds every acknowledged write.
+    let acked_at = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis();
+    let backup = wait_until(
+        Duration::from_secs(30),
+        "a backup after the last acknowledgement",
+        async || {
+            let newest = std::fs::read_dir(&backups)
+                .map_err(|e| e.to_string())?
+                .filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with("trunkcal-backup-") && n.ends_with(".db"))
+                .max()
+                .ok_or("no backup yet")?;
+            let ms: u128 = newest["trunkcal-backup-".len()..newest.len() - 3]
+                .parse()
+                .map_err(|e| format!("{newest}: {e}"))?;
+            if ms > acked_at {
+                Ok(backups.join(newest))
+            } else {
+                Err(format!("newest is {newest}"))
+            }
+        },
+    )
+    .await;
+    // Keep the backup out of the rotation's reach before the kill.
+    let restored_db = dir.path().join("restored.db");
+    std::fs::copy(&backup, &restored_db).unwrap();
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let kept = std::fs::read_dir(&backups)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".db"))
+        .count();
+    assert!(kept <= 2, "--backup-keep 2 kept {kept}");
+    let log_text = std::fs::read_to_string(&log).unwrap();
+    assert!(log_text.contains("backup written"), "{log_text}");
+    assert!(!log_text.contains("backup failed"), "{log_text}");
+
+    // The drill: a server on the copy serves every acknowledged session,
+    // its metadata and every frame bit for bit.
+    let port = free_port();
+    let mut restored = spawn_server(&restored_db, port, &log);
+    let ch = connect(port).await;
+    let listed = SessionServiceClient::new(ch.clone())
+        .list_sessions(pb::ListSessionsRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions;
+    let mut want: Vec<pb::Session> = acknowledged.iter().map(|(a, _)| a.clone()).collect();
+    let mut got = listed.clone();
+    want.sort_by(|a, b| a.name.cmp(&b.name));
+    got.sort_by(|a, b| a.name.cmp(&b.name));
+    assert_eq!(got, want);
+    for (ack, sent) in &acknowledged {
+        let back = read_frames(&ch, &ack.name).await;
+        assert_eq!(back.len(), sent.len(), "{}", ack.name);
+        for (i, (a, b)) in back.iter().zip(sent).enumerate() {
+            assert_eq!(frame_bits(a), frame_bits(b), "{} frame {i}", ack.name);
+        }
+    }
+    restored.kill().unwrap();
+    restored.wait().unwrap();
+    let store = Store::open(&restored_db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}

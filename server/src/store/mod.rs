@@ -398,6 +398,21 @@ impl Store {
         Ok(())
     }
 
+    /// `PRAGMA quick_check` of a database file (a backup), opened read-only
+    /// and apart from any pool: "ok", or what SQLite found wrong.
+    pub async fn quick_check_file(path: &Path) -> Result<String, StoreError> {
+        let mut conn = SqliteConnectOptions::new()
+            .filename(path)
+            .read_only(true)
+            .connect()
+            .await?;
+        let rows: Vec<String> = sqlx::query_scalar("PRAGMA quick_check")
+            .fetch_all(&mut conn)
+            .await?;
+        conn.close().await?;
+        Ok(rows.join("; "))
+    }
+
     /// Closes every connection (checkpointing the WAL); later calls fail.
     pub async fn close(&self) {
         self.pool.close().await;
