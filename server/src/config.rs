@@ -129,6 +129,11 @@ pub struct Config {
     /// comes first: a crash loses at most this much of a stream's evidence.
     #[arg(long, env = "TRUNKCAL_WEAR_CHECKPOINT_SECONDS", default_value_t = 300)]
     pub wear_checkpoint_seconds: u64,
+    /// Largest the database file may grow, bytes (0: as far as the disk
+    /// allows). Past it writes fail whole with RESOURCE_EXHAUSTED, as on a
+    /// full disk, while reads and Fuse go on.
+    #[arg(long, env = "TRUNKCAL_MAX_DB_BYTES", default_value_t = 0)]
+    pub max_db_bytes: u64,
     /// Directory for scheduled online backups (made if missing); none: no
     /// scheduled backups. A backup is written at start and every
     /// --backup-every, checked, and renamed into place only when whole.
@@ -176,6 +181,7 @@ impl Config {
             upload_idle_seconds: 60,
             request_timeout_seconds: 300,
             wear_checkpoint_seconds: 300,
+            max_db_bytes: 0,
             backup_dir: None,
             backup_every: Duration::from_secs(86_400),
             backup_keep: 7,

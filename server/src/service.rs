@@ -40,6 +40,16 @@ pub enum ServerError {
         #[source]
         source: StoreError,
     },
+    #[error(
+        "database {path} is locked by another process (another trunkcal-server on the same \
+         file, or a tool holding it): stop that process, or give this server its own --db"
+    )]
+    DatabaseLocked { path: String },
+    #[error(
+        "database {path} cannot be opened: {detail} (it must be a trunkcal database, readable \
+         and writable by this user, in a directory it can write)"
+    )]
+    DatabaseUnreadable { path: String, detail: String },
     #[error("cannot listen on {addr}: {source}")]
     Bind {
         addr: SocketAddr,
@@ -71,6 +81,19 @@ pub enum ServerError {
 }
 
 /// The configured limits, checked before anything is opened.
+/// Why the database did not open at start, in words an operator can act on.
+fn opening(path: &std::path::Path, source: StoreError) -> ServerError {
+    let path = path.display().to_string();
+    match source {
+        StoreError::Overloaded(_) => ServerError::DatabaseLocked { path },
+        StoreError::Database(e) => ServerError::DatabaseUnreadable {
+            path,
+            detail: e.to_string(),
+        },
+        source => ServerError::Store { path, source },
+    }
+}
+
 fn limits(config: &Config) -> Result<Limits, ServerError> {
     let bad = |flag, value: usize, why: &str| ServerError::BadLimit {
         flag,
@@ -155,12 +178,10 @@ impl Server {
     /// process left running, and binds the listener.
     pub async fn build(config: Config) -> Result<Server, ServerError> {
         let limits = limits(&config)?;
-        let store = Store::open(&config.db)
+        let max_db = (config.max_db_bytes > 0).then_some(config.max_db_bytes);
+        let store = Store::open_with(&config.db, max_db)
             .await
-            .map_err(|source| ServerError::Store {
-                path: config.db.display().to_string(),
-                source,
-            })?;
+            .map_err(|source| opening(&config.db, source))?;
         if let Some(dir) = &config.backup_dir {
             backup::prepare(dir)?;
         }
@@ -173,6 +194,20 @@ impl Server {
             })?;
         if requeued > 0 {
             info!(requeued, "requeued jobs left running by a previous process");
+        }
+        let interrupted =
+            store
+                .interrupt_recordings()
+                .await
+                .map_err(|source| ServerError::Store {
+                    path: config.db.display().to_string(),
+                    source,
+                })?;
+        if interrupted > 0 {
+            warn!(
+                interrupted,
+                "Fuse recordings a previous process left open are kept as interrupted sessions"
+            );
         }
         if config.insecure_local && !config.listen.ip().is_loopback() {
             return Err(ServerError::InsecureNotLoopback {

@@ -882,3 +882,381 @@ async fn restore_drill_a_scheduled_backup_serves_every_acknowledged_session() {
     let store = Store::open(&restored_db).await.unwrap();
     assert_eq!(store.integrity_check().await.unwrap(), "ok");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recorded_stream_killed_keeps_its_stored_chunks_as_an_interrupted_session() {
+    const SECONDS: usize = 45;
+    /// Frames per stored chunk (the store's `CHUNK_FRAMES`).
+    const CHUNK: usize = 4096;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("record-crash.db");
+    let log = dir.path().join("server.log");
+    let flags = ["--wear-checkpoint-seconds", "10"];
+    let sim = simulate(&SimConfig {
+        seed: 5,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+    let r = calibrated_recipient(&ch, "CRASH-REC", &sim.mocap).await;
+    let still = held_posture(&sim.mocap);
+    let open = pb::FuseOpen {
+        recipient: r.name.clone(),
+        record: true,
+        sample_rate_hz: 100.0,
+        ..Default::default()
+    };
+    let (tx, replies, _) = stream_still(&ch, open.clone(), &still, SECONDS).await;
+    server.kill().expect("SIGKILL");
+    server.wait().unwrap();
+    drop((tx, replies, ch));
+
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+    let list = async |ch: &Channel| {
+        SessionServiceClient::new(ch.clone())
+            .list_sessions(pb::ListSessionsRequest {
+                parent: r.name.clone(),
+                kind: pb::SessionKind::Wear as i32,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .sessions
+    };
+    let wear = list(&ch).await;
+    assert_eq!(wear.len(), 1, "{wear:?}");
+    let kept = &wear[0];
+    // 4500 frames sent: the whole chunk committed, the rest was in memory.
+    assert_eq!(kept.state, pb::SessionState::Interrupted as i32, "{kept:?}");
+    assert_eq!(kept.stats.as_ref().unwrap().frames, CHUNK as i64);
+    let back = read_frames(&ch, &kept.name).await;
+    assert_eq!(back.len(), CHUNK);
+    for (i, f) in back.iter().enumerate() {
+        assert_eq!(f.t.to_bits(), (i as f64 * 0.01).to_bits(), "frame {i}");
+        let bits: Vec<u64> = f.accel.iter().map(|a| a.to_bits()).collect();
+        let want: Vec<u64> = still.iter().map(|a| a.to_bits()).collect();
+        assert_eq!(bits, want, "frame {i}");
+    }
+    let log_text = std::fs::read_to_string(&log).unwrap();
+    assert!(log_text.contains("kept as interrupted"), "{log_text}");
+
+    // A recording that ends normally, over several chunks, is complete
+    // and whole, and its stream's checkpointed evidence is one recording.
+    let (tx, mut replies, _) = stream_still(&ch, open, &still, 100).await;
+    drop(tx);
+    let recorded = loop {
+        match replies.message().await.unwrap().and_then(|m| m.msg) {
+            Some(pb::fuse_response::Msg::RecordedSession(name)) => break name,
+            Some(_) => continue,
+            None => panic!("the stream ended without naming its recording"),
+        }
+    };
+    let wear = list(&ch).await;
+    let done = wear.iter().find(|s| s.name == recorded).expect("listed");
+    assert_eq!(done.state, pb::SessionState::Complete as i32, "{done:?}");
+    assert_eq!(done.stats.as_ref().unwrap().frames, 10_000);
+    let back = read_frames(&ch, &recorded).await;
+    assert_eq!(back.len(), 10_000);
+    assert!(
+        back.iter()
+            .enumerate()
+            .all(|(i, f)| f.t.to_bits() == (i as f64 * 0.01).to_bits())
+    );
+    let (recordings, _) = drift_evidence(&ch, &r.name).await;
+    assert_eq!(recordings, 2, "the interrupted stream's and this one's");
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let store = Store::open(&db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+/// Pages the database at `db` holds now (WAL included), read apart from
+/// the server.
+async fn page_count(db: &Path) -> u64 {
+    use sqlx::{ConnectOptions, Connection};
+    let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(db)
+        .connect()
+        .await
+        .unwrap();
+    let n: i64 = sqlx::query_scalar("PRAGMA page_count")
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+    conn.close().await.unwrap();
+    n as u64
+}
+
+/// Uploads `frames` synthetic frames of `sensors` sensors as a wear session.
+async fn upload_wear(
+    ch: &Channel,
+    parent: &str,
+    sensors: &[String],
+    frames: usize,
+    notes: &str,
+) -> Result<(pb::Session, Vec<pb::Frame>), tonic::Status> {
+    use pb::upload_session_request::Part;
+    let sent: Vec<pb::Frame> = (0..frames)
+        .map(|i| synthetic_frame(i, sensors.len()))
+        .collect();
+    let mut msgs = vec![pb::UploadSessionRequest {
+        part: Some(Part::Header(pb::SessionHeader {
+            parent: parent.into(),
+            kind: pb::SessionKind::Wear as i32,
+            sample_rate_hz: 100.0,
+            sensors: sensors.to_vec(),
+            notes: notes.into(),
+            ..Default::default()
+        })),
+    }];
+    msgs.extend(sent.chunks(2000).map(|c| chunk_msg(c.to_vec())));
+    msgs.push(pb::UploadSessionRequest {
+        part: Some(Part::End(pb::UploadEnd {
+            frame_count: sent.len() as i64,
+        })),
+    });
+    let ack = SessionServiceClient::new(ch.clone())
+        .upload_session(tokio_stream::iter(msgs))
+        .await?
+        .into_inner();
+    Ok((ack, sent))
+}
+
+async fn wear_sessions(ch: &Channel, parent: &str) -> Vec<pb::Session> {
+    SessionServiceClient::new(ch.clone())
+        .list_sessions(pb::ListSessionsRequest {
+            parent: parent.into(),
+            page_size: 1000,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_database_refuses_writes_whole_keeps_serving_and_recovers() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("full.db");
+    let log = dir.path().join("server.log");
+    let sim = simulate(&SimConfig {
+        seed: 6,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    // A calibrated recipient first, with room; then the same database
+    // allowed only about 1 MiB more than it holds.
+    let port = free_port();
+    let mut server = spawn_server(&db, port, &log);
+    let ch = connect(port).await;
+    let calibrated = calibrated_recipient(&ch, "FULL-FUSE", &sim.mocap).await;
+    let sensors = vec!["a".to_string(), "b".to_string()];
+    let r = create_recipient(&ch, "FULL-UP", &sensors).await;
+    server.kill().unwrap();
+    server.wait().unwrap();
+    drop(ch);
+    let cap = (page_count(&db).await + 256) * 4096;
+    let cap = cap.to_string();
+    let flags = ["--max-db-bytes", cap.as_str()];
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+
+    // Uploads of ~0.4 MB each until the database is full.
+    let mut acknowledged = Vec::new();
+    let refused = loop {
+        assert!(acknowledged.len() < 10, "never full: {cap} bytes");
+        match upload_wear(&ch, &r.name, &sensors, 5000, "fill").await {
+            Ok(done) => acknowledged.push(done),
+            Err(status) => break status,
+        }
+    };
+    assert_eq!(
+        refused.code(),
+        tonic::Code::ResourceExhausted,
+        "{refused:?}"
+    );
+    assert!(refused.message().contains("storage is full"), "{refused:?}");
+    assert!(!acknowledged.is_empty(), "room for one upload at least");
+    // Nothing half-written: exactly the acknowledged sessions, whole.
+    let listed = wear_sessions(&ch, &r.name).await;
+    assert_eq!(listed.len(), acknowledged.len(), "{listed:?}");
+    let (first, sent) = &acknowledged[0];
+    let back = read_frames(&ch, &first.name).await;
+    assert_eq!(back.len(), sent.len());
+    assert!(
+        back.iter()
+            .zip(sent)
+            .all(|(a, b)| frame_bits(a) == frame_bits(b))
+    );
+    // Fuse goes on (its evidence checkpoints fail and are logged).
+    let open = pb::FuseOpen {
+        recipient: calibrated.name.clone(),
+        ..Default::default()
+    };
+    let (tx, replies, _) = stream_still(&ch, open, &held_posture(&sim.mocap), 3).await;
+    drop((tx, replies));
+
+    // Space returns (the filler sessions deleted): writes pass again, with
+    // no restart.
+    RecipientServiceClient::new(ch.clone())
+        .delete_recipient(pb::DeleteRecipientRequest {
+            name: r.name.clone(),
+        })
+        .await
+        .expect("a delete frees space, it needs none");
+    let r2 = create_recipient(&ch, "FULL-AGAIN", &sensors).await;
+    let (again, _) = upload_wear(&ch, &r2.name, &sensors, 5000, "after")
+        .await
+        .expect("the server recovers by itself once space is freed");
+    assert_eq!(wear_sessions(&ch, &r2.name).await, vec![again]);
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let log_text = std::fs::read_to_string(&log).unwrap();
+    assert!(log_text.contains("database full"), "{log_text}");
+    let store = Store::open(&db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_corrupted_chunk_is_data_loss_for_its_session_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("corrupt.db");
+    let log = dir.path().join("server.log");
+    let port = free_port();
+    let mut server = spawn_server(&db, port, &log);
+    let ch = connect(port).await;
+    let sensors = vec!["a".to_string(), "b".to_string(), "c".to_string()];
+    let r = create_recipient(&ch, "CORRUPT", &sensors).await;
+    let (bad, _) = upload_wear(&ch, &r.name, &sensors, 9000, "bad")
+        .await
+        .unwrap();
+    let (good, sent) = upload_wear(&ch, &r.name, &sensors, 3000, "good")
+        .await
+        .unwrap();
+    server.kill().unwrap();
+    server.wait().unwrap();
+    drop(ch);
+
+    // One bit of the bad session's second chunk flips on disk.
+    let bad_id = bad.name.rsplit('/').next().unwrap().to_string();
+    {
+        use sqlx::{ConnectOptions, Connection};
+        let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
+            .filename(&db)
+            .connect()
+            .await
+            .unwrap();
+        let mut bytes: Vec<u8> =
+            sqlx::query_scalar("SELECT bytes FROM session_chunks WHERE session_id = ? AND seq = 1")
+                .bind(&bad_id)
+                .fetch_one(&mut conn)
+                .await
+                .unwrap();
+        bytes[100] ^= 1;
+        let n = sqlx::query("UPDATE session_chunks SET bytes = ? WHERE session_id = ? AND seq = 1")
+            .bind(&bytes)
+            .bind(&bad_id)
+            .execute(&mut conn)
+            .await
+            .unwrap()
+            .rows_affected();
+        assert_eq!(n, 1);
+        conn.close().await.unwrap();
+    }
+
+    let port = free_port();
+    let mut server = spawn_server(&db, port, &log);
+    let ch = connect(port).await;
+    let mut stream = SessionServiceClient::new(ch.clone())
+        .read_session_frames(pb::ReadSessionFramesRequest {
+            name: bad.name.clone(),
+            chunk_frames: 0,
+        })
+        .await;
+    let status = loop {
+        match &mut stream {
+            Err(s) => break s.clone(),
+            Ok(s) => match s.get_mut().message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => panic!("the corrupted session was read without an error"),
+                Err(e) => break e,
+            },
+        }
+    };
+    assert_eq!(status.code(), tonic::Code::DataLoss, "{status:?}");
+    assert!(
+        status.message().contains(&bad_id) && status.message().contains("chunk 1"),
+        "{status:?}"
+    );
+    // Only that session: the other reads back whole, listings work.
+    let back = read_frames(&ch, &good.name).await;
+    assert_eq!(back.len(), sent.len());
+    assert!(
+        back.iter()
+            .zip(&sent)
+            .all(|(a, b)| frame_bits(a) == frame_bits(b))
+    );
+    assert_eq!(wear_sessions(&ch, &r.name).await.len(), 2);
+    server.kill().unwrap();
+    server.wait().unwrap();
+}
+
+/// The server started on `db` and what it said on stderr, once it exits.
+fn start_refused(db: &Path) -> (std::process::ExitStatus, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
+        .args(["--db", db.to_str().unwrap()])
+        .args(["--listen", "127.0.0.1:0", "--insecure-local"])
+        .env("RUST_LOG", "off")
+        .output()
+        .unwrap();
+    (
+        out.status,
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_not_a_database_or_locked_at_start_is_a_clear_error() {
+    use sqlx::{ConnectOptions, Connection};
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.db");
+    std::fs::write(&junk, vec![0x5a; 8192]).unwrap();
+    let (status, stderr) = start_refused(&junk);
+    assert!(!status.success());
+    assert!(
+        stderr.contains("junk.db cannot be opened") && stderr.contains("not a database"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+
+    // Another process holds the file's exclusive lock.
+    let db = dir.path().join("held.db");
+    drop(Store::open(&db).await.unwrap());
+    let mut holder = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(&db)
+        .pragma("locking_mode", "EXCLUSIVE")
+        .connect()
+        .await
+        .unwrap();
+    sqlx::query("BEGIN EXCLUSIVE")
+        .execute(&mut holder)
+        .await
+        .unwrap();
+    let (status, stderr) = tokio::task::spawn_blocking(move || start_refused(&db))
+        .await
+        .unwrap();
+    assert!(!status.success());
+    assert!(
+        stderr.contains("held.db is locked by another process"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    holder.close().await.unwrap();
+}

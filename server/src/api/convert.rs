@@ -12,7 +12,8 @@ use super::error::{ApiError, echo, internal, invalid};
 use super::text_limits::RESOURCE_NAME;
 use crate::jobs::JobSpec;
 use crate::store::{
-    CalibrationRecord, JobRecord, JobState, Recipient, SessionKind, SessionRecord, UnixMs,
+    CalibrationRecord, JobRecord, JobState, Recipient, SessionKind, SessionRecord, SessionState,
+    UnixMs,
 };
 use trunkcal_engine::calibration::{Evaluation, Method};
 use trunkcal_engine::fit::Solver;
@@ -317,6 +318,11 @@ pub(crate) fn session_pb(s: &SessionRecord) -> pb::Session {
                 0.0
             },
         }),
+        state: match s.state {
+            SessionState::Complete => pb::SessionState::Complete,
+            SessionState::Recording => pb::SessionState::Recording,
+            SessionState::Interrupted => pb::SessionState::Interrupted,
+        } as i32,
     }
 }
 

@@ -192,6 +192,14 @@ impl From<StoreError> for ApiError {
                         .into(),
                 )
             }
+            StoreError::Full(cause) => {
+                tracing::error!(error = %cause, "database full");
+                ApiError::ResourceExhausted(
+                    "the server's storage is full (its disk, or --max-db-bytes): nothing was \
+                     written; reads and Fuse go on, and the same call passes once space is freed"
+                        .into(),
+                )
+            }
             other @ (StoreError::Invariant(_)
             | StoreError::Database(_)
             | StoreError::Migrate(_)) => ApiError::Internal {

@@ -287,21 +287,28 @@ impl Reservation {
     pub(crate) fn bytes(&self) -> u64 {
         self.bytes
     }
-}
 
-impl Drop for Reservation {
-    fn drop(&mut self) {
-        if self.bytes == 0 {
+    /// Gives back up to `n` bytes (what was stored and is no longer held).
+    pub(crate) fn shrink(&mut self, n: u64) {
+        let n = n.min(self.bytes);
+        if n == 0 {
             return;
         }
         let mut by_key = self.by_key.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(mine) = by_key.get_mut(&self.key) {
-            *mine = mine.saturating_sub(self.bytes);
+            *mine = mine.saturating_sub(n);
             if *mine == 0 {
                 by_key.remove(&self.key);
             }
         }
-        self.meter.held.fetch_sub(self.bytes, Ordering::SeqCst);
+        self.meter.held.fetch_sub(n, Ordering::SeqCst);
+        self.bytes -= n;
+    }
+}
+
+impl Drop for Reservation {
+    fn drop(&mut self) {
+        self.shrink(self.bytes);
     }
 }
 

@@ -183,6 +183,7 @@ impl SessionService for SessionsService {
                 wear_windows,
                 answer_open_request,
                 replaces_summary: None,
+                state: Default::default(),
             },
             key.as_ref(),
         );

@@ -267,9 +267,10 @@ impl Store {
         let w = &new.windows;
         let mut tx = self.begin_write().await?;
         let updated = sqlx::query(
-            "UPDATE wear_summaries SET ended_at = ?, frame_count = ?, window_count = ?, \
-             windows_json = ? WHERE id = ? AND recipient_id = ?",
+            "UPDATE wear_summaries SET session_id = ?, ended_at = ?, frame_count = ?, \
+             window_count = ?, windows_json = ? WHERE id = ? AND recipient_id = ?",
         )
+        .bind(&new.session_id)
         .bind(w.ended_at.0)
         .bind(w.frame_count as i64)
         .bind(w.window_count as i64)

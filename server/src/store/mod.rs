@@ -31,6 +31,7 @@ mod frames;
 mod jobs;
 mod keys;
 mod recipients;
+mod recordings;
 mod requests;
 mod sessions;
 
@@ -45,10 +46,11 @@ pub(crate) use calibrations::{CalibrationRecord, MAX_ACTIVATIONS_SHOWN, NewCalib
 pub(crate) use drift::{
     NewWearSummary, RecalibrationRequestRecord, WearSource, WearSummaryRecord, WearWindows,
 };
+pub(crate) use frames::CHUNK_FRAMES;
 pub(crate) use jobs::{JobRecord, JobState};
 pub(crate) use recipients::{NewRecipient, Recipient};
 pub(crate) use requests::RequestKey;
-pub(crate) use sessions::{NewSession, SessionFollowUp, SessionKind, SessionRecord};
+pub(crate) use sessions::{NewSession, SessionFollowUp, SessionKind, SessionRecord, SessionState};
 
 /// How long a connection waits for another writer before giving up.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
@@ -95,6 +97,11 @@ pub enum StoreError {
     /// Nothing was written; the same call may pass later.
     #[error("database overloaded: {0}")]
     Overloaded(sqlx::Error),
+    /// The database could not grow (`SQLITE_FULL`: the disk, or
+    /// `--max-db-bytes`). The transaction rolled back, nothing was written;
+    /// the same call passes once space is freed.
+    #[error("database full: {0}")]
+    Full(sqlx::Error),
     #[error("database error: {0}")]
     Database(sqlx::Error),
     #[error("migration failed: {0}")]
@@ -107,9 +114,23 @@ impl From<sqlx::Error> for StoreError {
     fn from(e: sqlx::Error) -> StoreError {
         if is_overload(&e) {
             StoreError::Overloaded(e)
+        } else if is_full(&e) {
+            StoreError::Full(e)
         } else {
             StoreError::Database(e)
         }
+    }
+}
+
+/// `SQLITE_FULL` (13), in its primary or an extended code.
+fn is_full(e: &sqlx::Error) -> bool {
+    const SQLITE_FULL: i64 = 13;
+    match e {
+        sqlx::Error::Database(db) => db
+            .code()
+            .and_then(|c| c.parse::<i64>().ok())
+            .is_some_and(|c| c & 0xff == SQLITE_FULL),
+        _ => false,
     }
 }
 
@@ -144,7 +165,7 @@ impl StoreError {
     /// free in time, or the file could not be reached.
     pub(crate) fn is_transient(&self) -> bool {
         match self {
-            StoreError::Overloaded(_) => true,
+            StoreError::Overloaded(_) | StoreError::Full(_) => true,
             StoreError::Database(e) => {
                 is_overload(e)
                     || matches!(
@@ -330,6 +351,13 @@ impl fmt::Debug for Store {
 impl Store {
     /// Opens (creating if missing) the database at `path` and applies pending migrations.
     pub async fn open(path: &Path) -> Result<Store, StoreError> {
+        Store::open_with(path, None).await
+    }
+
+    /// [`Store::open`], the database growing to at most `max_bytes` (SQLite's
+    /// `max_page_count` on every connection; past it a write fails whole with
+    /// [`StoreError::Full`], as on a full disk).
+    pub async fn open_with(path: &Path, max_bytes: Option<u64>) -> Result<Store, StoreError> {
         // Connection options, not PRAGMAs through the pool: a PRAGMA sent through
         // the pool reaches one connection only; these apply to every connection.
         let options = SqliteConnectOptions::new()
@@ -346,6 +374,11 @@ impl Store {
         let mut conn = options.connect().await?;
         MIGRATOR.run(&mut conn).await?;
         conn.close().await?;
+        let options = match max_bytes {
+            // Pages of SQLite's default size, which every database here has.
+            Some(bytes) => options.pragma("max_page_count", (bytes / 4096).max(1).to_string()),
+            None => options,
+        };
         let pool = SqlitePoolOptions::new()
             .max_connections(MAX_CONNECTIONS)
             .connect_with(options)

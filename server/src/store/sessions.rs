@@ -1,8 +1,8 @@
 //! Sessions: recording metadata in `sessions`, frames in checksummed chunks
 //! (`session_chunks`, codec in [`super::frames`]).
 
-use sqlx::Row;
 use sqlx::sqlite::SqliteRow;
+use sqlx::{Row, SqliteConnection};
 
 use super::drift::{self, NewWearSummary, WearSource, WearWindows};
 use super::frames::{self, CHUNK_FRAMES};
@@ -43,6 +43,38 @@ impl SessionKind {
     }
 }
 
+/// Whether a session's frames are all in: a Fuse recording is stored in
+/// chunks as it streams (see `recordings`); every other session whole.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub(crate) enum SessionState {
+    #[default]
+    Complete,
+    /// Its stream is open; chunks are still being appended.
+    Recording,
+    /// The process stopped before its stream ended: what was stored stays.
+    Interrupted,
+}
+
+impl SessionState {
+    pub(crate) fn as_str(self) -> &'static str {
+        match self {
+            SessionState::Complete => "complete",
+            SessionState::Recording => "recording",
+            SessionState::Interrupted => "interrupted",
+        }
+    }
+
+    fn parse(s: &str) -> Option<SessionState> {
+        [
+            SessionState::Complete,
+            SessionState::Recording,
+            SessionState::Interrupted,
+        ]
+        .into_iter()
+        .find(|k| k.as_str() == s)
+    }
+}
+
 /// Metadata of a session to insert; the frames come as a validated [`Session`].
 #[derive(Clone, Debug, PartialEq)]
 pub(crate) struct NewSession {
@@ -61,6 +93,8 @@ pub(crate) struct SessionFollowUp {
     /// A checkpointed summary of the same recording (a Fuse stream's, see
     /// [`Store::checkpoint_wear_summary`]) that `wear_windows` replaces.
     pub(crate) replaces_summary: Option<String>,
+    /// `Recording`: the first chunk of a Fuse recording, more to follow.
+    pub(crate) state: SessionState,
     /// If the recipient has an unanswered recalibration request, queue the
     /// job whose spec this makes from the new session's id, and link both.
     #[allow(clippy::type_complexity)]
@@ -72,6 +106,7 @@ impl std::fmt::Debug for SessionFollowUp {
         f.debug_struct("SessionFollowUp")
             .field("wear_windows", &self.wear_windows)
             .field("replaces_summary", &self.replaces_summary)
+            .field("state", &self.state)
             .field("answer_open_request", &self.answer_open_request.is_some())
             .finish()
     }
@@ -124,13 +159,36 @@ pub(crate) struct SessionRecord {
     pub(crate) notes: String,
     pub(crate) created_at: UnixMs,
     pub(crate) stats: SessionStats,
+    pub(crate) state: SessionState,
 }
 
 macro_rules! session_columns {
     () => {
         "seq, id, recipient_id, kind, sample_rate_hz, sensors_json, recorded_at, notes, \
-         created_at, frame_count, trial_count, duration_s, reference_frames"
+         created_at, frame_count, trial_count, duration_s, reference_frames, state"
     };
+}
+
+/// One encoded chunk of frames, with its CRC-32, inside the caller's write.
+pub(super) async fn insert_chunk(
+    conn: &mut SqliteConnection,
+    session_id: &str,
+    seq: i64,
+    frame_count: i64,
+    bytes: &[u8],
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO session_chunks (session_id, seq, frame_count, bytes, crc32) \
+         VALUES (?, ?, ?, ?, ?)",
+    )
+    .bind(session_id)
+    .bind(seq)
+    .bind(frame_count)
+    .bind(bytes)
+    .bind(i64::from(crc32fast::hash(bytes)))
+    .execute(&mut *conn)
+    .await?;
+    Ok(())
 }
 
 fn count(row: &SqliteRow, column: &str, id: &str) -> Result<u64, StoreError> {
@@ -146,6 +204,9 @@ fn session_from_row(row: &SqliteRow) -> Result<(i64, SessionRecord), StoreError>
     let sensors_json: String = row.try_get("sensors_json")?;
     let sensors: Vec<String> = serde_json::from_str(&sensors_json)
         .map_err(|e| StoreError::corrupt(format!("session {id}: sensors_json: {e}")))?;
+    let state: String = row.try_get("state")?;
+    let state = SessionState::parse(&state)
+        .ok_or_else(|| StoreError::corrupt(format!("session {id}: unknown state {state:?}")))?;
     let stats = SessionStats {
         frames: count(row, "frame_count", &id)?,
         trials: count(row, "trial_count", &id)?,
@@ -163,6 +224,7 @@ fn session_from_row(row: &SqliteRow) -> Result<(i64, SessionRecord), StoreError>
             notes: row.try_get("notes")?,
             created_at: UnixMs(row.try_get("created_at")?),
             stats,
+            state,
             id,
         },
     ))
@@ -207,7 +269,7 @@ impl Store {
         sqlx::query(
             "INSERT INTO sessions (id, recipient_id, kind, sample_rate_hz, sensors_json, \
              recorded_at, notes, created_at, frame_count, trial_count, duration_s, \
-             reference_frames) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+             reference_frames, state) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&id)
         .bind(&new.recipient_id)
@@ -221,21 +283,12 @@ impl Store {
         .bind(stats.trials as i64)
         .bind(stats.duration_s)
         .bind(stats.reference_frames as i64)
+        .bind(follow.state.as_str())
         .execute(&mut *tx)
         .await
         .map_err(map_constraint)?;
         for (seq, (frame_count, bytes)) in chunks.iter().enumerate() {
-            sqlx::query(
-                "INSERT INTO session_chunks (session_id, seq, frame_count, bytes, crc32) \
-                 VALUES (?, ?, ?, ?, ?)",
-            )
-            .bind(&id)
-            .bind(seq as i64)
-            .bind(frame_count)
-            .bind(bytes.as_slice())
-            .bind(i64::from(crc32fast::hash(bytes)))
-            .execute(&mut *tx)
-            .await?;
+            insert_chunk(&mut tx, &id, seq as i64, *frame_count, bytes).await?;
         }
         let new_evidence = follow.wear_windows.is_some();
         if let Some(old) = &follow.replaces_summary {
@@ -278,6 +331,7 @@ impl Store {
             notes: new.notes,
             created_at: now,
             stats,
+            state: follow.state,
         };
         Ok((record, answered))
     }

@@ -1405,6 +1405,7 @@ fn wear_follow_up(started_at: i64) -> SessionFollowUp {
         wear_windows: Some((WearSource::Upload, windows_at(&["s1", "s2"], started_at, 2))),
         answer_open_request: None,
         replaces_summary: None,
+        state: Default::default(),
     }
 }
 
@@ -1441,6 +1442,7 @@ async fn a_stream_checkpoint_rewrites_one_row_that_its_recording_replaces() {
                 wear_windows: Some((WearSource::Fuse, windows_at(&["s1", "s2"], 5_000, 6))),
                 answer_open_request: None,
                 replaces_summary: Some(id.clone()),
+                state: Default::default(),
             },
         )
         .await
@@ -1634,6 +1636,7 @@ async fn a_recalibration_request_is_answered_by_a_goniometer_upload_and_resolved
         wear_windows: None,
         answer_open_request: Some(Box::new(move |id: &str| spec.replace("ID", id))),
         replaces_summary: None,
+        state: Default::default(),
     };
     let (s, answered) = store
         .insert_session_with(

@@ -1,6 +1,8 @@
 //! FuseService: a recipient's live stream of readings in, trunk pitch and
 //! roll out, with the drift monitor listening (and, on request, the stream
-//! recorded as a wear session).
+//! recorded as a wear session, in chunks as it streams: [`recording`]).
+
+mod recording;
 
 use std::pin::Pin;
 use std::sync::Arc;
@@ -18,15 +20,15 @@ use trunkcal_proto::v1::fuse_service_server::FuseService;
 
 use super::access::authorize;
 use super::access::{Action, caller};
-use super::convert::{fusion, fusion_pb, parse_recipient, session_name};
+use super::convert::{fusion, fusion_pb, parse_recipient};
 use super::decode::fuse_readings;
-use super::error::{ApiError, internal, invalid, oversize};
+use super::error::{ApiError, invalid, oversize};
 use super::quota::Reservation;
 use super::{ApiState, CompiledCalibration, FuseOpening};
 use crate::monitor::{self, StreamMonitor};
-use crate::store::{NewSession, SessionFollowUp, SessionKind, UnixMs, WearSource, WearWindows};
+use recording::Recording;
 use trunkcal_engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
-use trunkcal_engine::session::{RawFrame, Session};
+use trunkcal_engine::session::RawFrame;
 
 #[derive(Debug, Clone)]
 pub(crate) struct FuseStreamService {
@@ -49,7 +51,7 @@ struct StreamFuser {
     sensors: Vec<String>,
     state: StreamState,
     last_t: f64,
-    record: Option<Vec<RawFrame>>,
+    record: Option<Recording>,
     /// The recording's hold on `--max-staged-bytes`.
     staged: Reservation,
     /// Still-window summaries for the drift monitor, kept whether or not
@@ -94,11 +96,33 @@ impl StreamFuser {
             && (stream_s - c.stream_s >= every.as_secs_f64() || c.at.elapsed() >= every)
     }
 
+    /// Stores the recording's whole chunks, so memory holds at most a chunk
+    /// and a batch (`all`: everything, at the end).
+    async fn store_chunks(
+        &mut self,
+        state: &ApiState,
+        recipient_id: &str,
+        all: bool,
+    ) -> Result<(), ApiError> {
+        match &mut self.record {
+            Some(rec) => {
+                rec.flush(state, recipient_id, &self.sensors, &mut self.staged, all)
+                    .await
+            }
+            None => Ok(()),
+        }
+    }
+
     /// Commits the summary so far. A failure (a full disk, say) is logged
     /// and the stream goes on: fusion must not stop because evidence could
     /// not be kept, and the next checkpoint tries again.
     async fn checkpoint(&mut self, state: &ApiState, recipient_id: &str) {
-        let Some(summary) = self.monitor.snapshot(recipient_id, None) else {
+        let session = self
+            .record
+            .as_ref()
+            .and_then(|r| r.session_id())
+            .map(str::to_string);
+        let Some(summary) = self.monitor.snapshot(recipient_id, session) else {
             return;
         };
         let c = &mut self.checkpoint;
@@ -304,7 +328,7 @@ impl FuseService for FuseStreamService {
             sensors: sensors.clone(),
             state: StreamState::default(),
             last_t: f64::NEG_INFINITY,
-            record: open.record.then(Vec::new),
+            record: open.record.then(|| Recording::new(open.sample_rate_hz)),
             staged: self.state.stage(&p.actor),
             monitor: StreamMonitor::new(sensors.clone(), MAX_STREAM_WINDOWS),
             checkpoint: Checkpoint::new(),
@@ -332,7 +356,6 @@ impl FuseService for FuseStreamService {
         };
         let state = self.state.clone();
         let actor = p.actor.clone();
-        let sample_rate = open.sample_rate_hz;
         let span = info_span!("fuse_stream", recipient_id = %recipient_id, version);
         tokio::spawn(
             async move {
@@ -363,6 +386,9 @@ impl FuseService for FuseStreamService {
                             }
                             frames += b.frames.len();
                             let out: Vec<pb::FusedFrame> = b.frames.iter().map(|f| fuser.frame(f)).collect();
+                            if let Err(e) = fuser.store_chunks(&state, &recipient_id, false).await {
+                                break Some(e.into());
+                            }
                             // Before the reply: a client that has a batch's
                             // reply knows the checkpoints due by then are in.
                             if fuser.checkpoint_due(state.limits.wear_checkpoint) {
@@ -389,24 +415,24 @@ impl FuseService for FuseStreamService {
                         }
                     }
                 };
-                let recording = fuser.record.take().filter(|r| !r.is_empty());
-                let staged = std::mem::replace(&mut fuser.staged, state.stage(&actor));
                 let summary = std::mem::replace(&mut fuser.monitor, StreamMonitor::new(Vec::new(), 0))
                     .finish(&recipient_id, None);
-                match recording {
+                match fuser.record.take().filter(|r| !r.is_empty()) {
                     Some(rec) => {
                         let windows = summary.map(|s| s.windows);
                         let replaces = fuser.checkpoint.id.take();
-                        let stored = store_recording(&state, &recipient_id, &fuser.sensors, sample_rate, rec, windows, replaces).await;
-                        drop(staged);
+                        let stored = rec
+                            .finish(&state, &recipient_id, &fuser.sensors, &mut fuser.staged, windows, replaces.as_deref())
+                            .await;
                         match stored {
-                            Ok(name) => {
+                            Ok(Some(name)) => {
                                 let _ = tx
                                     .send(Ok(pb::FuseResponse {
                                         msg: Some(pb::fuse_response::Msg::RecordedSession(name)),
                                     }))
                                     .await;
                             }
+                            Ok(None) => {}
                             Err(e) => {
                                 let _ = tx.send(Err(e.into())).await;
                                 return;
@@ -468,38 +494,4 @@ impl FuseStreamService {
             drifted,
         }))
     }
-}
-
-async fn store_recording(
-    state: &ApiState,
-    recipient_id: &str,
-    sensors: &[String],
-    sample_rate_hz: f64,
-    frames: Vec<RawFrame>,
-    windows: Option<WearWindows>,
-    replaces_summary: Option<String>,
-) -> Result<String, ApiError> {
-    // The frames were checked one by one as they arrived: a refusal here is
-    // a fault of this server.
-    let session = Session::new(sensors.to_vec(), frames).map_err(|e| internal("recording", e))?;
-    let (rec, _) = state
-        .store
-        .insert_session_with(
-            NewSession {
-                recipient_id: recipient_id.to_string(),
-                kind: SessionKind::Wear,
-                sample_rate_hz,
-                recorded_at: UnixMs::now(),
-                notes: "recorded by a Fuse stream".into(),
-            },
-            &session,
-            SessionFollowUp {
-                wear_windows: windows.map(|w| (WearSource::Fuse, w)),
-                answer_open_request: None,
-                replaces_summary,
-            },
-        )
-        .await?;
-    info!(session_id = %rec.id, frames = session.len(), "recording stored");
-    Ok(session_name(recipient_id, &rec.id))
 }

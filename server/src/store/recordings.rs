@@ -1,0 +1,117 @@
+//! Fuse recordings stored as they stream: the session is made with its
+//! first chunk in state `recording`, every further chunk is appended in a
+//! transaction of its own (so a crash keeps every chunk that committed),
+//! and the stream's end marks it `complete` with its wear summary. A
+//! recording a crash left open is marked `interrupted` at the next start.
+
+use super::drift::{self, NewWearSummary, WearSource, WearWindows};
+use super::frames;
+use super::sessions::{SessionState, insert_chunk};
+use super::{Store, StoreError};
+use trunkcal_engine::session::Session;
+
+impl Store {
+    /// Appends chunk `seq` of `chunk`'s frames (at most `CHUNK_FRAMES`) to
+    /// the recording `id`, now spanning `duration_s`. `FailedPrecondition`
+    /// when the session is not recording any more.
+    pub(crate) async fn append_recording(
+        &self,
+        id: &str,
+        seq: i64,
+        chunk: &Session,
+        duration_s: f64,
+    ) -> Result<(), StoreError> {
+        let n = chunk.len();
+        if n == 0 || n > frames::CHUNK_FRAMES {
+            return Err(StoreError::Invariant(format!(
+                "a recording chunk holds 1 to {} frames, not {n}",
+                frames::CHUNK_FRAMES
+            )));
+        }
+        let bytes = frames::encode_chunk(chunk, 0..n);
+        let mut tx = self.begin_write().await?;
+        let updated = sqlx::query(
+            "UPDATE sessions SET frame_count = frame_count + ?, duration_s = ? \
+             WHERE id = ? AND state = ?",
+        )
+        .bind(n as i64)
+        .bind(duration_s)
+        .bind(id)
+        .bind(SessionState::Recording.as_str())
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        if updated == 0 {
+            return Err(not_recording(id));
+        }
+        insert_chunk(&mut tx, id, seq, n as i64, &bytes).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Ends the recording `id` of `recipient_id`: `complete`, with its wear
+    /// summary (replacing the stream's checkpoint `replaces`), in one
+    /// transaction.
+    pub(crate) async fn finish_recording(
+        &self,
+        id: &str,
+        recipient_id: &str,
+        windows: Option<WearWindows>,
+        replaces: Option<&str>,
+    ) -> Result<(), StoreError> {
+        let mut tx = self.begin_write().await?;
+        let updated = sqlx::query("UPDATE sessions SET state = ? WHERE id = ? AND state = ?")
+            .bind(SessionState::Complete.as_str())
+            .bind(id)
+            .bind(SessionState::Recording.as_str())
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        if updated == 0 {
+            return Err(not_recording(id));
+        }
+        if let Some(old) = replaces {
+            sqlx::query("DELETE FROM wear_summaries WHERE id = ? AND recipient_id = ?")
+                .bind(old)
+                .bind(recipient_id)
+                .execute(&mut *tx)
+                .await?;
+        }
+        let evidence = windows.is_some();
+        if let Some(windows) = windows {
+            let summary = NewWearSummary {
+                recipient_id: recipient_id.to_string(),
+                source: WearSource::Fuse,
+                session_id: Some(id.to_string()),
+                windows,
+            };
+            drift::insert_summary(&mut tx, &summary).await?;
+        }
+        tx.commit().await?;
+        if evidence {
+            self.touch(recipient_id);
+        }
+        Ok(())
+    }
+
+    /// At start: every session still `recording` belongs to a stream of a
+    /// process that is gone; marks them `interrupted` and returns how many.
+    pub async fn interrupt_recordings(&self) -> Result<u64, StoreError> {
+        let mut tx = self.begin_write().await?;
+        let n = sqlx::query("UPDATE sessions SET state = ? WHERE state = ?")
+            .bind(SessionState::Interrupted.as_str())
+            .bind(SessionState::Recording.as_str())
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        tx.commit().await?;
+        Ok(n)
+    }
+}
+
+fn not_recording(id: &str) -> StoreError {
+    StoreError::FailedPrecondition {
+        field: "session",
+        message: format!("session {id} is not recording (deleted, or already ended)"),
+    }
+}
