@@ -124,6 +124,27 @@ pub struct Config {
     /// as long as it needs while it keeps sending.
     #[arg(long, env = "TRUNKCAL_UPLOAD_IDLE_SECONDS", default_value_t = 60)]
     pub upload_idle_seconds: u64,
+    /// How often a Fuse stream commits its still-window summary (the drift
+    /// monitor's evidence), seconds of stream time or of wall time, whichever
+    /// comes first: a crash loses at most this much of a stream's evidence.
+    #[arg(long, env = "TRUNKCAL_WEAR_CHECKPOINT_SECONDS", default_value_t = 300)]
+    pub wear_checkpoint_seconds: u64,
+    /// Largest the database file may grow, bytes (0: as far as the disk
+    /// allows). Past it writes fail whole with RESOURCE_EXHAUSTED, as on a
+    /// full disk, while reads and Fuse go on.
+    #[arg(long, env = "TRUNKCAL_MAX_DB_BYTES", default_value_t = 0)]
+    pub max_db_bytes: u64,
+    /// Directory for scheduled online backups (made if missing); none: no
+    /// scheduled backups. A backup is written at start and every
+    /// --backup-every, checked, and renamed into place only when whole.
+    #[arg(long, env = "TRUNKCAL_BACKUP_DIR")]
+    pub backup_dir: Option<PathBuf>,
+    /// How often to back up into --backup-dir, e.g. `6h`, `1day`.
+    #[arg(long, env = "TRUNKCAL_BACKUP_EVERY", value_parser = humantime::parse_duration, default_value = "1day")]
+    pub backup_every: Duration,
+    /// Backups kept in --backup-dir (the newest); older ones are deleted.
+    #[arg(long, env = "TRUNKCAL_BACKUP_KEEP", default_value_t = 7)]
+    pub backup_keep: usize,
     /// Longest a call other than an upload or a stream may take, seconds.
     #[arg(long, env = "TRUNKCAL_REQUEST_TIMEOUT_SECONDS", default_value_t = 300)]
     pub request_timeout_seconds: u64,
@@ -159,6 +180,11 @@ impl Config {
             max_fuse_frames_per_minute: 600_000,
             upload_idle_seconds: 60,
             request_timeout_seconds: 300,
+            wear_checkpoint_seconds: 300,
+            max_db_bytes: 0,
+            backup_dir: None,
+            backup_every: Duration::from_secs(86_400),
+            backup_keep: 7,
         }
     }
 
@@ -169,6 +195,12 @@ impl Config {
 
     pub fn request_timeout(&self) -> Duration {
         Duration::from_secs(self.request_timeout_seconds.max(1))
+    }
+
+    /// At least a second: checkpointing on every batch would make every
+    /// stream a stream of writes.
+    pub fn wear_checkpoint(&self) -> Duration {
+        Duration::from_secs(self.wear_checkpoint_seconds.max(1))
     }
 
     pub fn job_lease(&self) -> Duration {

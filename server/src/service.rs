@@ -26,6 +26,7 @@ use crate::api::{
 };
 pub use crate::api::{BudgetMeter, staged_frame_bytes};
 use crate::auth::AuthMode;
+use crate::backup::{self, BackupPlan};
 use crate::config::Config;
 use crate::jobs::{JobEvents, WorkerConfig, spawn_workers};
 use crate::store::{Store, StoreError};
@@ -39,6 +40,16 @@ pub enum ServerError {
         #[source]
         source: StoreError,
     },
+    #[error(
+        "database {path} is locked by another process (another trunkcal-server on the same \
+         file, or a tool holding it): stop that process, or give this server its own --db"
+    )]
+    DatabaseLocked { path: String },
+    #[error(
+        "database {path} cannot be opened: {detail} (it must be a trunkcal database, readable \
+         and writable by this user, in a directory it can write)"
+    )]
+    DatabaseUnreadable { path: String, detail: String },
     #[error("cannot listen on {addr}: {source}")]
     Bind {
         addr: SocketAddr,
@@ -59,6 +70,8 @@ pub enum ServerError {
         value: u64,
         why: String,
     },
+    #[error("--backup-dir: {0}")]
+    BackupDir(#[from] backup::BackupError),
     #[error("TLS: {path}: {source}")]
     TlsFile {
         path: String,
@@ -68,6 +81,19 @@ pub enum ServerError {
 }
 
 /// The configured limits, checked before anything is opened.
+/// Why the database did not open at start, in words an operator can act on.
+fn opening(path: &std::path::Path, source: StoreError) -> ServerError {
+    let path = path.display().to_string();
+    match source {
+        StoreError::Overloaded(_) => ServerError::DatabaseLocked { path },
+        StoreError::Database(e) => ServerError::DatabaseUnreadable {
+            path,
+            detail: e.to_string(),
+        },
+        source => ServerError::Store { path, source },
+    }
+}
+
 fn limits(config: &Config) -> Result<Limits, ServerError> {
     let bad = |flag, value: usize, why: &str| ServerError::BadLimit {
         flag,
@@ -113,6 +139,12 @@ fn limits(config: &Config) -> Result<Limits, ServerError> {
             "sessions larger than the per-minute upload rate can never be uploaded"
         );
     }
+    if config.backup_every < Duration::from_secs(1) {
+        return Err(bad("backup-every", 0, "must be at least 1s"));
+    }
+    if config.backup_keep == 0 {
+        return Err(bad("backup-keep", 0, "must be at least 1"));
+    }
     Ok(Limits {
         max_session_frames: config.max_session_frames,
         max_fuse_batch: config.max_fuse_batch,
@@ -127,6 +159,7 @@ fn limits(config: &Config) -> Result<Limits, ServerError> {
         max_recorded_frames: config.max_recorded_frames,
         max_fuse_frames_per_minute: config.max_fuse_frames_per_minute,
         upload_idle: config.upload_idle(),
+        wear_checkpoint: config.wear_checkpoint(),
         max_recording_skew: Duration::from_secs(config.max_recording_skew_seconds),
     })
 }
@@ -145,12 +178,13 @@ impl Server {
     /// process left running, and binds the listener.
     pub async fn build(config: Config) -> Result<Server, ServerError> {
         let limits = limits(&config)?;
-        let store = Store::open(&config.db)
+        let max_db = (config.max_db_bytes > 0).then_some(config.max_db_bytes);
+        let store = Store::open_with(&config.db, max_db)
             .await
-            .map_err(|source| ServerError::Store {
-                path: config.db.display().to_string(),
-                source,
-            })?;
+            .map_err(|source| opening(&config.db, source))?;
+        if let Some(dir) = &config.backup_dir {
+            backup::prepare(dir)?;
+        }
         let requeued = store
             .requeue_running_jobs()
             .await
@@ -160,6 +194,20 @@ impl Server {
             })?;
         if requeued > 0 {
             info!(requeued, "requeued jobs left running by a previous process");
+        }
+        let interrupted =
+            store
+                .interrupt_recordings()
+                .await
+                .map_err(|source| ServerError::Store {
+                    path: config.db.display().to_string(),
+                    source,
+                })?;
+        if interrupted > 0 {
+            warn!(
+                interrupted,
+                "Fuse recordings a previous process left open are kept as interrupted sessions"
+            );
         }
         if config.insecure_local && !config.listen.ip().is_loopback() {
             return Err(ServerError::InsecureNotLoopback {
@@ -240,6 +288,14 @@ impl Server {
             shutdown.clone(),
             &tracker,
         );
+        if let Some(dir) = &config.backup_dir {
+            let plan = BackupPlan {
+                dir: dir.clone(),
+                every: config.backup_every,
+                keep: config.backup_keep,
+            };
+            tracker.spawn(backup::run(state.store.clone(), plan, shutdown.clone()));
+        }
         if let Some(keep) = config.wear_retention() {
             tracker.spawn(prune_wear(state.store.clone(), keep, shutdown.clone()));
         }

@@ -26,6 +26,11 @@ fn free_port() -> u16 {
 }
 
 fn spawn_server(db: &Path, port: u16, log: &Path) -> Child {
+    spawn_server_with(db, port, log, &[])
+}
+
+/// [`spawn_server`] with more flags.
+fn spawn_server_with(db: &Path, port: u16, log: &Path, extra: &[&str]) -> Child {
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -35,6 +40,7 @@ fn spawn_server(db: &Path, port: u16, log: &Path) -> Child {
         .args(["--db", db.to_str().unwrap()])
         .args(["--listen", &format!("127.0.0.1:{port}")])
         .args(["--workers", "1", "--insecure-local"])
+        .args(extra)
         .env("RUST_LOG", "info")
         .stdout(Stdio::from(log.try_clone().unwrap()))
         .stderr(Stdio::from(log))
@@ -505,4 +511,752 @@ async fn an_upload_killed_mid_stream_leaves_no_partial_session() {
     server.wait().unwrap();
     let store = Store::open(&db).await.unwrap();
     assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+/// Uploads `session` (mocap) for a new recipient, fits it with the exact
+/// solver and activates the version: a recipient a Fuse stream can open on.
+async fn calibrated_recipient(
+    ch: &Channel,
+    code: &str,
+    session: &trunkcal_engine::session::Session,
+) -> pb::Recipient {
+    use pb::upload_session_request::Part;
+    let r = create_recipient(ch, code, session.sensors()).await;
+    let mut msgs = vec![pb::UploadSessionRequest {
+        part: Some(Part::Header(pb::SessionHeader {
+            parent: r.name.clone(),
+            kind: pb::SessionKind::Mocap as i32,
+            sample_rate_hz: 100.0,
+            sensors: session.sensors().to_vec(),
+            ..Default::default()
+        })),
+    }];
+    let frames = frames_pb(session);
+    msgs.extend(frames.chunks(4096).map(|c| chunk_msg(c.to_vec())));
+    msgs.push(pb::UploadSessionRequest {
+        part: Some(Part::End(pb::UploadEnd {
+            frame_count: frames.len() as i64,
+        })),
+    });
+    let uploaded = SessionServiceClient::new(ch.clone())
+        .upload_session(tokio_stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let started = CalibrationServiceClient::new(ch.clone())
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_session: uploaded.name,
+                training_trials: "0-1".into(),
+                method: pb::CalibrationMethod::Mocap as i32,
+                ..Default::default()
+            }),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let done = wait_until(Duration::from_secs(120), "the fit finishes", async || {
+        let j = job(ch, &started.name).await;
+        if j.done { Ok(j) } else { Err(format!("{j:?}")) }
+    })
+    .await;
+    assert_eq!(done.state, pb::JobState::Succeeded as i32, "{done:?}");
+    CalibrationServiceClient::new(ch.clone())
+        .activate_calibration(pb::ActivateCalibrationRequest {
+            name: done.calibration,
+            actor: "crash test".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    r
+}
+
+/// Still-window evidence the drift monitor counts for `recipient`'s active
+/// version: (recordings, still windows).
+async fn drift_evidence(ch: &Channel, recipient: &str) -> (i32, i64) {
+    use trunkcal_proto::v1::drift_service_client::DriftServiceClient;
+    let report = DriftServiceClient::new(ch.clone())
+        .get_drift_report(pb::GetDriftReportRequest {
+            recipient: recipient.into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    (report.recordings, report.still_windows)
+}
+
+/// A Fuse stream of a recipient lying still: `seconds` of frames at 100 Hz,
+/// in one-second batches, each sent once the previous one's reply is back.
+/// Returns the stream's sender (kept open) and how many still windows the
+/// engine's detector closes by each whole second of stream time.
+async fn stream_still(
+    ch: &Channel,
+    open: pb::FuseOpen,
+    still: &[f64],
+    seconds: usize,
+) -> (
+    tokio::sync::mpsc::Sender<pb::FuseRequest>,
+    tonic::Streaming<pb::FuseResponse>,
+    Vec<usize>,
+) {
+    use pb::fuse_request::Msg;
+    use trunkcal_engine::drift::{StillConfig, StillDetector};
+    use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(pb::FuseRequest {
+        msg: Some(Msg::Open(open)),
+    })
+    .await
+    .unwrap();
+    let mut replies = FuseServiceClient::new(ch.clone())
+        .fuse(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let opened = replies.message().await.unwrap().unwrap();
+    assert!(
+        matches!(opened.msg, Some(pb::fuse_response::Msg::Opened(_))),
+        "{opened:?}"
+    );
+    let sensors = still.len() / 3;
+    let mut detector = StillDetector::new(sensors, StillConfig::default()).unwrap();
+    let mut closed = 0;
+    let mut closed_by = Vec::new();
+    for second in 0..seconds {
+        let frames: Vec<pb::FuseFrame> = (0..100)
+            .map(|i| pb::FuseFrame {
+                t: (second * 100 + i) as f64 * 0.01,
+                accel: still.to_vec(),
+            })
+            .collect();
+        for f in &frames {
+            let readings: Vec<_> = still
+                .chunks(3)
+                .map(|c| Some(nalgebra::Vector3::new(c[0], c[1], c[2])))
+                .collect();
+            if detector.push(f.t, &readings).unwrap().is_some() {
+                closed += 1;
+            }
+        }
+        closed_by.push(closed);
+        tx.send(pb::FuseRequest {
+            msg: Some(Msg::Batch(pb::FuseBatch { frames })),
+        })
+        .await
+        .unwrap();
+        let reply = replies.message().await.unwrap().unwrap();
+        match reply.msg {
+            Some(pb::fuse_response::Msg::Batch(b)) => {
+                assert_eq!(b.frames.len(), 100);
+                assert!(b.frames.iter().all(|f| f.has_estimate), "{b:?}");
+            }
+            other => panic!("expected a fused batch, got {other:?}"),
+        }
+    }
+    (tx, replies, closed_by)
+}
+
+/// The readings of `session`'s first frame without a dropout: a posture
+/// held still.
+fn held_posture(session: &trunkcal_engine::session::Session) -> Vec<f64> {
+    let i = (0..session.len())
+        .find(|&i| {
+            session
+                .frame_readings(i)
+                .iter()
+                .all(|v| v.iter().all(|x| x.is_finite()))
+        })
+        .expect("a frame without dropouts");
+    session
+        .frame_readings(i)
+        .iter()
+        .flat_map(|v| [v.x, v.y, v.z])
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fuse_stream_killed_mid_day_keeps_its_checkpointed_evidence() {
+    const CHECKPOINT_S: usize = 10;
+    const SECONDS: usize = 45;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("fuse-crash.db");
+    let log = dir.path().join("server.log");
+    let every = CHECKPOINT_S.to_string();
+    let flags = ["--wear-checkpoint-seconds", every.as_str()];
+    let sim = simulate(&SimConfig {
+        seed: 4,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+    let r = calibrated_recipient(&ch, "CRASH-FUSE", &sim.mocap).await;
+    assert_eq!(drift_evidence(&ch, &r.name).await, (0, 0));
+
+    let open = pb::FuseOpen {
+        recipient: r.name.clone(),
+        ..Default::default()
+    };
+    let (tx, replies, closed_by) =
+        stream_still(&ch, open, &held_posture(&sim.mocap), SECONDS).await;
+    // Killed with the stream open: nothing ends it, so only checkpoints can
+    // have kept its evidence.
+    server.kill().expect("SIGKILL");
+    server.wait().unwrap();
+    drop((tx, replies, ch));
+
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+    let (recordings, windows) = drift_evidence(&ch, &r.name).await;
+    // A checkpoint falls due at most CHECKPOINT_S of stream time after the
+    // previous one (checked at each one-second batch): everything closed
+    // by then is committed; nothing the stream had not closed can be.
+    let at_least = closed_by[SECONDS - CHECKPOINT_S - 2] as i64;
+    let at_most = closed_by[SECONDS - 1] as i64;
+    assert!(
+        at_least >= 10,
+        "the stream is long enough to test: {closed_by:?}"
+    );
+    assert_eq!(recordings, 1, "the stream is one recording");
+    assert!(
+        (at_least..=at_most).contains(&windows),
+        "{windows} still windows survived the kill; between {at_least} and {at_most} expected"
+    );
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let store = Store::open(&db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+/// Every frame of a stored session, as read back over the API.
+async fn read_frames(ch: &Channel, name: &str) -> Vec<pb::Frame> {
+    let mut stream = SessionServiceClient::new(ch.clone())
+        .read_session_frames(pb::ReadSessionFramesRequest {
+            name: name.into(),
+            chunk_frames: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut back = Vec::new();
+    while let Some(m) = stream.message().await.unwrap() {
+        back.extend(m.frames);
+    }
+    back
+}
+
+/// A frame as bits (NaN payloads and signed zeros included).
+fn frame_bits(f: &pb::Frame) -> (Vec<u64>, String) {
+    let mut v = vec![f.t.to_bits(), u64::from(f.trial)];
+    v.extend([f.ref_pitch, f.ref_roll].map(|r| r.map(f64::to_bits).unwrap_or(1)));
+    v.extend(f.accel.iter().map(|a| a.to_bits()));
+    (v, f.label.clone())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn restore_drill_a_scheduled_backup_serves_every_acknowledged_session() {
+    use pb::upload_session_request::Part;
+    const SENSORS: usize = 3;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("live.db");
+    let backups = dir.path().join("backups");
+    let log = dir.path().join("server.log");
+    let flags = [
+        "--backup-dir",
+        backups.to_str().unwrap(),
+        "--backup-every",
+        "1s",
+        "--backup-keep",
+        "2",
+    ];
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+    let sensors: Vec<String> = (1..=SENSORS).map(|k| format!("s{k}")).collect();
+    let r = create_recipient(&ch, "DRILL", &sensors).await;
+    let mut acknowledged = Vec::new();
+    for (n, frames) in [3_000usize, 7_000, 500].into_iter().enumerate() {
+        let sent: Vec<pb::Frame> = (0..frames)
+            .map(|i| synthetic_frame(i + n, SENSORS))
+            .collect();
+        let mut msgs = vec![pb::UploadSessionRequest {
+            part: Some(Part::Header(pb::SessionHeader {
+                parent: r.name.clone(),
+                kind: pb::SessionKind::Wear as i32,
+                sample_rate_hz: 100.0,
+                sensors: sensors.clone(),
+                notes: format!("drill {n}"),
+                ..Default::default()
+            })),
+        }];
+        msgs.extend(sent.chunks(2000).map(|c| chunk_msg(c.to_vec())));
+        msgs.push(pb::UploadSessionRequest {
+            part: Some(Part::End(pb::UploadEnd {
+                frame_count: sent.len() as i64,
+            })),
+        });
+        let ack = SessionServiceClient::new(ch.clone())
+            .upload_session(tokio_stream::iter(msgs))
+            .await
+            .expect("acknowledged")
+            .into_inner();
+        acknowledged.push((ack, sent));
+    }
+    // A backup that started after the last acknowledgement (names are the
+    // start time in ms) holds every acknowledged write.
+    let acked_at = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis();
+    let backup = wait_until(
+        Duration::from_secs(30),
+        "a backup after the last acknowledgement",
+        async || {
+            let newest = std::fs::read_dir(&backups)
+                .map_err(|e| e.to_string())?
+                .filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with("trunkcal-backup-") && n.ends_with(".db"))
+                .max()
+                .ok_or("no backup yet")?;
+            let ms: u128 = newest["trunkcal-backup-".len()..newest.len() - 3]
+                .parse()
+                .map_err(|e| format!("{newest}: {e}"))?;
+            if ms > acked_at {
+                Ok(backups.join(newest))
+            } else {
+                Err(format!("newest is {newest}"))
+            }
+        },
+    )
+    .await;
+    // Keep the backup out of the rotation's reach before the kill.
+    let restored_db = dir.path().join("restored.db");
+    std::fs::copy(&backup, &restored_db).unwrap();
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let kept = std::fs::read_dir(&backups)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".db"))
+        .count();
+    assert!(kept <= 2, "--backup-keep 2 kept {kept}");
+    let log_text = std::fs::read_to_string(&log).unwrap();
+    assert!(log_text.contains("backup written"), "{log_text}");
+    assert!(!log_text.contains("backup failed"), "{log_text}");
+
+    // The drill: a server on the copy serves every acknowledged session,
+    // its metadata and every frame bit for bit.
+    let port = free_port();
+    let mut restored = spawn_server(&restored_db, port, &log);
+    let ch = connect(port).await;
+    let listed = SessionServiceClient::new(ch.clone())
+        .list_sessions(pb::ListSessionsRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions;
+    let mut want: Vec<pb::Session> = acknowledged.iter().map(|(a, _)| a.clone()).collect();
+    let mut got = listed.clone();
+    want.sort_by(|a, b| a.name.cmp(&b.name));
+    got.sort_by(|a, b| a.name.cmp(&b.name));
+    assert_eq!(got, want);
+    for (ack, sent) in &acknowledged {
+        let back = read_frames(&ch, &ack.name).await;
+        assert_eq!(back.len(), sent.len(), "{}", ack.name);
+        for (i, (a, b)) in back.iter().zip(sent).enumerate() {
+            assert_eq!(frame_bits(a), frame_bits(b), "{} frame {i}", ack.name);
+        }
+    }
+    restored.kill().unwrap();
+    restored.wait().unwrap();
+    let store = Store::open(&restored_db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recorded_stream_killed_keeps_its_stored_chunks_as_an_interrupted_session() {
+    const SECONDS: usize = 45;
+    /// Frames per stored chunk (the store's `CHUNK_FRAMES`).
+    const CHUNK: usize = 4096;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("record-crash.db");
+    let log = dir.path().join("server.log");
+    let flags = ["--wear-checkpoint-seconds", "10"];
+    let sim = simulate(&SimConfig {
+        seed: 5,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+    let r = calibrated_recipient(&ch, "CRASH-REC", &sim.mocap).await;
+    let still = held_posture(&sim.mocap);
+    let open = pb::FuseOpen {
+        recipient: r.name.clone(),
+        record: true,
+        sample_rate_hz: 100.0,
+        ..Default::default()
+    };
+    let (tx, replies, _) = stream_still(&ch, open.clone(), &still, SECONDS).await;
+    server.kill().expect("SIGKILL");
+    server.wait().unwrap();
+    drop((tx, replies, ch));
+
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+    let list = async |ch: &Channel| {
+        SessionServiceClient::new(ch.clone())
+            .list_sessions(pb::ListSessionsRequest {
+                parent: r.name.clone(),
+                kind: pb::SessionKind::Wear as i32,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .sessions
+    };
+    let wear = list(&ch).await;
+    assert_eq!(wear.len(), 1, "{wear:?}");
+    let kept = &wear[0];
+    // 4500 frames sent: the whole chunk committed, the rest was in memory.
+    assert_eq!(kept.state, pb::SessionState::Interrupted as i32, "{kept:?}");
+    assert_eq!(kept.stats.as_ref().unwrap().frames, CHUNK as i64);
+    let back = read_frames(&ch, &kept.name).await;
+    assert_eq!(back.len(), CHUNK);
+    for (i, f) in back.iter().enumerate() {
+        assert_eq!(f.t.to_bits(), (i as f64 * 0.01).to_bits(), "frame {i}");
+        let bits: Vec<u64> = f.accel.iter().map(|a| a.to_bits()).collect();
+        let want: Vec<u64> = still.iter().map(|a| a.to_bits()).collect();
+        assert_eq!(bits, want, "frame {i}");
+    }
+    let log_text = std::fs::read_to_string(&log).unwrap();
+    assert!(log_text.contains("kept as interrupted"), "{log_text}");
+
+    // A recording that ends normally, over several chunks, is complete
+    // and whole, and its stream's checkpointed evidence is one recording.
+    let (tx, mut replies, _) = stream_still(&ch, open, &still, 100).await;
+    drop(tx);
+    let recorded = loop {
+        match replies.message().await.unwrap().and_then(|m| m.msg) {
+            Some(pb::fuse_response::Msg::RecordedSession(name)) => break name,
+            Some(_) => continue,
+            None => panic!("the stream ended without naming its recording"),
+        }
+    };
+    let wear = list(&ch).await;
+    let done = wear.iter().find(|s| s.name == recorded).expect("listed");
+    assert_eq!(done.state, pb::SessionState::Complete as i32, "{done:?}");
+    assert_eq!(done.stats.as_ref().unwrap().frames, 10_000);
+    let back = read_frames(&ch, &recorded).await;
+    assert_eq!(back.len(), 10_000);
+    assert!(
+        back.iter()
+            .enumerate()
+            .all(|(i, f)| f.t.to_bits() == (i as f64 * 0.01).to_bits())
+    );
+    let (recordings, _) = drift_evidence(&ch, &r.name).await;
+    assert_eq!(recordings, 2, "the interrupted stream's and this one's");
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let store = Store::open(&db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+/// Pages the database at `db` holds now (WAL included), read apart from
+/// the server.
+async fn page_count(db: &Path) -> u64 {
+    use sqlx::{ConnectOptions, Connection};
+    let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(db)
+        .connect()
+        .await
+        .unwrap();
+    let n: i64 = sqlx::query_scalar("PRAGMA page_count")
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+    conn.close().await.unwrap();
+    n as u64
+}
+
+/// Uploads `frames` synthetic frames of `sensors` sensors as a wear session.
+async fn upload_wear(
+    ch: &Channel,
+    parent: &str,
+    sensors: &[String],
+    frames: usize,
+    notes: &str,
+) -> Result<(pb::Session, Vec<pb::Frame>), tonic::Status> {
+    use pb::upload_session_request::Part;
+    let sent: Vec<pb::Frame> = (0..frames)
+        .map(|i| synthetic_frame(i, sensors.len()))
+        .collect();
+    let mut msgs = vec![pb::UploadSessionRequest {
+        part: Some(Part::Header(pb::SessionHeader {
+            parent: parent.into(),
+            kind: pb::SessionKind::Wear as i32,
+            sample_rate_hz: 100.0,
+            sensors: sensors.to_vec(),
+            notes: notes.into(),
+            ..Default::default()
+        })),
+    }];
+    msgs.extend(sent.chunks(2000).map(|c| chunk_msg(c.to_vec())));
+    msgs.push(pb::UploadSessionRequest {
+        part: Some(Part::End(pb::UploadEnd {
+            frame_count: sent.len() as i64,
+        })),
+    });
+    let ack = SessionServiceClient::new(ch.clone())
+        .upload_session(tokio_stream::iter(msgs))
+        .await?
+        .into_inner();
+    Ok((ack, sent))
+}
+
+async fn wear_sessions(ch: &Channel, parent: &str) -> Vec<pb::Session> {
+    SessionServiceClient::new(ch.clone())
+        .list_sessions(pb::ListSessionsRequest {
+            parent: parent.into(),
+            page_size: 1000,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_database_refuses_writes_whole_keeps_serving_and_recovers() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("full.db");
+    let log = dir.path().join("server.log");
+    let sim = simulate(&SimConfig {
+        seed: 6,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    // A calibrated recipient first, with room; then the same database
+    // allowed only about 1 MiB more than it holds.
+    let port = free_port();
+    let mut server = spawn_server(&db, port, &log);
+    let ch = connect(port).await;
+    let calibrated = calibrated_recipient(&ch, "FULL-FUSE", &sim.mocap).await;
+    let sensors = vec!["a".to_string(), "b".to_string()];
+    let r = create_recipient(&ch, "FULL-UP", &sensors).await;
+    server.kill().unwrap();
+    server.wait().unwrap();
+    drop(ch);
+    let cap = (page_count(&db).await + 256) * 4096;
+    let cap = cap.to_string();
+    let flags = ["--max-db-bytes", cap.as_str()];
+    let port = free_port();
+    let mut server = spawn_server_with(&db, port, &log, &flags);
+    let ch = connect(port).await;
+
+    // Uploads of ~0.4 MB each until the database is full.
+    let mut acknowledged = Vec::new();
+    let refused = loop {
+        assert!(acknowledged.len() < 10, "never full: {cap} bytes");
+        match upload_wear(&ch, &r.name, &sensors, 5000, "fill").await {
+            Ok(done) => acknowledged.push(done),
+            Err(status) => break status,
+        }
+    };
+    assert_eq!(
+        refused.code(),
+        tonic::Code::ResourceExhausted,
+        "{refused:?}"
+    );
+    assert!(refused.message().contains("storage is full"), "{refused:?}");
+    assert!(!acknowledged.is_empty(), "room for one upload at least");
+    // Nothing half-written: exactly the acknowledged sessions, whole.
+    let listed = wear_sessions(&ch, &r.name).await;
+    assert_eq!(listed.len(), acknowledged.len(), "{listed:?}");
+    let (first, sent) = &acknowledged[0];
+    let back = read_frames(&ch, &first.name).await;
+    assert_eq!(back.len(), sent.len());
+    assert!(
+        back.iter()
+            .zip(sent)
+            .all(|(a, b)| frame_bits(a) == frame_bits(b))
+    );
+    // Fuse goes on (its evidence checkpoints fail and are logged).
+    let open = pb::FuseOpen {
+        recipient: calibrated.name.clone(),
+        ..Default::default()
+    };
+    let (tx, replies, _) = stream_still(&ch, open, &held_posture(&sim.mocap), 3).await;
+    drop((tx, replies));
+
+    // Space returns (the filler sessions deleted): writes pass again, with
+    // no restart.
+    RecipientServiceClient::new(ch.clone())
+        .delete_recipient(pb::DeleteRecipientRequest {
+            name: r.name.clone(),
+        })
+        .await
+        .expect("a delete frees space, it needs none");
+    let r2 = create_recipient(&ch, "FULL-AGAIN", &sensors).await;
+    let (again, _) = upload_wear(&ch, &r2.name, &sensors, 5000, "after")
+        .await
+        .expect("the server recovers by itself once space is freed");
+    assert_eq!(wear_sessions(&ch, &r2.name).await, vec![again]);
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let log_text = std::fs::read_to_string(&log).unwrap();
+    assert!(log_text.contains("database full"), "{log_text}");
+    let store = Store::open(&db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_corrupted_chunk_is_data_loss_for_its_session_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("corrupt.db");
+    let log = dir.path().join("server.log");
+    let port = free_port();
+    let mut server = spawn_server(&db, port, &log);
+    let ch = connect(port).await;
+    let sensors = vec!["a".to_string(), "b".to_string(), "c".to_string()];
+    let r = create_recipient(&ch, "CORRUPT", &sensors).await;
+    let (bad, _) = upload_wear(&ch, &r.name, &sensors, 9000, "bad")
+        .await
+        .unwrap();
+    let (good, sent) = upload_wear(&ch, &r.name, &sensors, 3000, "good")
+        .await
+        .unwrap();
+    server.kill().unwrap();
+    server.wait().unwrap();
+    drop(ch);
+
+    // One bit of the bad session's second chunk flips on disk.
+    let bad_id = bad.name.rsplit('/').next().unwrap().to_string();
+    {
+        use sqlx::{ConnectOptions, Connection};
+        let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
+            .filename(&db)
+            .connect()
+            .await
+            .unwrap();
+        let mut bytes: Vec<u8> =
+            sqlx::query_scalar("SELECT bytes FROM session_chunks WHERE session_id = ? AND seq = 1")
+                .bind(&bad_id)
+                .fetch_one(&mut conn)
+                .await
+                .unwrap();
+        bytes[100] ^= 1;
+        let n = sqlx::query("UPDATE session_chunks SET bytes = ? WHERE session_id = ? AND seq = 1")
+            .bind(&bytes)
+            .bind(&bad_id)
+            .execute(&mut conn)
+            .await
+            .unwrap()
+            .rows_affected();
+        assert_eq!(n, 1);
+        conn.close().await.unwrap();
+    }
+
+    let port = free_port();
+    let mut server = spawn_server(&db, port, &log);
+    let ch = connect(port).await;
+    let mut stream = SessionServiceClient::new(ch.clone())
+        .read_session_frames(pb::ReadSessionFramesRequest {
+            name: bad.name.clone(),
+            chunk_frames: 0,
+        })
+        .await;
+    let status = loop {
+        match &mut stream {
+            Err(s) => break s.clone(),
+            Ok(s) => match s.get_mut().message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => panic!("the corrupted session was read without an error"),
+                Err(e) => break e,
+            },
+        }
+    };
+    assert_eq!(status.code(), tonic::Code::DataLoss, "{status:?}");
+    assert!(
+        status.message().contains(&bad_id) && status.message().contains("chunk 1"),
+        "{status:?}"
+    );
+    // Only that session: the other reads back whole, listings work.
+    let back = read_frames(&ch, &good.name).await;
+    assert_eq!(back.len(), sent.len());
+    assert!(
+        back.iter()
+            .zip(&sent)
+            .all(|(a, b)| frame_bits(a) == frame_bits(b))
+    );
+    assert_eq!(wear_sessions(&ch, &r.name).await.len(), 2);
+    server.kill().unwrap();
+    server.wait().unwrap();
+}
+
+/// The server started on `db` and what it said on stderr, once it exits.
+fn start_refused(db: &Path) -> (std::process::ExitStatus, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
+        .args(["--db", db.to_str().unwrap()])
+        .args(["--listen", "127.0.0.1:0", "--insecure-local"])
+        .env("RUST_LOG", "off")
+        .output()
+        .unwrap();
+    (
+        out.status,
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_not_a_database_or_locked_at_start_is_a_clear_error() {
+    use sqlx::{ConnectOptions, Connection};
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.db");
+    std::fs::write(&junk, vec![0x5a; 8192]).unwrap();
+    let (status, stderr) = start_refused(&junk);
+    assert!(!status.success());
+    assert!(
+        stderr.contains("junk.db cannot be opened") && stderr.contains("not a database"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+
+    // Another process holds the file's exclusive lock.
+    let db = dir.path().join("held.db");
+    drop(Store::open(&db).await.unwrap());
+    let mut holder = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(&db)
+        .pragma("locking_mode", "EXCLUSIVE")
+        .connect()
+        .await
+        .unwrap();
+    sqlx::query("BEGIN EXCLUSIVE")
+        .execute(&mut holder)
+        .await
+        .unwrap();
+    let (status, stderr) = tokio::task::spawn_blocking(move || start_refused(&db))
+        .await
+        .unwrap();
+    assert!(!status.success());
+    assert!(
+        stderr.contains("held.db is locked by another process"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    holder.close().await.unwrap();
 }

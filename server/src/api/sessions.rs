@@ -182,6 +182,8 @@ impl SessionService for SessionsService {
             SessionFollowUp {
                 wear_windows,
                 answer_open_request,
+                replaces_summary: None,
+                state: Default::default(),
             },
             key.as_ref(),
         );

@@ -1,9 +1,12 @@
 //! FuseService: a recipient's live stream of readings in, trunk pitch and
 //! roll out, with the drift monitor listening (and, on request, the stream
-//! recorded as a wear session).
+//! recorded as a wear session, in chunks as it streams: [`recording`]).
+
+mod recording;
 
 use std::pin::Pin;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use futures::Stream;
 use nalgebra::Vector3;
@@ -17,15 +20,15 @@ use trunkcal_proto::v1::fuse_service_server::FuseService;
 
 use super::access::authorize;
 use super::access::{Action, caller};
-use super::convert::{fusion, fusion_pb, parse_recipient, session_name};
+use super::convert::{fusion, fusion_pb, parse_recipient};
 use super::decode::fuse_readings;
-use super::error::{ApiError, internal, invalid, oversize};
+use super::error::{ApiError, invalid, oversize};
 use super::quota::Reservation;
 use super::{ApiState, CompiledCalibration, FuseOpening};
 use crate::monitor::{self, StreamMonitor};
-use crate::store::{NewSession, SessionFollowUp, SessionKind, UnixMs, WearSource, WearWindows};
+use recording::Recording;
 use trunkcal_engine::fusion::{FusionKind, MAX_SENSORS, StreamState};
-use trunkcal_engine::session::{RawFrame, Session};
+use trunkcal_engine::session::RawFrame;
 
 #[derive(Debug, Clone)]
 pub(crate) struct FuseStreamService {
@@ -48,18 +51,96 @@ struct StreamFuser {
     sensors: Vec<String>,
     state: StreamState,
     last_t: f64,
-    record: Option<Vec<RawFrame>>,
+    record: Option<Recording>,
     /// The recording's hold on `--max-staged-bytes`.
     staged: Reservation,
     /// Still-window summaries for the drift monitor, kept whether or not
     /// the stream records.
     monitor: StreamMonitor,
+    /// What of `monitor` is committed so far.
+    checkpoint: Checkpoint,
+}
+
+/// The last commit of a stream's still-window summary.
+struct Checkpoint {
+    /// The summary's row, once the first checkpoint wrote it.
+    id: Option<String>,
+    windows: usize,
+    stream_s: f64,
+    at: Instant,
+}
+
+impl Checkpoint {
+    fn new() -> Self {
+        Checkpoint {
+            id: None,
+            windows: 0,
+            stream_s: 0.0,
+            at: Instant::now(),
+        }
+    }
 }
 
 /// Still windows kept per stream (a 2 s window each: hours of stillness).
 const MAX_STREAM_WINDOWS: usize = 20_000;
 
 impl StreamFuser {
+    /// A checkpoint is due when a window closed since the last one and
+    /// `every` has passed in stream time or in wall time: a stream sent
+    /// faster than real time (a replay) is checkpointed by its own clock,
+    /// a slow one by the server's.
+    fn checkpoint_due(&self, every: Duration) -> bool {
+        let c = &self.checkpoint;
+        let stream_s = self.monitor.stream_seconds().unwrap_or(0.0);
+        self.monitor.window_count() > c.windows
+            && (stream_s - c.stream_s >= every.as_secs_f64() || c.at.elapsed() >= every)
+    }
+
+    /// Stores the recording's whole chunks, so memory holds at most a chunk
+    /// and a batch (`all`: everything, at the end).
+    async fn store_chunks(
+        &mut self,
+        state: &ApiState,
+        recipient_id: &str,
+        all: bool,
+    ) -> Result<(), ApiError> {
+        match &mut self.record {
+            Some(rec) => {
+                rec.flush(state, recipient_id, &self.sensors, &mut self.staged, all)
+                    .await
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// Commits the summary so far. A failure (a full disk, say) is logged
+    /// and the stream goes on: fusion must not stop because evidence could
+    /// not be kept, and the next checkpoint tries again.
+    async fn checkpoint(&mut self, state: &ApiState, recipient_id: &str) {
+        let session = self
+            .record
+            .as_ref()
+            .and_then(|r| r.session_id())
+            .map(str::to_string);
+        let Some(summary) = self.monitor.snapshot(recipient_id, session) else {
+            return;
+        };
+        let c = &mut self.checkpoint;
+        match state
+            .store
+            .checkpoint_wear_summary(c.id.as_deref(), &summary)
+            .await
+        {
+            Ok(id) => {
+                c.id = Some(id);
+                c.windows = summary.windows.window_count as usize;
+                c.stream_s = self.monitor.stream_seconds().unwrap_or(0.0);
+                c.at = Instant::now();
+            }
+            Err(e) => warn!(error = %e, "checkpointing the stream's still-window summary failed"),
+        }
+    }
+
     fn frame(&mut self, f: &pb::FuseFrame) -> pb::FusedFrame {
         let n = self.sensors.len();
         let mut out = pb::FusedFrame {
@@ -247,9 +328,10 @@ impl FuseService for FuseStreamService {
             sensors: sensors.clone(),
             state: StreamState::default(),
             last_t: f64::NEG_INFINITY,
-            record: open.record.then(Vec::new),
+            record: open.record.then(|| Recording::new(open.sample_rate_hz)),
             staged: self.state.stage(&p.actor),
             monitor: StreamMonitor::new(sensors.clone(), MAX_STREAM_WINDOWS),
+            checkpoint: Checkpoint::new(),
         };
         let version = record.version;
         let (tx, rx) = mpsc::channel(32);
@@ -274,7 +356,6 @@ impl FuseService for FuseStreamService {
         };
         let state = self.state.clone();
         let actor = p.actor.clone();
-        let sample_rate = open.sample_rate_hz;
         let span = info_span!("fuse_stream", recipient_id = %recipient_id, version);
         tokio::spawn(
             async move {
@@ -305,6 +386,14 @@ impl FuseService for FuseStreamService {
                             }
                             frames += b.frames.len();
                             let out: Vec<pb::FusedFrame> = b.frames.iter().map(|f| fuser.frame(f)).collect();
+                            if let Err(e) = fuser.store_chunks(&state, &recipient_id, false).await {
+                                break Some(e.into());
+                            }
+                            // Before the reply: a client that has a batch's
+                            // reply knows the checkpoints due by then are in.
+                            if fuser.checkpoint_due(state.limits.wear_checkpoint) {
+                                fuser.checkpoint(&state, &recipient_id).await;
+                            }
                             let resp = pb::FuseResponse {
                                 msg: Some(pb::fuse_response::Msg::Batch(pb::FusedBatch { frames: out })),
                             };
@@ -326,23 +415,24 @@ impl FuseService for FuseStreamService {
                         }
                     }
                 };
-                let recording = fuser.record.take().filter(|r| !r.is_empty());
-                let staged = std::mem::replace(&mut fuser.staged, state.stage(&actor));
                 let summary = std::mem::replace(&mut fuser.monitor, StreamMonitor::new(Vec::new(), 0))
                     .finish(&recipient_id, None);
-                match recording {
+                match fuser.record.take().filter(|r| !r.is_empty()) {
                     Some(rec) => {
                         let windows = summary.map(|s| s.windows);
-                        let stored = store_recording(&state, &recipient_id, &fuser.sensors, sample_rate, rec, windows).await;
-                        drop(staged);
+                        let replaces = fuser.checkpoint.id.take();
+                        let stored = rec
+                            .finish(&state, &recipient_id, &fuser.sensors, &mut fuser.staged, windows, replaces.as_deref())
+                            .await;
                         match stored {
-                            Ok(name) => {
+                            Ok(Some(name)) => {
                                 let _ = tx
                                     .send(Ok(pb::FuseResponse {
                                         msg: Some(pb::fuse_response::Msg::RecordedSession(name)),
                                     }))
                                     .await;
                             }
+                            Ok(None) => {}
                             Err(e) => {
                                 let _ = tx.send(Err(e.into())).await;
                                 return;
@@ -350,8 +440,9 @@ impl FuseService for FuseStreamService {
                         }
                     }
                     None => {
-                        if let Some(summary) = summary.filter(|s| s.windows.window_count > 0) {
-                            if let Err(e) = state.store.insert_wear_summary(&summary).await {
+                        let existing = fuser.checkpoint.id.as_deref();
+                        if let Some(summary) = summary.filter(|s| existing.is_some() || s.windows.window_count > 0) {
+                            if let Err(e) = state.store.checkpoint_wear_summary(existing, &summary).await {
                                 warn!(error = %e, "storing the stream's still-window summary failed");
                             }
                         }
@@ -403,36 +494,4 @@ impl FuseStreamService {
             drifted,
         }))
     }
-}
-
-async fn store_recording(
-    state: &ApiState,
-    recipient_id: &str,
-    sensors: &[String],
-    sample_rate_hz: f64,
-    frames: Vec<RawFrame>,
-    windows: Option<WearWindows>,
-) -> Result<String, ApiError> {
-    // The frames were checked one by one as they arrived: a refusal here is
-    // a fault of this server.
-    let session = Session::new(sensors.to_vec(), frames).map_err(|e| internal("recording", e))?;
-    let (rec, _) = state
-        .store
-        .insert_session_with(
-            NewSession {
-                recipient_id: recipient_id.to_string(),
-                kind: SessionKind::Wear,
-                sample_rate_hz,
-                recorded_at: UnixMs::now(),
-                notes: "recorded by a Fuse stream".into(),
-            },
-            &session,
-            SessionFollowUp {
-                wear_windows: windows.map(|w| (WearSource::Fuse, w)),
-                answer_open_request: None,
-            },
-        )
-        .await?;
-    info!(session_id = %rec.id, frames = session.len(), "recording stored");
-    Ok(session_name(recipient_id, &rec.id))
 }
