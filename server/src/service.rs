@@ -301,6 +301,13 @@ impl Server {
         } else {
             AuthMode::Tokens(state.store.clone())
         };
+        // The dashboard: the page and its JSON API on this port, beside gRPC.
+        // tonic's default routes answer an unknown gRPC service UNIMPLEMENTED;
+        // the dashboard's join them.
+        let mut routes = tonic::service::Routes::default();
+        let grpc_fallback = std::mem::take(routes.axum_router_mut());
+        *routes.axum_router_mut() =
+            grpc_fallback.merge(crate::http::router(state.clone(), auth.clone()));
         let mut builder = tonic::transport::Server::builder();
         if let (Some(cert), Some(key)) = (&config.tls_cert, &config.tls_key) {
             let read = |p: &std::path::PathBuf| {
@@ -316,6 +323,9 @@ impl Server {
         }
         info!(addr = ?addr, db = %config.db.display(), workers = config.workers, "serving");
         builder
+            // Browsers speak HTTP/1.1 to a plain-text server (no h2c);
+            // gRPC clients still use HTTP/2.
+            .accept_http1(true)
             .max_concurrent_streams(Some(1024))
             .tcp_nodelay(true)
             .http2_keepalive_interval(Some(Duration::from_secs(30)))
@@ -325,6 +335,7 @@ impl Server {
             .layer(tower::util::MapResponseLayer::new(
                 move |res: http::Response<tonic::body::Body>| name_message_size_limit(res, max),
             ))
+            .add_routes(routes)
             .add_service(health_service)
             .add_service(reflection)
             .add_service(limited!(

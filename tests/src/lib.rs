@@ -32,11 +32,15 @@
 //! [`wait_until`] polls a condition with a deadline; tests use it instead of
 //! sleeping for something to have happened.
 
+mod browser;
+mod http;
 mod rpc;
 mod server;
 mod tls;
 mod wait;
 
+pub use browser::Browser;
+pub use http::{HttpReply, http};
 pub use rpc::{
     Clients, activate, create_recipient, fuse_batch, fuse_frame, fuse_frames, fuse_open, get_job,
     header, open_fuse, req, same_bits, start_calibration, upload, upload_messages, wait_for_job,

@@ -14,8 +14,10 @@ use super::error::ApiError;
 use crate::auth::AuthMode;
 
 /// Health checks stay open so load balancers and probes need no secret.
+/// The dashboard's page is public and its JSON API authenticates each call
+/// itself, with the same [`AuthMode::authenticate`], answering in JSON.
 fn is_exempt(path: &str) -> bool {
-    path.starts_with("/grpc.health.v1.Health/")
+    path.starts_with("/grpc.health.v1.Health/") || crate::http::is_dashboard_path(path)
 }
 
 /// The tower layer that authenticates every request.

@@ -150,6 +150,33 @@ impl From<ApiError> for Status {
     }
 }
 
+/// The dashboard's JSON API answers with the very status a gRPC call gets;
+/// this maps it to HTTP (google.rpc's published mapping, `code.proto`) and
+/// names the code in the body, so the page can tell a refused action
+/// (`FAILED_PRECONDITION`, 400) from bad input (`INVALID_ARGUMENT`, 400).
+pub(crate) fn http_status(s: &Status) -> (http::StatusCode, &'static str) {
+    use http::StatusCode as H;
+    match s.code() {
+        Code::Ok => (H::OK, "OK"),
+        Code::Cancelled => (H::from_u16(499).unwrap_or(H::BAD_REQUEST), "CANCELLED"),
+        Code::Unknown => (H::INTERNAL_SERVER_ERROR, "UNKNOWN"),
+        Code::InvalidArgument => (H::BAD_REQUEST, "INVALID_ARGUMENT"),
+        Code::DeadlineExceeded => (H::GATEWAY_TIMEOUT, "DEADLINE_EXCEEDED"),
+        Code::NotFound => (H::NOT_FOUND, "NOT_FOUND"),
+        Code::AlreadyExists => (H::CONFLICT, "ALREADY_EXISTS"),
+        Code::PermissionDenied => (H::FORBIDDEN, "PERMISSION_DENIED"),
+        Code::ResourceExhausted => (H::TOO_MANY_REQUESTS, "RESOURCE_EXHAUSTED"),
+        Code::FailedPrecondition => (H::BAD_REQUEST, "FAILED_PRECONDITION"),
+        Code::Aborted => (H::CONFLICT, "ABORTED"),
+        Code::OutOfRange => (H::BAD_REQUEST, "OUT_OF_RANGE"),
+        Code::Unimplemented => (H::NOT_IMPLEMENTED, "UNIMPLEMENTED"),
+        Code::Internal => (H::INTERNAL_SERVER_ERROR, "INTERNAL"),
+        Code::Unavailable => (H::SERVICE_UNAVAILABLE, "UNAVAILABLE"),
+        Code::DataLoss => (H::INTERNAL_SERVER_ERROR, "DATA_LOSS"),
+        Code::Unauthenticated => (H::UNAUTHORIZED, "UNAUTHENTICATED"),
+    }
+}
+
 impl ApiError {
     /// A stream the server's shutdown ends.
     pub(crate) fn shutting_down() -> ApiError {

@@ -23,6 +23,7 @@
 
 mod access;
 mod calibrations;
+mod dashboard;
 mod drift;
 mod errors;
 mod fuse;

@@ -1,0 +1,201 @@
+// A recipient's page: advice in plain words, the drift chart, the
+// calibration timeline (with activation), sessions and recalibration requests.
+
+import { api, token } from "./api.js";
+import { el, date, dateTime, age, driftBadge, rmse, csv, download, say, DRIFT } from "./ui.js";
+
+// Okabe–Ito colours (distinguishable with colour-blindness), with a dash
+// pattern per sensor as well, so lines differ by more than hue.
+const COLOURS = ["#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#000000", "#F0E442"];
+const DASHES = [[], [6, 3], [2, 2], [8, 3, 2, 3], [1, 3], [10, 4]];
+
+function made(e) {
+  if (e.merged_base_version) return `merged: v${e.merged_base_version} with ${e.merged_sensors.join(", ")} from v${e.merged_candidate_version}`;
+  if (e.reweighted_from_version) return `re-weighted from v${e.reweighted_from_version} without ${e.excluded_sensors.join(", ")}`;
+  const m = { CALIBRATION_METHOD_MOCAP: "motion capture", CALIBRATION_METHOD_GONIOMETER: "goniometer" }[e.method] || e.method;
+  const s = { SOLVER_EXACT: "exact", SOLVER_PAPER: "paper" }[e.solver] || e.solver;
+  return `fit (${m}, ${s} solver)`;
+}
+
+function periods(e) {
+  if (!e.active_periods.length) return "never active";
+  return e.active_periods
+    .map((p) => `${dateTime(p.start_time)} – ${p.end_time ? dateTime(p.end_time) : "now"} by ${p.actor}`)
+    .join("; ");
+}
+
+function historyCsv(code, entries) {
+  const rows = [["version", "made", "created", "training rmse", "test rmse", "active", "active periods"]];
+  for (const e of entries) rows.push([e.version, made(e), e.create_time, rmse(e.training_metrics), rmse(e.test_metrics), e.active, periods(e)]);
+  download(`${code}-calibration-history.csv`, new Blob([csv(rows)], { type: "text/csv" }));
+}
+
+function driftChart(box, report) {
+  const times = [...new Set(report.sensors.flatMap((s) => s.points.map((p) => p.time)))].sort();
+  const xs = times.map((t) => new Date(t).getTime() / 1000);
+  const index = new Map(times.map((t, i) => [t, i]));
+  const data = [xs];
+  const series = [{ label: "date", value: (u, v) => (v == null ? "—" : new Date(v * 1000).toISOString().slice(0, 10)) }];
+  let points = 0;
+  report.sensors.forEach((s, i) => {
+    const ys = new Array(xs.length).fill(null);
+    for (const p of s.points) {
+      ys[index.get(p.time)] = p.median_deg;
+      if (p.median_deg !== null) points++;
+    }
+    const colour = COLOURS[i % COLOURS.length];
+    data.push(ys);
+    series.push({ label: `${s.sensor} (°)`, stroke: colour, width: 2, dash: DASHES[i % DASHES.length], spanGaps: true,
+      points: { show: true, size: 5 }, value: (u, v) => (v == null ? "—" : `${v.toFixed(2)}°`) });
+    data.push(new Array(xs.length).fill(s.threshold_deg));
+    series.push({ label: `${s.sensor} threshold (°)`, stroke: colour, width: 1, dash: [2, 6], points: { show: false },
+      value: (u, v) => (v == null ? "—" : `${v.toFixed(2)}°`) });
+  });
+  box.dataset.points = String(points);
+  box.replaceChildren();
+  if (!xs.length) {
+    box.append(el("p", {}, "No wear recordings since the active version yet."));
+    return null;
+  }
+  const width = Math.max(320, Math.min(box.clientWidth || 900, 1100));
+  const u = new uPlot({
+    width, height: 340,
+    title: "Disagreement of each sensor with the fusion of the others",
+    cursor: { drag: { x: true, y: false } },
+    scales: { x: { time: true } },
+    axes: [
+      { label: "recording date (UTC)" },
+      { label: "median disagreement (degrees)", values: (u, vals) => vals.map((v) => `${v}°`), size: 60 },
+    ],
+    series,
+  }, data, box);
+  box.append(el("p", { class: "help" }, "Drag across the chart to zoom into a period; double-click to show all. Hover for the values of each recording."));
+  return u;
+}
+
+// A confirmation dialog; resolves to the text entered, or null if cancelled.
+function confirmAction(title, label, detail) {
+  return new Promise((resolve) => {
+    const input = el("input", { id: "confirm-text", type: "text", maxlength: "500", required: true });
+    const d = el("dialog", { id: "confirm", "aria-labelledby": "confirm-title" },
+      el("form", { method: "dialog" },
+        el("h2", { id: "confirm-title" }, title),
+        el("p", {}, detail),
+        el("label", { for: "confirm-text" }, label), input,
+        el("div", { class: "buttons" },
+          el("button", { value: "cancel", type: "submit", formnovalidate: true, id: "confirm-cancel" }, "Cancel"),
+          el("button", { value: "ok", type: "submit", id: "confirm-ok" }, "Confirm"))));
+    d.addEventListener("close", () => {
+      const v = d.returnValue === "ok" ? input.value.trim() : null;
+      d.remove();
+      resolve(v);
+    });
+    document.body.append(d);
+    d.showModal();
+    input.focus();
+  });
+}
+
+export async function recipientPage(app, id) {
+  app.replaceChildren(el("p", {}, "Loading…"));
+  const enc = encodeURIComponent(id);
+  const r = await api(`recipients/${enc}`);
+  const [history, sessions, requests] = await Promise.all([
+    api(`recipients/${enc}/history?page_size=1000`),
+    api(`recipients/${enc}/sessions?page_size=200`),
+    api(`recipients/${enc}/requests?page_size=100`),
+  ]);
+  // Without an active version there is nothing to judge drift against.
+  let report = null, advice = null, driftError = null;
+  if (r.active_calibration_version) {
+    try {
+      [report, advice] = await Promise.all([api(`recipients/${enc}/drift`), api(`recipients/${enc}/advice`)]);
+    } catch (e) {
+      driftError = e.message;
+    }
+  }
+  const result = el("div", { id: "action-result" });
+
+  const adviceBox = el("section", { id: "advice", class: `card ${advice && advice.recommended ? "attention" : ""}`, "aria-labelledby": "advice-h" },
+    el("h2", { id: "advice-h" }, "Advice"),
+    advice
+      ? [el("p", { class: "advice" }, advice.recommended ? "⚑ Recalibration recommended. " : "No recalibration needed. ", advice.reason),
+         advice.interim_reweight_possible ? el("p", {}, "Meanwhile a version re-weighted without the drifted sensors can serve.") : null]
+      : el("p", {}, driftError || "No active calibration version yet."));
+
+  const chartBox = el("div", { id: "drift-chart", class: "chart" });
+  const driftSection = el("section", { id: "drift", "aria-labelledby": "drift-h" },
+    el("h2", { id: "drift-h" }, "Drift over time"),
+    report ? el("p", { class: "badges", id: "drift-badges" }, report.sensors.map((s) => driftBadge(s.sensor, s.state))) : null,
+    report ? el("table", { class: "data", id: "drift-table" },
+      el("thead", {}, el("tr", {}, ["Sensor", "State", "Latest", "Threshold", "Trend", "Since", "Estimated rotation change"].map((h) => el("th", { scope: "col" }, h)))),
+      el("tbody", {}, report.sensors.map((s) => el("tr", {},
+        el("th", { scope: "row" }, s.sensor),
+        el("td", {}, (DRIFT[s.state] || DRIFT.DRIFT_STATE_UNSPECIFIED).word),
+        el("td", { class: "num" }, s.latest_deg == null ? "—" : `${s.latest_deg.toFixed(2)}°`),
+        el("td", { class: "num" }, s.threshold_deg == null ? "—" : `${s.threshold_deg.toFixed(2)}°`),
+        el("td", { class: "num" }, s.trend_deg_per_day == null ? "—" : `${s.trend_deg_per_day.toFixed(3)}°/day`),
+        el("td", {}, s.since ? date(s.since) : "—"),
+        el("td", { class: "num" }, s.estimated_rotation_change_deg == null ? "—" : `${s.estimated_rotation_change_deg.toFixed(1)}°`))))) : null,
+    chartBox);
+
+  const activeVersion = r.active_calibration_version;
+  const timeline = el("ol", { id: "timeline", class: "timeline" }, history.entries.slice().reverse().map((e) =>
+    el("li", { class: e.active ? "active" : "", "data-version": String(e.version) },
+      el("h3", {}, `Version ${e.version}`, e.active ? el("span", { class: "badge ok" }, "✓ active") : null),
+      el("p", {}, `${made(e)}, created ${dateTime(e.create_time)}`),
+      el("p", {}, `Training error: ${rmse(e.training_metrics)}. Test error: ${rmse(e.test_metrics)}.`),
+      el("p", { class: "sub" }, `Active: ${periods(e)}`),
+      e.active ? null : el("button", { type: "button", class: "activate", "data-version": String(e.version),
+        onclick: () => activate(e) }, `${activeVersion && e.version < activeVersion ? "Roll back to" : "Activate"} version ${e.version}`))));
+
+  async function activate(e) {
+    const who = await confirmAction(`Activate version ${e.version}?`, "Your name (recorded in the audit trail)",
+      `Fuse will use version ${e.version} for ${r.external_code} from now on, instead of version ${activeVersion || "none"}.`);
+    if (who === null) return;
+    try {
+      const c = await api(`recipients/${enc}/calibrations/${e.version}/activate`, { method: "POST", body: { actor: who || token.name() } });
+      await recipientPage(app, id);
+      say(document.getElementById("action-result"), `Version ${c.version} is now active.`, false);
+    } catch (err) {
+      say(result, `Refused: ${err.message}`, true);
+    }
+  }
+
+  const sessionRows = sessions.sessions.map((s) => el("tr", {},
+    el("td", {}, { SESSION_KIND_MOCAP: "motion capture", SESSION_KIND_GONIOMETER: "goniometer", SESSION_KIND_WEAR: "wear" }[s.kind] || s.kind),
+    el("td", {}, dateTime(s.recorded_at)),
+    el("td", { class: "num" }, s.stats ? String(s.stats.frames) : "—"),
+    el("td", { class: "num" }, s.stats && s.stats.duration_s != null ? `${s.stats.duration_s.toFixed(0)} s` : "—"),
+    el("td", { class: "num" }, s.stats ? String(s.stats.trials) : "—"),
+    el("td", { class: "num" }, s.stats && s.stats.reference_coverage != null ? `${(100 * s.stats.reference_coverage).toFixed(0)} %` : "—")));
+
+  const requestItems = requests.requests.map((q) => el("li", { "data-request": q.name },
+    `${q.state.replace("RECALIBRATION_REQUEST_STATE_", "").toLowerCase()}: ${q.reason} (by ${q.requested_by}, ${dateTime(q.create_time)})`,
+    q.resolution ? ` — resolved by ${q.resolved_by}: ${q.resolution}` : ""));
+
+  app.replaceChildren(
+    el("p", {}, el("a", { href: "/" }, "← Recipients")),
+    el("h1", {}, `${r.external_code}`, el("span", { class: "sub" }, ` ${r.display_name}`)),
+    el("p", {}, `Sensors: ${r.sensors.map((s) => (s.site ? `${s.name} (${s.site})` : s.name)).join(", ")}. `,
+      activeVersion ? `Active version ${activeVersion}.` : "No active version."),
+    result,
+    adviceBox,
+    driftSection,
+    el("section", { id: "history", "aria-labelledby": "history-h" },
+      el("h2", { id: "history-h" }, "Calibration history"),
+      el("button", { type: "button", id: "export-history", onclick: () => historyCsv(r.external_code, history.entries) }, "Export history (CSV)"),
+      timeline),
+    el("section", { id: "requests", "aria-labelledby": "requests-h" },
+      el("h2", { id: "requests-h" }, "Recalibration requests"),
+      requestItems.length ? el("ul", {}, requestItems) : el("p", {}, "None.")),
+    el("section", { id: "sessions", "aria-labelledby": "sessions-h" },
+      el("h2", { id: "sessions-h" }, "Sessions"),
+      el("div", { class: "scroll" }, el("table", { class: "data", id: "sessions-table" },
+        el("thead", {}, el("tr", {}, ["Kind", "Recorded", "Frames", "Duration", "Trials", "Reference coverage"].map((h) => el("th", { scope: "col" }, h)))),
+        el("tbody", {}, sessionRows))),
+      sessions.next_page_token ? el("p", { class: "sub" }, "Showing the newest 200 sessions.") : null),
+  );
+  if (report) driftChart(chartBox, report);
+  app.focus();
+}

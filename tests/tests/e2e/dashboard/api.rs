@@ -1,0 +1,520 @@
+//! Every JSON endpoint of the dashboard against a real server: who may
+//! call it (the gRPC API's scope, unchanged: another clinic's recipient is
+//! "not found"), bad input (unknown and malformed ids, bad page tokens,
+//! malformed and oversized bodies), actions seen over gRPC, and the page's
+//! assets (content types, ETags).
+
+use serde_json::json;
+
+use super::World;
+
+/// What a refusal must look like: the status, the gRPC code in the body,
+/// and a message.
+#[track_caller]
+fn refused(r: &trunkcal_e2e::HttpReply, status: u16, code: &str) -> String {
+    assert_eq!(r.status, status, "{}", r.text());
+    assert_eq!(r.header("content-type"), Some("application/json"));
+    let v = r.json();
+    assert_eq!(v["error"]["code"], code, "{v}");
+    let m = v["error"]["message"]
+        .as_str()
+        .expect("a message")
+        .to_string();
+    assert!(!m.is_empty());
+    m
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
+    let mut w = World::build(8).await;
+    let r = World::id(&w.drifting.name).to_string();
+    let rq = World::id(&w.request).to_string();
+    let reads = [
+        format!("/api/v1/recipients/{r}"),
+        format!("/api/v1/recipients/{r}/history"),
+        format!("/api/v1/recipients/{r}/drift"),
+        format!("/api/v1/recipients/{r}/advice"),
+        format!("/api/v1/recipients/{r}/sessions"),
+        format!("/api/v1/recipients/{r}/requests"),
+        format!("/api/v1/recipients/{r}/calibrations/2/review"),
+        format!("/api/v1/recipients/{r}/compare?a=1&b=2"),
+    ];
+    let wrong = "tcal_0000000000000000000000000000000000000000000000000000000000000000";
+    for path in reads
+        .iter()
+        .map(String::as_str)
+        .chain(["/api/v1/me", "/api/v1/recipients"])
+    {
+        let m = refused(
+            &w.api("GET", path, None, None).await,
+            401,
+            "UNAUTHENTICATED",
+        );
+        assert!(m.contains("no bearer token"), "{path}: {m}");
+        let m = refused(
+            &w.api("GET", path, Some(wrong), None).await,
+            401,
+            "UNAUTHENTICATED",
+        );
+        assert!(m.contains("unknown token"), "{path}: {m}");
+        let m = refused(
+            &w.api("GET", path, Some(&w.device), None).await,
+            403,
+            "PERMISSION_DENIED",
+        );
+        assert!(m.contains("device token"), "{path}: {m}");
+        for t in [&w.north, &w.admin] {
+            let ok = w.api("GET", path, Some(t), None).await;
+            assert_eq!(ok.status, 200, "{path}: {}", ok.text());
+            assert_eq!(ok.header("cache-control"), Some("no-store"), "{path}");
+            ok.json();
+        }
+    }
+    // The other clinic's clinician: every read of this recipient is "not
+    // found", worded as for an id that does not exist.
+    for path in &reads {
+        let m = refused(
+            &w.api("GET", path, Some(&w.south), None).await,
+            404,
+            "NOT_FOUND",
+        );
+        assert!(m.contains(&r), "{path}: {m}");
+    }
+    let m = refused(
+        &w.api(
+            "GET",
+            "/api/v1/recipients/0123456789abcdef0123456789abcdef",
+            Some(&w.north),
+            None,
+        )
+        .await,
+        404,
+        "NOT_FOUND",
+    );
+    assert!(m.contains("not found"), "{m}");
+    let m = refused(
+        &w.api(
+            "GET",
+            "/api/v1/recipients/not%20an%20id",
+            Some(&w.north),
+            None,
+        )
+        .await,
+        400,
+        "INVALID_ARGUMENT",
+    );
+    assert!(m.starts_with("name: "), "{m}");
+    refused(
+        &w.api("GET", "/api/v1/no-such-endpoint", Some(&w.north), None)
+            .await,
+        404,
+        "NOT_FOUND",
+    );
+
+    // Who is signed in.
+    let me = w
+        .api("GET", "/api/v1/me", Some(&w.north), None)
+        .await
+        .json();
+    assert_eq!(me["role"], "ROLE_CLINICIAN", "{me}");
+    assert!(
+        me["clinic"].as_str().unwrap().starts_with("clinics/"),
+        "{me}"
+    );
+    assert_eq!(
+        w.api("GET", "/api/v1/me", Some(&w.admin), None)
+            .await
+            .json()["role"],
+        "ROLE_ADMIN"
+    );
+
+    // The table: each clinic its own recipients, the admin all; paged with
+    // the gRPC page tokens.
+    let codes = |v: serde_json::Value| -> Vec<String> {
+        let mut c: Vec<String> = v["recipients"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|row| {
+                row["recipient"]["external_code"]
+                    .as_str()
+                    .unwrap()
+                    .to_string()
+            })
+            .collect();
+        c.sort();
+        c
+    };
+    assert_eq!(
+        codes(
+            w.api("GET", "/api/v1/recipients", Some(&w.north), None)
+                .await
+                .json()
+        ),
+        ["N-0001", "N-0002"]
+    );
+    assert_eq!(
+        codes(
+            w.api("GET", "/api/v1/recipients", Some(&w.south), None)
+                .await
+                .json()
+        ),
+        ["S-0001"]
+    );
+    assert_eq!(
+        codes(
+            w.api("GET", "/api/v1/recipients", Some(&w.admin), None)
+                .await
+                .json()
+        )
+        .len(),
+        3
+    );
+    let first = w
+        .api(
+            "GET",
+            "/api/v1/recipients?page_size=1",
+            Some(&w.north),
+            None,
+        )
+        .await
+        .json();
+    let next = first["next_page_token"].as_str().unwrap().to_string();
+    assert!(!next.is_empty(), "{first}");
+    let second = w
+        .api(
+            "GET",
+            &format!("/api/v1/recipients?page_size=1&page_token={next}"),
+            Some(&w.north),
+            None,
+        )
+        .await
+        .json();
+    let mut both = codes(first);
+    both.extend(codes(second));
+    both.sort();
+    assert_eq!(both, ["N-0001", "N-0002"]);
+    // The first clinic's page token is not the second's.
+    let m = refused(
+        &w.api(
+            "GET",
+            &format!("/api/v1/recipients?page_size=1&page_token={next}"),
+            Some(&w.south),
+            None,
+        )
+        .await,
+        400,
+        "INVALID_ARGUMENT",
+    );
+    assert!(m.starts_with("page_token: "), "{m}");
+    let m = refused(
+        &w.api(
+            "GET",
+            "/api/v1/recipients?page_token=garbage",
+            Some(&w.north),
+            None,
+        )
+        .await,
+        400,
+        "INVALID_ARGUMENT",
+    );
+    assert!(m.starts_with("page_token: "), "{m}");
+    let m = refused(
+        &w.api(
+            "GET",
+            "/api/v1/recipients?page_size=many",
+            Some(&w.north),
+            None,
+        )
+        .await,
+        400,
+        "INVALID_ARGUMENT",
+    );
+    assert!(m.starts_with("page_size: "), "{m}");
+    let m = refused(
+        &w.api(
+            "GET",
+            &format!("/api/v1/recipients/{r}/sessions?page_token=garbage"),
+            Some(&w.north),
+            None,
+        )
+        .await,
+        400,
+        "INVALID_ARGUMENT",
+    );
+    assert!(m.starts_with("page_token: "), "{m}");
+
+    // A row carries the drift verdict per sensor and the open request.
+    let rows = w
+        .api("GET", "/api/v1/recipients", Some(&w.north), None)
+        .await
+        .json();
+    let row = rows["recipients"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|x| x["recipient"]["external_code"] == "N-0001")
+        .unwrap()
+        .clone();
+    assert_eq!(
+        row["drift"]["sensors"].as_array().unwrap().len(),
+        6,
+        "{row}"
+    );
+    assert_eq!(row["open_requests"], 1, "{row}");
+    assert_eq!(row["active"]["version"], 1, "{row}");
+    assert!(row["last_wear"].is_string(), "{row}");
+
+    // Activation: refused to the device and the other clinic, then done by
+    // the clinician and seen over gRPC.
+    let activate = format!("/api/v1/recipients/{r}/calibrations/2/activate");
+    let body = json!({"actor": "Dr North"});
+    refused(
+        &w.api("POST", &activate, Some(&w.device), Some(&body)).await,
+        403,
+        "PERMISSION_DENIED",
+    );
+    refused(
+        &w.api("POST", &activate, Some(&w.south), Some(&body)).await,
+        404,
+        "NOT_FOUND",
+    );
+    refused(
+        &w.api(
+            "POST",
+            &format!("/api/v1/recipients/{r}/calibrations/99/activate"),
+            Some(&w.north),
+            Some(&body),
+        )
+        .await,
+        404,
+        "NOT_FOUND",
+    );
+    let m = refused(
+        &w.api(
+            "POST",
+            &format!("/api/v1/recipients/{r}/calibrations/two/activate"),
+            Some(&w.north),
+            Some(&body),
+        )
+        .await,
+        400,
+        "INVALID_ARGUMENT",
+    );
+    assert!(m.starts_with("name: "), "{m}");
+    let m = refused(
+        &w.api(
+            "POST",
+            &activate,
+            Some(&w.north),
+            Some(&json!({"actor": "x", "reson": "typo"})),
+        )
+        .await,
+        400,
+        "INVALID_ARGUMENT",
+    );
+    assert!(m.starts_with("body: ") && m.contains("reson"), "{m}");
+    let garbled = trunkcal_e2e::http(
+        w.server.addr,
+        "POST",
+        &activate,
+        &[("Authorization", &format!("Bearer {}", w.north))],
+        Some(b"{not json"),
+    )
+    .await
+    .unwrap();
+    refused(&garbled, 400, "INVALID_ARGUMENT");
+    let huge = json!({"actor": "x".repeat(20_000)});
+    let m = refused(
+        &w.api("POST", &activate, Some(&w.north), Some(&huge)).await,
+        413,
+        "RESOURCE_EXHAUSTED",
+    );
+    assert!(m.contains("16384"), "{m}");
+    assert_eq!(
+        w.grpc_recipient(&w.drifting.name.clone())
+            .await
+            .active_calibration_version,
+        1,
+        "nothing refused changed anything"
+    );
+    let ok = w.api("POST", &activate, Some(&w.north), Some(&body)).await;
+    assert_eq!(ok.status, 200, "{}", ok.text());
+    let v = ok.json();
+    assert_eq!(v["active"], true, "{v}");
+    assert!(
+        v["activations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|a| a["actor"].as_str().unwrap().contains("Dr North")),
+        "{v}"
+    );
+    assert_eq!(
+        w.grpc_recipient(&w.drifting.name.clone())
+            .await
+            .active_calibration_version,
+        2
+    );
+
+    // Re-weighting: the service's own validation, and scope.
+    let reweight = format!("/api/v1/recipients/{r}/calibrations/1/reweight");
+    let m = refused(
+        &w.api(
+            "POST",
+            &reweight,
+            Some(&w.north),
+            Some(&json!({"exclude_sensors": ["nope"]})),
+        )
+        .await,
+        400,
+        "INVALID_ARGUMENT",
+    );
+    assert!(m.contains("exclude_sensors"), "{m}");
+    refused(
+        &w.api(
+            "POST",
+            &reweight,
+            Some(&w.south),
+            Some(&json!({"exclude_sensors": [w.jumped]})),
+        )
+        .await,
+        404,
+        "NOT_FOUND",
+    );
+    let job = w
+        .api(
+            "POST",
+            &reweight,
+            Some(&w.north),
+            Some(&json!({"exclude_sensors": [w.jumped]})),
+        )
+        .await;
+    assert_eq!(job.status, 200, "{}", job.text());
+    let job_id = World::id(job.json()["name"].as_str().unwrap()).to_string();
+    refused(
+        &w.api(
+            "GET",
+            &format!("/api/v1/jobs/{job_id}"),
+            Some(&w.south),
+            None,
+        )
+        .await,
+        404,
+        "NOT_FOUND",
+    );
+    assert_eq!(
+        w.api(
+            "GET",
+            &format!("/api/v1/jobs/{job_id}"),
+            Some(&w.north),
+            None
+        )
+        .await
+        .status,
+        200
+    );
+
+    // Resolving the request: scope, then once only.
+    let resolve = format!("/api/v1/recipients/{r}/requests/{rq}/resolve");
+    let body = json!({"resolution": "re-weighted without the moved module"});
+    refused(
+        &w.api("POST", &resolve, Some(&w.south), Some(&body)).await,
+        404,
+        "NOT_FOUND",
+    );
+    refused(
+        &w.api("POST", &resolve, Some(&w.device), Some(&body)).await,
+        403,
+        "PERMISSION_DENIED",
+    );
+    let ok = w.api("POST", &resolve, Some(&w.north), Some(&body)).await;
+    assert_eq!(ok.status, 200, "{}", ok.text());
+    assert_eq!(ok.json()["state"], "RECALIBRATION_REQUEST_STATE_RESOLVED");
+    refused(
+        &w.api("POST", &resolve, Some(&w.north), Some(&body)).await,
+        400,
+        "FAILED_PRECONDITION",
+    );
+
+    // A recipient without versions: no drift to judge, said so.
+    let fresh = World::id(&w.fresh.name).to_string();
+    let m = refused(
+        &w.api(
+            "GET",
+            &format!("/api/v1/recipients/{fresh}/drift"),
+            Some(&w.north),
+            None,
+        )
+        .await,
+        400,
+        "FAILED_PRECONDITION",
+    );
+    assert!(!m.is_empty());
+    let southern = World::id(&w.southern.name).to_string();
+    refused(
+        &w.api(
+            "GET",
+            &format!("/api/v1/recipients/{southern}"),
+            Some(&w.north),
+            None,
+        )
+        .await,
+        404,
+        "NOT_FOUND",
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_page_and_its_assets_are_served_with_types_and_etags() {
+    let server = trunkcal_e2e::TestServer::setup().auth().start().await;
+    let get = |path: &'static str, etag: Option<String>| {
+        let addr = server.addr;
+        async move {
+            let h: Vec<(&str, &str)> = match &etag {
+                Some(t) => vec![("If-None-Match", t.as_str())],
+                None => vec![],
+            };
+            trunkcal_e2e::http(addr, "GET", path, &h, None)
+                .await
+                .unwrap()
+        }
+    };
+    for (path, ty) in [
+        ("/", "text/html; charset=utf-8"),
+        ("/recipients/abc", "text/html; charset=utf-8"),
+        ("/assets/app.js", "text/javascript; charset=utf-8"),
+        ("/assets/style.css", "text/css; charset=utf-8"),
+        (
+            "/assets/vendor/uPlot.iife.min.js",
+            "text/javascript; charset=utf-8",
+        ),
+    ] {
+        let r = get(path, None).await;
+        assert_eq!(r.status, 200, "{path}");
+        assert_eq!(r.header("content-type"), Some(ty), "{path}");
+        assert_eq!(
+            r.header("x-content-type-options"),
+            Some("nosniff"),
+            "{path}"
+        );
+        assert!(
+            r.header("content-security-policy")
+                .unwrap()
+                .contains("default-src 'self'"),
+            "{path}"
+        );
+        let tag = r.header("etag").expect("an ETag").to_string();
+        let again = get(path, Some(tag.clone())).await;
+        assert_eq!(again.status, 304, "{path}");
+        assert!(again.body.is_empty());
+        assert_eq!(
+            get(path, Some("\"stale\"".into())).await.status,
+            200,
+            "{path}"
+        );
+    }
+    assert!(get("/", None).await.text().contains("/assets/app.js"));
+    assert_eq!(get("/assets/nope.js", None).await.status, 404);
+    server.stop().await;
+}
