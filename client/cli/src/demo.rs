@@ -34,6 +34,9 @@ pub(crate) struct DemoOptions {
     /// Where the figures go; `None`: `trunkcal-demo-seed{seed}`.
     pub(crate) out: Option<PathBuf>,
     pub(crate) solver: pb::Solver,
+    /// Keep the server up after the run, with authentication on, and print
+    /// the dashboard's URL and an admin token (`demo --serve`).
+    pub(crate) serve: bool,
 }
 
 impl Default for DemoOptions {
@@ -44,6 +47,7 @@ impl Default for DemoOptions {
             db: None,
             out: None,
             solver: pb::Solver::Exact,
+            serve: false,
         }
     }
 }
@@ -81,7 +85,16 @@ pub(crate) async fn run_demo(opts: &DemoOptions, say: &mut dyn FnMut(String)) ->
         .db
         .clone()
         .unwrap_or_else(|| tmp.path().join("trunkcal-demo.db"));
-    let server = Server::build(Config::for_database(db.clone()))
+    let mut config = Config::for_database(db.clone());
+    // To be looked at in a browser, the server asks for tokens, as a real
+    // one does: an admin token is made on the database first.
+    let admin = if opts.serve {
+        config.insecure_local = false;
+        Some(admin_token(&db).await?)
+    } else {
+        None
+    };
+    let server = Server::build(config)
         .await
         .context("starting the in-process server")?;
     let addr = server.local_addr();
@@ -96,7 +109,17 @@ pub(crate) async fn run_demo(opts: &DemoOptions, say: &mut dyn FnMut(String)) ->
             if opts.db.is_none() { ", temporary" } else { "" }
         ),
     ));
-    let result = demo_body(opts, &url, &step, say).await;
+    let result = demo_body(opts, &url, admin.as_deref(), &step, say).await;
+    if let (Some(token), Ok(_)) = (&admin, &result) {
+        say(format!(
+            "dashboard: {url}/ (sign in with the admin token below; Ctrl-C stops the server)"
+        ));
+        say(format!("admin token: {token}"));
+        tokio::signal::ctrl_c()
+            .await
+            .context("waiting for Ctrl-C")?;
+        say("stopping the server".into());
+    }
     shutdown.cancel();
     match tokio::time::timeout(Duration::from_secs(15), serving).await {
         Ok(Ok(Ok(()))) => {}
@@ -113,13 +136,39 @@ pub(crate) async fn run_demo(opts: &DemoOptions, say: &mut dyn FnMut(String)) ->
     Ok(summary)
 }
 
+/// A new admin token on the database at `db` (created if new), as
+/// `trunkcal-server token create --role admin` makes one; its secret.
+async fn admin_token(db: &std::path::Path) -> Result<String> {
+    use trunkcal_server::auth::{generate_secret, hash_secret};
+    use trunkcal_server::store::{NewToken, Store, TokenScope};
+    let store = Store::open(db).await.context("opening the demo database")?;
+    let secret = generate_secret();
+    let token = NewToken {
+        scope: TokenScope::Admin,
+        label: "demo --serve".into(),
+        expires_at: None,
+        created_by: "demo".into(),
+    };
+    store
+        .insert_token(token, &hash_secret(&secret))
+        .await
+        .context("storing the demo's admin token")?;
+    store.close().await;
+    Ok(secret)
+}
+
 async fn demo_body(
     opts: &DemoOptions,
     url: &str,
+    token: Option<&str>,
     step: &dyn Fn(usize, String) -> String,
     say: &mut dyn FnMut(String),
 ) -> Result<Value> {
     let client = Client::connect(url, Duration::from_secs(5)).await?;
+    let client = match token {
+        Some(t) => client.with_token(Some(&trunkcal::transport::Token::new(t)))?,
+        None => client,
+    };
 
     // 2. A simulated person.
     let sim = tokio::task::spawn_blocking({

@@ -596,6 +596,83 @@ fn demo_runs_end_to_end_and_names_its_folder() {
     assert!(g.as_f64().unwrap() > 0.0, "{v}");
 }
 
+/// `demo --serve`: after its run the server stays up with tokens required,
+/// the printed admin token opens the dashboard's API (and nothing else
+/// does), and Ctrl-C (SIGINT) stops it cleanly.
+#[test]
+fn demo_serve_keeps_the_dashboard_up_with_an_admin_token() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let bin = env!("CARGO_BIN_EXE_trunkcal");
+    let mut child = std::process::Command::new(bin)
+        .current_dir(dir.path())
+        .env_remove("TRUNKCAL_SERVER")
+        .args(["demo", "--seed", "3", "--sensors", "3", "--serve"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let (mut url, mut token) = (None, None);
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        if let Some(rest) = line.strip_prefix("dashboard: ") {
+            url = rest.split_whitespace().next().map(str::to_string);
+        }
+        if let Some(t) = line.strip_prefix("admin token: ") {
+            token = Some(t.trim().to_string());
+            break;
+        }
+    }
+    let url = url.expect("the dashboard's URL printed");
+    let token = token.expect("an admin token printed");
+    let addr: std::net::SocketAddr = url
+        .trim_start_matches("http://")
+        .trim_end_matches('/')
+        .parse()
+        .expect("an address in the URL");
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let get = |path: &str, t: &str| {
+        let auth = format!("Bearer {t}");
+        rt.block_on(trunkcal_e2e::http(
+            addr,
+            "GET",
+            path,
+            &[("Authorization", &auth)],
+            None,
+        ))
+        .unwrap()
+    };
+    let me = get("/api/v1/me", &token);
+    assert_eq!(me.status, 200, "{}", me.text());
+    assert_eq!(me.json()["role"], "ROLE_ADMIN");
+    let rows = get("/api/v1/recipients", &token).json();
+    assert_eq!(rows["recipients"].as_array().unwrap().len(), 1, "{rows}");
+    assert_eq!(
+        get("/api/v1/me", "tcal_made-up").status,
+        401,
+        "tokens are required"
+    );
+    let page = rt
+        .block_on(trunkcal_e2e::http(addr, "GET", "/", &[], None))
+        .unwrap();
+    assert!(page.text().contains("clinic dashboard"));
+    // Ctrl-C, as a user stops it.
+    let status = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    for line in lines.by_ref() {
+        let _ = line;
+    }
+    let exit = child.wait().unwrap();
+    assert!(exit.success(), "demo --serve stopped with {exit}");
+}
+
 /// The real server with authentication and TLS on, driven through the CLI's
 /// `--token` and `--ca`: the token opens it, its absence or a made-up one is
 /// refused on one line, and the secret is printed nowhere.

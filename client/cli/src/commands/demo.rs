@@ -23,6 +23,10 @@ pub(crate) struct DemoArgs {
     out: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "exact")]
     solver: SolverArg,
+    /// After the run, keep the server up (tokens required) and print the
+    /// clinic dashboard's URL and an admin token; Ctrl-C stops it.
+    #[arg(long)]
+    serve: bool,
 }
 
 pub(crate) async fn run(out: Output, a: DemoArgs) -> Result<()> {
@@ -32,6 +36,7 @@ pub(crate) async fn run(out: Output, a: DemoArgs) -> Result<()> {
         db: a.db,
         out: a.out,
         solver: a.solver.pb(),
+        serve: a.serve,
     };
     let json = out.json;
     let mut say = |line: String| {

@@ -30,7 +30,25 @@ function historyCsv(code, entries) {
   download(`${code}-calibration-history.csv`, new Blob([csv(rows)], { type: "text/csv" }));
 }
 
-function driftChart(box, report) {
+// The chart as drawn (the zoom on screen), on white, with its title: uPlot
+// draws the axes and lines on its canvas; the legend is the page's.
+function chartPng(u, code) {
+  const src = u.ctx.canvas;
+  const c = document.createElement("canvas");
+  const top = 40;
+  c.width = src.width;
+  c.height = src.height + top;
+  const g = c.getContext("2d");
+  g.fillStyle = "#fff";
+  g.fillRect(0, 0, c.width, c.height);
+  g.fillStyle = "#000";
+  g.font = `${Math.round(16 * devicePixelRatio)}px sans-serif`;
+  g.fillText(`${code}: disagreement of each sensor with the fusion of the others (degrees)`, 10, top - 12);
+  g.drawImage(src, 0, top);
+  c.toBlob((blob) => download(`${code}-drift.png`, blob), "image/png");
+}
+
+function driftChart(box, report, code) {
   const times = [...new Set(report.sensors.flatMap((s) => s.points.map((p) => p.time)))].sort();
   const xs = times.map((t) => new Date(t).getTime() / 1000);
   const index = new Map(times.map((t, i) => [t, i]));
@@ -70,18 +88,21 @@ function driftChart(box, report) {
     series,
   }, data, box);
   box.append(el("p", { class: "help" }, "Drag across the chart to zoom into a period; double-click to show all. Hover for the values of each recording."));
+  box.append(el("button", { type: "button", id: "export-chart", onclick: () => chartPng(u, code) }, "Export chart (PNG)"));
   return u;
 }
 
 // A confirmation dialog; resolves to the text entered, or null if cancelled.
+// Without a label, no text is asked for and confirming resolves to "".
 function confirmAction(title, label, detail) {
   return new Promise((resolve) => {
     const input = el("input", { id: "confirm-text", type: "text", maxlength: "500", required: true });
+    if (!label) input.hidden = true, input.required = false;
     const d = el("dialog", { id: "confirm", "aria-labelledby": "confirm-title" },
       el("form", { method: "dialog" },
         el("h2", { id: "confirm-title" }, title),
         el("p", {}, detail),
-        el("label", { for: "confirm-text" }, label), input,
+        label ? el("label", { for: "confirm-text" }, label) : null, input,
         el("div", { class: "buttons" },
           el("button", { value: "cancel", type: "submit", formnovalidate: true, id: "confirm-cancel" }, "Cancel"),
           el("button", { value: "ok", type: "submit", id: "confirm-ok" }, "Confirm"))));
@@ -92,7 +113,7 @@ function confirmAction(title, label, detail) {
     });
     document.body.append(d);
     d.showModal();
-    input.focus();
+    (label ? input : d.querySelector("#confirm-ok")).focus();
   });
 }
 
@@ -114,13 +135,76 @@ export async function recipientPage(app, id) {
       driftError = e.message;
     }
   }
-  const result = el("div", { id: "action-result" });
+  const result = el("div", { id: "action-result", "aria-live": "polite" });
+  const drifted = report ? report.sensors.filter((s) => s.state === "DRIFT_STATE_DRIFTED").map((s) => s.sensor) : [];
+
+  // After an action: the page again, with the action's result on top.
+  async function done(text) {
+    await recipientPage(app, id);
+    say(document.getElementById("action-result"), text, false);
+  }
+
+  async function reweight() {
+    const v = r.active_calibration_version;
+    const ok = await confirmAction(`Re-weight version ${v} without ${drifted.join(", ")}?`, null,
+      `A new version is made from version ${v} with ${drifted.join(", ")} left out of the fusion. It is not activated: review it, then activate it.`);
+    if (ok === null) return;
+    try {
+      let job = await api(`recipients/${enc}/calibrations/${v}/reweight`, { method: "POST", body: { exclude_sensors: drifted } });
+      say(result, "Re-weighting…", false);
+      const jobId = job.name.split("/")[1];
+      const until = Date.now() + 120000;
+      while (!job.done && Date.now() < until) {
+        await new Promise((res) => setTimeout(res, 500));
+        job = await api(`jobs/${encodeURIComponent(jobId)}`);
+      }
+      if (!job.done) return say(result, "The re-weighting is still running; reload the page later.", true);
+      if (job.state !== "JOB_STATE_SUCCEEDED") return say(result, `Re-weighting failed: ${job.error}`, true);
+      await done(`Version ${job.calibration.split("/").pop()} made, not active: review it, then activate it.`);
+    } catch (err) {
+      say(result, `Refused: ${err.message}`, true);
+    }
+  }
+
+  async function review(e) {
+    const box = document.getElementById(`review-${e.version}`);
+    try {
+      const rv = await api(`recipients/${enc}/calibrations/${e.version}/review`);
+      const verdict = { REVIEW_VERDICT_BETTER: "better", REVIEW_VERDICT_SIMILAR: "similar", REVIEW_VERDICT_WORSE: "worse", REVIEW_VERDICT_NO_ACTIVE: "no active version to compare" }[rv.verdict] || rv.verdict;
+      box.replaceChildren(
+        el("p", { role: "status" }, `Review of version ${e.version} against the active one: ${verdict}. ${rv.summary}`),
+        el("table", { class: "data" },
+          el("thead", {}, el("tr", {}, ["Sensor", "Rotation change", "Moved"].map((h) => el("th", { scope: "col" }, h)))),
+          el("tbody", {}, rv.sensors.map((s) => el("tr", {},
+            el("th", { scope: "row" }, s.sensor),
+            el("td", { class: "num" }, s.in_both && s.rotation_change_deg != null ? `${s.rotation_change_deg.toFixed(1)}°` : "—"),
+            el("td", {}, rv.moved_sensors.includes(s.sensor) ? "yes" : "no"))))));
+    } catch (err) {
+      say(box, `Refused: ${err.message}`, true);
+    }
+  }
+
+  async function resolve(q) {
+    const what = await confirmAction("Resolve this recalibration request?", "What was done (recorded with the request)",
+      `Requested by ${q.requested_by}: ${q.reason}`);
+    if (what === null) return;
+    try {
+      await api(`recipients/${enc}/requests/${encodeURIComponent(q.name.split("/").pop())}/resolve`, { method: "POST", body: { resolution: what } });
+      await done("Request resolved.");
+    } catch (err) {
+      say(result, `Refused: ${err.message}`, true);
+    }
+  }
 
   const adviceBox = el("section", { id: "advice", class: `card ${advice && advice.recommended ? "attention" : ""}`, "aria-labelledby": "advice-h" },
     el("h2", { id: "advice-h" }, "Advice"),
     advice
       ? [el("p", { class: "advice" }, advice.recommended ? "⚑ Recalibration recommended. " : "No recalibration needed. ", advice.reason),
-         advice.interim_reweight_possible ? el("p", {}, "Meanwhile a version re-weighted without the drifted sensors can serve.") : null]
+         advice.interim_reweight_possible && drifted.length
+           ? el("p", {}, "Meanwhile a version re-weighted without the drifted sensors can serve. ",
+               el("button", { type: "button", id: "reweight", onclick: reweight },
+                 `Re-weight version ${r.active_calibration_version} without ${drifted.join(", ")}`))
+           : null]
       : el("p", {}, driftError || "No active calibration version yet."));
 
   const chartBox = el("div", { id: "drift-chart", class: "chart" });
@@ -146,8 +230,13 @@ export async function recipientPage(app, id) {
       el("p", {}, `${made(e)}, created ${dateTime(e.create_time)}`),
       el("p", {}, `Training error: ${rmse(e.training_metrics)}. Test error: ${rmse(e.test_metrics)}.`),
       el("p", { class: "sub" }, `Active: ${periods(e)}`),
-      e.active ? null : el("button", { type: "button", class: "activate", "data-version": String(e.version),
-        onclick: () => activate(e) }, `${activeVersion && e.version < activeVersion ? "Roll back to" : "Activate"} version ${e.version}`))));
+      e.active ? null : el("p", { class: "buttons" },
+        el("button", { type: "button", class: "activate", "data-version": String(e.version),
+          onclick: () => activate(e) }, `${activeVersion && e.version < activeVersion ? "Roll back to" : "Activate"} version ${e.version}`),
+        " ",
+        activeVersion ? el("button", { type: "button", class: "review secondary", "data-version": String(e.version),
+          onclick: () => review(e) }, `Review against version ${activeVersion}`) : null),
+      el("div", { id: `review-${e.version}`, class: "review-result" }))));
 
   async function activate(e) {
     const who = await confirmAction(`Activate version ${e.version}?`, "Your name (recorded in the audit trail)",
@@ -155,8 +244,7 @@ export async function recipientPage(app, id) {
     if (who === null) return;
     try {
       const c = await api(`recipients/${enc}/calibrations/${e.version}/activate`, { method: "POST", body: { actor: who || token.name() } });
-      await recipientPage(app, id);
-      say(document.getElementById("action-result"), `Version ${c.version} is now active.`, false);
+      await done(`Version ${c.version} is now active.`);
     } catch (err) {
       say(result, `Refused: ${err.message}`, true);
     }
@@ -172,7 +260,9 @@ export async function recipientPage(app, id) {
 
   const requestItems = requests.requests.map((q) => el("li", { "data-request": q.name },
     `${q.state.replace("RECALIBRATION_REQUEST_STATE_", "").toLowerCase()}: ${q.reason} (by ${q.requested_by}, ${dateTime(q.create_time)})`,
-    q.resolution ? ` — resolved by ${q.resolved_by}: ${q.resolution}` : ""));
+    q.resolution ? ` — resolved by ${q.resolved_by}: ${q.resolution}` : "",
+    q.state === "RECALIBRATION_REQUEST_STATE_RESOLVED" ? null
+      : el("span", {}, " ", el("button", { type: "button", class: "resolve secondary", onclick: () => resolve(q) }, "Resolve"))));
 
   app.replaceChildren(
     el("p", {}, el("a", { href: "/" }, "← Recipients")),
@@ -196,6 +286,6 @@ export async function recipientPage(app, id) {
         el("tbody", {}, sessionRows))),
       sessions.next_page_token ? el("p", { class: "sub" }, "Showing the newest 200 sessions.") : null),
   );
-  if (report) driftChart(chartBox, report);
+  if (report) driftChart(chartBox, report, r.external_code);
   app.focus();
 }

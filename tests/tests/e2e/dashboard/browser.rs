@@ -2,7 +2,8 @@
 //! simulated 90-day recipient and a second clinic: sign-in (a wrong token
 //! and a device token refused), the recipients table scoped to the clinic,
 //! the drifted module flagged on the recipient's page with its chart,
-//! activation through the page seen over gRPC, and the other clinic's
+//! re-weighting, activation (seen over gRPC), resolving the request and a
+//! review through the page, and the other clinic's
 //! clinician told "not found" at the same URL. Screenshots of each page go
 //! to `$TRUNKCAL_SCREENSHOTS`, or `dashboard-screenshots` in Cargo's
 //! temporary directory for integration tests; the path is printed.
@@ -129,11 +130,60 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
         "{advice}"
     );
     assert_eq!(count(&b, "#timeline li").await, 2);
+    // Exports: the history as CSV and the chart as PNG, caught where the
+    // page hands them to the browser's download.
+    b.eval(
+        "window.__exports = []; const make = URL.createObjectURL; \
+         URL.createObjectURL = (blob) => { window.__exports.push(blob); return make(blob); };",
+        vec![],
+    )
+    .await;
+    b.click("#export-history").await;
+    b.click("#export-chart").await;
+    let exported = trunkcal_e2e::wait_until(std::time::Duration::from_secs(10), "both exports", async || {
+        let v = b
+            .eval(
+                // WebDriver waits for a returned promise.
+                "return window.__exports.length < 2 ? null : \
+                 Promise.all(window.__exports.map(async (x) => ({type: x.type, size: x.size, head: (await x.text()).slice(0, 40)})));",
+                vec![],
+            )
+            .await;
+        if v.is_array() { Ok(v) } else { Err(v) }
+    })
+    .await;
+    assert_eq!(exported[0]["type"], "text/csv", "{exported}");
+    assert!(
+        exported[0]["head"]
+            .as_str()
+            .unwrap()
+            .starts_with("\"version\",\"made\""),
+        "{exported}"
+    );
+    assert_eq!(exported[1]["type"], "image/png", "{exported}");
+    assert!(exported[1]["size"].as_u64().unwrap() > 5_000, "{exported}");
     b.set_window(1280, 2400).await;
     b.screenshot(&dir.join("recipient.png")).await;
     b.set_window(1280, 1000).await;
 
+    // Re-weight the active version without the drifted modules: a third
+    // version, made by a job the page follows, not activated.
+    let clear = "document.getElementById('action-result').replaceChildren();";
+    b.eval(clear, vec![]).await;
+    b.click("#reweight").await;
+    b.wait_for("dialog#confirm[open]").await;
+    b.click("#confirm-ok").await;
+    b.wait_for("#timeline li[data-version='3']").await;
+    let made = b.text("#action-result [role=status]").await;
+    assert!(made.contains("Version 3 made"), "{made}");
+    let v3 = b.text("#timeline li[data-version='3']").await;
+    assert!(
+        v3.contains("re-weighted from v1 without") && v3.contains(&w.jumped),
+        "{v3}"
+    );
+
     // Activate version 2 through the page, confirming in the dialog.
+    b.eval(clear, vec![]).await;
     b.click("button.activate[data-version='2']").await;
     b.wait_for("dialog#confirm[open]").await;
     b.type_into("#confirm-text", "Dr North, re-weighted until the lab visit")
@@ -153,6 +203,30 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
     assert!(
         history.contains("active") && history.contains("Dr North"),
         "{history}"
+    );
+
+    // Resolve the phone's request, saying what was done.
+    b.eval(clear, vec![]).await;
+    b.click("#requests button.resolve").await;
+    b.wait_for("dialog#confirm[open]").await;
+    b.type_into("#confirm-text", "re-weighted until the lab visit")
+        .await;
+    b.click("#confirm-ok").await;
+    let done = b.text("#action-result [role=status]").await;
+    assert!(done.contains("Request resolved"), "{done}");
+    let requests = b.text("#requests").await;
+    assert!(
+        requests.contains("resolved by") && requests.contains("re-weighted until the lab visit"),
+        "{requests}"
+    );
+    assert_eq!(count(&b, "#requests button.resolve").await, 0);
+
+    // Review the old version against the one now active.
+    b.click("button.review[data-version='1']").await;
+    let review = b.text("#review-1 [role=status]").await;
+    assert!(
+        review.contains("Review of version 1 against the active one"),
+        "{review}"
     );
 
     // The other clinic's clinician, at the same URL: not found.
