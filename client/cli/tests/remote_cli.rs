@@ -879,6 +879,10 @@ fn drift_commands_on_two_months_of_wear() {
     let text = srv.ok(&["recalibration", "advice", "--recipient", &r]);
     assert!(text.starts_with("recalibrate ("), "{text}");
     assert!(text.contains("calibrations reweight"), "{text}");
+    // Since when the output was affected, what was recorded after, the next check.
+    assert!(advice["affected_total"].as_i64().unwrap() > 0, "{advice}");
+    assert!(text.contains("affected since "), "{text}");
+    assert!(text.contains("next check due "), "{text}");
     let q = srv
         .ok(&[
             "recalibration",

@@ -7,6 +7,7 @@
 
 pub mod calibration;
 pub mod drift;
+pub mod drift_sweep;
 mod fastmath;
 pub mod fit;
 pub mod fusion;

@@ -2,6 +2,7 @@
 //! goniometer session, the motion-capture lab) and why, in plain language
 //! for the phone app and the clinic.
 
+use crate::store::UnixMs;
 use trunkcal_engine::drift::{DriftStatus, DriftVerdict, SensorDrift};
 
 /// The recalibration the evidence calls for.
@@ -108,6 +109,86 @@ pub(crate) fn advise(verdict: &DriftVerdict) -> Advice {
     }
 }
 
+/// Shortest interval between checks while nothing changes, and right
+/// after a change (a module that moved once may move again), days.
+const QUIET_MIN_DAYS: f64 = 14.0;
+const AFTER_CHANGE_MIN_DAYS: f64 = 7.0;
+/// Longest interval between checks, days: even a quiet recipient is seen
+/// twice a year.
+const MAX_DAYS: f64 = 180.0;
+const DAY_MS: f64 = 86_400_000.0;
+
+/// When the recipient's calibration is next due for a check, and why.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct CheckPlan {
+    pub(crate) due: UnixMs,
+    pub(crate) reason: String,
+}
+
+/// The next check of a calibration made at `calibrated_at`: due at once
+/// when a module is flagged (at the confirming recording); otherwise twice
+/// the span the monitor has watched without a change (from the calibration
+/// to `latest_evidence`), at least 14 days (7 when this calibration
+/// answered a change: `after_change`) and at most 180. So the interval
+/// doubles as quiet evidence accrues and starts short after a change.
+pub(crate) fn next_check(
+    calibrated_at: UnixMs,
+    latest_evidence: Option<UnixMs>,
+    verdict: &DriftVerdict,
+    after_change: bool,
+) -> CheckPlan {
+    let flagged: Vec<&SensorDrift> = verdict
+        .sensors
+        .iter()
+        .filter(|s| matches!(s.status, DriftStatus::Drifted | DriftStatus::Ambiguous))
+        .collect();
+    if !flagged.is_empty() {
+        let at = flagged
+            .iter()
+            .filter_map(|s| s.flagged_s)
+            .fold(f64::INFINITY, f64::min);
+        let names: Vec<&str> = flagged.iter().map(|s| s.name.as_str()).collect();
+        return CheckPlan {
+            due: if at.is_finite() {
+                UnixMs((at * 1000.0).round() as i64)
+            } else {
+                latest_evidence.unwrap_or(calibrated_at)
+            },
+            reason: format!("due now: {} moved since the calibration", names.join(", ")),
+        };
+    }
+    let quiet_days = latest_evidence
+        .map(|t| ((t.0 - calibrated_at.0) as f64 / DAY_MS).max(0.0))
+        .unwrap_or(0.0);
+    let min = if after_change {
+        AFTER_CHANGE_MIN_DAYS
+    } else {
+        QUIET_MIN_DAYS
+    };
+    let days = (2.0 * quiet_days).clamp(min, MAX_DAYS);
+    let due = UnixMs(
+        calibrated_at
+            .0
+            .saturating_add((days * DAY_MS).round() as i64),
+    );
+    let why = if quiet_days <= 0.0 {
+        "no wear evidence since the calibration yet".to_string()
+    } else {
+        format!("no change in {quiet_days:.0} days of wear evidence")
+    };
+    CheckPlan {
+        due,
+        reason: format!(
+            "{why}; checks every {days:.0} days{}",
+            if after_change {
+                " (shorter: this calibration answered a moved module)"
+            } else {
+                ""
+            }
+        ),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -125,6 +206,9 @@ mod tests {
             trend_deg_per_day: None,
             rotation_change: None,
             sessions: 9,
+            change_deg: Some(5.0),
+            flagged_s: Some(1_767_484_800.0),
+            last_agreed_s: Some(1_767_139_200.0),
         }
     }
 
@@ -174,6 +258,29 @@ mod tests {
             unclear.reason.contains("cannot tell which one moved"),
             "{unclear:?}"
         );
+    }
+
+    #[test]
+    fn checks_space_out_while_quiet_start_short_after_a_change_and_are_due_when_flagged() {
+        let day = |d: f64| UnixMs((d * DAY_MS) as i64);
+        let quiet = verdict(&[Stable, Stable, Stable]);
+        let due = |latest: Option<f64>, after| {
+            (next_check(day(100.0), latest.map(day), &quiet, after).due.0 - day(100.0).0) as f64
+                / DAY_MS
+        };
+        assert_eq!(due(None, false), 14.0);
+        assert_eq!(due(Some(103.0), false), 14.0);
+        assert_eq!(due(Some(130.0), false), 60.0);
+        assert_eq!(due(Some(200.0), false), 180.0);
+        assert_eq!(due(None, true), 7.0);
+        assert_eq!(due(Some(105.0), true), 10.0);
+        let p = next_check(day(100.0), Some(day(130.0)), &quiet, false);
+        assert!(p.reason.contains("no change in 30 days"), "{p:?}");
+        // Flagged: due at the confirming recording.
+        let moved = verdict(&[Stable, Drifted, Stable]);
+        let p = next_check(day(0.0), Some(day(10.0)), &moved, false);
+        assert_eq!(p.due, UnixMs(1_767_484_800_000));
+        assert!(p.reason.starts_with("due now: s2"), "{p:?}");
     }
 
     #[test]

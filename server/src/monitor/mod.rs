@@ -6,9 +6,11 @@
 //! summaries between the engine and the store and decides what to advise.
 
 mod advice;
+mod affected;
 mod review;
 
-pub(crate) use advice::{RecalibrationAction, advise};
+pub(crate) use advice::{RecalibrationAction, advise, next_check};
+pub(crate) use affected::{Affected, affected_recordings, affected_since};
 pub(crate) use review::{MOVED_SENSOR_DEG, ReviewVerdict, headline_rmse, moved_sensors, review};
 
 use std::collections::BTreeMap;
@@ -21,8 +23,8 @@ use crate::store::{
 };
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::drift::{
-    DriftConfig, DriftError, DriftStatus, DriftVerdict, SessionDisagreement, StillConfig,
-    StillDetector, StillWindow, assess_drift, leave_one_out_disagreement, still_windows,
+    DriftConfig, DriftError, DriftStatus, DriftVerdict, Recording, StillConfig, StillDetector,
+    StillWindow, assess_drift, still_windows,
 };
 use trunkcal_engine::session::Session;
 
@@ -172,18 +174,24 @@ fn decode_windows(
     Ok(Some(windows))
 }
 
-/// The evidence since a version was made: every recording's per-sensor
-/// disagreement, and the windows of the newest recordings.
+/// The evidence since a version was made: every recording's still windows
+/// (in the calibration's sensor order) and, per recording, where it came
+/// from (to tell a clinic which Fuse wear fell after a module moved).
 #[derive(Debug)]
 pub(crate) struct Evidence {
-    pub(crate) recordings: Vec<SessionDisagreement>,
-    /// Still windows of the newest [`RECENT_RECORDINGS`] recordings.
-    pub(crate) recent: Vec<StillWindow>,
+    pub(crate) recordings: Vec<Recording>,
+    pub(crate) sources: Vec<RecordingSource>,
     pub(crate) windows: usize,
 }
 
-/// Recordings whose windows estimate a drifted sensor's rotation change.
-pub(crate) const RECENT_RECORDINGS: usize = 7;
+/// What a recording was: an uploaded session, or a Fuse stream (recorded
+/// as a session or not).
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct RecordingSource {
+    pub(crate) source: WearSource,
+    pub(crate) session_id: Option<String>,
+    pub(crate) started_at: UnixMs,
+}
 
 pub(crate) async fn evidence_since(
     store: &Store,
@@ -195,28 +203,26 @@ pub(crate) async fn evidence_since(
         .list_wear_summaries(recipient_id, Some(since), None, MAX_RECORDINGS)
         .await?;
     let mut recordings = Vec::new();
-    let mut per_recording = Vec::new();
+    let mut sources = Vec::new();
     let mut windows = 0;
     for rec in &summaries {
         let Some(w) = decode_windows(cal, rec)? else {
             continue;
         };
-        recordings.push(SessionDisagreement {
-            time_s: rec.windows.started_at.0 as f64 / 1000.0,
-            sensors: leave_one_out_disagreement(cal, &w)?,
-        });
         windows += w.len();
-        per_recording.push(w);
+        recordings.push(Recording {
+            time_s: rec.windows.started_at.0 as f64 / 1000.0,
+            windows: w,
+        });
+        sources.push(RecordingSource {
+            source: rec.source,
+            session_id: rec.session_id.clone(),
+            started_at: rec.windows.started_at,
+        });
     }
-    let recent = per_recording
-        .into_iter()
-        .rev()
-        .take(RECENT_RECORDINGS)
-        .flatten()
-        .collect();
     Ok(Evidence {
         recordings,
-        recent,
+        sources,
         windows,
     })
 }
@@ -229,6 +235,8 @@ pub(crate) struct Report {
     pub(crate) still_windows: usize,
     /// Per sensor: (time, median disagreement, windows) of every recording.
     pub(crate) points: BTreeMap<String, Vec<(UnixMs, f64, usize)>>,
+    /// Every recording behind the verdict, oldest first.
+    pub(crate) sources: Vec<RecordingSource>,
 }
 
 impl Report {
@@ -259,9 +267,9 @@ pub(crate) async fn drift_report(
         threshold_deg,
         ..DriftConfig::default()
     };
-    let verdict = assess_drift(&cal, &ev.recordings, &ev.recent, &cfg)?;
+    let assessment = assess_drift(&cal, &ev.recordings, &cfg)?;
     let mut points: BTreeMap<String, Vec<(UnixMs, f64, usize)>> = BTreeMap::new();
-    for d in &ev.recordings {
+    for d in &assessment.recordings {
         let at = UnixMs((d.time_s * 1000.0).round() as i64);
         for s in &d.sensors {
             if let Some(st) = &s.stats {
@@ -273,9 +281,10 @@ pub(crate) async fn drift_report(
         }
     }
     Ok(Report {
-        verdict,
+        verdict: assessment.verdict,
         recordings: ev.recordings.len(),
         still_windows: ev.windows,
         points,
+        sources: ev.sources,
     })
 }

@@ -148,6 +148,16 @@ pub(crate) async fn recalibration(
                     "interim_reweight_possible": a.interim_reweight_possible,
                     "open_request": a.open_request,
                     "sensors": a.sensors.iter().map(sensor_drift_json).collect::<Vec<_>>(),
+                    "affected_since": a.affected_since.as_ref().map(|t| render::time(Some(t))),
+                    "affected": a.affected.iter().map(|r| json!({
+                        "session": r.session,
+                        "kind": crate::labels::session_kind_name(r.kind()),
+                        "streamed": r.streamed,
+                        "time": render::time(r.time.as_ref()),
+                    })).collect::<Vec<_>>(),
+                    "affected_total": a.affected_total,
+                    "next_check_due": render::time(a.next_check_due.as_ref()),
+                    "next_check_reason": a.next_check_reason,
                 }));
             }
             println!(
@@ -170,6 +180,19 @@ pub(crate) async fn recalibration(
             if !a.open_request.is_empty() {
                 println!("open request: {}", a.open_request);
             }
+            if let Some(t) = &a.affected_since {
+                println!(
+                    "affected since {}: {} recording(s) made with this calibration after it \
+                     (`--json` lists them)",
+                    render::time(Some(t)),
+                    a.affected_total
+                );
+            }
+            println!(
+                "next check due {}: {}",
+                render::time(a.next_check_due.as_ref()),
+                a.next_check_reason
+            );
         }
         RecalibrationCommand::Request { recipient, reason } => {
             let q = client.request_recalibration(&recipient, &reason).await?;

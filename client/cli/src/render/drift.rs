@@ -109,6 +109,9 @@ pub(crate) fn sensor_drift_json(s: &pb::SensorDrift) -> Value {
         "excess_deg": s.excess_deg,
         "trend_deg_per_day": s.trend_deg_per_day,
         "since": s.since.as_ref().map(|t| time(Some(t))),
+        "flagged": s.flagged.as_ref().map(|t| time(Some(t))),
+        "last_agreed": s.last_agreed.as_ref().map(|t| time(Some(t))),
+        "rotation_since_baseline_deg": s.rotation_since_baseline_deg,
         "estimated_rotation_change_deg": s.estimated_rotation_change_deg,
         "points": s.points.iter().map(|p| json!({
             "time": time(p.time.as_ref()),

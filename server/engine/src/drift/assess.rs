@@ -1,25 +1,43 @@
-//! Step 5: drift across sessions — a sensor whose disagreement rose above
-//! its own post-calibration baseline, and what to advise.
+//! Step 5: drift across recordings — a sensor that rotated since its
+//! post-calibration baseline, confirmed by a sequential test, and what to
+//! advise.
+//!
+//! Per recording and sensor: the sensor against the median of the others
+//! ([`super::reference`], leaving out sensors already flagged), the
+//! rotation change since the baseline ([`super::change`]), and a CUSUM on
+//! it ([`super::sequential`]). Leaving flagged sensors out changes the
+//! others' references, so the assessment is repeated until the flagged set
+//! no longer changes.
 
 use serde::{Deserialize, Serialize};
 
+use super::change::{self, Baseline};
 use super::error::DriftError;
-use super::leave_one_out::SensorDisagreement;
+use super::leave_one_out::{DisagreementStats, SensorDisagreement};
+use super::reference::{Reference, WindowDiff};
 use super::robust::{median, theil_sen_slope};
 use super::rotation_change::{RotationChange, estimate_rotation_change};
+use super::sequential::{self, Cusum};
 use super::still::StillWindow;
 use crate::calibration::Calibration;
 
 /// Seconds per day, for trends.
 const DAY_S: f64 = 86_400.0;
 
-/// One session's leave-one-out summary, as stored per recipient.
+/// One recording's still windows (in the calibration's sensor order).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Recording {
+    /// Recording start, unix seconds.
+    pub time_s: f64,
+    pub windows: Vec<StillWindow>,
+}
+
+/// One recording's per-sensor disagreement with the monitor's reference.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SessionDisagreement {
-    /// Session start, unix seconds.
+    /// Recording start, unix seconds.
     pub time_s: f64,
-    /// Per sensor, in the calibration's sensor order
-    /// (`leave_one_out_disagreement`).
+    /// Per sensor, in the calibration's sensor order.
     pub sensors: Vec<SensorDisagreement>,
 }
 
@@ -27,16 +45,15 @@ pub struct SessionDisagreement {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct DriftConfig {
-    /// Rise over the baseline that counts, degrees; `None`: per sensor, the
-    /// larger of 3° and its RMS training residual (`default_threshold_deg`).
+    /// The rotation since the baseline that, sustained, is flagged at its
+    /// second recording, degrees; `None`: per sensor, from its own
+    /// still-window spread in the baseline recordings
+    /// (`default_threshold_deg`).
     pub threshold_deg: Option<f64>,
-    /// Sessions in a row above baseline + threshold before flagging.
-    pub consecutive: usize,
-    /// A session with fewer of the sensor's windows does not count (neither
-    /// for the baseline nor for a run).
+    /// A recording with fewer of the sensor's windows does not count
+    /// (neither for the baseline nor for the test).
     pub min_windows: usize,
-    /// Sessions after the calibration whose median disagreement forms the
-    /// baseline.
+    /// Recordings after the calibration that form the baseline.
     pub baseline_sessions: usize,
 }
 
@@ -44,44 +61,36 @@ impl Default for DriftConfig {
     fn default() -> Self {
         DriftConfig {
             threshold_deg: None,
-            consecutive: 2,
             min_windows: 5,
             baseline_sessions: 3,
         }
     }
 }
 
-/// Floor of the default threshold, degrees: below this, day-to-day changes
-/// of posture mix and tissue state move the median disagreement by itself.
-const MIN_THRESHOLD_DEG: f64 = 3.0;
+/// Floor of the default threshold, degrees: about what a goniometer can
+/// resolve, and (at κ = 0.4·T) an allowance of 1° for day-to-day changes of
+/// tissue state that no baseline can foresee.
+pub const MIN_THRESHOLD_DEG: f64 = 2.5;
 
-/// The default threshold for sensor `k`: `max(3°, e_k)` where `e_k` is the
-/// sensor's own RMS training residual after its rotation,
-/// `√((e_pitch² + e_roll²) / 2)`. Rationale: the residual is what a rigid
-/// rotation cannot explain (soft tissue, noise), i.e. the scale of the
-/// sensor's posture-dependent disagreement; the baseline already absorbs its
-/// typical level, so a rise by a whole residual is beyond what the day's
-/// posture mix does (in simulation the session medians vary by about half
-/// of it), and 3° is about what a goniometer can resolve. Twice the
-/// residual (6–12° with abdominal tissue) delayed a 12° jump past detection.
-fn default_threshold_deg(cal: &Calibration, k: usize) -> f64 {
-    let e = cal
-        .sensors
-        .get(k)
-        .map(|s| {
-            let r = s.training_rms_deg;
-            ((r.pitch * r.pitch + r.roll * r.roll) / 2.0).sqrt()
-        })
-        .filter(|e| e.is_finite())
-        .unwrap_or(0.0);
-    MIN_THRESHOLD_DEG.max(e)
+/// The default threshold is this many times the sensor's baseline spread
+/// (RMS of its per-recording rotation estimates in the baseline
+/// recordings), when that is above the floor.
+const SPREAD_FACTOR: f64 = 5.0;
+
+/// `max(MIN_THRESHOLD_DEG, SPREAD_FACTOR · spread)`.
+fn default_threshold_deg(spread_deg: f64) -> f64 {
+    if spread_deg.is_finite() {
+        MIN_THRESHOLD_DEG.max(SPREAD_FACTOR * spread_deg)
+    } else {
+        MIN_THRESHOLD_DEG
+    }
 }
 
 /// A sensor's verdict.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DriftStatus {
-    /// Not enough qualifying sessions for a baseline.
+    /// Not enough qualifying recordings for a baseline.
     Insufficient,
     Stable,
     /// Disagrees with a consistent majority of the others.
@@ -97,21 +106,32 @@ pub struct SensorDrift {
     pub name: String,
     pub status: DriftStatus,
     pub threshold_deg: f64,
+    /// Median disagreement over the baseline recordings.
     pub baseline_deg: Option<f64>,
-    /// Median disagreement of the latest qualifying session.
+    /// Median disagreement of the latest qualifying recording.
     pub latest_deg: Option<f64>,
     /// `latest − baseline`.
     pub excess_deg: Option<f64>,
-    /// Time (unix s) of the first session of the first run of `consecutive`
-    /// sessions above baseline + threshold.
+    /// The estimated onset of a flagged change (unix s): the first
+    /// recording of the excursion that confirmed it.
     pub since_s: Option<f64>,
     /// Theil–Sen slope of the median disagreement over the qualifying
-    /// sessions, degrees per day.
+    /// recordings, degrees per day.
     pub trend_deg_per_day: Option<f64>,
     /// For a flagged sensor: the rotation change from the recent windows.
     pub rotation_change: Option<RotationChange>,
-    /// Qualifying sessions.
+    /// Qualifying recordings.
     pub sessions: usize,
+    /// The latest recording's estimated rotation since the baseline, °.
+    #[serde(default)]
+    pub change_deg: Option<f64>,
+    /// The recording at which the test confirmed the change (unix s).
+    #[serde(default)]
+    pub flagged_s: Option<f64>,
+    /// The last qualifying recording before the onset, when the sensor
+    /// still agreed (unix s): the change happened after it.
+    #[serde(default)]
+    pub last_agreed_s: Option<f64>,
 }
 
 /// The recipient's drift verdict.
@@ -122,44 +142,183 @@ pub struct DriftVerdict {
     pub reason: String,
 }
 
-/// Sessions a trend uses at most (the latest), to bound the O(n²) slope.
+/// The verdict and the per-recording disagreement behind it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DriftAssessment {
+    pub verdict: DriftVerdict,
+    pub recordings: Vec<SessionDisagreement>,
+}
+
+/// Recordings a trend uses at most (the latest), to bound the O(n²) slope.
 const TREND_MAX_SESSIONS: usize = 120;
+
+/// Recordings (from the onset on) whose windows estimate a flagged
+/// sensor's rotation change.
+const ROTATION_RECORDINGS: usize = 7;
+
+/// Per window, each sensor's rotated direction (computed once).
+type Directions = Vec<Vec<Vec<Option<nalgebra::Vector3<f64>>>>>;
+
+/// One sensor's pass over the recordings with some sensors left out of
+/// its reference.
+struct SensorPass {
+    drift: SensorDrift,
+    flagged: bool,
+    per_recording: Vec<SensorDisagreement>,
+    onset: Option<usize>,
+}
+
+fn summary(name: &str, diffs: &[WindowDiff]) -> SensorDisagreement {
+    let pick = |f: &dyn Fn(&WindowDiff) -> f64| diffs.iter().map(f).collect::<Vec<f64>>();
+    let stats = median(&mut pick(&|d| d.angle_deg)).map(|med| DisagreementStats {
+        median_deg: med,
+        mad_deg: median(&mut pick(&|d| (d.angle_deg - med).abs())).unwrap_or(0.0),
+        median_pitch_diff_deg: median(&mut pick(&|d| d.diff[0].to_degrees())).unwrap_or(0.0),
+        median_roll_diff_deg: median(&mut pick(&|d| d.diff[1].to_degrees())).unwrap_or(0.0),
+    });
+    SensorDisagreement {
+        name: name.to_string(),
+        windows: diffs.len(),
+        stats,
+    }
+}
+
+fn sensor_pass(
+    name: &str,
+    k: usize,
+    reference: &Reference,
+    recordings: &[Recording],
+    dirs: &Directions,
+    left_out: &[bool],
+    cfg: &DriftConfig,
+) -> SensorPass {
+    let diffs: Vec<Vec<WindowDiff>> = dirs
+        .iter()
+        .map(|rec| {
+            rec.iter()
+                .filter_map(|d| reference.compare(d, k, left_out))
+                .collect()
+        })
+        .collect();
+    let per_recording: Vec<SensorDisagreement> = diffs.iter().map(|d| summary(name, d)).collect();
+    let qualifying: Vec<usize> = (0..diffs.len())
+        .filter(|&i| diffs[i].len() >= cfg.min_windows)
+        .collect();
+    let medians: Vec<(f64, f64)> = qualifying
+        .iter()
+        .filter_map(|&i| {
+            let m = per_recording[i].stats?.median_deg;
+            m.is_finite().then_some((recordings[i].time_s, m))
+        })
+        .collect();
+    let tail = &medians[medians.len().saturating_sub(TREND_MAX_SESSIONS)..];
+    let days: Vec<(f64, f64)> = tail.iter().map(|(t, m)| (t / DAY_S, *m)).collect();
+    let mut drift = SensorDrift {
+        name: name.to_string(),
+        status: DriftStatus::Insufficient,
+        threshold_deg: cfg.threshold_deg.unwrap_or(MIN_THRESHOLD_DEG),
+        baseline_deg: None,
+        latest_deg: medians.last().map(|p| p.1),
+        excess_deg: None,
+        since_s: None,
+        trend_deg_per_day: theil_sen_slope(&days),
+        rotation_change: None,
+        sessions: qualifying.len(),
+        change_deg: None,
+        flagged_s: None,
+        last_agreed_s: None,
+    };
+    let b = cfg.baseline_sessions;
+    let base_idx = &qualifying[..b.min(qualifying.len())];
+    let pooled: Vec<WindowDiff> = base_idx.iter().flat_map(|&i| diffs[i].clone()).collect();
+    let baseline = (qualifying.len() >= b)
+        .then(|| Baseline::fit(&pooled))
+        .flatten();
+    let Some(baseline) = baseline else {
+        return SensorPass {
+            drift,
+            flagged: false,
+            per_recording,
+            onset: None,
+        };
+    };
+    let z: Vec<Option<f64>> = (0..diffs.len())
+        .map(|i| {
+            (diffs[i].len() >= cfg.min_windows)
+                .then(|| change::estimate(&baseline, &diffs[i]).map(|c| c.angle_deg()))
+                .flatten()
+        })
+        .collect();
+    // The spread of a stable sensor's estimates, from the baseline
+    // recordings themselves (corrected for having been fitted on them).
+    let base_z: Vec<f64> = base_idx.iter().filter_map(|&i| z[i]).collect();
+    let spread = if base_z.len() >= 2 {
+        let ms = base_z.iter().map(|v| v * v).sum::<f64>() / base_z.len() as f64;
+        (ms * base_z.len() as f64 / (base_z.len() - 1) as f64).sqrt()
+    } else {
+        f64::NAN
+    };
+    drift.threshold_deg = cfg
+        .threshold_deg
+        .unwrap_or_else(|| default_threshold_deg(spread));
+    let mut base_medians: Vec<f64> = medians.iter().take(b).map(|p| p.1).collect();
+    let baseline_deg = median(&mut base_medians).unwrap_or(0.0);
+    drift.baseline_deg = Some(baseline_deg);
+    drift.excess_deg = drift.latest_deg.map(|l| l - baseline_deg);
+    drift.change_deg = qualifying.last().and_then(|&i| z[i]);
+    drift.status = DriftStatus::Stable;
+    let (alarm, _) = sequential::run(&Cusum::for_threshold(drift.threshold_deg), &z);
+    if let Some(a) = alarm {
+        drift.since_s = Some(recordings[a.onset].time_s);
+        drift.flagged_s = Some(recordings[a.at].time_s);
+        drift.last_agreed_s = qualifying
+            .iter()
+            .rev()
+            .find(|&&i| i < a.onset)
+            .map(|&i| recordings[i].time_s);
+    }
+    SensorPass {
+        drift,
+        flagged: alarm.is_some(),
+        per_recording,
+        onset: alarm.map(|a| a.onset),
+    }
+}
 
 /// Assesses drift since the calibration.
 ///
-/// `sessions`: time-ordered per-session summaries made with this
-/// calibration. `recent`: still windows of the latest sessions (e.g. since
-/// the earliest `since`), used only to estimate the rotation change of
-/// flagged sensors. A sensor is flagged when its median disagreement
-/// exceeds baseline + threshold in `consecutive` qualifying sessions in a
-/// row (the flag is sticky: modules do not move back by themselves). With
-/// ≥ 3 sensors it is called drifted only if the unflagged sensors are a
-/// strict majority; otherwise, and always with 2 sensors, every flagged
-/// sensor is ambiguous. Sensors excluded from the fusion are assessed too.
+/// `recordings`: time-ordered still windows of the wear recorded with this
+/// calibration. A sensor is flagged when the sequential test on its
+/// per-recording rotation change alarms (the flag is sticky: modules do not
+/// move back by themselves). With ≥ 3 sensors it is called drifted only if
+/// the unflagged sensors are a strict majority; otherwise, and always with
+/// 2 sensors, every flagged sensor is ambiguous. Sensors excluded from the
+/// fusion are assessed too, but form nobody's reference.
 pub fn assess_drift(
     cal: &Calibration,
-    sessions: &[SessionDisagreement],
-    recent: &[StillWindow],
+    recordings: &[Recording],
     cfg: &DriftConfig,
-) -> Result<DriftVerdict, DriftError> {
+) -> Result<DriftAssessment, DriftError> {
     let n = cal.sensors.len();
     let mut prev = f64::NEG_INFINITY;
-    for (i, s) in sessions.iter().enumerate() {
-        if !(s.time_s.is_finite() && s.time_s >= prev) {
+    for (i, r) in recordings.iter().enumerate() {
+        if !(r.time_s.is_finite() && r.time_s >= prev) {
             return Err(DriftError::SessionOrder(i));
         }
-        prev = s.time_s;
-        if s.sensors.len() != n {
-            return Err(DriftError::SessionSensorMismatch {
-                session: i,
-                expected: n,
-                got: s.sensors.len(),
-            });
+        prev = r.time_s;
+        for w in &r.windows {
+            if w.sensors.len() != n {
+                return Err(DriftError::SessionSensorMismatch {
+                    session: i,
+                    expected: n,
+                    got: w.sensors.len(),
+                });
+            }
         }
     }
-    if cfg.consecutive == 0 || cfg.baseline_sessions == 0 {
+    if cfg.baseline_sessions < 2 {
         return Err(DriftError::BadConfig(
-            "consecutive and baseline_sessions must be at least 1".into(),
+            "baseline_sessions must be at least 2".into(),
         ));
     }
     if let Some(t) = cfg.threshold_deg {
@@ -169,75 +328,79 @@ pub fn assess_drift(
             ));
         }
     }
-    let mut out: Vec<SensorDrift> = Vec::with_capacity(n);
-    let mut flagged = vec![false; n];
-    for (k, sc) in cal.sensors.iter().enumerate() {
-        let threshold = cfg
-            .threshold_deg
-            .unwrap_or_else(|| default_threshold_deg(cal, k));
-        // (time, median) of the sessions that count.
-        let series: Vec<(f64, f64)> = sessions
-            .iter()
-            .filter_map(|s| {
-                let d = &s.sensors[k];
-                (d.windows >= cfg.min_windows)
-                    .then_some(d.stats)
-                    .flatten()
-                    .map(|st| (s.time_s, st.median_deg))
-            })
-            .filter(|(_, m)| m.is_finite())
+    let reference = Reference::new(cal);
+    let dirs: Directions = recordings
+        .iter()
+        .map(|r| r.windows.iter().map(|w| reference.directions(w)).collect())
+        .collect();
+    let names = cal.sensor_names();
+    let mut left_out = vec![false; n];
+    let mut passes: Vec<SensorPass>;
+    // Each round leaves the flagged sensors out of the others' references;
+    // the set settles in a round or two (bounded in case it oscillates).
+    let mut round = 0;
+    loop {
+        passes = (0..n)
+            .map(|k| sensor_pass(&names[k], k, &reference, recordings, &dirs, &left_out, cfg))
             .collect();
-        let mut drift = SensorDrift {
-            name: sc.name.clone(),
-            status: DriftStatus::Insufficient,
-            threshold_deg: threshold,
-            baseline_deg: None,
-            latest_deg: series.last().map(|p| p.1),
-            excess_deg: None,
-            since_s: None,
-            trend_deg_per_day: None,
-            rotation_change: None,
-            sessions: series.len(),
-        };
-        let tail = &series[series.len().saturating_sub(TREND_MAX_SESSIONS)..];
-        let days: Vec<(f64, f64)> = tail.iter().map(|(t, m)| (t / DAY_S, *m)).collect();
-        drift.trend_deg_per_day = theil_sen_slope(&days);
-        if series.len() >= cfg.baseline_sessions {
-            let mut base: Vec<f64> = series[..cfg.baseline_sessions]
-                .iter()
-                .map(|p| p.1)
-                .collect();
-            let baseline = median(&mut base).unwrap_or(0.0);
-            drift.baseline_deg = Some(baseline);
-            drift.excess_deg = drift.latest_deg.map(|l| l - baseline);
-            drift.status = DriftStatus::Stable;
-            let mut run = 0usize;
-            for (i, &(_, m)) in series.iter().enumerate() {
-                run = if m > baseline + threshold { run + 1 } else { 0 };
-                if run >= cfg.consecutive {
-                    drift.since_s = Some(series[i + 1 - run].0);
-                    flagged[k] = true;
-                    break;
-                }
-            }
+        let flagged: Vec<bool> = passes.iter().map(|p| p.flagged).collect();
+        round += 1;
+        if flagged == left_out || round > n {
+            break;
         }
-        out.push(drift);
+        left_out = flagged;
     }
+    let flagged: Vec<bool> = passes.iter().map(|p| p.flagged).collect();
     let n_flagged = flagged.iter().filter(|&&f| f).count();
     let consistent_majority = n >= 3 && 2 * (n - n_flagged) > n;
-    for (k, d) in out.iter_mut().enumerate() {
-        if !flagged[k] {
-            continue;
+    let mut sessions: Vec<SessionDisagreement> = recordings
+        .iter()
+        .map(|r| SessionDisagreement {
+            time_s: r.time_s,
+            sensors: Vec::with_capacity(n),
+        })
+        .collect();
+    let mut out = Vec::with_capacity(n);
+    for mut p in passes {
+        for (s, d) in sessions.iter_mut().zip(p.per_recording) {
+            s.sensors.push(d);
         }
-        d.status = if consistent_majority {
-            DriftStatus::Drifted
-        } else {
-            DriftStatus::Ambiguous
-        };
-        if !recent.is_empty() {
-            d.rotation_change = estimate_rotation_change(cal, recent, &d.name).ok();
+        if p.flagged {
+            p.drift.status = if consistent_majority {
+                DriftStatus::Drifted
+            } else {
+                DriftStatus::Ambiguous
+            };
+            let from = p.onset.unwrap_or(0);
+            let recent: Vec<StillWindow> = recordings[from..]
+                .iter()
+                .rev()
+                .take(ROTATION_RECORDINGS)
+                .flat_map(|r| r.windows.iter().cloned())
+                .collect();
+            if !recent.is_empty() {
+                p.drift.rotation_change =
+                    estimate_rotation_change(cal, &recent, &p.drift.name).ok();
+            }
         }
+        out.push(p.drift);
     }
+    let reason = reason(&out, &flagged, cfg);
+    let recommend = out
+        .iter()
+        .any(|d| matches!(d.status, DriftStatus::Drifted | DriftStatus::Ambiguous));
+    Ok(DriftAssessment {
+        verdict: DriftVerdict {
+            recommend_recalibration: recommend,
+            sensors: out,
+            reason,
+        },
+        recordings: sessions,
+    })
+}
+
+fn reason(out: &[SensorDrift], flagged: &[bool], cfg: &DriftConfig) -> String {
+    let n = out.len();
     let names = |st: DriftStatus| {
         out.iter()
             .filter(|d| d.status == st)
@@ -248,16 +411,14 @@ pub fn assess_drift(
     let insufficient = names(DriftStatus::Insufficient);
     let mut reason = if !drifted.is_empty() {
         format!(
-            "{} disagree{} with the other sensors beyond baseline + threshold in {} sessions in a row: the module{} probably moved",
+            "{} rotated against the other sensors since the calibration's baseline, confirmed over several recordings: the module{} probably moved",
             drifted.join(", "),
-            if drifted.len() == 1 { "s" } else { "" },
-            cfg.consecutive,
             if drifted.len() == 1 { "" } else { "s" },
         )
     } else if !ambiguous.is_empty() {
         let odd: Vec<&str> = out
             .iter()
-            .zip(&flagged)
+            .zip(flagged)
             .filter(|(_, f)| !**f)
             .map(|(d, _)| d.name.as_str())
             .collect();
@@ -276,7 +437,7 @@ pub fn assess_drift(
         }
     } else if insufficient.len() == n {
         format!(
-            "not enough sessions with at least {} still windows for a baseline",
+            "not enough recordings with at least {} still windows for a baseline",
             cfg.min_windows
         )
     } else {
@@ -288,91 +449,5 @@ pub fn assess_drift(
             insufficient.join(", ")
         ));
     }
-    Ok(DriftVerdict {
-        recommend_recalibration: !drifted.is_empty() || !ambiguous.is_empty(),
-        sensors: out,
-        reason,
-    })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::calibration::{CalibrationOptions, calibrate};
-    use crate::drift::leave_one_out::DisagreementStats;
-    use crate::simulate::{SimConfig, simulate};
-
-    fn summary(name: &str, median: f64) -> SensorDisagreement {
-        SensorDisagreement {
-            name: name.into(),
-            windows: 10,
-            stats: Some(DisagreementStats {
-                median_deg: median,
-                mad_deg: 0.1,
-                median_pitch_diff_deg: 0.0,
-                median_roll_diff_deg: 0.0,
-            }),
-        }
-    }
-
-    #[test]
-    fn two_sensors_are_ambiguous_and_a_minority_is_blamed() {
-        let sim = simulate(&SimConfig {
-            seed: 4,
-            sensors: 3,
-            ..SimConfig::default()
-        })
-        .unwrap();
-        let cal3 = calibrate(&sim.mocap, &CalibrationOptions::default()).unwrap();
-        let cfg = DriftConfig {
-            threshold_deg: Some(3.0),
-            ..DriftConfig::default()
-        };
-        let day = |d: f64, m: [f64; 3]| SessionDisagreement {
-            time_s: d * 86_400.0,
-            sensors: vec![
-                summary("s1", m[0]),
-                summary("s2", m[1]),
-                summary("s3", m[2]),
-            ],
-        };
-        let mut sessions: Vec<SessionDisagreement> =
-            (0..5).map(|d| day(d as f64, [1.0, 1.0, 1.0])).collect();
-        sessions.push(day(5.0, [1.0, 1.0, 9.0]));
-        sessions.push(day(6.0, [1.0, 1.0, 2.0])); // not a run yet
-        sessions.push(day(7.0, [1.2, 1.0, 9.0]));
-        sessions.push(day(8.0, [1.0, 1.1, 9.5]));
-        let v = assess_drift(&cal3, &sessions, &[], &cfg).unwrap();
-        assert_eq!(v.sensors[2].status, DriftStatus::Drifted, "{v:?}");
-        assert_eq!(v.sensors[2].since_s, Some(7.0 * 86_400.0));
-        assert_eq!(v.sensors[0].status, DriftStatus::Stable);
-        assert!(v.recommend_recalibration);
-        // Two of three disagree: no majority.
-        for s in &mut sessions[7..] {
-            s.sensors[1] = summary("s2", 8.0);
-        }
-        let v = assess_drift(&cal3, &sessions, &[], &cfg).unwrap();
-        assert_eq!(v.sensors[2].status, DriftStatus::Ambiguous);
-        assert!(v.reason.contains("all sensors but s1"), "{}", v.reason);
-
-        let sim = simulate(&SimConfig {
-            seed: 4,
-            sensors: 2,
-            ..SimConfig::default()
-        })
-        .unwrap();
-        let cal2 = calibrate(&sim.mocap, &CalibrationOptions::default()).unwrap();
-        let two: Vec<SessionDisagreement> = (0..6)
-            .map(|d| SessionDisagreement {
-                time_s: d as f64,
-                sensors: vec![
-                    summary("s1", if d > 3 { 9.0 } else { 1.0 }),
-                    summary("s2", if d > 3 { 9.0 } else { 1.0 }),
-                ],
-            })
-            .collect();
-        let v = assess_drift(&cal2, &two, &[], &cfg).unwrap();
-        assert!(v.sensors.iter().all(|s| s.status == DriftStatus::Ambiguous));
-        assert!(v.reason.contains("cannot be told"), "{}", v.reason);
-    }
+    reason
 }

@@ -14,8 +14,11 @@
 //!    explains the disagreement (Wahba's problem, as in the calibration fit).
 //! 4. [`compare_calibrations`]: two calibrations' mountings (the geodesic
 //!    angle between them) and weights side by side.
-//! 5. [`assess_drift`]: flags sensors whose disagreement rose above their
-//!    own post-calibration baseline.
+//! 5. [`assess_drift`]: per recording, each sensor against the median of
+//!    the others (`reference`, flagged sensors left out), its rotation
+//!    change since the post-calibration baseline (`change`), and a
+//!    sequential test on it (`sequential`, a CUSUM) that flags it and dates
+//!    the onset.
 //! 6. [`consistency_score`]: compares candidate calibrations on the same
 //!    still-window evidence.
 //!
@@ -25,22 +28,27 @@
 
 //!
 //! Code map: `still` (step 1), `leave_one_out` (2), `rotation_change` (3),
-//! `compare` (4), `assess` (5), `consistency` (6), `robust` (the median and
+//! `compare` (4), `assess`, `reference`, `change`, `sequential` (5),
+//! `consistency` (6), `robust` (the median and
 //! the Theil–Sen slope) and `error`.
 
 mod assess;
+mod change;
 mod compare;
 mod consistency;
 mod error;
 mod leave_one_out;
+mod reference;
 mod robust;
 mod rotation_change;
+mod sequential;
 mod still;
 #[cfg(test)]
 mod test_support;
 
 pub use assess::{
-    DriftConfig, DriftStatus, DriftVerdict, SensorDrift, SessionDisagreement, assess_drift,
+    DriftAssessment, DriftConfig, DriftStatus, DriftVerdict, MIN_THRESHOLD_DEG, Recording,
+    SensorDrift, SessionDisagreement, assess_drift,
 };
 pub use compare::{CalibrationComparison, SensorComparison, WeightChange, compare_calibrations};
 pub use consistency::{ConsistencyScore, consistency_score};

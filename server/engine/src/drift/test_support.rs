@@ -32,3 +32,10 @@ pub(super) fn ideal_with_moved(
         still_windows(&session, &StillConfig::default()).unwrap(),
     )
 }
+
+/// [`ideal_with_moved`] with nothing moved, made once per test binary (a
+/// property test moves sensors by rotating the windows' directions).
+pub(super) fn ideal() -> &'static (Calibration, Vec<StillWindow>) {
+    static IDEAL: std::sync::OnceLock<(Calibration, Vec<StillWindow>)> = std::sync::OnceLock::new();
+    IDEAL.get_or_init(|| ideal_with_moved(0, Matrix3::identity()))
+}

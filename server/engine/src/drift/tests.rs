@@ -29,34 +29,33 @@ fn leave_one_out_is_zero_when_nothing_moved_and_the_angle_when_one_did() {
     assert!(score.median_deg.unwrap() > 0.0);
 }
 
-/// The whole loop over the default long-term scenario: calibrate on day 0,
-/// still windows → leave-one-out → assess. Bounds: the 12° jump on day 45 is
-/// flagged from a session within 3 days of it (and not before); the slow
-/// migration within 15 days of its truth crossing the threshold; the four
-/// stable sensors never. The re-weighted calibration beats the stale one
-/// against the truth on day 80.
+/// The whole loop over the default long-term scenario (daily wear):
+/// calibrate on day 0, still windows → reference → rotation change → test.
+/// Bounds (the goals of issue 14): the 12° jump on day 45 is confirmed
+/// within two recordings and dated to day 45–46; the 0.3°/day migration
+/// (3° on day 30) within 7 days of passing 3° and not before it started;
+/// the four stable sensors never. The re-weighted calibration beats the
+/// stale one against the truth on day 80.
 #[test]
 fn long_term_drift_is_detected_and_reweighting_helps() {
     let sim = LongTermSim::new(LongTermConfig::default()).unwrap();
     let (cal, v, recent) = monitor_every_day(&sim);
-    let day_of = |s: &SensorDrift| s.since_s.map(|t| t / 86_400.0);
+    let day = |t: Option<f64>| t.map(|t| t / 86_400.0).unwrap();
     for (k, s) in v.sensors.iter().enumerate() {
         match k {
             4 => {
                 assert_eq!(s.status, DriftStatus::Drifted, "{v:?}");
-                let d = day_of(s).unwrap();
-                assert!((45.0..=48.0).contains(&d), "jump flagged from day {d}");
+                assert!((45.0..=46.0).contains(&day(s.since_s)), "{s:?}");
+                assert!(day(s.flagged_s) <= 47.0, "{s:?}");
+                assert!(day(s.last_agreed_s) < 45.0, "{s:?}");
                 let rc = s.rotation_change.as_ref().unwrap();
                 assert!((rc.angle_deg - 12.0).abs() < 3.0, "{rc:?}");
             }
             2 => {
                 assert_eq!(s.status, DriftStatus::Drifted, "{v:?}");
-                let d = day_of(s).unwrap();
-                let crossing = 20.0 + s.threshold_deg / 0.3;
-                assert!(
-                    d >= 20.0 && d <= crossing + 15.0,
-                    "slow drift flagged from day {d}, truth crossed on {crossing}"
-                );
+                let flagged = day(s.flagged_s);
+                assert!((20.0..=37.0).contains(&flagged), "{s:?}");
+                assert!(day(s.since_s) >= 20.0, "{s:?}");
                 assert!(s.trend_deg_per_day.unwrap() > 0.05);
             }
             _ => assert_eq!(s.status, DriftStatus::Stable, "{}: {s:?}", s.name),
@@ -65,9 +64,78 @@ fn long_term_drift_is_detected_and_reweighting_helps() {
     reweighting_helps(&sim, &cal, &v, &recent);
 }
 
-/// The slow migration alone (no jump elsewhere to disturb the others'
-/// reference): still caught within 15 days of its truth crossing the
-/// threshold, and nothing else flagged.
+/// A sensor rotated from the fourth of eight identical recordings: flagged
+/// at its second recording, dated to the fourth, the third the last that
+/// agreed; with half the sensors moved there is no majority to trust.
+#[test]
+fn the_onset_is_dated_and_a_moved_half_is_ambiguous() {
+    let (cal, w) = super::test_support::ideal();
+    let rotations: Vec<Matrix3<f64>> = cal.sensors.iter().map(|s| s.rotation()).collect();
+    let recording = |i: usize, moved: &[(usize, Matrix3<f64>)]| Recording {
+        time_s: i as f64 * 86_400.0,
+        windows: w
+            .iter()
+            .map(|win| {
+                let mut win = win.clone();
+                for &(k, delta) in moved {
+                    if let Some(s) = win.sensors[k].as_mut() {
+                        // Mounting ΔR·R: the reading R^T ΔR^T R a.
+                        let r = rotations[k];
+                        let a = r.transpose() * delta.transpose() * r * Vector3::from(s.mean_g);
+                        s.mean_g = [a.x, a.y, a.z];
+                    }
+                }
+                win
+            })
+            .collect(),
+    };
+    let one = [(1, rot(Vector3::new(1.0, 0.3, 0.2), 10.0))];
+    let recs: Vec<Recording> = (0..8)
+        .map(|i| recording(i, if i >= 4 { &one } else { &[] }))
+        .collect();
+    let v = assess_drift(cal, &recs, &DriftConfig::default())
+        .unwrap()
+        .verdict;
+    let s = &v.sensors[1];
+    assert_eq!(s.status, DriftStatus::Drifted, "{v:?}");
+    assert_eq!(
+        (s.last_agreed_s, s.since_s, s.flagged_s),
+        (
+            Some(3.0 * 86_400.0),
+            Some(4.0 * 86_400.0),
+            Some(5.0 * 86_400.0)
+        )
+    );
+    assert!((s.change_deg.unwrap() - 10.0).abs() < 0.5, "{s:?}");
+    for (k, o) in v.sensors.iter().enumerate() {
+        if k != 1 {
+            assert_eq!(o.status, DriftStatus::Stable, "{o:?}");
+        }
+    }
+    let half = [
+        (0, rot(Vector3::x(), 12.0)),
+        (2, rot(Vector3::y(), -12.0)),
+        (4, rot(Vector3::new(1.0, -1.0, 0.0), 12.0)),
+    ];
+    let recs: Vec<Recording> = (0..8)
+        .map(|i| recording(i, if i >= 4 { &half } else { &[] }))
+        .collect();
+    let v = assess_drift(cal, &recs, &DriftConfig::default())
+        .unwrap()
+        .verdict;
+    for k in [0, 2, 4] {
+        assert_eq!(v.sensors[k].status, DriftStatus::Ambiguous, "{v:?}");
+    }
+    assert!(v.recommend_recalibration);
+    assert!(
+        v.reason.contains("not a minority") || v.reason.contains("all sensors but"),
+        "{}",
+        v.reason
+    );
+}
+
+/// The slow migration alone: caught within 7 days of its rotation passing
+/// 3° (day 30), not before it started, and nothing else flagged.
 #[test]
 fn a_slow_migration_alone_is_caught() {
     let lt = LongTermConfig::default();
@@ -81,13 +149,8 @@ fn a_slow_migration_alone_is_caught() {
     for (k, s) in v.sensors.iter().enumerate() {
         if k == slow.sensor {
             assert_eq!(s.status, DriftStatus::Drifted, "{v:?}");
-            let d = s.since_s.unwrap() / 86_400.0;
-            let crossing = 20.0 + s.threshold_deg / 0.3;
-            eprintln!("slow migration alone: flagged from day {d}, truth crossed on {crossing}");
-            assert!(
-                d >= 20.0 && d <= crossing + 15.0,
-                "slow drift flagged from day {d}, truth crossed on {crossing}"
-            );
+            let d = s.flagged_s.unwrap() / 86_400.0;
+            assert!((20.0..=37.0).contains(&d), "slow drift flagged on day {d}");
         } else {
             assert_eq!(s.status, DriftStatus::Stable, "{}: {s:?}", s.name);
         }
@@ -102,21 +165,20 @@ fn monitor_every_day(sim: &LongTermSim) -> (Calibration, DriftVerdict, Vec<Still
         &CalibrationOptions::default(),
     )
     .unwrap();
-    let mut sessions = Vec::new();
-    let mut recent = std::collections::VecDeque::new();
-    for day in 1..=sim.config.days {
-        let w = still_windows(&sim.wear_session(day).unwrap(), &StillConfig::default()).unwrap();
-        sessions.push(SessionDisagreement {
+    let recordings: Vec<Recording> = (1..=sim.config.days)
+        .map(|day| Recording {
             time_s: day as f64 * 86_400.0,
-            sensors: leave_one_out_disagreement(&cal, &w).unwrap(),
-        });
-        recent.push_back(w);
-        if recent.len() > 5 {
-            recent.pop_front();
-        }
-    }
-    let recent: Vec<StillWindow> = recent.into_iter().flatten().collect();
-    let v = assess_drift(&cal, &sessions, &recent, &DriftConfig::default()).unwrap();
+            windows: still_windows(&sim.wear_session(day).unwrap(), &StillConfig::default())
+                .unwrap(),
+        })
+        .collect();
+    let v = assess_drift(&cal, &recordings, &DriftConfig::default())
+        .unwrap()
+        .verdict;
+    let recent = recordings[recordings.len() - 5..]
+        .iter()
+        .flat_map(|r| r.windows.iter().cloned())
+        .collect();
     (cal, v, recent)
 }
 

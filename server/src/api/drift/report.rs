@@ -6,10 +6,12 @@ use trunkcal_proto::v1 as pb;
 
 use super::DriftsService;
 use crate::api::access::Action;
-use crate::api::convert::{calibration_name, parse_recipient, request_name, timestamp};
+use crate::api::convert::{
+    calibration_name, parse_recipient, request_name, session_kind_pb, session_name, timestamp,
+};
 use crate::api::error::{ApiError, invalid};
 use crate::auth::Principal;
-use crate::monitor::{self, RecalibrationAction, Report, advise};
+use crate::monitor::{self, Affected, RecalibrationAction, Report, advise, next_check};
 use crate::store::{CalibrationRecord, UnixMs};
 use trunkcal_engine::drift::{DriftStatus, SensorDrift};
 
@@ -59,7 +61,26 @@ fn sensor_drift_pb(s: &SensorDrift, report: &Report) -> pb::SensorDrift {
                     .collect()
             })
             .unwrap_or_default(),
+        flagged: s.flagged_s.map(|t| timestamp(unix_s(t))),
+        last_agreed: s.last_agreed_s.map(|t| timestamp(unix_s(t))),
+        rotation_since_baseline_deg: s.change_deg.unwrap_or(nan),
     }
+}
+
+fn affected_pb(recipient: &str, a: &Affected) -> Vec<pb::AffectedRecording> {
+    a.recordings
+        .iter()
+        .map(|r| pb::AffectedRecording {
+            session: r
+                .session_id
+                .as_deref()
+                .map(|id| session_name(recipient, id))
+                .unwrap_or_default(),
+            kind: session_kind_pb(r.kind) as i32,
+            streamed: r.streamed,
+            time: Some(timestamp(r.at)),
+        })
+        .collect()
 }
 
 fn sensors_pb(report: &Report) -> Vec<pb::SensorDrift> {
@@ -120,6 +141,18 @@ impl DriftsService {
         let report = monitor::drift_report(&self.state.store, &record, None).await?;
         let advice = advise(&report.verdict);
         let open = self.state.store.open_recalibration_request(&r).await?;
+        let affected = match monitor::affected_since(&report) {
+            Some(since) => Some(
+                monitor::affected_recordings(&self.state.store, &r, since, &report.sources).await?,
+            ),
+            None => None,
+        };
+        let plan = next_check(
+            record.created_at,
+            report.sources.last().map(|s| s.started_at),
+            &report.verdict,
+            self.answered_a_change(&r, record.version).await?,
+        );
         Ok(pb::RecalibrationAdvice {
             recommended: advice.recommended,
             reason: advice.reason,
@@ -130,6 +163,28 @@ impl DriftsService {
             open_request: open
                 .map(|q| request_name(&q.recipient_id, &q.id))
                 .unwrap_or_default(),
+            affected_since: affected.as_ref().map(|a| timestamp(a.since)),
+            affected: affected
+                .as_ref()
+                .map(|a| affected_pb(&r, a))
+                .unwrap_or_default(),
+            affected_total: affected.as_ref().map_or(0, |a| a.total as i32),
+            next_check_due: Some(timestamp(plan.due)),
+            next_check_reason: plan.reason,
         })
+    }
+
+    /// Whether `version` was made to answer a recalibration request (a
+    /// module had moved): the next check then comes sooner.
+    async fn answered_a_change(&self, recipient: &str, version: i64) -> Result<bool, ApiError> {
+        let page = self
+            .state
+            .store
+            .list_recalibration_requests(Some(recipient), None, false, 20, None)
+            .await?;
+        Ok(page
+            .items
+            .iter()
+            .any(|q| q.resolved_at.is_some() && q.job_version == Some(version)))
     }
 }

@@ -60,6 +60,17 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
                 first_flag.entry(s.sensor.clone()).or_insert(day);
             }
         }
+        // While nothing moves, the next check recedes as quiet evidence
+        // accrues: about twice the span watched, at least 14 days.
+        if day == 10 || day == 16 {
+            let a = advice(&mut c, &r.name).await;
+            assert!(!a.recommended, "{a:?}");
+            assert!(a.affected_since.is_none() && a.affected.is_empty(), "{a:?}");
+            let due = secs(a.next_check_due.as_ref().unwrap());
+            let expected = secs(&day_time(t0, 2 * day));
+            assert!((due - expected).abs() < 3_600, "day {day}: {a:?}");
+            assert!(a.next_check_reason.contains("no change"), "{a:?}");
+        }
     }
     let rep = report(&mut c, &r.name).await;
     eprintln!("first day each sensor was flagged: {first_flag:?}");
@@ -95,14 +106,7 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
     assert_eq!(state_of(&rep, slow), pb::DriftState::Drifted);
 
     // The advice names the moved modules.
-    let advice = c
-        .drift
-        .get_recalibration_advice(pb::GetRecalibrationAdviceRequest {
-            recipient: r.name.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let advice = advice(&mut c, &r.name).await;
     assert!(advice.recommended, "{advice:?}");
     assert!(
         advice.reason.contains(slow.as_str()) && advice.reason.contains(jump.as_str()),
@@ -111,6 +115,42 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
     );
     assert_ne!(advice.action(), pb::RecalibrationAction::None);
     assert!(advice.interim_reweight_possible, "{advice:?}");
+    // Since when: the slow module's last agreeing recording, after it started
+    // moving's eve and before the jump; every wear session after it is
+    // named, oldest first, and the check is due now.
+    let since = secs(advice.affected_since.as_ref().expect("affected since"));
+    assert!(
+        since >= secs(&day_time(t0, slow_start_day - 1)) && since < secs(&day_time(t0, jump_day)),
+        "{advice:?}"
+    );
+    let after: Vec<u32> = (1..=lt.days)
+        .filter(|&d| secs(&day_time(t0, d)) > since)
+        .collect();
+    assert_eq!(advice.affected_total as usize, after.len(), "{advice:?}");
+    let listed: Vec<i64> = advice
+        .affected
+        .iter()
+        .map(|a| secs(a.time.as_ref().unwrap()))
+        .collect();
+    let expected: Vec<i64> = after.iter().map(|&d| secs(&day_time(t0, d))).collect();
+    assert_eq!(listed, expected);
+    for a in &advice.affected {
+        assert_eq!(a.kind(), pb::SessionKind::Wear, "{a:?}");
+        assert!(a.session.starts_with(&r.name) && !a.streamed, "{a:?}");
+    }
+    assert!(
+        advice.next_check_reason.starts_with("due now"),
+        "{advice:?}"
+    );
+    assert!(secs(advice.next_check_due.as_ref().unwrap()) <= secs(&day_time(t0, lt.days)));
+    let s = rep.sensors.iter().find(|s| &s.sensor == jump).unwrap();
+    let (agreed, onset, confirmed) = (
+        secs(s.last_agreed.as_ref().unwrap()),
+        secs(s.since.as_ref().unwrap()),
+        secs(s.flagged.as_ref().unwrap()),
+    );
+    assert!(agreed < onset && onset <= confirmed, "{s:?}");
+    assert!(onset >= secs(&day_time(t0, jump_day)), "{s:?}");
 
     // Fuse says so when it opens.
     let open = pb::FuseOpen {
@@ -264,6 +304,20 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
     assert_eq!(h.entries[1].reweighted_from_version, 1);
 
     server.stop().await;
+}
+
+fn secs(t: &prost_types::Timestamp) -> i64 {
+    t.seconds
+}
+
+async fn advice(c: &mut Clients, recipient: &str) -> pb::RecalibrationAdvice {
+    c.drift
+        .get_recalibration_advice(pb::GetRecalibrationAdviceRequest {
+            recipient: recipient.to_string(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
 }
 
 /// Streams `session` through Fuse (optionally recording) and returns what
