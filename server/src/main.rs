@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use trunkcal_server::auth::{generate_secret, hash_secret};
 use trunkcal_server::config::Config;
 use trunkcal_server::service::Server;
-use trunkcal_server::store::{NewToken, Store, TokenScope, UnixMs};
+use trunkcal_server::store::{NewToken, Store, StoreError, TokenScope, UnixMs};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -58,10 +58,10 @@ enum TokenCommand {
         db: PathBuf,
         #[arg(long, value_enum)]
         role: RoleArg,
-        /// Clinic id (clinician tokens).
+        /// Clinician tokens: the clinic, by display name, ID or clinics/ID.
         #[arg(long)]
         clinic: Option<String>,
-        /// Recipient id (device tokens).
+        /// Device tokens: the recipient, by ID or recipients/ID.
         #[arg(long)]
         recipient: Option<String>,
         #[arg(long, default_value = "")]
@@ -123,10 +123,24 @@ async fn run(cli: Cli) -> Result<()> {
                     ttl,
                 },
         }) => {
+            let store = Store::open(&db)
+                .await
+                .with_context(|| format!("opening {}", db.display()))?;
             let scope = match (role, clinic, recipient) {
                 (RoleArg::Admin, None, None) => TokenScope::Admin,
-                (RoleArg::Clinician, Some(c), None) => TokenScope::Clinic(c),
-                (RoleArg::Device, None, Some(r)) => TokenScope::Recipient(r),
+                (RoleArg::Clinician, Some(c), None) => {
+                    let id = match store.find_clinic_id(&c).await {
+                        Err(StoreError::NotFound { .. }) => bail!(
+                            "--clinic: no clinic is named {c:?} (give its display name or clinics/ID; \
+                             `trunkcal clinics list` shows them, `trunkcal clinics create NAME` makes one)"
+                        ),
+                        r => r?,
+                    };
+                    TokenScope::Clinic(id)
+                }
+                (RoleArg::Device, None, Some(r)) => {
+                    TokenScope::Recipient(r.strip_prefix("recipients/").unwrap_or(&r).to_string())
+                }
                 (RoleArg::Admin, _, _) => {
                     bail!("an admin token takes neither --clinic nor --recipient")
                 }
@@ -137,9 +151,6 @@ async fn run(cli: Cli) -> Result<()> {
                     bail!("a device token needs --recipient (and no --clinic)")
                 }
             };
-            let store = Store::open(&db)
-                .await
-                .with_context(|| format!("opening {}", db.display()))?;
             let secret = generate_secret();
             let token = store
                 .insert_token(

@@ -145,6 +145,13 @@ impl Server {
     /// process left running, and binds the listener.
     pub async fn build(config: Config) -> Result<Server, ServerError> {
         let limits = limits(&config)?;
+        // Refused before the database is opened, so a mistyped flag leaves
+        // no database file behind.
+        if config.insecure_local && !config.listen.ip().is_loopback() {
+            return Err(ServerError::InsecureNotLoopback {
+                addr: config.listen,
+            });
+        }
         let store = Store::open(&config.db)
             .await
             .map_err(|source| ServerError::Store {
@@ -160,11 +167,6 @@ impl Server {
             })?;
         if requeued > 0 {
             info!(requeued, "requeued jobs left running by a previous process");
-        }
-        if config.insecure_local && !config.listen.ip().is_loopback() {
-            return Err(ServerError::InsecureNotLoopback {
-                addr: config.listen,
-            });
         }
         let listener =
             TcpListener::bind(config.listen)

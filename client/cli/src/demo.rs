@@ -174,6 +174,7 @@ async fn demo_body(
             display_name: format!("Simulated recipient, seed {}", opts.seed),
             sensors,
             notes: "created by trunkcal demo".into(),
+            ..Default::default()
         })
         .await?;
     let rname = recipient.name.clone();

@@ -310,12 +310,13 @@ async fn every_stub_sends_the_token() {
             .open_fuse("a", &FuseOptions::default())
             .await
             .map(drop),
+        client.list_clinics().await.map(drop),
     ];
     for c in calls {
         assert_eq!(c.unwrap_err().code(), Some(Code::Unimplemented));
     }
     let seen = seen.lock().unwrap().clone();
-    assert_eq!(seen.len(), 5, "{seen:?}");
+    assert_eq!(seen.len(), 6, "{seen:?}");
     for h in &seen {
         assert_eq!(h.as_deref(), Some(format!("Bearer {RIGHT}").as_str()));
     }

@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
+use trunkcal_proto::v1::admin_service_client::AdminServiceClient;
 use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
 use trunkcal_proto::v1::drift_service_client::DriftServiceClient;
 use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
@@ -39,6 +40,7 @@ pub struct Client {
     pub(super) jobs: JobServiceClient<AuthChannel>,
     pub(super) fuse: FuseServiceClient<AuthChannel>,
     pub(super) drift: DriftServiceClient<AuthChannel>,
+    pub(super) admin: AdminServiceClient<AuthChannel>,
 }
 
 macro_rules! limited {
@@ -96,6 +98,7 @@ impl Client {
             jobs: limited!(JobServiceClient, channel.clone(), auth),
             fuse: limited!(FuseServiceClient, channel.clone(), auth),
             drift: limited!(DriftServiceClient, channel.clone(), auth),
+            admin: limited!(AdminServiceClient, channel.clone(), auth),
             channel,
             auth,
             retry,

@@ -21,6 +21,7 @@
 //!
 //! [`Session`]: trunkcal_engine::session::Session
 
+mod admin;
 mod calibrations;
 mod client;
 mod drift;
@@ -30,6 +31,7 @@ mod recipients;
 mod retry;
 mod sessions;
 
+pub use admin::TokenScopeSpec;
 pub use client::{Client, drive};
 pub use fuse::{
     FuseEvent, FuseOptions, FuseReceiver, FuseResult, FuseSender, FuseStream, fuse_frames_of,

@@ -1,7 +1,7 @@
 //! RecipientService: the people wearing sensors.
 
 use super::client::{Client, all_pages};
-use crate::error::Result;
+use crate::error::{ClientError, Result};
 use crate::names::recipient_name;
 use crate::pb;
 
@@ -13,6 +13,9 @@ pub struct NewRecipient {
     /// (name, site) in order.
     pub sensors: Vec<(String, String)>,
     pub notes: String,
+    /// `clinics/{id}`, or empty: an admin's recipient may belong to no
+    /// clinic; a clinician's always belongs to the clinician's.
+    pub clinic: String,
 }
 
 impl Client {
@@ -28,6 +31,7 @@ impl Client {
                     .map(|(name, site)| pb::Sensor { name, site })
                     .collect(),
                 notes: r.notes,
+                clinic: r.clinic,
                 ..Default::default()
             }),
             request_id: String::new(),
@@ -54,6 +58,33 @@ impl Client {
             .get_recipient(req)
             .await?
             .into_inner())
+    }
+
+    /// The recipient `which` names: `recipients/{id}`, a bare id, or the
+    /// clinic's code for the person (`SCI-003`), looked up among the
+    /// recipients the caller may see. A code two clinics share (an admin
+    /// sees both) is refused as ambiguous rather than guessed.
+    pub async fn find_recipient(&self, which: &str) -> Result<pb::Recipient> {
+        if which.starts_with("recipients/") || is_id(which) {
+            return self.get_recipient(which).await;
+        }
+        let found: Vec<pb::Recipient> = self
+            .list_recipients()
+            .await?
+            .into_iter()
+            .filter(|r| r.external_code == which)
+            .collect();
+        match found.len() {
+            1 => Ok(found.into_iter().next().expect("one")),
+            0 => Err(ClientError::Invalid(format!(
+                "recipient {which:?} not found (give its code, ID or recipients/ID; \
+                 `trunkcal recipients list` shows them)"
+            ))),
+            n => Err(ClientError::Invalid(format!(
+                "recipient code {which:?} is used by {n} recipients (in different clinics): \
+                 give recipients/ID"
+            ))),
+        }
     }
 
     /// Every recipient (all pages).
@@ -102,4 +133,12 @@ impl Client {
             .await?
             .into_inner())
     }
+}
+
+/// A server-made id: 32 lowercase hex digits (a UUID without dashes), which
+/// no clinic code is expected to look like.
+fn is_id(s: &str) -> bool {
+    s.len() == 32
+        && s.bytes()
+            .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
 }

@@ -194,6 +194,21 @@ impl Store {
         })
     }
 
+    /// The id of the clinic `which` names: `clinics/{id}`, a bare id or
+    /// its display name (unique), so an operator can name it as people do.
+    pub async fn find_clinic_id(&self, which: &str) -> Result<String, StoreError> {
+        let id = which.strip_prefix("clinics/").unwrap_or(which);
+        let found: Option<String> = sqlx::query_scalar(
+            "SELECT id FROM clinics WHERE id = ? OR display_name = ? ORDER BY id = ? DESC LIMIT 1",
+        )
+        .bind(id)
+        .bind(which)
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
+        found.ok_or_else(|| StoreError::not_found("clinic", which))
+    }
+
     pub(crate) async fn list_clinics(
         &self,
         page_size: u32,

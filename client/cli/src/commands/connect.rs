@@ -77,6 +77,30 @@ impl ServerArgs {
         Ok(opts)
     }
 
+    pub(crate) fn server(&self) -> &str {
+        &self.server
+    }
+
+    /// Connects, trying again for up to `wait` while the server cannot be
+    /// reached (a server started a moment ago in the same script). Other
+    /// failures (TLS, a bad token) are reported at once.
+    pub(crate) async fn connect_waiting(&self, wait: Duration) -> Result<Client> {
+        let until = std::time::Instant::now() + wait;
+        loop {
+            match self.connect().await {
+                Err(e)
+                    if std::time::Instant::now() < until
+                        && e.downcast_ref::<trunkcal::ClientError>().is_some_and(|c| {
+                            matches!(c, trunkcal::ClientError::Connect { .. })
+                        }) =>
+                {
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+                r => return r,
+            }
+        }
+    }
+
     /// Connects as the flags say. A token about to travel unencrypted off
     /// this machine is warned about (once, on stderr).
     pub(crate) async fn connect(&self) -> Result<Client> {

@@ -2,6 +2,7 @@
 //! their arguments (clap) and what each does. `main` only parses and
 //! dispatches; `local` holds the commands that need no server.
 
+mod admin;
 mod calibrations;
 mod companion;
 mod connect;
@@ -49,14 +50,41 @@ pub(crate) enum RemoteCommand {
     /// Recalibration advice and requests between the app and the clinic.
     #[command(subcommand)]
     Recalibration(drift::RecalibrationCommand),
+    /// Clinics (admin tokens).
+    #[command(subcommand)]
+    Clinics(admin::ClinicsCommand),
+    /// Bearer tokens: create, list, revoke (admin tokens).
+    #[command(subcommand)]
+    Tokens(admin::TokensCommand),
+    /// The audit trail (admin tokens).
+    #[command(subcommand)]
+    Audit(admin::AuditCommand),
+    /// Check that the server answers (with --wait: keep trying that long,
+    /// for a script that has just started it).
+    Ping(PingArgs),
     /// The whole service end to end on a simulated recipient, in-process.
     Demo(demo::DemoArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub(crate) struct PingArgs {
+    /// How long to keep trying while the server cannot be reached.
+    #[arg(long, default_value = "0s", value_parser = humantime::parse_duration)]
+    wait: std::time::Duration,
 }
 
 /// Runs one server command.
 pub(crate) async fn run(server: &ServerArgs, out: Output, cmd: RemoteCommand) -> Result<()> {
     if let RemoteCommand::Demo(a) = cmd {
         return demo::run(out, a).await;
+    }
+    if let RemoteCommand::Ping(a) = cmd {
+        // The HTTP/2 handshake (and TLS, if any) succeeded: it is serving.
+        server.connect_waiting(a.wait).await?;
+        if !out.json {
+            println!("{} answers", server.server());
+        }
+        return Ok(());
     }
     let client = server.connect().await?;
     match cmd {
@@ -70,6 +98,9 @@ pub(crate) async fn run(server: &ServerArgs, out: Output, cmd: RemoteCommand) ->
         RemoteCommand::Plot(a) => plot::run(&client, out, a).await,
         RemoteCommand::Drift(a) => drift::drift(&client, out.json, a).await,
         RemoteCommand::Recalibration(c) => drift::recalibration(&client, out.json, c).await,
-        RemoteCommand::Demo(_) => unreachable!("handled above"),
+        RemoteCommand::Clinics(c) => admin::clinics(&client, out, c).await,
+        RemoteCommand::Tokens(c) => admin::tokens(&client, out, c).await,
+        RemoteCommand::Audit(c) => admin::audit(&client, out, c).await,
+        RemoteCommand::Demo(_) | RemoteCommand::Ping(_) => unreachable!("handled above"),
     }
 }

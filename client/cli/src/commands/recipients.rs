@@ -24,9 +24,13 @@ pub(crate) enum RecipientsCommand {
         sensors: String,
         #[arg(long, default_value = "")]
         notes: String,
+        /// The clinic (display name or clinics/ID); an admin's recipient
+        /// otherwise belongs to no clinic, a clinician's to theirs.
+        #[arg(long)]
+        clinic: Option<String>,
     },
     List,
-    /// One recipient (ID or recipients/ID).
+    /// One recipient (code, ID or recipients/ID).
     Show {
         id: String,
     },
@@ -50,6 +54,12 @@ fn parse_sensors(spec: &str) -> Result<Vec<(String, String)>> {
     Ok(out)
 }
 
+/// The recipient name for what a user typed: a code (`SCI-003`), an ID or
+/// `recipients/ID`.
+pub(crate) async fn resolve_recipient(client: &Client, which: &str) -> Result<String> {
+    Ok(client.find_recipient(which).await?.name)
+}
+
 pub(crate) async fn run(client: &Client, out: Output, c: RecipientsCommand) -> Result<()> {
     match c {
         RecipientsCommand::Create {
@@ -57,13 +67,19 @@ pub(crate) async fn run(client: &Client, out: Output, c: RecipientsCommand) -> R
             name,
             sensors,
             notes,
+            clinic,
         } => {
+            let clinic = match clinic {
+                Some(c) => client.find_clinic(&c).await?.name,
+                None => String::new(),
+            };
             let r = client
                 .create_recipient(NewRecipient {
                     external_code: code,
                     display_name: name,
                     sensors: parse_sensors(&sensors)?,
                     notes,
+                    clinic,
                 })
                 .await?;
             if out.json {
@@ -83,7 +99,7 @@ pub(crate) async fn run(client: &Client, out: Output, c: RecipientsCommand) -> R
             }
         }
         RecipientsCommand::Show { id } => {
-            let r = client.get_recipient(&id).await?;
+            let r = client.find_recipient(&id).await?;
             if out.json {
                 print_json(&render::recipient_json(&r))?;
             } else {

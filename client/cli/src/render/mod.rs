@@ -1,6 +1,7 @@
 //! How the CLI shows server resources: plain-text tables for people, one JSON
 //! value per command for `--json`.
 
+pub(crate) mod admin;
 pub(crate) mod drift;
 
 use std::fmt::Write as _;
