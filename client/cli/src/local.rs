@@ -7,7 +7,8 @@ use serde::Serialize;
 use thiserror::Error;
 use trunkcal::csv::{CsvFileError, read_session_path, write_session_path};
 use trunkcal_engine::calibration::{
-    Calibration, CalibrationError, CalibrationOptions, Evaluation, Method, calibrate, evaluate,
+    Calibration, CalibrationError, CalibrationOptions, Evaluation, FitControl, Method,
+    calibrate_with, evaluate,
 };
 use trunkcal_engine::fusion::FusionKind;
 use trunkcal_engine::metrics::Metric;
@@ -234,6 +235,17 @@ pub(crate) fn simulate_long_term_to_dir(
     Ok(LongTermFiles { files, migrating })
 }
 
+/// The engine's progress reports drawn on a bar.
+struct BarControl(indicatif::ProgressBar);
+
+impl FitControl for BarControl {
+    fn progress(&self, fraction: f64, stage: &str) {
+        self.0
+            .set_position((fraction.clamp(0.0, 1.0) * 1000.0) as u64);
+        self.0.set_message(stage.to_string());
+    }
+}
+
 /// `local fit`.
 pub(crate) fn fit_file(
     train: &Path,
@@ -241,7 +253,12 @@ pub(crate) fn fit_file(
     out: &Path,
 ) -> Result<Calibration, LocalError> {
     let file = read_session_path(train)?;
-    let cal = calibrate(&file.session, opts)?;
+    // The paper solver takes seconds per sensor: show how far it is (on a
+    // terminal only; the bar is hidden otherwise).
+    let bar = crate::progress::job_bar(None, "fitting");
+    let cal = calibrate_with(&file.session, opts, &BarControl(bar.clone()));
+    bar.finish_and_clear();
+    let cal = cal?;
     let json = serde_json::to_string_pretty(&cal).expect("calibration serialises");
     std::fs::write(out, json + "\n").map_err(io_err(out))?;
     Ok(cal)

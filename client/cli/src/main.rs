@@ -78,11 +78,23 @@ fn main() -> ExitCode {
                     eprintln!("detail: {detail}");
                 }
             } else {
-                eprintln!("error: {}", one_line(&e));
+                eprintln!("error: {}", cli_hints(one_line(&e)));
             }
             ExitCode::FAILURE
         }
     }
+}
+
+/// RPC names in the server's hints (it words them for every gRPC client)
+/// and the CLI commands that do the same.
+const HINTS: &[(&str, &str)] = &[(
+    "run StartCalibration, then ActivateCalibration",
+    "run `trunkcal calibrate --recipient R … --wait`, then `trunkcal calibrations activate R/calibrations/N`",
+)];
+
+/// `line` with the server's RPC hints put as CLI commands.
+fn cli_hints(line: String) -> String {
+    HINTS.iter().fold(line, |l, (rpc, cli)| l.replace(rpc, cli))
 }
 
 /// The error and its causes on one line, as `{:#}` joins them, except a

@@ -16,10 +16,11 @@ use super::error::{ApiError, internal, invalid};
 use super::idempotency::{Once, request_key};
 use super::text_limits::{ACTOR, TRIALS};
 use crate::jobs::JobSpec;
+use crate::store::{SessionKind, SessionRecord};
 use trunkcal_engine::calibration::{
-    CalibrationError, DEFAULT_HOLD_SECONDS, check_training_selection, evaluate,
+    CalibrationError, DEFAULT_HOLD_SECONDS, Method, check_training_selection, evaluate,
 };
-use trunkcal_engine::session::TrialSet;
+use trunkcal_engine::session::{Session, TrialSet};
 
 #[derive(Debug, Clone)]
 pub(crate) struct CalibrationsService {
@@ -39,6 +40,16 @@ impl CalibrationsService {
         recipient: &str,
         name: &str,
     ) -> Result<String, ApiError> {
+        Ok(self.own_session_record(field, recipient, name).await?.id)
+    }
+
+    /// [`Self::own_session`]'s record (kind, stats).
+    async fn own_session_record(
+        &self,
+        field: &str,
+        recipient: &str,
+        name: &str,
+    ) -> Result<SessionRecord, ApiError> {
         let (r, s) = parse_session(field, name)?;
         if r != recipient {
             return Err(invalid(
@@ -50,8 +61,57 @@ impl CalibrationsService {
         if rec.recipient_id != recipient {
             return Err(ApiError::NotFound(format!("session {s} not found")));
         }
-        Ok(s)
+        Ok(rec)
     }
+}
+
+/// A method must fit the kind of session it trains on: the goniometer
+/// method reads labelled holds, the mocap method continuous references. A
+/// goniometer fit on a mocap session would be scored on its own training
+/// error and look best (issue 12), so it is refused, naming the field.
+fn method_fits(method: Method, training: &SessionRecord) -> Result<(), ApiError> {
+    let fits = match (method, training.kind) {
+        (Method::Mocap, SessionKind::Mocap) | (Method::Goniometer, SessionKind::Goniometer) => true,
+        // A wear session has no references: the selection check says so.
+        (_, SessionKind::Wear) => true,
+        _ => false,
+    };
+    if fits {
+        return Ok(());
+    }
+    Err(invalid(
+        "spec.method",
+        format!(
+            "the {} method does not fit spec.training_session, a {} session: use the {} method",
+            method.name(),
+            training.kind.as_str(),
+            training.kind.as_str()
+        ),
+    ))
+}
+
+/// Every trial of `wanted` must be in `session`, or the job would fail
+/// later (or quietly score fewer trials than asked for).
+fn trials_exist(field: &str, wanted: &TrialSet, session: &Session) -> Result<(), ApiError> {
+    let have = session.trials();
+    let missing: Vec<u32> = wanted
+        .as_slice()
+        .iter()
+        .copied()
+        .filter(|t| have.binary_search(t).is_err())
+        .collect();
+    if missing.is_empty() {
+        return Ok(());
+    }
+    Err(invalid(
+        field,
+        format!(
+            "trial{} {} not in the session, whose trials are {}",
+            if missing.len() == 1 { "" } else { "s" },
+            TrialSet::new(missing),
+            TrialSet::new(have)
+        ),
+    ))
 }
 
 /// A trial selection, parsed once; empty is none (the method's default).
@@ -83,9 +143,10 @@ impl CalibrationService for CalibrationsService {
         if spec.training_session.is_empty() {
             return Err(invalid("spec.training_session", "required").into());
         }
-        let training_session = self
-            .own_session("spec.training_session", &recipient, &spec.training_session)
+        let training_record = self
+            .own_session_record("spec.training_session", &recipient, &spec.training_session)
             .await?;
+        let training_session = training_record.id.clone();
         let test_session = if spec.test_session.is_empty() {
             if !spec.test_trials.is_empty() {
                 return Err(invalid("spec.test_trials", "given without spec.test_session").into());
@@ -121,11 +182,23 @@ impl CalibrationService for CalibrationsService {
         };
         // Refuse a selection the fit cannot use now, as INVALID_ARGUMENT,
         // instead of queueing a job that is bound to fail.
+        method_fits(job_spec.method, &training_record)?;
         let training = self
             .state
             .store
             .load_session(&job_spec.training_session)
             .await?;
+        if let Some(t) = &job_spec.training_trials {
+            trials_exist("spec.training_trials", t, &training)?;
+        }
+        if let (Some(test), Some(t)) = (&job_spec.test_session, &job_spec.test_trials) {
+            if *test == job_spec.training_session {
+                trials_exist("spec.test_trials", t, &training)?;
+            } else {
+                let test = self.state.store.load_session(test).await?;
+                trials_exist("spec.test_trials", t, &test)?;
+            }
+        }
         let opts = job_spec.options(String::new());
         tokio::task::spawn_blocking(move || check_training_selection(&training, &opts))
             .await

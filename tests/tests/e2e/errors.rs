@@ -183,20 +183,54 @@ async fn unknown_ids_bad_names_and_conflicts_get_proper_codes() {
     assert_invalid(&e, "spec.training_trials");
     assert!(e.message().contains("not identifiable"), "{e:?}");
 
-    // A job that fails keeps the engine's reason, and makes no version.
-    let job = start_calibration(
-        &mut c,
-        &r.name,
-        pb::CalibrationSpec {
-            test_trials: "40-44".into(),
-            ..mocap_spec(&s.name)
-        },
-    )
-    .await;
-    let job = wait_for_job(&mut c, &job.name).await;
-    assert_eq!(job.state, pb::JobState::Failed as i32, "{job:?}");
-    assert!(job.error.contains("40"), "{job:?}");
-    assert!(job.calibration.is_empty());
+    // Test trials the test session lacks are refused before a job is
+    // queued (they used to become a failed job); a job that fails keeping
+    // its reason is `server/src/jobs/tests.rs`'s.
+    let e = c
+        .calibrations
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                test_trials: "8-11,40".into(),
+                ..mocap_spec(&s.name)
+            }),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_invalid(&e, "spec.test_trials");
+    assert_eq!(
+        e.message(),
+        "spec.test_trials: trials 10-11,40 not in the session, whose trials are 0-9"
+    );
+    // A method that does not fit the session's kind: a goniometer fit on a
+    // motion-capture session would be scored on its own training error.
+    let e = c
+        .calibrations
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                method: pb::CalibrationMethod::Goniometer as i32,
+                ..mocap_spec(&s.name)
+            }),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(
+        e.message(),
+        "spec.method: the goniometer method does not fit spec.training_session, a mocap session: use the mocap method"
+    );
+    let jobs = c
+        .jobs
+        .list_jobs(pb::ListJobsRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(jobs.jobs.is_empty(), "nothing was queued: {jobs:?}");
     let list = list_calibrations(&mut c, &r.name).await;
     assert!(list.is_empty());
 

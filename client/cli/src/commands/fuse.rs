@@ -2,12 +2,13 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use serde_json::json;
 use trunkcal::csv::read_session_path;
 use trunkcal::remote::{FuseOptions, estimate_sample_rate, fuse_frames_of, reorder_sensors};
 use trunkcal::{Client, pb};
+use trunkcal_engine::session::TrialSet;
 
 use crate::fusing::{
     Score, counts, fusion_label, has_references, score, score_table, write_fused_csv_path,
@@ -37,6 +38,7 @@ impl FusionArg {
 
 #[derive(Args, Debug)]
 pub(crate) struct FuseArgs {
+    /// The recipient: code (SCI-003), ID or recipients/ID.
     #[arg(long)]
     recipient: String,
     /// A Session CSV v1 file with the recipient's sensors.
@@ -59,11 +61,39 @@ pub(crate) struct FuseArgs {
     /// Store the stream on the server as a wear session.
     #[arg(long)]
     record: bool,
+    /// Score only these trials against the file's references (e.g. the
+    /// test trials 5-9); default: every trial, training trials included.
+    /// The whole file is fused and written either way.
+    #[arg(long, value_name = "SEL")]
+    trials: Option<String>,
 }
 
 pub(crate) async fn run(client: &Client, out: Output, a: FuseArgs) -> Result<()> {
     let file = read_session_path(&a.input)?;
-    let recipient = client.get_recipient(&a.recipient).await?;
+    let trials = a
+        .trials
+        .as_deref()
+        .map(TrialSet::parse)
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("--trials: {e}"))?;
+    if let Some(t) = &trials {
+        let have = file.session.trials();
+        let missing: Vec<u32> = t
+            .as_slice()
+            .iter()
+            .copied()
+            .filter(|x| have.binary_search(x).is_err())
+            .collect();
+        if !missing.is_empty() {
+            bail!(
+                "--trials: {} not in {}, whose trials are {}",
+                TrialSet::new(missing),
+                a.input.display(),
+                TrialSet::new(have)
+            );
+        }
+    }
+    let recipient = client.find_recipient(&a.recipient).await?;
     let order: Vec<String> = recipient.sensors.iter().map(|s| s.name.clone()).collect();
     let session =
         reorder_sensors(&file.session, &order).with_context(|| a.input.display().to_string())?;
@@ -95,8 +125,20 @@ pub(crate) async fn run(client: &Client, out: Output, a: FuseArgs) -> Result<()>
     write_fused_csv_path(&a.out, &result.frames)
         .with_context(|| format!("writing {}", a.out.display()))?;
     let c = counts(&result.frames);
-    let scored: Option<Score> =
-        has_references(&session).then(|| score(&session, &result.frames, |_| true));
+    let scored: Option<Score> = has_references(&session).then(|| {
+        score(&session, &result.frames, |i| {
+            trials.as_ref().is_none_or(|t| t.contains(session.trial(i)))
+        })
+    });
+    // What was scored, said with the numbers: all trials of a file usually
+    // include the ones the calibration trained on.
+    let scored_on = match &trials {
+        Some(t) => format!("trials {t}"),
+        None => format!(
+            "all trials ({}), training trials included",
+            TrialSet::new(session.trials())
+        ),
+    };
     let fusion = fusion_name(result.opened.fusion());
     if out.json {
         print_json(&json!({
@@ -108,6 +150,7 @@ pub(crate) async fn run(client: &Client, out: Output, a: FuseArgs) -> Result<()>
             "no_estimate": c.no_estimate,
             "errors": c.errors,
             "recorded_session": result.recorded_session,
+            "scored_trials": trials.as_ref().map_or("all".to_string(), ToString::to_string),
             "metrics": scored.as_ref().and_then(|s| s.metrics.as_ref()).map(serde_json::to_value).transpose()?,
         }))?;
         return Ok(());
@@ -130,6 +173,7 @@ pub(crate) async fn run(client: &Client, out: Output, a: FuseArgs) -> Result<()>
     }
     if let Some(s) = &scored {
         let label = fusion_label(result.opened.fusion, result.opened.fusion);
+        println!("scored on {scored_on}:");
         print!("{}", score_table(&[(format!("vs reference: {label}"), s)]));
     }
     if let Some(name) = &result.recorded_session {

@@ -29,7 +29,9 @@ pub(crate) struct PlotArgs {
     /// Calibration version (default: the active one).
     #[arg(long, default_value_t = 0)]
     version: i64,
-    /// Only these trials, e.g. 5 or 5-9 (default: every frame).
+    /// Only these trials, e.g. 5 or 5-9, or `all`. Default: the version's
+    /// test trials when this is its test session, the trials it did not
+    /// train on when this is its training session, else every trial.
     #[arg(long)]
     trials: Option<String>,
     /// Folder for pitch/roll/weights .png and .svg.
@@ -57,29 +59,36 @@ pub(crate) async fn run(client: &Client, out: Output, a: PlotArgs) -> Result<()>
     if !has_references(&session) {
         bail!("{session_name} has no reference angles to plot against");
     }
-    let rows: Vec<usize> = match &a.trials {
-        None => (0..session.len()).collect(),
-        Some(t) => {
-            let set = TrialSet::parse(t).context("--trials")?;
-            let rows: Vec<usize> = (0..session.len())
-                .filter(|&i| set.contains(session.trial(i)))
-                .collect();
-            if rows.is_empty() {
-                bail!("{session_name} has no frames in trials {set}");
-            }
-            rows
-        }
+    let person = client.get_recipient(&recipient).await?;
+    let version = if a.version == 0 {
+        person.active_calibration_version
+    } else {
+        a.version
     };
-    let frames = fuse_frames_of(&session);
-    let fused = fuse_every_fusion(client, &recipient, a.version, &frames, "fusing").await?;
-    let version = fused.opened.version;
+    if version == 0 {
+        bail!("{recipient} has no active calibration: give --version N");
+    }
     let cal = client
         .get_calibration(&format!("{recipient}/calibrations/{version}"))
         .await?;
-    let subtitle = match &a.trials {
-        Some(t) => format!("{session_name} trials {t}, calibration v{version}"),
-        None => format!("{session_name}, calibration v{version}"),
-    };
+    let (set, which) = plotted_trials(
+        a.trials.as_deref(),
+        cal.spec.as_ref(),
+        &session_name,
+        &session.trials(),
+    )?;
+    let rows: Vec<usize> = (0..session.len())
+        .filter(|&i| set.contains(session.trial(i)))
+        .collect();
+    if rows.is_empty() {
+        bail!("{session_name} has no frames in trials {set}");
+    }
+    let frames = fuse_frames_of(&session);
+    let fused = fuse_every_fusion(client, &recipient, version, &frames, "fusing").await?;
+    let subtitle = format!(
+        "{} — trials {set} ({which}), calibration v{version}",
+        crate::render::recipient_label(&person)
+    );
     let figs = plot::figures(
         subtitle,
         &session,
@@ -93,6 +102,7 @@ pub(crate) async fn run(client: &Client, out: Output, a: PlotArgs) -> Result<()>
         print_json(&json!({
             "out": out_dir.display().to_string(),
             "version": version,
+            "trials": set.to_string(),
             "files": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
         }))?;
     } else {
@@ -101,4 +111,87 @@ pub(crate) async fn run(client: &Client, out: Output, a: PlotArgs) -> Result<()>
         }
     }
     Ok(())
+}
+
+/// The trials to plot and what they are, by the rule `--trials` states.
+fn plotted_trials(
+    asked: Option<&str>,
+    spec: Option<&trunkcal::pb::CalibrationSpec>,
+    session: &str,
+    have: &[u32],
+) -> Result<(TrialSet, &'static str)> {
+    let all = TrialSet::new(have.to_vec());
+    match asked {
+        Some("all") => return Ok((all, "all trials")),
+        Some(t) => return Ok((TrialSet::parse(t).context("--trials")?, "chosen")),
+        None => {}
+    }
+    let parse = |s: &str| TrialSet::parse(s).ok();
+    let Some(spec) = spec else {
+        return Ok((all, "all trials"));
+    };
+    let not_trained = || {
+        let trained = parse(&spec.training_trials)?;
+        let rest: Vec<u32> = have
+            .iter()
+            .copied()
+            .filter(|t| !trained.contains(*t))
+            .collect();
+        (!rest.is_empty()).then(|| TrialSet::new(rest))
+    };
+    if spec.test_session == session {
+        if let Some(t) = parse(&spec.test_trials) {
+            return Ok((t, "test trials"));
+        }
+        if spec.training_session != session {
+            return Ok((all, "test session"));
+        }
+    }
+    if spec.training_session == session {
+        if let Some(rest) = not_trained() {
+            return Ok((rest, "not trained on"));
+        }
+        return Ok((all, "all trials, trained on"));
+    }
+    Ok((all, "all trials"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plots_default_to_what_the_version_did_not_train_on() {
+        let have: Vec<u32> = (0..10).collect();
+        let spec = trunkcal::pb::CalibrationSpec {
+            training_session: "s".into(),
+            training_trials: "0-4".into(),
+            test_session: "s".into(),
+            test_trials: "5-9".into(),
+            ..Default::default()
+        };
+        let got = |asked, spec: Option<&trunkcal::pb::CalibrationSpec>, session| {
+            let (t, w) = plotted_trials(asked, spec, session, &have).unwrap();
+            (t.to_string(), w)
+        };
+        assert_eq!(got(None, Some(&spec), "s"), ("5-9".into(), "test trials"));
+        assert_eq!(got(Some("2"), Some(&spec), "s"), ("2".into(), "chosen"));
+        assert_eq!(
+            got(Some("all"), Some(&spec), "s"),
+            ("0-9".into(), "all trials")
+        );
+        assert_eq!(
+            got(None, Some(&spec), "other"),
+            ("0-9".into(), "all trials")
+        );
+        let no_test = trunkcal::pb::CalibrationSpec {
+            test_session: String::new(),
+            test_trials: String::new(),
+            ..spec.clone()
+        };
+        assert_eq!(
+            got(None, Some(&no_test), "s"),
+            ("5-9".into(), "not trained on")
+        );
+    }
 }

@@ -1,16 +1,17 @@
 //! `trunkcal sessions …`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
-use anyhow::Result;
+use anyhow::{Result, bail};
 use clap::{Subcommand, ValueEnum};
 use serde_json::{Value, json};
-use trunkcal::csv::{read_session_path, write_session_path};
+use trunkcal::csv::{SessionFile, read_session_path, write_session_path};
 use trunkcal::names::session_name;
 use trunkcal::remote::UploadOptions;
 use trunkcal::{Client, pb};
 
+use super::recipients::resolve_recipient;
 use crate::output::{Output, print_json};
 use crate::progress;
 use crate::render;
@@ -35,8 +36,12 @@ impl KindArg {
 #[derive(Subcommand, Debug)]
 pub(crate) enum SessionsCommand {
     /// Upload a Session CSV v1 file; prints the new session's name.
+    /// Refused before anything is sent: a mocap or goniometer file without
+    /// a single reference row, a --kind that contradicts the file's
+    /// `# kind:` comment.
     Upload {
         file: PathBuf,
+        /// The recipient: code (SCI-003), ID or recipients/ID.
         #[arg(long)]
         recipient: String,
         #[arg(long, value_enum)]
@@ -64,7 +69,12 @@ pub(crate) enum SessionsCommand {
         #[arg(long)]
         recipient: Option<String>,
     },
-    /// Write a stored session as Session CSV v1.
+    /// Write a stored session as Session CSV v1. What round-trips, bit for
+    /// bit: sensor names and order, every frame's t, trial, label,
+    /// ref_pitch/ref_roll and readings (a dropout stays empty). Not stored,
+    /// so not written: the uploaded file's comment lines and its
+    /// C7/SACR/LASI/RASI marker columns (the references derived from them
+    /// are the ref_pitch/ref_roll written).
     Export {
         name: String,
         #[arg(long)]
@@ -72,6 +82,62 @@ pub(crate) enum SessionsCommand {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+/// What can be known wrong about an upload from its file alone, as an
+/// error naming the file (and the comment's line), before it is sent.
+fn check_upload(path: &Path, f: &SessionFile, kind: KindArg) -> Result<()> {
+    let kind_name = kind
+        .pb()
+        .as_str_name()
+        .trim_start_matches("SESSION_KIND_")
+        .to_lowercase();
+    if let Some(said) = kind_comment(&f.comments) {
+        if said != kind_name {
+            let line = kind_comment_line(path).map_or(String::new(), |l| format!("line {l}: "));
+            bail!(
+                "{}: {line}`# kind: {said}` contradicts --kind {kind_name}; \
+                 give --kind {said} or fix the comment",
+                path.display()
+            );
+        }
+    }
+    let session = &f.session;
+    let references = (0..session.len())
+        .filter(|&i| session.reference(i).is_some())
+        .count();
+    if references == 0 && !matches!(kind, KindArg::Wear) {
+        bail!(
+            "{}: --kind {kind_name} but no row has a reference (ref_pitch/ref_roll, or C7 and SACR \
+             markers); a recording without references is --kind wear",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// The kind a file's `# kind: K` comment states, if it has one.
+fn kind_comment(comments: &[String]) -> Option<String> {
+    comments
+        .iter()
+        .find_map(|c| Some(c.trim().strip_prefix("kind:")?.trim().to_lowercase()))
+}
+
+/// The physical line of that comment, among the lines before the header.
+fn kind_comment_line(path: &Path) -> Option<usize> {
+    use std::io::BufRead as _;
+    let file = std::io::BufReader::new(std::fs::File::open(path).ok()?);
+    for (i, line) in file.lines().enumerate() {
+        let line = line.ok()?;
+        let t = line.trim_start();
+        if !t.starts_with('#') && !t.is_empty() {
+            return None;
+        }
+        if t.trim_start_matches('#').trim().starts_with("kind:") {
+            return Some(i + 1);
+        }
+    }
+    None
 }
 
 pub(crate) async fn run(client: &Client, out: Output, c: SessionsCommand) -> Result<()> {
@@ -85,6 +151,8 @@ pub(crate) async fn run(client: &Client, out: Output, c: SessionsCommand) -> Res
             recorded_at,
         } => {
             let f = read_session_path(&file)?;
+            check_upload(&file, &f, kind)?;
+            let recipient = resolve_recipient(client, &recipient).await?;
             let bar = progress::frames_bar_if_large(f.session.len(), "uploading");
             let s = client
                 .upload_session(

@@ -87,6 +87,28 @@ pub(crate) fn recipient_text(r: &pb::Recipient) -> String {
     out
 }
 
+/// A recipient as a person reads it: the code, then the sensors with their
+/// body sites (`SCI-003: s1 right-chest, s2 left-chest`).
+pub(crate) fn recipient_label(r: &pb::Recipient) -> String {
+    let code = if r.external_code.is_empty() {
+        r.name.clone()
+    } else {
+        r.external_code.clone()
+    };
+    let sensors: Vec<String> = r
+        .sensors
+        .iter()
+        .map(|s| {
+            if s.site.is_empty() {
+                s.name.clone()
+            } else {
+                format!("{} {}", s.name, s.site)
+            }
+        })
+        .collect();
+    format!("{code}: {}", sensors.join(", "))
+}
+
 pub(crate) fn recipients_table(rs: &[pb::Recipient]) -> String {
     let rows: Vec<Vec<String>> = rs
         .iter()
@@ -368,45 +390,53 @@ pub(crate) fn default_rmse(m: &pb::Metrics) -> Option<(f64, f64)> {
     Some((a.pitch.as_ref()?.rmse_deg, a.roll.as_ref()?.rmse_deg))
 }
 
+/// One row per version. Training and test errors are separate columns: a
+/// training error flatters its own version, so the two are never mixed in
+/// one column (issue 12); "-" where a version has no test session.
 pub(crate) fn calibrations_table(cs: &[pb::Calibration]) -> String {
+    let pair = |m: Option<&pb::Metrics>| {
+        let (p, r) = m.and_then(default_rmse).unwrap_or((f64::NAN, f64::NAN));
+        [fixed(p, 2), fixed(r, 2)]
+    };
     let rows: Vec<Vec<String>> = cs
         .iter()
         .map(|c| {
             let spec = c.spec.clone().unwrap_or_default();
-            let m = c.test_metrics.as_ref().or(c.training_metrics.as_ref());
-            let (p, r) = m.and_then(default_rmse).unwrap_or((f64::NAN, f64::NAN));
+            let [train_p, train_r] = pair(c.training_metrics.as_ref());
+            let [test_p, test_r] = pair(c.test_metrics.as_ref());
             vec![
                 c.version.to_string(),
                 if c.active { "*".into() } else { String::new() },
                 method_name(spec.method()).into(),
                 solver_name(spec.solver()).into(),
                 fusion_name(c.default_fusion()).into(),
-                fixed(p, 2),
-                fixed(r, 2),
-                if c.test_metrics.is_some() {
-                    "test"
-                } else {
-                    "train"
-                }
-                .into(),
+                train_p,
+                train_r,
+                test_p,
+                test_r,
                 time(c.create_time.as_ref()),
             ]
         })
         .collect();
-    table(
+    let mut out = table(
         &[
             "version",
             "active",
             "method",
             "solver",
             "fusion",
-            "pitch RMSE°",
-            "roll RMSE°",
-            "on",
+            "train pitch RMSE°",
+            "train roll RMSE°",
+            "test pitch RMSE°",
+            "test roll RMSE°",
             "created",
         ],
         &rows,
-    )
+    );
+    out.push_str(
+        "train: on the version's own training rows (optimistic); test: on its held-out test session\n",
+    );
+    out
 }
 
 // ---------------------------------------------------------------------------

@@ -1,0 +1,339 @@
+//! What misled a new user (issue 12), each checked through the binary
+//! against a real server: what `fuse` scored, train vs test in
+//! `calibrations list`, and the refusals before anything is queued or sent.
+
+use std::path::Path;
+
+use assert_cmd::Command;
+
+struct Srv {
+    srv: trunkcal_e2e::BlockingServer,
+}
+
+impl Srv {
+    fn cmd(&self) -> Command {
+        let mut c = Command::cargo_bin("trunkcal").expect("binary builds");
+        c.env_remove("TRUNKCAL_SERVER")
+            .env_remove("TRUNKCAL_TOKEN")
+            .env_remove("TRUNKCAL_CA")
+            .env("RUST_BACKTRACE", "0")
+            .args(["--server", &self.srv.url()]);
+        c
+    }
+
+    fn ok(&self, args: &[&str]) -> String {
+        let out = self.cmd().args(args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "trunkcal {args:?} failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    }
+
+    /// The one line of stderr of a command that must fail.
+    fn err(&self, args: &[&str]) -> String {
+        let out = self.cmd().args(args).output().unwrap();
+        assert!(!out.status.success(), "trunkcal {args:?} should fail");
+        let err = String::from_utf8(out.stderr).unwrap();
+        assert_eq!(err.trim_end().lines().count(), 1, "one line: {err:?}");
+        err.trim_end().to_string()
+    }
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// `src` without its reference and marker columns (a mocap export gone wrong).
+fn without_references(src: &Path, dst: &Path) {
+    let text = std::fs::read_to_string(src).unwrap();
+    let mut keep: Vec<bool> = Vec::new();
+    let mut out = String::new();
+    for line in text.lines() {
+        if line.starts_with('#') {
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        }
+        let cells: Vec<&str> = line.split(',').collect();
+        if keep.is_empty() {
+            keep = cells
+                .iter()
+                .map(|c| {
+                    !c.starts_with("ref_")
+                        && !["C7", "SACR", "LASI", "RASI"]
+                            .iter()
+                            .any(|m| c.starts_with(&format!("{m}_")))
+                })
+                .collect();
+        }
+        let kept: Vec<&str> = cells
+            .iter()
+            .zip(&keep)
+            .filter(|(_, k)| **k)
+            .map(|(c, _)| *c)
+            .collect();
+        out.push_str(&kept.join(","));
+        out.push('\n');
+    }
+    std::fs::write(dst, out).unwrap();
+}
+
+#[test]
+fn what_was_scored_and_what_is_refused_before_queueing() {
+    let srv = Srv {
+        srv: trunkcal_e2e::BlockingServer::start(),
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    srv.ok(&["local", "simulate", "--seed", "4", "--out", s(&sim)]);
+    let mocap = sim.join("mocap.csv");
+    let gonio = sim.join("goniometer.csv");
+    let r = srv
+        .ok(&[
+            "recipients", "create", "--code", "SCI-007", "--name", "R 7", "--sensors",
+            "s1:right-chest,s2:left-chest,s3:right-front-abdomen,s4:left-front-abdomen,s5:right-back-abdomen,s6:left-back-abdomen",
+        ])
+        .trim()
+        .to_string();
+
+    // Uploads refused from the file alone, before anything is sent.
+    assert_eq!(
+        srv.err(&[
+            "sessions",
+            "upload",
+            s(&gonio),
+            "--recipient",
+            "SCI-007",
+            "--kind",
+            "mocap"
+        ]),
+        format!(
+            "error: {}: line 2: `# kind: goniometer` contradicts --kind mocap; give --kind goniometer or fix the comment",
+            gonio.display()
+        )
+    );
+    let bare = dir.path().join("bare.csv");
+    without_references(&mocap, &bare);
+    assert_eq!(
+        srv.err(&[
+            "sessions",
+            "upload",
+            s(&bare),
+            "--recipient",
+            "SCI-007",
+            "--kind",
+            "mocap"
+        ]),
+        format!(
+            "error: {}: --kind mocap but no row has a reference (ref_pitch/ref_roll, or C7 and SACR markers); a recording without references is --kind wear",
+            bare.display()
+        )
+    );
+    let e = srv.err(&[
+        "sessions",
+        "upload",
+        s(&mocap),
+        "--recipient",
+        "SCI-007",
+        "--kind",
+        "mocap",
+        "--recorded-at",
+        "2999-01-01T00:00:00Z",
+    ]);
+    assert!(
+        e.starts_with("error: invalid_argument: header.recorded_at: "),
+        "{e}"
+    );
+    assert!(
+        srv.ok(&["sessions", "list", "--recipient", &r])
+            .lines()
+            .count()
+            <= 2
+    );
+
+    // By the recipient's code.
+    let m = srv
+        .ok(&[
+            "sessions",
+            "upload",
+            s(&mocap),
+            "--recipient",
+            "SCI-007",
+            "--kind",
+            "mocap",
+        ])
+        .trim()
+        .to_string();
+    let g = srv
+        .ok(&[
+            "sessions",
+            "upload",
+            s(&gonio),
+            "--recipient",
+            "SCI-007",
+            "--kind",
+            "goniometer",
+        ])
+        .trim()
+        .to_string();
+
+    // Refused before a job is queued, naming the field.
+    assert_eq!(
+        srv.err(&[
+            "calibrate",
+            "--recipient",
+            &r,
+            "--train",
+            &m,
+            "--trials",
+            "0-4",
+            "--test",
+            &m,
+            "--test-trials",
+            "5-12",
+            "--method",
+            "mocap",
+        ]),
+        "error: invalid_argument: spec.test_trials: trials 10-12 not in the session, whose trials are 0-9"
+    );
+    assert_eq!(
+        srv.err(&[
+            "calibrate",
+            "--recipient",
+            &r,
+            "--train",
+            &m,
+            "--method",
+            "goniometer"
+        ]),
+        "error: invalid_argument: spec.method: the goniometer method does not fit spec.training_session, a mocap session: use the mocap method"
+    );
+    assert_eq!(
+        srv.ok(&["jobs", "list", "--recipient", &r]).lines().count(),
+        2,
+        "no job was queued"
+    );
+
+    // Train and test errors in their own columns.
+    srv.ok(&[
+        "calibrate",
+        "--recipient",
+        &r,
+        "--train",
+        &m,
+        "--trials",
+        "0-4",
+        "--test",
+        &m,
+        "--test-trials",
+        "5-9",
+        "--method",
+        "mocap",
+        "--wait",
+    ]);
+    srv.ok(&[
+        "calibrate",
+        "--recipient",
+        &r,
+        "--train",
+        &g,
+        "--method",
+        "goniometer",
+        "--wait",
+    ]);
+    let list = srv.ok(&["calibrations", "list", "--recipient", &r]);
+    let header = list.lines().next().unwrap();
+    for col in [
+        "train pitch RMSE°",
+        "train roll RMSE°",
+        "test pitch RMSE°",
+        "test roll RMSE°",
+    ] {
+        assert!(header.contains(col), "{list}");
+    }
+    // The goniometer version has no test session: its test cells say so.
+    let v2 = list.lines().find(|l| l.starts_with("2 ")).unwrap();
+    assert_eq!(
+        v2.split_whitespace().filter(|c| *c == "-").count(),
+        2,
+        "{list}"
+    );
+    assert!(
+        list.contains("train: on the version's own training rows"),
+        "{list}"
+    );
+
+    // Nothing active yet: the server's reason, and the CLI's commands.
+    let fused = dir.path().join("fused.csv");
+    assert_eq!(
+        srv.err(&[
+            "fuse",
+            "--recipient",
+            "SCI-007",
+            "--input",
+            s(&mocap),
+            "--out",
+            s(&fused)
+        ]),
+        format!(
+            "error: failed_precondition: {r} has no active calibration: run `trunkcal calibrate \
+             --recipient R … --wait`, then `trunkcal calibrations activate R/calibrations/N`"
+        )
+    );
+
+    // fuse says what it scored.
+    srv.ok(&["calibrations", "activate", &format!("{r}/calibrations/1")]);
+    let all = srv.ok(&[
+        "fuse",
+        "--recipient",
+        "SCI-007",
+        "--input",
+        s(&mocap),
+        "--out",
+        s(&fused),
+    ]);
+    assert!(
+        all.contains("scored on all trials (0-9), training trials included:"),
+        "{all}"
+    );
+    let test = srv.ok(&[
+        "fuse",
+        "--recipient",
+        "SCI-007",
+        "--input",
+        s(&mocap),
+        "--trials",
+        "5-9",
+        "--out",
+        s(&fused),
+    ]);
+    assert!(test.contains("scored on trials 5-9:"), "{test}");
+    // The number of rows scored is the table's last column.
+    let rows = |out: &str| -> String {
+        out.lines()
+            .find(|l| l.starts_with("vs reference"))
+            .and_then(|l| l.split_whitespace().last())
+            .unwrap()
+            .to_string()
+    };
+    assert_ne!(rows(&all), rows(&test), "fewer rows scored:\n{all}\n{test}");
+    assert_eq!(
+        srv.err(&[
+            "fuse",
+            "--recipient",
+            "SCI-007",
+            "--input",
+            s(&mocap),
+            "--trials",
+            "9-11",
+            "--out",
+            s(&fused)
+        ]),
+        format!(
+            "error: --trials: 10-11 not in {}, whose trials are 0-9",
+            mocap.display()
+        )
+    );
+}
