@@ -425,8 +425,15 @@ fn errors_are_one_clear_line() {
     let srv = TestServer::start();
     let dir = tempfile::tempdir().unwrap();
 
-    // Unknown recipient: not_found.
+    // Unknown recipient: by code (what a person types) it is looked up
+    // and the error says how to name one; by full name it is the server's
+    // not_found.
     let e = srv.err(&["recipients", "show", "nosuchid"]);
+    assert_eq!(
+        one_line(&e),
+        "error: recipient \"nosuchid\" not found (give its code, ID or recipients/ID; `trunkcal recipients list` shows them)"
+    );
+    let e = srv.err(&["recipients", "show", "recipients/nosuchid"]);
     assert!(one_line(&e).starts_with("error: not_found: "), "{e}");
     let e = srv.err(&["sessions", "list", "--recipient", "nosuchid"]);
     assert!(one_line(&e).starts_with("error: not_found: "), "{e}");
