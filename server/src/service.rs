@@ -178,6 +178,13 @@ impl Server {
     /// process left running, and binds the listener.
     pub async fn build(config: Config) -> Result<Server, ServerError> {
         let limits = limits(&config)?;
+        // Refused before the database is opened, so a mistyped flag leaves
+        // no database file behind.
+        if config.insecure_local && !config.listen.ip().is_loopback() {
+            return Err(ServerError::InsecureNotLoopback {
+                addr: config.listen,
+            });
+        }
         let max_db = (config.max_db_bytes > 0).then_some(config.max_db_bytes);
         let store = Store::open_with(&config.db, max_db)
             .await
@@ -208,11 +215,6 @@ impl Server {
                 interrupted,
                 "Fuse recordings a previous process left open are kept as interrupted sessions"
             );
-        }
-        if config.insecure_local && !config.listen.ip().is_loopback() {
-            return Err(ServerError::InsecureNotLoopback {
-                addr: config.listen,
-            });
         }
         let listener =
             TcpListener::bind(config.listen)
