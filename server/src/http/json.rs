@@ -130,6 +130,9 @@ pub(crate) fn sensor_drift(s: &pb::SensorDrift) -> Value {
         "trend_deg_per_day": num(s.trend_deg_per_day),
         "since": time(s.since.as_ref()),
         "estimated_rotation_change_deg": num(s.estimated_rotation_change_deg),
+        "rotation_since_baseline_deg": num(s.rotation_since_baseline_deg),
+        "flagged": time(s.flagged.as_ref()),
+        "last_agreed": time(s.last_agreed.as_ref()),
         "points": s.points.iter().map(|p| json!({
             "time": time(p.time.as_ref()),
             "median_deg": num(p.median_deg),

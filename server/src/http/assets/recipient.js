@@ -65,9 +65,6 @@ function driftChart(box, report, code) {
     data.push(ys);
     series.push({ label: `${s.sensor} (°)`, stroke: colour, width: 2, dash: DASHES[i % DASHES.length], spanGaps: true,
       points: { show: true, size: 5 }, value: (u, v) => (v == null ? "—" : `${v.toFixed(2)}°`) });
-    data.push(new Array(xs.length).fill(s.threshold_deg));
-    series.push({ label: `${s.sensor} threshold (°)`, stroke: colour, width: 1, dash: [2, 6], points: { show: false },
-      value: (u, v) => (v == null ? "—" : `${v.toFixed(2)}°`) });
   });
   box.dataset.points = String(points);
   box.replaceChildren();
@@ -87,7 +84,9 @@ function driftChart(box, report, code) {
     ],
     series,
   }, data, box);
-  box.append(el("p", { class: "help" }, "Drag across the chart to zoom into a period; double-click to show all. Hover for the values of each recording."));
+  box.append(el("p", { class: "help" }, "Drag across the chart to zoom into a period; double-click to show all. Hover for the values of each recording. "
+    + "A sensor is flagged when its rotation since its baseline (the table) stays above its threshold over recordings; "
+    + "the chart shows what that rotation is estimated from: its disagreement with the others."));
   box.append(el("button", { type: "button", id: "export-chart", onclick: () => chartPng(u, code) }, "Export chart (PNG)"));
   return u;
 }
@@ -212,14 +211,16 @@ export async function recipientPage(app, id) {
     el("h2", { id: "drift-h" }, "Drift over time"),
     report ? el("p", { class: "badges", id: "drift-badges" }, report.sensors.map((s) => driftBadge(s.sensor, s.state))) : null,
     report ? el("table", { class: "data", id: "drift-table" },
-      el("thead", {}, el("tr", {}, ["Sensor", "State", "Latest", "Threshold", "Trend", "Since", "Estimated rotation change"].map((h) => el("th", { scope: "col" }, h)))),
+      el("thead", {}, el("tr", {}, ["Sensor", "State", "Latest disagreement", "Rotation since baseline", "Threshold (on the rotation)", "Trend", "Onset", "Flagged", "Estimated rotation change"].map((h) => el("th", { scope: "col" }, h)))),
       el("tbody", {}, report.sensors.map((s) => el("tr", {},
         el("th", { scope: "row" }, s.sensor),
         el("td", {}, (DRIFT[s.state] || DRIFT.DRIFT_STATE_UNSPECIFIED).word),
         el("td", { class: "num" }, s.latest_deg == null ? "—" : `${s.latest_deg.toFixed(2)}°`),
+        el("td", { class: "num" }, s.rotation_since_baseline_deg == null ? "—" : `${s.rotation_since_baseline_deg.toFixed(2)}°`),
         el("td", { class: "num" }, s.threshold_deg == null ? "—" : `${s.threshold_deg.toFixed(2)}°`),
         el("td", { class: "num" }, s.trend_deg_per_day == null ? "—" : `${s.trend_deg_per_day.toFixed(3)}°/day`),
         el("td", {}, s.since ? date(s.since) : "—"),
+        el("td", {}, s.flagged ? date(s.flagged) : "—"),
         el("td", { class: "num" }, s.estimated_rotation_change_deg == null ? "—" : `${s.estimated_rotation_change_deg.toFixed(1)}°`))))) : null,
     chartBox);
 

@@ -163,6 +163,8 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
     assert_eq!(exported[1]["type"], "image/png", "{exported}");
     assert!(exported[1]["size"].as_u64().unwrap() > 5_000, "{exported}");
     b.set_window(1280, 2400).await;
+    // The export clicks scrolled the page; the screenshot shows it from its top.
+    b.eval("window.scrollTo(0, 0); return true;", vec![]).await;
     b.screenshot(&dir.join("recipient.png")).await;
     b.set_window(1280, 1000).await;
 
