@@ -18,7 +18,8 @@
 use std::io::Read as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+use wait_timeout::ChildExt as _;
 
 /// How long the whole README may take before the test gives up.
 const LIMIT: Duration = Duration::from_secs(600);
@@ -198,16 +199,13 @@ fn every_readme_block_runs_as_written() {
         let mut s = String::new();
         stderr.read_to_string(&mut s).map(|_| s)
     });
-    let start = Instant::now();
-    let status = loop {
-        if let Some(st) = child.try_wait().unwrap() {
-            break st;
-        }
-        if start.elapsed() > LIMIT {
+    // Blocks until the script exits or the limit passes (no polling).
+    let status = match child.wait_timeout(LIMIT).unwrap() {
+        Some(status) => status,
+        None => {
             let _ = child.kill();
             panic!("the README's blocks took over {LIMIT:?}");
         }
-        std::thread::sleep(Duration::from_millis(200));
     };
     let out = out_t.join().unwrap().unwrap();
     let err = err_t.join().unwrap().unwrap();
