@@ -166,6 +166,9 @@ struct SensorPass {
     flagged: bool,
     per_recording: Vec<SensorDisagreement>,
     onset: Option<usize>,
+    /// The largest rotation estimate from the onset on, in thresholds:
+    /// which flagged sensor is the clearest.
+    evidence: f64,
 }
 
 fn summary(name: &str, diffs: &[WindowDiff]) -> SensorDisagreement {
@@ -240,6 +243,7 @@ fn sensor_pass(
             flagged: false,
             per_recording,
             onset: None,
+            evidence: 0.0,
         };
     };
     let z: Vec<Option<f64>> = (0..diffs.len())
@@ -277,11 +281,18 @@ fn sensor_pass(
             .find(|&&i| i < a.onset)
             .map(|&i| recordings[i].time_s);
     }
+    let evidence = alarm.map_or(0.0, |a| {
+        z[a.onset..]
+            .iter()
+            .flatten()
+            .fold(0.0, |m: f64, v| m.max(v / drift.threshold_deg))
+    });
     SensorPass {
         drift,
         flagged: alarm.is_some(),
         per_recording,
         onset: alarm.map(|a| a.onset),
+        evidence,
     }
 }
 
@@ -336,19 +347,22 @@ pub fn assess_drift(
     let names = cal.sensor_names();
     let mut left_out = vec![false; n];
     let mut passes: Vec<SensorPass>;
-    // Each round leaves the flagged sensors out of the others' references;
-    // the set settles in a round or two (bounded in case it oscillates).
-    let mut round = 0;
+    // Each round leaves the clearest newly flagged sensor out of the
+    // others' references, then assesses again. One at a time: a moved
+    // module pulls the others' median towards it, so right after a jump a
+    // stable sensor can be flagged too; leaving that one out as well would
+    // make the moved module part of the references that remain.
     loop {
         passes = (0..n)
             .map(|k| sensor_pass(&names[k], k, &reference, recordings, &dirs, &left_out, cfg))
             .collect();
-        let flagged: Vec<bool> = passes.iter().map(|p| p.flagged).collect();
-        round += 1;
-        if flagged == left_out || round > n {
-            break;
+        let clearest = (0..n)
+            .filter(|&k| passes[k].flagged && !left_out[k])
+            .max_by(|&a, &b| passes[a].evidence.total_cmp(&passes[b].evidence));
+        match clearest {
+            Some(k) => left_out[k] = true,
+            None => break,
         }
-        left_out = flagged;
     }
     let flagged: Vec<bool> = passes.iter().map(|p| p.flagged).collect();
     let n_flagged = flagged.iter().filter(|&&f| f).count();

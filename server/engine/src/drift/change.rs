@@ -13,7 +13,7 @@
 //! the recording's windows sees both; the median disagreement angle barely
 //! sees the second.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use super::reference::WindowDiff;
 
@@ -26,15 +26,25 @@ const RIDGE: f64 = 2.5e-3;
 /// Residuals beyond this are down-weighted (Huber), radians (3°).
 const HUBER_RAD: f64 = 0.052;
 
+/// Baseline features per window: the reference's pitch and roll, their
+/// magnitudes, and 1.
+const FEATURES: usize = 5;
+type Features = SVector<f64, FEATURES>;
+
 /// The disagreement a stable module shows, fitted on its baseline windows.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(super) struct Baseline {
-    /// Rows: pitch and roll difference; columns: reference pitch, roll, 1.
-    a: [[f64; 3]; 2],
+    /// Rows: pitch and roll difference; columns: [`features`].
+    a: [[f64; FEATURES]; 2],
 }
 
-fn features(d: &WindowDiff) -> Vector3<f64> {
-    Vector3::new(d.at[0], d.at[1], 1.0)
+/// `[p, r, |p|, |r|, 1]`: a tissue gain that differs leaning one way and
+/// the other (flexion vs extension, left vs right) makes the disagreement
+/// piecewise linear in the lean, `(g₊ − g)·max(θ, 0) + (g₋ − g)·min(θ, 0)`,
+/// which `θ` and `|θ|` span; with `θ` alone the day's mix of forward and
+/// backward leans moved the residual of a stable module.
+fn features(d: &WindowDiff) -> Features {
+    Features::from([d.at[0], d.at[1], d.at[0].abs(), d.at[1].abs(), 1.0])
 }
 
 impl Baseline {
@@ -44,8 +54,10 @@ impl Baseline {
             return None;
         }
         let n = samples.len() as f64;
-        let mut xtx = Matrix3::from_diagonal(&Vector3::new(RIDGE * n, RIDGE * n, 0.0));
-        let mut xty = [Vector3::zeros(); 2];
+        let mut ridge = Features::repeat(RIDGE * n);
+        ridge[FEATURES - 1] = 0.0;
+        let mut xtx = SMatrix::<f64, FEATURES, FEATURES>::from_diagonal(&ridge);
+        let mut xty = [Features::zeros(); 2];
         for d in samples {
             let x = features(d);
             xtx += x * x.transpose();
@@ -56,13 +68,13 @@ impl Baseline {
         let inv = xtx.try_inverse()?;
         let rows = xty.map(|y| inv * y);
         Some(Baseline {
-            a: rows.map(|r| [r[0], r[1], r[2]]),
+            a: rows.map(|r| r.into()),
         })
     }
 
     pub(super) fn residual(&self, d: &WindowDiff) -> [f64; 2] {
         let x = features(d);
-        std::array::from_fn(|row| d.diff[row] - Vector3::from(self.a[row]).dot(&x))
+        std::array::from_fn(|row| d.diff[row] - Features::from(self.a[row]).dot(&x))
     }
 }
 
@@ -124,6 +136,7 @@ mod tests {
     use super::*;
     use crate::drift::reference::Reference;
     use crate::drift::test_support::{ideal, rot};
+    use crate::inclination::{pitch_of, roll_of};
     use nalgebra::Matrix3 as M3;
     use proptest::prelude::*;
 
@@ -150,8 +163,60 @@ mod tests {
             .collect()
     }
 
+    /// The ideal recording with sensor 2's tissue following the trunk with
+    /// gain `1 + a` leaning one way and `1 − a` the other, per axis (the
+    /// directional-gain tissue), keeping the windows `keep` selects by the
+    /// reference's (pitch, roll), and its mounting changed by `moved`.
+    fn directional(
+        asym: [f64; 2],
+        moved: M3<f64>,
+        keep: impl Fn([f64; 2]) -> bool,
+    ) -> Vec<WindowDiff> {
+        use crate::inclination::{Inclination, up_vector};
+        use crate::units::Radians;
+        let (cal, w) = ideal();
+        let reference = Reference::new(cal);
+        let none = vec![false; 6];
+        w.iter()
+            .filter_map(|win| {
+                let mut dirs = reference.directions(win);
+                let d = dirs[2]?;
+                let g = |v: f64, a: f64| v * (1.0 + a * v.signum());
+                let tilted = up_vector(Inclination {
+                    pitch: Radians(g(pitch_of(&d), asym[0])),
+                    roll: Radians(g(roll_of(&d), asym[1])),
+                });
+                dirs[2] = Some(moved.transpose() * tilted.0);
+                let diff = reference.compare(&dirs, 2, &none)?;
+                keep(diff.at).then_some(diff)
+            })
+            .collect()
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(24))]
+        /// A gain that differs leaning one way and the other leaves a
+        /// stable module at no rotation whatever the recording's mix of
+        /// postures (only forward or only backward and sideways leans),
+        /// and a rotation on top of it is still recovered.
+        #[test]
+        fn a_directional_tissue_gain_is_absorbed_by_the_baseline(
+            ap in 0.08f64..0.2, ar in 0.08f64..0.2, sp in proptest::bool::ANY,
+            sr in proptest::bool::ANY, ax in -1.0f64..1.0, ay in -1.0f64..1.0, deg in 2.0f64..8.0,
+        ) {
+            let asym = [if sp { ap } else { -ap }, if sr { ar } else { -ar }];
+            let all = |_: [f64; 2]| true;
+            let base = Baseline::fit(&directional(asym, M3::identity(), all)).unwrap();
+            for keep in [|at: [f64; 2]| at[0] > -0.05, |at: [f64; 2]| at[0] < 0.05] {
+                let same = estimate(&base, &directional(asym, M3::identity(), keep)).unwrap();
+                prop_assert!(same.angle_deg() < 0.1, "{same:?}");
+            }
+            prop_assume!((ax * ax + ay * ay).sqrt() > 0.2);
+            let axis = Vector3::new(ax, ay, 0.3).normalize();
+            let moved = estimate(&base, &directional(asym, rot(axis, deg), all)).unwrap();
+            prop_assert!((moved.angle_deg() - deg).abs() < 0.15 * deg + 0.1, "{moved:?}");
+        }
+
         /// A rotation of the module about any axis, the vertical included,
         /// is recovered from one recording of several postures, on top of a
         /// posture-dependent tissue disagreement the baseline absorbed.
