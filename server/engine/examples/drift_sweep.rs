@@ -4,7 +4,8 @@
 //! ```text
 //! cargo run --release -p trunkcal-engine --example drift_sweep -- \
 //!     [--seeds 20] [--first-seed 1] [--days 120] \
-//!     [--variant standard|noisy|every_third_day|hysteresis|propulsion|all]... \
+//!     [--variant standard|noisy|every_third_day|hysteresis|directional_gain|
+//!                angle_dependent_gain|irregular_wear|all]... \
 //!     [--scenario jump_and_slow|vertical|all]... [--json]
 //! ```
 //!

@@ -8,6 +8,8 @@
 //! ([`Scenario::Vertical`], visible only in leans). Each can be run on
 //! simulator variants the detector was not tuned on ([`SweepVariant`]).
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -19,6 +21,10 @@ use crate::simulate::longterm::{LongTermConfig, LongTermSim, Migration, Migratio
 use crate::simulate::{SimConfig, SimError, TissueVariant};
 
 const DAY_S: f64 = 86_400.0;
+
+/// The random stream of the irregular wear schedule (past the simulator's
+/// own streams, so drawing it changes no other draw).
+const WEAR_SCHEDULE_STREAM: u64 = 1 << 40;
 
 /// Rotation that a migration must pass before it counts as "moved", degrees.
 pub const MOVED_DEG: f64 = 3.0;
@@ -91,15 +97,24 @@ pub enum SweepVariant {
     Hysteresis,
     /// Tissue gain that differs leaning one way or the other.
     DirectionalGain,
+    /// Held out (added after the detector's second round was designed, and
+    /// run only to measure it): a tissue gain that changes with the lean
+    /// angle ([`TissueVariant::AngleDependentGain`]).
+    AngleDependentGain,
+    /// Held out likewise: wear on irregular days, 1 to 5 days apart (drawn
+    /// per seed), with the standard simulator.
+    IrregularWear,
 }
 
 impl SweepVariant {
-    pub const ALL: [SweepVariant; 5] = [
+    pub const ALL: [SweepVariant; 7] = [
         SweepVariant::Standard,
         SweepVariant::Noisy,
         SweepVariant::EveryThirdDay,
         SweepVariant::Hysteresis,
         SweepVariant::DirectionalGain,
+        SweepVariant::AngleDependentGain,
+        SweepVariant::IrregularWear,
     ];
 
     pub fn name(self) -> &'static str {
@@ -109,6 +124,8 @@ impl SweepVariant {
             SweepVariant::EveryThirdDay => "every_third_day",
             SweepVariant::Hysteresis => "hysteresis",
             SweepVariant::DirectionalGain => "directional_gain",
+            SweepVariant::AngleDependentGain => "angle_dependent_gain",
+            SweepVariant::IrregularWear => "irregular_wear",
         }
     }
 
@@ -116,10 +133,21 @@ impl SweepVariant {
         Self::ALL.into_iter().find(|v| v.name() == s)
     }
 
-    fn wear_every_days(self) -> u32 {
+    /// The days (1..=days) the modules are worn and recorded.
+    fn wear_days(self, seed: u64, days: u32) -> Vec<u32> {
+        let every = |n: u32| (1..=days).filter(|d| d % n == 0).collect();
         match self {
-            SweepVariant::EveryThirdDay => 3,
-            _ => 2,
+            SweepVariant::EveryThirdDay => every(3),
+            SweepVariant::IrregularWear => {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                rng.set_stream(WEAR_SCHEDULE_STREAM);
+                std::iter::successors(Some(rng.random_range(1..=5)), |d| {
+                    Some(d + rng.random_range(1..=5))
+                })
+                .take_while(|&d| d <= days)
+                .collect()
+            }
+            _ => every(2),
         }
     }
 
@@ -136,7 +164,10 @@ impl SweepVariant {
             }
             SweepVariant::Hysteresis => base.realism.variant = TissueVariant::Hysteresis,
             SweepVariant::DirectionalGain => base.realism.variant = TissueVariant::DirectionalGain,
-            SweepVariant::Standard | SweepVariant::EveryThirdDay => {}
+            SweepVariant::AngleDependentGain => {
+                base.realism.variant = TissueVariant::AngleDependentGain
+            }
+            SweepVariant::Standard | SweepVariant::EveryThirdDay | SweepVariant::IrregularWear => {}
         }
         base
     }
@@ -233,6 +264,23 @@ fn flagged(s: DriftStatus) -> bool {
     matches!(s, DriftStatus::Drifted | DriftStatus::Ambiguous)
 }
 
+/// The simulated recipient of one seed and the days it wears the modules.
+pub fn simulator(
+    scenario: Scenario,
+    variant: SweepVariant,
+    seed: u64,
+    days: u32,
+) -> Result<(LongTermSim, Vec<u32>), SimError> {
+    let sim = LongTermSim::new(LongTermConfig {
+        base: variant.base(seed),
+        days,
+        wear_s: 150.0,
+        goniometer_every_days: 0,
+        migrations: scenario.migrations(),
+    })?;
+    Ok((sim, variant.wear_days(seed, days)))
+}
+
 /// One seed: calibrate on day 0, record wear every `wear_every_days`, run
 /// the monitor after each recording.
 pub fn run_one(
@@ -243,14 +291,7 @@ pub fn run_one(
 ) -> Result<DriftSweepRun, DriftSweepError> {
     let sim_err = |source| DriftSweepError::Simulate { seed, source };
     let drift_err = |source| DriftSweepError::Drift { seed, source };
-    let sim = LongTermSim::new(LongTermConfig {
-        base: variant.base(seed),
-        days,
-        wear_s: 150.0,
-        goniometer_every_days: 0,
-        migrations: scenario.migrations(),
-    })
-    .map_err(sim_err)?;
+    let (sim, wear_days) = simulator(scenario, variant, seed, days).map_err(sim_err)?;
     let cal = calibrate(
         &sim.initial_session().map_err(sim_err)?,
         &CalibrationOptions::default(),
@@ -258,8 +299,6 @@ pub fn run_one(
     .map_err(|source| DriftSweepError::Calibrate { seed, source })?;
     let names = cal.sensor_names();
     let moving: Vec<usize> = sim.config.migrations.iter().map(|m| m.sensor).collect();
-    let every = variant.wear_every_days();
-    let wear_days: Vec<u32> = (1..=days).filter(|d| d % every == 0).collect();
     let mut recordings = Vec::with_capacity(wear_days.len());
     let mut first_flag: Vec<Option<(u32, Option<f64>)>> = vec![None; names.len()];
     let mut thresholds = vec![f64::NAN; names.len()];
@@ -517,5 +556,18 @@ mod tests {
         assert_eq!((d.min, d.median, d.max), (Some(1.0), Some(2.0), Some(3.0)));
         assert_eq!(quantile(&mut [0.0, 10.0], 0.9), Some(9.0));
         assert_eq!(Distribution::of([None]).median, None);
+    }
+
+    #[test]
+    fn the_irregular_schedule_is_per_seed_and_1_to_5_days_apart() {
+        let a = SweepVariant::IrregularWear.wear_days(3, 120);
+        assert_eq!(a, SweepVariant::IrregularWear.wear_days(3, 120));
+        assert_ne!(a, SweepVariant::IrregularWear.wear_days(4, 120));
+        assert!((1..=5).contains(&a[0]) && *a.last().unwrap() <= 120);
+        assert!(
+            a.windows(2).all(|w| (1..=5).contains(&(w[1] - w[0]))),
+            "{a:?}"
+        );
+        assert_eq!(SweepVariant::Standard.wear_days(3, 7), vec![2, 4, 6]);
     }
 }
