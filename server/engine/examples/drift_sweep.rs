@@ -6,7 +6,7 @@
 //!     [--seeds 20] [--first-seed 1] [--days 120] \
 //!     [--variant standard|noisy|every_third_day|hysteresis|directional_gain|
 //!                angle_dependent_gain|irregular_wear|all]... \
-//!     [--scenario jump_and_slow|vertical|all]... [--json]
+//!     [--scenario jump_and_slow|vertical|all]... [--still-max-std-g G] [--json]
 //! ```
 //!
 //! Prints one line per seed as it finishes, then the distribution over the
@@ -46,6 +46,11 @@ fn parse(args: &[String]) -> Result<(DriftSweepOptions, bool), String> {
                         .ok_or_else(|| format!("unknown scenario {s:?}"))?,
                 ),
             },
+            "--still-max-std-g" => {
+                opts.still.max_std_g = value()?
+                    .parse()
+                    .map_err(|e| format!("--still-max-std-g: {e}"))?
+            }
             "--json" => json = true,
             other => return Err(format!("unknown argument {other:?}")),
         }

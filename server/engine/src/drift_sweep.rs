@@ -181,6 +181,10 @@ pub struct DriftSweepOptions {
     pub days: u32,
     pub scenarios: Vec<Scenario>,
     pub variants: Vec<SweepVariant>,
+    /// The still detector's settings (the service's default unless
+    /// exploring them).
+    #[serde(default)]
+    pub still: StillConfig,
 }
 
 impl Default for DriftSweepOptions {
@@ -191,6 +195,7 @@ impl Default for DriftSweepOptions {
             days: 120,
             scenarios: Scenario::ALL.to_vec(),
             variants: vec![SweepVariant::Standard],
+            still: StillConfig::default(),
         }
     }
 }
@@ -288,6 +293,7 @@ pub fn run_one(
     variant: SweepVariant,
     seed: u64,
     days: u32,
+    still: &StillConfig,
 ) -> Result<DriftSweepRun, DriftSweepError> {
     let sim_err = |source| DriftSweepError::Simulate { seed, source };
     let drift_err = |source| DriftSweepError::Drift { seed, source };
@@ -305,11 +311,8 @@ pub fn run_one(
     let mut stable_disagreement = Vec::new();
     let mut stable_change_share = 0.0f64;
     for &day in &wear_days {
-        let w = still_windows(
-            &sim.wear_session(day).map_err(sim_err)?,
-            &StillConfig::default(),
-        )
-        .map_err(drift_err)?;
+        let w =
+            still_windows(&sim.wear_session(day).map_err(sim_err)?, still).map_err(drift_err)?;
         recordings.push(Recording {
             time_s: day as f64 * DAY_S,
             windows: w,
@@ -418,7 +421,7 @@ pub fn drift_sweep(
     let mut runs = jobs
         .par_iter()
         .map(|&(s, v, seed)| {
-            let r = run_one(s, v, seed, opts.days)?;
+            let r = run_one(s, v, seed, opts.days, &opts.still)?;
             on_run(&r);
             Ok(r)
         })

@@ -13,8 +13,15 @@ use crate::session::Session;
 pub struct StillConfig {
     /// A window spans this long from its first to its last frame, s.
     pub window_s: f64,
-    /// Largest per-axis standard deviation of any summarised sensor, g.
+    /// Largest per-axis standard deviation of any summarised sensor's
+    /// `block_s` means, g: motion, not the sensor's white noise.
     pub max_std_g: f64,
+    /// Stillness is judged on means over consecutive blocks of this length,
+    /// s: averaging a block's frames divides white noise by √frames (10 at
+    /// 100 Hz: 0.015 g → 0.005 g) and leaves a movement of the trunk as it
+    /// is. Judged on single frames, a noisier module or a quietly swaying
+    /// recipient had no still windows at all.
+    pub block_s: f64,
     /// Largest `| |mean| − 1 g |` of any summarised sensor, g. Checked on the
     /// window mean, not per frame, and looser than the std bound because
     /// uncalibrated bias and scale errors shift |a| by a few percent; it
@@ -30,7 +37,10 @@ impl Default for StillConfig {
     fn default() -> Self {
         StillConfig {
             window_s: 2.0,
-            max_std_g: 0.02,
+            // ≈ 1.7° of tilt within the window: quiet sitting sway (0.7–1.2°
+            // RMS in the simulator) passes, a movement of 10°/s does not.
+            max_std_g: 0.03,
+            block_s: 0.1,
             max_norm_dev_g: 0.1,
             min_frames: 20,
             max_gap_s: 0.25,
@@ -45,9 +55,16 @@ impl StillConfig {
             || !positive(self.max_std_g)
             || !positive(self.max_norm_dev_g)
             || !positive(self.max_gap_s)
+            || !positive(self.block_s)
         {
             return Err(DriftError::BadConfig(
-                "window_s, max_std_g, max_norm_dev_g and max_gap_s must be positive".into(),
+                "window_s, max_std_g, block_s, max_norm_dev_g and max_gap_s must be positive"
+                    .into(),
+            ));
+        }
+        if self.block_s > self.window_s / 4.0 {
+            return Err(DriftError::BadConfig(
+                "block_s must be at most a quarter of window_s".into(),
             ));
         }
         if self.min_frames < 2 {
@@ -123,10 +140,29 @@ impl Welford {
     }
 }
 
+/// One sensor's frames of the open block, and the Welford of its block means.
+#[derive(Clone, Copy, Debug, Default)]
+struct Motion {
+    sum: Vector3<f64>,
+    n: usize,
+    blocks: Welford,
+}
+
+impl Motion {
+    fn flush(&mut self) {
+        if self.n > 0 {
+            self.blocks.push(&(self.sum / self.n as f64));
+        }
+        self.sum = Vector3::zeros();
+        self.n = 0;
+    }
+}
+
 /// Incremental still-window detector: push frames one at a time.
 ///
 /// A window opens at a frame and closes when it spans `window_s`; it is
-/// emitted if every summarised sensor's per-axis std is ≤ `max_std_g` and
+/// emitted if every summarised sensor's per-axis std of its `block_s`
+/// means is ≤ `max_std_g` and
 /// its mean's length within `max_norm_dev_g` of 1 g. Windows never overlap.
 /// A window that breaks the criteria (checked as frames arrive, once a
 /// sensor has a few frames, and again at the close) is dropped and the
@@ -138,12 +174,14 @@ pub struct StillDetector {
     last_t: f64,
     frames: usize,
     acc: Vec<Welford>,
+    motion: Vec<Motion>,
+    block_start_t: f64,
 }
 
-/// Frames a sensor needs before its running std is trusted to end a window
-/// early (a std from 2–3 samples of white noise exceeds twice its true value
-/// too often).
-const EARLY_CHECK_FRAMES: usize = 10;
+/// Blocks a sensor needs before its running std of block means may end a
+/// window early (a std from 2–3 samples exceeds twice its true value too
+/// often).
+const EARLY_CHECK_BLOCKS: usize = 4;
 
 impl StillDetector {
     pub fn new(sensors: usize, cfg: StillConfig) -> Result<Self, DriftError> {
@@ -154,12 +192,25 @@ impl StillDetector {
             last_t: f64::NAN,
             frames: 0,
             acc: vec![Welford::default(); sensors],
+            motion: vec![Motion::default(); sensors],
+            block_start_t: f64::NAN,
         })
     }
 
     fn restart(&mut self) {
         self.frames = 0;
         self.acc.iter_mut().for_each(|a| *a = Welford::default());
+        self.motion.iter_mut().for_each(|m| *m = Motion::default());
+    }
+
+    /// A sensor's motion so far: the largest per-axis std of its block
+    /// means, with the open block when `open` (at the close).
+    fn motion_std(m: &Motion, open: bool) -> f64 {
+        let mut m = *m;
+        if open {
+            m.flush();
+        }
+        m.blocks.max_std()
     }
 
     /// Feeds one frame; readings in g, `None` (or non-finite) = missing.
@@ -210,11 +261,9 @@ impl StillDetector {
             return Ok(out);
         }
         self.add(t, readings);
-        if self
-            .acc
-            .iter()
-            .any(|a| a.n >= EARLY_CHECK_FRAMES && a.max_std() > self.cfg.max_std_g)
-        {
+        if self.motion.iter().any(|m| {
+            m.blocks.n >= EARLY_CHECK_BLOCKS && Self::motion_std(m, false) > self.cfg.max_std_g
+        }) {
             // Moving: start again from this frame on.
             self.restart();
         }
@@ -224,12 +273,18 @@ impl StillDetector {
     fn add(&mut self, t: f64, readings: impl Iterator<Item = Option<Vector3<f64>>>) {
         if self.frames == 0 {
             self.start_t = t;
+            self.block_start_t = t;
+        } else if t - self.block_start_t >= self.cfg.block_s * (1.0 - 1e-9) {
+            self.motion.iter_mut().for_each(Motion::flush);
+            self.block_start_t = t;
         }
         self.frames += 1;
         self.last_t = t;
-        for (acc, r) in self.acc.iter_mut().zip(readings) {
+        for ((acc, m), r) in self.acc.iter_mut().zip(&mut self.motion).zip(readings) {
             if let Some(r) = r.filter(|r| r.iter().all(|v| v.is_finite())) {
                 acc.push(&r);
+                m.sum += r;
+                m.n += 1;
             }
         }
     }
@@ -255,12 +310,14 @@ impl StillDetector {
         }
         let need = cfg.min_frames.max(self.frames.div_ceil(2));
         let mut sensors = Vec::with_capacity(self.acc.len());
-        for a in &self.acc {
+        for (a, m) in self.acc.iter().zip(&self.motion) {
             if a.n < need {
                 sensors.push(None);
                 continue;
             }
-            if a.max_std() > cfg.max_std_g || (a.mean.norm() - 1.0).abs() > cfg.max_norm_dev_g {
+            if Self::motion_std(m, true) > cfg.max_std_g
+                || (a.mean.norm() - 1.0).abs() > cfg.max_norm_dev_g
+            {
                 return None;
             }
             sensors.push(Some(SensorStill {
@@ -375,6 +432,49 @@ mod tests {
         let back: Vec<StillWindow> =
             serde_json::from_str(&serde_json::to_string(&w).unwrap()).unwrap();
         assert_eq!(back, w);
+    }
+
+    /// 10 s at 100 Hz of one sensor at `dir`, turning about y at `deg_per_s`,
+    /// with uniform noise of ±`noise_g` per axis.
+    fn turning(seed: u64, dir: Vector3<f64>, deg_per_s: f64, noise_g: f64) -> Session {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let rows: Vec<(f64, Vec<Vector3<f64>>)> = (0..1000)
+            .map(|i| {
+                let t = i as f64 * 0.01;
+                let turn = nalgebra::Rotation3::from_axis_angle(
+                    &Vector3::y_axis(),
+                    (deg_per_s * t).to_radians(),
+                );
+                let noise = Vector3::from_fn(|_, _| rng.random_range(-noise_g..=noise_g));
+                (t, vec![turn * dir.normalize() + noise])
+            })
+            .collect();
+        frames(1, rows)
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(24))]
+        /// The sensor's white noise does not decide stillness, motion does:
+        /// a still sensor with noise well above `max_std_g` per frame (std up
+        /// to 0.029 g) gives every window, its mean within the noise's reach;
+        /// one turning at 10–60°/s gives none, noise or not.
+        #[test]
+        fn noise_does_not_decide_stillness_motion_does(
+            seed in 0u64..1000, x in -0.5f64..0.5, y in -0.5f64..0.5,
+            noise in 0.0f64..0.05, rate in 10.0f64..60.0,
+        ) {
+            let dir = Vector3::new(x, y, 1.0);
+            let w = still_windows(&turning(seed, dir, 0.0, noise), &StillConfig::default()).unwrap();
+            proptest::prop_assert_eq!(w.len(), 4);
+            for win in &w {
+                let m = Vector3::from(win.sensors[0].unwrap().mean_g);
+                proptest::prop_assert!((m - dir.normalize()).norm() < 0.01, "{m:?}");
+            }
+            let moving = turning(seed, dir, rate, noise);
+            proptest::prop_assert!(
+                still_windows(&moving, &StillConfig::default()).unwrap().is_empty()
+            );
+        }
     }
 
     #[test]
