@@ -5,9 +5,9 @@
 //! Per recording and sensor: the sensor against the median of the others
 //! ([`super::reference`], leaving out sensors already flagged), the
 //! rotation change since the baseline ([`super::change`]), and a CUSUM on
-//! it ([`super::sequential`]). Leaving flagged sensors out changes the
-//! others' references, so the assessment is repeated until the flagged set
-//! no longer changes.
+//! it ([`super::sequential`]). Leaving a flagged sensor out changes the
+//! others' references, so the assessment is repeated, leaving out one more
+//! (the clearest newly flagged) each time, until no new sensor is flagged.
 
 use serde::{Deserialize, Serialize};
 
