@@ -10,12 +10,12 @@ use super::document::{
 };
 use super::error::CalibrationError;
 use super::evaluate::score_training;
-use super::options::{CalibrationOptions, Method, PreFilterSearch, default_model_search};
+use super::options::{CalibrationOptions, Method, PreFilterSearch, model_search_of};
 use super::selection::{Selection, select_training};
 use crate::fit::{FitError, RotationSamples, WahbaDiagnostics, fit_rotation_until};
 use crate::fusion::{
-    CANDIDATE_CUTOFFS_HZ, CvError, FoldScores, FusionError, FusionKind, FusionSet,
-    FusionTrainingSet, MAX_SENSORS, ModelSearch, PreFilter, PreFilterScore, SensorMask,
+    AxisPrior, CANDIDATE_CUTOFFS_HZ, CvError, FoldScores, FusionError, FusionKind, FusionSet,
+    FusionTrainingSet, MAX_SENSORS, ModelSearch, PerAxis, PreFilter, PreFilterScore, SensorMask,
     StreamState, UsableRange, beats_fold_by_fold, fit_fusions_scored, frame_features,
 };
 use crate::inclination::Inclination;
@@ -53,6 +53,22 @@ pub fn calibrate_with(
     let n = session.sensor_count();
     if n > MAX_SENSORS {
         return Err(CalibrationError::TooManySensors(n));
+    }
+    let model_search = model_search_of(opts);
+    match &opts.gain_prior {
+        None if model_search.uses_prior() => {
+            return Err(CalibrationError::GainPrior(format!(
+                "model search {} needs a prior from other recipients' calibrations",
+                model_search.name()
+            )));
+        }
+        Some(p) => {
+            for (axis, a) in [("pitch", &p.pitch), ("roll", &p.roll)] {
+                a.check(n)
+                    .map_err(|e| CalibrationError::GainPrior(format!("{axis}: {e}")))?;
+            }
+        }
+        None => {}
     }
     let sel = select_training(session, opts)?;
     control.progress(0.0, "rotations");
@@ -102,8 +118,8 @@ pub fn calibrate_with(
         &rotations,
         opts.usable,
         search,
-        opts.model_search
-            .unwrap_or_else(|| default_model_search(opts.method)),
+        model_search,
+        opts.gain_prior.as_ref(),
     )?;
 
     let sensors: Vec<SensorCalibration> = fits
@@ -176,8 +192,19 @@ fn fit_fusion_on(
     usable: UsableRange,
     search: PreFilterSearch,
     model_search: ModelSearch,
+    prior: Option<&PerAxis<AxisPrior>>,
 ) -> Result<(FusionSet, usize), CalibrationError> {
-    let fit = |prefilter| fit_fusion_with(session, sel, rotations, usable, prefilter, model_search);
+    let fit = |prefilter| {
+        fit_fusion_with(
+            session,
+            sel,
+            rotations,
+            usable,
+            prefilter,
+            model_search,
+            prior,
+        )
+    };
     if let PreFilterSearch::Fixed { cutoff_hz } = search {
         if !(cutoff_hz.is_finite() && cutoff_hz > 0.0) {
             return Err(FusionError::Inconsistent(format!(
@@ -239,6 +266,7 @@ fn fit_fusion_with(
     usable: UsableRange,
     prefilter: Option<PreFilter>,
     model_search: ModelSearch,
+    prior: Option<&PerAxis<AxisPrior>>,
 ) -> Result<(FusionSet, usize, Option<FoldScores>), CalibrationError> {
     let n = session.sensor_count();
     let mut set = FusionTrainingSet::new(n, model_search.sensor_rates())?;
@@ -267,7 +295,7 @@ fn fit_fusion_with(
             "no training row has every sensor present and near 1 g".into(),
         ));
     }
-    let (mut fusions, folds) = fit_fusions_scored(&set, sel.fold_by, model_search)?;
+    let (mut fusions, folds) = fit_fusions_scored(&set, sel.fold_by, model_search, prior)?;
     fusions.prefilter = prefilter;
     Ok((fusions, set.rows(), folds))
 }

@@ -21,6 +21,8 @@ mod model_search_tests;
 mod options;
 #[cfg(test)]
 mod prefilter_tests;
+#[cfg(test)]
+mod prior_tests;
 mod reweight;
 mod selection;
 

@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::fit::Solver;
-use crate::fusion::{ModelSearch, UsableRange};
+use crate::fusion::{AxisPrior, ModelSearch, PerAxis, UsableRange};
 use crate::session::TrialSet;
 
 /// Default length of a goniometer hold used for training (paper §2.4).
@@ -68,6 +68,12 @@ pub struct CalibrationOptions {
     /// How the gain model's terms and penalty are chosen; `None`: the
     /// method's default ([`default_model_search`]).
     pub model_search: Option<ModelSearch>,
+    /// An empirical-Bayes prior for the gain model from other recipients'
+    /// calibrations at the same body sites (`fusion::empirical_prior`), for
+    /// this session's sensors in its order. With one, the model search is
+    /// [`ModelSearch::EmpiricalPrior`] unless `model_search` names
+    /// [`ModelSearch::EmpiricalPriorCv`].
+    pub gain_prior: Option<PerAxis<AxisPrior>>,
 }
 
 impl Default for CalibrationOptions {
@@ -81,7 +87,18 @@ impl Default for CalibrationOptions {
             created_at: String::new(),
             prefilter: PreFilterSearch::default(),
             model_search: None,
+            gain_prior: None,
         }
+    }
+}
+
+/// The model search of a calibration with these options.
+pub(super) fn model_search_of(opts: &CalibrationOptions) -> ModelSearch {
+    match (opts.model_search, &opts.gain_prior) {
+        (Some(s), Some(_)) if s.uses_prior() => s,
+        (_, Some(_)) => ModelSearch::EmpiricalPrior,
+        (Some(s), None) => s,
+        (None, None) => default_model_search(opts.method),
     }
 }
 

@@ -7,7 +7,10 @@ use std::collections::BTreeMap;
 use nalgebra::DVector;
 
 use super::gain::{GainTerms, gain_axis_for, weighted_coefs};
-use super::model_search::{ModelSearch, candidates, choose, folds_of, mean_and_se, nested_cv};
+use super::model_search::{
+    ModelSearch, candidates, choose, folds_of, mean_and_se, nested_cv, prior_candidate,
+};
+use super::prior::AxisPrior;
 use super::set::{CvError, FoldBy, FusionSet};
 use super::simplex::fit_weights;
 use super::stats::{FusionTrainingSet, GramStats};
@@ -32,21 +35,44 @@ pub(crate) fn fit_fusions(
     set: &FusionTrainingSet,
     fold_by: FoldBy,
 ) -> Result<FusionSet, FusionError> {
-    fit_fusions_scored(set, fold_by, ModelSearch::Conservative).map(|(f, _)| f)
+    fit_fusions_scored(set, fold_by, ModelSearch::Conservative, None).map(|(f, _)| f)
 }
 
 /// [`fit_fusions`] under `search`, with the default model's per-fold errors
-/// (`None` without cross-validation).
+/// (`None` without cross-validation). `prior`: the gain model's prior, which
+/// a search that [uses one](ModelSearch::uses_prior) needs, for exactly
+/// this set's sensors.
 pub(crate) fn fit_fusions_scored(
     set: &FusionTrainingSet,
     fold_by: FoldBy,
     search: ModelSearch,
+    prior: Option<&PerAxis<AxisPrior>>,
 ) -> Result<(FusionSet, Option<FoldScores>), FusionError> {
     let layout = set.layout;
     let n = layout.n;
     if set.rows() == 0 {
         return Err(FusionError::NoRows);
     }
+    let prior = match (search.uses_prior(), prior) {
+        (false, _) => None,
+        (true, Some(p)) => {
+            for a in [&p.pitch, &p.roll] {
+                a.check(n).map_err(FusionError::Inconsistent)?;
+            }
+            if !layout.sensor_rates {
+                return Err(FusionError::Inconsistent(
+                    "a gain prior needs each sensor's rates as features".into(),
+                ));
+            }
+            Some(p)
+        }
+        (true, None) => {
+            return Err(FusionError::Inconsistent(format!(
+                "model search {} needs a gain prior",
+                search.name()
+            )));
+        }
+    };
     let total = set.total();
     let full = SensorMask::all(n);
     let weighted = PerAxis::try_from_fn(|axis| fit_weights(&total, layout, axis, full))?;
@@ -73,11 +99,17 @@ pub(crate) fn fit_fusions_scored(
                 let eff = DVector::from_vec(eff);
                 sse_t += f.held.sse(axis, &base_idx, &weighted_coefs(&eff));
             }
-            let cands = candidates(&fold_data, layout, axis, search);
+            let mut cands = candidates(&fold_data, layout, axis, search);
             let sse_w = cands[0].fold_sse.clone();
             weighted_cv[axis as usize] = (sse_w.iter().sum::<f64>() / rows).sqrt();
             townsend_cv[axis as usize] = (sse_t / rows).sqrt();
-            let best = &cands[choose(search, &cands, &fold_data)];
+            let best = match prior {
+                Some(p) => prior_candidate(&fold_data, &total, layout, axis, p.get(axis))?,
+                None => {
+                    let i = choose(search, &cands, &fold_data);
+                    cands.swap_remove(i)
+                }
+            };
             let best_rmse = (best.fold_sse.iter().sum::<f64>() / rows).sqrt();
             chosen[axis as usize] = (best.terms, best.lambda, best_rmse);
             let pair = (sse_w, best.fold_sse.clone());
@@ -89,7 +121,7 @@ pub(crate) fn fit_fusions_scored(
         let groups: Vec<&GramStats> = set.groups.values().collect();
         // Not for the conservative search: its documents stay exactly
         // those of engines before the nested CV existed.
-        if search != ModelSearch::Conservative {
+        if search != ModelSearch::Conservative && !search.uses_prior() {
             nested = nested_cv(&groups, &total, layout, search)?;
         }
         // The gate: a choice whose nested CV (the honest estimate of the
@@ -124,6 +156,7 @@ pub(crate) fn fit_fusions_scored(
                 terms,
                 lambda,
                 weighted.get(axis),
+                prior.map(|p| p.get(axis)),
             )
             .ok_or_else(|| FusionError::Inconsistent("gain model is singular".into()))
         })?);
@@ -136,7 +169,9 @@ pub(crate) fn fit_fusions_scored(
     // Prefer the paper's weighted average unless another model cross-validates
     // strictly better.
     let mut default = FusionKind::Weighted;
-    if let (true, Some(base)) = (search.gain_may_default(), score(FusionKind::Weighted)) {
+    if search.gain_always_default() && gain.is_some() {
+        default = FusionKind::Gain;
+    } else if let (true, Some(base)) = (search.gain_may_default(), score(FusionKind::Weighted)) {
         let mut best = base;
         for k in [FusionKind::Gain] {
             if let Some(s) = score(k) {
@@ -296,11 +331,13 @@ mod tests {
             GainTerms::SensorRate,
             Some(1e-4),
             &w,
+            None,
         )
         .unwrap();
         let lag = fit.sensor_rate_s[0] / fit.sensor[0];
         assert!((lag - tau).abs() < 0.1 * tau, "lag {lag} s, fit {fit:?}");
-        let (fusions, _) = fit_fusions_scored(&set, FoldBy::Trial, ModelSearch::CvMinimum).unwrap();
+        let (fusions, _) =
+            fit_fusions_scored(&set, FoldBy::Trial, ModelSearch::CvMinimum, None).unwrap();
         let cv = &fusions.cv_rmse_deg;
         let (g, wt) = (cv[&FusionKind::Gain], cv[&FusionKind::Weighted]);
         assert!(g.pitch < 0.5 * wt.pitch, "gain {g:?} vs weighted {wt:?}");

@@ -5,6 +5,7 @@
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
+use super::prior::{AxisPrior, fit_toward_prior};
 use super::stats::{GramStats, Layout};
 use super::types::{Axis, SensorMask};
 
@@ -106,7 +107,9 @@ const RATE_FLOOR_DEG_S: f64 = 20.0;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct GainAxis {
     pub terms: GainTerms,
-    /// The chosen penalty; `None` means infinite: the weighted model.
+    /// The chosen penalty; `None` means infinite: the weighted model. With
+    /// a [`Self::prior`], the strength κ of that prior (degrees², see
+    /// `fusion::prior`).
     pub lambda: Option<f64>,
     pub intercept_deg: f64,
     /// Per-sensor coefficient on the own-axis angle.
@@ -120,6 +123,12 @@ pub struct GainAxis {
     /// them, which therefore fuse exactly as they always did).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub sensor_rate_s: Vec<f64>,
+    /// The empirical-Bayes prior the coefficients were shrunk toward (terms
+    /// `CrossSensorRate`), kept so that refits on fewer sensors shrink the
+    /// same way; absent: ridge toward the eq. (8) weights (and in documents
+    /// written before it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior: Option<AxisPrior>,
 }
 
 /// The weighted model as coefficients on the `GainTerms::Offset` features
@@ -210,7 +219,10 @@ fn fit_ridge(
     a.cholesky().map(|ch| ch.solve(&rhs))
 }
 
-/// The gain model on sensor subset `mask`, as full-length coefficients.
+/// The gain model on sensor subset `mask`, as full-length coefficients;
+/// with a `prior`, shrunk toward it with strength `lambda` (terms must then
+/// be `CrossSensorRate`).
+#[allow(clippy::too_many_arguments)]
 pub(super) fn gain_axis_for(
     stats: &GramStats,
     layout: Layout,
@@ -219,8 +231,12 @@ pub(super) fn gain_axis_for(
     terms: GainTerms,
     lambda: Option<f64>,
     weights: &DVector<f64>,
+    prior: Option<&AxisPrior>,
 ) -> Option<GainAxis> {
     let n = layout.n;
+    if prior.is_some() && terms != GainTerms::CrossSensorRate {
+        return None;
+    }
     let mut out = GainAxis {
         terms,
         lambda,
@@ -233,6 +249,7 @@ pub(super) fn gain_axis_for(
         } else {
             Vec::new()
         },
+        prior: prior.cloned(),
     };
     let present: Vec<usize> = mask.indices().filter(|&k| k < n).collect();
     let Some(lambda) = lambda else {
@@ -241,7 +258,10 @@ pub(super) fn gain_axis_for(
         }
         return Some(out);
     };
-    let beta = fit_gain(stats, layout, axis, terms, mask, lambda, weights)?;
+    let beta = match prior {
+        Some(p) => fit_toward_prior(stats, layout, axis, mask, p, weights, lambda)?,
+        None => fit_gain(stats, layout, axis, terms, mask, lambda, weights)?,
+    };
     out.intercept_deg = beta[0];
     let m = present.len();
     for (a, &k) in present.iter().enumerate() {

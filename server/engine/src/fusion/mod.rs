@@ -37,7 +37,9 @@
 //!
 //! Code map: `types` (the vocabulary every model shares), `stats` (features
 //! and sufficient statistics), `simplex` (eq. 8), `townsend` (eq. 9), `gain`
-//! (the gain-corrected model), `set` (the fitted [`FusionSet`] and its refits
+//! (the gain-corrected model), `model_search` (choosing its terms and
+//! penalty), `prior` (its empirical-Bayes prior from other recipients'
+//! calibrations), `set` (the fitted [`FusionSet`] and its refits
 //! on fewer sensors), `cross_validation` (fitting every model and choosing
 //! the default), `angles` (eqs. 5–7 for a frame's sensors), `stream` (the
 //! rate history) and `fuser` (the compiled run-time [`Fuser`]).
@@ -48,6 +50,7 @@ mod fuser;
 mod gain;
 mod model_search;
 mod prefilter;
+mod prior;
 mod set;
 mod simplex;
 mod stats;
@@ -66,6 +69,9 @@ pub use gain::{GainAxis, GainTerms};
 pub use model_search::ModelSearch;
 pub(crate) use prefilter::CANDIDATE_CUTOFFS_HZ;
 pub use prefilter::PreFilter;
+pub use prior::{
+    AxisPrior, MIN_PRIOR_CALIBRATIONS, Moments, PriorError, PriorSource, SitePrior, empirical_prior,
+};
 pub use set::{CvError, FoldBy, FusionSet, PreFilterScore};
 pub(crate) use stats::FusionTrainingSet;
 pub use stats::GramStats;

@@ -6,6 +6,7 @@ use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
 use super::gain::{GAIN_LAMBDAS, GainTerms, fit_gain, weighted_coefs};
+use super::prior::{AxisPrior, eb_strength, fit_toward_prior};
 use super::simplex::fit_weights;
 use super::stats::{GramStats, Layout};
 use super::types::{Axis, FusionError, PerAxis, SensorMask};
@@ -34,15 +35,27 @@ pub enum ModelSearch {
     /// goniometer holds cannot show which gain terms generalise
     /// (docs/accuracy.md, section 4).
     WeightedDefault,
+    /// The gain model (`CrossSensorRate` terms) shrunk toward an
+    /// empirical-Bayes prior from other recipients' calibrations at the same
+    /// body sites (`fusion::prior`), with its empirical-Bayes strength, and
+    /// it is the default: the holds cannot judge the terms the prior brings
+    /// (rates), so the evidence for it is other recipients' held-out data
+    /// (docs/accuracy.md, section 4). Needs a prior.
+    EmpiricalPrior,
+    /// [`Self::EmpiricalPrior`], but the default only if its
+    /// leave-one-group-out error beats the weighted model's (the usual rule).
+    EmpiricalPriorCv,
 }
 
 impl ModelSearch {
-    pub const ALL: [ModelSearch; 5] = [
+    pub const ALL: [ModelSearch; 7] = [
         ModelSearch::Conservative,
         ModelSearch::ConservativeGated,
         ModelSearch::CvMinimum,
         ModelSearch::CvMinimumGated,
         ModelSearch::WeightedDefault,
+        ModelSearch::EmpiricalPrior,
+        ModelSearch::EmpiricalPriorCv,
     ];
 
     pub fn name(self) -> &'static str {
@@ -52,7 +65,23 @@ impl ModelSearch {
             ModelSearch::CvMinimum => "cv_minimum",
             ModelSearch::CvMinimumGated => "cv_minimum_gated",
             ModelSearch::WeightedDefault => "weighted_default",
+            ModelSearch::EmpiricalPrior => "empirical_prior",
+            ModelSearch::EmpiricalPriorCv => "empirical_prior_cv",
         }
+    }
+
+    /// Whether the gain model is shrunk toward a prior from other
+    /// recipients (which the calibration must then be given).
+    pub fn uses_prior(self) -> bool {
+        matches!(
+            self,
+            ModelSearch::EmpiricalPrior | ModelSearch::EmpiricalPriorCv
+        )
+    }
+
+    /// Whether the gain model is the default whatever its cross-validation.
+    pub(super) fn gain_always_default(self) -> bool {
+        self == ModelSearch::EmpiricalPrior
     }
 
     /// Whether the plain minimum (not the conservative rule) chooses.
@@ -75,11 +104,14 @@ impl ModelSearch {
 
     /// Whether the training statistics need each sensor's own rates.
     pub(crate) fn sensor_rates(self) -> bool {
-        self.plain_minimum()
+        self.plain_minimum() || self.uses_prior()
     }
 
     fn terms(self, layout: Layout) -> &'static [GainTerms] {
-        if self.plain_minimum() && layout.sensor_rates {
+        if self.uses_prior() {
+            // Only the prior's model (`prior_candidate`) beside the weighted.
+            &[]
+        } else if self.plain_minimum() && layout.sensor_rates {
             &GainTerms::ALL
         } else {
             &GainTerms::LEGACY
@@ -159,6 +191,41 @@ pub(super) fn candidates(
         }
     }
     out
+}
+
+/// The gain model shrunk toward `prior` as a candidate on `folds`, each
+/// fold with the empirical-Bayes strength of its own training rows; its
+/// `lambda` is the strength on `total` (what the calibration stores).
+pub(super) fn prior_candidate(
+    folds: &[Fold<'_>],
+    total: &GramStats,
+    layout: Layout,
+    axis: Axis,
+    prior: &AxisPrior,
+) -> Result<Candidate, FusionError> {
+    let full = SensorMask::all(layout.n);
+    let idx = GainTerms::CrossSensorRate.indices(layout, axis, full);
+    let singular = || FusionError::Inconsistent("gain model toward the prior is singular".into());
+    let strength = |train: &GramStats, w: &DVector<f64>, groups: usize| {
+        let base_idx = GainTerms::Offset.indices(layout, axis, full);
+        let mse = train.sse(axis, &base_idx, &weighted_coefs(w)) / train.rows.max(1) as f64;
+        eb_strength(mse, train.rows, groups)
+    };
+    let fold_sse = folds
+        .iter()
+        .map(|f| {
+            let kappa = strength(&f.train, f.w.get(axis), folds.len() - 1);
+            fit_toward_prior(&f.train, layout, axis, full, prior, f.w.get(axis), kappa)
+                .map(|beta| f.held.sse(axis, &idx, &beta))
+                .ok_or_else(singular)
+        })
+        .collect::<Result<_, _>>()?;
+    let w = fit_weights(total, layout, axis, full)?;
+    Ok(Candidate {
+        terms: GainTerms::CrossSensorRate,
+        lambda: Some(strength(total, &w, folds.len())),
+        fold_sse,
+    })
 }
 
 /// The index of the candidate `search` chooses (`candidates[0]`, the

@@ -187,6 +187,7 @@ impl FusionSet {
             ga.terms,
             ga.lambda,
             w,
+            ga.prior.as_ref(),
         )
         .map(Some)
         .ok_or_else(|| FusionError::Inconsistent("gain subset is singular".into()))

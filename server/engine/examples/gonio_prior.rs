@@ -1,0 +1,222 @@
+//! Issue 11: the goniometer calibration with an empirical-Bayes prior from
+//! other recipients' motion-capture calibrations, evaluated strictly
+//! leave-one-recipient-out on simulated recipients (docs/accuracy.md,
+//! section 4).
+//!
+//! For each tissue variant, subjects with seeds `seed..seed+subjects`: each
+//! gets a motion-capture calibration (trials 0–4, the default search). Then
+//! each subject's goniometer calibration is fitted once without a prior (the
+//! default: the paper's weighted average) and once with the prior from the
+//! *other* subjects' motion-capture calibrations, and both are scored on its
+//! mocap trials 5–9 (RMSE = mean of pitch and roll).
+//!
+//! ```text
+//! cargo run --release -p trunkcal-engine --example gonio_prior -- \
+//!     --variant all --subjects 30 [--search empirical_prior_cv] [--prior-variant standard]
+//! ```
+//! `--prior-variant V`: the prior comes from variant V's recipients (a
+//! clinic whose tissue model is not the new recipient's). Diagnostics used
+//! while designing (not options of the service): `--sd-scale F` multiplies
+//! every prior spread, `--rates off` zeroes the prior's lag terms,
+//! `--oracle on` uses the recipient's *own* mocap calibration as its prior
+//! (not leave-one-out: an upper bound on what a prior can give).
+
+use rayon::prelude::*;
+use trunkcal_engine::calibration::{CalibrationOptions, Method, calibrate, evaluate};
+use trunkcal_engine::fusion::{FusionKind, FusionSet, ModelSearch, PriorSource, empirical_prior};
+use trunkcal_engine::session::TrialSet;
+use trunkcal_engine::simulate::{SimConfig, TissueVariant, simulate};
+
+struct Args {
+    variants: Vec<TissueVariant>,
+    prior_variant: Option<TissueVariant>,
+    subjects: usize,
+    seed: u64,
+    search: ModelSearch,
+    /// Ablations (not options of the service): every prior spread × this
+    /// (κ/τ² ∝ 1/scale²), and whether the prior's rate means are kept.
+    sd_scale: f64,
+    rates: bool,
+    /// Diagnostic only (not leave-one-out): the recipient's *own* mocap
+    /// model as the prior, an upper bound on what transfer can give.
+    oracle: bool,
+}
+
+fn parse_variant(s: &str) -> Vec<TissueVariant> {
+    if s == "all" {
+        return TissueVariant::ALL.to_vec();
+    }
+    vec![
+        TissueVariant::ALL
+            .into_iter()
+            .find(|v| v.name() == s)
+            .unwrap_or_else(|| panic!("unknown variant {s}")),
+    ]
+}
+
+fn args() -> Args {
+    let mut a = Args {
+        variants: vec![TissueVariant::Standard],
+        prior_variant: None,
+        subjects: 30,
+        seed: 1,
+        search: ModelSearch::EmpiricalPrior,
+        sd_scale: 1.0,
+        rates: true,
+        oracle: false,
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let v = it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
+        match flag.as_str() {
+            "--variant" => a.variants = parse_variant(&v),
+            "--prior-variant" => a.prior_variant = Some(parse_variant(&v)[0]),
+            "--subjects" => a.subjects = v.parse().expect("--subjects N"),
+            "--seed" => a.seed = v.parse().expect("--seed N"),
+            "--sd-scale" => a.sd_scale = v.parse().expect("--sd-scale F"),
+            "--rates" => a.rates = v == "on",
+            "--oracle" => a.oracle = v == "on",
+            "--search" => {
+                a.search = ModelSearch::ALL
+                    .into_iter()
+                    .find(|s| s.name() == v && s.uses_prior())
+                    .expect("--search empirical_prior|empirical_prior_cv")
+            }
+            _ => panic!("unknown flag {flag}"),
+        }
+    }
+    a
+}
+
+fn sim(variant: TissueVariant, seed: u64) -> trunkcal_engine::simulate::SimulatedRecipient {
+    let mut config = SimConfig {
+        seed,
+        ..SimConfig::default()
+    };
+    config.realism.variant = variant;
+    simulate(&config).expect("simulation")
+}
+
+fn sites(r: &trunkcal_engine::simulate::SimulatedRecipient) -> Vec<String> {
+    r.truth
+        .sensors
+        .iter()
+        .map(|s| format!("{:?}", s.site))
+        .collect()
+}
+
+/// Each subject's motion-capture gain model (trials 0–4, default search).
+type Model = (Vec<String>, FusionSet);
+
+fn mocap_models(variant: TissueVariant, a: &Args) -> Vec<Model> {
+    (0..a.subjects)
+        .into_par_iter()
+        .map(|i| {
+            let r = sim(variant, a.seed + i as u64);
+            let cal = calibrate(
+                &r.mocap,
+                &CalibrationOptions {
+                    method: Method::Mocap,
+                    trials: Some(TrialSet::parse("0-4").expect("valid")),
+                    ..CalibrationOptions::default()
+                },
+            )
+            .expect("mocap calibration");
+            (sites(&r), cal.fusions)
+        })
+        .collect()
+}
+
+fn main() {
+    let a = args();
+    let test = TrialSet::parse("5-9").expect("valid");
+    let mean = |m: &trunkcal_engine::calibration::Evaluation, k: FusionKind| {
+        let m = &m.fusion[&k];
+        0.5 * (m.pitch.rmse_deg + m.roll.rmse_deg)
+    };
+    println!(
+        "variant | prior from | search | weighted RMSE° | prior RMSE° | ratio of means | per-subject ratio min / median / max | not worse | worst subject: prior − weighted"
+    );
+    for &variant in &a.variants {
+        let models = mocap_models(a.prior_variant.unwrap_or(variant), &a);
+        let runs: Vec<(u64, f64, f64)> = (0..a.subjects)
+            .into_par_iter()
+            .map(|i| {
+                let seed = a.seed + i as u64;
+                let r = sim(variant, seed);
+                let own = sites(&r);
+                // Leave this recipient out of its own prior (same seed =
+                // same body, whichever variant the prior comes from).
+                let sources: Vec<PriorSource<'_>> = models
+                    .iter()
+                    .enumerate()
+                    .filter(|&(j, _)| if a.oracle { j == i } else { j != i })
+                    .flat_map(|m| std::iter::repeat_n(m, if a.oracle { 3 } else { 1 }))
+                    .map(|(_, (s, f))| PriorSource {
+                        sites: s,
+                        fusions: f,
+                    })
+                    .collect();
+                let mut prior = empirical_prior(&sources, &own).expect("prior");
+                for s in prior.pitch.sensor.iter_mut().chain(&mut prior.roll.sensor) {
+                    for m in [
+                        &mut s.intercept_deg,
+                        &mut s.gain,
+                        &mut s.cross,
+                        &mut s.rate_s,
+                    ] {
+                        m.sd *= a.sd_scale;
+                    }
+                    if !a.rates {
+                        s.rate_s.mean = 0.0;
+                    }
+                }
+                let cal = calibrate(
+                    &r.goniometer,
+                    &CalibrationOptions {
+                        method: Method::Goniometer,
+                        model_search: Some(a.search),
+                        gain_prior: Some(prior),
+                        ..CalibrationOptions::default()
+                    },
+                )
+                .expect("goniometer calibration");
+                let e = evaluate(&cal, &r.mocap, Some(&test)).expect("evaluation");
+                if std::env::var("GP_DEBUG").is_ok() && i == 0 {
+                    eprintln!(
+                        "gonio gain pitch: {:?}",
+                        cal.fusions.gain.as_ref().unwrap().pitch
+                    );
+                }
+                (
+                    seed,
+                    mean(&e, FusionKind::Weighted),
+                    mean(&e, e.default_fusion),
+                )
+            })
+            .collect();
+        let n = runs.len() as f64;
+        let w = runs.iter().map(|r| r.1).sum::<f64>() / n;
+        let p = runs.iter().map(|r| r.2).sum::<f64>() / n;
+        let mut ratios: Vec<f64> = runs.iter().map(|r| r.2 / r.1).collect();
+        ratios.sort_by(f64::total_cmp);
+        let worst = runs
+            .iter()
+            .max_by(|x, y| (x.2 - x.1).total_cmp(&(y.2 - y.1)))
+            .expect("subjects");
+        let not_worse = runs.iter().filter(|r| r.2 <= r.1 + 1e-3).count();
+        println!(
+            "{} | {} | {} | {w:.3} | {p:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {not_worse}/{} | {:+.2}° (seed {})",
+            variant.name(),
+            a.prior_variant.unwrap_or(variant).name(),
+            a.search.name(),
+            p / w,
+            ratios[0],
+            ratios[ratios.len() / 2],
+            ratios[ratios.len() - 1],
+            runs.len(),
+            worst.2 - worst.1,
+            worst.0,
+        );
+    }
+}

@@ -1,0 +1,154 @@
+//! A goniometer calibration with an empirical-Bayes prior from other
+//! recipients' motion-capture calibrations (issue 11, docs/accuracy.md
+//! section 4): the prior's model is the default, it is stored with the
+//! document, refits on fewer sensors keep it, and run-time fusion applies
+//! it identically offline and streamed.
+
+use super::*;
+use crate::fusion::{
+    FusionKind, FusionSet, GainTerms, ModelSearch, PriorSource, SensorMask, StreamState,
+    empirical_prior,
+};
+use crate::session::TrialSet;
+use crate::simulate::{SimConfig, SimulatedRecipient, simulate};
+
+fn recipient(seed: u64) -> SimulatedRecipient {
+    simulate(&SimConfig {
+        seed,
+        sensors: 4,
+        ..SimConfig::default()
+    })
+    .unwrap()
+}
+
+fn sites(r: &SimulatedRecipient) -> Vec<String> {
+    r.truth
+        .sensors
+        .iter()
+        .map(|s| format!("{:?}", s.site))
+        .collect()
+}
+
+fn mocap_fusions(r: &SimulatedRecipient) -> FusionSet {
+    calibrate(
+        &r.mocap,
+        &CalibrationOptions {
+            trials: Some(TrialSet::parse("0-4").unwrap()),
+            ..CalibrationOptions::default()
+        },
+    )
+    .unwrap()
+    .fusions
+}
+
+#[test]
+fn a_goniometer_calibration_with_a_prior_defaults_to_the_prior_model() {
+    let others: Vec<(Vec<String>, FusionSet)> = (11..14)
+        .map(recipient)
+        .map(|r| (sites(&r), mocap_fusions(&r)))
+        .collect();
+    let sources: Vec<PriorSource<'_>> = others
+        .iter()
+        .map(|(s, f)| PriorSource {
+            sites: s,
+            fusions: f,
+        })
+        .collect();
+    let new = recipient(20);
+    let prior = empirical_prior(&sources, &sites(&new)).unwrap();
+    let gonio = |search: Option<ModelSearch>, gain_prior| {
+        calibrate(
+            &new.goniometer,
+            &CalibrationOptions {
+                method: Method::Goniometer,
+                model_search: search,
+                gain_prior,
+                ..CalibrationOptions::default()
+            },
+        )
+    };
+    let cal = gonio(None, Some(prior.clone())).unwrap();
+    let f = &cal.fusions;
+    assert_eq!(f.model_search, ModelSearch::EmpiricalPrior);
+    assert_eq!(f.default, FusionKind::Gain);
+    assert!(f.cv_rmse_deg.contains_key(&FusionKind::Gain));
+    let gain = f.gain.as_ref().unwrap();
+    for (g, p, w) in [
+        (&gain.pitch, &prior.pitch, &f.weighted.pitch),
+        (&gain.roll, &prior.roll, &f.weighted.roll),
+    ] {
+        assert_eq!(g.terms, GainTerms::CrossSensorRate);
+        assert_eq!(g.prior.as_ref(), Some(p));
+        assert!(g.lambda.is_some_and(|k| k > 0.0), "{g:?}");
+        // Holds barely move (sway only): each sensor's lag term stays
+        // within a prior spread of its site's (times its weight).
+        for ((c, wk), site) in g.sensor_rate_s.iter().zip(w).zip(&p.sensor) {
+            assert!(
+                (c - wk * site.rate_s.mean).abs() <= wk * site.rate_s.sd,
+                "{g:?}"
+            );
+        }
+    }
+    assert!(
+        gain.pitch.sensor_rate_s.iter().any(|&c| c != 0.0),
+        "{gain:?}"
+    );
+
+    // The document round-trips, and streamed fusion is the offline one.
+    let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
+    assert_eq!(back, cal);
+    let (offline, streamed) = (cal.fuser().unwrap(), back.fuser().unwrap());
+    let (mut a, mut b) = (StreamState::default(), StreamState::default());
+    let s = &new.mocap;
+    let mut differs_from_weighted = false;
+    for batch in (0..s.len()).collect::<Vec<_>>().chunks(97) {
+        let mut carried = b.clone();
+        for &i in batch {
+            let x = offline.fuse(s.t(i), s.frame_readings(i), &mut a);
+            let y = streamed.fuse(s.t(i), s.frame_readings(i), &mut carried);
+            assert_eq!(x, y, "frame {i}");
+            differs_from_weighted |=
+                x.estimate(FusionKind::Gain) != x.estimate(FusionKind::Weighted);
+        }
+        b = carried;
+    }
+    assert!(differs_from_weighted);
+
+    // A sensor left out: the gain model is refitted toward the same prior.
+    let fewer = f.without(SensorMask(1)).unwrap();
+    let g = fewer.gain.as_ref().unwrap();
+    assert_eq!(g.pitch.prior.as_ref(), Some(&prior.pitch));
+    assert_eq!(g.pitch.sensor[0], 0.0);
+    assert_eq!(g.pitch.sensor_rate_s[0], 0.0);
+    assert!(g.pitch.sensor[1..].iter().all(|c| c.is_finite()));
+
+    // The CV-gated search keeps the weighted model unless the holds agree.
+    let gated = gonio(Some(ModelSearch::EmpiricalPriorCv), Some(prior.clone())).unwrap();
+    assert_eq!(gated.fusions.model_search, ModelSearch::EmpiricalPriorCv);
+    let cv = &gated.fusions.cv_rmse_deg;
+    let ss = |k| cv[&k].pitch * cv[&k].pitch + cv[&k].roll * cv[&k].roll;
+    assert_eq!(
+        gated.fusions.default == FusionKind::Gain,
+        ss(FusionKind::Gain) < ss(FusionKind::Weighted) * (1.0 - 1e-9)
+    );
+
+    // Clear errors: a prior search without a prior, a prior for other
+    // sensors.
+    let e = gonio(Some(ModelSearch::EmpiricalPrior), None).unwrap_err();
+    assert!(matches!(e, CalibrationError::GainPrior(_)), "{e}");
+    assert!(e.to_string().starts_with("gain_prior: "), "{e}");
+    let mut broken = prior.clone();
+    broken.roll.sensor[1].gain.sd = 0.0;
+    let e = gonio(None, Some(broken)).unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "gain_prior: roll: every prior mean must be finite and every spread positive"
+    );
+    let mut short = prior;
+    short.pitch.sensor.pop();
+    let e = gonio(None, Some(short)).unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "gain_prior: pitch: the prior is for 3 sensors, the calibration has 4"
+    );
+}
