@@ -364,8 +364,11 @@ impl Server {
         // the dashboard's join them.
         let mut routes = tonic::service::Routes::default();
         let grpc_fallback = std::mem::take(routes.axum_router_mut());
-        *routes.axum_router_mut() =
-            grpc_fallback.merge(crate::http::router(state.clone(), auth.clone()));
+        *routes.axum_router_mut() = grpc_fallback.merge(crate::http::router(
+            state.clone(),
+            auth.clone(),
+            config.request_timeout(),
+        ));
         let mut builder = tonic::transport::Server::builder();
         if let (Some(cert), Some(key)) = (&config.tls_cert, &config.tls_key) {
             let read = |p: &std::path::PathBuf| {

@@ -133,6 +133,10 @@ impl Browser {
         format!("/session/{}{rest}", self.session)
     }
 
+    /// WebDriver's key codes for [`Browser::press`].
+    pub const TAB: &'static str = "\u{E004}";
+    pub const ENTER: &'static str = "\u{E007}";
+
     pub async fn goto(&self, url: &str) {
         self.command("POST", &self.at("/url"), Some(json!({"url": url})))
             .await;
@@ -192,6 +196,16 @@ impl Browser {
             .as_str()
             .unwrap_or_default()
             .to_string()
+    }
+
+    /// Presses and releases one key (a WebDriver key code such as
+    /// [`Browser::TAB`]) wherever the focus is, as a keyboard user would.
+    pub async fn press(&self, key: &str) {
+        let body = json!({"actions": [{"type": "key", "id": "keyboard", "actions": [
+            {"type": "keyDown", "value": key},
+            {"type": "keyUp", "value": key},
+        ]}]});
+        self.command("POST", &self.at("/actions"), Some(body)).await;
     }
 
     /// Resizes the window (a taller one shows more of a page in a screenshot).

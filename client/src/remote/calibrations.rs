@@ -57,12 +57,24 @@ impl Client {
     /// Activates a version, once (retried with one request id: one
     /// activation recorded).
     pub async fn activate_calibration(&self, name: &str, actor: &str) -> Result<pb::Calibration> {
+        self.activate_calibration_with_reason(name, actor, "").await
+    }
+
+    /// As [`Self::activate_calibration`], recording why (`reason`, empty:
+    /// none) with the activation and in the audit trail.
+    pub async fn activate_calibration_with_reason(
+        &self,
+        name: &str,
+        actor: &str,
+        reason: &str,
+    ) -> Result<pb::Calibration> {
         self.once(|request_id| {
             let mut client = self.calibrations.clone();
             let req = pb::ActivateCalibrationRequest {
                 name: name.to_string(),
                 actor: actor.to_string(),
                 request_id,
+                reason: reason.to_string(),
             };
             async move { Ok(client.activate_calibration(req).await?.into_inner()) }
         })

@@ -14,7 +14,7 @@ use super::convert::{
 };
 use super::error::{ApiError, internal, invalid};
 use super::idempotency::{Once, request_key};
-use super::text_limits::{ACTOR, TRIALS};
+use super::text_limits::{ACTOR, REASON, TRIALS};
 use crate::jobs::JobSpec;
 use crate::store::{SessionKind, SessionRecord};
 use trunkcal_engine::calibration::{
@@ -298,15 +298,17 @@ impl CalibrationService for CalibrationsService {
         let (r, v) = parse_calibration("name", &req.name)?;
         // Checked before anything is written: a refused activation changes nothing.
         ACTOR.check("actor", req.actor.trim())?;
+        let reason = req.reason.trim();
+        REASON.check("reason", reason)?;
         self.state.recipient_for(&p, &r, Action::Write).await?;
         let actor = actor_label(&p, &req.actor);
-        let activate = self
-            .state
-            .store
-            .activate_calibration_keyed(&r, v, &actor, key.as_ref());
+        let activate =
+            self.state
+                .store
+                .activate_calibration_with_reason(&r, v, &actor, reason, key.as_ref());
         let c = match self.state.once(key.as_ref(), activate).await? {
             Once::Acted(c) => {
-                info!(recipient_id = %r, version = v, %actor, "calibration activated");
+                info!(recipient_id = %r, version = v, %actor, %reason, "calibration activated");
                 c
             }
             Once::Replayed(name) => self.state.replayed_calibration(&name).await?,

@@ -74,7 +74,9 @@ where
         let mut inner = std::mem::replace(&mut self.inner, clone);
         let limit = self.request_timeout;
         Box::pin(async move {
-            if is_client_streaming(req.uri().path()) {
+            // The dashboard bounds its own routes, answering in JSON.
+            let path = req.uri().path();
+            if is_client_streaming(path) || crate::http::is_dashboard_path(path) {
                 return inner.call(req).await;
             }
             match tokio::time::timeout(limit, inner.call(req)).await {

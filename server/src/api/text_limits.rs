@@ -178,6 +178,7 @@ mod tests {
         // in count (sensors to 16, or to the recipient's count).
         let audited: &[(&str, &str)] = &[
             ("ActivateCalibrationRequest.actor", "ACTOR"),
+            ("ActivateCalibrationRequest.reason", "REASON"),
             (
                 "ActivateCalibrationRequest.request_id",
                 "MAX_REQUEST_ID_LEN (idempotency), never echoed",

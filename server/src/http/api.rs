@@ -396,12 +396,15 @@ async fn requests(
     })))
 }
 
-/// `POST …/calibrations/{v}/activate`: `{"actor": "…", "request_id": "…"}`.
+/// `POST …/calibrations/{v}/activate`:
+/// `{"actor": "…", "reason": "…", "request_id": "…"}`.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ActivateBody {
     #[serde(default)]
     actor: String,
+    #[serde(default)]
+    reason: String,
     #[serde(default)]
     request_id: String,
 }
@@ -418,6 +421,7 @@ async fn activate(
         name: calibration_name(&id, &version),
         actor: b.actor,
         request_id: b.request_id,
+        reason: b.reason,
     };
     let c = web.calibrations().activate_calibration(req(&p, m)).await?;
     Ok(reply(json::calibration(c.get_ref())))

@@ -42,6 +42,16 @@ const ASSETS: &[Asset] = &[
         bytes: include_bytes!("assets/recipient.js"),
     },
     Asset {
+        path: "compare.js",
+        content_type: "text/javascript; charset=utf-8",
+        bytes: include_bytes!("assets/compare.js"),
+    },
+    Asset {
+        path: "svg.js",
+        content_type: "text/javascript; charset=utf-8",
+        bytes: include_bytes!("assets/svg.js"),
+    },
+    Asset {
         path: "style.css",
         content_type: "text/css; charset=utf-8",
         bytes: include_bytes!("assets/style.css"),

@@ -91,6 +91,7 @@ pub(crate) fn history_entry(e: &pb::CalibrationHistoryEntry) -> Value {
             "start_time": time(p.start_time.as_ref()),
             "end_time": time(p.end_time.as_ref()),
             "actor": p.actor,
+            "reason": p.reason,
         })).collect::<Vec<_>>(),
         "active": e.active,
         "reweighted_from_version": e.reweighted_from_version,

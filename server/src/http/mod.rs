@@ -7,7 +7,10 @@
 
 mod api;
 mod assets;
+mod deadline;
 mod json;
+
+use std::time::Duration;
 
 use axum::Router;
 
@@ -32,11 +35,17 @@ pub(crate) struct Web {
     pub(crate) auth: std::sync::Arc<AuthMode>,
 }
 
-/// The dashboard's routes: the page, its assets and the JSON API.
-pub(crate) fn router(api: ApiState, auth: AuthMode) -> Router {
+/// The dashboard's routes: the page, its assets and the JSON API, each
+/// bounded by `request_timeout` (answered in JSON, see [`deadline`]).
+pub(crate) fn router(api: ApiState, auth: AuthMode, request_timeout: Duration) -> Router {
     let web = Web {
         api,
         auth: std::sync::Arc::new(auth),
     };
-    assets::routes().merge(api::routes(web))
+    assets::routes()
+        .merge(api::routes(web))
+        .layer(axum::middleware::from_fn_with_state(
+            request_timeout,
+            deadline::deadline,
+        ))
 }

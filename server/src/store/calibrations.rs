@@ -6,7 +6,6 @@ use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteConnection};
 
 use super::recipients::require_recipient;
-use super::requests::{self, RequestKey};
 use super::{
     Page, Store, StoreError, UnixMs, clamp_page_size, into_page, map_constraint, parse_token,
 };
@@ -246,33 +245,6 @@ impl Store {
         Ok(page)
     }
 
-    /// Every activation of any version of the recipient, oldest first: the
-    /// timeline that says when each version stopped being served.
-    pub(crate) async fn list_recipient_activations(
-        &self,
-        recipient_id: &str,
-    ) -> Result<Vec<(i64, ActivationRecord)>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT version, activated_at, actor FROM calibration_activations \
-             WHERE recipient_id = ? ORDER BY seq",
-        )
-        .bind(recipient_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|r| {
-                Ok((
-                    r.try_get("version")?,
-                    ActivationRecord {
-                        activated_at: UnixMs(r.try_get("activated_at")?),
-                        actor: r.try_get("actor")?,
-                    },
-                ))
-            })
-            .collect::<Result<_, sqlx::Error>>()
-            .map_err(StoreError::from)
-    }
-
     pub(crate) async fn get_calibration(
         &self,
         recipient_id: &str,
@@ -282,25 +254,6 @@ impl Store {
         let c = fetch_calibration(&mut tx, recipient_id, version).await?;
         tx.commit().await?;
         c.ok_or_else(|| StoreError::not_found("calibration", calibration_id(recipient_id, version)))
-    }
-
-    /// Makes `version` the served calibration and logs who did it, in one
-    /// transaction. Re-activating the active version logs another activation.
-    /// `key` (a request id) is recorded in the same transaction.
-    pub(crate) async fn activate_calibration_keyed(
-        &self,
-        recipient_id: &str,
-        version: i64,
-        actor: &str,
-        key: Option<&RequestKey>,
-    ) -> Result<CalibrationRecord, StoreError> {
-        let mut tx = self.begin_write().await?;
-        let c = activate_in(&mut tx, recipient_id, version, actor).await?;
-        let name = format!("recipients/{recipient_id}/calibrations/{version}");
-        requests::record(&mut tx, key, &name).await?;
-        tx.commit().await?;
-        self.touch(recipient_id);
-        Ok(c)
     }
 
     /// The served calibration, `None` if none was ever activated. `NotFound`

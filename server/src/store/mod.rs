@@ -25,6 +25,7 @@ use sqlx::sqlite::{
 use sqlx::{ConnectOptions, Connection, Sqlite, Transaction};
 
 mod access;
+mod activation_reasons;
 mod calibrations;
 mod drift;
 mod frames;

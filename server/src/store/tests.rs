@@ -60,7 +60,7 @@ impl Store {
         version: i64,
         actor: &str,
     ) -> Result<CalibrationRecord, StoreError> {
-        self.activate_calibration_keyed(recipient_id, version, actor, None)
+        self.activate_calibration_with_reason(recipient_id, version, actor, "", None)
             .await
     }
 
@@ -116,7 +116,7 @@ fn new_calibration(recipient_id: &str, job_id: &str) -> NewCalibration {
 }
 
 /// Enqueues, claims and completes a job: one new calibration version.
-async fn make_version(store: &Store, recipient_id: &str) -> CalibrationRecord {
+pub(crate) async fn make_version(store: &Store, recipient_id: &str) -> CalibrationRecord {
     let job = store.enqueue_job(recipient_id, "{}").await.unwrap();
     let claimed = store.claim_next_job("w", LEASE).await.unwrap().unwrap();
     assert_eq!(claimed.id, job.id);
@@ -1758,11 +1758,14 @@ async fn history_lists_oldest_first_and_the_activation_timeline() {
         vec![3]
     );
     assert!(rest.next_page_token.is_none());
-    let timeline = store.list_recipient_activations(&r.id).await.unwrap();
+    let timeline = store
+        .list_recipient_activations_with_reasons(&r.id)
+        .await
+        .unwrap();
     assert_eq!(
         timeline
             .iter()
-            .map(|(v, a)| (*v, a.actor.as_str()))
+            .map(|a| (a.version, a.activation.actor.as_str()))
             .collect::<Vec<_>>(),
         vec![(1, "a"), (3, "b")]
     );

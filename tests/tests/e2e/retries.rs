@@ -167,6 +167,7 @@ async fn a_repeated_request_id_acts_once_and_returns_the_first_result() {
         name: done.calibration.clone(),
         actor: "Dr Retry".into(),
         request_id: "9b1e6c2a-activate".into(),
+        reason: "retried".into(),
     };
     let (a, a2) = twice!(c.calibrations, activate_calibration, activate);
     assert_eq!(a2, a);

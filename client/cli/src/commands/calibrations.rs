@@ -90,6 +90,10 @@ pub(crate) enum CalibrationsCommand {
         /// Recorded with the activation (default: $USER).
         #[arg(long)]
         actor: Option<String>,
+        /// Why (a roll back, a review's verdict): recorded with the
+        /// activation and in the audit trail.
+        #[arg(long, default_value = "")]
+        reason: String,
     },
     /// Every version oldest first, with its metrics and active periods.
     History {
@@ -235,12 +239,17 @@ pub(crate) async fn run(client: &Client, out: Output, c: CalibrationsCommand) ->
             name,
             recipient,
             actor,
+            reason,
         } => {
             let actor = actor
                 .or_else(|| std::env::var("USER").ok())
                 .unwrap_or_else(|| "trunkcal-cli".into());
             let c = client
-                .activate_calibration(&calibration_name(&name, recipient.as_deref())?, &actor)
+                .activate_calibration_with_reason(
+                    &calibration_name(&name, recipient.as_deref())?,
+                    &actor,
+                    &reason,
+                )
                 .await?;
             if out.json {
                 print_json(&render::calibration_json(&c, false))?;

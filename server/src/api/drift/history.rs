@@ -44,7 +44,7 @@ impl DriftsService {
             )
             .await?;
         // A version's active period ends at the next activation of any version.
-        let timeline = store.list_recipient_activations(&r).await?;
+        let timeline = store.list_recipient_activations_with_reasons(&r).await?;
         let mut entries = Vec::with_capacity(page.items.len());
         for c in &page.items {
             let spec = spec_of(c)?;
@@ -53,13 +53,14 @@ impl DriftsService {
             let active_periods = timeline
                 .iter()
                 .enumerate()
-                .filter(|(_, (v, _))| *v == c.version)
-                .map(|(i, (_, a))| pb::ActivePeriod {
-                    start_time: Some(timestamp(a.activated_at)),
+                .filter(|(_, a)| a.version == c.version)
+                .map(|(i, a)| pb::ActivePeriod {
+                    start_time: Some(timestamp(a.activation.activated_at)),
                     end_time: timeline
                         .get(i + 1)
-                        .map(|(_, next)| timestamp(next.activated_at)),
-                    actor: a.actor.clone(),
+                        .map(|next| timestamp(next.activation.activated_at)),
+                    actor: a.activation.actor.clone(),
+                    reason: a.reason.clone(),
                 })
                 .collect::<Vec<_>>();
             // The newest periods only, as a calibration's activations: a

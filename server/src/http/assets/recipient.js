@@ -2,7 +2,9 @@
 // calibration timeline (with activation), sessions and recalibration requests.
 
 import { api, token } from "./api.js";
-import { el, date, dateTime, age, driftBadge, rmse, csv, download, say, DRIFT } from "./ui.js";
+import { el, date, dateTime, driftBadge, rmse, csv, download, say, DRIFT } from "./ui.js";
+import { chartSvg } from "./svg.js";
+import { compareSection } from "./compare.js";
 
 // Okabe–Ito colours (distinguishable with colour-blindness), with a dash
 // pattern per sensor as well, so lines differ by more than hue.
@@ -20,7 +22,7 @@ function made(e) {
 function periods(e) {
   if (!e.active_periods.length) return "never active";
   return e.active_periods
-    .map((p) => `${dateTime(p.start_time)} – ${p.end_time ? dateTime(p.end_time) : "now"} by ${p.actor}`)
+    .map((p) => `${dateTime(p.start_time)} – ${p.end_time ? dateTime(p.end_time) : "now"}, activated by ${p.actor}${p.reason ? `: ${p.reason}` : ""}`)
     .join("; ");
 }
 
@@ -43,9 +45,18 @@ function chartPng(u, code) {
   g.fillRect(0, 0, c.width, c.height);
   g.fillStyle = "#000";
   g.font = `${Math.round(16 * devicePixelRatio)}px sans-serif`;
-  g.fillText(`${code}: disagreement of each sensor with the fusion of the others (degrees)`, 10, top - 12);
+  g.fillText(`${code}: ${CHART_TITLE}`, 10, top - 12);
   g.drawImage(src, 0, top);
   c.toBlob((blob) => download(`${code}-drift.png`, blob), "image/png");
+}
+
+const CHART_TITLE = "disagreement of each sensor with the fusion of the others (degrees)";
+
+// The advice's reason without the server's own verdict prefix: the page
+// states the verdict in words before it.
+function adviceReason(a) {
+  const r = a.reason.replace(/^recalibrate:\s*/i, "");
+  return r.charAt(0).toUpperCase() + r.slice(1);
 }
 
 function driftChart(box, report, code) {
@@ -55,6 +66,7 @@ function driftChart(box, report, code) {
   const data = [xs];
   const series = [{ label: "date", value: (u, v) => (v == null ? "—" : new Date(v * 1000).toISOString().slice(0, 10)) }];
   let points = 0;
+  const styles = [];
   report.sensors.forEach((s, i) => {
     const ys = new Array(xs.length).fill(null);
     for (const p of s.points) {
@@ -62,6 +74,7 @@ function driftChart(box, report, code) {
       if (p.median_deg !== null) points++;
     }
     const colour = COLOURS[i % COLOURS.length];
+    styles.push({ colour, dash: DASHES[i % DASHES.length] });
     data.push(ys);
     series.push({ label: `${s.sensor} (°)`, stroke: colour, width: 2, dash: DASHES[i % DASHES.length], spanGaps: true,
       points: { show: true, size: 5 }, value: (u, v) => (v == null ? "—" : `${v.toFixed(2)}°`) });
@@ -87,7 +100,11 @@ function driftChart(box, report, code) {
   box.append(el("p", { class: "help" }, "Drag across the chart to zoom into a period; double-click to show all. Hover for the values of each recording. "
     + "A sensor is flagged when its rotation since its baseline (the table) stays above its threshold over recordings; "
     + "the chart shows what that rotation is estimated from: its disagreement with the others."));
-  box.append(el("button", { type: "button", id: "export-chart", onclick: () => chartPng(u, code) }, "Export chart (PNG)"));
+  box.append(el("p", { class: "buttons" },
+    el("button", { type: "button", id: "export-chart", onclick: () => chartPng(u, code) }, "Export chart (PNG)"), " ",
+    el("button", { type: "button", id: "export-chart-svg", class: "secondary",
+      onclick: () => download(`${code}-drift.svg`, new Blob([chartSvg(u, `${code}: ${CHART_TITLE}`, styles)], { type: "image/svg+xml" })) },
+    "Export chart (SVG)")));
   return u;
 }
 
@@ -198,7 +215,7 @@ export async function recipientPage(app, id) {
   const adviceBox = el("section", { id: "advice", class: `card ${advice && advice.recommended ? "attention" : ""}`, "aria-labelledby": "advice-h" },
     el("h2", { id: "advice-h" }, "Advice"),
     advice
-      ? [el("p", { class: "advice" }, advice.recommended ? "⚑ Recalibration recommended. " : "No recalibration needed. ", advice.reason),
+      ? [el("p", { class: "advice" }, advice.recommended ? "⚑ Recalibration recommended: " : "No recalibration needed: ", adviceReason(advice)),
          advice.interim_reweight_possible && drifted.length
            ? el("p", {}, "Meanwhile a version re-weighted without the drifted sensors can serve. ",
                el("button", { type: "button", id: "reweight", onclick: reweight },
@@ -210,7 +227,7 @@ export async function recipientPage(app, id) {
   const driftSection = el("section", { id: "drift", "aria-labelledby": "drift-h" },
     el("h2", { id: "drift-h" }, "Drift over time"),
     report ? el("p", { class: "badges", id: "drift-badges" }, report.sensors.map((s) => driftBadge(s.sensor, s.state))) : null,
-    report ? el("table", { class: "data", id: "drift-table" },
+    report ? el("div", { class: "scroll" }, el("table", { class: "data", id: "drift-table" },
       el("thead", {}, el("tr", {}, ["Sensor", "State", "Latest disagreement", "Rotation since baseline", "Threshold (on the rotation)", "Trend", "Onset", "Flagged", "Estimated rotation change"].map((h) => el("th", { scope: "col" }, h)))),
       el("tbody", {}, report.sensors.map((s) => el("tr", {},
         el("th", { scope: "row" }, s.sensor),
@@ -221,7 +238,7 @@ export async function recipientPage(app, id) {
         el("td", { class: "num" }, s.trend_deg_per_day == null ? "—" : `${s.trend_deg_per_day.toFixed(3)}°/day`),
         el("td", {}, s.since ? date(s.since) : "—"),
         el("td", {}, s.flagged ? date(s.flagged) : "—"),
-        el("td", { class: "num" }, s.estimated_rotation_change_deg == null ? "—" : `${s.estimated_rotation_change_deg.toFixed(1)}°`))))) : null,
+        el("td", { class: "num" }, s.estimated_rotation_change_deg == null ? "—" : `${s.estimated_rotation_change_deg.toFixed(1)}°`)))))) : null,
     chartBox);
 
   const activeVersion = r.active_calibration_version;
@@ -240,12 +257,14 @@ export async function recipientPage(app, id) {
       el("div", { id: `review-${e.version}`, class: "review-result" }))));
 
   async function activate(e) {
-    const who = await confirmAction(`Activate version ${e.version}?`, "Your name (recorded in the audit trail)",
-      `Fuse will use version ${e.version} for ${r.external_code} from now on, instead of version ${activeVersion || "none"}.`);
-    if (who === null) return;
+    const verb = activeVersion && e.version < activeVersion ? "Roll back to" : "Activate";
+    const why = await confirmAction(`${verb} version ${e.version}?`, "Reason (recorded in the audit trail and the history)",
+      `Fuse will use version ${e.version} for ${r.external_code} from now on, instead of version ${activeVersion || "none"}. `
+      + (token.name() ? `Recorded as activated by ${token.name()}.` : "Recorded under your token's name."));
+    if (why === null) return;
     try {
-      const c = await api(`recipients/${enc}/calibrations/${e.version}/activate`, { method: "POST", body: { actor: who || token.name() } });
-      await done(`Version ${c.version} is now active.`);
+      const c = await api(`recipients/${enc}/calibrations/${e.version}/activate`, { method: "POST", body: { actor: token.name(), reason: why } });
+      await done(`Version ${c.version} is now active (${why}).`);
     } catch (err) {
       say(result, `Refused: ${err.message}`, true);
     }
@@ -277,6 +296,7 @@ export async function recipientPage(app, id) {
       el("h2", { id: "history-h" }, "Calibration history"),
       el("button", { type: "button", id: "export-history", onclick: () => historyCsv(r.external_code, history.entries) }, "Export history (CSV)"),
       timeline),
+    compareSection(enc, history.entries.map((e) => e.version).sort((a, b) => a - b), activeVersion),
     el("section", { id: "requests", "aria-labelledby": "requests-h" },
       el("h2", { id: "requests-h" }, "Recalibration requests"),
       requestItems.length ? el("ul", {}, requestItems) : el("p", {}, "None.")),

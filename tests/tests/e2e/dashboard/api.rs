@@ -5,6 +5,7 @@
 //! assets (content types, ETags).
 
 use serde_json::json;
+use trunkcal_proto::v1 as pb;
 
 use super::World;
 
@@ -23,6 +24,18 @@ fn refused(r: &trunkcal_e2e::HttpReply, status: u16, code: &str) -> String {
     assert!(!m.is_empty());
     m
 }
+
+/// A call that must be refused and change nothing: method, path, token,
+/// body, HTTP status, gRPC code, and what the message must say.
+type Refusal<'a> = (
+    &'a str,
+    &'a str,
+    Option<&'a str>,
+    Option<&'a serde_json::Value>,
+    u16,
+    &'a str,
+    &'a str,
+);
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
@@ -80,37 +93,6 @@ async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
         );
         assert!(m.contains(&r), "{path}: {m}");
     }
-    let m = refused(
-        &w.api(
-            "GET",
-            "/api/v1/recipients/0123456789abcdef0123456789abcdef",
-            Some(&w.north),
-            None,
-        )
-        .await,
-        404,
-        "NOT_FOUND",
-    );
-    assert!(m.contains("not found"), "{m}");
-    let m = refused(
-        &w.api(
-            "GET",
-            "/api/v1/recipients/not%20an%20id",
-            Some(&w.north),
-            None,
-        )
-        .await,
-        400,
-        "INVALID_ARGUMENT",
-    );
-    assert!(m.starts_with("name: "), "{m}");
-    refused(
-        &w.api("GET", "/api/v1/no-such-endpoint", Some(&w.north), None)
-            .await,
-        404,
-        "NOT_FOUND",
-    );
-
     // Who is signed in.
     let me = w
         .api("GET", "/api/v1/me", Some(&w.north), None)
@@ -194,56 +176,6 @@ async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
     both.extend(codes(second));
     both.sort();
     assert_eq!(both, ["N-0001", "N-0002"]);
-    // The first clinic's page token is not the second's.
-    let m = refused(
-        &w.api(
-            "GET",
-            &format!("/api/v1/recipients?page_size=1&page_token={next}"),
-            Some(&w.south),
-            None,
-        )
-        .await,
-        400,
-        "INVALID_ARGUMENT",
-    );
-    assert!(m.starts_with("page_token: "), "{m}");
-    let m = refused(
-        &w.api(
-            "GET",
-            "/api/v1/recipients?page_token=garbage",
-            Some(&w.north),
-            None,
-        )
-        .await,
-        400,
-        "INVALID_ARGUMENT",
-    );
-    assert!(m.starts_with("page_token: "), "{m}");
-    let m = refused(
-        &w.api(
-            "GET",
-            "/api/v1/recipients?page_size=many",
-            Some(&w.north),
-            None,
-        )
-        .await,
-        400,
-        "INVALID_ARGUMENT",
-    );
-    assert!(m.starts_with("page_size: "), "{m}");
-    let m = refused(
-        &w.api(
-            "GET",
-            &format!("/api/v1/recipients/{r}/sessions?page_token=garbage"),
-            Some(&w.north),
-            None,
-        )
-        .await,
-        400,
-        "INVALID_ARGUMENT",
-    );
-    assert!(m.starts_with("page_token: "), "{m}");
-
     // A row carries the drift verdict per sensor and the open request.
     let rows = w
         .api("GET", "/api/v1/recipients", Some(&w.north), None)
@@ -265,55 +197,63 @@ async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
     assert_eq!(row["active"]["version"], 1, "{row}");
     assert!(row["last_wear"].is_string(), "{row}");
 
-    // Activation: refused to the device and the other clinic, then done by
-    // the clinician and seen over gRPC.
+    // Every refusal that must change nothing, as a table: the gRPC
+    // service's own validation and scope, and the API's body checks.
+    let fresh = World::id(&w.fresh.name).to_string();
+    let southern = World::id(&w.southern.name).to_string();
     let activate = format!("/api/v1/recipients/{r}/calibrations/2/activate");
-    let body = json!({"actor": "Dr North"});
-    refused(
-        &w.api("POST", &activate, Some(&w.device), Some(&body)).await,
-        403,
-        "PERMISSION_DENIED",
+    let reweight = format!("/api/v1/recipients/{r}/calibrations/1/reweight");
+    let resolve = format!("/api/v1/recipients/{r}/requests/{rq}/resolve");
+    let body = json!({"actor": "Dr North", "reason": "v1 drifted; re-weighted until the lab"});
+    let resolution = json!({"resolution": "re-weighted without the moved module"});
+    let without = json!({"exclude_sensors": [w.jumped]});
+    let (north, south, device) = (
+        Some(w.north.as_str()),
+        Some(w.south.as_str()),
+        Some(w.device.as_str()),
     );
-    refused(
-        &w.api("POST", &activate, Some(&w.south), Some(&body)).await,
-        404,
-        "NOT_FOUND",
-    );
-    refused(
-        &w.api(
-            "POST",
-            &format!("/api/v1/recipients/{r}/calibrations/99/activate"),
-            Some(&w.north),
-            Some(&body),
-        )
-        .await,
-        404,
-        "NOT_FOUND",
-    );
-    let m = refused(
-        &w.api(
-            "POST",
-            &format!("/api/v1/recipients/{r}/calibrations/two/activate"),
-            Some(&w.north),
-            Some(&body),
-        )
-        .await,
-        400,
-        "INVALID_ARGUMENT",
-    );
-    assert!(m.starts_with("name: "), "{m}");
-    let m = refused(
-        &w.api(
-            "POST",
-            &activate,
-            Some(&w.north),
-            Some(&json!({"actor": "x", "reson": "typo"})),
-        )
-        .await,
-        400,
-        "INVALID_ARGUMENT",
-    );
-    assert!(m.starts_with("body: ") && m.contains("reson"), "{m}");
+    let v99 = format!("/api/v1/recipients/{r}/calibrations/99/activate");
+    let vtwo = format!("/api/v1/recipients/{r}/calibrations/two/activate");
+    let pages = format!("/api/v1/recipients?page_size=1&page_token={next}");
+    let garbage = format!("/api/v1/recipients/{r}/sessions?page_token=garbage");
+    let drift_of_fresh = format!("/api/v1/recipients/{fresh}/drift");
+    let southern_get = format!("/api/v1/recipients/{southern}");
+    let typo = json!({"actor": "x", "reson": "typo"});
+    let huge = json!({"actor": "x".repeat(20_000)});
+    let long_reason = json!({"actor": "x", "reason": "y".repeat(3000)});
+    let bad_sensor = json!({"exclude_sensors": ["nope"]});
+    #[rustfmt::skip]
+    let table: &[Refusal<'_>] = &[
+        ("GET", "/api/v1/recipients/0123456789abcdef0123456789abcdef", north, None, 404, "NOT_FOUND", "not found"),
+        ("GET", "/api/v1/recipients/not%20an%20id", north, None, 400, "INVALID_ARGUMENT", "name: "),
+        ("GET", "/api/v1/no-such-endpoint", north, None, 404, "NOT_FOUND", "no API endpoint"),
+        // The first clinic's page token is not the second's.
+        ("GET", &pages, south, None, 400, "INVALID_ARGUMENT", "page_token: "),
+        ("GET", "/api/v1/recipients?page_token=garbage", north, None, 400, "INVALID_ARGUMENT", "page_token: "),
+        ("GET", "/api/v1/recipients?page_size=many", north, None, 400, "INVALID_ARGUMENT", "page_size: "),
+        ("GET", &garbage, north, None, 400, "INVALID_ARGUMENT", "page_token: "),
+        // A recipient without versions: no drift to judge, said so.
+        ("GET", &drift_of_fresh, north, None, 400, "FAILED_PRECONDITION", ""),
+        ("GET", &southern_get, north, None, 404, "NOT_FOUND", &southern),
+        ("POST", &activate, device, Some(&body), 403, "PERMISSION_DENIED", "device token"),
+        ("POST", &activate, south, Some(&body), 404, "NOT_FOUND", &r),
+        ("POST", &v99, north, Some(&body), 404, "NOT_FOUND", "not found"),
+        ("POST", &vtwo, north, Some(&body), 400, "INVALID_ARGUMENT", "name: "),
+        ("POST", &activate, north, Some(&typo), 400, "INVALID_ARGUMENT", "reson"),
+        ("POST", &activate, north, Some(&huge), 413, "RESOURCE_EXHAUSTED", "16384"),
+        ("POST", &activate, north, Some(&long_reason), 400, "INVALID_ARGUMENT", "reason: at most 2000 bytes"),
+        ("POST", &reweight, north, Some(&bad_sensor), 400, "INVALID_ARGUMENT", "exclude_sensors"),
+        ("POST", &reweight, south, Some(&without), 404, "NOT_FOUND", &r),
+        ("POST", &resolve, south, Some(&resolution), 404, "NOT_FOUND", ""),
+        ("POST", &resolve, device, Some(&resolution), 403, "PERMISSION_DENIED", ""),
+    ];
+    for &(method, path, token, body, status, code, says) in table {
+        let m = refused(&w.api(method, path, token, body).await, status, code);
+        assert!(
+            m.contains(says),
+            "{method} {path}: {m:?} does not say {says:?}"
+        );
+    }
     let garbled = trunkcal_e2e::http(
         w.server.addr,
         "POST",
@@ -324,13 +264,6 @@ async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
     .await
     .unwrap();
     refused(&garbled, 400, "INVALID_ARGUMENT");
-    let huge = json!({"actor": "x".repeat(20_000)});
-    let m = refused(
-        &w.api("POST", &activate, Some(&w.north), Some(&huge)).await,
-        413,
-        "RESOURCE_EXHAUSTED",
-    );
-    assert!(m.contains("16384"), "{m}");
     assert_eq!(
         w.grpc_recipient(&w.drifting.name.clone())
             .await
@@ -338,6 +271,9 @@ async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
         1,
         "nothing refused changed anything"
     );
+
+    // Activation by the clinician, with its reason: seen over gRPC, in the
+    // history's active period and in the audit trail.
     let ok = w.api("POST", &activate, Some(&w.north), Some(&body)).await;
     assert_eq!(ok.status, 200, "{}", ok.text());
     let v = ok.json();
@@ -356,39 +292,52 @@ async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
             .active_calibration_version,
         2
     );
-
-    // Re-weighting: the service's own validation, and scope.
-    let reweight = format!("/api/v1/recipients/{r}/calibrations/1/reweight");
-    let m = refused(
-        &w.api(
-            "POST",
-            &reweight,
-            Some(&w.north),
-            Some(&json!({"exclude_sensors": ["nope"]})),
-        )
-        .await,
-        400,
-        "INVALID_ARGUMENT",
-    );
-    assert!(m.contains("exclude_sensors"), "{m}");
-    refused(
-        &w.api(
-            "POST",
-            &reweight,
-            Some(&w.south),
-            Some(&json!({"exclude_sensors": [w.jumped]})),
-        )
-        .await,
-        404,
-        "NOT_FOUND",
-    );
-    let job = w
+    let history = w
         .api(
-            "POST",
-            &reweight,
+            "GET",
+            &format!("/api/v1/recipients/{r}/history"),
             Some(&w.north),
-            Some(&json!({"exclude_sensors": [w.jumped]})),
+            None,
         )
+        .await
+        .json();
+    let v2 = history["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["version"] == 2)
+        .expect("version 2 in the history")
+        .clone();
+    let period = v2["active_periods"].as_array().unwrap().last().unwrap();
+    assert_eq!(period["reason"], body["reason"], "{v2}");
+    assert!(
+        period["actor"].as_str().unwrap().contains("Dr North"),
+        "{v2}"
+    );
+    assert!(period["end_time"].is_null(), "{v2}");
+    let m = pb::ListAuditEventsRequest {
+        page_size: 500,
+        ..Default::default()
+    };
+    let events =
+        w.c.admin
+            .list_audit_events(trunkcal_e2e::req(m, Some(&w.admin)))
+            .await
+            .expect("the audit trail")
+            .into_inner()
+            .events;
+    let audited = events.iter().find(|e| {
+        e.action == "activate_calibration" && e.target.ends_with(&format!("{r}/calibrations/2"))
+    });
+    assert_eq!(
+        audited.map(|e| e.detail.as_str()),
+        body["reason"].as_str(),
+        "{events:?}"
+    );
+
+    // Re-weighting: a job, readable by its clinic only.
+    let job = w
+        .api("POST", &reweight, Some(&w.north), Some(&without))
         .await;
     assert_eq!(job.status, 200, "{}", job.text());
     let job_id = World::id(job.json()["name"].as_str().unwrap()).to_string();
@@ -415,53 +364,17 @@ async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
         200
     );
 
-    // Resolving the request: scope, then once only.
-    let resolve = format!("/api/v1/recipients/{r}/requests/{rq}/resolve");
-    let body = json!({"resolution": "re-weighted without the moved module"});
-    refused(
-        &w.api("POST", &resolve, Some(&w.south), Some(&body)).await,
-        404,
-        "NOT_FOUND",
-    );
-    refused(
-        &w.api("POST", &resolve, Some(&w.device), Some(&body)).await,
-        403,
-        "PERMISSION_DENIED",
-    );
-    let ok = w.api("POST", &resolve, Some(&w.north), Some(&body)).await;
+    // Resolving the request: once only.
+    let ok = w
+        .api("POST", &resolve, Some(&w.north), Some(&resolution))
+        .await;
     assert_eq!(ok.status, 200, "{}", ok.text());
     assert_eq!(ok.json()["state"], "RECALIBRATION_REQUEST_STATE_RESOLVED");
     refused(
-        &w.api("POST", &resolve, Some(&w.north), Some(&body)).await,
+        &w.api("POST", &resolve, Some(&w.north), Some(&resolution))
+            .await,
         400,
         "FAILED_PRECONDITION",
-    );
-
-    // A recipient without versions: no drift to judge, said so.
-    let fresh = World::id(&w.fresh.name).to_string();
-    let m = refused(
-        &w.api(
-            "GET",
-            &format!("/api/v1/recipients/{fresh}/drift"),
-            Some(&w.north),
-            None,
-        )
-        .await,
-        400,
-        "FAILED_PRECONDITION",
-    );
-    assert!(!m.is_empty());
-    let southern = World::id(&w.southern.name).to_string();
-    refused(
-        &w.api(
-            "GET",
-            &format!("/api/v1/recipients/{southern}"),
-            Some(&w.north),
-            None,
-        )
-        .await,
-        404,
-        "NOT_FOUND",
     );
 }
 
@@ -485,6 +398,8 @@ async fn the_page_and_its_assets_are_served_with_types_and_etags() {
         ("/recipients/abc", "text/html; charset=utf-8"),
         ("/assets/app.js", "text/javascript; charset=utf-8"),
         ("/assets/style.css", "text/css; charset=utf-8"),
+        ("/assets/compare.js", "text/javascript; charset=utf-8"),
+        ("/assets/svg.js", "text/javascript; charset=utf-8"),
         (
             "/assets/vendor/uPlot.iife.min.js",
             "text/javascript; charset=utf-8",

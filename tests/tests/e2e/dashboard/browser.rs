@@ -51,6 +51,54 @@ async fn count(b: &Browser, css: &str) -> u64 {
     .unwrap_or(0)
 }
 
+/// Where the focus is after a key: its place among the page's focusable
+/// elements in document (reading) order, whether the browser shows it as
+/// keyboard focus with an outline, and whether it is `arguments[0]`.
+const FOCUS: &str = "const all = [...document.querySelectorAll('a[href], button, input, select, textarea, [tabindex]')]
+    .filter((e) => e.tabIndex >= 0 && !e.disabled && e.getClientRects().length);
+  const a = document.activeElement;
+  return { index: all.indexOf(a), what: a.outerHTML.slice(0, 80),
+    visible: a.matches(':focus-visible') && getComputedStyle(a).outlineStyle !== 'none',
+    target: a === document.querySelector(arguments[0]) };";
+
+/// Tabs from the top of the page until `target` has the focus, checking at
+/// each stop that the focus moved forward in reading order and is visible.
+async fn tab_to(b: &Browser, target: &str) {
+    b.eval(
+        "document.activeElement.blur(); window.scrollTo(0, 0); return true;",
+        vec![],
+    )
+    .await;
+    let mut last = -1;
+    for stop in 1..=40 {
+        b.press(Browser::TAB).await;
+        let v = b.eval(FOCUS, vec![json!(target)]).await;
+        let index = v["index"].as_i64().unwrap_or(-1);
+        assert!(index > last, "Tab stop {stop} did not move forward: {v}");
+        assert_eq!(
+            v["visible"], true,
+            "Tab stop {stop} is not visibly focused: {v}"
+        );
+        last = index;
+        if v["target"] == true {
+            return;
+        }
+    }
+    panic!("{target} not reached in 40 Tab stops");
+}
+
+/// Every badge says its state in words (a symbol and colour besides).
+async fn badges_have_words(b: &Browser) {
+    let silent = b
+        .eval(
+            "return [...document.querySelectorAll('.badge')].map((e) => e.textContent.trim())
+               .filter((t) => !/[a-z]{3,}/i.test(t));",
+            vec![],
+        )
+        .await;
+    assert_eq!(silent, json!([]), "badges without words");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
     let mut w = World::build(90).await;
@@ -100,11 +148,16 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
         1,
         "the jumped module's badge in the table"
     );
+    badges_have_words(&b).await;
     b.screenshot(&dir.join("recipients.png")).await;
 
-    // The recipient's page: the module flagged, the chart drawn with its points.
-    b.click(&format!("{row} th a")).await;
+    // By keyboard: Tab to the drifting recipient's link, Enter opens its
+    // page, where the module is flagged and the chart drawn with its points.
+    let link = format!("{row} th a");
+    tab_to(&b, &link).await;
+    b.press(Browser::ENTER).await;
     b.wait_for("#drift-chart canvas").await;
+    badges_have_words(&b).await;
     let badge = format!(
         "#drift-badges [data-sensor='{}'][data-state='DRIFT_STATE_DRIFTED']",
         w.jumped
@@ -130,8 +183,8 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
         "{advice}"
     );
     assert_eq!(count(&b, "#timeline li").await, 2);
-    // Exports: the history as CSV and the chart as PNG, caught where the
-    // page hands them to the browser's download.
+    // Exports: the history as CSV and the chart as PNG and SVG, caught
+    // where the page hands them to the browser's download.
     b.eval(
         "window.__exports = []; const make = URL.createObjectURL; \
          URL.createObjectURL = (blob) => { window.__exports.push(blob); return make(blob); };",
@@ -140,12 +193,13 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
     .await;
     b.click("#export-history").await;
     b.click("#export-chart").await;
-    let exported = trunkcal_e2e::wait_until(std::time::Duration::from_secs(10), "both exports", async || {
+    b.click("#export-chart-svg").await;
+    let exported = trunkcal_e2e::wait_until(std::time::Duration::from_secs(10), "the three exports", async || {
         let v = b
             .eval(
                 // WebDriver waits for a returned promise.
-                "return window.__exports.length < 2 ? null : \
-                 Promise.all(window.__exports.map(async (x) => ({type: x.type, size: x.size, head: (await x.text()).slice(0, 40)})));",
+                "return window.__exports.length < 3 ? null : \
+                 Promise.all(window.__exports.map(async (x) => ({type: x.type, size: x.size, text: x.type === 'image/png' ? '' : await x.text()})));",
                 vec![],
             )
             .await;
@@ -154,7 +208,7 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
     .await;
     assert_eq!(exported[0]["type"], "text/csv", "{exported}");
     assert!(
-        exported[0]["head"]
+        exported[0]["text"]
             .as_str()
             .unwrap()
             .starts_with("\"version\",\"made\""),
@@ -162,6 +216,46 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
     );
     assert_eq!(exported[1]["type"], "image/png", "{exported}");
     assert!(exported[1]["size"].as_u64().unwrap() > 5_000, "{exported}");
+    // The SVG is drawn, not a picture inside one: a line per sensor through
+    // its points, and the axes' labels as text.
+    assert_eq!(exported[2]["type"], "image/svg+xml");
+    let svg = exported[2]["text"].as_str().unwrap();
+    assert!(
+        svg.starts_with("<svg") && !svg.contains("<image"),
+        "{}",
+        &svg[..200.min(svg.len())]
+    );
+    assert_eq!(svg.matches("<polyline").count(), 6, "one line per sensor");
+    assert!(svg.matches("<circle").count() >= 6 * 30, "a mark per point");
+    std::fs::write(dir.join("drift.svg"), svg).expect("the exported SVG written");
+    for label in [
+        "recording date (UTC)",
+        "median disagreement (degrees)",
+        &w.jumped,
+    ] {
+        assert!(svg.contains(label), "the SVG lacks {label:?}");
+    }
+
+    // Compare the active version with the re-weighted one: rotation change
+    // per sensor and both scored on the same data.
+    b.click("#compare-run").await;
+    b.wait_for("#compare-sensors").await;
+    assert_eq!(count(&b, "#compare-sensors tbody tr").await, 6);
+    let cross = b.text("#compare-cross").await;
+    assert!(
+        cross.contains("Version 1") && cross.contains("Version 2"),
+        "{cross}"
+    );
+    let moved = b
+        .text(&format!("#compare-sensors tr[data-sensor='{}']", w.jumped))
+        .await;
+    assert!(moved.contains("left out of v2"), "{moved}");
+    b.eval(
+        "document.getElementById('compare').scrollIntoView(); return true;",
+        vec![],
+    )
+    .await;
+    b.screenshot(&dir.join("compare.png")).await;
     b.set_window(1280, 2400).await;
     // The export clicks scrolled the page; the screenshot shows it from its top.
     b.eval("window.scrollTo(0, 0); return true;", vec![]).await;
@@ -188,8 +282,8 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
     b.eval(clear, vec![]).await;
     b.click("button.activate[data-version='2']").await;
     b.wait_for("dialog#confirm[open]").await;
-    b.type_into("#confirm-text", "Dr North, re-weighted until the lab visit")
-        .await;
+    let why = format!("{} moved; re-weighted until the lab visit", w.jumped);
+    b.type_into("#confirm-text", &why).await;
     b.screenshot(&dir.join("activate.png")).await;
     b.click("#confirm-ok").await;
     let done = b.text("#action-result [role=status]").await;
@@ -203,7 +297,9 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
     );
     let history = b.text("#timeline li[data-version='2']").await;
     assert!(
-        history.contains("active") && history.contains("Dr North"),
+        history.contains("activated by")
+            && history.contains("Dr North")
+            && history.contains(&format!(": {why}")),
         "{history}"
     );
 
@@ -230,6 +326,22 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
         review.contains("Review of version 1 against the active one"),
         "{review}"
     );
+
+    // On a tablet (768 px wide): the page reflows, nothing wider than the
+    // screen but the tables that scroll in their own box.
+    b.set_window(768, 2000).await;
+    b.goto(&format!("{base}/recipients/{r}")).await;
+    b.wait_for("#drift-chart canvas").await;
+    let overflow = b
+        .eval(
+            "return document.documentElement.scrollWidth - document.documentElement.clientWidth;",
+            vec![],
+        )
+        .await;
+    assert_eq!(overflow, json!(0), "the page scrolls sideways at 768 px");
+    b.eval("window.scrollTo(0, 0); return true;", vec![]).await;
+    b.screenshot(&dir.join("recipient-tablet.png")).await;
+    b.set_window(1280, 1000).await;
 
     // The other clinic's clinician, at the same URL: not found.
     b.eval("sessionStorage.clear();", vec![]).await;

@@ -1,0 +1,163 @@
+//! Why a version was activated (issue 13): the reason given with an
+//! activation, stored in `calibration_activations.reason` (migration 0009)
+//! and as the detail of its `activate_calibration` audit event, in the
+//! activation's own transaction.
+//!
+//! Kept apart from `calibrations.rs` while the store is being reshaped for
+//! a second backend (this replaces `activate_calibration_keyed` and
+//! `list_recipient_activations` there): [`activate_in`] is unchanged and the
+//! reason is written onto the rows it has just inserted, which no other
+//! writer can touch before the commit (`BEGIN IMMEDIATE` holds the write
+//! lock). Re-activating the active version logs another activation.
+
+use sqlx::{Row, SqliteConnection};
+
+use super::calibrations::{ActivationRecord, CalibrationRecord, activate_in};
+use super::requests::{self, RequestKey};
+use super::{Store, StoreError, UnixMs};
+
+/// One activation of one of a recipient's versions, with its reason.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub(crate) struct ReasonedActivation {
+    pub(crate) version: i64,
+    pub(crate) activation: ActivationRecord,
+    /// Empty when none was given.
+    pub(crate) reason: String,
+}
+
+/// Sets `reason` on the newest activation of the version and on the newest
+/// audit event for it: the rows [`activate_in`] wrote in this transaction.
+async fn record_reason(
+    conn: &mut SqliteConnection,
+    recipient_id: &str,
+    version: i64,
+    reason: &str,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "UPDATE calibration_activations SET reason = ? WHERE seq = \
+         (SELECT MAX(seq) FROM calibration_activations WHERE recipient_id = ? AND version = ?)",
+    )
+    .bind(reason)
+    .bind(recipient_id)
+    .bind(version)
+    .execute(&mut *conn)
+    .await?;
+    sqlx::query(
+        "UPDATE audit_events SET detail = ? WHERE seq = \
+         (SELECT MAX(seq) FROM audit_events WHERE action = 'activate_calibration' AND target = ?)",
+    )
+    .bind(reason)
+    .bind(format!("recipients/{recipient_id}/calibrations/{version}"))
+    .execute(&mut *conn)
+    .await?;
+    Ok(())
+}
+
+impl Store {
+    /// Makes `version` the served calibration, logging who did it and why,
+    /// in one transaction with the request id `key`.
+    pub(crate) async fn activate_calibration_with_reason(
+        &self,
+        recipient_id: &str,
+        version: i64,
+        actor: &str,
+        reason: &str,
+        key: Option<&RequestKey>,
+    ) -> Result<CalibrationRecord, StoreError> {
+        let mut tx = self.begin_write().await?;
+        let c = activate_in(&mut tx, recipient_id, version, actor).await?;
+        if !reason.is_empty() {
+            record_reason(&mut tx, recipient_id, version, reason).await?;
+        }
+        let name = format!("recipients/{recipient_id}/calibrations/{version}");
+        requests::record(&mut tx, key, &name).await?;
+        tx.commit().await?;
+        self.touch(recipient_id);
+        Ok(c)
+    }
+
+    /// Every activation of any version of the recipient, oldest first, with
+    /// its reason: the timeline of `ListCalibrationHistory`.
+    pub(crate) async fn list_recipient_activations_with_reasons(
+        &self,
+        recipient_id: &str,
+    ) -> Result<Vec<ReasonedActivation>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT version, activated_at, actor, reason FROM calibration_activations \
+             WHERE recipient_id = ? ORDER BY seq",
+        )
+        .bind(recipient_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(ReasonedActivation {
+                    version: r.try_get("version")?,
+                    activation: ActivationRecord {
+                        activated_at: UnixMs(r.try_get("activated_at")?),
+                        actor: r.try_get("actor")?,
+                    },
+                    reason: r.try_get("reason")?,
+                })
+            })
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(StoreError::from)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::store::tests::{make_version, open, recipient};
+
+    /// The reason lands on this activation only, and in its audit event.
+    #[tokio::test]
+    async fn the_reason_is_kept_with_its_activation_and_audited() {
+        let (_dir, store) = open().await;
+        let r = recipient(&store, "A").await.id;
+        let v1 = make_version(&store, &r).await.version;
+        let v2 = make_version(&store, &r).await.version;
+        store
+            .activate_calibration_with_reason(&r, v1, "Dr A", "", None)
+            .await
+            .unwrap();
+        store
+            .activate_calibration_with_reason(&r, v2, "Dr B", "v1 drifted on L1", None)
+            .await
+            .unwrap();
+        store
+            .activate_calibration_with_reason(&r, v1, "Dr A", "roll back: v2 worse", None)
+            .await
+            .unwrap();
+        let t = store
+            .list_recipient_activations_with_reasons(&r)
+            .await
+            .unwrap();
+        let got: Vec<_> = t
+            .iter()
+            .map(|a| (a.version, a.activation.actor.as_str(), a.reason.as_str()))
+            .collect();
+        assert_eq!(
+            got,
+            [
+                (v1, "Dr A", ""),
+                (v2, "Dr B", "v1 drifted on L1"),
+                (v1, "Dr A", "roll back: v2 worse"),
+            ]
+        );
+        let audit = store.list_audit_events(100, None).await.unwrap();
+        let details: Vec<_> = audit
+            .items
+            .iter()
+            .filter(|e| e.action == "activate_calibration")
+            .map(|e| (e.target.clone(), e.detail.clone()))
+            .collect();
+        let name = |v: i64| format!("recipients/{r}/calibrations/{v}");
+        for want in [
+            (name(v1), String::new()),
+            (name(v2), "v1 drifted on L1".to_string()),
+            (name(v1), "roll back: v2 worse".to_string()),
+        ] {
+            assert!(details.contains(&want), "{want:?} not in {details:?}");
+        }
+    }
+}
