@@ -8,6 +8,8 @@ use clap::{Parser, ValueEnum};
 
 use trunkcal_engine::fusion::MAX_SENSORS;
 
+use crate::store::{DEFAULT_PG_POOL_SIZE, Database};
+
 /// The default of `--max-recording-skew-seconds`: five minutes, more than
 /// a phone's clock drifts between syncs.
 pub const DEFAULT_RECORDING_SKEW_SECONDS: u64 = 300;
@@ -23,9 +25,15 @@ pub enum LogFormat {
 #[derive(Parser, Debug, Clone)]
 #[command(name = "trunkcal-server", version, about)]
 pub struct Config {
-    /// SQLite database file; created with its migrations on first start.
+    /// The database: a SQLite file (created with its migrations on first
+    /// start), or a `postgres://` / `postgresql://` URL shared by replicas
+    /// (migrated on start too; see `trunkcal-server migrate`).
     #[arg(long, env = "TRUNKCAL_DB", default_value = "./trunkcal.db")]
-    pub db: PathBuf,
+    pub db: Database,
+    /// Connections this server keeps to PostgreSQL (SQLite uses its own few).
+    #[arg(long, env = "TRUNKCAL_DB_POOL_SIZE", default_value_t = DEFAULT_PG_POOL_SIZE,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    pub db_pool_size: u32,
     /// Address to listen on (port 0 picks a free one).
     #[arg(long, env = "TRUNKCAL_LISTEN", default_value = "127.0.0.1:50051")]
     pub listen: SocketAddr,
@@ -153,9 +161,10 @@ pub struct Config {
 impl Config {
     /// Defaults for tests and the in-process demo: a given database, an
     /// ephemeral loopback port, no authentication (`insecure_local`).
-    pub fn for_database(db: PathBuf) -> Self {
+    pub fn for_database(db: impl Into<Database>) -> Self {
         Config {
-            db,
+            db: db.into(),
+            db_pool_size: DEFAULT_PG_POOL_SIZE,
             listen: "127.0.0.1:0".parse().expect("valid address"),
             workers: 2,
             log_format: LogFormat::Text,

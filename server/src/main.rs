@@ -1,5 +1,5 @@
 //! `trunkcal-server`: serve (the default), or administer the database
-//! offline (`token create`, `backup`).
+//! offline (`token create`, `backup`, `migrate`).
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -9,7 +9,9 @@ use clap::{Parser, Subcommand, ValueEnum};
 use trunkcal_server::auth::{generate_secret, hash_secret};
 use trunkcal_server::config::Config;
 use trunkcal_server::service::Server;
-use trunkcal_server::store::{NewToken, Store, StoreError, TokenScope, UnixMs};
+use trunkcal_server::store::{
+    DEFAULT_PG_POOL_SIZE, Database, NewToken, Store, StoreError, TokenScope, UnixMs,
+};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -32,10 +34,17 @@ enum Command {
         #[command(subcommand)]
         command: TokenCommand,
     },
-    /// A consistent copy of the database, safe while the server runs.
+    /// Applies pending migrations to the database (SQLite file or
+    /// PostgreSQL URL) and exits; the server also migrates on start.
+    Migrate {
+        #[arg(long, env = "TRUNKCAL_DB", default_value = "./trunkcal.db")]
+        db: Database,
+    },
+    /// A consistent copy of a SQLite database, safe while the server runs
+    /// (PostgreSQL: use pg_dump).
     Backup {
         #[arg(long, env = "TRUNKCAL_DB", default_value = "./trunkcal.db")]
-        db: PathBuf,
+        db: Database,
         /// Where to write the copy; must not exist.
         #[arg(long)]
         out: PathBuf,
@@ -55,7 +64,7 @@ enum TokenCommand {
     /// stdout. The secret is shown once; only its hash is stored.
     Create {
         #[arg(long, env = "TRUNKCAL_DB", default_value = "./trunkcal.db")]
-        db: PathBuf,
+        db: Database,
         #[arg(long, value_enum)]
         role: RoleArg,
         /// Clinician tokens: the clinic, by display name, ID or clinics/ID.
@@ -87,7 +96,20 @@ async fn main() -> std::process::ExitCode {
 async fn run(cli: Cli) -> Result<()> {
     match cli.command {
         None => serve(cli.serve).await,
+        Some(Command::Migrate { db }) => {
+            Store::open_database(&db, None, 1)
+                .await
+                .with_context(|| format!("migrating {db}"))?;
+            println!("{db}: migrations applied");
+            Ok(())
+        }
         Some(Command::Backup { db, out }) => {
+            let Database::Sqlite(db) = db else {
+                bail!(
+                    "backup copies a SQLite database; back up PostgreSQL with pg_dump \
+                     (see the README's \"PostgreSQL and replicas\")"
+                );
+            };
             if !db.exists() {
                 bail!("database {} does not exist", db.display());
             }
@@ -123,9 +145,9 @@ async fn run(cli: Cli) -> Result<()> {
                     ttl,
                 },
         }) => {
-            let store = Store::open(&db)
+            let store = Store::open_database(&db, None, DEFAULT_PG_POOL_SIZE.min(2))
                 .await
-                .with_context(|| format!("opening {}", db.display()))?;
+                .with_context(|| format!("opening {db}"))?;
             let scope = match (role, clinic, recipient) {
                 (RoleArg::Admin, None, None) => TokenScope::Admin,
                 (RoleArg::Clinician, Some(c), None) => {

@@ -29,7 +29,7 @@ use crate::auth::AuthMode;
 use crate::backup::{self, BackupPlan};
 use crate::config::Config;
 use crate::jobs::{JobEvents, WorkerConfig, spawn_workers};
-use crate::store::{Store, StoreError};
+use crate::store::{Database, Store, StoreError};
 use trunkcal_engine::fusion::MAX_SENSORS;
 
 #[derive(Debug, thiserror::Error)]
@@ -45,6 +45,11 @@ pub enum ServerError {
          file, or a tool holding it): stop that process, or give this server its own --db"
     )]
     DatabaseLocked { path: String },
+    #[error("{flag} works with a SQLite database only; with PostgreSQL, {instead}")]
+    SqliteOnly {
+        flag: &'static str,
+        instead: &'static str,
+    },
     #[error(
         "database {path} cannot be opened: {detail} (it must be a trunkcal database, readable \
          and writable by this user, in a directory it can write)"
@@ -82,8 +87,8 @@ pub enum ServerError {
 
 /// The configured limits, checked before anything is opened.
 /// Why the database did not open at start, in words an operator can act on.
-fn opening(path: &std::path::Path, source: StoreError) -> ServerError {
-    let path = path.display().to_string();
+fn opening(db: &Database, source: StoreError) -> ServerError {
+    let path = db.to_string();
     match source {
         StoreError::Overloaded(_) => ServerError::DatabaseLocked { path },
         StoreError::Database(e) => ServerError::DatabaseUnreadable {
@@ -185,8 +190,22 @@ impl Server {
                 addr: config.listen,
             });
         }
+        if config.db.is_postgres() {
+            if config.max_db_bytes > 0 {
+                return Err(ServerError::SqliteOnly {
+                    flag: "--max-db-bytes",
+                    instead: "limit the database's size in PostgreSQL itself",
+                });
+            }
+            if config.backup_dir.is_some() {
+                return Err(ServerError::SqliteOnly {
+                    flag: "--backup-dir",
+                    instead: "back it up with pg_dump (see the README)",
+                });
+            }
+        }
         let max_db = (config.max_db_bytes > 0).then_some(config.max_db_bytes);
-        let store = Store::open_with(&config.db, max_db)
+        let store = Store::open_database(&config.db, max_db, config.db_pool_size)
             .await
             .map_err(|source| opening(&config.db, source))?;
         if let Some(dir) = &config.backup_dir {
@@ -196,7 +215,7 @@ impl Server {
             .requeue_running_jobs()
             .await
             .map_err(|source| ServerError::Store {
-                path: config.db.display().to_string(),
+                path: config.db.to_string(),
                 source,
             })?;
         if requeued > 0 {
@@ -207,7 +226,7 @@ impl Server {
                 .interrupt_recordings()
                 .await
                 .map_err(|source| ServerError::Store {
-                    path: config.db.display().to_string(),
+                    path: config.db.to_string(),
                     source,
                 })?;
         if interrupted > 0 {
@@ -225,7 +244,7 @@ impl Server {
                 })?;
         let page_tokens = PageTokens::new(&store.page_token_key().await.map_err(|source| {
             ServerError::Store {
-                path: config.db.display().to_string(),
+                path: config.db.to_string(),
                 source,
             }
         })?);
@@ -379,7 +398,7 @@ impl Server {
                 builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
             info!(cert = %cert.display(), "serving TLS");
         }
-        info!(addr = ?addr, db = %config.db.display(), workers = config.workers, "serving");
+        info!(addr = ?addr, db = %config.db, workers = config.workers, "serving");
         builder
             // Browsers speak HTTP/1.1 to a plain-text server (no h2c);
             // gRPC clients still use HTTP/2.

@@ -59,7 +59,11 @@ impl TestServer {
     }
 
     async fn launch(config: Config, dir: Option<TempDir>) -> TestServer {
-        let db = config.db.clone();
+        let db = config
+            .db
+            .sqlite_path()
+            .map(Path::to_path_buf)
+            .unwrap_or_default();
         let tls = config.tls_cert.clone();
         let server = Server::build(config).await.expect("server builds");
         let addr = server.local_addr();

@@ -268,14 +268,21 @@ impl ApiState {
     }
 
     /// The cached [`FuseOpening`] of `recipient`, if the store has not
-    /// changed it since.
-    pub(crate) fn cached_opening(&self, recipient: &str) -> Option<Arc<FuseOpening>> {
-        let now = self.store.generation(recipient);
+    /// changed it since (in this process or any other on the same database).
+    /// When the database cannot say (it is gone), the cached opening is
+    /// used as it is: a feedback controller keeps its angles through a
+    /// database outage, on the version it had.
+    pub(crate) async fn cached_opening(&self, recipient: &str) -> Option<Arc<FuseOpening>> {
+        let now = self.store.generation(recipient).await;
         let cache = self.openings.lock().unwrap_or_else(|e| e.into_inner());
-        cache
-            .get(recipient)
-            .filter(|o| o.generation == now)
-            .cloned()
+        let cached = cache.get(recipient);
+        match now {
+            Ok(now) => cached.filter(|o| o.generation == now).cloned(),
+            Err(e) => {
+                tracing::warn!(error = %e, recipient, "database unreachable: Fuse opens on the cached version");
+                cached.cloned()
+            }
+        }
     }
 
     /// The gate the open that reads `recipient`'s opening holds.

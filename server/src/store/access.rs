@@ -1,8 +1,7 @@
 //! Clinics, bearer tokens (stored as hashes) and the audit trail, and the
 //! audited destructive operations (deleting a recipient).
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, SqliteConnection};
+use super::db::{self, Conn, Row};
 
 use super::{
     Page, Store, StoreError, UnixMs, clamp_page_size, into_page, map_constraint, new_id,
@@ -104,7 +103,7 @@ macro_rules! token_columns {
     };
 }
 
-fn token_from_row(row: &SqliteRow) -> Result<(i64, TokenRecord), StoreError> {
+fn token_from_row(row: &Row) -> Result<(i64, TokenRecord), StoreError> {
     let role: String = row.try_get("role")?;
     let clinic: Option<String> = row.try_get("clinic_id")?;
     let recipient: Option<String> = row.try_get("recipient_id")?;
@@ -131,13 +130,13 @@ fn token_from_row(row: &SqliteRow) -> Result<(i64, TokenRecord), StoreError> {
 /// Appends an audit row inside the caller's transaction, so the action and
 /// its record commit together or not at all.
 pub(super) async fn audit(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     actor: &str,
     action: &str,
     target: &str,
     detail: &str,
 ) -> Result<(), StoreError> {
-    sqlx::query(
+    db::query(
         "INSERT INTO audit_events (at, actor, action, target, detail) VALUES (?, ?, ?, ?, ?)",
     )
     .bind(UnixMs::now().0)
@@ -162,7 +161,7 @@ impl Store {
             created_at: UnixMs::now(),
         };
         let mut tx = self.begin_write().await?;
-        sqlx::query("INSERT INTO clinics (id, display_name, created_at) VALUES (?, ?, ?)")
+        db::query("INSERT INTO clinics (id, display_name, created_at) VALUES (?, ?, ?)")
             .bind(&clinic.id)
             .bind(&clinic.display_name)
             .bind(clinic.created_at.0)
@@ -182,7 +181,7 @@ impl Store {
     }
 
     pub(crate) async fn get_clinic(&self, id: &str) -> Result<Clinic, StoreError> {
-        let row = sqlx::query("SELECT id, display_name, created_at FROM clinics WHERE id = ?")
+        let row = db::query("SELECT id, display_name, created_at FROM clinics WHERE id = ?")
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
@@ -198,7 +197,7 @@ impl Store {
     /// its display name (unique), so an operator can name it as people do.
     pub async fn find_clinic_id(&self, which: &str) -> Result<String, StoreError> {
         let id = which.strip_prefix("clinics/").unwrap_or(which);
-        let found: Option<String> = sqlx::query_scalar(
+        let found: Option<String> = db::query_scalar(
             "SELECT id FROM clinics WHERE id = ? OR display_name = ? ORDER BY id = ? DESC LIMIT 1",
         )
         .bind(id)
@@ -216,7 +215,7 @@ impl Store {
     ) -> Result<Page<Clinic>, StoreError> {
         let page_size = clamp_page_size(page_size);
         let after = parse_token::<1>(page_token)?.map_or(0, |[seq]| seq);
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT seq, id, display_name, created_at FROM clinics WHERE seq > ? ORDER BY seq LIMIT ?",
         )
         .bind(after)
@@ -259,7 +258,7 @@ impl Store {
             TokenScope::Recipient(r) => (None, Some(r.as_str())),
         };
         if let Some(c) = clinic {
-            let found: Option<i64> = sqlx::query_scalar("SELECT 1 FROM clinics WHERE id = ?")
+            let found: Option<i64> = db::query_scalar("SELECT 1 FROM clinics WHERE id = ?")
                 .bind(c)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -268,7 +267,7 @@ impl Store {
         if let Some(r) = recipient {
             super::recipients::require_recipient(&mut tx, r).await?;
         }
-        sqlx::query(
+        db::query(
             "INSERT INTO tokens (id, secret_sha256, role, clinic_id, recipient_id, label, \
              created_at, created_by, expires_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
@@ -309,7 +308,7 @@ impl Store {
         &self,
         secret_sha256: &[u8; 32],
     ) -> Result<Option<TokenRecord>, StoreError> {
-        let row = sqlx::query(concat!(
+        let row = db::query(concat!(
             "SELECT ",
             token_columns!(),
             " FROM tokens WHERE secret_sha256 = ?"
@@ -329,7 +328,7 @@ impl Store {
     ) -> Result<TokenRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         let revoked =
-            sqlx::query("UPDATE tokens SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
+            db::query("UPDATE tokens SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
                 .bind(UnixMs::now().0)
                 .bind(id)
                 .execute(&mut *tx)
@@ -338,7 +337,7 @@ impl Store {
         if revoked == 1 {
             audit(&mut tx, actor, "revoke_token", &format!("tokens/{id}"), "").await?;
         }
-        let row = sqlx::query(concat!(
+        let row = db::query(concat!(
             "SELECT ",
             token_columns!(),
             " FROM tokens WHERE id = ?"
@@ -358,7 +357,7 @@ impl Store {
     ) -> Result<Page<TokenRecord>, StoreError> {
         let page_size = clamp_page_size(page_size);
         let after = parse_token::<1>(page_token)?.map_or(0, |[seq]| seq);
-        let rows = sqlx::query(concat!(
+        let rows = db::query(concat!(
             "SELECT ",
             token_columns!(),
             " FROM tokens WHERE seq > ? ORDER BY seq LIMIT ?"
@@ -386,7 +385,7 @@ impl Store {
     ) -> Result<Page<AuditEvent>, StoreError> {
         let page_size = clamp_page_size(page_size);
         let after = parse_token::<1>(page_token)?.map_or(0, |[seq]| seq);
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT seq, at, actor, action, target, detail FROM audit_events \
              WHERE seq > ? ORDER BY seq LIMIT ?",
         )
@@ -423,15 +422,15 @@ impl Store {
         super::recipients::require_recipient(&mut tx, id).await?;
         // The active-version reference points into calibrations, which the
         // cascade is about to remove: clear it first.
-        sqlx::query("UPDATE recipients SET active_version = NULL WHERE id = ?")
+        db::query("UPDATE recipients SET active_version = NULL WHERE id = ?")
             .bind(id)
             .execute(&mut *tx)
             .await?;
-        sqlx::query("DELETE FROM jobs WHERE recipient_id = ?")
+        db::query("DELETE FROM jobs WHERE recipient_id = ?")
             .bind(id)
             .execute(&mut *tx)
             .await?;
-        sqlx::query("DELETE FROM recipients WHERE id = ?")
+        db::query("DELETE FROM recipients WHERE id = ?")
             .bind(id)
             .execute(&mut *tx)
             .await?;
@@ -443,8 +442,8 @@ impl Store {
             "",
         )
         .await?;
+        super::touch(&mut tx, id).await?;
         tx.commit().await?;
-        self.touch(id);
         Ok(())
     }
 }

@@ -2,8 +2,7 @@
 //! successful job. Which one is served is `recipients.active_version`; every
 //! activation is also logged in `calibration_activations`.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, SqliteConnection};
+use super::db::{self, Conn, Row};
 
 use super::recipients::require_recipient;
 use super::requests::{self, RequestKey};
@@ -54,12 +53,12 @@ macro_rules! calibration_select {
     () => {
         "SELECT c.recipient_id, c.version, c.job_id, c.spec_json, c.document_json, \
          c.default_fusion, c.training_metrics_json, c.test_metrics_json, c.warnings_json, \
-         c.created_at, (r.active_version IS c.version) AS active \
+         c.created_at, (r.active_version IS NOT DISTINCT FROM c.version) AS active \
          FROM calibrations c JOIN recipients r ON r.id = c.recipient_id "
     };
 }
 
-fn calibration_from_row(row: &SqliteRow) -> Result<CalibrationRecord, sqlx::Error> {
+fn calibration_from_row(row: &Row) -> Result<CalibrationRecord, sqlx::Error> {
     Ok(CalibrationRecord {
         recipient_id: row.try_get("recipient_id")?,
         version: row.try_get("version")?,
@@ -90,11 +89,8 @@ pub(crate) const MAX_CALIBRATION_PAGE_SIZE: u32 = 50;
 /// the message limit (the audit trail keeps them all).
 pub(crate) const MAX_ACTIVATIONS_SHOWN: i64 = 100;
 
-async fn load_activations(
-    conn: &mut SqliteConnection,
-    c: &mut CalibrationRecord,
-) -> Result<(), StoreError> {
-    let rows = sqlx::query(
+async fn load_activations(conn: &mut Conn, c: &mut CalibrationRecord) -> Result<(), StoreError> {
+    let rows = db::query(
         "SELECT activated_at, actor FROM calibration_activations \
          WHERE recipient_id = ? AND version = ? ORDER BY seq DESC LIMIT ?",
     )
@@ -117,11 +113,11 @@ async fn load_activations(
 }
 
 pub(super) async fn fetch_calibration(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     recipient_id: &str,
     version: i64,
 ) -> Result<Option<CalibrationRecord>, StoreError> {
-    let row = sqlx::query(concat!(
+    let row = db::query(concat!(
         calibration_select!(),
         "WHERE c.recipient_id = ? AND c.version = ?"
     ))
@@ -139,17 +135,17 @@ pub(super) async fn fetch_calibration(
 /// `BEGIN IMMEDIATE` transaction: the write lock is what makes
 /// `MAX(version) + 1` race-free.
 pub(super) async fn insert_calibration(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     new: &NewCalibration,
 ) -> Result<CalibrationRecord, StoreError> {
-    let version: i64 = sqlx::query_scalar(
+    let version: i64 = db::query_scalar(
         "SELECT COALESCE(MAX(version), 0) + 1 FROM calibrations WHERE recipient_id = ?",
     )
     .bind(&new.recipient_id)
     .fetch_one(&mut *conn)
     .await?;
     let now = UnixMs::now();
-    sqlx::query(
+    db::query(
         "INSERT INTO calibrations (recipient_id, version, job_id, spec_json, document_json, \
          default_fusion, training_metrics_json, test_metrics_json, warnings_json, created_at) \
          VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -186,7 +182,7 @@ impl Store {
         let before = parse_token::<1>(page_token)?.map_or(i64::MAX, |[v]| v);
         let mut tx = self.pool.begin().await?;
         require_recipient(&mut tx, recipient_id).await?;
-        let rows = sqlx::query(concat!(
+        let rows = db::query(concat!(
             calibration_select!(),
             "WHERE c.recipient_id = ? AND c.version < ? ORDER BY c.version DESC LIMIT ?"
         ))
@@ -221,7 +217,7 @@ impl Store {
         let after_version = parse_token::<1>(page_token)?.map_or(0, |[v]| v);
         let mut tx = self.pool.begin().await?;
         require_recipient(&mut tx, recipient_id).await?;
-        let rows = sqlx::query(concat!(
+        let rows = db::query(concat!(
             calibration_select!(),
             "WHERE c.recipient_id = ?1 AND c.version > ?2 \
              AND (?3 IS NULL OR c.created_at >= ?3) AND (?4 IS NULL OR c.created_at < ?4) \
@@ -252,7 +248,7 @@ impl Store {
         &self,
         recipient_id: &str,
     ) -> Result<Vec<(i64, ActivationRecord)>, StoreError> {
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT version, activated_at, actor FROM calibration_activations \
              WHERE recipient_id = ? ORDER BY seq",
         )
@@ -298,8 +294,8 @@ impl Store {
         let c = activate_in(&mut tx, recipient_id, version, actor).await?;
         let name = format!("recipients/{recipient_id}/calibrations/{version}");
         requests::record(&mut tx, key, &name).await?;
+        super::touch(&mut tx, recipient_id).await?;
         tx.commit().await?;
-        self.touch(recipient_id);
         Ok(c)
     }
 
@@ -311,7 +307,7 @@ impl Store {
     ) -> Result<Option<CalibrationRecord>, StoreError> {
         let mut tx = self.pool.begin().await?;
         let active: Option<Option<i64>> =
-            sqlx::query_scalar("SELECT active_version FROM recipients WHERE id = ?")
+            db::query_scalar("SELECT active_version FROM recipients WHERE id = ?")
                 .bind(recipient_id)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -328,7 +324,7 @@ impl Store {
 /// The body of [`Store::activate_calibration`], for callers that activate as
 /// part of a larger write transaction (`BEGIN IMMEDIATE`).
 pub(super) async fn activate_in(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     recipient_id: &str,
     version: i64,
     actor: &str,
@@ -336,7 +332,7 @@ pub(super) async fn activate_in(
     let now = UnixMs::now();
     require_recipient(conn, recipient_id).await?;
     let exists: Option<i64> =
-        sqlx::query_scalar("SELECT 1 FROM calibrations WHERE recipient_id = ? AND version = ?")
+        db::query_scalar("SELECT 1 FROM calibrations WHERE recipient_id = ? AND version = ?")
             .bind(recipient_id)
             .bind(version)
             .fetch_optional(&mut *conn)
@@ -347,13 +343,13 @@ pub(super) async fn activate_in(
             calibration_id(recipient_id, version),
         ));
     }
-    sqlx::query("UPDATE recipients SET active_version = ?, updated_at = ? WHERE id = ?")
+    db::query("UPDATE recipients SET active_version = ?, updated_at = ? WHERE id = ?")
         .bind(version)
         .bind(now.0)
         .bind(recipient_id)
         .execute(&mut *conn)
         .await?;
-    sqlx::query(
+    db::query(
         "INSERT INTO calibration_activations (recipient_id, version, activated_at, actor) \
          VALUES (?, ?, ?, ?)",
     )

@@ -6,8 +6,7 @@
 //! exists without the other's having committed. Raw wear sessions are
 //! optional and pruned by retention; their summaries stay.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, SqliteConnection};
+use super::db::{self, Conn, Row};
 
 use super::calibrations::activate_in;
 use super::jobs::JobState;
@@ -75,7 +74,7 @@ pub(crate) struct WearSummaryRecord {
     pub(crate) created_at: UnixMs,
 }
 
-fn summary_from_row(row: &SqliteRow) -> Result<WearSummaryRecord, StoreError> {
+fn summary_from_row(row: &Row) -> Result<WearSummaryRecord, StoreError> {
     let id: String = row.try_get("id")?;
     let source: String = row.try_get("source")?;
     let source = WearSource::parse(&source)
@@ -106,14 +105,14 @@ fn summary_from_row(row: &SqliteRow) -> Result<WearSummaryRecord, StoreError> {
 
 /// Inserts a summary inside the caller's write transaction.
 pub(super) async fn insert_summary(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     new: &NewWearSummary,
 ) -> Result<String, StoreError> {
     let id = new_id();
     let w = &new.windows;
     let sensors_json = serde_json::to_string(&w.sensors)
         .map_err(|e| StoreError::corrupt(format!("sensor names: {e}")))?;
-    sqlx::query(
+    db::query(
         "INSERT INTO wear_summaries (id, recipient_id, source, session_id, sensors_json, \
          started_at, ended_at, frame_count, window_count, windows_json, created_at) \
          VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -164,7 +163,7 @@ macro_rules! request_select {
     };
 }
 
-fn request_from_row(row: &SqliteRow) -> Result<(i64, RecalibrationRequestRecord), StoreError> {
+fn request_from_row(row: &Row) -> Result<(i64, RecalibrationRequestRecord), StoreError> {
     let id: String = row.try_get("id")?;
     let job_state: Option<String> = row.try_get("job_state")?;
     let job_state = job_state
@@ -194,10 +193,10 @@ fn request_from_row(row: &SqliteRow) -> Result<(i64, RecalibrationRequestRecord)
 }
 
 async fn fetch_request(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     id: &str,
 ) -> Result<RecalibrationRequestRecord, StoreError> {
-    let row = sqlx::query(concat!(request_select!(), "WHERE q.id = ?"))
+    let row = db::query(concat!(request_select!(), "WHERE q.id = ?"))
         .bind(id)
         .fetch_optional(&mut *conn)
         .await?
@@ -207,10 +206,10 @@ async fn fetch_request(
 
 /// The unresolved request of a recipient that no session has answered yet.
 pub(super) async fn unanswered_request(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     recipient_id: &str,
 ) -> Result<Option<String>, StoreError> {
-    Ok(sqlx::query_scalar(
+    Ok(db::query_scalar(
         "SELECT id FROM recalibration_requests \
          WHERE recipient_id = ? AND resolved_at IS NULL AND session_id IS NULL",
     )
@@ -221,12 +220,12 @@ pub(super) async fn unanswered_request(
 
 /// Links an unanswered request to the session and job that answer it.
 pub(super) async fn answer_request(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     request_id: &str,
     session_id: &str,
     job_id: &str,
 ) -> Result<(), StoreError> {
-    sqlx::query("UPDATE recalibration_requests SET session_id = ?, job_id = ? WHERE id = ?")
+    db::query("UPDATE recalibration_requests SET session_id = ?, job_id = ? WHERE id = ?")
         .bind(session_id)
         .bind(job_id)
         .bind(request_id)
@@ -246,8 +245,8 @@ impl Store {
         let mut tx = self.begin_write().await?;
         require_recipient(&mut tx, &new.recipient_id).await?;
         let id = insert_summary(&mut tx, new).await?;
+        super::touch(&mut tx, &new.recipient_id).await?;
         tx.commit().await?;
-        self.touch(&new.recipient_id);
         Ok(id)
     }
 
@@ -266,7 +265,7 @@ impl Store {
         };
         let w = &new.windows;
         let mut tx = self.begin_write().await?;
-        let updated = sqlx::query(
+        let updated = db::query(
             "UPDATE wear_summaries SET session_id = ?, ended_at = ?, frame_count = ?, \
              window_count = ?, windows_json = ? WHERE id = ? AND recipient_id = ?",
         )
@@ -285,8 +284,8 @@ impl Store {
             // the row): say so rather than write evidence for no one.
             return Err(StoreError::not_found("wear summary", id));
         }
+        super::touch(&mut tx, &new.recipient_id).await?;
         tx.commit().await?;
-        self.touch(&new.recipient_id);
         Ok(id.to_string())
     }
 
@@ -301,12 +300,12 @@ impl Store {
     ) -> Result<Vec<WearSummaryRecord>, StoreError> {
         let mut tx = self.pool.begin().await?;
         require_recipient(&mut tx, recipient_id).await?;
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT * FROM (SELECT seq, id, recipient_id, source, session_id, sensors_json, \
              started_at, ended_at, frame_count, window_count, windows_json, created_at \
              FROM wear_summaries WHERE recipient_id = ?1 \
              AND (?2 IS NULL OR started_at >= ?2) AND (?3 IS NULL OR started_at < ?3) \
-             ORDER BY started_at DESC, seq DESC LIMIT ?4) ORDER BY started_at, seq",
+             ORDER BY started_at DESC, seq DESC LIMIT ?4) AS newest ORDER BY started_at, seq",
         )
         .bind(recipient_id)
         .bind(since.map(|t| t.0))
@@ -323,28 +322,52 @@ impl Store {
     pub(crate) async fn prune_wear_sessions(&self, cutoff: UnixMs) -> Result<u64, StoreError> {
         // Old raw wear, except a session that trained or tests a calibration:
         // that is evidence for the version and stays.
+        // The JSON path is the one dialect difference (see db.rs). Under the
+        // write lock, so two replicas pruning at once prune one after the other.
         macro_rules! doomed {
-            () => {
-                "SELECT id FROM sessions s WHERE s.kind = 'wear' AND s.recorded_at < ?1 \
-                 AND NOT EXISTS (SELECT 1 FROM calibrations c WHERE \
-                   json_extract(c.spec_json, '$.training_session') = s.id \
-                   OR json_extract(c.spec_json, '$.test_session') = s.id)"
+            (sqlite) => {
+                doomed!(
+                    "json_extract(c.spec_json, '$.training_session')",
+                    "json_extract(c.spec_json, '$.test_session')"
+                )
+            };
+            (postgres) => {
+                doomed!(
+                    "(c.spec_json::jsonb ->> 'training_session')",
+                    "(c.spec_json::jsonb ->> 'test_session')"
+                )
+            };
+            ($training:expr, $test:expr) => {
+                concat!(
+                    "SELECT id FROM sessions s WHERE s.kind = 'wear' AND s.recorded_at < ?1 \
+                     AND NOT EXISTS (SELECT 1 FROM calibrations c WHERE ",
+                    $training,
+                    " = s.id OR ",
+                    $test,
+                    " = s.id)"
+                )
             };
         }
         let mut tx = self.begin_write().await?;
-        sqlx::query(concat!(
-            "UPDATE wear_summaries SET session_id = NULL WHERE session_id IN (",
-            doomed!(),
-            ")"
-        ))
+        db::query_by_backend(
+            concat!(
+                "UPDATE wear_summaries SET session_id = NULL WHERE session_id IN (",
+                doomed!(sqlite),
+                ")"
+            ),
+            concat!(
+                "UPDATE wear_summaries SET session_id = NULL WHERE session_id IN (",
+                doomed!(postgres),
+                ")"
+            ),
+        )
         .bind(cutoff.0)
         .execute(&mut *tx)
         .await?;
-        let gone = sqlx::query(concat!(
-            "DELETE FROM sessions WHERE id IN (",
-            doomed!(),
-            ")"
-        ))
+        let gone = db::query_by_backend(
+            concat!("DELETE FROM sessions WHERE id IN (", doomed!(sqlite), ")"),
+            concat!("DELETE FROM sessions WHERE id IN (", doomed!(postgres), ")"),
+        )
         .bind(cutoff.0)
         .execute(&mut *tx)
         .await?
@@ -366,7 +389,7 @@ impl Store {
         let id = new_id();
         let mut tx = self.begin_write().await?;
         require_recipient(&mut tx, recipient_id).await?;
-        let open: Option<String> = sqlx::query_scalar(
+        let open: Option<String> = db::query_scalar(
             "SELECT id FROM recalibration_requests WHERE recipient_id = ? AND resolved_at IS NULL",
         )
         .bind(recipient_id)
@@ -380,7 +403,7 @@ impl Store {
                 ),
             });
         }
-        sqlx::query(
+        db::query(
             "INSERT INTO recalibration_requests (id, recipient_id, reason, requested_by, \
              created_at) VALUES (?, ?, ?, ?, ?)",
         )
@@ -412,7 +435,7 @@ impl Store {
         recipient_id: &str,
     ) -> Result<Option<RecalibrationRequestRecord>, StoreError> {
         let mut conn = self.pool.acquire().await?;
-        let row = sqlx::query(concat!(
+        let row = db::query(concat!(
             request_select!(),
             "WHERE q.recipient_id = ? AND q.resolved_at IS NULL"
         ))
@@ -440,7 +463,7 @@ impl Store {
         if let Some(r) = recipient_id {
             require_recipient(&mut conn, r).await?;
         }
-        let rows = sqlx::query(concat!(
+        let rows = db::query(concat!(
             request_select!(),
             "JOIN recipients r ON r.id = q.recipient_id \
              WHERE q.seq < ?1 AND (?2 IS NULL OR q.recipient_id = ?2) \
@@ -496,7 +519,7 @@ impl Store {
             };
             activate_in(&mut tx, &q.recipient_id, version, actor).await?;
         }
-        sqlx::query(
+        db::query(
             "UPDATE recalibration_requests SET resolved_at = ?, resolved_by = ?, resolution = ? \
              WHERE id = ?",
         )
@@ -517,10 +540,10 @@ impl Store {
         .await?;
         requests::record(&mut tx, key, &name).await?;
         let q = fetch_request(&mut tx, id).await?;
-        tx.commit().await?;
         if activate {
-            self.touch(&q.recipient_id);
+            super::touch(&mut tx, &q.recipient_id).await?;
         }
+        tx.commit().await?;
         Ok(q)
     }
 }

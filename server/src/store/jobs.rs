@@ -9,15 +9,14 @@
 
 use std::time::Duration;
 
-use sqlx::query::Query;
-use sqlx::sqlite::{SqliteArguments, SqliteRow};
-use sqlx::{Row, Sqlite};
+use super::db::{self, Conn, Row};
 
 use super::calibrations::{CalibrationRecord, NewCalibration, insert_calibration};
 use super::recipients::require_recipient;
 use super::requests::{self, RequestKey};
 use super::{
-    Page, Store, StoreError, UnixMs, clamp_page_size, duration_ms, into_page, new_id, parse_token,
+    Backend, Page, Store, StoreError, UnixMs, clamp_page_size, duration_ms, into_page, new_id,
+    parse_token,
 };
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -111,7 +110,7 @@ macro_rules! job_columns {
     };
 }
 
-fn job_from_row(row: &SqliteRow) -> Result<(i64, JobRecord), StoreError> {
+fn job_from_row(row: &Row) -> Result<(i64, JobRecord), StoreError> {
     let id: String = row.try_get("id")?;
     let state: String = row.try_get("state")?;
     let state = JobState::parse(&state)
@@ -141,7 +140,7 @@ fn job_from_row(row: &SqliteRow) -> Result<(i64, JobRecord), StoreError> {
     ))
 }
 
-fn job(row: Option<SqliteRow>) -> Result<Option<JobRecord>, StoreError> {
+fn job(row: Option<Row>) -> Result<Option<JobRecord>, StoreError> {
     row.as_ref()
         .map(job_from_row)
         .transpose()
@@ -174,22 +173,36 @@ impl Store {
         lease: Duration,
     ) -> Result<Option<JobRecord>, StoreError> {
         let now = UnixMs::now();
-        let mut tx = self.begin_write().await?;
-        let row = sqlx::query(concat!(
-            "UPDATE jobs SET state = 'running', lease_owner = ?1, lease_expires_at = ?2, \
-             lease_ms = ?3, attempts = attempts + 1, started_at = COALESCE(started_at, ?4), \
-             stage = 'started' \
-             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY seq LIMIT 1) \
-             RETURNING ",
-            job_columns!()
-        ))
-        .bind(owner)
-        .bind(now.plus(lease).0)
-        .bind(duration_ms(lease))
-        .bind(now.0)
-        .fetch_optional(&mut *tx)
-        .await?;
-        tx.commit().await?;
+        macro_rules! claim {
+            ($lock:literal) => {
+                concat!(
+                    "UPDATE jobs SET state = 'running', lease_owner = ?1, lease_expires_at = ?2, \
+                     lease_ms = ?3, attempts = attempts + 1, started_at = COALESCE(started_at, ?4), \
+                     stage = 'started' \
+                     WHERE id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY seq LIMIT 1",
+                    $lock,
+                    ") RETURNING ",
+                    job_columns!()
+                )
+            };
+        }
+        let claim = db::query_by_backend(claim!(""), claim!(" FOR UPDATE SKIP LOCKED"))
+            .bind(owner)
+            .bind(now.plus(lease).0)
+            .bind(duration_ms(lease))
+            .bind(now.0);
+        let row = match self.backend() {
+            Backend::Sqlite => {
+                let mut tx = self.begin_write().await?;
+                let row = claim.fetch_optional(&mut *tx).await?;
+                tx.commit().await?;
+                row
+            }
+            // Row locks, not the store's write lock: the workers of every
+            // replica claim at once, each skipping the job another is taking,
+            // and a claim never queues behind an upload.
+            Backend::Postgres => claim.fetch_optional(&self.pool).await?,
+        };
         job(row)
     }
 
@@ -209,7 +222,7 @@ impl Store {
             progress.clamp(0.0, 1.0)
         };
         let mut tx = self.begin_write().await?;
-        let cancel_requested: Option<bool> = sqlx::query_scalar(
+        let cancel_requested: Option<bool> = db::query_scalar(
             "UPDATE jobs SET progress = ?, stage = ?, lease_expires_at = ? + lease_ms \
              WHERE id = ? AND state = 'running' AND lease_owner = ? \
              RETURNING cancel_requested",
@@ -242,7 +255,7 @@ impl Store {
         calibration: NewCalibration,
     ) -> Result<CalibrationRecord, StoreError> {
         let mut tx = self.begin_write().await?;
-        let recipient_id: Option<String> = sqlx::query_scalar(
+        let recipient_id: Option<String> = db::query_scalar(
             "SELECT recipient_id FROM jobs WHERE id = ? AND state = 'running' AND lease_owner = ?",
         )
         .bind(job_id)
@@ -267,7 +280,7 @@ impl Store {
             )));
         }
         let record = insert_calibration(&mut tx, &calibration).await?;
-        sqlx::query(
+        db::query(
             "UPDATE jobs SET state = 'succeeded', calibration_version = ?, progress = 1, \
              stage = 'succeeded', finished_at = ?, lease_owner = NULL, \
              lease_expires_at = NULL, lease_ms = NULL WHERE id = ?",
@@ -309,7 +322,7 @@ impl Store {
         state: JobState,
         error: Option<&str>,
     ) -> Result<JobRecord, StoreError> {
-        let update = sqlx::query(concat!(
+        let update = db::query(concat!(
             "UPDATE jobs SET state = ?1, stage = ?1, error = ?2, finished_at = ?3, \
              lease_owner = NULL, lease_expires_at = NULL, lease_ms = NULL \
              WHERE id = ?4 AND state = 'running' AND lease_owner = ?5 RETURNING ",
@@ -332,7 +345,7 @@ impl Store {
         job_id: &str,
         owner: &str,
     ) -> Result<JobRecord, StoreError> {
-        let update = sqlx::query(concat!(
+        let update = db::query(concat!(
             "UPDATE jobs SET ",
             release_set!(),
             "WHERE id = ?2 AND state = 'running' AND lease_owner = ?3 RETURNING ",
@@ -350,7 +363,7 @@ impl Store {
     async fn update_leased(
         &self,
         job_id: &str,
-        update: Query<'_, Sqlite, SqliteArguments>,
+        update: db::Query,
     ) -> Result<JobRecord, StoreError> {
         let mut tx = self.begin_write().await?;
         let row = update.fetch_optional(&mut *tx).await?;
@@ -369,7 +382,7 @@ impl Store {
         actor: &str,
     ) -> Result<JobRecord, StoreError> {
         let mut tx = self.begin_write().await?;
-        let row = sqlx::query(concat!(
+        let row = db::query(concat!(
             "UPDATE jobs SET \
                state = CASE state WHEN 'queued' THEN 'cancelled' ELSE state END, \
                stage = CASE state WHEN 'queued' THEN 'cancelled' ELSE stage END, \
@@ -396,16 +409,22 @@ impl Store {
         self.release_leases(Some(now)).await
     }
 
-    /// At server start, before any worker runs: every `running` job belongs to
-    /// the previous, dead process and is released as by
-    /// [`Store::requeue_expired_leases`]. Returns how many.
+    /// At server start, before any worker runs: on SQLite every `running`
+    /// job belongs to the previous, dead process and is released as by
+    /// [`Store::requeue_expired_leases`]. On PostgreSQL the queue is shared
+    /// by replicas and a running job may be another live replica's: only
+    /// lapsed leases are released (the rest lapse, or finish, in their
+    /// time). Returns how many.
     pub(crate) async fn requeue_running_jobs(&self) -> Result<u64, StoreError> {
-        self.release_leases(None).await
+        match self.backend() {
+            Backend::Sqlite => self.release_leases(None).await,
+            Backend::Postgres => self.release_leases(Some(UnixMs::now())).await,
+        }
     }
 
     async fn release_leases(&self, expired_before: Option<UnixMs>) -> Result<u64, StoreError> {
         let mut tx = self.begin_write().await?;
-        let released = sqlx::query(concat!(
+        let released = db::query(concat!(
             "UPDATE jobs SET ",
             release_set!(),
             "WHERE state = 'running' AND (?2 IS NULL OR lease_expires_at < ?2)"
@@ -420,7 +439,7 @@ impl Store {
     }
 
     pub(crate) async fn get_job(&self, id: &str) -> Result<JobRecord, StoreError> {
-        let row = sqlx::query(concat!(
+        let row = db::query(concat!(
             "SELECT ",
             job_columns!(),
             " FROM jobs WHERE id = ?"
@@ -441,7 +460,7 @@ impl Store {
     ) -> Result<Page<JobRecord>, StoreError> {
         let page_size = clamp_page_size(page_size);
         let before = parse_token::<1>(page_token)?.map_or(i64::MAX, |[seq]| seq);
-        let rows = sqlx::query(concat!(
+        let rows = db::query(concat!(
             "SELECT ",
             job_columns!(),
             " FROM jobs WHERE (?1 IS NULL OR recipient_id = ?1) AND seq < ?2 \
@@ -466,11 +485,11 @@ impl Store {
 
 /// Queues a job inside the caller's write transaction.
 pub(super) async fn enqueue_in(
-    conn: &mut sqlx::SqliteConnection,
+    conn: &mut Conn,
     recipient_id: &str,
     spec_json: &str,
 ) -> Result<JobRecord, StoreError> {
-    let row = sqlx::query(concat!(
+    let row = db::query(concat!(
         "INSERT INTO jobs (id, recipient_id, state, spec_json, stage, created_at) \
          VALUES (?, ?, 'queued', ?, 'queued', ?) RETURNING ",
         job_columns!()

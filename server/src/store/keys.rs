@@ -3,7 +3,7 @@
 
 use rand::RngCore;
 
-use super::{Store, StoreError, UnixMs};
+use super::{Store, StoreError, UnixMs, db};
 
 /// The key that seals page tokens (`api::page_tokens`).
 const PAGE_TOKEN_KEY: &str = "page_token";
@@ -19,7 +19,7 @@ impl Store {
         let mut fresh = [0u8; 32];
         rand::rng().fill_bytes(&mut fresh);
         let mut tx = self.begin_write().await?;
-        sqlx::query(
+        db::query(
             "INSERT INTO server_keys (name, secret, created_at) VALUES (?, ?, ?) \
              ON CONFLICT (name) DO NOTHING",
         )
@@ -28,7 +28,7 @@ impl Store {
         .bind(UnixMs::now().0)
         .execute(&mut *tx)
         .await?;
-        let stored: Vec<u8> = sqlx::query_scalar("SELECT secret FROM server_keys WHERE name = ?")
+        let stored: Vec<u8> = db::query_scalar("SELECT secret FROM server_keys WHERE name = ?")
             .bind(name)
             .fetch_one(&mut *tx)
             .await?;

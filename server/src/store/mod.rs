@@ -1,35 +1,39 @@
 //! Persistence: every SQL statement of the service lives in this module.
 //!
-//! One SQLite file in WAL mode, opened through [`Store::open`]. Each aggregate
+//! One SQLite file in WAL mode ([`Store::open`]) or one PostgreSQL database
+//! shared by any number of replicas ([`Store::open_database`]); `db.rs` is the
+//! seam between the SQL, written once, and the two backends. Each aggregate
 //! has its own file (recipients, sessions, calibrations, jobs); session frames
 //! are stored as checksummed binary chunks (`frames`).
 //!
 //! Rules every function here follows:
-//! - write transactions start with `BEGIN IMMEDIATE`, so concurrent writers
-//!   queue on the busy timeout instead of failing with `SQLITE_BUSY` when a
-//!   deferred transaction tries to upgrade;
+//! - write transactions start with [`db::Pool::begin_write`] (`BEGIN
+//!   IMMEDIATE` on SQLite, the store's advisory lock on PostgreSQL), so
+//!   concurrent writers queue instead of failing when a deferred transaction
+//!   tries to upgrade, and read-then-write code sees no writer in between;
 //! - a multi-row change (a session and its frames, a finished job and its
 //!   calibration) is one transaction, so readers see it whole or not at all;
 //! - queries are runtime-checked (`sqlx::query`), there is no build-time database.
 
-use std::collections::HashMap;
 use std::fmt;
 use std::path::Path;
 use std::str::FromStr;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
+use sqlx::postgres::{PgConnectOptions, PgDatabaseError, PgPoolOptions};
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::{ConnectOptions, Connection, Sqlite, Transaction};
+use sqlx::{ConnectOptions, Connection};
 
 mod access;
 mod calibrations;
+mod db;
 mod drift;
 mod frames;
 mod jobs;
 mod keys;
+mod location;
 mod recipients;
 mod recordings;
 mod requests;
@@ -43,11 +47,13 @@ pub(crate) mod tests;
 pub(crate) use access::Clinic;
 pub use access::{NewToken, Role, TokenRecord, TokenScope};
 pub(crate) use calibrations::{CalibrationRecord, MAX_ACTIVATIONS_SHOWN, NewCalibration};
+pub use db::Backend;
 pub(crate) use drift::{
     NewWearSummary, RecalibrationRequestRecord, WearSource, WearSummaryRecord, WearWindows,
 };
 pub(crate) use frames::CHUNK_FRAMES;
 pub(crate) use jobs::{JobRecord, JobState};
+pub use location::{DEFAULT_PG_POOL_SIZE, Database};
 pub(crate) use recipients::{NewRecipient, Recipient};
 pub(crate) use requests::RequestKey;
 pub(crate) use sessions::{NewSession, SessionFollowUp, SessionKind, SessionRecord, SessionState};
@@ -122,30 +128,62 @@ impl From<sqlx::Error> for StoreError {
     }
 }
 
-/// `SQLITE_FULL` (13), in its primary or an extended code.
-fn is_full(e: &sqlx::Error) -> bool {
-    const SQLITE_FULL: i64 = 13;
+/// PostgreSQL's SQLSTATE of `e`, when PostgreSQL raised it.
+fn pg_code(e: &sqlx::Error) -> Option<String> {
     match e {
         sqlx::Error::Database(db) => db
-            .code()
-            .and_then(|c| c.parse::<i64>().ok())
-            .is_some_and(|c| c & 0xff == SQLITE_FULL),
-        _ => false,
+            .try_downcast_ref::<PgDatabaseError>()
+            .map(|pg| pg.code().to_string()),
+        _ => None,
     }
+}
+
+/// SQLite's result code of `e` (primary or extended), when SQLite raised it.
+fn sqlite_code(e: &sqlx::Error) -> Option<i64> {
+    match e {
+        sqlx::Error::Database(db) if db.try_downcast_ref::<PgDatabaseError>().is_none() => {
+            db.code().and_then(|c| c.parse::<i64>().ok())
+        }
+        _ => None,
+    }
+}
+
+/// `SQLITE_FULL` (13), in its primary or an extended code; PostgreSQL's
+/// `disk_full` (53100).
+fn is_full(e: &sqlx::Error) -> bool {
+    const SQLITE_FULL: i64 = 13;
+    if let Some(code) = pg_code(e) {
+        return code == "53100";
+    }
+    sqlite_code(e).is_some_and(|c| c & 0xff == SQLITE_FULL)
 }
 
 fn is_overload(e: &sqlx::Error) -> bool {
     const SQLITE_BUSY: i64 = 5;
     const SQLITE_LOCKED: i64 = 6;
-    match e {
-        sqlx::Error::PoolTimedOut => true,
-        sqlx::Error::Database(db) => db
-            .code()
-            .and_then(|c| c.parse::<i64>().ok())
-            // The extended code's low byte is the primary code.
-            .is_some_and(|c| matches!(c & 0xff, SQLITE_BUSY | SQLITE_LOCKED)),
-        _ => false,
+    if matches!(e, sqlx::Error::PoolTimedOut) {
+        return true;
     }
+    if let Some(code) = pg_code(e) {
+        // serialization_failure, deadlock_detected, lock_not_available,
+        // too_many_connections: nothing was written, a retry may pass.
+        return matches!(code.as_str(), "40001" | "40P01" | "55P03" | "53300");
+    }
+    // The extended code's low byte is the primary code.
+    sqlite_code(e).is_some_and(|c| matches!(c & 0xff, SQLITE_BUSY | SQLITE_LOCKED))
+}
+
+/// The database went away (a lost connection, a server shutting down or
+/// starting): the pool reconnects on the next call.
+fn is_connection_lost(e: &sqlx::Error) -> bool {
+    if let Some(code) = pg_code(e) {
+        // connection_exception (08…), admin/crash shutdown, cannot_connect_now.
+        return code.starts_with("08") || matches!(code.as_str(), "57P01" | "57P02" | "57P03");
+    }
+    matches!(
+        e,
+        sqlx::Error::PoolClosed | sqlx::Error::WorkerCrashed | sqlx::Error::Io(_)
+    )
 }
 
 impl StoreError {
@@ -166,13 +204,7 @@ impl StoreError {
     pub(crate) fn is_transient(&self) -> bool {
         match self {
             StoreError::Overloaded(_) | StoreError::Full(_) => true,
-            StoreError::Database(e) => {
-                is_overload(e)
-                    || matches!(
-                        e,
-                        sqlx::Error::PoolClosed | sqlx::Error::WorkerCrashed | sqlx::Error::Io(_)
-                    )
-            }
+            StoreError::Database(e) => is_overload(e) || is_connection_lost(e),
             _ => false,
         }
     }
@@ -182,32 +214,40 @@ impl StoreError {
 /// every other error passes through as [`StoreError::Database`].
 ///
 /// SQLite names the columns, not the constraint, in its message
-/// (`UNIQUE constraint failed: recipients.external_code`), so that is what is matched.
+/// (`UNIQUE constraint failed: recipients.external_code`), so that is what is
+/// matched there; PostgreSQL reports the constraint's name, which
+/// `migrations/postgres/` gives each one for this table.
 fn map_constraint(err: sqlx::Error) -> StoreError {
-    const UNIQUE_FIELDS: &[(&str, &str, &str)] = &[
+    /// (SQLite's message ends with, PostgreSQL's constraint, field, message)
+    const UNIQUE_FIELDS: &[(&str, &str, &str, &str)] = &[
         (
             // 0004: unique per clinic (an expression index, named so).
             "index 'recipients_clinic_code_key'",
+            "recipients_clinic_code_key",
             "external_code",
             "this clinic already has a recipient with this external code",
         ),
         (
             "recipient_sensors.recipient_id, recipient_sensors.name",
+            "recipient_sensors_name_key",
             "sensors",
             "sensor names must be unique within a recipient",
         ),
         (
             "clinics.display_name",
+            "clinics_display_name_key",
             "display_name",
             "a clinic with this name already exists",
         ),
         (
             "request_ids.caller, request_ids.request_id",
+            "request_ids_pkey",
             "request_id",
             "a request with this request_id committed while this one ran",
         ),
         (
             "calibrations.job_id",
+            "calibrations_job_id_key",
             "job_id",
             "this job has already produced a calibration",
         ),
@@ -215,8 +255,9 @@ fn map_constraint(err: sqlx::Error) -> StoreError {
     if let sqlx::Error::Database(db) = &err {
         if db.kind() == sqlx::error::ErrorKind::UniqueViolation {
             let msg = db.message();
-            for &(columns, field, message) in UNIQUE_FIELDS {
-                if msg.ends_with(columns) {
+            let constraint = db.constraint();
+            for &(columns, name, field, message) in UNIQUE_FIELDS {
+                if msg.ends_with(columns) || constraint == Some(name) {
                     return StoreError::AlreadyExists {
                         field,
                         message: message.to_string(),
@@ -327,24 +368,45 @@ fn into_page<T>(mut rows: Vec<T>, page_size: u32, key: impl Fn(&T) -> Vec<i64>) 
     }
 }
 
-/// Every migration in `migrations/`, embedded at build time.
-pub(crate) static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+/// Inside a write transaction that changed what [`Store::generation`] guards
+/// for `recipient_id`: bumps it, committed with the change.
+async fn touch(conn: &mut db::Conn, recipient_id: &str) -> Result<(), StoreError> {
+    db::query("UPDATE recipients SET generation = generation + 1 WHERE id = ?")
+        .bind(recipient_id)
+        .execute(conn)
+        .await?;
+    Ok(())
+}
+
+/// Every SQLite migration (`migrations/sqlite/`), embedded at build time.
+pub(crate) static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/sqlite");
+/// The PostgreSQL schema (`migrations/postgres/`), embedded at build time.
+pub(crate) static PG_MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/postgres");
+
+/// How long a PostgreSQL call waits for a free connection (SQLite's busy
+/// timeout, for the same reason): past it the call is `Overloaded`.
+const PG_ACQUIRE_TIMEOUT: Duration = BUSY_TIMEOUT;
 
 /// The handle every layer shares. Cloning is cheap (the pool is reference-counted).
 #[derive(Clone)]
 pub struct Store {
-    pool: SqlitePool,
-    /// Per recipient, how many committed writes changed what a Fuse stream
-    /// opens on (active version, wear evidence, the recipient itself):
-    /// caches above the store compare it to know they are current.
-    generations: Arc<Mutex<HashMap<String, u64>>>,
+    pool: db::Pool,
 }
 
 impl fmt::Debug for Store {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("Store")
+            .field("backend", &self.pool.backend())
             .field("connections", &self.pool.size())
             .finish_non_exhaustive()
+    }
+}
+
+/// What only SQLite has refuses on PostgreSQL with this error.
+fn sqlite_only(what: &'static str, instead: &str) -> StoreError {
+    StoreError::FailedPrecondition {
+        field: what,
+        message: format!("{what} exists for a SQLite database only; on PostgreSQL {instead}"),
     }
 }
 
@@ -352,6 +414,47 @@ impl Store {
     /// Opens (creating if missing) the database at `path` and applies pending migrations.
     pub async fn open(path: &Path) -> Result<Store, StoreError> {
         Store::open_with(path, None).await
+    }
+
+    /// Opens either backend and applies pending migrations. `max_bytes`
+    /// (SQLite only, see [`Store::open_with`]) is refused on PostgreSQL;
+    /// `pool_size` is PostgreSQL's connection count (SQLite keeps its own).
+    pub async fn open_database(
+        db: &Database,
+        max_bytes: Option<u64>,
+        pool_size: u32,
+    ) -> Result<Store, StoreError> {
+        match db {
+            Database::Sqlite(path) => Store::open_with(path, max_bytes).await,
+            Database::Postgres(_) if max_bytes.is_some() => Err(sqlite_only(
+                "max_db_bytes",
+                "limit the database's size with the server's own quotas or disk",
+            )),
+            Database::Postgres(url) => Store::open_postgres(url, pool_size).await,
+        }
+    }
+
+    /// Connects to PostgreSQL at `url`, applies pending migrations (each in
+    /// its own transaction; sqlx holds an advisory lock meanwhile, so
+    /// replicas starting together migrate once) and keeps a pool of
+    /// `pool_size` connections. A connection that breaks is replaced on a
+    /// later call: a database that went away and came back needs no restart.
+    pub async fn open_postgres(url: &str, pool_size: u32) -> Result<Store, StoreError> {
+        let options = PgConnectOptions::from_str(url)?;
+        let pool = PgPoolOptions::new()
+            .max_connections(pool_size.max(1))
+            .acquire_timeout(PG_ACQUIRE_TIMEOUT)
+            .connect_with(options)
+            .await?;
+        PG_MIGRATOR.run(&pool).await?;
+        Ok(Store {
+            pool: db::Pool::Postgres(pool),
+        })
+    }
+
+    /// Which engine this store runs on.
+    pub fn backend(&self) -> Backend {
+        self.pool.backend()
     }
 
     /// [`Store::open`], the database growing to at most `max_bytes` (SQLite's
@@ -384,34 +487,50 @@ impl Store {
             .connect_with(options)
             .await?;
         Ok(Store {
-            pool,
-            generations: Arc::default(),
+            pool: db::Pool::Sqlite(pool),
         })
     }
 
     /// The recipient's generation: read it *before* reading what it
     /// guards, and a value cached with it is current while it is unchanged.
-    pub(crate) fn generation(&self, recipient_id: &str) -> u64 {
-        let g = self.generations.lock().unwrap_or_else(|e| e.into_inner());
-        g.get(recipient_id).copied().unwrap_or(0)
+    /// It is a column bumped in the transaction of every write it guards
+    /// ([`touch`]), so a write by any process (another replica) is seen;
+    /// `u64::MAX` for a recipient that does not exist (any cache is stale).
+    pub(crate) async fn generation(&self, recipient_id: &str) -> Result<u64, StoreError> {
+        let g: Option<i64> = db::query_scalar("SELECT generation FROM recipients WHERE id = ?")
+            .bind(recipient_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(g.map_or(u64::MAX, |g| g.unsigned_abs()))
     }
 
-    /// After a commit that changed what [`Self::generation`] guards.
-    fn touch(&self, recipient_id: &str) {
-        let mut g = self.generations.lock().unwrap_or_else(|e| e.into_inner());
-        *g.entry(recipient_id.to_string()).or_insert(0) += 1;
-    }
-
-    /// The pool, for tests; production code goes through the methods.
+    /// The SQLite pool, for SQLite-only tests (PRAGMAs, raw file damage).
     #[cfg(test)]
     pub(crate) fn pool(&self) -> &SqlitePool {
+        match &self.pool {
+            db::Pool::Sqlite(p) => p,
+            db::Pool::Postgres(_) => panic!("a SQLite-only test ran on PostgreSQL"),
+        }
+    }
+
+    /// The pool of either backend, for tests that run raw SQL on both.
+    #[cfg(test)]
+    fn db(&self) -> &db::Pool {
         &self.pool
+    }
+
+    fn sqlite_pool(&self, what: &'static str, instead: &str) -> Result<&SqlitePool, StoreError> {
+        match &self.pool {
+            db::Pool::Sqlite(p) => Ok(p),
+            db::Pool::Postgres(_) => Err(sqlite_only(what, instead)),
+        }
     }
 
     /// `PRAGMA integrity_check`: `"ok"` for a healthy file, else SQLite's findings.
     pub async fn integrity_check(&self) -> Result<String, StoreError> {
+        let pool = self.sqlite_pool("integrity_check", "PostgreSQL checks its own pages")?;
         let lines: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
-            .fetch_all(&self.pool)
+            .fetch_all(pool)
             .await?;
         Ok(lines.join("\n"))
     }
@@ -420,14 +539,12 @@ impl Store {
     /// read transaction, so it is safe while the server writes). `out` must
     /// not exist yet.
     pub async fn backup_to(&self, out: &Path) -> Result<(), StoreError> {
+        let pool = self.sqlite_pool("backup", "back up with pg_dump")?;
         let out = out.to_str().ok_or_else(|| StoreError::InvalidArgument {
             field: "out",
             message: "the backup path must be valid UTF-8".into(),
         })?;
-        sqlx::query("VACUUM INTO ?")
-            .bind(out)
-            .execute(&self.pool)
-            .await?;
+        sqlx::query("VACUUM INTO ?").bind(out).execute(pool).await?;
         Ok(())
     }
 
@@ -451,8 +568,9 @@ impl Store {
         self.pool.close().await;
     }
 
-    /// A write transaction holding SQLite's write lock from its first statement.
-    async fn begin_write(&self) -> Result<Transaction<'static, Sqlite>, StoreError> {
-        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    /// A write transaction holding the store's write lock from its first
+    /// statement (see [`db::Pool::begin_write`]).
+    async fn begin_write(&self) -> Result<db::Tx, StoreError> {
+        Ok(self.pool.begin_write().await?)
     }
 }

@@ -1,7 +1,6 @@
 //! Recipients: the people calibrations are made for, with the sensors they wear.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, SqliteConnection};
+use super::db::{self, Conn, Row};
 
 use super::requests::{self, RequestKey};
 use super::{
@@ -50,7 +49,7 @@ macro_rules! recipient_columns {
     };
 }
 
-fn recipient_from_row(row: &SqliteRow) -> Result<(i64, Recipient), sqlx::Error> {
+fn recipient_from_row(row: &Row) -> Result<(i64, Recipient), sqlx::Error> {
     Ok((
         row.try_get("seq")?,
         Recipient {
@@ -67,11 +66,8 @@ fn recipient_from_row(row: &SqliteRow) -> Result<(i64, Recipient), sqlx::Error> 
     ))
 }
 
-async fn load_sensors(
-    conn: &mut SqliteConnection,
-    recipient_id: &str,
-) -> Result<Vec<SensorSite>, StoreError> {
-    let rows = sqlx::query(
+async fn load_sensors(conn: &mut Conn, recipient_id: &str) -> Result<Vec<SensorSite>, StoreError> {
+    let rows = db::query(
         "SELECT name, site FROM recipient_sensors WHERE recipient_id = ? ORDER BY position",
     )
     .bind(recipient_id)
@@ -89,10 +85,10 @@ async fn load_sensors(
 
 /// Fetches one recipient with its sensors; composes inside a transaction.
 pub(super) async fn fetch_recipient(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     id: &str,
 ) -> Result<Option<Recipient>, StoreError> {
-    let row = sqlx::query(concat!(
+    let row = db::query(concat!(
         "SELECT ",
         recipient_columns!(),
         " FROM recipients WHERE id = ?"
@@ -108,11 +104,8 @@ pub(super) async fn fetch_recipient(
 
 /// `NotFound` unless the recipient exists (used before writing children, so the
 /// caller gets a named error rather than a bare foreign-key failure).
-pub(super) async fn require_recipient(
-    conn: &mut SqliteConnection,
-    id: &str,
-) -> Result<(), StoreError> {
-    let found: Option<i64> = sqlx::query_scalar("SELECT 1 FROM recipients WHERE id = ?")
+pub(super) async fn require_recipient(conn: &mut Conn, id: &str) -> Result<(), StoreError> {
+    let found: Option<i64> = db::query_scalar("SELECT 1 FROM recipients WHERE id = ?")
         .bind(id)
         .fetch_optional(&mut *conn)
         .await?;
@@ -135,7 +128,7 @@ impl Store {
         let id = new_id();
         let now = UnixMs::now();
         let mut tx = self.begin_write().await?;
-        sqlx::query(
+        db::query(
             "INSERT INTO recipients \
              (id, external_code, display_name, notes, created_at, updated_at, clinic_id) \
              VALUES (?, ?, ?, ?, ?, ?, ?)",
@@ -151,7 +144,7 @@ impl Store {
         .await
         .map_err(map_constraint)?;
         for (position, (name, site)) in new.sensors.iter().enumerate() {
-            sqlx::query(
+            db::query(
                 "INSERT INTO recipient_sensors (recipient_id, position, name, site) \
                  VALUES (?, ?, ?, ?)",
             )
@@ -201,7 +194,7 @@ impl Store {
         let page_size = clamp_page_size(page_size);
         let after = parse_token::<1>(page_token)?.map_or(0, |[seq]| seq);
         let mut tx = self.pool.begin().await?;
-        let rows = sqlx::query(concat!(
+        let rows = db::query(concat!(
             "SELECT ",
             recipient_columns!(),
             " FROM recipients WHERE seq > ? AND (?2 IS NULL OR clinic_id = ?2) ORDER BY seq LIMIT ?3"
@@ -237,7 +230,7 @@ impl Store {
             return self.get_recipient(id).await;
         }
         let mut tx = self.begin_write().await?;
-        let changed = sqlx::query(
+        let changed = db::query(
             "UPDATE recipients SET notes = COALESCE(?, notes), \
              display_name = COALESCE(?, display_name), updated_at = ? WHERE id = ?",
         )
@@ -254,8 +247,8 @@ impl Store {
         let r = fetch_recipient(&mut tx, id)
             .await?
             .ok_or_else(|| StoreError::not_found("recipient", id))?;
+        super::touch(&mut tx, id).await?;
         tx.commit().await?;
-        self.touch(id);
         Ok(r)
     }
 }

@@ -7,7 +7,7 @@
 use super::drift::{self, NewWearSummary, WearSource, WearWindows};
 use super::frames;
 use super::sessions::{SessionState, insert_chunk};
-use super::{Store, StoreError};
+use super::{Store, StoreError, db};
 use trunkcal_engine::session::Session;
 
 impl Store {
@@ -30,7 +30,7 @@ impl Store {
         }
         let bytes = frames::encode_chunk(chunk, 0..n);
         let mut tx = self.begin_write().await?;
-        let updated = sqlx::query(
+        let updated = db::query(
             "UPDATE sessions SET frame_count = frame_count + ?, duration_s = ? \
              WHERE id = ? AND state = ?",
         )
@@ -60,7 +60,7 @@ impl Store {
         replaces: Option<&str>,
     ) -> Result<(), StoreError> {
         let mut tx = self.begin_write().await?;
-        let updated = sqlx::query("UPDATE sessions SET state = ? WHERE id = ? AND state = ?")
+        let updated = db::query("UPDATE sessions SET state = ? WHERE id = ? AND state = ?")
             .bind(SessionState::Complete.as_str())
             .bind(id)
             .bind(SessionState::Recording.as_str())
@@ -71,7 +71,7 @@ impl Store {
             return Err(not_recording(id));
         }
         if let Some(old) = replaces {
-            sqlx::query("DELETE FROM wear_summaries WHERE id = ? AND recipient_id = ?")
+            db::query("DELETE FROM wear_summaries WHERE id = ? AND recipient_id = ?")
                 .bind(old)
                 .bind(recipient_id)
                 .execute(&mut *tx)
@@ -87,18 +87,24 @@ impl Store {
             };
             drift::insert_summary(&mut tx, &summary).await?;
         }
-        tx.commit().await?;
         if evidence {
-            self.touch(recipient_id);
+            super::touch(&mut tx, recipient_id).await?;
         }
+        tx.commit().await?;
         Ok(())
     }
 
     /// At start: every session still `recording` belongs to a stream of a
     /// process that is gone; marks them `interrupted` and returns how many.
+    /// On PostgreSQL a recording may be a live stream of another replica, so
+    /// nothing is marked (0): a dead replica's recording keeps its chunks and
+    /// stays `recording` (the README's replicas section says so).
     pub async fn interrupt_recordings(&self) -> Result<u64, StoreError> {
+        if self.backend() == super::Backend::Postgres {
+            return Ok(0);
+        }
         let mut tx = self.begin_write().await?;
-        let n = sqlx::query("UPDATE sessions SET state = ? WHERE state = ?")
+        let n = db::query("UPDATE sessions SET state = ? WHERE state = ?")
             .bind(SessionState::Interrupted.as_str())
             .bind(SessionState::Recording.as_str())
             .execute(&mut *tx)

@@ -6,7 +6,7 @@
 
 use std::time::Duration;
 
-use sqlx::{Row, SqliteConnection};
+use super::db::{self, Conn};
 
 use super::{Store, StoreError, UnixMs};
 
@@ -47,7 +47,7 @@ fn cutoff(now: UnixMs) -> i64 {
 /// a concurrent request with the same id committed first, and the whole
 /// transaction must roll back.
 pub(super) async fn record(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     key: Option<&RequestKey>,
     resource: &str,
 ) -> Result<(), StoreError> {
@@ -55,11 +55,11 @@ pub(super) async fn record(
         return Ok(());
     };
     let now = UnixMs::now();
-    sqlx::query("DELETE FROM request_ids WHERE created_at < ?")
+    db::query("DELETE FROM request_ids WHERE created_at < ?")
         .bind(cutoff(now))
         .execute(&mut *conn)
         .await?;
-    sqlx::query(
+    db::query(
         "INSERT INTO request_ids (caller, request_id, rpc, request_hash, resource, created_at) \
          VALUES (?, ?, ?, ?, ?, ?)",
     )
@@ -82,7 +82,7 @@ impl Store {
         &self,
         key: &RequestKey,
     ) -> Result<Option<RecordedRequest>, StoreError> {
-        let row = sqlx::query(
+        let row = db::query(
             "SELECT rpc, request_hash, resource, created_at FROM request_ids \
              WHERE caller = ? AND request_id = ? AND created_at >= ?",
         )
@@ -130,8 +130,8 @@ mod tests {
     }
 
     async fn jobs(store: &Store) -> i64 {
-        sqlx::query_scalar("SELECT COUNT(*) FROM jobs")
-            .fetch_one(store.pool())
+        db::query_scalar("SELECT COUNT(*) FROM jobs")
+            .fetch_one(store.db())
             .await
             .unwrap()
     }
@@ -234,14 +234,14 @@ mod tests {
         let r = recipient(&store, "A1").await;
         let k = key("token:a", "old", "h");
         let old = UnixMs::now().0 - super::super::duration_ms(RETENTION) - 1000;
-        sqlx::query(
+        db::query(
             "INSERT INTO request_ids (caller, request_id, rpc, request_hash, resource, \
              created_at) VALUES (?, ?, 'CreateRecipient', 'h', 'jobs/x', ?)",
         )
         .bind(&k.caller)
         .bind(&k.request_id)
         .bind(old)
-        .execute(store.pool())
+        .execute(store.db())
         .await
         .unwrap();
         assert_eq!(store.recorded_request(&k).await.unwrap(), None);
@@ -252,8 +252,8 @@ mod tests {
             .unwrap();
         let rec = store.recorded_request(&k).await.unwrap().unwrap();
         assert_eq!(rec.resource, format!("jobs/{}", job.id));
-        let rows: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM request_ids")
-            .fetch_one(store.pool())
+        let rows: i64 = db::query_scalar("SELECT COUNT(*) FROM request_ids")
+            .fetch_one(store.db())
             .await
             .unwrap();
         assert_eq!(rows, 1);

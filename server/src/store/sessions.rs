@@ -1,8 +1,7 @@
 //! Sessions: recording metadata in `sessions`, frames in checksummed chunks
 //! (`session_chunks`, codec in [`super::frames`]).
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, SqliteConnection};
+use super::db::{self, Conn, Row};
 
 use super::drift::{self, NewWearSummary, WearSource, WearWindows};
 use super::frames::{self, CHUNK_FRAMES};
@@ -171,13 +170,13 @@ macro_rules! session_columns {
 
 /// One encoded chunk of frames, with its CRC-32, inside the caller's write.
 pub(super) async fn insert_chunk(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     session_id: &str,
     seq: i64,
     frame_count: i64,
     bytes: &[u8],
 ) -> Result<(), StoreError> {
-    sqlx::query(
+    db::query(
         "INSERT INTO session_chunks (session_id, seq, frame_count, bytes, crc32) \
          VALUES (?, ?, ?, ?, ?)",
     )
@@ -191,12 +190,12 @@ pub(super) async fn insert_chunk(
     Ok(())
 }
 
-fn count(row: &SqliteRow, column: &str, id: &str) -> Result<u64, StoreError> {
+fn count(row: &Row, column: &str, id: &str) -> Result<u64, StoreError> {
     let v: i64 = row.try_get(column)?;
     u64::try_from(v).map_err(|_| StoreError::corrupt(format!("session {id}: {column} = {v}")))
 }
 
-fn session_from_row(row: &SqliteRow) -> Result<(i64, SessionRecord), StoreError> {
+fn session_from_row(row: &Row) -> Result<(i64, SessionRecord), StoreError> {
     let id: String = row.try_get("id")?;
     let kind: String = row.try_get("kind")?;
     let kind = SessionKind::parse(&kind)
@@ -266,7 +265,7 @@ impl Store {
 
         let mut tx = self.begin_write().await?;
         require_recipient(&mut tx, &new.recipient_id).await?;
-        sqlx::query(
+        db::query(
             "INSERT INTO sessions (id, recipient_id, kind, sample_rate_hz, sensors_json, \
              recorded_at, notes, created_at, frame_count, trial_count, duration_s, \
              reference_frames, state) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -292,7 +291,7 @@ impl Store {
         }
         let new_evidence = follow.wear_windows.is_some();
         if let Some(old) = &follow.replaces_summary {
-            sqlx::query("DELETE FROM wear_summaries WHERE id = ? AND recipient_id = ?")
+            db::query("DELETE FROM wear_summaries WHERE id = ? AND recipient_id = ?")
                 .bind(old)
                 .bind(&new.recipient_id)
                 .execute(&mut *tx)
@@ -317,10 +316,10 @@ impl Store {
         }
         let name = format!("recipients/{}/sessions/{id}", new.recipient_id);
         requests::record(&mut tx, key, &name).await?;
-        tx.commit().await?;
         if new_evidence {
-            self.touch(&new.recipient_id);
+            super::touch(&mut tx, &new.recipient_id).await?;
         }
+        tx.commit().await?;
         let record = SessionRecord {
             id,
             recipient_id: new.recipient_id,
@@ -337,7 +336,7 @@ impl Store {
     }
 
     pub(crate) async fn get_session(&self, id: &str) -> Result<SessionRecord, StoreError> {
-        let row = sqlx::query(concat!(
+        let row = db::query(concat!(
             "SELECT ",
             session_columns!(),
             " FROM sessions WHERE id = ?"
@@ -366,7 +365,7 @@ impl Store {
         let cursor = parse_token::<2>(page_token)?;
         let mut tx = self.pool.begin().await?;
         require_recipient(&mut tx, recipient_id).await?;
-        let rows = sqlx::query(concat!(
+        let rows = db::query(concat!(
             "SELECT ",
             session_columns!(),
             " FROM sessions WHERE recipient_id = ?1 \
@@ -403,7 +402,7 @@ impl Store {
     pub(crate) async fn load_session(&self, id: &str) -> Result<Session, StoreError> {
         // One read transaction: metadata and chunks from the same snapshot.
         let mut tx = self.pool.begin().await?;
-        let row = sqlx::query(concat!(
+        let row = db::query(concat!(
             "SELECT ",
             session_columns!(),
             " FROM sessions WHERE id = ?"
@@ -413,7 +412,7 @@ impl Store {
         .await?
         .ok_or_else(|| StoreError::not_found("session", id))?;
         let (_, record) = session_from_row(&row)?;
-        let chunks = sqlx::query(
+        let chunks = db::query(
             "SELECT seq, frame_count, bytes, crc32 FROM session_chunks \
              WHERE session_id = ? ORDER BY seq",
         )
@@ -436,7 +435,7 @@ impl Store {
                 .ok()
                 .filter(|&c| (1..=CHUNK_FRAMES).contains(&c))
                 .ok_or_else(|| bad(format!("frame_count {frame_count} out of range")))?;
-            let bytes: &[u8] = chunk.try_get("bytes")?;
+            let bytes: &[u8] = chunk.try_get_bytes("bytes")?;
             let stored_crc: i64 = chunk.try_get("crc32")?;
             // Length first: a truncated chunk says so rather than "bad checksum".
             let size = frames::frame_size(n_sensors);

@@ -261,13 +261,12 @@ impl FuseService for FuseStreamService {
         let mut cached = None;
         let mut _loading = None;
         if open.version == 0 {
-            cached = self.state.cached_opening(&recipient_id);
+            cached = self.state.cached_opening(&recipient_id).await;
             if cached.is_none() {
                 _loading = Some(self.state.opening_gate(&recipient_id).lock_owned().await);
-                cached = self.state.cached_opening(&recipient_id);
+                cached = self.state.cached_opening(&recipient_id).await;
             }
         }
-        let generation = self.state.store.generation(&recipient_id);
         // Access first (outside its scope a recipient does not exist), then
         // the stream limits, then the calibration.
         let (opening, slot) = match cached {
@@ -276,6 +275,8 @@ impl FuseService for FuseStreamService {
                 (o, self.state.open_stream(&p.actor)?)
             }
             None => {
+                // Read before what it guards (the store's rule).
+                let generation = self.state.store.generation(&recipient_id).await?;
                 let recipient = self
                     .state
                     .recipient_for(&p, &recipient_id, Action::Fuse)
