@@ -1,5 +1,6 @@
 //! Why a version was activated (issue 13): the reason given with an
-//! activation, stored in `calibration_activations.reason` (migration 0009)
+//! activation, stored in `calibration_activations.reason` (SQLite migration 0009,
+//! PostgreSQL 0002)
 //! and as the detail of its `activate_calibration` audit event, in the
 //! activation's own transaction.
 //!
@@ -7,13 +8,12 @@
 //! a second backend (this replaces `activate_calibration_keyed` and
 //! `list_recipient_activations` there): [`activate_in`] is unchanged and the
 //! reason is written onto the rows it has just inserted, which no other
-//! writer can touch before the commit (`BEGIN IMMEDIATE` holds the write
-//! lock). Re-activating the active version logs another activation.
-
-use sqlx::{Row, SqliteConnection};
+//! writer can touch before the commit (the write transaction holds the
+//! write lock on both backends). Re-activating the active version logs another activation.
 
 use super::calibrations::{ActivationRecord, CalibrationRecord, activate_in};
 use super::requests::{self, RequestKey};
+use super::db::{self, Conn};
 use super::{Store, StoreError, UnixMs};
 
 /// One activation of one of a recipient's versions, with its reason.
@@ -28,12 +28,12 @@ pub(crate) struct ReasonedActivation {
 /// Sets `reason` on the newest activation of the version and on the newest
 /// audit event for it: the rows [`activate_in`] wrote in this transaction.
 async fn record_reason(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     recipient_id: &str,
     version: i64,
     reason: &str,
 ) -> Result<(), StoreError> {
-    sqlx::query(
+    db::query(
         "UPDATE calibration_activations SET reason = ? WHERE seq = \
          (SELECT MAX(seq) FROM calibration_activations WHERE recipient_id = ? AND version = ?)",
     )
@@ -42,7 +42,7 @@ async fn record_reason(
     .bind(version)
     .execute(&mut *conn)
     .await?;
-    sqlx::query(
+    db::query(
         "UPDATE audit_events SET detail = ? WHERE seq = \
          (SELECT MAX(seq) FROM audit_events WHERE action = 'activate_calibration' AND target = ?)",
     )
@@ -71,8 +71,8 @@ impl Store {
         }
         let name = format!("recipients/{recipient_id}/calibrations/{version}");
         requests::record(&mut tx, key, &name).await?;
+        super::touch(&mut tx, recipient_id).await?;
         tx.commit().await?;
-        self.touch(recipient_id);
         Ok(c)
     }
 
@@ -82,7 +82,7 @@ impl Store {
         &self,
         recipient_id: &str,
     ) -> Result<Vec<ReasonedActivation>, StoreError> {
-        let rows = sqlx::query(
+        let rows = db::query(
             "SELECT version, activated_at, actor, reason FROM calibration_activations \
              WHERE recipient_id = ? ORDER BY seq",
         )
@@ -107,9 +107,10 @@ impl Store {
 
 #[cfg(test)]
 mod tests {
-    use crate::store::tests::{make_version, open, recipient};
+    use crate::store::tests::{make_version, on_both_backends, open, open_postgres, recipient};
 
-    /// The reason lands on this activation only, and in its audit event.
+    on_both_backends! {
+    // The reason lands on this activation only, and in its audit event.
     #[tokio::test]
     async fn the_reason_is_kept_with_its_activation_and_audited() {
         let (_dir, store) = open().await;
@@ -160,4 +161,5 @@ mod tests {
             assert!(details.contains(&want), "{want:?} not in {details:?}");
         }
     }
+}
 }
