@@ -34,6 +34,7 @@
 
 mod browser;
 mod http;
+pub mod load;
 mod rpc;
 mod server;
 mod tls;

@@ -15,6 +15,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use trunkcal_e2e::load::percentile;
 use trunkcal_e2e::{
     TestServer, activate, create_recipient, fuse_batch, fuse_frame, open_fuse, start_calibration,
     upload, wait_for_job,
@@ -59,13 +60,6 @@ fn parse_args() -> Result<Args> {
 /// Frame `i` of `s`, wrapping around; the caller sets its time.
 fn readings(s: &Session, i: usize) -> pb::FuseFrame {
     fuse_frame(s, i % s.len())
-}
-
-fn percentile(sorted: &[Duration], p: f64) -> Duration {
-    if sorted.is_empty() {
-        return Duration::ZERO;
-    }
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
 #[tokio::main]
