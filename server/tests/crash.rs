@@ -83,6 +83,36 @@ async fn connect(port: u16) -> Channel {
     .await
 }
 
+/// A server process on a free port and a channel to it, once it accepts
+/// connections.
+struct Running {
+    child: Child,
+    ch: Channel,
+}
+
+impl Running {
+    async fn start(db: &Path, log: &Path, extra: &[&str]) -> Running {
+        let port = free_port();
+        let child = spawn_server_with(db, port, log, extra);
+        Running {
+            child,
+            ch: connect(port).await,
+        }
+    }
+
+    /// SIGKILL (`Child::kill` on Unix), and the process reaped.
+    fn kill(mut self) {
+        self.child.kill().expect("SIGKILL");
+        self.child.wait().unwrap();
+    }
+}
+
+/// The database at `db` passes `integrity_check`, read apart from the server.
+async fn assert_intact(db: &Path) {
+    let store = Store::open(db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
 async fn create_recipient(ch: &Channel, code: &str, sensors: &[String]) -> pb::Recipient {
     RecipientServiceClient::new(ch.clone())
         .create_recipient(pb::CreateRecipientRequest {
@@ -1122,6 +1152,214 @@ async fn a_full_database_refuses_writes_whole_keeps_serving_and_recovers() {
     assert!(log_text.contains("database full"), "{log_text}");
     let store = Store::open(&db).await.unwrap();
     assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+/// Uploads wear to `parent` until the database refuses one, each size of
+/// `sizes` in turn (frames, largest first), so that at the end too little
+/// is left for even the smallest. Returns how many were acknowledged.
+async fn fill_database(ch: &Channel, parent: &str, sensors: &[String], sizes: &[usize]) -> usize {
+    let mut acknowledged = 0;
+    for &frames in sizes {
+        loop {
+            assert!(acknowledged < 200, "never full");
+            match upload_wear(ch, parent, sensors, frames, "fill").await {
+                Ok(_) => acknowledged += 1,
+                Err(status) => {
+                    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+                    assert!(status.message().contains("storage is full"), "{status:?}");
+                    break;
+                }
+            }
+        }
+    }
+    acknowledged
+}
+
+async fn versions(ch: &Channel, recipient: &str) -> Vec<pb::Calibration> {
+    CalibrationServiceClient::new(ch.clone())
+        .list_calibrations(pb::ListCalibrationsRequest {
+            parent: recipient.into(),
+            page_size: 100,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .calibrations
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_database_interrupts_a_recording_at_once_and_holds_a_fit_until_space_returns() {
+    const CHUNK: i64 = 4096;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("full-job.db");
+    let log = dir.path().join("server.log");
+    let sim = simulate(&SimConfig {
+        seed: 7,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let server = Running::start(&db, &log, &[]).await;
+    let r = calibrated_recipient(&server.ch, "FULL-JOB", &sim.mocap).await;
+    let training = SessionServiceClient::new(server.ch.clone())
+        .list_sessions(pb::ListSessionsRequest {
+            parent: r.name.clone(),
+            kind: pb::SessionKind::Mocap as i32,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions
+        .remove(0);
+    let sensors = vec!["a".to_string(), "b".to_string()];
+    let filler = create_recipient(&server.ch, "FULL-FILLER", &sensors).await;
+    server.kill();
+    // About 1 MiB more than the database holds; a lapsed lease requeues a
+    // job within 2 s.
+    let cap = ((page_count(&db).await + 256) * 4096).to_string();
+    let flags = ["--max-db-bytes", cap.as_str(), "--job-lease-seconds", "2"];
+    let server = Running::start(&db, &log, &flags).await;
+    let ch = server.ch.clone();
+
+    // A recording under way stores its first chunk while there is room.
+    let open = pb::FuseOpen {
+        recipient: r.name.clone(),
+        record: true,
+        sample_rate_hz: 100.0,
+        ..Default::default()
+    };
+    let still = held_posture(&sim.mocap);
+    let (tx, mut replies, _) = stream_still(&ch, open, &still, 45).await;
+    let wear = wear_sessions(&ch, &r.name).await;
+    let recording = wear
+        .iter()
+        .find(|s| s.kind == pb::SessionKind::Wear as i32)
+        .expect("the recording's session exists from its first chunk")
+        .clone();
+    assert_eq!(recording.state, pb::SessionState::Recording as i32);
+
+    // Then the disk fills up.
+    let filled = fill_database(&ch, &filler.name, &sensors, &[5000, 500, 50, 5]).await;
+    assert!(filled > 0, "there was room for one upload at least");
+    let before = versions(&ch, &r.name).await;
+
+    // A fit: accepted while the queue's row still fits, it cannot store its
+    // version; it is tried again (each lapsed lease) and makes none.
+    let started = CalibrationServiceClient::new(ch.clone())
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_session: training.name.clone(),
+                training_trials: "0-1".into(),
+                method: pb::CalibrationMethod::Mocap as i32,
+                ..Default::default()
+            }),
+            request_id: "6a1f0c2e-full-disk-job-0001".into(),
+        })
+        .await;
+    let queued = match started {
+        Ok(j) => Some(j.into_inner()),
+        Err(status) => {
+            assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+            assert!(status.message().contains("storage is full"), "{status:?}");
+            None
+        }
+    };
+    if let Some(j) = &queued {
+        let tried = wait_until(
+            Duration::from_secs(120),
+            "the fit is tried again",
+            async || {
+                let j = job(&ch, &j.name).await;
+                if j.attempts >= 2 {
+                    Ok(j)
+                } else {
+                    Err(format!("{j:?}"))
+                }
+            },
+        )
+        .await;
+        assert_ne!(tried.state, pb::JobState::Succeeded as i32, "{tried:?}");
+        assert_eq!(
+            versions(&ch, &r.name).await,
+            before,
+            "no version half-written"
+        );
+    }
+
+    // The recording's next chunk cannot be stored: the stream ends with
+    // RESOURCE_EXHAUSTED and the session reads `interrupted` now, with its
+    // first chunk, not `recording` until some restart.
+    let frames: Vec<pb::FuseFrame> = (4500..8700)
+        .map(|i| pb::FuseFrame {
+            t: i as f64 * 0.01,
+            accel: still.clone(),
+        })
+        .collect();
+    tx.send(pb::FuseRequest {
+        msg: Some(pb::fuse_request::Msg::Batch(pb::FuseBatch { frames })),
+    })
+    .await
+    .unwrap();
+    let ended = loop {
+        match replies.message().await {
+            Ok(Some(_)) => continue,
+            Ok(None) => panic!("the stream ended without an error"),
+            Err(status) => break status,
+        }
+    };
+    assert_eq!(ended.code(), tonic::Code::ResourceExhausted, "{ended:?}");
+    let now = SessionServiceClient::new(ch.clone())
+        .get_session(pb::GetSessionRequest {
+            name: recording.name.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(now.state, pb::SessionState::Interrupted as i32, "{now:?}");
+    assert_eq!(now.stats.unwrap().frames, CHUNK);
+    assert_eq!(
+        read_frames(&ch, &recording.name).await.len(),
+        CHUNK as usize
+    );
+    drop((tx, replies));
+
+    // Space returns: the fit finishes, exactly once, with no restart (or,
+    // refused before, is accepted now).
+    RecipientServiceClient::new(ch.clone())
+        .delete_recipient(pb::DeleteRecipientRequest {
+            name: filler.name.clone(),
+        })
+        .await
+        .unwrap();
+    let j = match queued {
+        Some(j) => j,
+        None => CalibrationServiceClient::new(ch.clone())
+            .start_calibration(pb::StartCalibrationRequest {
+                parent: r.name.clone(),
+                spec: Some(pb::CalibrationSpec {
+                    training_session: training.name.clone(),
+                    training_trials: "0-1".into(),
+                    method: pb::CalibrationMethod::Mocap as i32,
+                    ..Default::default()
+                }),
+                request_id: "6a1f0c2e-full-disk-job-0002".into(),
+            })
+            .await
+            .expect("accepted once space returns")
+            .into_inner(),
+    };
+    let done = wait_until(Duration::from_secs(120), "the fit finishes", async || {
+        let j = job(&ch, &j.name).await;
+        if j.done { Ok(j) } else { Err(format!("{j:?}")) }
+    })
+    .await;
+    assert_eq!(done.state, pb::JobState::Succeeded as i32, "{done:?}");
+    let after = versions(&ch, &r.name).await;
+    assert_eq!(after.len(), before.len() + 1, "{after:?}");
+    server.kill();
+    assert_intact(&db).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

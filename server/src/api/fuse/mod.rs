@@ -419,6 +419,7 @@ impl FuseService for FuseStreamService {
                     .finish(&recipient_id, None);
                 match fuser.record.take().filter(|r| !r.is_empty()) {
                     Some(rec) => {
+                        let recording = rec.session_id().map(str::to_string);
                         let windows = summary.map(|s| s.windows);
                         let replaces = fuser.checkpoint.id.take();
                         let stored = rec
@@ -434,6 +435,14 @@ impl FuseService for FuseStreamService {
                             }
                             Ok(None) => {}
                             Err(e) => {
+                                // Not left `recording` until the next start:
+                                // what was stored is all there will be.
+                                if let Some(id) = recording {
+                                    match state.store.interrupt_recording(&id).await {
+                                        Ok(()) => warn!(session_id = %id, error = %e, "the recording could not be stored whole; its stored chunks are kept as interrupted"),
+                                        Err(e) => warn!(session_id = %id, error = %e, "marking the recording interrupted failed; the next start does"),
+                                    }
+                                }
                                 let _ = tx.send(Err(e.into())).await;
                                 return;
                             }
