@@ -1189,7 +1189,7 @@ async fn versions(ch: &Channel, recipient: &str) -> Vec<pb::Calibration> {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_full_database_interrupts_a_recording_at_once_and_holds_a_fit_until_space_returns() {
+async fn a_full_database_interrupts_a_recording_at_once_and_refuses_a_fit_whole() {
     const CHUNK: i64 = 4096;
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("full-job.db");
@@ -1215,13 +1215,29 @@ async fn a_full_database_interrupts_a_recording_at_once_and_holds_a_fit_until_sp
     let sensors = vec!["a".to_string(), "b".to_string()];
     let filler = create_recipient(&server.ch, "FULL-FILLER", &sensors).await;
     server.kill();
+    let fit = |request_id: &str| pb::StartCalibrationRequest {
+        parent: r.name.clone(),
+        spec: Some(pb::CalibrationSpec {
+            training_session: training.name.clone(),
+            training_trials: "0-1".into(),
+            method: pb::CalibrationMethod::Mocap as i32,
+            ..Default::default()
+        }),
+        request_id: request_id.into(),
+    };
+
     // About 1 MiB more than the database holds; a lapsed lease requeues a
     // job within 2 s.
     let cap = ((page_count(&db).await + 256) * 4096).to_string();
-    let flags = ["--max-db-bytes", cap.as_str(), "--job-lease-seconds", "2"];
-    let server = Running::start(&db, &log, &flags).await;
+    let full = ["--max-db-bytes", cap.as_str(), "--job-lease-seconds", "2"];
+    let server = Running::start(&db, &log, &full).await;
     let ch = server.ch.clone();
-
+    let before = versions(&ch, &r.name).await;
+    let queued = CalibrationServiceClient::new(ch.clone())
+        .start_calibration(fit("6a1f0c2e-full-disk-job-0000"))
+        .await
+        .unwrap()
+        .into_inner();
     // A recording under way stores its first chunk while there is room.
     let open = pb::FuseOpen {
         recipient: r.name.clone(),
@@ -1231,62 +1247,50 @@ async fn a_full_database_interrupts_a_recording_at_once_and_holds_a_fit_until_sp
     };
     let still = held_posture(&sim.mocap);
     let (tx, mut replies, _) = stream_still(&ch, open, &still, 45).await;
-    let wear = wear_sessions(&ch, &r.name).await;
-    let recording = wear
-        .iter()
+    let recording = wear_sessions(&ch, &r.name)
+        .await
+        .into_iter()
         .find(|s| s.kind == pb::SessionKind::Wear as i32)
-        .expect("the recording's session exists from its first chunk")
-        .clone();
+        .expect("the recording's session exists from its first chunk");
     assert_eq!(recording.state, pb::SessionState::Recording as i32);
 
     // Then the disk fills up.
     let filled = fill_database(&ch, &filler.name, &sensors, &[5000, 500, 50, 5]).await;
     assert!(filled > 0, "there was room for one upload at least");
-    let before = versions(&ch, &r.name).await;
 
-    // A fit: accepted while the queue's row still fits, it cannot store its
-    // version; it is tried again (each lapsed lease) and makes none.
-    let started = CalibrationServiceClient::new(ch.clone())
-        .start_calibration(pb::StartCalibrationRequest {
-            parent: r.name.clone(),
-            spec: Some(pb::CalibrationSpec {
-                training_session: training.name.clone(),
-                training_trials: "0-1".into(),
-                method: pb::CalibrationMethod::Mocap as i32,
-                ..Default::default()
-            }),
-            request_id: "6a1f0c2e-full-disk-job-0001".into(),
-        })
-        .await;
-    let queued = match started {
-        Ok(j) => Some(j.into_inner()),
-        Err(status) => {
-            assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
-            assert!(status.message().contains("storage is full"), "{status:?}");
-            None
+    // StartCalibration meets the full disk: a job's row is small and may
+    // still fit where a session did not, so fits are queued until one is
+    // refused, whole, naming the cause; none of them half-made.
+    let mut accepted = vec![queued.name.clone()];
+    let refused = loop {
+        assert!(accepted.len() < 50, "never full");
+        let id = format!("6a1f0c2e-full-disk-job-{:04}", accepted.len() + 1);
+        match CalibrationServiceClient::new(ch.clone())
+            .start_calibration(fit(&id))
+            .await
+        {
+            Ok(j) => accepted.push(j.into_inner().name),
+            Err(status) => break status,
         }
     };
-    if let Some(j) = &queued {
-        let tried = wait_until(
-            Duration::from_secs(120),
-            "the fit is tried again",
-            async || {
-                let j = job(&ch, &j.name).await;
-                if j.attempts >= 2 {
-                    Ok(j)
-                } else {
-                    Err(format!("{j:?}"))
-                }
-            },
-        )
-        .await;
-        assert_ne!(tried.state, pb::JobState::Succeeded as i32, "{tried:?}");
-        assert_eq!(
-            versions(&ch, &r.name).await,
-            before,
-            "no version half-written"
-        );
-    }
+    assert_eq!(
+        refused.code(),
+        tonic::Code::ResourceExhausted,
+        "{refused:?}"
+    );
+    assert!(refused.message().contains("storage is full"), "{refused:?}");
+    let jobs = JobServiceClient::new(ch.clone())
+        .list_jobs(pb::ListJobsRequest {
+            parent: r.name.clone(),
+            page_size: 100,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    // The first recipient's fit, and the accepted ones.
+    assert_eq!(jobs.len(), accepted.len() + 1, "{jobs:?}");
 
     // The recording's next chunk cannot be stored: the stream ends with
     // RESOURCE_EXHAUSTED and the session reads `interrupted` now, with its
@@ -1325,39 +1329,28 @@ async fn a_full_database_interrupts_a_recording_at_once_and_holds_a_fit_until_sp
     );
     drop((tx, replies));
 
-    // Space returns: the fit finishes, exactly once, with no restart (or,
-    // refused before, is accepted now).
+    // A fit accepted while its row fitted either stored its version before
+    // the disk filled or could not, and is tried again (each lapsed lease):
+    // which depends on timing, so only the end is checked, once space
+    // returns, and that no version was half-written.
+    // Space returns: every accepted fit finishes, each exactly once, with
+    // no restart.
     RecipientServiceClient::new(ch.clone())
         .delete_recipient(pb::DeleteRecipientRequest {
             name: filler.name.clone(),
         })
         .await
         .unwrap();
-    let j = match queued {
-        Some(j) => j,
-        None => CalibrationServiceClient::new(ch.clone())
-            .start_calibration(pb::StartCalibrationRequest {
-                parent: r.name.clone(),
-                spec: Some(pb::CalibrationSpec {
-                    training_session: training.name.clone(),
-                    training_trials: "0-1".into(),
-                    method: pb::CalibrationMethod::Mocap as i32,
-                    ..Default::default()
-                }),
-                request_id: "6a1f0c2e-full-disk-job-0002".into(),
-            })
-            .await
-            .expect("accepted once space returns")
-            .into_inner(),
-    };
-    let done = wait_until(Duration::from_secs(120), "the fit finishes", async || {
-        let j = job(&ch, &j.name).await;
-        if j.done { Ok(j) } else { Err(format!("{j:?}")) }
-    })
-    .await;
-    assert_eq!(done.state, pb::JobState::Succeeded as i32, "{done:?}");
+    for name in &accepted {
+        let done = wait_until(Duration::from_secs(120), "the fit finishes", async || {
+            let j = job(&ch, name).await;
+            if j.done { Ok(j) } else { Err(format!("{j:?}")) }
+        })
+        .await;
+        assert_eq!(done.state, pb::JobState::Succeeded as i32, "{done:?}");
+    }
     let after = versions(&ch, &r.name).await;
-    assert_eq!(after.len(), before.len() + 1, "{after:?}");
+    assert_eq!(after.len(), before.len() + accepted.len(), "{after:?}");
     server.kill();
     assert_intact(&db).await;
 }
