@@ -40,8 +40,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use tonic::transport::Channel;
 use trunkcal_e2e::load::{
-    ServerProcess, calibrated_recipient, connect, cpu_seconds, fit_spec, percentile,
-    server_binary,
+    ServerProcess, calibrated_recipient, connect, cpu_seconds, fit_spec, percentile, server_binary,
 };
 use trunkcal_e2e::{Clients, TestServer, fuse_batch, fuse_frame, open_fuse};
 use trunkcal_engine::session::Session;
@@ -92,7 +91,11 @@ fn parse_args() -> Result<Args> {
             "--ramp" => {
                 a.ramp = value
                     .split(',')
-                    .map(|n| n.trim().parse().context("--ramp: stream counts, comma-separated"))
+                    .map(|n| {
+                        n.trim()
+                            .parse()
+                            .context("--ramp: stream counts, comma-separated")
+                    })
                     .collect::<Result<_>>()?
             }
             "--p99-ms" => a.p99_ms = value.parse()?,
@@ -119,7 +122,8 @@ fn parse_args() -> Result<Args> {
 /// Where the server under test runs.
 enum Target {
     InProcess(TestServer),
-    Process(ServerProcess, Option<tempfile::TempDir>),
+    /// The process, and the temporary folder its files live in.
+    Process(ServerProcess, #[allow(dead_code)] tempfile::TempDir),
     Remote,
 }
 
@@ -164,8 +168,13 @@ async fn start_target(args: &Args, most_streams: usize) -> Result<(Target, Vec<S
         let p = ServerProcess::spawn(&bin, db.as_ref(), &log, &flags)?;
         p.channel().await?;
         let url = p.url();
-        println!("server: {} (pid {}) on {db}, log {}", bin.display(), p.pid(), log.display());
-        return Ok((Target::Process(p, Some(dir)), vec![url]));
+        println!(
+            "server: {} (pid {}) on {db}, log {}",
+            bin.display(),
+            p.pid(),
+            log.display()
+        );
+        return Ok((Target::Process(p, dir), vec![url]));
     }
     let server = TestServer::setup()
         .config(|c| {
@@ -397,7 +406,10 @@ async fn main() -> Result<()> {
             (succeeded.load(Relaxed) - jobs0) as f64 / wall * 60.0,
         );
         if !args.ramp.is_empty() && p99 > args.p99_ms {
-            println!("ceiling: p99 passed {} ms at {streams} streams", args.p99_ms);
+            println!(
+                "ceiling: p99 passed {} ms at {streams} streams",
+                args.p99_ms
+            );
             break;
         }
     }
