@@ -83,6 +83,36 @@ async fn connect(port: u16) -> Channel {
     .await
 }
 
+/// A server process on a free port and a channel to it, once it accepts
+/// connections.
+struct Running {
+    child: Child,
+    ch: Channel,
+}
+
+impl Running {
+    async fn start(db: &Path, log: &Path, extra: &[&str]) -> Running {
+        let port = free_port();
+        let child = spawn_server_with(db, port, log, extra);
+        Running {
+            child,
+            ch: connect(port).await,
+        }
+    }
+
+    /// SIGKILL (`Child::kill` on Unix), and the process reaped.
+    fn kill(mut self) {
+        self.child.kill().expect("SIGKILL");
+        self.child.wait().unwrap();
+    }
+}
+
+/// The database at `db` passes `integrity_check`, read apart from the server.
+async fn assert_intact(db: &Path) {
+    let store = Store::open(db).await.unwrap();
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
 async fn create_recipient(ch: &Channel, code: &str, sensors: &[String]) -> pb::Recipient {
     RecipientServiceClient::new(ch.clone())
         .create_recipient(pb::CreateRecipientRequest {
@@ -1122,6 +1152,207 @@ async fn a_full_database_refuses_writes_whole_keeps_serving_and_recovers() {
     assert!(log_text.contains("database full"), "{log_text}");
     let store = Store::open(&db).await.unwrap();
     assert_eq!(store.integrity_check().await.unwrap(), "ok");
+}
+
+/// Uploads wear to `parent` until the database refuses one, each size of
+/// `sizes` in turn (frames, largest first), so that at the end too little
+/// is left for even the smallest. Returns how many were acknowledged.
+async fn fill_database(ch: &Channel, parent: &str, sensors: &[String], sizes: &[usize]) -> usize {
+    let mut acknowledged = 0;
+    for &frames in sizes {
+        loop {
+            assert!(acknowledged < 200, "never full");
+            match upload_wear(ch, parent, sensors, frames, "fill").await {
+                Ok(_) => acknowledged += 1,
+                Err(status) => {
+                    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+                    assert!(status.message().contains("storage is full"), "{status:?}");
+                    break;
+                }
+            }
+        }
+    }
+    acknowledged
+}
+
+async fn versions(ch: &Channel, recipient: &str) -> Vec<pb::Calibration> {
+    CalibrationServiceClient::new(ch.clone())
+        .list_calibrations(pb::ListCalibrationsRequest {
+            parent: recipient.into(),
+            page_size: 100,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .calibrations
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_database_interrupts_a_recording_at_once_and_refuses_a_fit_whole() {
+    const CHUNK: i64 = 4096;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("full-job.db");
+    let log = dir.path().join("server.log");
+    let sim = simulate(&SimConfig {
+        seed: 7,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let server = Running::start(&db, &log, &[]).await;
+    let r = calibrated_recipient(&server.ch, "FULL-JOB", &sim.mocap).await;
+    let training = SessionServiceClient::new(server.ch.clone())
+        .list_sessions(pb::ListSessionsRequest {
+            parent: r.name.clone(),
+            kind: pb::SessionKind::Mocap as i32,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions
+        .remove(0);
+    let sensors = vec!["a".to_string(), "b".to_string()];
+    let filler = create_recipient(&server.ch, "FULL-FILLER", &sensors).await;
+    server.kill();
+    let fit = |request_id: &str| pb::StartCalibrationRequest {
+        parent: r.name.clone(),
+        spec: Some(pb::CalibrationSpec {
+            training_session: training.name.clone(),
+            training_trials: "0-1".into(),
+            method: pb::CalibrationMethod::Mocap as i32,
+            ..Default::default()
+        }),
+        request_id: request_id.into(),
+    };
+
+    // About 1 MiB more than the database holds; a lapsed lease requeues a
+    // job within 2 s.
+    let cap = ((page_count(&db).await + 256) * 4096).to_string();
+    let full = ["--max-db-bytes", cap.as_str(), "--job-lease-seconds", "2"];
+    let server = Running::start(&db, &log, &full).await;
+    let ch = server.ch.clone();
+    let before = versions(&ch, &r.name).await;
+    let queued = CalibrationServiceClient::new(ch.clone())
+        .start_calibration(fit("6a1f0c2e-full-disk-job-0000"))
+        .await
+        .unwrap()
+        .into_inner();
+    // A recording under way stores its first chunk while there is room.
+    let open = pb::FuseOpen {
+        recipient: r.name.clone(),
+        record: true,
+        sample_rate_hz: 100.0,
+        ..Default::default()
+    };
+    let still = held_posture(&sim.mocap);
+    let (tx, mut replies, _) = stream_still(&ch, open, &still, 45).await;
+    let recording = wear_sessions(&ch, &r.name)
+        .await
+        .into_iter()
+        .find(|s| s.kind == pb::SessionKind::Wear as i32)
+        .expect("the recording's session exists from its first chunk");
+    assert_eq!(recording.state, pb::SessionState::Recording as i32);
+
+    // Then the disk fills up.
+    let filled = fill_database(&ch, &filler.name, &sensors, &[5000, 500, 50, 5]).await;
+    assert!(filled > 0, "there was room for one upload at least");
+
+    // StartCalibration meets the full disk: a job's row is small and may
+    // still fit where a session did not, so fits are queued until one is
+    // refused, whole, naming the cause; none of them half-made.
+    let mut accepted = vec![queued.name.clone()];
+    let refused = loop {
+        assert!(accepted.len() < 50, "never full");
+        let id = format!("6a1f0c2e-full-disk-job-{:04}", accepted.len() + 1);
+        match CalibrationServiceClient::new(ch.clone())
+            .start_calibration(fit(&id))
+            .await
+        {
+            Ok(j) => accepted.push(j.into_inner().name),
+            Err(status) => break status,
+        }
+    };
+    assert_eq!(
+        refused.code(),
+        tonic::Code::ResourceExhausted,
+        "{refused:?}"
+    );
+    assert!(refused.message().contains("storage is full"), "{refused:?}");
+    let jobs = JobServiceClient::new(ch.clone())
+        .list_jobs(pb::ListJobsRequest {
+            parent: r.name.clone(),
+            page_size: 100,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    // The first recipient's fit, and the accepted ones.
+    assert_eq!(jobs.len(), accepted.len() + 1, "{jobs:?}");
+
+    // The recording's next chunk cannot be stored: the stream ends with
+    // RESOURCE_EXHAUSTED and the session reads `interrupted` now, with its
+    // first chunk, not `recording` until some restart.
+    let frames: Vec<pb::FuseFrame> = (4500..8700)
+        .map(|i| pb::FuseFrame {
+            t: i as f64 * 0.01,
+            accel: still.clone(),
+        })
+        .collect();
+    tx.send(pb::FuseRequest {
+        msg: Some(pb::fuse_request::Msg::Batch(pb::FuseBatch { frames })),
+    })
+    .await
+    .unwrap();
+    let ended = loop {
+        match replies.message().await {
+            Ok(Some(_)) => continue,
+            Ok(None) => panic!("the stream ended without an error"),
+            Err(status) => break status,
+        }
+    };
+    assert_eq!(ended.code(), tonic::Code::ResourceExhausted, "{ended:?}");
+    let now = SessionServiceClient::new(ch.clone())
+        .get_session(pb::GetSessionRequest {
+            name: recording.name.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(now.state, pb::SessionState::Interrupted as i32, "{now:?}");
+    assert_eq!(now.stats.unwrap().frames, CHUNK);
+    assert_eq!(
+        read_frames(&ch, &recording.name).await.len(),
+        CHUNK as usize
+    );
+    drop((tx, replies));
+
+    // A fit accepted while its row fitted either stored its version before
+    // the disk filled or could not, and is tried again (each lapsed lease):
+    // which depends on timing, so only the end is checked, once space
+    // returns, and that no version was half-written.
+    // Space returns: every accepted fit finishes, each exactly once, with
+    // no restart.
+    RecipientServiceClient::new(ch.clone())
+        .delete_recipient(pb::DeleteRecipientRequest {
+            name: filler.name.clone(),
+        })
+        .await
+        .unwrap();
+    for name in &accepted {
+        let done = wait_until(Duration::from_secs(120), "the fit finishes", async || {
+            let j = job(&ch, name).await;
+            if j.done { Ok(j) } else { Err(format!("{j:?}")) }
+        })
+        .await;
+        assert_eq!(done.state, pb::JobState::Succeeded as i32, "{done:?}");
+    }
+    let after = versions(&ch, &r.name).await;
+    assert_eq!(after.len(), before.len() + accepted.len(), "{after:?}");
+    server.kill();
+    assert_intact(&db).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
