@@ -113,23 +113,14 @@ impl Store {
         tx.commit().await?;
         Ok(n)
     }
-}
 
-fn not_recording(id: &str) -> StoreError {
-    StoreError::FailedPrecondition {
-        field: "session",
-        message: format!("session {id} is not recording (deleted, or already ended)"),
-    }
-}
-
-impl Store {
     /// Marks the recording `id` `interrupted` at once: its stream ended on
     /// an error (a full disk, say) with frames it could not store, and the
     /// chunks stored before are what there is. Nothing happens when it is
     /// not recording any more.
     pub(crate) async fn interrupt_recording(&self, id: &str) -> Result<(), StoreError> {
         let mut tx = self.begin_write().await?;
-        sqlx::query("UPDATE sessions SET state = ? WHERE id = ? AND state = ?")
+        db::query("UPDATE sessions SET state = ? WHERE id = ? AND state = ?")
             .bind(SessionState::Interrupted.as_str())
             .bind(id)
             .bind(SessionState::Recording.as_str())
@@ -137,5 +128,12 @@ impl Store {
             .await?;
         tx.commit().await?;
         Ok(())
+    }
+}
+
+fn not_recording(id: &str) -> StoreError {
+    StoreError::FailedPrecondition {
+        field: "session",
+        message: format!("session {id} is not recording (deleted, or already ended)"),
     }
 }
