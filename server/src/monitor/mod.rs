@@ -255,10 +255,20 @@ pub(crate) struct Report {
     pub(crate) verdict: DriftVerdict,
     pub(crate) recordings: usize,
     pub(crate) still_windows: usize,
-    /// Per sensor: (time, median disagreement, windows) of every recording.
-    pub(crate) points: BTreeMap<String, Vec<(UnixMs, f64, usize)>>,
+    /// Per sensor, every recording's evidence.
+    pub(crate) points: BTreeMap<String, Vec<DriftPoint>>,
     /// Every recording behind the verdict, oldest first.
     pub(crate) sources: Vec<RecordingSource>,
+}
+
+/// One recording's evidence for one sensor.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct DriftPoint {
+    pub(crate) at: UnixMs,
+    pub(crate) median_deg: f64,
+    pub(crate) windows: usize,
+    /// The rotation since the baseline the sequential test watched.
+    pub(crate) change_deg: Option<f64>,
 }
 
 impl Report {
@@ -290,15 +300,17 @@ pub(crate) async fn drift_report(
         ..DriftConfig::default()
     };
     let assessment = assess_drift(&cal, &ev.recordings, &cfg)?;
-    let mut points: BTreeMap<String, Vec<(UnixMs, f64, usize)>> = BTreeMap::new();
+    let mut points: BTreeMap<String, Vec<DriftPoint>> = BTreeMap::new();
     for d in &assessment.recordings {
         let at = UnixMs((d.time_s * 1000.0).round() as i64);
         for s in &d.sensors {
             if let Some(st) = &s.stats {
-                points
-                    .entry(s.name.clone())
-                    .or_default()
-                    .push((at, st.median_deg, s.windows));
+                points.entry(s.name.clone()).or_default().push(DriftPoint {
+                    at,
+                    median_deg: st.median_deg,
+                    windows: s.windows,
+                    change_deg: s.change_deg,
+                });
             }
         }
     }

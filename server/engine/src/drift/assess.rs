@@ -180,6 +180,7 @@ fn summary(name: &str, diffs: &[WindowDiff]) -> SensorDisagreement {
         name: name.to_string(),
         windows: diffs.len(),
         stats,
+        change_deg: None,
     }
 }
 
@@ -200,7 +201,8 @@ fn sensor_pass(
                 .collect()
         })
         .collect();
-    let per_recording: Vec<SensorDisagreement> = diffs.iter().map(|d| summary(name, d)).collect();
+    let mut per_recording: Vec<SensorDisagreement> =
+        diffs.iter().map(|d| summary(name, d)).collect();
     let qualifying: Vec<usize> = (0..diffs.len())
         .filter(|&i| diffs[i].len() >= cfg.min_windows)
         .collect();
@@ -266,6 +268,9 @@ fn sensor_pass(
     drift.baseline_deg = Some(baseline_deg);
     drift.excess_deg = drift.latest_deg.map(|l| l - baseline_deg);
     drift.change_deg = qualifying.last().and_then(|&i| z[i]);
+    for (d, c) in per_recording.iter_mut().zip(&z) {
+        d.change_deg = *c;
+    }
     drift.status = DriftStatus::Stable;
     let (alarm, _) = sequential::run(&Cusum::for_threshold(drift.threshold_deg), &z);
     if let Some(a) = alarm {

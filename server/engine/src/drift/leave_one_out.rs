@@ -43,6 +43,11 @@ pub struct SensorDisagreement {
     pub windows: usize,
     /// `None` without windows.
     pub stats: Option<DisagreementStats>,
+    /// The rotation since the baseline that this recording's windows imply,
+    /// degrees: what the sequential test watches (set by `assess_drift`
+    /// once the baseline exists; `None` otherwise).
+    #[serde(default)]
+    pub change_deg: Option<f64>,
 }
 
 /// The fusion the others' reference uses: eq. (8) with the optimal weights
@@ -166,6 +171,7 @@ fn summarise(name: &str, samples: impl Iterator<Item = LeaveOneOut>) -> SensorDi
         name: name.to_string(),
         windows: s.len(),
         stats,
+        change_deg: None,
     }
 }
 

@@ -93,9 +93,15 @@ fn the_onset_is_dated_and_a_moved_half_is_ambiguous() {
     let recs: Vec<Recording> = (0..8)
         .map(|i| recording(i, if i >= 4 { &one } else { &[] }))
         .collect();
-    let v = assess_drift(cal, &recs, &DriftConfig::default())
-        .unwrap()
-        .verdict;
+    let a = assess_drift(cal, &recs, &DriftConfig::default()).unwrap();
+    // Each recording carries the rotation the test watched: none before
+    // the moved module, about 10° from the move on.
+    for (i, r) in a.recordings.iter().enumerate() {
+        let c = r.sensors[1].change_deg.expect("a baseline exists");
+        let want = if i >= 4 { 10.0 } else { 0.0 };
+        assert!((c - want).abs() < 0.5, "recording {i}: {c}");
+    }
+    let v = a.verdict;
     let s = &v.sensors[1];
     assert_eq!(s.status, DriftStatus::Drifted, "{v:?}");
     assert_eq!(

@@ -53,10 +53,11 @@ fn sensor_drift_pb(s: &SensorDrift, report: &Report) -> pb::SensorDrift {
             .get(&s.name)
             .map(|ps| {
                 ps.iter()
-                    .map(|&(at, median_deg, windows)| pb::DisagreementPoint {
-                        time: Some(timestamp(at)),
-                        median_deg,
-                        windows: windows as i32,
+                    .map(|p| pb::DisagreementPoint {
+                        time: Some(timestamp(p.at)),
+                        median_deg: p.median_deg,
+                        windows: p.windows as i32,
+                        rotation_since_baseline_deg: p.change_deg.unwrap_or(nan),
                     })
                     .collect()
             })
