@@ -445,8 +445,10 @@ async fn demo_body(
         .collect();
     let figs = plot::figures(
         format!(
-            "{mocap_name} trial {first_test}, {} v{}",
-            shown.label, shown.calibration.version
+            "{} — trial {first_test}, {} v{}",
+            crate::render::recipient_label(&recipient),
+            shown.label,
+            shown.calibration.version
         ),
         &test_session,
         &shown.fused.frames,

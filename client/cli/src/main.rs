@@ -14,10 +14,10 @@ mod render;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 use crate::commands::local::LocalCommand;
-use crate::commands::{RemoteCommand, ServerArgs};
+use crate::commands::{RemoteCommand, SERVER_OPTIONS, ServerArgs};
 use crate::output::Output;
 
 #[derive(Parser, Debug)]
@@ -41,7 +41,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Run the calibration engine on local CSV files (no server).
+    /// Run the calibration engine on local CSV files (no server: the
+    /// server options do not apply).
     #[command(subcommand)]
     Local(LocalCommand),
     #[command(flatten)]
@@ -63,8 +64,27 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
+/// The command line, with the server options (`--server`, `--token`,
+/// `--ca`, …) hidden from `local` and its subcommands: they talk to no
+/// server, so their help should not offer them. A hidden copy on `local`
+/// stops clap propagating the visible global one there.
+fn command() -> clap::Command {
+    let cmd = Cli::command();
+    let server: Vec<clap::Arg> = cmd
+        .get_arguments()
+        .filter(|a| a.is_global_set() && a.get_help_heading() == Some(SERVER_OPTIONS))
+        .map(|a| a.clone().hide(true))
+        .collect();
+    cmd.mut_subcommand("local", |local| {
+        server.into_iter().fold(local, |c, a| c.arg(a))
+    })
+}
+
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::from_arg_matches(&command().get_matches()) {
+        Ok(cli) => cli,
+        Err(e) => e.exit(),
+    };
     let verbose = cli.verbose;
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,

@@ -2,48 +2,11 @@
 //! against a real server: what `fuse` scored, train vs test in
 //! `calibrations list`, and the refusals before anything is queued or sent.
 
+mod common;
+
 use std::path::Path;
 
-use assert_cmd::Command;
-
-struct Srv {
-    srv: trunkcal_e2e::BlockingServer,
-}
-
-impl Srv {
-    fn cmd(&self) -> Command {
-        let mut c = Command::cargo_bin("trunkcal").expect("binary builds");
-        c.env_remove("TRUNKCAL_SERVER")
-            .env_remove("TRUNKCAL_TOKEN")
-            .env_remove("TRUNKCAL_CA")
-            .env("RUST_BACKTRACE", "0")
-            .args(["--server", &self.srv.url()]);
-        c
-    }
-
-    fn ok(&self, args: &[&str]) -> String {
-        let out = self.cmd().args(args).output().unwrap();
-        assert!(
-            out.status.success(),
-            "trunkcal {args:?} failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8(out.stdout).unwrap()
-    }
-
-    /// The one line of stderr of a command that must fail.
-    fn err(&self, args: &[&str]) -> String {
-        let out = self.cmd().args(args).output().unwrap();
-        assert!(!out.status.success(), "trunkcal {args:?} should fail");
-        let err = String::from_utf8(out.stderr).unwrap();
-        assert_eq!(err.trim_end().lines().count(), 1, "one line: {err:?}");
-        err.trim_end().to_string()
-    }
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use common::{TestServer, s};
 
 /// `src` without its reference and marker columns (a mocap export gone wrong).
 fn without_references(src: &Path, dst: &Path) {
@@ -82,9 +45,7 @@ fn without_references(src: &Path, dst: &Path) {
 
 #[test]
 fn what_was_scored_and_what_is_refused_before_queueing() {
-    let srv = Srv {
-        srv: trunkcal_e2e::BlockingServer::start(),
-    };
+    let srv = TestServer::start();
     let dir = tempfile::tempdir().unwrap();
     let sim = dir.path().join("sim");
     srv.ok(&["local", "simulate", "--seed", "4", "--out", s(&sim)]);
@@ -100,7 +61,7 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
 
     // Uploads refused from the file alone, before anything is sent.
     assert_eq!(
-        srv.err(&[
+        srv.err_line(&[
             "sessions",
             "upload",
             s(&gonio),
@@ -117,7 +78,7 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
     let bare = dir.path().join("bare.csv");
     without_references(&mocap, &bare);
     assert_eq!(
-        srv.err(&[
+        srv.err_line(&[
             "sessions",
             "upload",
             s(&bare),
@@ -131,7 +92,7 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
             bare.display()
         )
     );
-    let e = srv.err(&[
+    let e = srv.err_line(&[
         "sessions",
         "upload",
         s(&mocap),
@@ -181,7 +142,7 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
 
     // Refused before a job is queued, naming the field.
     assert_eq!(
-        srv.err(&[
+        srv.err_line(&[
             "calibrate",
             "--recipient",
             &r,
@@ -199,7 +160,7 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
         "error: invalid_argument: spec.test_trials: trials 10-12 not in the session, whose trials are 0-9"
     );
     assert_eq!(
-        srv.err(&[
+        srv.err_line(&[
             "calibrate",
             "--recipient",
             &r,
@@ -210,10 +171,18 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
         ]),
         "error: invalid_argument: spec.method: the goniometer method does not fit spec.training_session, a mocap session: use the mocap method"
     );
-    assert_eq!(
-        srv.ok(&["jobs", "list", "--recipient", &r]).lines().count(),
-        2,
-        "no job was queued"
+    // Codes are accepted wherever a recipient is, and shown in tables.
+    let jobs = srv.ok(&["jobs", "list", "--recipient", "SCI-007"]);
+    assert_eq!(jobs.lines().count(), 2, "no job was queued: {jobs}");
+    assert!(
+        srv.ok(&["sessions", "list", "--recipient", "SCI-007"])
+            .contains(&g),
+        "sessions list by code"
+    );
+    assert!(
+        srv.ok(&["recipients", "list"])
+            .contains("s1 right-chest, s2 left-chest"),
+        "body sites in the table"
     );
 
     // Train and test errors in their own columns.
@@ -236,14 +205,14 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
     srv.ok(&[
         "calibrate",
         "--recipient",
-        &r,
+        "SCI-007",
         "--train",
         &g,
         "--method",
         "goniometer",
         "--wait",
     ]);
-    let list = srv.ok(&["calibrations", "list", "--recipient", &r]);
+    let list = srv.ok(&["calibrations", "list", "--recipient", "SCI-007"]);
     let header = list.lines().next().unwrap();
     for col in [
         "train pitch RMSE°",
@@ -264,11 +233,17 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
         list.contains("train: on the version's own training rows"),
         "{list}"
     );
+    let jobs = srv.ok(&["jobs", "list", "--recipient", "SCI-007"]);
+    assert_eq!(jobs.lines().count(), 4, "{jobs}");
+    assert!(
+        jobs.lines().skip(2).all(|l| l.contains(" SCI-007 ")),
+        "the recipient's code in the table: {jobs}"
+    );
 
     // Nothing active yet: the server's reason, and the CLI's commands.
     let fused = dir.path().join("fused.csv");
     assert_eq!(
-        srv.err(&[
+        srv.err_line(&[
             "fuse",
             "--recipient",
             "SCI-007",
@@ -319,8 +294,36 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
             .to_string()
     };
     assert_ne!(rows(&all), rows(&test), "fewer rows scored:\n{all}\n{test}");
+
+    // The figures, by code: the legend scores each fusion on what is drawn.
+    let figs = dir.path().join("figs");
+    let m_id = m.rsplit('/').next().unwrap();
+    srv.ok(&[
+        "plot",
+        "--session",
+        m_id,
+        "--recipient",
+        "SCI-007",
+        "--out",
+        s(&figs),
+    ]);
+    let pitch = std::fs::read_to_string(figs.join("pitch.svg")).unwrap();
+    assert!(pitch.contains("SCI-007: s1 right-chest"), "subtitle");
+    assert!(
+        pitch.contains("RMSE ") && pitch.contains(", r 0."),
+        "metrics"
+    );
+    let weights = std::fs::read_to_string(figs.join("weights.svg")).unwrap();
+    assert!(weights.contains("simplex weights"), "weights panel");
+    // The Fuse streams above were wear evidence too: the drift figure
+    // plots what the monitor tested, by code.
+    srv.ok(&["plot", "drift", "--recipient", "SCI-007", "--out", s(&figs)]);
+    let drift = std::fs::read_to_string(figs.join("drift.svg")).unwrap();
+    assert!(drift.contains("rotation since the baseline (°)"), "y axis");
+    assert!(drift.contains("SCI-007: s1 right-chest"), "subtitle");
+    assert!(drift.contains("threshold"), "threshold in the legend");
     assert_eq!(
-        srv.err(&[
+        srv.err_line(&[
             "fuse",
             "--recipient",
             "SCI-007",

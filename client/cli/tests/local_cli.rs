@@ -432,3 +432,30 @@ fn long_term_simulation_writes_every_day_and_its_truth() {
     let err = run_err(&["local", "simulate", "--days", "3", "--out", "x"]);
     assert!(err.contains("--long-term"), "{err}");
 }
+
+#[test]
+fn local_help_offers_no_server_options_and_server_commands_group_them() {
+    for args in [&["local", "--help"][..], &["local", "fit", "--help"]] {
+        let help = run_ok(args);
+        for flag in ["--server", "--token", "--ca", "--tls-domain", "--retries"] {
+            assert!(!help.contains(flag), "{args:?} offers {flag}: {help}");
+        }
+        assert!(help.contains("--json"), "{help}");
+    }
+    let help = run_ok(&["jobs", "list", "--help"]);
+    assert!(
+        help.contains("Server options (every command but `local`):"),
+        "{help}"
+    );
+    assert!(help.contains("--server"), "{help}");
+    // Given anyway (e.g. from a shell alias), they change nothing locally.
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(&[
+        "--server",
+        "http://127.0.0.1:1",
+        "local",
+        "simulate",
+        "--out",
+        s(dir.path()),
+    ]);
+}

@@ -2,82 +2,15 @@
 //! binary against a real server started in this process on an ephemeral
 //! port with its own SQLite database.
 
-use std::path::Path;
+mod common;
+
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use assert_cmd::Command;
+use common::{TestServer, one_line, s};
 use serde_json::Value;
 use trunkcal::csv::{read_session_path, write_session_path};
 use trunkcal_engine::session::Session;
-
-/// The shared harness's server, with the CLI's helpers.
-struct TestServer {
-    srv: trunkcal_e2e::BlockingServer,
-    url: String,
-}
-
-impl TestServer {
-    fn start() -> TestServer {
-        Self::from(trunkcal_e2e::BlockingServer::start())
-    }
-
-    fn from(srv: trunkcal_e2e::BlockingServer) -> TestServer {
-        TestServer {
-            url: srv.url(),
-            srv,
-        }
-    }
-
-    fn cmd(&self) -> Command {
-        let mut c = Command::cargo_bin("trunkcal").expect("binary builds");
-        c.env_remove("TRUNKCAL_SERVER")
-            .env_remove("TRUNKCAL_TOKEN")
-            .env_remove("TRUNKCAL_CA")
-            .env_remove("TRUNKCAL_TLS_DOMAIN")
-            .env("RUST_BACKTRACE", "0")
-            .args(["--server", &self.url]);
-        c
-    }
-
-    fn ok(&self, args: &[&str]) -> String {
-        let out = self.cmd().args(args).output().unwrap();
-        assert!(
-            out.status.success(),
-            "trunkcal {args:?} failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8(out.stdout).unwrap()
-    }
-
-    fn json(&self, args: &[&str]) -> Value {
-        let mut all = vec!["--json"];
-        all.extend_from_slice(args);
-        let out = self.ok(&all);
-        assert_eq!(out.trim().lines().count(), 1, "one JSON line: {out}");
-        serde_json::from_str(out.trim()).unwrap()
-    }
-
-    fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
-        self.srv.block_on(f)
-    }
-
-    /// stderr of a command that must fail.
-    fn err(&self, args: &[&str]) -> String {
-        let out = self.cmd().args(args).output().unwrap();
-        assert!(!out.status.success(), "trunkcal {args:?} should fail");
-        String::from_utf8(out.stderr).unwrap()
-    }
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-fn one_line(stderr: &str) -> &str {
-    let t = stderr.trim_end();
-    assert_eq!(t.lines().count(), 1, "one line: {stderr:?}");
-    t
-}
 
 /// Every frame equal bit for bit (NaN dropouts included).
 fn assert_bit_identical(a: &Session, b: &Session) {
@@ -436,6 +369,11 @@ fn errors_are_one_clear_line() {
     let e = srv.err(&["recipients", "show", "recipients/nosuchid"]);
     assert!(one_line(&e).starts_with("error: not_found: "), "{e}");
     let e = srv.err(&["sessions", "list", "--recipient", "nosuchid"]);
+    assert!(
+        one_line(&e).starts_with("error: recipient \"nosuchid\" not found"),
+        "{e}"
+    );
+    let e = srv.err(&["sessions", "list", "--recipient", "recipients/nosuchid"]);
     assert!(one_line(&e).starts_with("error: not_found: "), "{e}");
 
     // A bad CSV names the file, line and column, before any upload.
@@ -949,7 +887,10 @@ fn drift_commands_on_two_months_of_wear() {
     assert!(png.len() > 10_000, "drift.png has content");
     let svg = std::fs::read_to_string(plots.join("drift.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
-    assert!(svg.contains("s5 (drifted)"), "the legend marks s5");
+    // What the monitor tests: the rotation since the baseline, s5 flagged.
+    assert!(svg.contains("rotation since the baseline (°)"), "y axis");
+    assert!(svg.contains("s5 — DRIFTED"), "the legend marks s5");
+    assert!(svg.contains("s5 flagged"), "the flag is marked on the plot");
 
     // Advice, then a request; a second one while it is open is refused.
     let advice = srv.json(&["recalibration", "advice", "--recipient", &r]);

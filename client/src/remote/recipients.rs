@@ -87,6 +87,16 @@ impl Client {
         }
     }
 
+    /// The name (`recipients/{id}`) of the recipient `which` names, as
+    /// [`Client::find_recipient`] reads it, but without a call when `which`
+    /// already is an ID or a full name (the server then answers for it).
+    pub async fn recipient_ref(&self, which: &str) -> Result<String> {
+        if which.starts_with("recipients/") || is_id(which) {
+            return Ok(recipient_name(which));
+        }
+        Ok(self.find_recipient(which).await?.name)
+    }
+
     /// Every recipient (all pages).
     pub async fn list_recipients(&self) -> Result<Vec<pb::Recipient>> {
         all_pages(|page_token| {

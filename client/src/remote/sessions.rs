@@ -289,14 +289,26 @@ impl Client {
 
     /// Reads a stored session back, frames bit-identical to the upload.
     pub async fn export_session(&self, name: &str) -> Result<(pb::Session, Session)> {
+        self.export_session_with_progress(name, |_, _| {}).await
+    }
+
+    /// [`Client::export_session`], calling `progress(frames read, frames in
+    /// the session)` after each batch.
+    pub async fn export_session_with_progress(
+        &self,
+        name: &str,
+        mut progress: impl FnMut(usize, usize),
+    ) -> Result<(pb::Session, Session)> {
         let meta = self.get_session(name).await?;
         let n = meta.sensors.len();
+        let total = meta.stats.as_ref().map_or(0, |s| s.frames) as usize;
         let mut stream = self.read_session_frames(name, 4096).await?;
-        let mut frames = Vec::with_capacity(meta.stats.as_ref().map_or(0, |s| s.frames) as usize);
+        let mut frames = Vec::with_capacity(total);
         while let Some(msg) = stream.next().await {
             for f in &msg?.frames {
                 frames.push(raw_frame(frames.len(), f, n)?);
             }
+            progress(frames.len(), total);
         }
         let session =
             Session::new(meta.sensors.clone(), frames).map_err(|source| ClientError::Session {

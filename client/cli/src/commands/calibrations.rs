@@ -9,6 +9,7 @@ use trunkcal::{Client, pb};
 use trunkcal_engine::session::TrialSet;
 
 use super::drift;
+use super::recipients::resolve_in_place;
 use crate::output::{Output, print_json};
 use crate::progress::wait_for_calibration;
 use crate::render;
@@ -165,8 +166,24 @@ fn check_trials(flag: &str, s: &Option<String>) -> Result<String> {
     }
 }
 
+impl CalibrationsCommand {
+    /// The `--recipient` given, to resolve a code in.
+    fn recipient_mut(&mut self) -> Option<&mut String> {
+        match self {
+            Self::List { recipient } | Self::History { recipient } => Some(recipient),
+            Self::Show { recipient, .. }
+            | Self::Activate { recipient, .. }
+            | Self::Compare { recipient, .. }
+            | Self::Reweight { recipient, .. }
+            | Self::RefitMoved { recipient, .. }
+            | Self::Review { recipient, .. }
+            | Self::Evaluate { recipient, .. } => recipient.as_mut(),
+        }
+    }
+}
+
 pub(crate) async fn calibrate(client: &Client, out: Output, a: CalibrateArgs) -> Result<()> {
-    let r = recipient_name(&a.recipient);
+    let r = client.recipient_ref(&a.recipient).await?;
     let spec = pb::CalibrationSpec {
         training_session: session_name(&a.train, Some(&r))?,
         training_trials: check_trials("--trials", &a.trials)?,
@@ -203,7 +220,8 @@ pub(crate) async fn calibrate(client: &Client, out: Output, a: CalibrateArgs) ->
     Ok(())
 }
 
-pub(crate) async fn run(client: &Client, out: Output, c: CalibrationsCommand) -> Result<()> {
+pub(crate) async fn run(client: &Client, out: Output, mut c: CalibrationsCommand) -> Result<()> {
+    resolve_in_place(client, c.recipient_mut()).await?;
     match c {
         CalibrationsCommand::List { recipient } => {
             let cs = client.list_calibrations(&recipient).await?;

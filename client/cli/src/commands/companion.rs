@@ -14,6 +14,7 @@ use crate::progress;
 
 #[derive(Args, Debug)]
 pub(crate) struct CompanionArgs {
+    /// The recipient: code (SCI-003), ID or recipients/ID.
     #[arg(long)]
     recipient: String,
     /// Simulation seed: the body is `local simulate --seed S`'s.
@@ -36,7 +37,8 @@ fn signed(v: f64) -> String {
     format!("{v:+6.1}°")
 }
 
-pub(crate) async fn run(client: &Client, out: Output, a: CompanionArgs) -> Result<()> {
+pub(crate) async fn run(client: &Client, out: Output, mut a: CompanionArgs) -> Result<()> {
+    a.recipient = client.recipient_ref(&a.recipient).await?;
     let opts = CompanionOptions {
         seed: a.seed,
         duration: a.duration,

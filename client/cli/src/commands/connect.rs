@@ -12,8 +12,12 @@ use trunkcal::transport::{ConnectOptions, Token, TrustedCa, is_https, is_local_u
 /// The CLI's default server.
 const DEFAULT_SERVER: &str = "http://127.0.0.1:50051";
 
+/// The help heading of the options every server command shares.
+pub(crate) const SERVER_OPTIONS: &str = "Server options (every command but `local`)";
+
 /// Options every server command shares.
 #[derive(Args, Debug, Clone)]
+#[command(next_help_heading = SERVER_OPTIONS)]
 pub(crate) struct ServerArgs {
     /// The trunkcal server: http://HOST:PORT, or https://HOST:PORT for TLS.
     #[arg(long, global = true, env = "TRUNKCAL_SERVER", default_value = DEFAULT_SERVER)]

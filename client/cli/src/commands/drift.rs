@@ -93,7 +93,8 @@ fn threshold_deg(t: Option<f64>) -> Result<f64> {
 }
 
 /// `trunkcal drift`: the history, then the monitor's verdict per sensor.
-pub(crate) async fn drift(client: &Client, json_out: bool, a: DriftArgs) -> Result<()> {
+pub(crate) async fn drift(client: &Client, json_out: bool, mut a: DriftArgs) -> Result<()> {
+    a.recipient = client.recipient_ref(&a.recipient).await?;
     let history = client.calibration_history(&a.recipient).await?;
     let report = client
         .drift_report(&a.recipient, a.version, threshold_deg(a.threshold)?)
@@ -134,8 +135,15 @@ pub(crate) async fn drift(client: &Client, json_out: bool, a: DriftArgs) -> Resu
 pub(crate) async fn recalibration(
     client: &Client,
     json_out: bool,
-    c: RecalibrationCommand,
+    mut c: RecalibrationCommand,
 ) -> Result<()> {
+    let recipient = match &mut c {
+        RecalibrationCommand::Advice { recipient }
+        | RecalibrationCommand::Request { recipient, .. } => Some(recipient),
+        RecalibrationCommand::List { recipient, .. } => recipient.as_mut(),
+        RecalibrationCommand::Resolve { .. } => None,
+    };
+    super::recipients::resolve_in_place(client, recipient).await?;
     match c {
         RecalibrationCommand::Advice { recipient } => {
             let a = client.recalibration_advice(&recipient).await?;
@@ -394,32 +402,65 @@ pub(crate) async fn history(client: &Client, json_out: bool, recipient: &str) ->
     Ok(())
 }
 
-/// `plot drift`: disagreement per sensor over the months, with each
-/// sensor's threshold line (baseline + threshold).
-pub(crate) async fn plot_drift(client: &Client, json_out: bool, a: PlotDriftArgs) -> Result<()> {
+/// `plot drift`: per sensor and recording the rotation since the baseline,
+/// the quantity the monitor's sequential test compares with the threshold,
+/// with onsets, flags and calibration changes.
+pub(crate) async fn plot_drift(
+    client: &Client,
+    json_out: bool,
+    mut a: PlotDriftArgs,
+) -> Result<()> {
+    a.recipient = client.recipient_ref(&a.recipient).await?;
     let report = client
         .drift_report(&a.recipient, a.version, threshold_deg(a.threshold)?)
         .await?;
+    let history = client.calibration_history(&a.recipient).await?;
+    let seconds = |t: &prost_types::Timestamp| t.seconds as f64 + f64::from(t.nanos) * 1e-9;
     let series: Vec<plot::drift::DriftSeries> = report
         .sensors
         .iter()
         .map(|s| plot::drift::DriftSeries {
             sensor: s.sensor.clone(),
-            drifted: s.state() == pb::DriftState::Drifted,
-            limit_deg: s.baseline_deg + s.threshold_deg,
+            state: crate::labels::drift_state_name(s.state()).to_string(),
+            threshold_deg: s.threshold_deg,
             points: s
                 .points
                 .iter()
+                .filter(|p| p.rotation_since_baseline_deg.is_finite())
                 .filter_map(|p| {
                     p.time
                         .as_ref()
-                        .map(|t| (t.seconds as f64 / 86_400.0, p.median_deg))
+                        .map(|t| (seconds(t), p.rotation_since_baseline_deg))
                 })
                 .collect(),
+            onset_s: s.since.as_ref().map(seconds),
+            flagged_s: s.flagged.as_ref().map(seconds),
         })
         .collect();
+    let marks = calibration_marks(&history, &series);
+    let person = client.get_recipient(&a.recipient).await?;
+    let subtitle = format!(
+        "{} — {}, {} wear recordings",
+        render::recipient_label(&person),
+        report.calibration,
+        report.recordings
+    );
     // The error names the calibration (no data) or the file (drawing).
-    let files = plot::drift::write_drift(&a.out, &report.calibration, &series)?;
+    let mut recordings: Vec<f64> = report
+        .sensors
+        .iter()
+        .flat_map(|s| s.points.iter().filter_map(|p| p.time.as_ref().map(seconds)))
+        .collect();
+    recordings.sort_by(f64::total_cmp);
+    recordings.dedup();
+    let files = plot::drift::write_drift(
+        &a.out,
+        &subtitle,
+        &series,
+        &marks,
+        &recordings,
+        report.recordings.max(0) as usize,
+    )?;
     if json_out {
         return print_json(&json!({
             "out": a.out.display().to_string(),
@@ -431,4 +472,34 @@ pub(crate) async fn plot_drift(client: &Client, json_out: bool, a: PlotDriftArgs
         println!("wrote {}", f.display());
     }
     Ok(())
+}
+
+/// Every activation of a version, and the creation of each version, that
+/// falls within the recordings plotted (or just before the first).
+fn calibration_marks(
+    history: &[pb::CalibrationHistoryEntry],
+    series: &[plot::drift::DriftSeries],
+) -> Vec<plot::drift::CalibrationMark> {
+    let times = series.iter().flat_map(|s| s.points.iter().map(|p| p.0));
+    let (lo, hi) = times.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| {
+        (lo.min(t), hi.max(t))
+    });
+    // A version activated a few days before the first recording is the one
+    // the recordings were made with: show it.
+    let lo = lo - 7.0 * 86_400.0;
+    let mut marks: Vec<plot::drift::CalibrationMark> = history
+        .iter()
+        .flat_map(|h| {
+            h.active_periods.iter().filter_map(move |p| {
+                let t = p.start_time.as_ref()?;
+                Some(plot::drift::CalibrationMark {
+                    at_s: t.seconds as f64,
+                    label: format!("v{} active", h.version),
+                })
+            })
+        })
+        .filter(|m| (lo..=hi).contains(&m.at_s))
+        .collect();
+    marks.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+    marks
 }

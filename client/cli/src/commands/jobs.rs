@@ -33,12 +33,22 @@ pub(crate) async fn run(client: &Client, out: Output, c: JobsCommand) -> Result<
         }
     };
     match c {
-        JobsCommand::List { recipient } => {
+        JobsCommand::List { mut recipient } => {
+            super::recipients::resolve_in_place(client, recipient.as_mut()).await?;
             let js = client.list_jobs(recipient.as_deref()).await?;
             if out.json {
                 print_json(&Value::Array(js.iter().map(render::job_json).collect()))?;
             } else {
-                print!("{}", render::jobs_table(&js));
+                // Codes are a convenience: a caller who may list jobs but
+                // not recipients sees the names.
+                let codes = client
+                    .list_recipients()
+                    .await
+                    .unwrap_or_default()
+                    .into_iter()
+                    .map(|r| (r.name, r.external_code))
+                    .collect();
+                print!("{}", render::jobs_table(&js, &codes));
             }
         }
         JobsCommand::Show { name } => one(&client.get_job(&job_name(&name)).await?)?,

@@ -20,7 +20,7 @@ use clap::Subcommand;
 
 use crate::output::Output;
 
-pub(crate) use connect::ServerArgs;
+pub(crate) use connect::{SERVER_OPTIONS, ServerArgs};
 
 #[derive(Subcommand, Debug)]
 pub(crate) enum RemoteCommand {

@@ -34,7 +34,9 @@ pub(crate) struct PlotArgs {
     /// train on when this is its training session, else every trial.
     #[arg(long)]
     trials: Option<String>,
-    /// Folder for pitch/roll/weights .png and .svg.
+    /// Folder for pitch/roll/weights .png and .svg (a session without
+    /// references, such as wear: posture.png and .svg, the fused posture
+    /// over the recording with the sensors used).
     #[arg(long, required = true)]
     out: Option<PathBuf>,
 }
@@ -52,13 +54,14 @@ pub(crate) async fn run(client: &Client, out: Output, a: PlotArgs) -> Result<()>
     let (Some(session), Some(out_dir)) = (&a.session, &a.out) else {
         bail!("plot needs --session and --out (or: plot drift --recipient R --out DIR)");
     };
-    let session_name = session_name(session, a.recipient.as_deref())?;
+    let recipient = match &a.recipient {
+        Some(r) => Some(client.recipient_ref(r).await?),
+        None => None,
+    };
+    let session_name = session_name(session, recipient.as_deref())?;
     let recipient = parent_recipient(&session_name)
         .with_context(|| format!("{session_name:?} is not a session name"))?;
-    let (_, session) = client.export_session(&session_name).await?;
-    if !has_references(&session) {
-        bail!("{session_name} has no reference angles to plot against");
-    }
+    let (meta, session) = client.export_session(&session_name).await?;
     let person = client.get_recipient(&recipient).await?;
     let version = if a.version == 0 {
         person.active_calibration_version
@@ -67,6 +70,45 @@ pub(crate) async fn run(client: &Client, out: Output, a: PlotArgs) -> Result<()>
     };
     if version == 0 {
         bail!("{recipient} has no active calibration: give --version N");
+    }
+    if !has_references(&session) {
+        // Everyday wear: nothing to score against, so show how the
+        // recipient sat.
+        let frames = fuse_frames_of(&session);
+        let fused = fuse_every_fusion(client, &recipient, version, &frames, "fusing").await?;
+        let subtitle = format!(
+            "{} — session {}, calibration v{}",
+            crate::render::recipient_label(&person),
+            session_name.rsplit('/').next().unwrap_or(&session_name),
+            fused.opened.version
+        );
+        let posture = plot::posture::Posture {
+            subtitle,
+            start_s: meta
+                .recorded_at
+                .as_ref()
+                .map(|t| t.seconds as f64 + f64::from(t.nanos) * 1e-9),
+            frames: fused
+                .frames
+                .iter()
+                .map(|f| (f.t, f.has_estimate.then_some((f.pitch_deg, f.roll_deg))))
+                .collect(),
+            used: fused
+                .frames
+                .iter()
+                .map(|f| (f.t, f.sensors_used.len()))
+                .collect(),
+            sensors: fused.opened.sensors.len(),
+            shares: sensor_shares(&person, &fused.opened.sensors, &fused.frames),
+        };
+        let files = plot::posture::write_posture(out_dir, &posture)?;
+        return report_files(
+            out.json,
+            out_dir,
+            version,
+            "all (no references: posture)",
+            &files,
+        );
     }
     let cal = client
         .get_calibration(&format!("{recipient}/calibrations/{version}"))
@@ -98,11 +140,22 @@ pub(crate) async fn run(client: &Client, out: Output, a: PlotArgs) -> Result<()>
         &cal.document_json,
     )?;
     let files = plot::write_figures(out_dir, &figs)?;
-    if out.json {
+    report_files(out.json, out_dir, version, &set.to_string(), &files)
+}
+
+/// What `plot` prints: the files written.
+fn report_files(
+    json_out: bool,
+    out_dir: &std::path::Path,
+    version: i64,
+    trials: &str,
+    files: &[PathBuf],
+) -> Result<()> {
+    if json_out {
         print_json(&json!({
             "out": out_dir.display().to_string(),
             "version": version,
-            "trials": set.to_string(),
+            "trials": trials,
             "files": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
         }))?;
     } else {
@@ -111,6 +164,35 @@ pub(crate) async fn run(client: &Client, out: Output, a: PlotArgs) -> Result<()>
         }
     }
     Ok(())
+}
+
+/// Per calibrated sensor, "name site" and the share of frames it was used in.
+fn sensor_shares(
+    person: &trunkcal::pb::Recipient,
+    sensors: &[String],
+    frames: &[trunkcal::pb::FusedFrame],
+) -> Vec<(String, f64)> {
+    sensors
+        .iter()
+        .map(|name| {
+            let site = person
+                .sensors
+                .iter()
+                .find(|s| &s.name == name)
+                .map(|s| s.site.as_str())
+                .unwrap_or("");
+            let used = frames
+                .iter()
+                .filter(|f| f.sensors_used.iter().any(|u| u == name))
+                .count();
+            let label = if site.is_empty() {
+                name.clone()
+            } else {
+                format!("{name} {site}")
+            };
+            (label, used as f64 / frames.len().max(1) as f64)
+        })
+        .collect()
 }
 
 /// The trials to plot and what they are, by the rule `--trials` states.

@@ -60,6 +60,15 @@ pub(crate) async fn resolve_recipient(client: &Client, which: &str) -> Result<St
     Ok(client.find_recipient(which).await?.name)
 }
 
+/// Rewrites a `--recipient` the user typed as a code into its name, in
+/// place; an ID or full name is left for the server to answer for.
+pub(crate) async fn resolve_in_place(client: &Client, which: Option<&mut String>) -> Result<()> {
+    if let Some(w) = which {
+        *w = client.recipient_ref(w).await?;
+    }
+    Ok(())
+}
+
 pub(crate) async fn run(client: &Client, out: Output, c: RecipientsCommand) -> Result<()> {
     match c {
         RecipientsCommand::Create {

@@ -140,7 +140,20 @@ fn kind_comment_line(path: &Path) -> Option<usize> {
     None
 }
 
-pub(crate) async fn run(client: &Client, out: Output, c: SessionsCommand) -> Result<()> {
+impl SessionsCommand {
+    /// The `--recipient` given, to resolve a code in.
+    fn recipient_mut(&mut self) -> Option<&mut String> {
+        match self {
+            Self::List { recipient, .. } => Some(recipient),
+            Self::Show { recipient, .. } | Self::Export { recipient, .. } => recipient.as_mut(),
+            // Resolved after the file is checked, so a bad file fails first.
+            Self::Upload { .. } => None,
+        }
+    }
+}
+
+pub(crate) async fn run(client: &Client, out: Output, mut c: SessionsCommand) -> Result<()> {
+    super::recipients::resolve_in_place(client, c.recipient_mut()).await?;
     match c {
         SessionsCommand::Upload {
             file,
@@ -204,7 +217,16 @@ pub(crate) async fn run(client: &Client, out: Output, c: SessionsCommand) -> Res
             out: path,
         } => {
             let name = session_name(&name, recipient.as_deref())?;
-            let (meta, session) = client.export_session(&name).await?;
+            let mut bar = None;
+            let (meta, session) = client
+                .export_session_with_progress(&name, |done, total| {
+                    bar.get_or_insert_with(|| progress::frames_bar_if_large(total, "exporting"))
+                        .set_position(done as u64);
+                })
+                .await?;
+            if let Some(bar) = bar {
+                bar.finish_and_clear();
+            }
             write_session_path(&path, &session, None, &[])?;
             if out.json {
                 print_json(&json!({

@@ -7,16 +7,18 @@
 //! plotters' `ab_glyph` backend, so no system font or library is needed.
 
 pub(crate) mod drift;
+pub(crate) mod posture;
 
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
-use plotters::coord::{CoordTranslate, Shift};
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use trunkcal::pb;
 use trunkcal_engine::calibration::Calibration;
 use trunkcal_engine::fusion::townsend_weights;
+use trunkcal_engine::metrics::MetricAccumulator;
 use trunkcal_engine::session::Session;
 
 use crate::labels::fusion_name;
@@ -53,6 +55,8 @@ pub(crate) enum PlotError {
 #[derive(Clone, Debug)]
 pub(crate) struct Series {
     pub(crate) label: String,
+    /// A second legend line, e.g. the series' RMSE and r.
+    pub(crate) detail: Option<String>,
     pub(crate) points: Vec<(f64, Option<f64>)>,
     pub(crate) color: RGBColor,
     pub(crate) width: u32,
@@ -64,6 +68,8 @@ pub(crate) struct WeightSet {
     pub(crate) label: String,
     pub(crate) values: Vec<f64>,
     pub(crate) color: RGBColor,
+    /// A gain model coefficient (free), not a simplex weight.
+    pub(crate) gain: bool,
 }
 
 /// Everything the three figures show.
@@ -122,6 +128,7 @@ pub(crate) fn figures(
             .collect();
         out.push(Series {
             label: "reference".into(),
+            detail: None,
             points: reference,
             color: REFERENCE,
             width: 3,
@@ -129,6 +136,7 @@ pub(crate) fn figures(
         if opened.fusion() != pb::Fusion::Weighted {
             out.push(Series {
                 label: "weighted average (eq. 8)".into(),
+                detail: None,
                 points: rows
                     .iter()
                     .map(|&i| (session.t(i), estimate(i, Some(pb::Fusion::Weighted), axis)))
@@ -139,6 +147,7 @@ pub(crate) fn figures(
         }
         out.push(Series {
             label: format!("fused ({primary}, v{})", opened.version),
+            detail: None,
             points: rows
                 .iter()
                 .map(|&i| (session.t(i), estimate(i, None, axis)))
@@ -147,6 +156,12 @@ pub(crate) fn figures(
             width: 2,
         });
     }
+    for out in &mut axes {
+        let (reference, estimates) = out.split_first_mut().expect("the reference is first");
+        for e in estimates {
+            e.detail = Some(agreement(&reference.points, &e.points));
+        }
+    }
     let [pitch, roll] = axes;
     let f = &cal.fusions;
     let mut weights = vec![
@@ -154,11 +169,13 @@ pub(crate) fn figures(
             label: "weighted, pitch".into(),
             values: f.weighted.pitch.clone(),
             color: RGBColor(31, 119, 180),
+            gain: false,
         },
         WeightSet {
             label: "weighted, roll".into(),
             values: f.weighted.roll.clone(),
             color: RGBColor(174, 199, 232),
+            gain: false,
         },
     ];
     if let (Some(tp), Some(tr)) = (
@@ -169,11 +186,13 @@ pub(crate) fn figures(
             label: "Townsend, pitch".into(),
             values: tp,
             color: RGBColor(44, 160, 44),
+            gain: false,
         });
         weights.push(WeightSet {
             label: "Townsend, roll".into(),
             values: tr,
             color: RGBColor(152, 223, 138),
+            gain: false,
         });
     }
     if let Some(g) = &f.gain {
@@ -181,11 +200,13 @@ pub(crate) fn figures(
             label: "gain β, pitch".into(),
             values: g.pitch.sensor.clone(),
             color: RGBColor(255, 127, 14),
+            gain: true,
         });
         weights.push(WeightSet {
             label: "gain β, roll".into(),
             values: g.roll.sensor.clone(),
             color: RGBColor(255, 187, 120),
+            gain: true,
         });
     }
     Ok(Figures {
@@ -195,6 +216,28 @@ pub(crate) fn figures(
         sensors: cal.sensor_names(),
         weights,
     })
+}
+
+/// "RMSE 1.23°, r 0.987 (n frames)" of `estimate` against `reference`
+/// over the frames where both are known (the paper's §2.5 scores).
+fn agreement(reference: &[(f64, Option<f64>)], estimate: &[(f64, Option<f64>)]) -> String {
+    let mut acc = MetricAccumulator::default();
+    let mut n = 0usize;
+    for (r, e) in reference.iter().zip(estimate) {
+        if let (Some(r), Some(e)) = (r.1, e.1) {
+            if r.is_finite() && e.is_finite() {
+                acc.push(e, r);
+                n += 1;
+            }
+        }
+    }
+    match acc.finish() {
+        Some(m) if m.r.is_finite() => {
+            format!("RMSE {:.2}°, r {:.3} over {n} frames", m.rmse_deg, m.r)
+        }
+        Some(m) => format!("RMSE {:.2}° over {n} frames", m.rmse_deg),
+        None => "no frame to score".into(),
+    }
 }
 
 /// Writes pitch.{png,svg}, roll.{png,svg} and weights.{png,svg} into `dir`
@@ -233,7 +276,7 @@ pub(crate) fn write_figures(dir: &Path, fig: &Figures) -> Result<Vec<PathBuf>, P
         ),
         fig,
     };
-    written.extend(write_png_and_svg(dir, "weights", (1000, 540), &weights)?);
+    written.extend(write_png_and_svg(dir, "weights", (1500, 560), &weights)?);
     Ok(written)
 }
 
@@ -347,24 +390,142 @@ fn err<E: std::fmt::Debug>(e: E) -> String {
     format!("{e:?}")
 }
 
-/// A title line with a smaller subtitle under it; the area below them.
-/// The legend of every figure: `size`-point labels in a light box at
-/// `position`.
-fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
-    chart: &mut ChartContext<'a, DB, CT>,
-    size: i32,
-    position: SeriesLabelPosition,
-) -> Result<(), String> {
-    chart
-        .configure_series_labels()
-        .label_font((FONT, size))
-        .background_style(WHITE.mix(0.85))
-        .border_style(RGBColor(160, 160, 160))
-        .position(position)
-        .draw()
-        .map_err(err)
+/// How a legend entry shows its series.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Mark {
+    Line(RGBColor),
+    Dashed(RGBColor),
+    Bar(RGBColor),
+    Vertical(RGBColor),
 }
 
+/// One legend row: the label, and optionally a smaller second line.
+#[derive(Clone, Debug)]
+pub(crate) struct LegendEntry {
+    pub(crate) label: String,
+    pub(crate) detail: Option<String>,
+    pub(crate) mark: Mark,
+}
+
+impl LegendEntry {
+    pub(crate) fn new(label: impl Into<String>, mark: Mark) -> Self {
+        Self {
+            label: label.into(),
+            detail: None,
+            mark,
+        }
+    }
+}
+
+/// The chart's area and, to its right, `width` pixels for the legend: a
+/// legend beside the plot can never cover data.
+fn split_legend<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    width: u32,
+) -> (DrawingArea<DB, Shift>, DrawingArea<DB, Shift>) {
+    let (w, _) = area.dim_in_pixel();
+    area.split_horizontally(w.saturating_sub(width))
+}
+
+/// Draws `entries` top-down in `area` (from `split_legend`).
+fn side_legend<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    entries: &[LegendEntry],
+) -> Result<(), String> {
+    legend_rows(&area.margin(30, 0, 0, 0), entries)
+}
+
+/// `entries` one under the other from the top of `area`.
+fn legend_rows<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    entries: &[LegendEntry],
+) -> Result<(), String> {
+    let label = TextStyle::from((FONT, 14).into_font()).pos(Pos::new(HPos::Left, VPos::Center));
+    let detail = TextStyle::from((FONT, 12).into_font())
+        .color(&RGBColor(80, 80, 80))
+        .pos(Pos::new(HPos::Left, VPos::Center));
+    let mut y = 12;
+    for e in entries {
+        let (x, mid) = (8, y);
+        match e.mark {
+            Mark::Line(c) => area
+                .draw(&PathElement::new(
+                    vec![(x, mid), (x + 28, mid)],
+                    c.stroke_width(3),
+                ))
+                .map_err(err)?,
+            Mark::Dashed(c) => {
+                for k in 0..3 {
+                    let x = x + k * 11;
+                    area.draw(&PathElement::new(
+                        vec![(x, mid), (x + 6, mid)],
+                        c.stroke_width(2),
+                    ))
+                    .map_err(err)?;
+                }
+            }
+            Mark::Bar(c) => area
+                .draw(&Rectangle::new(
+                    [(x + 6, mid - 7), (x + 22, mid + 7)],
+                    c.filled(),
+                ))
+                .map_err(err)?,
+            Mark::Vertical(c) => area
+                .draw(&PathElement::new(
+                    vec![(x + 14, mid - 9), (x + 14, mid + 9)],
+                    c.stroke_width(2),
+                ))
+                .map_err(err)?,
+        }
+        area.draw(&Text::new(e.label.clone(), (x + 38, mid), label.clone()))
+            .map_err(err)?;
+        y += 22;
+        if let Some(d) = &e.detail {
+            area.draw(&Text::new(d.clone(), (x + 38, y - 4), detail.clone()))
+                .map_err(err)?;
+            y += 18;
+        }
+        y += 4;
+    }
+    Ok(())
+}
+
+/// A dashed horizontal line at `y` across `x0..x1`.
+fn dashed_hline<DB: DrawingBackend, X, Y>(
+    chart: &mut ChartContext<'_, DB, Cartesian2d<X, Y>>,
+    (x0, x1): (f64, f64),
+    y: f64,
+    color: RGBAColor,
+) -> Result<(), String>
+where
+    X: plotters::coord::ranged1d::Ranged<ValueType = f64>,
+    Y: plotters::coord::ranged1d::Ranged<ValueType = f64>,
+{
+    let dashes = 80;
+    let step = (x1 - x0) / f64::from(dashes);
+    chart
+        .draw_series((0..dashes).step_by(2).map(|i| {
+            let x = x0 + f64::from(i) * step;
+            PathElement::new(vec![(x, y), (x + step, y)], color.stroke_width(2))
+        }))
+        .map_err(err)?;
+    Ok(())
+}
+
+/// Unix seconds as a calendar date (UTC), e.g. "2026-11-02".
+fn date(unix_s: f64) -> String {
+    if !(unix_s.is_finite() && unix_s >= 0.0) {
+        return String::new();
+    }
+    let t = std::time::UNIX_EPOCH + std::time::Duration::from_secs_f64(unix_s);
+    humantime::format_rfc3339_seconds(t)
+        .to_string()
+        .chars()
+        .take(10)
+        .collect()
+}
+
+/// A title line with a smaller subtitle under it; the area below them.
 fn titled<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     (title, subtitle): (&str, &str),
@@ -400,6 +561,7 @@ fn draw_angle<DB: DrawingBackend>(
     series: &[Series],
 ) -> Result<(), String> {
     let area = titled(&root, caption)?;
+    let (area, legend_area) = split_legend(&area, 330);
     let drawn: Vec<(usize, Runs)> = series
         .iter()
         .enumerate()
@@ -446,21 +608,21 @@ fn draw_angle<DB: DrawingBackend>(
     for (k, runs) in &drawn {
         let s = &series[*k];
         let style = s.color.stroke_width(s.width);
-        let mut first = true;
         for run in runs {
-            let ann = chart
+            chart
                 .draw_series(LineSeries::new(run.iter().copied(), style))
                 .map_err(err)?;
-            if first {
-                let color = s.color;
-                ann.label(s.label.clone()).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3))
-                });
-                first = false;
-            }
         }
     }
-    legend(&mut chart, 14, SeriesLabelPosition::UpperRight)?;
+    let entries: Vec<LegendEntry> = series
+        .iter()
+        .map(|s| LegendEntry {
+            label: s.label.clone(),
+            detail: s.detail.clone(),
+            mark: Mark::Line(s.color),
+        })
+        .collect();
+    side_legend(&legend_area, &entries)?;
     root.present().map_err(err)
 }
 
@@ -470,21 +632,65 @@ fn draw_weights<DB: DrawingBackend>(
     fig: &Figures,
 ) -> Result<(), String> {
     let area = titled(&root, caption)?;
-    let n = fig.sensors.len();
-    if n == 0 || fig.weights.is_empty() {
+    if fig.sensors.is_empty() || fig.weights.is_empty() {
         return Err("no sensors".into());
     }
-    let values = fig.weights.iter().flat_map(|w| w.values.iter().copied());
-    let (mut lo, mut hi) = (0.0f64, 0.0f64);
-    for v in values.filter(|v| v.is_finite()) {
-        lo = lo.min(v);
-        hi = hi.max(v);
+    // Simplex weights (eqs. 8 and 9: non-negative, summing to 1) and the
+    // gain model's free coefficients are different quantities: one panel
+    // each, so a negative gain is not read as a weight.
+    let (simplex, gains): (Vec<&WeightSet>, Vec<&WeightSet>) =
+        fig.weights.iter().partition(|w| !w.gain);
+    let (w, _) = area.dim_in_pixel();
+    let panels: Vec<(DrawingArea<DB, Shift>, Vec<&WeightSet>, &str, &str)> = if gains.is_empty() {
+        vec![(
+            area,
+            simplex,
+            "simplex weights (eqs. 8, 9): each ≥ 0, summing to 1",
+            "weight",
+        )]
+    } else {
+        let (l, r) = area.split_horizontally(w / 2);
+        vec![
+            (
+                l,
+                simplex,
+                "simplex weights (eqs. 8, 9): each ≥ 0, summing to 1",
+                "weight",
+            ),
+            (
+                r,
+                gains,
+                "gain model β: free in sign and sum (β < 0: that sensor's reading is subtracted, to cancel error it shares with the others)",
+                "coefficient β",
+            ),
+        ]
+    };
+    for (panel, sets, note, y_desc) in panels {
+        weight_panel(&panel, &fig.sensors, &sets, note, y_desc)?;
     }
-    if hi <= lo {
-        hi = lo + 1.0;
-    }
+    root.present().map_err(err)
+}
+
+/// One panel of grouped bars: `sets` per sensor, the legend under it.
+fn weight_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    sensors: &[String],
+    sets: &[&WeightSet],
+    note: &str,
+    y_desc: &str,
+) -> Result<(), String> {
+    let n = sensors.len();
+    let (lo, hi) = sets
+        .iter()
+        .flat_map(|w| w.values.iter().copied())
+        .filter(|v| v.is_finite())
+        .fold((0.0f64, 0.0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    let hi = if hi <= lo { lo + 1.0 } else { hi };
     let pad = (hi - lo) * 0.08;
-    let names = fig.sensors.clone();
+    let (_, h) = area.dim_in_pixel();
+    let rows = sets.len().div_ceil(2) as u32;
+    let (plot, legend_area) = area.split_vertically(h.saturating_sub(26 + 22 * rows));
+    let names = sensors.to_vec();
     let formatter = move |x: &f64| {
         let k = x.round();
         if (x - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < names.len() {
@@ -493,9 +699,10 @@ fn draw_weights<DB: DrawingBackend>(
             String::new()
         }
     };
-    let mut chart = ChartBuilder::on(&area)
+    let mut chart = ChartBuilder::on(&plot)
         .margin(14)
-        .x_label_area_size(42)
+        .caption(note, (FONT, 13))
+        .x_label_area_size(36)
         .y_label_area_size(58)
         .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), (lo - pad)..(hi + pad))
         .map_err(err)?;
@@ -505,17 +712,16 @@ fn draw_weights<DB: DrawingBackend>(
         .x_labels(n)
         .x_label_formatter(&formatter)
         .y_label_formatter(&|v| tick(*v, 1))
-        .x_desc("sensor")
-        .y_desc("weight")
+        .y_desc(y_desc)
         .label_style((FONT, 14))
         .axis_desc_style((FONT, 15))
         .light_line_style(RGBColor(235, 235, 235))
         .draw()
         .map_err(err)?;
-    let m = fig.weights.len() as f64;
+    let m = sets.len() as f64;
     let group = 0.8;
     let bar = group / m;
-    for (j, w) in fig.weights.iter().enumerate() {
+    for (j, w) in sets.iter().enumerate() {
         let color = w.color;
         let x_of = |k: usize| k as f64 - group / 2.0 + j as f64 * bar;
         chart
@@ -528,9 +734,7 @@ fn draw_weights<DB: DrawingBackend>(
                         Rectangle::new([(x_of(k), 0.0), (x_of(k) + bar * 0.92, *v)], color.filled())
                     }),
             )
-            .map_err(err)?
-            .label(w.label.clone())
-            .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 14, y + 6)], color.filled()));
+            .map_err(err)?;
     }
     chart
         .draw_series(std::iter::once(PathElement::new(
@@ -538,8 +742,19 @@ fn draw_weights<DB: DrawingBackend>(
             BLACK.stroke_width(1),
         )))
         .map_err(err)?;
-    legend(&mut chart, 13, SeriesLabelPosition::UpperRight)?;
-    root.present().map_err(err)
+    // The legend in two columns under the bars, never over them.
+    let (lw, _) = legend_area.dim_in_pixel();
+    let (left, right) = legend_area.split_horizontally(lw / 2);
+    for (col, area) in [left, right].iter().enumerate() {
+        let entries: Vec<LegendEntry> = sets
+            .iter()
+            .skip(col)
+            .step_by(2)
+            .map(|w| LegendEntry::new(w.label.clone(), Mark::Bar(w.color)))
+            .collect();
+        legend_rows(area, &entries)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -574,6 +789,7 @@ mod tests {
             .collect();
         let series = vec![Series {
             label: "reference".into(),
+            detail: None,
             points: pts,
             color: REFERENCE,
             width: 2,
@@ -587,6 +803,7 @@ mod tests {
                 label: "weighted, pitch".into(),
                 values: vec![0.3, 0.7],
                 color: FUSED,
+                gain: false,
             }],
         };
         let files = write_figures(dir.path(), &fig).unwrap();

@@ -117,6 +117,7 @@ pub(crate) fn sensor_drift_json(s: &pb::SensorDrift) -> Value {
             "time": time(p.time.as_ref()),
             "median_deg": p.median_deg,
             "windows": p.windows,
+            "rotation_since_baseline_deg": p.rotation_since_baseline_deg,
         })).collect::<Vec<_>>(),
     })
 }

@@ -95,6 +95,11 @@ pub(crate) fn recipient_label(r: &pb::Recipient) -> String {
     } else {
         r.external_code.clone()
     };
+    format!("{code}: {}", sites(r))
+}
+
+/// The sensors with their body sites: `s1 right-chest, s2 left-chest`.
+pub(crate) fn sites(r: &pb::Recipient) -> String {
     let sensors: Vec<String> = r
         .sensors
         .iter()
@@ -106,7 +111,7 @@ pub(crate) fn recipient_label(r: &pb::Recipient) -> String {
             }
         })
         .collect();
-    format!("{code}: {}", sensors.join(", "))
+    sensors.join(", ")
 }
 
 pub(crate) fn recipients_table(rs: &[pb::Recipient]) -> String {
@@ -117,7 +122,7 @@ pub(crate) fn recipients_table(rs: &[pb::Recipient]) -> String {
                 r.name.clone(),
                 r.external_code.clone(),
                 r.display_name.clone(),
-                r.sensors.len().to_string(),
+                sites(r),
                 if r.active_calibration_version == 0 {
                     "-".into()
                 } else {
@@ -132,7 +137,7 @@ pub(crate) fn recipients_table(rs: &[pb::Recipient]) -> String {
             "name",
             "code",
             "display name",
-            "sensors",
+            "sensors (body site)",
             "active",
             "created",
         ],
@@ -490,13 +495,22 @@ pub(crate) fn job_text(j: &pb::Job) -> String {
     out
 }
 
-pub(crate) fn jobs_table(js: &[pb::Job]) -> String {
+/// `codes`: recipient name → the clinic's code, shown instead of the name
+/// where known.
+pub(crate) fn jobs_table(
+    js: &[pb::Job],
+    codes: &std::collections::HashMap<String, String>,
+) -> String {
     let rows: Vec<Vec<String>> = js
         .iter()
         .map(|j| {
             vec![
                 j.name.clone(),
-                j.recipient.clone(),
+                codes
+                    .get(&j.recipient)
+                    .filter(|c| !c.is_empty())
+                    .unwrap_or(&j.recipient)
+                    .clone(),
                 job_state_name(j.state()).into(),
                 format!("{:.0}%", 100.0 * j.progress),
                 j.stage.clone(),

@@ -1,0 +1,88 @@
+//! The CLI test setup the test binaries share: the real `trunkcal` binary
+//! against the shared harness's server, with the environment cleared so a
+//! developer's `TRUNKCAL_*` variables cannot leak in.
+
+// Each test binary uses its own subset of these helpers.
+#![allow(dead_code)]
+
+use std::path::Path;
+
+use assert_cmd::Command;
+use serde_json::Value;
+
+/// A server for CLI tests.
+pub(crate) struct TestServer {
+    pub(crate) srv: trunkcal_e2e::BlockingServer,
+    pub(crate) url: String,
+}
+
+impl TestServer {
+    pub(crate) fn start() -> TestServer {
+        Self::from(trunkcal_e2e::BlockingServer::start())
+    }
+
+    pub(crate) fn from(srv: trunkcal_e2e::BlockingServer) -> TestServer {
+        TestServer {
+            url: srv.url(),
+            srv,
+        }
+    }
+
+    /// `trunkcal --server URL` with a clean environment.
+    pub(crate) fn cmd(&self) -> Command {
+        let mut c = Command::cargo_bin("trunkcal").expect("binary builds");
+        c.env_remove("TRUNKCAL_SERVER")
+            .env_remove("TRUNKCAL_TOKEN")
+            .env_remove("TRUNKCAL_CA")
+            .env_remove("TRUNKCAL_TLS_DOMAIN")
+            .env("RUST_BACKTRACE", "0")
+            .args(["--server", &self.url]);
+        c
+    }
+
+    /// stdout of a command that must succeed.
+    pub(crate) fn ok(&self, args: &[&str]) -> String {
+        let out = self.cmd().args(args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "trunkcal {args:?} failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    }
+
+    /// The one JSON line of `--json ARGS`.
+    pub(crate) fn json(&self, args: &[&str]) -> Value {
+        let mut all = vec!["--json"];
+        all.extend_from_slice(args);
+        let out = self.ok(&all);
+        assert_eq!(out.trim().lines().count(), 1, "one JSON line: {out}");
+        serde_json::from_str(out.trim()).unwrap()
+    }
+
+    pub(crate) fn block_on<F: std::future::Future>(&self, f: F) -> F::Output {
+        self.srv.block_on(f)
+    }
+
+    /// stderr of a command that must fail.
+    pub(crate) fn err(&self, args: &[&str]) -> String {
+        let out = self.cmd().args(args).output().unwrap();
+        assert!(!out.status.success(), "trunkcal {args:?} should fail");
+        String::from_utf8(out.stderr).unwrap()
+    }
+
+    /// The one line of stderr of a command that must fail.
+    pub(crate) fn err_line(&self, args: &[&str]) -> String {
+        one_line(&self.err(args)).to_string()
+    }
+}
+
+pub(crate) fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+pub(crate) fn one_line(stderr: &str) -> &str {
+    let t = stderr.trim_end();
+    assert_eq!(t.lines().count(), 1, "one line: {stderr:?}");
+    t
+}
