@@ -353,7 +353,7 @@ mod tests {
         let e = write_drift(
             dir.path(),
             "recipients/x/calibrations/1",
-            &[none.clone()],
+            std::slice::from_ref(&none),
             &[],
             &[],
             0,

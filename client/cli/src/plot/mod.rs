@@ -626,6 +626,14 @@ fn draw_angle<DB: DrawingBackend>(
     root.present().map_err(err)
 }
 
+/// One weights panel: its area, bars, caption and y axis.
+type Panel<'a, DB> = (
+    DrawingArea<DB, Shift>,
+    Vec<&'a WeightSet>,
+    &'static str,
+    &'static str,
+);
+
 fn draw_weights<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     caption: (&str, &str),
@@ -641,7 +649,7 @@ fn draw_weights<DB: DrawingBackend>(
     let (simplex, gains): (Vec<&WeightSet>, Vec<&WeightSet>) =
         fig.weights.iter().partition(|w| !w.gain);
     let (w, _) = area.dim_in_pixel();
-    let panels: Vec<(DrawingArea<DB, Shift>, Vec<&WeightSet>, &str, &str)> = if gains.is_empty() {
+    let panels: Vec<Panel<'_, DB>> = if gains.is_empty() {
         vec![(
             area,
             simplex,
