@@ -31,13 +31,18 @@ fn spawn_server(db: &Path, port: u16, log: &Path) -> Child {
 
 /// [`spawn_server`] with more flags.
 fn spawn_server_with(db: &Path, port: u16, log: &Path, extra: &[&str]) -> Child {
+    spawn_on(db.to_str().unwrap(), port, log, extra)
+}
+
+/// [`spawn_server_with`] on any `--db` (a SQLite path or a PostgreSQL URL).
+fn spawn_on(db: &str, port: u16, log: &Path, extra: &[&str]) -> Child {
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(log)
         .unwrap();
     Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
-        .args(["--db", db.to_str().unwrap()])
+        .args(["--db", db])
         .args(["--listen", &format!("127.0.0.1:{port}")])
         .args(["--workers", "1", "--insecure-local"])
         .args(extra)
@@ -1490,4 +1495,169 @@ async fn a_database_not_a_database_or_locked_at_start_is_a_clear_error() {
     );
     assert!(!stderr.contains("panicked"), "{stderr}");
     holder.close().await.unwrap();
+}
+
+/// The version a Fuse stream for `recipient` opens on (the active one).
+async fn opened_version(ch: &Channel, recipient: &str) -> i64 {
+    use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    tx.send(pb::FuseRequest {
+        msg: Some(pb::fuse_request::Msg::Open(pb::FuseOpen {
+            recipient: recipient.into(),
+            ..Default::default()
+        })),
+    })
+    .await
+    .unwrap();
+    let mut replies = FuseServiceClient::new(ch.clone())
+        .fuse(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .expect("the stream opens")
+        .into_inner();
+    let first = replies.message().await.unwrap().expect("an opening reply");
+    match first.msg {
+        Some(pb::fuse_response::Msg::Opened(o)) => o.version,
+        other => panic!("expected the opening, got {other:?}"),
+    }
+}
+
+/// Issue 15: two replicas on one PostgreSQL database. An upload through
+/// one is calibrated through the other; the replica that runs the fit is
+/// SIGKILLed mid-way and the other finishes it exactly once after the
+/// lease lapses; an activation through one is what a Fuse stream opened on
+/// the other uses, although that one had cached the previous version.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replicas_on_postgres_share_work_and_a_killed_fit_finishes_once() {
+    let url = trunkcal_testpg::database().await;
+    let dir = tempfile::tempdir().unwrap();
+    let logs = [dir.path().join("a.log"), dir.path().join("b.log")];
+    let lease = ["--job-lease-seconds", "2"];
+    let ports = [free_port(), free_port()];
+    let mut servers = [
+        Some(spawn_on(&url, ports[0], &logs[0], &lease)),
+        Some(spawn_on(&url, ports[1], &logs[1], &lease)),
+    ];
+    let chans = [connect(ports[0]).await, connect(ports[1]).await];
+    let sim = simulate(&SimConfig {
+        seed: 15,
+        ..SimConfig::default()
+    })
+    .unwrap();
+
+    // A first version through replica 0, uploaded and calibrated there.
+    let r = calibrated_recipient(&chans[0], "REPLICA-1", &sim.mocap).await;
+    assert_eq!(opened_version(&chans[1], &r.name).await, 1);
+    let session = SessionServiceClient::new(chans[1].clone())
+        .list_sessions(pb::ListSessionsRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .expect("replica 1 lists what replica 0 stored")
+        .into_inner()
+        .sessions
+        .remove(0);
+
+    // A slow fit started through replica 1 on the session uploaded through 0.
+    let started = CalibrationServiceClient::new(chans[1].clone())
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_session: session.name.clone(),
+                training_trials: "0-1".into(),
+                method: pb::CalibrationMethod::Mocap as i32,
+                solver: pb::Solver::Paper as i32,
+                starts: 40,
+                ..Default::default()
+            }),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    wait_until(
+        Duration::from_secs(60),
+        "the fit is under way",
+        async || {
+            let j = job(&chans[0], &started.name).await;
+            let fitting = matches!(j.stage.as_str(), "rotations" | "fusion");
+            if j.state == pb::JobState::Running as i32 && fitting {
+                Ok(())
+            } else {
+                Err(format!("{j:?}"))
+            }
+        },
+    )
+    .await;
+    // The replica whose worker claimed it says so in its log.
+    let id = started.name.strip_prefix("jobs/").unwrap();
+    let runs: Vec<usize> = (0..2)
+        .filter(|&k| {
+            std::fs::read_to_string(&logs[k])
+                .unwrap()
+                .lines()
+                .any(|l| l.contains(id) && l.contains("claimed"))
+        })
+        .collect();
+    assert_eq!(runs.len(), 1, "exactly one replica claimed the job");
+    let (killed, survivor) = (runs[0], 1 - runs[0]);
+    let mut victim = servers[killed].take().unwrap();
+    victim.kill().expect("SIGKILL");
+    victim.wait().unwrap();
+
+    let finished = wait_until(
+        Duration::from_secs(300),
+        "the surviving replica finishes the job",
+        async || {
+            let j = job(&chans[survivor], &started.name).await;
+            if j.done { Ok(j) } else { Err(format!("{j:?}")) }
+        },
+    )
+    .await;
+    assert_eq!(
+        finished.state,
+        pb::JobState::Succeeded as i32,
+        "{finished:?}"
+    );
+    assert_eq!(
+        finished.attempts, 2,
+        "claimed before the kill and once after"
+    );
+    let versions = CalibrationServiceClient::new(chans[survivor].clone())
+        .list_calibrations(pb::ListCalibrationsRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .calibrations;
+    assert_eq!(versions.len(), 2, "the killed fit made exactly one version");
+    assert_eq!(versions[0].job, started.name);
+
+    // Replica `survivor` has cached version 1 for its streams; a third
+    // replica activates version 2, and the survivor's next stream uses it.
+    assert_eq!(opened_version(&chans[survivor], &r.name).await, 1);
+    let third = free_port();
+    let log_c = dir.path().join("c.log");
+    let mut c = spawn_on(&url, third, &log_c, &lease);
+    let ch_c = connect(third).await;
+    CalibrationServiceClient::new(ch_c.clone())
+        .activate_calibration(pb::ActivateCalibrationRequest {
+            name: finished.calibration.clone(),
+            actor: "replica test".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        opened_version(&chans[survivor], &r.name).await,
+        2,
+        "an activation on another replica is seen"
+    );
+    c.kill().unwrap();
+    c.wait().unwrap();
+    let mut rest = servers[survivor].take().unwrap();
+    rest.kill().unwrap();
+    rest.wait().unwrap();
 }

@@ -137,6 +137,7 @@ pub(crate) fn sensor_drift(s: &pb::SensorDrift) -> Value {
         "points": s.points.iter().map(|p| json!({
             "time": time(p.time.as_ref()),
             "median_deg": num(p.median_deg),
+            "rotation_since_baseline_deg": num(p.rotation_since_baseline_deg),
             "windows": p.windows,
         })).collect::<Vec<_>>(),
     })

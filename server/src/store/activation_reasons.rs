@@ -12,8 +12,8 @@
 //! write lock on both backends). Re-activating the active version logs another activation.
 
 use super::calibrations::{ActivationRecord, CalibrationRecord, activate_in};
-use super::requests::{self, RequestKey};
 use super::db::{self, Conn};
+use super::requests::{self, RequestKey};
 use super::{Store, StoreError, UnixMs};
 
 /// One activation of one of a recipient's versions, with its reason.
@@ -110,56 +110,56 @@ mod tests {
     use crate::store::tests::{make_version, on_both_backends, open, open_postgres, recipient};
 
     on_both_backends! {
-    // The reason lands on this activation only, and in its audit event.
-    #[tokio::test]
-    async fn the_reason_is_kept_with_its_activation_and_audited() {
-        let (_dir, store) = open().await;
-        let r = recipient(&store, "A").await.id;
-        let v1 = make_version(&store, &r).await.version;
-        let v2 = make_version(&store, &r).await.version;
-        store
-            .activate_calibration_with_reason(&r, v1, "Dr A", "", None)
-            .await
-            .unwrap();
-        store
-            .activate_calibration_with_reason(&r, v2, "Dr B", "v1 drifted on L1", None)
-            .await
-            .unwrap();
-        store
-            .activate_calibration_with_reason(&r, v1, "Dr A", "roll back: v2 worse", None)
-            .await
-            .unwrap();
-        let t = store
-            .list_recipient_activations_with_reasons(&r)
-            .await
-            .unwrap();
-        let got: Vec<_> = t
-            .iter()
-            .map(|a| (a.version, a.activation.actor.as_str(), a.reason.as_str()))
-            .collect();
-        assert_eq!(
-            got,
-            [
-                (v1, "Dr A", ""),
-                (v2, "Dr B", "v1 drifted on L1"),
-                (v1, "Dr A", "roll back: v2 worse"),
-            ]
-        );
-        let audit = store.list_audit_events(100, None).await.unwrap();
-        let details: Vec<_> = audit
-            .items
-            .iter()
-            .filter(|e| e.action == "activate_calibration")
-            .map(|e| (e.target.clone(), e.detail.clone()))
-            .collect();
-        let name = |v: i64| format!("recipients/{r}/calibrations/{v}");
-        for want in [
-            (name(v1), String::new()),
-            (name(v2), "v1 drifted on L1".to_string()),
-            (name(v1), "roll back: v2 worse".to_string()),
-        ] {
-            assert!(details.contains(&want), "{want:?} not in {details:?}");
+        // The reason lands on this activation only, and in its audit event.
+        #[tokio::test]
+        async fn the_reason_is_kept_with_its_activation_and_audited() {
+            let (_dir, store) = open().await;
+            let r = recipient(&store, "A").await.id;
+            let v1 = make_version(&store, &r).await.version;
+            let v2 = make_version(&store, &r).await.version;
+            store
+                .activate_calibration_with_reason(&r, v1, "Dr A", "", None)
+                .await
+                .unwrap();
+            store
+                .activate_calibration_with_reason(&r, v2, "Dr B", "v1 drifted on L1", None)
+                .await
+                .unwrap();
+            store
+                .activate_calibration_with_reason(&r, v1, "Dr A", "roll back: v2 worse", None)
+                .await
+                .unwrap();
+            let t = store
+                .list_recipient_activations_with_reasons(&r)
+                .await
+                .unwrap();
+            let got: Vec<_> = t
+                .iter()
+                .map(|a| (a.version, a.activation.actor.as_str(), a.reason.as_str()))
+                .collect();
+            assert_eq!(
+                got,
+                [
+                    (v1, "Dr A", ""),
+                    (v2, "Dr B", "v1 drifted on L1"),
+                    (v1, "Dr A", "roll back: v2 worse"),
+                ]
+            );
+            let audit = store.list_audit_events(100, None).await.unwrap();
+            let details: Vec<_> = audit
+                .items
+                .iter()
+                .filter(|e| e.action == "activate_calibration")
+                .map(|e| (e.target.clone(), e.detail.clone()))
+                .collect();
+            let name = |v: i64| format!("recipients/{r}/calibrations/{v}");
+            for want in [
+                (name(v1), String::new()),
+                (name(v2), "v1 drifted on L1".to_string()),
+                (name(v1), "roll back: v2 worse".to_string()),
+            ] {
+                assert!(details.contains(&want), "{want:?} not in {details:?}");
+            }
         }
     }
-}
 }
