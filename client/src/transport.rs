@@ -268,6 +268,39 @@ pub fn is_https(url: &str) -> bool {
         .is_some_and(|s| s.eq_ignore_ascii_case("https://"))
 }
 
+/// Whether the server at a plaintext `url` answers the opening of an HTTP/2
+/// connection with a TLS record (content type 21, an alert, version 3.x):
+/// an `http://` URL pointed at a TLS port. Over plaintext HTTP/2 connects
+/// lazily and the first call then fails with a bare transport error, so a
+/// caller that wants to say what is wrong asks this. `false` whenever it
+/// cannot tell (no answer within `timeout`, a refused connection).
+pub async fn answers_tls(url: &str, timeout: Duration) -> bool {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let Ok(uri) = url.parse::<tonic::transport::Uri>() else {
+        return false;
+    };
+    let Some(host) = uri.host() else {
+        return false;
+    };
+    let host = host
+        .trim_start_matches('[')
+        .trim_end_matches(']')
+        .to_string();
+    let port = uri.port_u16().unwrap_or(80);
+    let probe = async move {
+        let mut s = tokio::net::TcpStream::connect((host.as_str(), port))
+            .await
+            .ok()?;
+        s.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n")
+            .await
+            .ok()?;
+        let mut head = [0u8; 2];
+        s.read_exact(&mut head).await.ok()?;
+        Some(head == [0x15, 0x03])
+    };
+    matches!(tokio::time::timeout(timeout, probe).await, Ok(Some(true)))
+}
+
 /// Whether `url`'s host is this machine (`localhost`, 127.0.0.0/8, `::1`) or
 /// a Unix socket: where a plaintext connection does not cross a network.
 pub fn is_local_url(url: &str) -> bool {

@@ -247,6 +247,17 @@ async fn a_self_signed_server_certificate_can_be_trusted_directly() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tls_port_is_told_apart_from_a_plaintext_one() {
+    let (cert, key) = self_signed(&["localhost"]);
+    let (addr, _stop) = tls_health_server(&cert, &key).await;
+    let wait = Duration::from_secs(5);
+    let tls = format!("http://localhost:{}", addr.port());
+    assert!(trunkcal::transport::answers_tls(&tls, wait).await);
+    let (plain, _seen, _stop2) = auth_server().await;
+    assert!(!trunkcal::transport::answers_tls(&plain, wait).await);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn https_client_against_a_plaintext_server_says_so() {
     let (url, _seen, _stop) = auth_server().await;
     let url = url.replace("http://", "https://");
@@ -523,6 +534,18 @@ fn cli_tls_flags() {
         "{line}"
     );
     assert!(line.contains("--ca FILE"), "{line}");
+
+    // http:// against the TLS port: said so, with the URL to use.
+    let plain = srv.url.replace("https://", "http://");
+    let line = fails(cli(&plain).args(["jobs", "list"]));
+    assert_eq!(
+        line,
+        format!(
+            "error: {plain} serves TLS: use {} (with --ca FILE for a private or self-signed \
+             certificate)",
+            srv.url
+        )
+    );
 
     // A CA file that is not one, named.
     let bad = write(dir.path(), "bad.pem", "hello\n");

@@ -120,8 +120,23 @@ impl ServerArgs {
             initial_backoff: self.retry_backoff,
             ..RetryPolicy::default()
         };
-        Ok(Client::connect_with(&self.server, &opts)
-            .await?
-            .with_retry(retry))
+        let client = Client::connect_with(&self.server, &opts).await?;
+        // Plaintext HTTP/2 connects lazily: against a TLS port the first call
+        // would fail with a bare "transport error", so ask the port now.
+        if !is_https(&self.server)
+            && !self.server.starts_with("unix:")
+            && trunkcal::transport::answers_tls(&self.server, opts.timeout).await
+        {
+            let rest = self
+                .server
+                .split_once("://")
+                .map_or(self.server.as_str(), |(_, r)| r);
+            anyhow::bail!(
+                "{} serves TLS: use https://{rest} (with --ca FILE for a private or self-signed \
+                 certificate)",
+                self.server
+            );
+        }
+        Ok(client.with_retry(retry))
     }
 }
