@@ -6,7 +6,6 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tracing::{info, info_span, warn};
@@ -443,7 +442,13 @@ impl Server {
                 DriftServiceServer,
                 DriftsService::new(state.clone())
             ))
-            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), serving)
+            // The builder's `tcp_nodelay` applies only to a listener tonic binds
+            // itself; on ours, Nagle's algorithm held small Fuse answers back
+            // for the peer's delayed ACK (~40 ms at p99 on an idle machine).
+            .serve_with_incoming_shutdown(
+                tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+                serving,
+            )
             .await?;
         tracker.close();
         if tokio::time::timeout(config.shutdown_grace(), tracker.wait())

@@ -61,6 +61,8 @@ pub(crate) use sessions::{NewSession, SessionFollowUp, SessionKind, SessionRecor
 
 /// How long a connection waits for another writer before giving up.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
+/// What the WAL is cut back to after a checkpoint (`PRAGMA journal_size_limit`).
+pub(crate) const WAL_SIZE_LIMIT_BYTES: u64 = 64 * 1024 * 1024;
 /// SQLite serialises writers anyway; a few connections let reads run beside a write.
 const MAX_CONNECTIONS: u32 = 4;
 
@@ -471,6 +473,10 @@ impl Store {
             // FULL: a commit that returned survives power loss (WAL + NORMAL may not).
             .synchronous(SqliteSynchronous::Full)
             .foreign_keys(true)
+            // SQLite reuses a WAL but never shrinks it: without a limit a burst
+            // (50 uploads and fits at once in the soak) left a 322 MiB WAL
+            // until restart. With it the file is cut back at each checkpoint.
+            .pragma("journal_size_limit", WAL_SIZE_LIMIT_BYTES.to_string())
             .busy_timeout(BUSY_TIMEOUT);
         // Migrations run on a connection of their own, closed after: one
         // (0004) turns foreign keys off while it rebuilds a table, and that

@@ -271,7 +271,7 @@ async fn reopening_runs_no_migration_twice() {
 }
 
 #[tokio::test]
-async fn every_pooled_connection_has_wal_foreign_keys_and_full_sync() {
+async fn every_pooled_connection_has_wal_foreign_keys_full_sync_and_a_wal_limit() {
     let (_dir, store) = open().await;
     // Hold several connections at once so they are distinct ones.
     let mut conns = Vec::new();
@@ -299,6 +299,11 @@ async fn every_pooled_connection_has_wal_foreign_keys_and_full_sync() {
             .await
             .unwrap();
         assert_eq!(busy, 5000);
+        let wal_limit: i64 = sqlx::query_scalar("PRAGMA journal_size_limit")
+            .fetch_one(&mut **conn)
+            .await
+            .unwrap();
+        assert_eq!(wal_limit as u64, super::WAL_SIZE_LIMIT_BYTES);
     }
     assert!(store.pool().size() >= 3);
 }
