@@ -439,10 +439,12 @@ pub(crate) async fn plot_drift(
         .collect();
     let marks = calibration_marks(&history, &series);
     let person = client.get_recipient(&a.recipient).await?;
+    // The version, not its full name: a subtitle of UUIDs tells a clinician
+    // nothing the code and body sites do not (issue 12).
     let subtitle = format!(
-        "{} — {}, {} wear recordings",
+        "{} — calibration v{}, {} wear recordings",
         render::recipient_label(&person),
-        report.calibration,
+        report.calibration.rsplit('/').next().unwrap_or_default(),
         report.recordings
     );
     // The error names the calibration (no data) or the file (drawing).

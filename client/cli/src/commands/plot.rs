@@ -76,10 +76,18 @@ pub(crate) async fn run(client: &Client, out: Output, a: PlotArgs) -> Result<()>
         // recipient sat.
         let frames = fuse_frames_of(&session);
         let fused = fuse_every_fusion(client, &recipient, version, &frames, "fusing").await?;
+        // When it was recorded says more to a clinician than the session's
+        // ID, which stays as the fallback.
+        let recorded = match &meta.recorded_at {
+            Some(t) => format!("recorded {}", crate::render::date_time_utc(t)),
+            None => format!(
+                "session {}",
+                session_name.rsplit('/').next().unwrap_or(&session_name)
+            ),
+        };
         let subtitle = format!(
-            "{} — session {}, calibration v{}",
+            "{} — {recorded}, calibration v{}",
             crate::render::recipient_label(&person),
-            session_name.rsplit('/').next().unwrap_or(&session_name),
             fused.opened.version
         );
         let posture = plot::posture::Posture {

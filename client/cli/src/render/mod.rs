@@ -25,6 +25,16 @@ pub(crate) fn time(t: Option<&prost_types::Timestamp>) -> String {
     humantime::format_rfc3339_millis(st).to_string()
 }
 
+/// `2027-02-15 09:13 UTC`: a recording's date and minute, for a figure's
+/// subtitle.
+pub(crate) fn date_time_utc(t: &prost_types::Timestamp) -> String {
+    let full = time(Some(t));
+    match (full.get(..10), full.get(11..16)) {
+        (Some(day), Some(minute)) if full.len() > 16 => format!("{day} {minute} UTC"),
+        _ => full,
+    }
+}
+
 fn time_json(t: Option<&prost_types::Timestamp>) -> Value {
     match t {
         Some(_) => Value::String(time(t)),
@@ -549,6 +559,15 @@ mod tests {
         };
         assert_eq!(time(Some(&t)), "1970-01-02T00:00:00.005Z");
         assert_eq!(time(None), "");
+    }
+
+    #[test]
+    fn subtitles_give_the_date_and_minute() {
+        let t = prost_types::Timestamp {
+            seconds: 1_802_682_780,
+            nanos: 500_000_000,
+        };
+        assert_eq!(date_time_utc(&t), "2027-02-15 09:13 UTC");
     }
 
     #[test]
