@@ -236,6 +236,22 @@ fn an_admin_makes_a_clinic_a_clinician_and_a_device_from_the_cli() {
         a.json(&["audit", "list", "--since", "2999-01-01T00:00:00Z"]),
         Value::Array(vec![])
     );
+    // By actor: the admin made the clinics, the clinician its recipient.
+    let admin_actor = all[0]["actor"].as_str().unwrap().to_string();
+    let by_admin = a.json(&["audit", "list", "--actor", &admin_actor]);
+    let by_admin = by_admin.as_array().unwrap();
+    assert!(by_admin.iter().all(|e| e["actor"] == admin_actor.as_str()));
+    assert_eq!(
+        by_admin.len(),
+        all.as_array()
+            .unwrap()
+            .iter()
+            .filter(|e| e["actor"] == admin_actor.as_str())
+            .count()
+    );
+    assert!(by_admin.len() < all.as_array().unwrap().len(), "{all}");
+    // An age as well as a time.
+    assert_eq!(a.json(&["audit", "list", "--since", "7days"]), all);
     let table = a.ok(&["audit", "list", "--action", "create_clinic"]);
     assert!(
         table.starts_with("time") && table.contains("north"),
@@ -312,14 +328,76 @@ fn insecure_local_off_loopback_is_refused_before_the_database_exists() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8(out.stderr).unwrap();
-    assert!(
-        err.contains("--insecure-local serves without authentication, so it only binds loopback"),
-        "{err}"
-    );
-    assert!(
-        !err.contains('\u{1b}'),
-        "no colour codes off a terminal: {err:?}"
+    assert_eq!(
+        err,
+        "error: --insecure-local serves without authentication, so it only binds loopback; \
+         0.0.0.0:0 is not\n"
     );
     assert!(!db.exists(), "no database file was created");
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
+
+/// The server's log has colour codes on a terminal and none on a pipe (a
+/// log file or a collector).
+#[test]
+fn the_server_log_is_coloured_on_a_terminal_only() {
+    use std::io::BufRead as _;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("log.db");
+    let serve = |db: &std::path::Path| {
+        format!(
+            "exec {} --insecure-local --listen 127.0.0.1:0 --db {}",
+            trunkcal_server_bin().display(),
+            db.display()
+        )
+    };
+    // The log line of the insecure mode (the first of a fresh start), then
+    // the server stopped: `script` by SIGTERM, which it passes on.
+    let warning = |mut child: std::process::Child, from_stdout: bool| {
+        let r: Box<dyn std::io::Read> = if from_stdout {
+            Box::new(child.stdout.take().unwrap())
+        } else {
+            Box::new(child.stderr.take().unwrap())
+        };
+        let line = std::io::BufReader::new(r)
+            .lines()
+            .map(Result::unwrap)
+            .find(|l| l.contains("NO AUTHENTICATION"))
+            .unwrap_or_default();
+        let stop = std::process::Command::new("kill")
+            .arg(child.id().to_string())
+            .status()
+            .unwrap();
+        assert!(stop.success());
+        child.wait().unwrap();
+        line
+    };
+    // util-linux `script` runs the server on a pseudo-terminal.
+    let tty = std::process::Command::new("script")
+        .args(["-qfec", &serve(&db), "/dev/null"])
+        .env_remove("RUST_LOG")
+        .env_remove("TRUNKCAL_LOG_FORMAT")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let line = warning(tty, true);
+    assert!(
+        line.contains("--insecure-local: NO AUTHENTICATION") && line.contains("\u{1b}["),
+        "coloured on a terminal: {line:?}"
+    );
+    let piped = std::process::Command::new(trunkcal_server_bin())
+        .args(["--insecure-local", "--listen", "127.0.0.1:0", "--db"])
+        .arg(dir.path().join("log2.db"))
+        .env_remove("RUST_LOG")
+        .env_remove("TRUNKCAL_LOG_FORMAT")
+        .stdin(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let line = warning(piped, false);
+    assert!(
+        line.contains("--insecure-local: NO AUTHENTICATION") && !line.contains('\u{1b}'),
+        "plain on a pipe: {line:?}"
+    );
 }

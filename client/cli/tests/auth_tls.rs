@@ -529,11 +529,7 @@ fn cli_tls_flags() {
 
     // Without it.
     let line = fails(cli(&srv.url).args(["jobs", "list"]));
-    assert!(
-        line.starts_with(&format!("error: TLS handshake with {} failed:", srv.url)),
-        "{line}"
-    );
-    assert!(line.contains("--ca FILE"), "{line}");
+    assert_eq!(line, unknown_issuer(&srv.url));
 
     // http:// against the TLS port: said so, with the URL to use.
     let plain = srv.url.replace("https://", "http://");
@@ -556,8 +552,33 @@ fn cli_tls_flags() {
     let line = fails(cli(&srv.url).args(["--ca", missing.to_str().unwrap(), "jobs", "list"]));
     assert!(line.contains(missing.to_str().unwrap()), "{line}");
 
+    // A self-signed server: without --ca the handshake says to give the
+    // certificate itself; with it the call goes through.
+    let (cert, key) = self_signed(&["localhost"]);
+    let own = Background::tls(&Pki {
+        ca_pem: cert.clone(),
+        cert_pem: cert.clone(),
+        key_pem: key,
+    });
+    assert_eq!(
+        fails(cli(&own.url).args(["jobs", "list"])),
+        unknown_issuer(&own.url)
+    );
+    let cert_file = write(dir.path(), "server.pem", &cert);
+    let line = fails(cli(&own.url).args(["--ca", cert_file.to_str().unwrap(), "jobs", "list"]));
+    assert!(line.starts_with("error: unimplemented"), "{line}");
+
     // --ca with a plaintext URL is a mistake, not a silent downgrade.
     let line =
         fails(cli("http://127.0.0.1:1").args(["--ca", ca.to_str().unwrap(), "jobs", "list"]));
     assert!(line.contains("not an https:// URL"), "{line}");
+}
+
+/// The CLI's line for a certificate no trusted CA signed.
+fn unknown_issuer(url: &str) -> String {
+    format!(
+        "error: TLS handshake with {url} failed: invalid peer certificate: UnknownIssuer (the \
+         server's certificate is not signed by a trusted CA: give its CA or self-signed \
+         certificate with --ca FILE)"
+    )
 }

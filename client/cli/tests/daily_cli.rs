@@ -5,8 +5,10 @@
 mod common;
 
 use std::path::Path;
+use std::time::{Duration, SystemTime};
 
-use common::{TestServer, s};
+use common::{TestServer, assert_bit_identical, on_a_terminal, s};
+use trunkcal::csv::read_session_path;
 
 /// `src` without its reference and marker columns (a mocap export gone wrong).
 fn without_references(src: &Path, dst: &Path) {
@@ -92,6 +94,9 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
             bare.display()
         )
     );
+    // A recording time in the future: the server's clock decides, and the
+    // seconds ahead are the only part of the line that varies.
+    let ahead = SystemTime::now() + Duration::from_secs(86_400);
     let e = srv.err_line(&[
         "sessions",
         "upload",
@@ -101,11 +106,21 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
         "--kind",
         "mocap",
         "--recorded-at",
-        "2999-01-01T00:00:00Z",
+        &humantime::format_rfc3339_seconds(ahead).to_string(),
     ]);
-    assert!(
-        e.starts_with("error: invalid_argument: header.recorded_at: "),
-        "{e}"
+    let (head, tail) = e
+        .split_once(" s in the future; ")
+        .unwrap_or_else(|| panic!("{e}"));
+    let secs: u64 = head
+        .strip_prefix("error: invalid_argument: header.recorded_at: ")
+        .unwrap_or_else(|| panic!("{e}"))
+        .parse()
+        .unwrap_or_else(|_| panic!("{e}"));
+    assert!((86_300..=86_400).contains(&secs), "{e}");
+    assert_eq!(
+        tail,
+        "a recording time may be at most 300 s ahead of the server's clock \
+         (max_recording_skew_seconds)"
     );
     assert!(
         srv.ok(&["sessions", "list", "--recipient", &r])
@@ -170,6 +185,32 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
             "goniometer"
         ]),
         "error: invalid_argument: spec.method: the goniometer method does not fit spec.training_session, a mocap session: use the mocap method"
+    );
+    assert_eq!(
+        srv.err_line(&[
+            "calibrate",
+            "--recipient",
+            &r,
+            "--train",
+            &g,
+            "--method",
+            "mocap"
+        ]),
+        "error: invalid_argument: spec.method: the mocap method does not fit spec.training_session, a goniometer session: use the goniometer method"
+    );
+    assert_eq!(
+        srv.err_line(&[
+            "calibrate",
+            "--recipient",
+            &r,
+            "--train",
+            &m,
+            "--trials",
+            "0-4,12",
+            "--method",
+            "mocap",
+        ]),
+        "error: invalid_argument: spec.training_trials: trial 12 not in the session, whose trials are 0-9"
     );
     // Codes are accepted wherever a recipient is, and shown in tables.
     let jobs = srv.ok(&["jobs", "list", "--recipient", "SCI-007"]);
@@ -309,12 +350,33 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
     ]);
     let pitch = std::fs::read_to_string(figs.join("pitch.svg")).unwrap();
     assert!(pitch.contains("SCI-007: s1 right-chest"), "subtitle");
+    // Without --trials: the active version's test trials, said so.
+    assert!(
+        pitch.contains("trials 5-9 (test trials), calibration v1"),
+        "the plotted trials in the subtitle"
+    );
+    let plotted = srv.json(&["plot", "--session", &m, "--out", s(&figs)]);
+    assert_eq!(plotted["trials"], "5-9");
+    let plotted = srv.json(&[
+        "plot",
+        "--session",
+        &m,
+        "--trials",
+        "all",
+        "--out",
+        s(&figs),
+    ]);
+    assert_eq!(plotted["trials"], "0-9");
     assert!(
         pitch.contains("RMSE ") && pitch.contains(", r 0."),
         "metrics"
     );
     let weights = std::fs::read_to_string(figs.join("weights.svg")).unwrap();
     assert!(weights.contains("simplex weights"), "weights panel");
+    assert!(
+        weights.contains("gain model β: free in sign and sum"),
+        "the gain coefficients in their own panel"
+    );
     // The Fuse streams above were wear evidence too: the drift figure
     // plots what the monitor tested, by code.
     srv.ok(&["plot", "drift", "--recipient", "SCI-007", "--out", s(&figs)]);
@@ -338,5 +400,133 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
             "error: --trials: 10-11 not in {}, whose trials are 0-9",
             mocap.display()
         )
+    );
+
+    // companion shows its live status on a terminal (and nothing on a
+    // pipe), and what it recorded is plotted as posture.
+    let tty = on_a_terminal(&[
+        "--server",
+        &srv.url,
+        "companion",
+        "--recipient",
+        "SCI-007",
+        "--seed",
+        "4",
+        "--duration",
+        "1s",
+    ]);
+    assert!(
+        tty.contains("sensors 6/6") && tty.contains("latency"),
+        "the live status line on a terminal: {tty:?}"
+    );
+    let c = srv.json(&[
+        "companion",
+        "--recipient",
+        "SCI-007",
+        "--seed",
+        "4",
+        "--duration",
+        "1s",
+        "--record",
+    ]);
+    let wear = c["recorded_session"].as_str().unwrap();
+    let posture = srv.json(&["plot", "--session", wear, "--out", s(&figs)]);
+    assert_eq!(posture["trials"], "all (no references: posture)");
+    let svg = std::fs::read_to_string(figs.join("posture.svg")).unwrap();
+    assert!(svg.contains("SCI-007: s1 right-chest"), "subtitle");
+    assert!(svg.contains("sensors used"), "the sensors panel");
+}
+
+/// What `sessions export` promises (its --help and the README): frames come
+/// back bit for bit, and a re-upload of the export is the same session; an
+/// uploaded file's comments and marker columns are not kept.
+#[test]
+fn export_round_trips_the_frames_and_says_what_it_drops() {
+    let srv = TestServer::start();
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    srv.ok(&["local", "simulate", "--seed", "6", "--out", s(&sim)]);
+    let original = sim.join("mocap.csv");
+    let text = std::fs::read_to_string(&original).unwrap();
+    assert!(text.starts_with("# "), "the simulator writes comments");
+    assert!(text.contains(",C7_x,"), "… and marker columns");
+    let r = srv
+        .ok(&[
+            "recipients",
+            "create",
+            "--code",
+            "EXP-1",
+            "--name",
+            "E",
+            "--sensors",
+            "s1,s2,s3,s4,s5,s6",
+        ])
+        .trim()
+        .to_string();
+    let upload = |file: &Path| {
+        srv.ok(&[
+            "sessions",
+            "upload",
+            s(file),
+            "--recipient",
+            &r,
+            "--kind",
+            "mocap",
+        ])
+        .trim()
+        .to_string()
+    };
+    let first = upload(&original);
+    let back = dir.path().join("back.csv");
+    srv.ok(&["sessions", "export", &first, "--out", s(&back)]);
+    // A large upload and export (44k frames) show a bar on a terminal.
+    let tty = on_a_terminal(&[
+        "--server",
+        &srv.url,
+        "sessions",
+        "upload",
+        s(&original),
+        "--recipient",
+        &r,
+        "--kind",
+        "mocap",
+    ]);
+    assert!(tty.contains("uploading ["), "{tty:?}");
+    let tty = on_a_terminal(&[
+        "--server",
+        &srv.url,
+        "sessions",
+        "export",
+        &first,
+        "--out",
+        s(&dir.path().join("tty.csv")),
+    ]);
+    assert!(tty.contains("exporting ["), "{tty:?}");
+    let exported = std::fs::read_to_string(&back).unwrap();
+    assert!(!exported.contains('#'), "no comment lines");
+    let header = exported.lines().next().unwrap();
+    assert_eq!(
+        header,
+        "t,trial,label,ref_pitch,ref_roll,s1_x,s1_y,s1_z,s2_x,s2_y,s2_z,s3_x,s3_y,s3_z,\
+         s4_x,s4_y,s4_z,s5_x,s5_y,s5_z,s6_x,s6_y,s6_z",
+        "no marker columns"
+    );
+    let frames = |file: &Path| read_session_path(file).unwrap().session;
+    assert_bit_identical(&frames(&back), &frames(&original));
+    // The export uploaded again exports to the same bytes.
+    let second = upload(&back);
+    let again = dir.path().join("again.csv");
+    srv.ok(&["sessions", "export", &second, "--out", s(&again)]);
+    assert_eq!(std::fs::read_to_string(&again).unwrap(), exported);
+    // The help says exactly that.
+    let help = srv.ok(&["sessions", "export", "--help"]);
+    assert!(
+        help.contains(
+            "What round-trips, bit for bit: sensor names and order, every frame's t, trial, \
+             label, ref_pitch/ref_roll and readings (a dropout stays empty). Not stored, so \
+             not written: the uploaded file's comment lines and its C7/SACR/LASI/RASI marker \
+             columns"
+        ),
+        "{help}"
     );
 }

@@ -1,8 +1,11 @@
 //! `trunkcal local …` driven as a user would: the real binary on real files.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use assert_cmd::Command;
+use common::s;
 use serde_json::Value;
 
 fn trunkcal() -> Command {
@@ -23,10 +26,6 @@ fn run_err(args: &[&str]) -> String {
     let out = trunkcal().args(args).output().unwrap();
     assert!(!out.status.success(), "trunkcal {args:?} should fail");
     String::from_utf8(out.stderr).unwrap()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
 }
 
 #[test]
@@ -458,4 +457,41 @@ fn local_help_offers_no_server_options_and_server_commands_group_them() {
         "--out",
         s(dir.path()),
     ]);
+}
+
+/// The paper solver takes seconds per sensor: on a terminal a bar follows
+/// it; on a pipe (scripts, this test's other runs) nothing is drawn.
+#[test]
+fn the_paper_solver_shows_its_progress_on_a_terminal_only() {
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(&["local", "simulate", "--seed", "3", "--out", s(dir.path())]);
+    let train = dir.path().join("mocap.csv");
+    let out = dir.path().join("paper.json");
+    let args = [
+        "local",
+        "fit",
+        "--train",
+        s(&train),
+        "--method",
+        "mocap",
+        "--solver",
+        "paper",
+        "--starts",
+        "3",
+        "--out",
+        s(&out),
+    ];
+    let tty = common::on_a_terminal(&args);
+    assert!(
+        tty.contains("fitting [") && tty.contains("% rotations"),
+        "the bar and its stage: {tty:?}"
+    );
+    assert!(
+        tty.contains("solver paper, trained on trials 0-4"),
+        "{tty:?}"
+    );
+    let piped = trunkcal().args(args).output().unwrap();
+    assert!(piped.status.success());
+    let err = String::from_utf8(piped.stderr).unwrap();
+    assert!(!err.contains("fitting"), "no bar off a terminal: {err:?}");
 }

@@ -220,6 +220,31 @@ fn every_readme_block_runs_as_written() {
         err.contains("error: permission_denied: "),
         "the device token's refusal is shown:\n{err}"
     );
+    // Every run block was reached, and the files they promise were written.
+    for b in &blocks {
+        if let Block::Run { line, .. } = b {
+            assert!(
+                err.contains(&format!("## README.md line {line}\n")),
+                "the block at line {line} never ran:\n{err}"
+            );
+        }
+    }
+    for file in [
+        "fused.csv",
+        "back.csv",
+        "figures/pitch.png",
+        "figures/roll.png",
+        "figures/weights.png",
+        "drift/drift.png",
+        "mocap.json",
+        "clinic.json",
+        "paper.json",
+    ] {
+        let len = std::fs::metadata(dir.path().join(file))
+            .map(|m| m.len())
+            .unwrap_or(0);
+        assert!(len > 0, "the README's blocks wrote no {file}");
+    }
 }
 
 #[test]

@@ -7,29 +7,10 @@ mod common;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use assert_cmd::Command;
-use common::{TestServer, one_line, s};
+use common::{TestServer, assert_bit_identical, one_line, s};
 use serde_json::Value;
 use trunkcal::csv::{read_session_path, write_session_path};
 use trunkcal_engine::session::Session;
-
-/// Every frame equal bit for bit (NaN dropouts included).
-fn assert_bit_identical(a: &Session, b: &Session) {
-    assert_eq!(a.sensors(), b.sensors());
-    assert_eq!(a.len(), b.len());
-    let bits = |v: Option<f64>| v.map(f64::to_bits);
-    for i in 0..a.len() {
-        assert_eq!(a.t(i).to_bits(), b.t(i).to_bits(), "t of frame {i}");
-        assert_eq!(a.trial(i), b.trial(i));
-        assert_eq!(a.label(i), b.label(i));
-        assert_eq!(bits(a.ref_pitch(i)), bits(b.ref_pitch(i)), "frame {i}");
-        assert_eq!(bits(a.ref_roll(i)), bits(b.ref_roll(i)), "frame {i}");
-        for (x, y) in a.frame_readings(i).iter().zip(b.frame_readings(i)) {
-            for c in 0..3 {
-                assert_eq!(x[c].to_bits(), y[c].to_bits(), "frame {i}");
-            }
-        }
-    }
-}
 
 fn create_recipient(srv: &TestServer, code: &str) -> String {
     let out = srv.ok(&[
@@ -827,6 +808,11 @@ fn drift_commands_on_two_months_of_wear() {
     // The verdict: the jumping s5 and the slowly turning s3 drifted, the
     // others did not; every day counted.
     let v = srv.json(&["drift", "--recipient", &r]);
+    assert_eq!(
+        srv.json(&["drift", "--recipient", "DRIFT-CLI"]),
+        v,
+        "by code"
+    );
     let report = &v["report"];
     assert_eq!(report["recordings"], lt.days, "{report}");
     assert_eq!(report["calibration"], format!("{r}/calibrations/1"));
@@ -894,6 +880,11 @@ fn drift_commands_on_two_months_of_wear() {
 
     // Advice, then a request; a second one while it is open is refused.
     let advice = srv.json(&["recalibration", "advice", "--recipient", &r]);
+    assert_eq!(
+        srv.json(&["recalibration", "advice", "--recipient", "DRIFT-CLI"]),
+        advice,
+        "by code"
+    );
     assert_eq!(advice["recommended"], true, "{advice}");
     assert_ne!(advice["action"], "none", "{advice}");
     assert!(

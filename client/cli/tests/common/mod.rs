@@ -9,6 +9,7 @@ use std::path::Path;
 
 use assert_cmd::Command;
 use serde_json::Value;
+use trunkcal_engine::session::Session;
 
 /// A server for CLI tests.
 pub(crate) struct TestServer {
@@ -85,4 +86,42 @@ pub(crate) fn one_line(stderr: &str) -> &str {
     let t = stderr.trim_end();
     assert_eq!(t.lines().count(), 1, "one line: {stderr:?}");
     t
+}
+
+/// Every frame equal bit for bit (NaN dropouts included).
+pub(crate) fn assert_bit_identical(a: &Session, b: &Session) {
+    assert_eq!(a.sensors(), b.sensors());
+    assert_eq!(a.len(), b.len());
+    let bits = |v: Option<f64>| v.map(f64::to_bits);
+    for i in 0..a.len() {
+        assert_eq!(a.t(i).to_bits(), b.t(i).to_bits(), "t of frame {i}");
+        assert_eq!(a.trial(i), b.trial(i));
+        assert_eq!(a.label(i), b.label(i));
+        assert_eq!(bits(a.ref_pitch(i)), bits(b.ref_pitch(i)), "frame {i}");
+        assert_eq!(bits(a.ref_roll(i)), bits(b.ref_roll(i)), "frame {i}");
+        for (x, y) in a.frame_readings(i).iter().zip(b.frame_readings(i)) {
+            for c in 0..3 {
+                assert_eq!(x[c].to_bits(), y[c].to_bits(), "frame {i}");
+            }
+        }
+    }
+}
+
+/// What `trunkcal ARGS` writes (stdout and stderr together) when run on a
+/// terminal, where progress is drawn: util-linux `script` gives it a
+/// pseudo-terminal. The command must succeed.
+pub(crate) fn on_a_terminal(args: &[&str]) -> String {
+    let line = std::iter::once(env!("CARGO_BIN_EXE_trunkcal"))
+        .chain(args.iter().copied())
+        .collect::<Vec<_>>()
+        .join(" ");
+    let out = std::process::Command::new("script")
+        .args(["-qec", &line, "/dev/null"])
+        .env_remove("TRUNKCAL_SERVER")
+        .env_remove("TRUNKCAL_TOKEN")
+        .stdin(std::process::Stdio::null())
+        .output()
+        .expect("util-linux `script` runs");
+    assert!(out.status.success(), "{line}: {out:?}");
+    String::from_utf8_lossy(&out.stdout).into_owned()
 }
