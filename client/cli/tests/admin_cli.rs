@@ -342,29 +342,45 @@ fn insecure_local_off_loopback_is_refused_before_the_database_exists() {
 #[test]
 fn the_server_log_is_coloured_on_a_terminal_only() {
     use std::io::BufRead as _;
+    use std::process::{Command, Stdio};
     let dir = tempfile::tempdir().unwrap();
-    let db = dir.path().join("log.db");
-    let serve = |db: &std::path::Path| {
-        format!(
+    // The insecure mode's warning (the first log line of a fresh start),
+    // with the server's stderr on a pseudo-terminal (util-linux `script`,
+    // which passes its SIGTERM on to the server) or on a pipe.
+    let warning = |db: &str, on_a_terminal: bool| {
+        let serve = format!(
             "exec {} --insecure-local --listen 127.0.0.1:0 --db {}",
             trunkcal_server_bin().display(),
-            db.display()
-        )
-    };
-    // The log line of the insecure mode (the first of a fresh start), then
-    // the server stopped: `script` by SIGTERM, which it passes on.
-    let warning = |mut child: std::process::Child, from_stdout: bool| {
-        let r: Box<dyn std::io::Read> = if from_stdout {
+            dir.path().join(db).display()
+        );
+        let (mut cmd, shell) = if on_a_terminal {
+            (
+                Command::new("script"),
+                vec!["-qfec", serve.as_str(), "/dev/null"],
+            )
+        } else {
+            (Command::new("sh"), vec!["-c", serve.as_str()])
+        };
+        let mut child = cmd
+            .args(shell)
+            .env_remove("RUST_LOG")
+            .env_remove("TRUNKCAL_LOG_FORMAT")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let out: Box<dyn std::io::Read> = if on_a_terminal {
             Box::new(child.stdout.take().unwrap())
         } else {
             Box::new(child.stderr.take().unwrap())
         };
-        let line = std::io::BufReader::new(r)
+        let line = std::io::BufReader::new(out)
             .lines()
             .map(Result::unwrap)
-            .find(|l| l.contains("NO AUTHENTICATION"))
+            .find(|l| l.contains("--insecure-local: NO AUTHENTICATION"))
             .unwrap_or_default();
-        let stop = std::process::Command::new("kill")
+        let stop = Command::new("kill")
             .arg(child.id().to_string())
             .status()
             .unwrap();
@@ -372,32 +388,11 @@ fn the_server_log_is_coloured_on_a_terminal_only() {
         child.wait().unwrap();
         line
     };
-    // util-linux `script` runs the server on a pseudo-terminal.
-    let tty = std::process::Command::new("script")
-        .args(["-qfec", &serve(&db), "/dev/null"])
-        .env_remove("RUST_LOG")
-        .env_remove("TRUNKCAL_LOG_FORMAT")
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let line = warning(tty, true);
+    let tty = warning("tty.db", true);
+    assert!(tty.contains("\u{1b}["), "coloured on a terminal: {tty:?}");
+    let piped = warning("pipe.db", false);
     assert!(
-        line.contains("--insecure-local: NO AUTHENTICATION") && line.contains("\u{1b}["),
-        "coloured on a terminal: {line:?}"
-    );
-    let piped = std::process::Command::new(trunkcal_server_bin())
-        .args(["--insecure-local", "--listen", "127.0.0.1:0", "--db"])
-        .arg(dir.path().join("log2.db"))
-        .env_remove("RUST_LOG")
-        .env_remove("TRUNKCAL_LOG_FORMAT")
-        .stdin(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let line = warning(piped, false);
-    assert!(
-        line.contains("--insecure-local: NO AUTHENTICATION") && !line.contains('\u{1b}'),
-        "plain on a pipe: {line:?}"
+        !piped.is_empty() && !piped.contains('\u{1b}'),
+        "plain on a pipe: {piped:?}"
     );
 }

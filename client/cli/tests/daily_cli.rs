@@ -7,7 +7,7 @@ mod common;
 use std::path::Path;
 use std::time::{Duration, SystemTime};
 
-use common::{TestServer, assert_bit_identical, on_a_terminal, s};
+use common::{TestServer, assert_bit_identical, create_recipient, on_a_terminal, s};
 use trunkcal::csv::read_session_path;
 
 /// `src` without its reference and marker columns (a mocap export gone wrong).
@@ -156,62 +156,55 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
         .to_string();
 
     // Refused before a job is queued, naming the field.
-    assert_eq!(
-        srv.err_line(&[
-            "calibrate",
-            "--recipient",
-            &r,
-            "--train",
-            &m,
-            "--trials",
-            "0-4",
-            "--test",
-            &m,
-            "--test-trials",
-            "5-12",
-            "--method",
-            "mocap",
-        ]),
-        "error: invalid_argument: spec.test_trials: trials 10-12 not in the session, whose trials are 0-9"
-    );
-    assert_eq!(
-        srv.err_line(&[
-            "calibrate",
-            "--recipient",
-            &r,
-            "--train",
-            &m,
-            "--method",
-            "goniometer"
-        ]),
-        "error: invalid_argument: spec.method: the goniometer method does not fit spec.training_session, a mocap session: use the mocap method"
-    );
-    assert_eq!(
-        srv.err_line(&[
-            "calibrate",
-            "--recipient",
-            &r,
-            "--train",
-            &g,
-            "--method",
-            "mocap"
-        ]),
-        "error: invalid_argument: spec.method: the mocap method does not fit spec.training_session, a goniometer session: use the goniometer method"
-    );
-    assert_eq!(
-        srv.err_line(&[
-            "calibrate",
-            "--recipient",
-            &r,
-            "--train",
-            &m,
-            "--trials",
-            "0-4,12",
-            "--method",
-            "mocap",
-        ]),
-        "error: invalid_argument: spec.training_trials: trial 12 not in the session, whose trials are 0-9"
-    );
+    let calibrate = |rest: &[&str]| {
+        let mut args = vec!["calibrate", "--recipient", r.as_str()];
+        args.extend_from_slice(rest);
+        srv.err_line(&args)
+    };
+    for (rest, refusal) in [
+        (
+            &[
+                "--train",
+                m.as_str(),
+                "--trials",
+                "0-4",
+                "--test",
+                m.as_str(),
+                "--test-trials",
+                "5-12",
+                "--method",
+                "mocap",
+            ][..],
+            "spec.test_trials: trials 10-12 not in the session, whose trials are 0-9",
+        ),
+        (
+            &[
+                "--train",
+                m.as_str(),
+                "--trials",
+                "0-4,12",
+                "--method",
+                "mocap",
+            ],
+            "spec.training_trials: trial 12 not in the session, whose trials are 0-9",
+        ),
+        (
+            &["--train", m.as_str(), "--method", "goniometer"],
+            "spec.method: the goniometer method does not fit spec.training_session, a mocap \
+             session: use the mocap method",
+        ),
+        (
+            &["--train", g.as_str(), "--method", "mocap"],
+            "spec.method: the mocap method does not fit spec.training_session, a goniometer \
+             session: use the goniometer method",
+        ),
+    ] {
+        assert_eq!(
+            calibrate(rest),
+            format!("error: invalid_argument: {refusal}"),
+            "{rest:?}"
+        );
+    }
     // Codes are accepted wherever a recipient is, and shown in tables.
     let jobs = srv.ok(&["jobs", "list", "--recipient", "SCI-007"]);
     assert_eq!(jobs.lines().count(), 2, "no job was queued: {jobs}");
@@ -419,6 +412,7 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
         tty.contains("sensors 6/6") && tty.contains("latency"),
         "the live status line on a terminal: {tty:?}"
     );
+    let recorded = SystemTime::now();
     let c = srv.json(&[
         "companion",
         "--recipient",
@@ -435,6 +429,14 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
     let svg = std::fs::read_to_string(figs.join("posture.svg")).unwrap();
     assert!(svg.contains("SCI-007: s1 right-chest"), "subtitle");
     assert!(svg.contains("sensors used"), "the sensors panel");
+    let day = |t: SystemTime| humantime::format_rfc3339_seconds(t).to_string()[..10].to_string();
+    assert!(
+        [day(recorded), day(SystemTime::now())]
+            .iter()
+            .any(|d| svg.contains(&format!("recorded {d} ")))
+            && svg.contains(" UTC, calibration v1"),
+        "when it was recorded, not the session's ID"
+    );
 }
 
 /// What `sessions export` promises (its --help and the README): frames come
@@ -450,19 +452,7 @@ fn export_round_trips_the_frames_and_says_what_it_drops() {
     let text = std::fs::read_to_string(&original).unwrap();
     assert!(text.starts_with("# "), "the simulator writes comments");
     assert!(text.contains(",C7_x,"), "… and marker columns");
-    let r = srv
-        .ok(&[
-            "recipients",
-            "create",
-            "--code",
-            "EXP-1",
-            "--name",
-            "E",
-            "--sensors",
-            "s1,s2,s3,s4,s5,s6",
-        ])
-        .trim()
-        .to_string();
+    let r = create_recipient(&srv, "EXP-1");
     let upload = |file: &Path| {
         srv.ok(&[
             "sessions",

@@ -7,26 +7,10 @@ mod common;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use assert_cmd::Command;
-use common::{TestServer, assert_bit_identical, one_line, s};
+use common::{TestServer, assert_bit_identical, create_recipient, one_line, s};
 use serde_json::Value;
 use trunkcal::csv::{read_session_path, write_session_path};
 use trunkcal_engine::session::Session;
-
-fn create_recipient(srv: &TestServer, code: &str) -> String {
-    let out = srv.ok(&[
-        "recipients",
-        "create",
-        "--code",
-        code,
-        "--name",
-        "Test Person",
-        "--sensors",
-        "s1:right chest,s2:left chest,s3:right front abdomen,s4:left front abdomen,s5:right back,s6:left back",
-    ]);
-    let name = out.trim().to_string();
-    assert!(name.starts_with("recipients/"), "{out}");
-    name
-}
 
 #[test]
 fn full_workflow_through_the_cli() {

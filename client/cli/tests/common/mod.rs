@@ -125,3 +125,20 @@ pub(crate) fn on_a_terminal(args: &[&str]) -> String {
     assert!(out.status.success(), "{line}: {out:?}");
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
+
+/// A recipient with six sensors s1-s6 and body sites; its name.
+pub(crate) fn create_recipient(srv: &TestServer, code: &str) -> String {
+    let out = srv.ok(&[
+        "recipients",
+        "create",
+        "--code",
+        code,
+        "--name",
+        "Test Person",
+        "--sensors",
+        "s1:right chest,s2:left chest,s3:right front abdomen,s4:left front abdomen,s5:right back,s6:left back",
+    ]);
+    let name = out.trim().to_string();
+    assert!(name.starts_with("recipients/"), "{out}");
+    name
+}
