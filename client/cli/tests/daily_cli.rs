@@ -397,7 +397,7 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
 
     // companion shows its live status on a terminal (and nothing on a
     // pipe), and what it recorded is plotted as posture.
-    let tty = on_a_terminal(&[
+    let companion = [
         "--server",
         &srv.url,
         "companion",
@@ -407,22 +407,25 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
         "4",
         "--duration",
         "1s",
-    ]);
+    ];
+    let tty = on_a_terminal(&companion);
     assert!(
         tty.contains("sensors 6/6") && tty.contains("latency"),
         "the live status line on a terminal: {tty:?}"
     );
     let recorded = SystemTime::now();
-    let c = srv.json(&[
-        "companion",
-        "--recipient",
-        "SCI-007",
-        "--seed",
-        "4",
-        "--duration",
-        "1s",
-        "--record",
-    ]);
+    let piped = srv
+        .cmd()
+        .args(&companion[2..])
+        .args(["--record", "--json"])
+        .output()
+        .unwrap();
+    assert!(piped.status.success(), "{piped:?}");
+    assert!(
+        piped.stderr.is_empty(),
+        "nothing drawn on a pipe: {piped:?}"
+    );
+    let c: serde_json::Value = serde_json::from_slice(&piped.stdout).unwrap();
     let wear = c["recorded_session"].as_str().unwrap();
     let posture = srv.json(&["plot", "--session", wear, "--out", s(&figs)]);
     assert_eq!(posture["trials"], "all (no references: posture)");
