@@ -77,8 +77,10 @@ fn an_admin_makes_a_clinic_a_clinician_and_a_device_from_the_cli() {
     assert!(list.contains(&north) && list.contains("north") && list.contains("south"));
     let clinics = a.json(&["clinics", "list"]);
     assert_eq!(clinics.as_array().unwrap().len(), 2);
-    let e = a.err(&["clinics", "create", "north"]);
-    assert!(e.starts_with("error: already_exists: "), "{e}");
+    assert_eq!(
+        a.err(&["clinics", "create", "north"]),
+        "error: already_exists: display_name: a clinic with this name already exists"
+    );
 
     // A clinician token by the clinic's name; its secret alone on stdout.
     let secret = a.ok(&[

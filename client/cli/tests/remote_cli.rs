@@ -419,7 +419,11 @@ fn errors_are_one_clear_line() {
         "--sensors",
         "s1",
     ]);
-    assert!(one_line(&e).starts_with("error: already_exists: "), "{e}");
+    assert_eq!(
+        one_line(&e),
+        "error: already_exists: external_code: this clinic already has a recipient with this \
+         external code"
+    );
     let e = srv.err(&["calibrations", "show", "7"]);
     assert!(one_line(&e).contains("--recipient"), "{e}");
     let e = srv.err(&["calibrations", "show", "7", "--recipient", &r]);
