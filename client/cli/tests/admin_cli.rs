@@ -77,8 +77,10 @@ fn an_admin_makes_a_clinic_a_clinician_and_a_device_from_the_cli() {
     assert!(list.contains(&north) && list.contains("north") && list.contains("south"));
     let clinics = a.json(&["clinics", "list"]);
     assert_eq!(clinics.as_array().unwrap().len(), 2);
-    let e = a.err(&["clinics", "create", "north"]);
-    assert!(e.starts_with("error: already_exists: "), "{e}");
+    assert_eq!(
+        a.err(&["clinics", "create", "north"]),
+        "error: already_exists: display_name: a clinic with this name already exists"
+    );
 
     // A clinician token by the clinic's name; its secret alone on stdout.
     let secret = a.ok(&[
@@ -236,6 +238,22 @@ fn an_admin_makes_a_clinic_a_clinician_and_a_device_from_the_cli() {
         a.json(&["audit", "list", "--since", "2999-01-01T00:00:00Z"]),
         Value::Array(vec![])
     );
+    // By actor: the admin made the clinics, the clinician its recipient.
+    let admin_actor = all[0]["actor"].as_str().unwrap().to_string();
+    let by_admin = a.json(&["audit", "list", "--actor", &admin_actor]);
+    let by_admin = by_admin.as_array().unwrap();
+    assert!(by_admin.iter().all(|e| e["actor"] == admin_actor.as_str()));
+    assert_eq!(
+        by_admin.len(),
+        all.as_array()
+            .unwrap()
+            .iter()
+            .filter(|e| e["actor"] == admin_actor.as_str())
+            .count()
+    );
+    assert!(by_admin.len() < all.as_array().unwrap().len(), "{all}");
+    // An age as well as a time.
+    assert_eq!(a.json(&["audit", "list", "--since", "7days"]), all);
     let table = a.ok(&["audit", "list", "--action", "create_clinic"]);
     assert!(
         table.starts_with("time") && table.contains("north"),
@@ -312,14 +330,71 @@ fn insecure_local_off_loopback_is_refused_before_the_database_exists() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8(out.stderr).unwrap();
-    assert!(
-        err.contains("--insecure-local serves without authentication, so it only binds loopback"),
-        "{err}"
-    );
-    assert!(
-        !err.contains('\u{1b}'),
-        "no colour codes off a terminal: {err:?}"
+    assert_eq!(
+        err,
+        "error: --insecure-local serves without authentication, so it only binds loopback; \
+         0.0.0.0:0 is not\n"
     );
     assert!(!db.exists(), "no database file was created");
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
+
+/// The server's log has colour codes on a terminal and none on a pipe (a
+/// log file or a collector).
+#[test]
+fn the_server_log_is_coloured_on_a_terminal_only() {
+    use std::io::BufRead as _;
+    use std::process::{Command, Stdio};
+    let dir = tempfile::tempdir().unwrap();
+    // The insecure mode's warning (the first log line of a fresh start),
+    // with the server's stderr on a pseudo-terminal (util-linux `script`,
+    // which passes its SIGTERM on to the server) or on a pipe.
+    let warning = |db: &str, on_a_terminal: bool| {
+        let serve = format!(
+            "exec {} --insecure-local --listen 127.0.0.1:0 --db {}",
+            trunkcal_server_bin().display(),
+            dir.path().join(db).display()
+        );
+        let (mut cmd, shell) = if on_a_terminal {
+            (
+                Command::new("script"),
+                vec!["-qfec", serve.as_str(), "/dev/null"],
+            )
+        } else {
+            (Command::new("sh"), vec!["-c", serve.as_str()])
+        };
+        let mut child = cmd
+            .args(shell)
+            .env_remove("RUST_LOG")
+            .env_remove("TRUNKCAL_LOG_FORMAT")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let out: Box<dyn std::io::Read> = if on_a_terminal {
+            Box::new(child.stdout.take().unwrap())
+        } else {
+            Box::new(child.stderr.take().unwrap())
+        };
+        let line = std::io::BufReader::new(out)
+            .lines()
+            .map(Result::unwrap)
+            .find(|l| l.contains("--insecure-local: NO AUTHENTICATION"))
+            .unwrap_or_default();
+        let stop = Command::new("kill")
+            .arg(child.id().to_string())
+            .status()
+            .unwrap();
+        assert!(stop.success());
+        child.wait().unwrap();
+        line
+    };
+    let tty = warning("tty.db", true);
+    assert!(tty.contains("\u{1b}["), "coloured on a terminal: {tty:?}");
+    let piped = warning("pipe.db", false);
+    assert!(
+        !piped.is_empty() && !piped.contains('\u{1b}'),
+        "plain on a pipe: {piped:?}"
+    );
 }
