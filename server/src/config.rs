@@ -49,6 +49,11 @@ pub struct Config {
     /// How long a worker's claim on a job lasts without a heartbeat, seconds.
     #[arg(long, env = "TRUNKCAL_JOB_LEASE_SECONDS", default_value_t = 30)]
     pub job_lease_seconds: u64,
+    /// How long a Fuse recording's claim lasts without a renewal from its
+    /// stream, seconds: past it any replica marks the recording interrupted
+    /// (its stored chunks kept). Open streams renew it every third of this.
+    #[arg(long, env = "TRUNKCAL_RECORDING_LEASE_SECONDS", default_value_t = 30)]
+    pub recording_lease_seconds: u64,
     /// How long shutdown waits for streams and jobs before giving up, seconds.
     #[arg(long, env = "TRUNKCAL_SHUTDOWN_GRACE_SECONDS", default_value_t = 10)]
     pub shutdown_grace_seconds: u64,
@@ -170,6 +175,7 @@ impl Config {
             log_format: LogFormat::Text,
             max_message_bytes: 16 * 1024 * 1024,
             job_lease_seconds: 30,
+            recording_lease_seconds: 30,
             shutdown_grace_seconds: 10,
             insecure_local: true,
             tls_cert: None,
@@ -214,6 +220,10 @@ impl Config {
 
     pub fn job_lease(&self) -> Duration {
         Duration::from_secs(self.job_lease_seconds.max(1))
+    }
+
+    pub fn recording_lease(&self) -> Duration {
+        Duration::from_secs(self.recording_lease_seconds.max(1))
     }
 
     /// `None`: keep raw wear forever.

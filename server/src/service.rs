@@ -164,6 +164,7 @@ fn limits(config: &Config) -> Result<Limits, ServerError> {
         max_fuse_frames_per_minute: config.max_fuse_frames_per_minute,
         upload_idle: config.upload_idle(),
         wear_checkpoint: config.wear_checkpoint(),
+        recording_lease: config.recording_lease(),
         max_recording_skew: Duration::from_secs(config.max_recording_skew_seconds),
     })
 }
@@ -319,6 +320,11 @@ impl Server {
         if let Some(keep) = config.wear_retention() {
             tracker.spawn(prune_wear(state.store.clone(), keep, shutdown.clone()));
         }
+        tracker.spawn(sweep_recordings(
+            state.store.clone(),
+            config.recording_lease(),
+            shutdown.clone(),
+        ));
 
         let (health_reporter, health_service) = tonic_health::server::health_reporter();
         health_reporter
@@ -459,6 +465,33 @@ impl Server {
         }
         info!("stopped");
         Ok(())
+    }
+}
+
+/// Every half lease, marks `interrupted` the Fuse recordings whose lease
+/// lapsed: a replica that died mid-stream leaves its recording to the
+/// others (on SQLite the next start does it too). Every replica sweeps; the
+/// update is idempotent and runs under the store's write lock.
+async fn sweep_recordings(store: Store, lease: Duration, shutdown: CancellationToken) {
+    let mut tick = tokio::time::interval(lease / 2);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = shutdown.cancelled() => return,
+        }
+        match store
+            .interrupt_lapsed_recordings(crate::store::UnixMs::now())
+            .await
+        {
+            Ok(0) => {}
+            Ok(n) => warn!(
+                recordings = n,
+                "Fuse recordings whose stream's replica stopped renewing them are kept as \
+                 interrupted sessions"
+            ),
+            Err(e) => warn!(error = %e, "sweeping lapsed recordings failed"),
+        }
     }
 }
 

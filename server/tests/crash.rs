@@ -1521,11 +1521,53 @@ async fn opened_version(ch: &Channel, recipient: &str) -> i64 {
     }
 }
 
-/// Issue 15: two replicas on one PostgreSQL database. An upload through
+/// A new Fuse stream on `ch` for `recipient`, fed `frames` frames of
+/// `session` in one batch: the version it opened on and the fused frames.
+async fn fuse_through(
+    ch: &Channel,
+    recipient: &str,
+    session: &trunkcal_engine::session::Session,
+    frames: usize,
+) -> (i64, Vec<pb::FusedFrame>) {
+    use trunkcal_proto::v1::fuse_service_client::FuseServiceClient;
+    use trunkcal_proto::wire::flat_readings;
+    let batch = (0..frames)
+        .map(|i| pb::FuseFrame {
+            t: session.t(i),
+            accel: flat_readings(session.frame_readings(i)),
+        })
+        .collect();
+    let msgs = [
+        pb::fuse_request::Msg::Open(pb::FuseOpen {
+            recipient: recipient.into(),
+            sample_rate_hz: 100.0,
+            ..Default::default()
+        }),
+        pb::fuse_request::Msg::Batch(pb::FuseBatch { frames: batch }),
+    ]
+    .map(|m| pb::FuseRequest { msg: Some(m) });
+    let mut replies = FuseServiceClient::new(ch.clone())
+        .fuse(tokio_stream::iter(msgs))
+        .await
+        .expect("the stream opens")
+        .into_inner();
+    let (mut version, mut fused) = (None, Vec::new());
+    while let Some(m) = replies.message().await.expect("the stream ends cleanly") {
+        match m.msg {
+            Some(pb::fuse_response::Msg::Opened(o)) => version = Some(o.version),
+            Some(pb::fuse_response::Msg::Batch(b)) => fused.extend(b.frames),
+            other => panic!("unexpected reply {other:?}"),
+        }
+    }
+    (version.expect("an opening reply"), fused)
+}
+
+/// Issue 15: three replicas on one PostgreSQL database. An upload through
 /// one is calibrated through the other; the replica that runs the fit is
 /// SIGKILLed mid-way and the other finishes it exactly once after the
-/// lease lapses; an activation through one is what a Fuse stream opened on
-/// the other uses, although that one had cached the previous version.
+/// lease lapses; an activation through the survivor is what a new Fuse
+/// stream on a third replica fuses with, although that one had cached the
+/// previous version.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn replicas_on_postgres_share_work_and_a_killed_fit_finishes_once() {
     let url = trunkcal_testpg::database().await;
@@ -1635,14 +1677,16 @@ async fn replicas_on_postgres_share_work_and_a_killed_fit_finishes_once() {
     assert_eq!(versions.len(), 2, "the killed fit made exactly one version");
     assert_eq!(versions[0].job, started.name);
 
-    // Replica `survivor` has cached version 1 for its streams; a third
-    // replica activates version 2, and the survivor's next stream uses it.
-    assert_eq!(opened_version(&chans[survivor], &r.name).await, 1);
+    // A third replica joins; its first stream opens on version 1, which it
+    // caches. The survivor activates version 2, and the third replica's next
+    // stream fuses on it: uploaded through one replica, calibrated through
+    // another, fused through a third, whose cache did not hide the change.
     let third = free_port();
     let log_c = dir.path().join("c.log");
     let mut c = spawn_on(&url, third, &log_c, &lease);
     let ch_c = connect(third).await;
-    CalibrationServiceClient::new(ch_c.clone())
+    assert_eq!(opened_version(&ch_c, &r.name).await, 1);
+    CalibrationServiceClient::new(chans[survivor].clone())
         .activate_calibration(pb::ActivateCalibrationRequest {
             name: finished.calibration.clone(),
             actor: "replica test".into(),
@@ -1650,14 +1694,116 @@ async fn replicas_on_postgres_share_work_and_a_killed_fit_finishes_once() {
         })
         .await
         .unwrap();
-    assert_eq!(
-        opened_version(&chans[survivor], &r.name).await,
-        2,
-        "an activation on another replica is seen"
-    );
+    let (version, fused) = fuse_through(&ch_c, &r.name, &sim.mocap, 50).await;
+    assert_eq!(version, 2, "an activation on another replica is seen");
+    assert_eq!(fused.len(), 50);
+    assert!(fused.iter().all(|f| f.has_estimate), "{fused:?}");
     c.kill().unwrap();
     c.wait().unwrap();
     let mut rest = servers[survivor].take().unwrap();
     rest.kill().unwrap();
     rest.wait().unwrap();
+}
+
+/// Issue 15: a replica SIGKILLed while a Fuse stream records through it
+/// leaves the recording to the others: once its lease lapses, another
+/// replica marks it `interrupted`, keeping its committed chunk. A recording
+/// streamed through that other replica, made before the kill, stays
+/// `recording` meanwhile (its stream's heartbeat renews it) and completes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dead_replicas_recording_is_interrupted_by_another_once_its_lease_lapses() {
+    /// Frames per stored chunk (the store's `CHUNK_FRAMES`).
+    const CHUNK: usize = 4096;
+    const SECONDS: usize = 45;
+    let url = trunkcal_testpg::database().await;
+    let dir = tempfile::tempdir().unwrap();
+    let flags = ["--recording-lease-seconds", "2"];
+    let ports = [free_port(), free_port()];
+    let mut a = spawn_on(&url, ports[0], &dir.path().join("a.log"), &flags);
+    let mut b = spawn_on(&url, ports[1], &dir.path().join("b.log"), &flags);
+    let chans = [connect(ports[0]).await, connect(ports[1]).await];
+    let sim = simulate(&SimConfig {
+        seed: 16,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let r = calibrated_recipient(&chans[0], "LEASE-1", &sim.mocap).await;
+    let still = held_posture(&sim.mocap);
+    let open = pb::FuseOpen {
+        recipient: r.name.clone(),
+        record: true,
+        sample_rate_hz: 100.0,
+        ..Default::default()
+    };
+    // 4 500 frames each: a whole chunk committed, the rest in memory.
+    let (tx_a, replies_a, _) = stream_still(&chans[0], open.clone(), &still, SECONDS).await;
+    let (tx_b, mut replies_b, _) = stream_still(&chans[1], open, &still, SECONDS).await;
+    a.kill().expect("SIGKILL");
+    a.wait().unwrap();
+    drop((tx_a, replies_a));
+
+    let wear = async || {
+        SessionServiceClient::new(chans[1].clone())
+            .list_sessions(pb::ListSessionsRequest {
+                parent: r.name.clone(),
+                kind: pb::SessionKind::Wear as i32,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .sessions
+    };
+    let state = |s: &pb::Session| pb::SessionState::try_from(s.state).unwrap();
+    let seen = wait_until(
+        Duration::from_secs(60),
+        "the surviving replica marks the dead one's recording interrupted",
+        async || {
+            let sessions = wear().await;
+            if sessions
+                .iter()
+                .any(|s| state(s) == pb::SessionState::Interrupted)
+            {
+                Ok(sessions)
+            } else {
+                Err(format!("{sessions:?}"))
+            }
+        },
+    )
+    .await;
+    // By now the live recording's first lease has lapsed too (it was made
+    // before the kill): only its heartbeat kept it `recording`.
+    let mut states: Vec<_> = seen
+        .iter()
+        .map(|s| (state(s), s.stats.unwrap().frames))
+        .collect();
+    states.sort_by_key(|(s, _)| *s as i32);
+    assert_eq!(
+        states,
+        [
+            (pb::SessionState::Recording, CHUNK as i64),
+            (pb::SessionState::Interrupted, CHUNK as i64),
+        ],
+        "{seen:?}"
+    );
+    let kept = seen
+        .iter()
+        .find(|s| state(s) == pb::SessionState::Interrupted)
+        .unwrap();
+    assert_eq!(read_frames(&chans[1], &kept.name).await.len(), CHUNK);
+
+    drop(tx_b);
+    let recorded = loop {
+        match replies_b.message().await.unwrap().and_then(|m| m.msg) {
+            Some(pb::fuse_response::Msg::RecordedSession(name)) => break name,
+            Some(_) => continue,
+            None => panic!("the stream ended without naming its recording"),
+        }
+    };
+    let done = wear().await;
+    let done = done.iter().find(|s| s.name == recorded).expect("listed");
+    assert_eq!(state(done), pb::SessionState::Complete, "{done:?}");
+    assert_eq!(done.stats.unwrap().frames, (SECONDS * 100) as i64);
+    b.kill().unwrap();
+    b.wait().unwrap();
 }

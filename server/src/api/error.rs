@@ -219,6 +219,16 @@ impl From<StoreError> for ApiError {
                         .into(),
                 )
             }
+            StoreError::Unavailable(cause) => {
+                tracing::warn!(error = %cause, "database unreachable");
+                // The cause names the database (see store::db::probe), never
+                // its password; a connection cut mid-call says only that.
+                ApiError::Unavailable(format!(
+                    "the server's database is unreachable ({}); nothing was changed: retry \
+                     with backoff",
+                    unreachable_cause(&cause)
+                ))
+            }
             StoreError::Full(cause) => {
                 tracing::error!(error = %cause, "database full");
                 ApiError::ResourceExhausted(
@@ -234,6 +244,16 @@ impl From<StoreError> for ApiError {
                 cause: other.to_string(),
             },
         }
+    }
+}
+
+/// What a client is told of a lost database: the probe's own words (they
+/// name the database), else the kind of failure.
+fn unreachable_cause(e: &sqlx::Error) -> String {
+    match e {
+        sqlx::Error::Io(io) => io.to_string(),
+        sqlx::Error::PoolClosed => "the connection pool is closed".into(),
+        _ => "the connection to it was lost".into(),
     }
 }
 
@@ -413,6 +433,21 @@ mod tests {
                 Code::Unavailable,
                 "the server is overloaded (its database is busy); nothing was changed: retry \
                  with backoff",
+            ),
+            (
+                StoreError::from(sqlx::Error::Io(std::io::Error::new(
+                    std::io::ErrorKind::ConnectionRefused,
+                    "PostgreSQL database tc at db:5432 cannot be reached: refused",
+                ))),
+                Code::Unavailable,
+                "the server's database is unreachable (PostgreSQL database tc at db:5432 cannot \
+                 be reached: refused); nothing was changed: retry with backoff",
+            ),
+            (
+                StoreError::from(sqlx::Error::PoolClosed),
+                Code::Unavailable,
+                "the server's database is unreachable (the connection pool is closed); nothing \
+                 was changed: retry with backoff",
             ),
             (
                 StoreError::Database(sqlx::Error::Protocol("secret detail".into())),

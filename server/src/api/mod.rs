@@ -82,6 +82,8 @@ pub(crate) struct Limits {
     /// How often a Fuse stream commits its still-window summary, in stream
     /// time or wall time, whichever comes first.
     pub(crate) wear_checkpoint: Duration,
+    /// How long a recording's lease lasts without a renewal from its stream.
+    pub(crate) recording_lease: Duration,
 }
 
 impl Default for Limits {
@@ -102,6 +104,7 @@ impl Default for Limits {
             max_fuse_frames_per_minute: 600_000,
             upload_idle: Duration::from_secs(60),
             wear_checkpoint: Duration::from_secs(300),
+            recording_lease: Duration::from_secs(30),
         }
     }
 }
@@ -119,6 +122,8 @@ pub(crate) struct ApiState {
     pub(crate) limits: Limits,
     /// Seals and opens every listing's page tokens.
     pub(crate) page_tokens: PageTokens,
+    /// This process among the replicas: the owner of its Fuse recordings.
+    pub(crate) instance: Arc<str>,
     fusers: Arc<Mutex<FuserCache>>,
     /// Open Fuse streams per actor (token).
     streams: Gauge,
@@ -173,6 +178,7 @@ impl ApiState {
             shutdown,
             limits,
             page_tokens,
+            instance: uuid::Uuid::new_v4().simple().to_string().into(),
             fusers: Arc::default(),
             streams: Gauge::new(limits.max_fuse_streams_per_token, limits.max_fuse_streams),
             uploads: Gauge::new(limits.max_uploads_per_token, usize::MAX),

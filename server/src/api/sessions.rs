@@ -184,6 +184,7 @@ impl SessionService for SessionsService {
                 answer_open_request,
                 replaces_summary: None,
                 state: Default::default(),
+                lease: None,
             },
             key.as_ref(),
         );

@@ -35,11 +35,15 @@ use std::collections::HashMap;
 use std::fmt;
 use std::ops::{Deref, DerefMut};
 use std::sync::{Mutex, OnceLock};
+use std::time::Duration;
 
 use sqlx::pool::PoolConnection;
 use sqlx::postgres::{PgPool, PgRow};
 use sqlx::sqlite::{SqlitePool, SqliteRow};
-use sqlx::{ColumnIndex, Postgres, Row as _, Sqlite, Transaction, TypeInfo, ValueRef};
+use sqlx::{
+    ColumnIndex, ConnectOptions, Connection, Postgres, Row as _, Sqlite, Transaction, TypeInfo,
+    ValueRef,
+};
 
 /// The key of PostgreSQL's transaction-scoped advisory lock that every write
 /// transaction takes first ("trunkcal" in ASCII, truncated to 8 bytes).
@@ -86,7 +90,7 @@ impl Pool {
     pub(super) async fn acquire(&self) -> Result<Tx, sqlx::Error> {
         Ok(Tx(match self {
             Pool::Sqlite(p) => Conn::SqlitePooled(p.acquire().await?),
-            Pool::Postgres(p) => Conn::PgPooled(p.acquire().await?),
+            Pool::Postgres(p) => Conn::PgPooled(pg_acquired(p, p.acquire().await).await?),
         }))
     }
 
@@ -96,8 +100,11 @@ impl Pool {
         Ok(Tx(match self {
             Pool::Sqlite(p) => Conn::SqliteTx(p.begin().await?),
             Pool::Postgres(p) => Conn::PgTx(
-                p.begin_with("BEGIN ISOLATION LEVEL REPEATABLE READ")
-                    .await?,
+                pg_acquired(
+                    p,
+                    p.begin_with("BEGIN ISOLATION LEVEL REPEATABLE READ").await,
+                )
+                .await?,
             ),
         }))
     }
@@ -117,7 +124,7 @@ impl Pool {
         match self {
             Pool::Sqlite(p) => Ok(Tx(Conn::SqliteTx(p.begin_with("BEGIN IMMEDIATE").await?))),
             Pool::Postgres(p) => {
-                let mut tx = p.begin().await?;
+                let mut tx = pg_acquired(p, p.begin().await).await?;
                 sqlx::query("SELECT pg_advisory_xact_lock($1)")
                     .bind(WRITE_LOCK)
                     .execute(&mut *tx)
@@ -125,6 +132,54 @@ impl Pool {
                 Ok(Tx(Conn::PgTx(tx)))
             }
         }
+    }
+}
+
+/// How long [`pg_acquired`]'s probe waits for PostgreSQL to answer.
+const PROBE_TIMEOUT: Duration = Duration::from_secs(1);
+
+/// Tells a database that went away from a busy pool. sqlx answers
+/// `PoolTimedOut` for both: no connection came free within the acquire
+/// timeout, or none could be opened (the server is down and refusing, which
+/// sqlx retries until the timeout). On that error one direct connection is
+/// tried: if the server answers, the pool was busy (`PoolTimedOut` stays:
+/// overloaded); if not, the error becomes an I/O error naming the database
+/// and why it could not be reached, which the store reports as
+/// [`StoreError::Unavailable`](super::StoreError::Unavailable).
+async fn pg_acquired<T>(p: &PgPool, got: Result<T, sqlx::Error>) -> Result<T, sqlx::Error> {
+    match got {
+        Err(sqlx::Error::PoolTimedOut) => Err(probe(p).await),
+        other => other,
+    }
+}
+
+async fn probe(p: &PgPool) -> sqlx::Error {
+    let options = p.connect_options();
+    let name = format!(
+        "PostgreSQL database {} at {}:{}",
+        options.get_database().unwrap_or("(default)"),
+        options.get_host(),
+        options.get_port()
+    );
+    let lost = |kind, why: String| {
+        sqlx::Error::Io(std::io::Error::new(
+            kind,
+            format!("{name} cannot be reached: {why}"),
+        ))
+    };
+    match tokio::time::timeout(PROBE_TIMEOUT, options.connect()).await {
+        Ok(Ok(conn)) => {
+            conn.close().await.ok();
+            sqlx::Error::PoolTimedOut
+        }
+        // Too many connections: the server is there, only full.
+        Ok(Err(e)) if super::pg_code(&e).as_deref() == Some("53300") => sqlx::Error::PoolTimedOut,
+        Ok(Err(sqlx::Error::Io(e))) => lost(e.kind(), e.to_string()),
+        Ok(Err(e)) => lost(std::io::ErrorKind::NotConnected, e.to_string()),
+        Err(_) => lost(
+            std::io::ErrorKind::TimedOut,
+            format!("no answer within {} s", PROBE_TIMEOUT.as_secs()),
+        ),
     }
 }
 
@@ -325,7 +380,9 @@ macro_rules! run {
         };
         match $exec.into() {
             Exec::Pool(Pool::Sqlite(p)) => sqlite().$method(p).await.map($sqlite_map),
-            Exec::Pool(Pool::Postgres(p)) => pg().$method(p).await.map($pg_map),
+            Exec::Pool(Pool::Postgres(p)) => {
+                pg_acquired(p, pg().$method(p).await).await.map($pg_map)
+            }
             Exec::Conn(Conn::SqliteTx(c)) => sqlite().$method(&mut **c).await.map($sqlite_map),
             Exec::Conn(Conn::SqlitePooled(c)) => sqlite().$method(&mut **c).await.map($sqlite_map),
             Exec::Conn(Conn::PgTx(c)) => pg().$method(&mut **c).await.map($pg_map),

@@ -57,7 +57,9 @@ pub(crate) use jobs::{JobRecord, JobState};
 pub use location::{DEFAULT_PG_POOL_SIZE, Database};
 pub(crate) use recipients::{NewRecipient, Recipient};
 pub(crate) use requests::RequestKey;
-pub(crate) use sessions::{NewSession, SessionFollowUp, SessionKind, SessionRecord, SessionState};
+pub(crate) use sessions::{
+    NewSession, RecordingLease, SessionFollowUp, SessionKind, SessionRecord, SessionState,
+};
 
 /// How long a connection waits for another writer before giving up.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
@@ -111,6 +113,12 @@ pub enum StoreError {
     /// the same call passes once space is freed.
     #[error("database full: {0}")]
     Full(sqlx::Error),
+    /// The database cannot be reached (it is down, restarting, or the
+    /// network to it is): nothing was written, or the transaction rolled
+    /// back with its connection. The pool reconnects on a later call, so
+    /// the same call passes once the database is back, without a restart.
+    #[error("database unreachable: {0}")]
+    Unavailable(sqlx::Error),
     #[error("database error: {0}")]
     Database(sqlx::Error),
     #[error("migration failed: {0}")]
@@ -118,11 +126,14 @@ pub enum StoreError {
 }
 
 /// Overload (a pool timeout, `SQLITE_BUSY`/`SQLITE_LOCKED`) becomes
-/// [`StoreError::Overloaded`], everything else [`StoreError::Database`].
+/// [`StoreError::Overloaded`], a lost connection [`StoreError::Unavailable`],
+/// a full disk [`StoreError::Full`], everything else [`StoreError::Database`].
 impl From<sqlx::Error> for StoreError {
     fn from(e: sqlx::Error) -> StoreError {
         if is_overload(&e) {
             StoreError::Overloaded(e)
+        } else if is_connection_lost(&e) {
+            StoreError::Unavailable(e)
         } else if is_full(&e) {
             StoreError::Full(e)
         } else {
@@ -132,7 +143,7 @@ impl From<sqlx::Error> for StoreError {
 }
 
 /// PostgreSQL's SQLSTATE of `e`, when PostgreSQL raised it.
-fn pg_code(e: &sqlx::Error) -> Option<String> {
+pub(super) fn pg_code(e: &sqlx::Error) -> Option<String> {
     match e {
         sqlx::Error::Database(db) => db
             .try_downcast_ref::<PgDatabaseError>()
@@ -206,7 +217,7 @@ impl StoreError {
     /// free in time, or the file could not be reached.
     pub(crate) fn is_transient(&self) -> bool {
         match self {
-            StoreError::Overloaded(_) | StoreError::Full(_) => true,
+            StoreError::Overloaded(_) | StoreError::Full(_) | StoreError::Unavailable(_) => true,
             StoreError::Database(e) => is_overload(e) || is_connection_lost(e),
             _ => false,
         }

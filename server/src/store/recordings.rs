@@ -2,12 +2,15 @@
 //! first chunk in state `recording`, every further chunk is appended in a
 //! transaction of its own (so a crash keeps every chunk that committed),
 //! and the stream's end marks it `complete` with its wear summary. A
-//! recording a crash left open is marked `interrupted` at the next start.
+//! recording a crash left open is marked `interrupted`: on SQLite at the
+//! next start (one process), on either backend by any replica once the
+//! recording's lease lapsed (its stream renews it while open,
+//! [`Store::renew_recording`]; [`Store::interrupt_lapsed_recordings`]).
 
 use super::drift::{self, NewWearSummary, WearSource, WearWindows};
 use super::frames;
 use super::sessions::{SessionState, insert_chunk};
-use super::{Store, StoreError, db};
+use super::{Store, StoreError, UnixMs, db};
 use trunkcal_engine::session::Session;
 
 impl Store {
@@ -94,14 +97,60 @@ impl Store {
         Ok(())
     }
 
-    /// At start: every session still `recording` belongs to a stream of a
-    /// process that is gone; marks them `interrupted` and returns how many.
-    /// On PostgreSQL a recording may be a live stream of another replica, so
-    /// nothing is marked (0): a dead replica's recording keeps its chunks and
-    /// stays `recording` (the README's replicas section says so).
+    /// Extends the lease of recording `id`, streamed by `owner`, to `until`.
+    /// `false` when it is not `owner`'s live recording any more (another
+    /// replica found the lease lapsed and interrupted it, or it ended).
+    pub(crate) async fn renew_recording(
+        &self,
+        id: &str,
+        owner: &str,
+        until: UnixMs,
+    ) -> Result<bool, StoreError> {
+        let mut tx = self.begin_write().await?;
+        let renewed = db::query(
+            "UPDATE sessions SET recording_lease_expires_at = ? \
+             WHERE id = ? AND state = ? AND recording_owner = ?",
+        )
+        .bind(until.0)
+        .bind(id)
+        .bind(SessionState::Recording.as_str())
+        .bind(owner)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        tx.commit().await?;
+        Ok(renewed > 0)
+    }
+
+    /// Marks `interrupted` every recording whose lease lapsed before `now`:
+    /// its replica died (or lost the database for longer than the lease)
+    /// with the stream open. Its committed chunks are kept, as after a crash
+    /// on SQLite. Any replica may run it; returns how many were marked. A
+    /// recording without a lease (made before migration 0010/0003) is left.
+    pub async fn interrupt_lapsed_recordings(&self, now: UnixMs) -> Result<u64, StoreError> {
+        let mut tx = self.begin_write().await?;
+        let n = db::query(
+            "UPDATE sessions SET state = ?, recording_owner = NULL, \
+             recording_lease_expires_at = NULL \
+             WHERE state = ? AND recording_lease_expires_at < ?",
+        )
+        .bind(SessionState::Interrupted.as_str())
+        .bind(SessionState::Recording.as_str())
+        .bind(now.0)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        tx.commit().await?;
+        Ok(n)
+    }
+
+    /// At start: on SQLite every session still `recording` belongs to a
+    /// stream of a process that is gone; marks them `interrupted` and
+    /// returns how many. On PostgreSQL a recording may be a live stream of
+    /// another replica: only those whose lease lapsed are marked.
     pub async fn interrupt_recordings(&self) -> Result<u64, StoreError> {
         if self.backend() == super::Backend::Postgres {
-            return Ok(0);
+            return self.interrupt_lapsed_recordings(UnixMs::now()).await;
         }
         let mut tx = self.begin_write().await?;
         let n = db::query("UPDATE sessions SET state = ? WHERE state = ?")

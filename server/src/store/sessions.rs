@@ -84,6 +84,14 @@ pub(crate) struct NewSession {
     pub(crate) notes: String,
 }
 
+/// Who streams a recording, and how long its claim lasts without a renewal.
+#[derive(Debug, Clone)]
+pub(crate) struct RecordingLease {
+    /// The replica's instance (its id, as in its log).
+    pub(crate) owner: String,
+    pub(crate) length: std::time::Duration,
+}
+
 /// What else an upload commits with its session.
 #[derive(Default)]
 pub(crate) struct SessionFollowUp {
@@ -94,6 +102,8 @@ pub(crate) struct SessionFollowUp {
     pub(crate) replaces_summary: Option<String>,
     /// `Recording`: the first chunk of a Fuse recording, more to follow.
     pub(crate) state: SessionState,
+    /// A recording's owner and lease (see `Store::renew_recording`).
+    pub(crate) lease: Option<RecordingLease>,
     /// If the recipient has an unanswered recalibration request, queue the
     /// job whose spec this makes from the new session's id, and link both.
     #[allow(clippy::type_complexity)]
@@ -106,6 +116,7 @@ impl std::fmt::Debug for SessionFollowUp {
             .field("wear_windows", &self.wear_windows)
             .field("replaces_summary", &self.replaces_summary)
             .field("state", &self.state)
+            .field("lease", &self.lease)
             .field("answer_open_request", &self.answer_open_request.is_some())
             .finish()
     }
@@ -286,6 +297,17 @@ impl Store {
         .execute(&mut *tx)
         .await
         .map_err(map_constraint)?;
+        if let Some(lease) = &follow.lease {
+            db::query(
+                "UPDATE sessions SET recording_owner = ?, recording_lease_expires_at = ? \
+                 WHERE id = ?",
+            )
+            .bind(&lease.owner)
+            .bind(now.plus(lease.length).0)
+            .bind(&id)
+            .execute(&mut *tx)
+            .await?;
+        }
         for (seq, (frame_count, bytes)) in chunks.iter().enumerate() {
             insert_chunk(&mut tx, &id, seq as i64, *frame_count, bytes).await?;
         }

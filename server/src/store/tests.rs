@@ -1512,6 +1512,7 @@ fn wear_follow_up(started_at: i64) -> SessionFollowUp {
         answer_open_request: None,
         replaces_summary: None,
         state: Default::default(),
+        lease: None,
     }
 }
 
@@ -1550,6 +1551,7 @@ on_both_backends! {
                     answer_open_request: None,
                     replaces_summary: Some(id.clone()),
                     state: Default::default(),
+                    lease: None,
                 },
             )
             .await
@@ -1752,6 +1754,7 @@ on_both_backends! {
             answer_open_request: Some(Box::new(move |id: &str| spec.replace("ID", id))),
             replaces_summary: None,
             state: Default::default(),
+            lease: None,
         };
         let (s, answered) = store
             .insert_session_with(
@@ -1885,6 +1888,67 @@ on_both_backends! {
                 .map(|a| (a.version, a.activation.actor.as_str()))
                 .collect::<Vec<_>>(),
             vec![(1, "a"), (3, "b")]
+        );
+    }
+}
+
+// ------------------------------------------------------------ recording leases
+
+on_both_backends! {
+    #[tokio::test]
+    async fn a_recording_whose_lease_lapsed_is_interrupted_and_stays_so() {
+        let (_dir, store) = open().await;
+        let r = recipient(&store, "REC1").await;
+        let recording = |owner: &str, secs| SessionFollowUp {
+            state: SessionState::Recording,
+            lease: Some(RecordingLease {
+                owner: owner.into(),
+                length: Duration::from_secs(secs),
+            }),
+            ..Default::default()
+        };
+        let new = || new_session(&r.id, SessionKind::Wear, 1);
+        // A replica that stopped renewing (a lease of 0 s), and a live one.
+        let (dead, _) = store
+            .insert_session_with(new(), &small_session(), recording("a", 0))
+            .await
+            .unwrap();
+        let (live, _) = store
+            .insert_session_with(new(), &small_session(), recording("b", 3600))
+            .await
+            .unwrap();
+        let until = UnixMs::now().plus(LEASE);
+        assert!(
+            !store.renew_recording(&live.id, "a", until).await.unwrap(),
+            "only its owner renews a lease"
+        );
+        assert!(store.renew_recording(&live.id, "b", until).await.unwrap());
+
+        let now = UnixMs(UnixMs::now().0 + 1);
+        assert_eq!(store.interrupt_lapsed_recordings(now).await.unwrap(), 1);
+        let state = async |id: &str| store.get_session(id).await.unwrap().state;
+        assert_eq!(state(&dead.id).await, SessionState::Interrupted);
+        assert_eq!(state(&live.id).await, SessionState::Recording);
+        assert_eq!(
+            store.get_session(&dead.id).await.unwrap().stats.frames,
+            small_session().len() as u64,
+            "its stored chunks are kept"
+        );
+        // Its owner, back, cannot revive it; a second sweep finds nothing.
+        assert!(!store.renew_recording(&dead.id, "a", until).await.unwrap());
+        assert_eq!(store.interrupt_lapsed_recordings(now).await.unwrap(), 0);
+        // An upload has no lease and is never swept.
+        store
+            .insert_session(new(), &small_session())
+            .await
+            .unwrap();
+        assert_eq!(
+            store
+                .interrupt_lapsed_recordings(UnixMs(i64::MAX))
+                .await
+                .unwrap(),
+            1,
+            "the live recording, once far past its lease; not the upload"
         );
     }
 }

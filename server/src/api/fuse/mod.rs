@@ -113,6 +113,14 @@ impl StreamFuser {
         }
     }
 
+    /// Renews the recording's lease, if the stream records.
+    async fn renew_recording(&self, state: &ApiState) -> Result<(), ApiError> {
+        match &self.record {
+            Some(rec) => rec.renew(state).await,
+            None => Ok(()),
+        }
+    }
+
     /// Commits the summary so far. A failure (a full disk, say) is logged
     /// and the stream goes on: fusion must not stop because evidence could
     /// not be kept, and the next checkpoint tries again.
@@ -366,9 +374,24 @@ impl FuseService for FuseStreamService {
                     return;
                 }
                 let mut frames = 0usize;
+                // The recording's heartbeat: its lease lasts while this
+                // stream does (issue 15: a dead replica's lapses).
+                let mut heartbeat = tokio::time::interval(state.limits.recording_lease / 3);
+                heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
                 let ending: Option<Status> = loop {
                     let msg = tokio::select! {
                         m = inbound.message() => m,
+                        _ = heartbeat.tick(), if fuser.record.is_some() => {
+                            match fuser.renew_recording(&state).await {
+                                Ok(()) => continue,
+                                Err(e) => {
+                                    // Another replica interrupted it: what
+                                    // is stored stays, the rest is dropped.
+                                    fuser.record = None;
+                                    break Some(e.into());
+                                }
+                            }
+                        }
                         _ = state.shutdown.cancelled() => break Some(ApiError::shutting_down().into()),
                     };
                     match msg {

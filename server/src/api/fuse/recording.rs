@@ -12,7 +12,8 @@ use super::super::decode::staged_frame_bytes;
 use super::super::error::{ApiError, internal};
 use super::super::quota::Reservation;
 use crate::store::{
-    CHUNK_FRAMES, NewSession, SessionFollowUp, SessionKind, SessionState, UnixMs, WearWindows,
+    CHUNK_FRAMES, NewSession, RecordingLease, SessionFollowUp, SessionKind, SessionState, UnixMs,
+    WearWindows,
 };
 
 #[derive(Debug)]
@@ -93,6 +94,10 @@ impl Recording {
                             &chunk,
                             SessionFollowUp {
                                 state: SessionState::Recording,
+                                lease: Some(RecordingLease {
+                                    owner: state.instance.to_string(),
+                                    length: state.limits.recording_lease,
+                                }),
                                 ..Default::default()
                             },
                         )
@@ -112,6 +117,34 @@ impl Recording {
             staged.shrink((n as u64).saturating_mul(staged_frame_bytes(sensors.len())));
         }
         Ok(())
+    }
+
+    /// Renews the recording's lease (a heartbeat while the stream is open).
+    /// `Err` when another replica has interrupted it meanwhile (this
+    /// replica lost the database for longer than the lease): the stream
+    /// ends with that reason. A database that cannot be reached now is only
+    /// logged; the next heartbeat tries again.
+    pub(super) async fn renew(&self, state: &ApiState) -> Result<(), ApiError> {
+        let Some(id) = &self.session else {
+            return Ok(());
+        };
+        let until = UnixMs::now().plus(state.limits.recording_lease);
+        match state
+            .store
+            .renew_recording(id, &state.instance, until)
+            .await
+        {
+            Ok(true) => Ok(()),
+            Ok(false) => Err(ApiError::Aborted(format!(
+                "record: the recording {id} was marked interrupted (its lease lapsed while \
+                 this server could not reach its database); its stored chunks are kept: \
+                 open a new stream to record on"
+            ))),
+            Err(e) => {
+                tracing::warn!(session_id = %id, error = %e, "renewing the recording's lease failed");
+                Ok(())
+            }
+        }
     }
 
     /// Stores what is left and ends the recording (`complete`, with the
