@@ -1743,16 +1743,11 @@ async fn a_dead_replicas_recording_is_interrupted_by_another_once_its_lease_laps
     drop((tx_a, replies_a));
 
     let wear = async || {
-        SessionServiceClient::new(chans[1].clone())
-            .list_sessions(pb::ListSessionsRequest {
-                parent: r.name.clone(),
-                kind: pb::SessionKind::Wear as i32,
-                ..Default::default()
-            })
-            .await
-            .unwrap()
-            .into_inner()
-            .sessions
+        let all = wear_sessions(&chans[1], &r.name).await;
+        let wear = pb::SessionKind::Wear as i32;
+        all.into_iter()
+            .filter(|s| s.kind == wear)
+            .collect::<Vec<_>>()
     };
     let state = |s: &pb::Session| pb::SessionState::try_from(s.state).unwrap();
     let seen = wait_until(

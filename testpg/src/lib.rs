@@ -7,6 +7,10 @@
 //! `postgresql` package) in a temporary directory on a free port, and stopped
 //! (its directory removed) when the process exits. Without the binaries the
 //! call panics with what to install: a PostgreSQL test never skips.
+//!
+//! A test that stops and restarts its PostgreSQL (connection loss) takes a
+//! [`Cluster`] of its own instead, so the shared one never goes away under
+//! the other tests.
 
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
@@ -29,7 +33,10 @@ const BIN_DIRS: &[&str] = &[
 
 /// The URL of a new, empty database of its own (named `t_<uuid>`).
 pub async fn database() -> String {
-    let server = server_url();
+    create_database(&server_url()).await
+}
+
+async fn create_database(server: &str) -> String {
     let name = format!("t_{}", uuid::Uuid::new_v4().simple());
     let mut admin = PgConnection::connect(&format!("{server}/postgres"))
         .await
@@ -48,7 +55,7 @@ fn server_url() -> String {
     static URL: OnceLock<String> = OnceLock::new();
     URL.get_or_init(|| match std::env::var(URL_VAR) {
         Ok(url) if !url.is_empty() => strip_database(&url),
-        _ => start_cluster(),
+        _ => Cluster::start().url(),
     })
     .clone()
 }
@@ -125,55 +132,110 @@ fn run(mut cmd: Command, what: &str) {
     );
 }
 
-fn start_cluster() -> String {
-    let bin = bin_dir();
-    let as_postgres = is_root();
-    let dir = tempfile::Builder::new()
-        .prefix("trunkcal-pg-")
-        .tempdir()
-        .expect("a temporary directory")
-        // Removed by the watchdog below, after the server stopped.
-        .keep();
-    let data = dir.join("data");
-    if as_postgres {
-        run(
-            {
-                let mut c = Command::new("chown");
-                c.arg("postgres:").arg(&dir);
-                c
-            },
-            "chown of the test cluster's directory",
-        );
+/// A throwaway PostgreSQL cluster of the caller's own (always started from
+/// the system's binaries, whatever [`URL_VAR`] says), which it may stop and
+/// start again on the same port. It is stopped and its directory removed
+/// when the test process exits.
+#[derive(Debug)]
+pub struct Cluster {
+    bin: PathBuf,
+    dir: PathBuf,
+    port: u16,
+    as_postgres: bool,
+}
+
+impl Cluster {
+    /// `initdb` in a temporary directory, then the server on a free port.
+    pub fn start() -> Cluster {
+        let bin = bin_dir();
+        let as_postgres = is_root();
+        let dir = tempfile::Builder::new()
+            .prefix("trunkcal-pg-")
+            .tempdir()
+            .expect("a temporary directory")
+            // Removed by the watchdog below, after the server stopped.
+            .keep();
+        if as_postgres {
+            run(
+                {
+                    let mut c = Command::new("chown");
+                    c.arg("postgres:").arg(&dir);
+                    c
+                },
+                "chown of the test cluster's directory",
+            );
+        }
+        let cluster = Cluster {
+            bin,
+            dir,
+            port: free_port(),
+            as_postgres,
+        };
+        let mut initdb = cluster.command("initdb");
+        initdb.arg("-D").arg(cluster.data()).args([
+            "-A",
+            "trust",
+            "-U",
+            "postgres",
+            "--locale=C",
+            "-E",
+            "UTF8",
+            "--no-sync",
+        ]);
+        run(initdb, "initdb of the test cluster");
+        cluster.resume();
+        spawn_watchdog(&cluster.bin, &cluster.data(), &cluster.dir, as_postgres);
+        cluster
     }
-    let mut initdb = pg_command(&bin, "initdb", as_postgres);
-    initdb.arg("-D").arg(&data).args([
-        "-A",
-        "trust",
-        "-U",
-        "postgres",
-        "--locale=C",
-        "-E",
-        "UTF8",
-        "--no-sync",
-    ]);
-    run(initdb, "initdb of the test cluster");
-    let port = free_port();
-    // Durability is not what these tests check: fsync off keeps them fast.
-    let options = format!(
-        "-p {port} -k {} -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit=off \
-         -c full_page_writes=off -c max_connections=300",
-        dir.display()
-    );
-    let mut start = pg_command(&bin, "pg_ctl", as_postgres);
-    start
-        .arg("-D")
-        .arg(&data)
-        .args(["-o", &options, "-l"])
-        .arg(dir.join("log"))
-        .args(["-w", "start"]);
-    run(start, "pg_ctl start of the test cluster");
-    spawn_watchdog(&bin, &data, &dir, as_postgres);
-    format!("postgres://postgres@127.0.0.1:{port}")
+
+    /// `postgres://postgres@127.0.0.1:{port}`, without a database.
+    pub fn url(&self) -> String {
+        format!("postgres://postgres@127.0.0.1:{}", self.port)
+    }
+
+    /// The URL of a new, empty database on this cluster.
+    pub async fn database(&self) -> String {
+        create_database(&self.url()).await
+    }
+
+    /// `pg_ctl stop -m fast`: open connections are terminated (clients see
+    /// `57P01`, then a closed socket), new ones are refused. Returns once
+    /// the server is down.
+    pub fn stop(&self) {
+        let mut stop = self.command("pg_ctl");
+        stop.arg("-D")
+            .arg(self.data())
+            .args(["-m", "fast", "-w", "stop"]);
+        run(stop, "pg_ctl stop of the test cluster");
+    }
+
+    /// Starts the stopped server again, on the same port; returns once it
+    /// accepts connections.
+    pub fn resume(&self) {
+        // Durability is not what these tests check: fsync off keeps them fast.
+        let options = format!(
+            "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit=off \
+             -c full_page_writes=off -c max_connections=300",
+            self.port,
+            self.dir.display()
+        );
+        let mut start = self.command("pg_ctl");
+        start
+            .arg("-D")
+            .arg(self.data())
+            .args(["-o", &options, "-l"])
+            .arg(self.dir.join("log"))
+            .args(["-w", "start"]);
+        run(start, "pg_ctl start of the test cluster");
+    }
+
+    fn data(&self) -> PathBuf {
+        self.dir.join("data")
+    }
+
+    fn command(&self, program: &str) -> Command {
+        pg_command(&self.bin, program, self.as_postgres)
+    }
 }
 
 /// Stops the cluster and removes its directory once this process is gone

@@ -1,7 +1,8 @@
 //! Harness for the end-to-end tests, the load test and the CLI's tests: a
 //! real `trunkcal-server` (the library's `Server`, the same one the binary
-//! runs) on an ephemeral loopback port with a temporary SQLite file, and
-//! the generated gRPC clients talking to it over TCP.
+//! runs) on an ephemeral loopback port with a temporary SQLite file (or a
+//! fresh database on a throwaway PostgreSQL cluster: [`Setup::postgres`]),
+//! and the generated gRPC clients talking to it over TCP.
 //!
 //! # Starting a server
 //! - Async tests (`#[tokio::test]`): [`TestServer::start`]`(db)` or
@@ -44,9 +45,13 @@ pub use browser::Browser;
 pub use http::{HttpReply, http};
 pub use rpc::{
     Clients, activate, create_recipient, fuse_batch, fuse_frame, fuse_frames, fuse_open, get_job,
-    header, open_fuse, req, same_bits, start_calibration, upload, upload_messages, wait_for_job,
+    header, open_fuse, recipient_request, req, same_bits, start_calibration, upload,
+    upload_messages, wait_for_job,
 };
-pub use server::{BlockingServer, Setup, TestServer, TokenFor, bootstrap_admin};
+pub use server::{
+    BlockingServer, Setup, TestServer, TokenFor, bootstrap_admin, bootstrap_admin_on,
+    postgres_database,
+};
 pub use tls::{TLS_DOMAIN, TlsFiles};
 pub use trunkcal_proto::wire::frames_pb;
 pub use wait::{Ready, wait_until};

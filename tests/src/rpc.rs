@@ -87,25 +87,30 @@ pub fn header(recipient: &str, kind: pb::SessionKind, session: &Session) -> pb::
 /// Creates a recipient whose sensors are the session's, named `code`.
 pub async fn create_recipient(c: &mut Clients, code: &str, sensors: &[String]) -> pb::Recipient {
     c.recipients
-        .create_recipient(pb::CreateRecipientRequest {
-            recipient: Some(pb::Recipient {
-                external_code: code.to_string(),
-                display_name: format!("Recipient {code}"),
-                sensors: sensors
-                    .iter()
-                    .map(|s| pb::Sensor {
-                        name: s.clone(),
-                        site: format!("site of {s}"),
-                    })
-                    .collect(),
-                notes: "e2e".into(),
-                ..Default::default()
-            }),
-            ..Default::default()
-        })
+        .create_recipient(recipient_request(code, sensors))
         .await
         .expect("recipient created")
         .into_inner()
+}
+
+/// What [`create_recipient`] sends, for tests that expect a refusal.
+pub fn recipient_request(code: &str, sensors: &[String]) -> pb::CreateRecipientRequest {
+    pb::CreateRecipientRequest {
+        recipient: Some(pb::Recipient {
+            external_code: code.to_string(),
+            display_name: format!("Recipient {code}"),
+            sensors: sensors
+                .iter()
+                .map(|s| pb::Sensor {
+                    name: s.clone(),
+                    site: format!("site of {s}"),
+                })
+                .collect(),
+            notes: "e2e".into(),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
 }
 
 pub async fn upload(

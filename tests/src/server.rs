@@ -16,7 +16,7 @@ use trunkcal_proto::wire::{ClinicName, RecipientName};
 use trunkcal_server::auth::{generate_secret, hash_secret};
 use trunkcal_server::config::Config;
 use trunkcal_server::service::{BudgetMeter, Server};
-use trunkcal_server::store::{NewToken, Store, TokenScope};
+use trunkcal_server::store::{Backend, Database, NewToken, Store, TokenScope};
 
 use crate::rpc::Clients;
 use crate::tls::{TLS_DOMAIN, TlsFiles};
@@ -30,7 +30,9 @@ const DROP_GRACE: Duration = Duration::from_secs(5);
 #[derive(Debug)]
 pub struct TestServer {
     pub addr: SocketAddr,
+    /// The SQLite file; empty on PostgreSQL (see [`TestServer::database`]).
     pub db: PathBuf,
+    database: Database,
     tls: Option<PathBuf>,
     store: Store,
     staged: BudgetMeter,
@@ -64,6 +66,7 @@ impl TestServer {
             .sqlite_path()
             .map(Path::to_path_buf)
             .unwrap_or_default();
+        let database = config.db.clone();
         let tls = config.tls_cert.clone();
         let server = Server::build(config).await.expect("server builds");
         let addr = server.local_addr();
@@ -74,6 +77,7 @@ impl TestServer {
         TestServer {
             addr,
             db,
+            database,
             tls,
             store,
             staged,
@@ -95,6 +99,16 @@ impl TestServer {
     /// without TLS).
     pub fn ca_file(&self) -> Option<&Path> {
         self.tls.as_deref()
+    }
+
+    /// Where the server's store lives: its SQLite file or PostgreSQL URL.
+    pub fn database(&self) -> &Database {
+        &self.database
+    }
+
+    /// Which backend the server runs on.
+    pub fn backend(&self) -> Backend {
+        self.store.backend()
     }
 
     /// The server's own store (the same pool it serves from).
@@ -204,14 +218,29 @@ async fn insert_token(store: &Store, scope: TokenScope, label: &str) -> String {
 /// The first admin token, made on the database before any server runs, as
 /// `trunkcal-server token create --role admin` does; returns its secret.
 pub async fn bootstrap_admin(db: &Path) -> String {
-    let store = Store::open(db).await.expect("database opens");
+    bootstrap_admin_on(&Database::Sqlite(db.to_path_buf())).await
+}
+
+/// [`bootstrap_admin`] on either backend (migrating a new database first).
+pub async fn bootstrap_admin_on(db: &Database) -> String {
+    let store = Store::open_database(db, None, 1)
+        .await
+        .expect("database opens");
     let secret = insert_token(&store, TokenScope::Admin, "bootstrap").await;
     store.close().await;
     secret
 }
 
+/// A fresh, empty, not yet migrated PostgreSQL database on the test
+/// process's throwaway cluster (`trunkcal-testpg`; or on
+/// `TRUNKCAL_TEST_POSTGRES_URL`'s server).
+pub async fn postgres_database() -> Database {
+    Database::Postgres(trunkcal_testpg::database().await)
+}
+
 /// A server to be, in a temporary directory that lives as long as it:
-/// the database is `{dir}/trunkcal.db`, the rest [`Config::for_database`]'s
+/// the database is `{dir}/trunkcal.db` (or, after [`Setup::postgres`], a
+/// fresh PostgreSQL database), the rest [`Config::for_database`]'s
 /// defaults until changed.
 ///
 /// ```no_run
@@ -230,6 +259,7 @@ pub async fn bootstrap_admin(db: &Path) -> String {
 pub struct Setup {
     dir: TempDir,
     config: Config,
+    postgres: bool,
 }
 
 impl Default for Setup {
@@ -242,7 +272,25 @@ impl Setup {
     pub fn new() -> Setup {
         let dir = tempfile::tempdir().expect("a temporary directory");
         let config = Config::for_database(dir.path().join("trunkcal.db"));
-        Setup { dir, config }
+        Setup {
+            dir,
+            config,
+            postgres: false,
+        }
+    }
+
+    /// The store on a fresh database of the test cluster's
+    /// ([`postgres_database`]), made when the server starts; the
+    /// temporary directory still holds the rest (TLS files, backups).
+    pub fn postgres(self) -> Setup {
+        self.backend(Backend::Postgres)
+    }
+
+    /// [`Setup::postgres`] for [`Backend::Postgres`]; SQLite is the default.
+    /// For tests that run the same code on both.
+    pub fn backend(mut self, backend: Backend) -> Setup {
+        self.postgres = backend == Backend::Postgres;
+        self
     }
 
     /// The directory the server's files go in.
@@ -270,7 +318,10 @@ impl Setup {
         self
     }
 
-    pub async fn start(self) -> TestServer {
+    pub async fn start(mut self) -> TestServer {
+        if self.postgres {
+            self.config.db = postgres_database().await;
+        }
         TestServer::launch(self.config, Some(self.dir)).await
     }
 

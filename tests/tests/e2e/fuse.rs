@@ -5,13 +5,26 @@
 use tonic::Code;
 use trunkcal_e2e::*;
 use trunkcal_proto::v1 as pb;
+use trunkcal_server::store::Backend;
 
 use crate::support::*;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fuse_flags_bad_frames_keeps_streaming_and_records_wear() {
-    let dir = tempfile::tempdir().unwrap();
-    let server = TestServer::start(&dir.path().join("t.db")).await;
+    fuse_end_to_end(Backend::Sqlite).await;
+}
+
+/// The representative path on PostgreSQL (upload → calibrate → activate →
+/// Fuse with a recording read back), the same code as on SQLite; the rest
+/// of the e2e suite runs on SQLite only, to keep CI short.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fuse_flags_bad_frames_keeps_streaming_and_records_wear_on_postgres() {
+    fuse_end_to_end(Backend::Postgres).await;
+}
+
+async fn fuse_end_to_end(backend: Backend) {
+    let server = TestServer::setup().backend(backend).start().await;
+    assert_eq!(server.backend(), backend);
     let mut c = server.clients().await;
     let sim = recipient_sim(7);
     let r = create_recipient(&mut c, "SCI-008", sim.mocap.sensors()).await;

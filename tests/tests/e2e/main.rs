@@ -18,6 +18,11 @@
 //! - [`drift`]: months of wear through the drift monitor, re-weighting and
 //!   refitting moved modules.
 //! - [`retries`]: request ids (AIP-155): a retry acts once, per caller.
+//! - [`outage`]: a server whose PostgreSQL stops and starts again.
+//!
+//! The access matrix and the Fuse path (upload → calibrate → activate →
+//! Fuse) also run with the store on PostgreSQL (`…_on_postgres`, the same
+//! test code); the rest runs on SQLite only, to keep CI short.
 //!
 //! [`support`] holds what several areas share.
 
@@ -32,6 +37,7 @@ mod health;
 mod hostile_input;
 mod jobs;
 mod limits;
+mod outage;
 mod overload;
 mod retries;
 mod sessions;

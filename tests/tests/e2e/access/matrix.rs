@@ -7,6 +7,7 @@ use trunkcal_e2e::*;
 use trunkcal_engine::simulate::{SimConfig, simulate};
 use trunkcal_proto::v1 as pb;
 use trunkcal_server::config::Config;
+use trunkcal_server::store::Database;
 
 use super::{World, world};
 use crate::support::code;
@@ -581,11 +582,21 @@ const ADMIN_RPCS: [&str; 6] = [
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_rpc_obeys_the_same_scope_rules() {
     let dir = tempfile::tempdir().unwrap();
-    let db = dir.path().join("acl.db");
-    let admin = bootstrap_admin(&db).await;
+    scope_rules_on(Database::Sqlite(dir.path().join("acl.db"))).await;
+}
+
+/// The same matrix with the store on PostgreSQL (issue 15: the access
+/// rules must not depend on the backend's SQL).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_rpc_obeys_the_same_scope_rules_on_postgres() {
+    scope_rules_on(postgres_database().await).await;
+}
+
+async fn scope_rules_on(db: Database) {
+    let admin = bootstrap_admin_on(&db).await;
     let server = TestServer::start_with(Config {
         insecure_local: false,
-        ..Config::for_database(db.clone())
+        ..Config::for_database(db)
     })
     .await;
     let w = world(&server, admin).await;
