@@ -15,17 +15,33 @@
 //!     --variant all --subjects 30 [--search empirical_prior_cv] [--prior-variant standard]
 //! ```
 //! `--prior-variant V`: the prior comes from variant V's recipients (a
-//! clinic whose tissue model is not the new recipient's). Diagnostics used
+//! clinic whose tissue model is not the new recipient's).
+//!
+//! `--prior own` (docs/accuracy.md, section 6): instead, each subject's
+//! goniometer calibration leans on its *own* motion-capture calibration
+//! (`CalibrationOptions::own_prior`, the follow-up session of a recipient
+//! calibrated in the lab before). `--moved-deg D`: module `seed mod n` is
+//! turned by D° about (1, 1, 0.5) after the mocap calibration, i.e. in the
+//! goniometer session and in the test trials it is scored on.
+//!
+//! ```text
+//! cargo run --release -p trunkcal-engine --example gonio_prior -- \
+//!     --variant all --subjects 30 --prior own [--moved-deg 10]
+//! ```
+//!
+//! Diagnostics used
 //! while designing (not options of the service): `--sd-scale F` multiplies
 //! every prior spread, `--rates off` zeroes the prior's lag terms,
 //! `--oracle on` uses the recipient's *own* mocap calibration as its prior
 //! (not leave-one-out: an upper bound on what a prior can give).
 
 use rayon::prelude::*;
-use trunkcal_engine::calibration::{CalibrationOptions, Method, calibrate, evaluate};
-use trunkcal_engine::fusion::{FusionKind, FusionSet, ModelSearch, PriorSource, empirical_prior};
+use trunkcal_engine::calibration::{
+    Calibration, CalibrationOptions, Method, OwnPrior, calibrate, evaluate,
+};
+use trunkcal_engine::fusion::{FusionKind, ModelSearch, PriorSource, empirical_prior};
 use trunkcal_engine::session::TrialSet;
-use trunkcal_engine::simulate::{SimConfig, TissueVariant, simulate};
+use trunkcal_engine::simulate::{SimConfig, TissueVariant, remount, simulate};
 
 struct Args {
     variants: Vec<TissueVariant>,
@@ -40,7 +56,13 @@ struct Args {
     /// Diagnostic only (not leave-one-out): the recipient's *own* mocap
     /// model as the prior, an upper bound on what transfer can give.
     oracle: bool,
+    /// The recipient's own earlier mocap calibration, not the others'.
+    own: bool,
+    moved_deg: f64,
 }
+
+/// The axis a moved module is turned about (its own frame).
+const MOVED_AXIS: [f64; 3] = [1.0, 1.0, 0.5];
 
 fn parse_variant(s: &str) -> Vec<TissueVariant> {
     if s == "all" {
@@ -64,6 +86,8 @@ fn args() -> Args {
         sd_scale: 1.0,
         rates: true,
         oracle: false,
+        own: false,
+        moved_deg: 0.0,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -76,6 +100,8 @@ fn args() -> Args {
             "--sd-scale" => a.sd_scale = v.parse().expect("--sd-scale F"),
             "--rates" => a.rates = v == "on",
             "--oracle" => a.oracle = v == "on",
+            "--prior" => a.own = v == "own",
+            "--moved-deg" => a.moved_deg = v.parse().expect("--moved-deg D"),
             "--search" => {
                 a.search = ModelSearch::ALL
                     .into_iter()
@@ -105,8 +131,8 @@ fn sites(r: &trunkcal_engine::simulate::SimulatedRecipient) -> Vec<String> {
         .collect()
 }
 
-/// Each subject's motion-capture gain model (trials 0–4, default search).
-type Model = (Vec<String>, FusionSet);
+/// Each subject's motion-capture calibration (trials 0–4, default search).
+type Model = (Vec<String>, Calibration);
 
 fn mocap_models(variant: TissueVariant, a: &Args) -> Vec<Model> {
     (0..a.subjects)
@@ -122,7 +148,7 @@ fn mocap_models(variant: TissueVariant, a: &Args) -> Vec<Model> {
                 },
             )
             .expect("mocap calibration");
-            (sites(&r), cal.fusions)
+            (sites(&r), cal)
         })
         .collect()
 }
@@ -135,15 +161,55 @@ fn main() {
         0.5 * (m.pitch.rmse_deg + m.roll.rmse_deg)
     };
     println!(
-        "variant | prior from | search | weighted RMSE° | prior RMSE° | ratio of means | per-subject ratio min / median / max | not worse | worst subject: prior − weighted"
+        "variant | prior from | search | weighted RMSE° | prior RMSE° | ratio of means | per-subject ratio min / median / max | not worse | worst subject: prior − weighted | lean decisions right"
     );
     for &variant in &a.variants {
-        let models = mocap_models(a.prior_variant.unwrap_or(variant), &a);
-        let runs: Vec<(u64, f64, f64)> = (0..a.subjects)
+        // Own prior: the recipient's own variant, whatever `--prior-variant`.
+        let from = if a.own {
+            variant
+        } else {
+            a.prior_variant.unwrap_or(variant)
+        };
+        let models = mocap_models(from, &a);
+        let runs: Vec<(u64, f64, f64, bool)> = (0..a.subjects)
             .into_par_iter()
             .map(|i| {
                 let seed = a.seed + i as u64;
                 let r = sim(variant, seed);
+                let moved = seed as usize % r.goniometer.sensor_count();
+                let (goniometer, later) = if a.moved_deg > 0.0 {
+                    let turn = |s| remount(s, moved, MOVED_AXIS, a.moved_deg).expect("remount");
+                    (turn(&r.goniometer), turn(&r.mocap))
+                } else {
+                    (r.goniometer.clone(), r.mocap.clone())
+                };
+                if a.own {
+                    let own = OwnPrior::from_calibration(&models[i].1, goniometer.sensors())
+                        .expect("own prior");
+                    let cal = calibrate(
+                        &goniometer,
+                        &CalibrationOptions {
+                            method: Method::Goniometer,
+                            model_search: Some(a.search),
+                            own_prior: Some(own),
+                            ..CalibrationOptions::default()
+                        },
+                    )
+                    .expect("goniometer calibration");
+                    let used = cal.own_prior.as_ref().expect("leaned");
+                    let right = used
+                        .sensors
+                        .iter()
+                        .enumerate()
+                        .all(|(k, s)| s.leaned == (a.moved_deg <= 0.0 || k != moved));
+                    let e = evaluate(&cal, &later, Some(&test)).expect("evaluation");
+                    return (
+                        seed,
+                        mean(&e, FusionKind::Weighted),
+                        mean(&e, e.default_fusion),
+                        right,
+                    );
+                }
                 let own = sites(&r);
                 // Leave this recipient out of its own prior (same seed =
                 // same body, whichever variant the prior comes from).
@@ -152,9 +218,9 @@ fn main() {
                     .enumerate()
                     .filter(|&(j, _)| if a.oracle { j == i } else { j != i })
                     .flat_map(|m| std::iter::repeat_n(m, if a.oracle { 3 } else { 1 }))
-                    .map(|(_, (s, f))| PriorSource {
+                    .map(|(_, (s, c))| PriorSource {
                         sites: s,
-                        fusions: f,
+                        fusions: &c.fusions,
                     })
                     .collect();
                 let mut prior = empirical_prior(&sources, &own).expect("prior");
@@ -172,7 +238,7 @@ fn main() {
                     }
                 }
                 let cal = calibrate(
-                    &r.goniometer,
+                    &goniometer,
                     &CalibrationOptions {
                         method: Method::Goniometer,
                         model_search: Some(a.search),
@@ -181,7 +247,7 @@ fn main() {
                     },
                 )
                 .expect("goniometer calibration");
-                let e = evaluate(&cal, &r.mocap, Some(&test)).expect("evaluation");
+                let e = evaluate(&cal, &later, Some(&test)).expect("evaluation");
                 if std::env::var("GP_DEBUG").is_ok() && i == 0 {
                     eprintln!(
                         "gonio gain pitch: {:?}",
@@ -192,6 +258,7 @@ fn main() {
                     seed,
                     mean(&e, FusionKind::Weighted),
                     mean(&e, e.default_fusion),
+                    true,
                 )
             })
             .collect();
@@ -205,10 +272,15 @@ fn main() {
             .max_by(|x, y| (x.2 - x.1).total_cmp(&(y.2 - y.1)))
             .expect("subjects");
         let not_worse = runs.iter().filter(|r| r.2 <= r.1 + 1e-3).count();
+        let right = runs.iter().filter(|r| r.3).count();
+        let from = if a.own {
+            "own mocap".to_string()
+        } else {
+            a.prior_variant.unwrap_or(variant).name().to_string()
+        };
         println!(
-            "{} | {} | {} | {w:.3} | {p:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {not_worse}/{} | {:+.2}° (seed {})",
+            "{} | {from} | {} | {w:.3} | {p:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {not_worse}/{} | {:+.2}° (seed {}) | {right}/{}",
             variant.name(),
-            a.prior_variant.unwrap_or(variant).name(),
             a.search.name(),
             p / w,
             ratios[0],
@@ -217,6 +289,7 @@ fn main() {
             runs.len(),
             worst.2 - worst.1,
             worst.0,
+            runs.len(),
         );
     }
 }

@@ -55,8 +55,25 @@ pub fn calibrate_with(
         return Err(CalibrationError::TooManySensors(n));
     }
     let model_search = model_search_of(opts);
+    if let Some(own) = &opts.own_prior {
+        let bad = |why: String| Err(CalibrationError::OwnPrior(why));
+        if opts.method != Method::Goniometer {
+            return bad("only a goniometer calibration leans on an earlier one".into());
+        }
+        if opts.gain_prior.is_some() {
+            return bad(
+                "a calibration leans on its own earlier one or on gain_prior, not both".into(),
+            );
+        }
+        if own.sensors() != n {
+            return bad(format!(
+                "it was read for {} sensors, the session has {n}",
+                own.sensors()
+            ));
+        }
+    }
     match &opts.gain_prior {
-        None if model_search.uses_prior() => {
+        None if model_search.uses_prior() && opts.own_prior.is_none() => {
             return Err(CalibrationError::GainPrior(format!(
                 "model search {} needs a prior from other recipients' calibrations",
                 model_search.name()
@@ -112,6 +129,10 @@ pub fn calibrate_with(
         (Method::Goniometer, PreFilterSearch::CrossValidated) => PreFilterSearch::Off,
         (_, search) => search,
     };
+    // Which sensors lean on the earlier calibration depends on these
+    // rotations (a moved one leans on nothing).
+    let own = opts.own_prior.as_ref().map(|p| p.lean(&rotations));
+    let prior = own.as_ref().map(|(p, _)| p).or(opts.gain_prior.as_ref());
     let (fusions, rows) = fit_fusion_on(
         session,
         &sel,
@@ -119,7 +140,7 @@ pub fn calibrate_with(
         opts.usable,
         search,
         model_search,
-        opts.gain_prior.as_ref(),
+        prior,
     )?;
 
     let sensors: Vec<SensorCalibration> = fits
@@ -166,6 +187,7 @@ pub fn calibrate_with(
         warnings,
         reweighted: None,
         rotations_from: None,
+        own_prior: own.map(|(_, u)| u),
     };
     // 3. Training metrics, through the same run-time path as any evaluation.
     score_training(&mut cal, session, &sel)?;

@@ -7,6 +7,7 @@ use nalgebra::Matrix3;
 use serde::{Deserialize, Serialize};
 
 use super::options::Method;
+use super::own_prior::OwnPriorUse;
 use crate::fit::{Solver, WahbaDiagnostics};
 use crate::fusion::{Fuser, FusionError, FusionKind, FusionSet, UsableRange};
 use crate::metrics::{AxisMetrics, Metric};
@@ -111,6 +112,12 @@ pub struct Calibration {
     /// Absent in fitted documents (and in documents written before it existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rotations_from: Option<RotationSources>,
+    /// Set when a goniometer fit leaned on the recipient's own earlier
+    /// motion-capture calibration (`CalibrationOptions::own_prior`): per
+    /// sensor, its rotation change and whether it leaned. Absent otherwise
+    /// (and in documents written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub own_prior: Option<OwnPriorUse>,
 }
 
 /// Which document a sensor's rotation was taken from.

@@ -35,6 +35,8 @@ pub enum CalibrationError {
         session: Vec<String>,
         calibration: Vec<String>,
     },
+    #[error("own_prior: {0}")]
+    OwnPrior(String),
     #[error("gain_prior: {0}")]
     GainPrior(String),
     #[error("cancelled")]

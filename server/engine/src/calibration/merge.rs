@@ -146,6 +146,7 @@ pub fn merge_rotations(
         training_metrics: Evaluation::empty(),
         warnings,
         reweighted: None,
+        own_prior: None,
         rotations_from: Some(RotationSources {
             sensors: names
                 .iter()

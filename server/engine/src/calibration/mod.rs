@@ -6,7 +6,8 @@
 //!
 //! Code map: `options` (how to calibrate), `selection` (which rows train),
 //! `calibrate` (the fit: rotations, then fusion, then training metrics),
-//! `evaluate` (scoring a calibration through run-time fusion), `document`
+//! `evaluate` (scoring a calibration through run-time fusion), `own_prior` (a goniometer fit leaning on the recipient's
+//! own earlier motion-capture calibration), `document`
 //! (the stored [`Calibration`] and its parts), `reweight` (a document with
 //! sensors left out of the fusion), `merge` (rotations taken from two
 //! documents) and `error`.
@@ -19,6 +20,9 @@ mod merge;
 #[cfg(test)]
 mod model_search_tests;
 mod options;
+mod own_prior;
+#[cfg(test)]
+mod own_prior_tests;
 #[cfg(test)]
 mod prefilter_tests;
 #[cfg(test)]
@@ -37,5 +41,6 @@ pub use merge::{MergeError, check_rotation_merge, merge_rotations};
 pub use options::{
     CalibrationOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch, default_model_search,
 };
+pub use own_prior::{MOVED_SENSOR_DEG, OwnPrior, OwnPriorError, OwnPriorSensor, OwnPriorUse};
 pub use reweight::ReweightError;
 pub use selection::check_training_selection;

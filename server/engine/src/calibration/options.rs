@@ -2,6 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::own_prior::OwnPrior;
 use crate::fit::Solver;
 use crate::fusion::{AxisPrior, ModelSearch, PerAxis, UsableRange};
 use crate::session::TrialSet;
@@ -74,6 +75,12 @@ pub struct CalibrationOptions {
     /// [`ModelSearch::EmpiricalPrior`] unless `model_search` names
     /// [`ModelSearch::EmpiricalPriorCv`].
     pub gain_prior: Option<PerAxis<AxisPrior>>,
+    /// Goniometer only: lean on the recipient's own earlier motion-capture
+    /// calibration for the sensors that did not move (docs/accuracy.md
+    /// section 6). Like a `gain_prior`, the model search is then
+    /// [`ModelSearch::EmpiricalPrior`] unless `model_search` names
+    /// [`ModelSearch::EmpiricalPriorCv`]; the two priors exclude each other.
+    pub own_prior: Option<OwnPrior>,
 }
 
 impl Default for CalibrationOptions {
@@ -88,17 +95,19 @@ impl Default for CalibrationOptions {
             prefilter: PreFilterSearch::default(),
             model_search: None,
             gain_prior: None,
+            own_prior: None,
         }
     }
 }
 
 /// The model search of a calibration with these options.
 pub(super) fn model_search_of(opts: &CalibrationOptions) -> ModelSearch {
-    match (opts.model_search, &opts.gain_prior) {
-        (Some(s), Some(_)) if s.uses_prior() => s,
-        (_, Some(_)) => ModelSearch::EmpiricalPrior,
-        (Some(s), None) => s,
-        (None, None) => default_model_search(opts.method),
+    let prior = opts.gain_prior.is_some() || opts.own_prior.is_some();
+    match (opts.model_search, prior) {
+        (Some(s), true) if s.uses_prior() => s,
+        (_, true) => ModelSearch::EmpiricalPrior,
+        (Some(s), false) => s,
+        (None, false) => default_model_search(opts.method),
     }
 }
 

@@ -69,6 +69,7 @@ pub use gain::{GainAxis, GainTerms};
 pub use model_search::ModelSearch;
 pub(crate) use prefilter::CANDIDATE_CUTOFFS_HZ;
 pub use prefilter::PreFilter;
+pub(crate) use prior::corrections;
 pub use prior::{
     AxisPrior, MIN_PRIOR_CALIBRATIONS, Moments, PriorError, PriorSource, SitePrior, empirical_prior,
 };

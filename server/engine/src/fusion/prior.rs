@@ -86,9 +86,44 @@ pub struct SitePrior {
     pub rate_s: Moments,
 }
 
+/// Spread of a [`SitePrior::pinned_rigid`] term: small enough that the
+/// data cannot move it (coefficients within ~1e-7 of eq. 8's), large enough
+/// to keep the ridge system well conditioned.
+const PINNED_SD: f64 = 1e-6;
+
 impl SitePrior {
     fn terms(&self) -> [Moments; 4] {
         [self.intercept_deg, self.gain, self.cross, self.rate_s]
+    }
+
+    /// One calibration's correction `θ = (c, G, X, L)` as a prior: its
+    /// values with the spread floors, as a prior of identical calibrations
+    /// gets (one calibration has no spread of its own; docs/accuracy.md
+    /// section 6).
+    pub(crate) fn from_one(theta: [f64; 4]) -> SitePrior {
+        let m = |mean, sd| Moments { mean, sd };
+        SitePrior {
+            intercept_deg: m(theta[0], INTERCEPT_SD_FLOOR_DEG),
+            gain: m(theta[1], GAIN_SD_FLOOR),
+            cross: m(theta[2], GAIN_SD_FLOOR),
+            rate_s: m(theta[3], RATE_SD_FLOOR_S),
+        }
+    }
+
+    /// Eq. (8)'s rigid correction `(0, 1, 0, 0)`, pinned: a sensor that
+    /// leans on nothing enters the gain model exactly as it enters the
+    /// paper's weighted average (`β_k = w_k`, no offset, cross or lag).
+    pub(crate) fn pinned_rigid() -> SitePrior {
+        let m = |mean| Moments {
+            mean,
+            sd: PINNED_SD,
+        };
+        SitePrior {
+            intercept_deg: m(0.0),
+            gain: m(1.0),
+            cross: m(0.0),
+            rate_s: m(0.0),
+        }
     }
 }
 
@@ -277,6 +312,26 @@ fn site_map(w: &DVector<f64>) -> DMatrix<f64> {
         }
     }
     p
+}
+
+/// Every sensor's correction `θ_k = (c, G, X, L)` per axis (in the
+/// calibration's sensor order), fitted on `fusions`' own training
+/// statistics as [`empirical_prior`] fits a source's.
+pub(crate) fn corrections(fusions: &FusionSet) -> Result<PerAxis<Vec<[f64; 4]>>, PriorError> {
+    let unusable = |reason: String| PriorError::Unusable { index: 0, reason };
+    let layout = fusions.layout().map_err(|e| unusable(e.to_string()))?;
+    if !layout.sensor_rates {
+        return Err(PriorError::NoSensorRates { index: 0 });
+    }
+    PerAxis::try_from_fn(|axis| {
+        (0..fusions.sensors)
+            .map(|k| {
+                sensor_fit(&fusions.stats, layout, axis, k).ok_or_else(|| {
+                    unusable(format!("the single-sensor fit of sensor {k} is singular"))
+                })
+            })
+            .collect()
+    })
 }
 
 /// Sensor `k`'s correction `θ_k = (c, G, X, L)` by least squares on

@@ -169,5 +169,32 @@ pub fn simulate(cfg: &SimConfig) -> Result<SimulatedRecipient, SimError> {
     })
 }
 
+/// `session` with module `sensor` turned on the body by `turn_deg` about
+/// `axis` (in its own frame) at the start: its raw readings are
+/// `Qᵀ a_raw`, its mounting becomes `R Q`, and the tissue under it is
+/// unchanged. A module taken off and put back between two sessions
+/// (issue 11's own-prior evaluation); the other sensors are untouched.
+pub fn remount(
+    session: &Session,
+    sensor: usize,
+    axis: [f64; 3],
+    turn_deg: f64,
+) -> Result<Session, crate::session::SessionError> {
+    let q = nalgebra::Rotation3::from_axis_angle(
+        &nalgebra::Unit::new_normalize(nalgebra::Vector3::from(axis)),
+        turn_deg.to_radians(),
+    );
+    let frames = (0..session.len())
+        .map(|i| {
+            let mut f = session.raw_frame(i);
+            if let Some(r) = f.readings.get_mut(sensor) {
+                *r = q.inverse() * *r;
+            }
+            f
+        })
+        .collect();
+    Session::new(session.sensors().to_vec(), frames)
+}
+
 #[cfg(test)]
 mod tests;
