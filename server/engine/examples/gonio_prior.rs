@@ -23,6 +23,9 @@
 //! calibrated in the lab before). `--moved-deg D`: module `seed mod n` is
 //! turned by D° about (1, 1, 0.5) after the mocap calibration, i.e. in the
 //! goniometer session and in the test trials it is scored on.
+//! `--later-tissue softer`: the goniometer session and test trials come
+//! from the same body with softer, slower tissue (gains ×0.93, lags ×1.3)
+//! than the mocap calibrations saw.
 //!
 //! ```text
 //! cargo run --release -p trunkcal-engine --example gonio_prior -- \
@@ -59,6 +62,9 @@ struct Args {
     /// The recipient's own earlier mocap calibration, not the others'.
     own: bool,
     moved_deg: f64,
+    /// The goniometer session and test trials from softer tissue than the
+    /// earlier mocap calibration saw.
+    softer_later: bool,
 }
 
 /// The axis a moved module is turned about (its own frame).
@@ -88,6 +94,7 @@ fn args() -> Args {
         oracle: false,
         own: false,
         moved_deg: 0.0,
+        softer_later: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -102,6 +109,7 @@ fn args() -> Args {
             "--oracle" => a.oracle = v == "on",
             "--prior" => a.own = v == "own",
             "--moved-deg" => a.moved_deg = v.parse().expect("--moved-deg D"),
+            "--later-tissue" => a.softer_later = v == "softer",
             "--search" => {
                 a.search = ModelSearch::ALL
                     .into_iter()
@@ -115,11 +123,28 @@ fn args() -> Args {
 }
 
 fn sim(variant: TissueVariant, seed: u64) -> trunkcal_engine::simulate::SimulatedRecipient {
+    sim_with(variant, seed, false)
+}
+
+/// `softer`: the same body (mountings, sites, the same draws) with softer,
+/// slower tissue, as weeks later (weight gained): gains ×0.93 and lags
+/// ×1.3 of the default ranges (`--later-tissue softer`).
+fn sim_with(
+    variant: TissueVariant,
+    seed: u64,
+    softer: bool,
+) -> trunkcal_engine::simulate::SimulatedRecipient {
     let mut config = SimConfig {
         seed,
         ..SimConfig::default()
     };
     config.realism.variant = variant;
+    if softer {
+        let t = &mut config.realism.tissue;
+        t.chest_gain = t.chest_gain.map(|g| 0.93 * g);
+        t.abdomen_gain = t.abdomen_gain.map(|g| 0.93 * g);
+        t.lag_s = t.lag_s.map(|l| 1.3 * l);
+    }
     simulate(&config).expect("simulation")
 }
 
@@ -175,7 +200,7 @@ fn main() {
             .into_par_iter()
             .map(|i| {
                 let seed = a.seed + i as u64;
-                let r = sim(variant, seed);
+                let r = sim_with(variant, seed, a.softer_later);
                 let moved = seed as usize % r.goniometer.sensor_count();
                 let (goniometer, later) = if a.moved_deg > 0.0 {
                     let turn = |s| remount(s, moved, MOVED_AXIS, a.moved_deg).expect("remount");
