@@ -25,17 +25,16 @@ fn free_port() -> u16 {
         .port()
 }
 
-fn spawn_server(db: &Path, port: u16, log: &Path) -> Child {
-    spawn_server_with(db, port, log, &[])
-}
-
-/// [`spawn_server`] with more flags.
-fn spawn_server_with(db: &Path, port: u16, log: &Path, extra: &[&str]) -> Child {
-    spawn_on(db.to_str().unwrap(), port, log, extra)
-}
-
-/// [`spawn_server_with`] on any `--db` (a SQLite path or a PostgreSQL URL).
+/// The server on `db` (a SQLite path or a PostgreSQL URL) and `port`, one
+/// worker, no authentication, `extra` flags after those; output to `log`.
 fn spawn_on(db: &str, port: u16, log: &Path, extra: &[&str]) -> Child {
+    let mut flags = vec!["--workers", "1", "--insecure-local"];
+    flags.extend(extra);
+    spawn_raw(db, port, log, &flags)
+}
+
+/// The server with `flags` only (none: it asks for tokens).
+fn spawn_raw(db: &str, port: u16, log: &Path, flags: &[&str]) -> Child {
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -44,8 +43,7 @@ fn spawn_on(db: &str, port: u16, log: &Path, extra: &[&str]) -> Child {
     Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
         .args(["--db", db])
         .args(["--listen", &format!("127.0.0.1:{port}")])
-        .args(["--workers", "1", "--insecure-local"])
-        .args(extra)
+        .args(flags)
         .env("RUST_LOG", "info")
         .stdout(Stdio::from(log.try_clone().unwrap()))
         .stderr(Stdio::from(log))
@@ -96,9 +94,20 @@ struct Running {
 }
 
 impl Running {
+    /// With [`spawn_on`]'s flags and `extra`.
     async fn start(db: &Path, log: &Path, extra: &[&str]) -> Running {
         let port = free_port();
-        let child = spawn_server_with(db, port, log, extra);
+        let child = spawn_on(db.to_str().unwrap(), port, log, extra);
+        Running {
+            child,
+            ch: connect(port).await,
+        }
+    }
+
+    /// With authentication on (tokens required).
+    async fn start_secure(db: &Path, log: &Path) -> Running {
+        let port = free_port();
+        let child = spawn_raw(db.to_str().unwrap(), port, log, &[]);
         Running {
             child,
             ch: connect(port).await,
@@ -160,9 +169,8 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
     .unwrap();
     let session = &sim.mocap;
 
-    let port = free_port();
-    let mut server = spawn_server(&db, port, &log);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &[]).await;
+    let ch = server.ch.clone();
     let r = create_recipient(&ch, "CRASH-1", session.sensors()).await;
     let mut msgs = vec![pb::UploadSessionRequest {
         part: Some(pb::upload_session_request::Part::Header(
@@ -228,14 +236,12 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
         },
     )
     .await;
-    server.kill().expect("SIGKILL"); // Child::kill is SIGKILL on Unix.
-    server.wait().unwrap();
+    server.kill();
     drop(ch);
 
     // Restart on the same file: the job is requeued and finishes.
-    let port = free_port();
-    let mut server = spawn_server(&db, port, &log);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &[]).await;
+    let ch = server.ch.clone();
     // A client that lost the reply to the kill retries with the same id:
     // it gets the job the first call queued, not a second fit.
     let retried = CalibrationServiceClient::new(ch.clone())
@@ -284,31 +290,14 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
         .expect("the acknowledged upload survived the kill")
         .into_inner();
     assert_eq!(again, uploaded);
-    server.kill().unwrap();
-    server.wait().unwrap();
+    server.kill();
 
-    let store = Store::open(&db).await.unwrap();
-    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+    assert_intact(&db).await;
     let log = std::fs::read_to_string(dir.path().join("server.log")).unwrap();
     assert!(
         log.contains("requeued"),
         "the restart says it requeued: {log}"
     );
-}
-
-fn spawn_secure(db: &Path, port: u16, log: &Path) -> Child {
-    let log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(log)
-        .unwrap();
-    Command::new(env!("CARGO_BIN_EXE_trunkcal-server"))
-        .args(["--db", db.to_str().unwrap()])
-        .args(["--listen", &format!("127.0.0.1:{port}")])
-        .stdout(Stdio::from(log.try_clone().unwrap()))
-        .stderr(Stdio::from(log))
-        .spawn()
-        .expect("the server binary starts")
 }
 
 fn with_token<T>(msg: T, token: &str) -> tonic::Request<T> {
@@ -339,9 +328,8 @@ async fn bootstrap_token_then_an_online_backup_restores() {
         "{stdout:?}"
     );
 
-    let port = free_port();
-    let mut server = spawn_secure(&db, port, &log);
-    let ch = connect(port).await;
+    let server = Running::start_secure(&db, &log).await;
+    let ch = server.ch.clone();
     let mut admin = AdminServiceClient::new(ch.clone());
     let refused = admin
         .list_clinics(pb::ListClinicsRequest::default())
@@ -376,13 +364,11 @@ async fn bootstrap_token_then_an_online_backup_restores() {
         .output()
         .unwrap();
     assert!(!again.status.success(), "a backup never overwrites");
-    server.kill().unwrap();
-    server.wait().unwrap();
+    server.kill();
 
     // Restore: a server on the copy has the clinic, and the token works.
-    let port = free_port();
-    let mut restored = spawn_secure(&copy, port, &log);
-    let ch = connect(port).await;
+    let restored = Running::start_secure(&copy, &log).await;
+    let ch = restored.ch.clone();
     let clinics = AdminServiceClient::new(ch)
         .list_clinics(with_token(pb::ListClinicsRequest::default(), &secret))
         .await
@@ -390,10 +376,8 @@ async fn bootstrap_token_then_an_online_backup_restores() {
         .into_inner()
         .clinics;
     assert_eq!(clinics, vec![clinic]);
-    restored.kill().unwrap();
-    restored.wait().unwrap();
-    let store = Store::open(&copy).await.unwrap();
-    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+    restored.kill();
+    assert_intact(&copy).await;
 }
 
 /// Frame `i` of a synthetic recording of `sensors` sensors: smooth motion
@@ -436,9 +420,8 @@ async fn an_upload_killed_mid_stream_leaves_no_partial_session() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("upload-crash.db");
     let log = dir.path().join("server.log");
-    let port = free_port();
-    let mut server = spawn_server(&db, port, &log);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &[]).await;
+    let ch = server.ch.clone();
     let sensors: Vec<String> = (1..=SENSORS).map(|k| format!("s{k}")).collect();
     let r = create_recipient(&ch, "CRASH-UP", &sensors).await;
     let header = |notes: &str| pb::UploadSessionRequest {
@@ -498,16 +481,14 @@ async fn an_upload_killed_mid_stream_leaves_no_partial_session() {
         },
     )
     .await;
-    server.kill().expect("SIGKILL");
-    server.wait().unwrap();
+    server.kill();
     let refused = large.await.unwrap();
     assert!(refused.is_err(), "an upload cut off is not acknowledged");
     drop((tx, ch));
 
     // Restart on the same file: only the acknowledged session, bit for bit.
-    let port = free_port();
-    let mut server = spawn_server(&db, port, &log);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &[]).await;
+    let ch = server.ch.clone();
     let mut sessions = SessionServiceClient::new(ch.clone());
     let listed = sessions
         .list_sessions(pb::ListSessionsRequest {
@@ -542,10 +523,8 @@ async fn an_upload_killed_mid_stream_leaves_no_partial_session() {
         assert_eq!(bits(a), bits(b), "frame {i}");
         assert_eq!(a.label, b.label);
     }
-    server.kill().unwrap();
-    server.wait().unwrap();
-    let store = Store::open(&db).await.unwrap();
-    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+    server.kill();
+    assert_intact(&db).await;
 }
 
 /// Uploads `session` (mocap) for a new recipient, fits it with the exact
@@ -727,9 +706,8 @@ async fn a_fuse_stream_killed_mid_day_keeps_its_checkpointed_evidence() {
         ..SimConfig::default()
     })
     .unwrap();
-    let port = free_port();
-    let mut server = spawn_server_with(&db, port, &log, &flags);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &flags).await;
+    let ch = server.ch.clone();
     let r = calibrated_recipient(&ch, "CRASH-FUSE", &sim.mocap).await;
     assert_eq!(drift_evidence(&ch, &r.name).await, (0, 0));
 
@@ -741,13 +719,11 @@ async fn a_fuse_stream_killed_mid_day_keeps_its_checkpointed_evidence() {
         stream_still(&ch, open, &held_posture(&sim.mocap), SECONDS).await;
     // Killed with the stream open: nothing ends it, so only checkpoints can
     // have kept its evidence.
-    server.kill().expect("SIGKILL");
-    server.wait().unwrap();
+    server.kill();
     drop((tx, replies, ch));
 
-    let port = free_port();
-    let mut server = spawn_server_with(&db, port, &log, &flags);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &flags).await;
+    let ch = server.ch.clone();
     let (recordings, windows) = drift_evidence(&ch, &r.name).await;
     // A checkpoint falls due at most CHECKPOINT_S of stream time after the
     // previous one (checked at each one-second batch): everything closed
@@ -763,10 +739,8 @@ async fn a_fuse_stream_killed_mid_day_keeps_its_checkpointed_evidence() {
         (at_least..=at_most).contains(&windows),
         "{windows} still windows survived the kill; between {at_least} and {at_most} expected"
     );
-    server.kill().unwrap();
-    server.wait().unwrap();
-    let store = Store::open(&db).await.unwrap();
-    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+    server.kill();
+    assert_intact(&db).await;
 }
 
 /// Every frame of a stored session, as read back over the API.
@@ -810,9 +784,8 @@ async fn restore_drill_a_scheduled_backup_serves_every_acknowledged_session() {
         "--backup-keep",
         "2",
     ];
-    let port = free_port();
-    let mut server = spawn_server_with(&db, port, &log, &flags);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &flags).await;
+    let ch = server.ch.clone();
     let sensors: Vec<String> = (1..=SENSORS).map(|k| format!("s{k}")).collect();
     let r = create_recipient(&ch, "DRILL", &sensors).await;
     let mut acknowledged = Vec::new();
@@ -874,8 +847,7 @@ async fn restore_drill_a_scheduled_backup_serves_every_acknowledged_session() {
     // Keep the backup out of the rotation's reach before the kill.
     let restored_db = dir.path().join("restored.db");
     std::fs::copy(&backup, &restored_db).unwrap();
-    server.kill().unwrap();
-    server.wait().unwrap();
+    server.kill();
     let kept = std::fs::read_dir(&backups)
         .unwrap()
         .filter_map(|e| e.ok())
@@ -888,9 +860,8 @@ async fn restore_drill_a_scheduled_backup_serves_every_acknowledged_session() {
 
     // The drill: a server on the copy serves every acknowledged session,
     // its metadata and every frame bit for bit.
-    let port = free_port();
-    let mut restored = spawn_server(&restored_db, port, &log);
-    let ch = connect(port).await;
+    let restored = Running::start(&restored_db, &log, &[]).await;
+    let ch = restored.ch.clone();
     let listed = SessionServiceClient::new(ch.clone())
         .list_sessions(pb::ListSessionsRequest {
             parent: r.name.clone(),
@@ -912,10 +883,8 @@ async fn restore_drill_a_scheduled_backup_serves_every_acknowledged_session() {
             assert_eq!(frame_bits(a), frame_bits(b), "{} frame {i}", ack.name);
         }
     }
-    restored.kill().unwrap();
-    restored.wait().unwrap();
-    let store = Store::open(&restored_db).await.unwrap();
-    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+    restored.kill();
+    assert_intact(&restored_db).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -932,9 +901,8 @@ async fn a_recorded_stream_killed_keeps_its_stored_chunks_as_an_interrupted_sess
         ..SimConfig::default()
     })
     .unwrap();
-    let port = free_port();
-    let mut server = spawn_server_with(&db, port, &log, &flags);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &flags).await;
+    let ch = server.ch.clone();
     let r = calibrated_recipient(&ch, "CRASH-REC", &sim.mocap).await;
     let still = held_posture(&sim.mocap);
     let open = pb::FuseOpen {
@@ -944,13 +912,11 @@ async fn a_recorded_stream_killed_keeps_its_stored_chunks_as_an_interrupted_sess
         ..Default::default()
     };
     let (tx, replies, _) = stream_still(&ch, open.clone(), &still, SECONDS).await;
-    server.kill().expect("SIGKILL");
-    server.wait().unwrap();
+    server.kill();
     drop((tx, replies, ch));
 
-    let port = free_port();
-    let mut server = spawn_server_with(&db, port, &log, &flags);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &flags).await;
+    let ch = server.ch.clone();
     let list = async |ch: &Channel| {
         SessionServiceClient::new(ch.clone())
             .list_sessions(pb::ListSessionsRequest {
@@ -1004,22 +970,26 @@ async fn a_recorded_stream_killed_keeps_its_stored_chunks_as_an_interrupted_sess
     );
     let (recordings, _) = drift_evidence(&ch, &r.name).await;
     assert_eq!(recordings, 2, "the interrupted stream's and this one's");
-    server.kill().unwrap();
-    server.wait().unwrap();
-    let store = Store::open(&db).await.unwrap();
-    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+    server.kill();
+    assert_intact(&db).await;
 }
 
 /// Pages the database at `db` holds now (WAL included), read apart from
 /// the server.
 async fn page_count(db: &Path) -> u64 {
+    pragma(db, "PRAGMA page_count").await
+}
+
+/// What `statement`, an integer PRAGMA, says of the database at `db`, read
+/// apart from the server.
+async fn pragma(db: &Path, statement: &'static str) -> u64 {
     use sqlx::{ConnectOptions, Connection};
     let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
         .filename(db)
         .connect()
         .await
         .unwrap();
-    let n: i64 = sqlx::query_scalar("PRAGMA page_count")
+    let n: i64 = sqlx::query_scalar(statement)
         .fetch_one(&mut conn)
         .await
         .unwrap();
@@ -1087,21 +1057,18 @@ async fn a_full_database_refuses_writes_whole_keeps_serving_and_recovers() {
     .unwrap();
     // A calibrated recipient first, with room; then the same database
     // allowed only about 1 MiB more than it holds.
-    let port = free_port();
-    let mut server = spawn_server(&db, port, &log);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &[]).await;
+    let ch = server.ch.clone();
     let calibrated = calibrated_recipient(&ch, "FULL-FUSE", &sim.mocap).await;
     let sensors = vec!["a".to_string(), "b".to_string()];
     let r = create_recipient(&ch, "FULL-UP", &sensors).await;
-    server.kill().unwrap();
-    server.wait().unwrap();
+    server.kill();
     drop(ch);
     let cap = (page_count(&db).await + 256) * 4096;
     let cap = cap.to_string();
     let flags = ["--max-db-bytes", cap.as_str()];
-    let port = free_port();
-    let mut server = spawn_server_with(&db, port, &log, &flags);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &flags).await;
+    let ch = server.ch.clone();
 
     // Uploads of ~0.4 MB each until the database is full.
     let mut acknowledged = Vec::new();
@@ -1151,12 +1118,10 @@ async fn a_full_database_refuses_writes_whole_keeps_serving_and_recovers() {
         .await
         .expect("the server recovers by itself once space is freed");
     assert_eq!(wear_sessions(&ch, &r2.name).await, vec![again]);
-    server.kill().unwrap();
-    server.wait().unwrap();
+    server.kill();
     let log_text = std::fs::read_to_string(&log).unwrap();
     assert!(log_text.contains("database full"), "{log_text}");
-    let store = Store::open(&db).await.unwrap();
-    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+    assert_intact(&db).await;
 }
 
 /// Uploads wear to `parent` until the database refuses one, each size of
@@ -1206,17 +1171,7 @@ async fn a_full_database_interrupts_a_recording_at_once_and_refuses_a_fit_whole(
     .unwrap();
     let server = Running::start(&db, &log, &[]).await;
     let r = calibrated_recipient(&server.ch, "FULL-JOB", &sim.mocap).await;
-    let training = SessionServiceClient::new(server.ch.clone())
-        .list_sessions(pb::ListSessionsRequest {
-            parent: r.name.clone(),
-            kind: pb::SessionKind::Mocap as i32,
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .sessions
-        .remove(0);
+    let training = mocap_session(&server.ch, &r.name).await;
     let sensors = vec!["a".to_string(), "b".to_string()];
     let filler = create_recipient(&server.ch, "FULL-FILLER", &sensors).await;
     server.kill();
@@ -1360,14 +1315,159 @@ async fn a_full_database_interrupts_a_recording_at_once_and_refuses_a_fit_whole(
     assert_intact(&db).await;
 }
 
+/// The next message of a WatchJob stream (which ends only once the job is
+/// done).
+async fn next_update(watch: &mut tonic::Streaming<pb::Job>) -> pb::Job {
+    watch
+        .message()
+        .await
+        .expect("the watch goes on")
+        .expect("a watch ends only after the job is done")
+}
+
+/// Issue 14: a fit whose version cannot be stored (the storage full) keeps
+/// the version and says why through WatchJob, GetJob and ListJobs; once
+/// space is freed through the API the version is stored exactly once, with
+/// no refit and no restart.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fit_that_cannot_store_its_version_says_why_and_stores_it_once_space_returns() {
+    // Pages left for the job's row, its claim and its progress reports:
+    // fewer than a version's document alone takes (checked below).
+    const SPARE_PAGES: u64 = 3;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("wait-store.db");
+    let log = dir.path().join("server.log");
+    let sim = simulate(&SimConfig {
+        seed: 8,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let server = Running::start(&db, &log, &[]).await;
+    let r = calibrated_recipient(&server.ch, "WAIT-STORE", &sim.mocap).await;
+    let training = mocap_session(&server.ch, &r.name).await;
+    let sensors = vec!["a".to_string(), "b".to_string()];
+    let filler = create_recipient(&server.ch, "WAIT-FILLER", &sensors).await;
+    for _ in 0..2 {
+        upload_wear(&server.ch, &filler.name, &sensors, 5000, "room to free")
+            .await
+            .unwrap();
+    }
+    let before = versions(&server.ch, &r.name).await;
+    let document = before[0].document_json.len() as u64;
+    assert!(
+        document > (SPARE_PAGES + 1) * 4096,
+        "a version ({document} bytes) must not fit in {SPARE_PAGES} pages"
+    );
+    server.kill();
+
+    // Free pages inside the file are room too.
+    let free = pragma(&db, "PRAGMA freelist_count").await;
+    assert!(free < SPARE_PAGES, "{free} free pages");
+    let cap = ((page_count(&db).await + SPARE_PAGES - free) * 4096).to_string();
+    let server = Running::start(&db, &log, &["--max-db-bytes", cap.as_str()]).await;
+    let ch = server.ch.clone();
+    let started = CalibrationServiceClient::new(ch.clone())
+        .start_calibration(pb::StartCalibrationRequest {
+            parent: r.name.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_session: training.name.clone(),
+                training_trials: "0-1".into(),
+                method: pb::CalibrationMethod::Mocap as i32,
+                ..Default::default()
+            }),
+            ..Default::default()
+        })
+        .await
+        .expect("a job's row fits in the spare pages")
+        .into_inner();
+    let mut watch = JobServiceClient::new(ch.clone())
+        .watch_job(pb::WatchJobRequest {
+            name: started.name.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let waiting = loop {
+        let j = next_update(&mut watch).await;
+        assert!(!j.done, "the job ended instead of waiting: {j:?}");
+        if !j.wait_reason.is_empty() {
+            break j;
+        }
+    };
+    assert_eq!(waiting.state, pb::JobState::Running as i32, "{waiting:?}");
+    for needle in ["storage is full", "--max-db-bytes", "RESOURCE_EXHAUSTED"] {
+        assert!(waiting.wait_reason.contains(needle), "{waiting:?}");
+    }
+    assert_eq!(
+        job(&ch, &started.name).await.wait_reason,
+        waiting.wait_reason
+    );
+    let listed = JobServiceClient::new(ch.clone())
+        .list_jobs(pb::ListJobsRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    let listed = listed.iter().find(|j| j.name == started.name).unwrap();
+    assert_eq!(listed.wait_reason, waiting.wait_reason);
+    assert_eq!(versions(&ch, &r.name).await, before, "nothing half-written");
+
+    // Space returns: the kept version is stored, once, by the same attempt.
+    RecipientServiceClient::new(ch.clone())
+        .delete_recipient(pb::DeleteRecipientRequest {
+            name: filler.name.clone(),
+        })
+        .await
+        .expect("a delete frees space, it needs none");
+    let done = loop {
+        let j = next_update(&mut watch).await;
+        if j.done {
+            break j;
+        }
+    };
+    assert_eq!(done.state, pb::JobState::Succeeded as i32, "{done:?}");
+    assert_eq!(
+        (done.attempts, done.wait_reason.as_str()),
+        (1, ""),
+        "{done:?}"
+    );
+    let after = versions(&ch, &r.name).await;
+    assert_eq!(after.len(), before.len() + 1, "{after:?}");
+    assert!(
+        after.iter().any(|c| c.name == done.calibration),
+        "{after:?}"
+    );
+    server.kill();
+    let log_text = std::fs::read_to_string(&log).unwrap();
+    assert!(log_text.contains("cannot be stored yet"), "{log_text}");
+    assert_intact(&db).await;
+}
+
+/// `recipient`'s first motion-capture session.
+async fn mocap_session(ch: &Channel, recipient: &str) -> pb::Session {
+    SessionServiceClient::new(ch.clone())
+        .list_sessions(pb::ListSessionsRequest {
+            parent: recipient.into(),
+            kind: pb::SessionKind::Mocap as i32,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions
+        .remove(0)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_corrupted_chunk_is_data_loss_for_its_session_only() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("corrupt.db");
     let log = dir.path().join("server.log");
-    let port = free_port();
-    let mut server = spawn_server(&db, port, &log);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &[]).await;
+    let ch = server.ch.clone();
     let sensors = vec!["a".to_string(), "b".to_string(), "c".to_string()];
     let r = create_recipient(&ch, "CORRUPT", &sensors).await;
     let (bad, _) = upload_wear(&ch, &r.name, &sensors, 9000, "bad")
@@ -1376,8 +1476,7 @@ async fn a_corrupted_chunk_is_data_loss_for_its_session_only() {
     let (good, sent) = upload_wear(&ch, &r.name, &sensors, 3000, "good")
         .await
         .unwrap();
-    server.kill().unwrap();
-    server.wait().unwrap();
+    server.kill();
     drop(ch);
 
     // One bit of the bad session's second chunk flips on disk.
@@ -1407,9 +1506,8 @@ async fn a_corrupted_chunk_is_data_loss_for_its_session_only() {
         conn.close().await.unwrap();
     }
 
-    let port = free_port();
-    let mut server = spawn_server(&db, port, &log);
-    let ch = connect(port).await;
+    let server = Running::start(&db, &log, &[]).await;
+    let ch = server.ch.clone();
     let mut stream = SessionServiceClient::new(ch.clone())
         .read_session_frames(pb::ReadSessionFramesRequest {
             name: bad.name.clone(),
@@ -1440,8 +1538,7 @@ async fn a_corrupted_chunk_is_data_loss_for_its_session_only() {
             .all(|(a, b)| frame_bits(a) == frame_bits(b))
     );
     assert_eq!(wear_sessions(&ch, &r.name).await.len(), 2);
-    server.kill().unwrap();
-    server.wait().unwrap();
+    server.kill();
 }
 
 /// The server started on `db` and what it said on stderr, once it exits.
@@ -1468,6 +1565,19 @@ async fn a_database_not_a_database_or_locked_at_start_is_a_clear_error() {
     assert!(!status.success());
     assert!(
         stderr.contains("junk.db cannot be opened") && stderr.contains("not a database"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+
+    // A path SQLite cannot open as a file at all (a directory: what this
+    // test, run as root, can make unreadable; file modes do not stop root).
+    let not_a_file = dir.path().join("a-directory.db");
+    std::fs::create_dir(&not_a_file).unwrap();
+    let (status, stderr) = start_refused(&not_a_file);
+    assert!(!status.success());
+    assert!(
+        stderr.contains("a-directory.db cannot be opened")
+            && stderr.contains("readable and writable by this user"),
         "{stderr}"
     );
     assert!(!stderr.contains("panicked"), "{stderr}");

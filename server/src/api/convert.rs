@@ -465,5 +465,6 @@ pub(crate) fn job_pb(j: &JobRecord) -> pb::Job {
             .map(|v| calibration_name(&j.recipient_id, v))
             .unwrap_or_default(),
         attempts: j.attempts as i32,
+        wait_reason: String::new(),
     }
 }

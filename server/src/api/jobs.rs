@@ -16,6 +16,18 @@ use super::ApiState;
 use super::access::{Action, actor_label, caller};
 use super::convert::{job_pb, page_size, parse_job, parse_recipient};
 use super::error::ApiError;
+use crate::jobs::JobEvents;
+use crate::store::{JobRecord, JobState};
+
+/// The job as a client sees it: its record, and why it waits if this
+/// process runs it and it cannot finish yet.
+fn seen(j: &JobRecord, events: &JobEvents) -> pb::Job {
+    let mut job = job_pb(j);
+    if j.state == JobState::Running {
+        job.wait_reason = events.wait_reason(&j.id).unwrap_or_default();
+    }
+    job
+}
 
 #[derive(Debug, Clone)]
 pub(crate) struct JobsService {
@@ -38,7 +50,7 @@ impl JobsService {
         p: &crate::auth::Principal,
         id: &str,
         action: Action,
-    ) -> Result<crate::store::JobRecord, ApiError> {
+    ) -> Result<JobRecord, ApiError> {
         let j = self.state.store.get_job(id).await?;
         match self.state.recipient_for(p, &j.recipient_id, action).await {
             Ok(_) => Ok(j),
@@ -55,7 +67,7 @@ impl JobService for JobsService {
         let p = caller(&req)?;
         let id = parse_job("name", &req.into_inner().name)?;
         let j = self.job_for(&p, &id, Action::Read).await?;
-        Ok(Response::new(job_pb(&j)))
+        Ok(Response::new(seen(&j, &self.state.events)))
     }
 
     #[instrument(skip_all, fields(rpc = "ListJobs"))]
@@ -89,7 +101,11 @@ impl JobService for JobsService {
             )
             .await?;
         Ok(Response::new(pb::ListJobsResponse {
-            jobs: page.items.iter().map(job_pb).collect(),
+            jobs: page
+                .items
+                .iter()
+                .map(|j| seen(j, &self.state.events))
+                .collect(),
             next_page_token: self.state.page_tokens.seal(&list, page.next_page_token)?,
         }))
     }
@@ -108,7 +124,7 @@ impl JobService for JobsService {
             .cancel_job(&id, &actor_label(&p, ""))
             .await?;
         self.state.events.changed(&id);
-        Ok(Response::new(job_pb(&j)))
+        Ok(Response::new(seen(&j, &self.state.events)))
     }
 
     type WatchJobStream = JobStream;
@@ -125,11 +141,12 @@ impl JobService for JobsService {
         let id = parse_job("name", &req.into_inner().name)?;
         let store = self.state.store.clone();
         let first = self.job_for(&p, &id, Action::Read).await?;
-        let mut events = self.state.events.subscribe();
+        let job_events = self.state.events.clone();
+        let mut events = job_events.subscribe();
         let shutdown = self.state.shutdown.clone();
         let (tx, rx) = mpsc::channel(16);
         tokio::spawn(async move {
-            let mut last = job_pb(&first);
+            let mut last = seen(&first, &job_events);
             if tx.send(Ok(last.clone())).await.is_err() || last.done {
                 return;
             }
@@ -149,7 +166,7 @@ impl JobService for JobsService {
                     }
                 }
                 let job = match store.get_job(&id).await {
-                    Ok(j) => job_pb(&j),
+                    Ok(j) => seen(&j, &job_events),
                     Err(e) => {
                         let _ = tx.send(Err(e.into())).await;
                         return;

@@ -13,24 +13,34 @@ mod spec;
 #[cfg(test)]
 mod tests;
 
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use tokio::sync::{Notify, broadcast};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
-use tracing::{Instrument, error, info, info_span, warn};
+use tracing::{Instrument, debug, error, info, info_span, warn};
 
-use crate::store::{JobRecord, Store, StoreError};
+use crate::store::{JobRecord, NewCalibration, Store, StoreError};
 use error::JobError;
 use run::{Outcome, run_job};
 pub(crate) use spec::{JobSpec, Reweight, RotationMerge};
 
-/// Wakes idle workers and tells watchers that a job changed.
+/// How often a worker holding a fitted version it could not store tries
+/// again (at most a third of the lease, which each try renews).
+const STORE_RETRY: Duration = Duration::from_secs(1);
+
+/// Wakes idle workers and tells watchers that a job changed; holds why a
+/// job of this process waits ([`JobEvents::wait_reason`]).
 #[derive(Debug, Clone)]
 pub(crate) struct JobEvents {
     wake: Arc<Notify>,
     changed: broadcast::Sender<String>,
+    /// Job id → why its fitted version is not stored yet. In memory, not in
+    /// the database: the cause is most often a database that cannot take a
+    /// write (full), so the reason could not be written there either.
+    waiting: Arc<Mutex<HashMap<String, String>>>,
 }
 
 impl Default for JobEvents {
@@ -38,6 +48,7 @@ impl Default for JobEvents {
         JobEvents {
             wake: Arc::new(Notify::new()),
             changed: broadcast::channel(1024).0,
+            waiting: Arc::default(),
         }
     }
 }
@@ -55,6 +66,32 @@ impl JobEvents {
 
     pub(crate) fn subscribe(&self) -> broadcast::Receiver<String> {
         self.changed.subscribe()
+    }
+
+    /// Why job `job_id`, running in this process, cannot finish yet; `None`
+    /// when it is not waiting.
+    pub(crate) fn wait_reason(&self, job_id: &str) -> Option<String> {
+        self.waiting_map().get(job_id).cloned()
+    }
+
+    /// Sets (`Some`) or clears (`None`) the job's wait reason; watchers are
+    /// told when it changed.
+    fn set_waiting(&self, job_id: &str, reason: Option<String>) {
+        let changed = {
+            let mut map = self.waiting_map();
+            match reason {
+                Some(r) => map.insert(job_id.to_string(), r.clone()) != Some(r),
+                None => map.remove(job_id).is_some(),
+            }
+        };
+        if changed {
+            self.changed(job_id);
+        }
+    }
+
+    fn waiting_map(&self) -> std::sync::MutexGuard<'_, HashMap<String, String>> {
+        // A panic while holding it cannot leave the map half-updated.
+        self.waiting.lock().unwrap_or_else(|e| e.into_inner())
     }
 }
 
@@ -135,7 +172,7 @@ pub(crate) async fn run_once(
     async {
         info!("claimed");
         let outcome = run_job(store, events, config, owner, &job, shutdown).await;
-        let settled = settle(store, &job, owner, outcome).await;
+        let settled = settle(store, events, config, &job, owner, outcome, shutdown).await;
         events.changed(&job.id);
         match settled {
             Err(StoreError::LeaseLost { .. }) => {
@@ -154,14 +191,25 @@ pub(crate) async fn run_once(
 /// last: the job will be tried again.
 async fn settle(
     store: &Store,
+    events: &JobEvents,
+    config: &WorkerConfig,
     job: &JobRecord,
     owner: &str,
     outcome: Result<Outcome, JobError>,
+    shutdown: &CancellationToken,
 ) -> Result<bool, StoreError> {
     match outcome {
         Ok(Outcome::Done(new)) => {
-            let c = store.complete_job(&job.id, owner, new).await?;
-            info!(version = c.version, "succeeded");
+            let held = Held {
+                store,
+                events,
+                job_id: &job.id,
+                owner,
+            };
+            let retry = STORE_RETRY.min(config.lease / 3);
+            let result = held.store_when_possible(new, retry, shutdown).await;
+            events.set_waiting(&job.id, None);
+            result?;
         }
         Ok(Outcome::Cancelled) => {
             info!("cancelled");
@@ -183,4 +231,91 @@ async fn settle(
         }
     }
     Ok(true)
+}
+
+/// A fitted version whose job `job_id` runs under `owner`'s lease.
+struct Held<'a> {
+    store: &'a Store,
+    events: &'a JobEvents,
+    job_id: &'a str,
+    owner: &'a str,
+}
+
+impl Held<'_> {
+    /// Stores `new` as the job's version. A failure that may pass (the
+    /// storage full, the database busy or unreachable) does not throw the
+    /// fit away: the worker keeps the version and its lease, says why it
+    /// waits ([`JobEvents::wait_reason`]) and tries again every `retry`,
+    /// until it is stored, the job is cancelled, the lease is lost
+    /// (`LeaseLost`: another worker has it now) or the server shuts down
+    /// (abandoned: the job is requeued at the next start).
+    async fn store_when_possible(
+        &self,
+        new: NewCalibration,
+        retry: Duration,
+        shutdown: &CancellationToken,
+    ) -> Result<(), StoreError> {
+        loop {
+            match self
+                .store
+                .complete_job(self.job_id, self.owner, new.clone())
+                .await
+            {
+                Ok(c) => {
+                    info!(version = c.version, "succeeded");
+                    return Ok(());
+                }
+                Err(e) if e.is_transient() => self.wait(&e),
+                Err(e) => return Err(e),
+            }
+            tokio::select! {
+                _ = shutdown.cancelled() => {
+                    info!("abandoned at shutdown with its version unstored; it will be requeued");
+                    return Ok(());
+                }
+                _ = tokio::time::sleep(retry) => {}
+            }
+            match self.store.renew_lease(self.job_id, self.owner).await {
+                Ok(ack) if ack.cancel_requested => {
+                    match self.store.finish_cancelled(self.job_id, self.owner).await {
+                        Ok(_) => {
+                            info!("cancelled while its version waited to be stored");
+                            return Ok(());
+                        }
+                        Err(e) if e.is_transient() => self.wait(&e),
+                        Err(e) => return Err(e),
+                    }
+                }
+                Ok(_) => {}
+                Err(e @ StoreError::LeaseLost { .. }) => return Err(e),
+                // The next try of the write says why, if it persists.
+                Err(e) => debug!(error = %e, "lease renewal failed"),
+            }
+        }
+    }
+
+    /// Records why the version waits; logs it when the reason is new.
+    fn wait(&self, e: &StoreError) {
+        let reason = wait_reason(e);
+        if self.events.wait_reason(self.job_id).as_deref() != Some(reason.as_str()) {
+            warn!(error = %e, "{reason}");
+        }
+        self.events.set_waiting(self.job_id, Some(reason));
+    }
+}
+
+/// What a client is told while a fitted version waits on `e` (a transient
+/// store error), with the status code a write refused for it would carry.
+fn wait_reason(e: &StoreError) -> String {
+    let cause = match e {
+        StoreError::Full(_) => {
+            "the server's storage is full (its disk, or --max-db-bytes): RESOURCE_EXHAUSTED"
+        }
+        StoreError::Overloaded(_) => "the database is busy: UNAVAILABLE",
+        _ => "the database cannot be reached: UNAVAILABLE",
+    };
+    format!(
+        "the version is fitted but cannot be stored yet, because {cause}; \
+         it is kept and stored as soon as that passes"
+    )
 }

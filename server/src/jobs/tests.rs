@@ -30,7 +30,18 @@ async fn a_transient_failure_puts_the_job_back_in_the_queue() {
         StoreError::Database(sqlx::Error::PoolTimedOut),
     );
     assert!(matches!(busy, JobError::Transient { .. }), "{busy:?}");
-    let finished = settle(&store, &claimed, "w1", Err(busy)).await.unwrap();
+    let (events, shutdown) = (JobEvents::default(), CancellationToken::new());
+    let finished = settle(
+        &store,
+        &events,
+        &config(),
+        &claimed,
+        "w1",
+        Err(busy),
+        &shutdown,
+    )
+    .await
+    .unwrap();
     assert!(!finished, "a transient failure does not finish the job");
     let j = store.get_job(&job.id).await.unwrap();
     assert_eq!(j.state, JobState::Queued);

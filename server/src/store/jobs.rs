@@ -221,14 +221,36 @@ impl Store {
         } else {
             progress.clamp(0.0, 1.0)
         };
+        self.renew(job_id, owner, Some((progress, stage))).await
+    }
+
+    /// Renews the lease as [`Store::report_progress`] does, progress and
+    /// stage unchanged. The row keeps its size, so on SQLite this passes on
+    /// a database at its `max_page_count`: a worker holding a fitted version
+    /// it cannot store keeps its lease meanwhile.
+    pub(crate) async fn renew_lease(
+        &self,
+        job_id: &str,
+        owner: &str,
+    ) -> Result<ProgressAck, StoreError> {
+        self.renew(job_id, owner, None).await
+    }
+
+    async fn renew(
+        &self,
+        job_id: &str,
+        owner: &str,
+        progress: Option<(f64, &str)>,
+    ) -> Result<ProgressAck, StoreError> {
         let mut tx = self.begin_write().await?;
         let cancel_requested: Option<bool> = db::query_scalar(
-            "UPDATE jobs SET progress = ?, stage = ?, lease_expires_at = ? + lease_ms \
+            "UPDATE jobs SET progress = COALESCE(?, progress), stage = COALESCE(?, stage), \
+             lease_expires_at = ? + lease_ms \
              WHERE id = ? AND state = 'running' AND lease_owner = ? \
              RETURNING cancel_requested",
         )
-        .bind(progress)
-        .bind(stage)
+        .bind(progress.map(|p| p.0))
+        .bind(progress.map(|p| p.1))
         .bind(UnixMs::now().0)
         .bind(job_id)
         .bind(owner)

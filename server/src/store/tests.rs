@@ -1105,6 +1105,21 @@ on_both_backends! {
             .unwrap();
         assert_eq!(store.get_job(&job.id).await.unwrap().progress, 1.0);
 
+        // A renewal alone pushes the lease out and keeps progress and stage.
+        db::query("UPDATE jobs SET lease_expires_at = 1 WHERE id = ?")
+            .bind(&job.id)
+            .execute(store.db())
+            .await
+            .unwrap();
+        assert!(!store.renew_lease(&job.id, "w1").await.unwrap().cancel_requested);
+        let j = store.get_job(&job.id).await.unwrap();
+        assert_eq!((j.progress, j.stage.as_str()), (1.0, "x"));
+        assert!(j.lease_expires_at.unwrap() >= claimed.lease_expires_at.unwrap());
+        assert!(matches!(
+            store.renew_lease(&job.id, "w2").await,
+            Err(StoreError::LeaseLost { .. })
+        ));
+
         assert!(matches!(
             store.report_progress(&job.id, "w2", 0.5, "x").await,
             Err(StoreError::LeaseLost { .. })
