@@ -55,7 +55,9 @@ pub(crate) fn job_bar(multi: Option<&MultiProgress>, label: &str) -> ProgressBar
 pub(crate) fn show_job(pb: &ProgressBar, j: &pb::Job) {
     pb.set_position((j.progress.clamp(0.0, 1.0) * 1000.0) as u64);
     let state = job_state_name(j.state());
-    if j.stage.is_empty() || j.stage == state {
+    if !j.wait_reason.is_empty() {
+        pb.set_message(format!("{state}, waiting: {}", j.wait_reason));
+    } else if j.stage.is_empty() || j.stage == state {
         pb.set_message(state.to_string());
     } else {
         pb.set_message(format!("{state}: {}", j.stage));

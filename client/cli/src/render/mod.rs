@@ -461,6 +461,7 @@ pub(crate) fn job_json(j: &pb::Job) -> Value {
         "error": j.error,
         "calibration": j.calibration,
         "attempts": j.attempts,
+        "wait_reason": j.wait_reason,
     })
 }
 
@@ -492,6 +493,9 @@ pub(crate) fn job_text(j: &pb::Job) -> String {
     if !j.error.is_empty() {
         let _ = writeln!(out, "  error:     {}", j.error);
     }
+    if !j.wait_reason.is_empty() {
+        let _ = writeln!(out, "  waiting:   {}", j.wait_reason);
+    }
     out
 }
 
@@ -514,10 +518,12 @@ pub(crate) fn jobs_table(
                 job_state_name(j.state()).into(),
                 format!("{:.0}%", 100.0 * j.progress),
                 j.stage.clone(),
-                if j.error.is_empty() {
-                    j.calibration.clone()
-                } else {
+                if !j.error.is_empty() {
                     j.error.clone()
+                } else if !j.wait_reason.is_empty() {
+                    format!("waiting: {}", j.wait_reason)
+                } else {
+                    j.calibration.clone()
                 },
                 time(j.create_time.as_ref()),
             ]
@@ -573,5 +579,26 @@ mod tests {
         assert!(v["fusion"]["gain"]["pitch"]["r"].is_null());
         assert_eq!(v["default_fusion"], "gain");
         assert!(metrics_table(&m).contains("fusion gain (default)"));
+    }
+
+    #[test]
+    fn a_waiting_job_says_why_in_every_form() {
+        let reason = "the version is fitted but cannot be stored yet, because the server's \
+                      storage is full (its disk, or --max-db-bytes): RESOURCE_EXHAUSTED";
+        let j = pb::Job {
+            name: "jobs/j1".into(),
+            recipient: "recipients/r1".into(),
+            state: pb::JobState::Running as i32,
+            progress: 1.0,
+            stage: "fusion".into(),
+            wait_reason: reason.into(),
+            ..Default::default()
+        };
+        assert!(
+            jobs_table(std::slice::from_ref(&j), &Default::default())
+                .contains(&format!("waiting: {reason}"))
+        );
+        assert!(job_text(&j).contains(&format!("  waiting:   {reason}\n")));
+        assert_eq!(job_json(&j)["wait_reason"], reason);
     }
 }
