@@ -334,24 +334,8 @@ async fn calibration_job(c: &mut Clients, recipient: &str, session: &str, i: usi
         }
     };
     sh.c.jobs_started.fetch_add(1, Relaxed);
-    // Polled, not watched: a watch ends with the deploy, the job does not.
-    let done = loop {
-        match c
-            .jobs
-            .get_job(pb::GetJobRequest {
-                name: job.name.clone(),
-            })
-            .await
-        {
-            Ok(j) if j.get_ref().done => break j.into_inner(),
-            Ok(_) => {}
-            Err(e) if Instant::now() >= sh.deadline + Duration::from_secs(120) => {
-                eprintln!("job {} never finished: {e}", job.name);
-                return;
-            }
-            Err(_) => {}
-        }
-        tokio::time::sleep(Duration::from_millis(250)).await;
+    let Some(done) = watch_until_done(c, &job.name, sh).await else {
+        return;
     };
     if done.state != pb::JobState::Succeeded as i32 {
         sh.c.jobs_failed.fetch_add(1, Relaxed);
@@ -370,6 +354,45 @@ async fn calibration_job(c: &mut Clients, recipient: &str, session: &str, i: usi
             ..Default::default()
         })
         .await;
+}
+
+/// Follows job `name` with WatchJob to its end. A watch ends with the
+/// deploy (the server going away), the job does not: the watch is opened
+/// again, after a back-off, until the job is done or the run is 120 s past
+/// its deadline (`None`, reported).
+async fn watch_until_done(c: &mut Clients, name: &str, sh: &Shared) -> Option<pb::Job> {
+    let mut last_error = String::new();
+    while Instant::now() < sh.deadline + Duration::from_secs(120) {
+        let watch = c
+            .jobs
+            .watch_job(pb::WatchJobRequest {
+                name: name.to_string(),
+            })
+            .await;
+        match watch {
+            Ok(stream) => {
+                let mut stream = stream.into_inner();
+                loop {
+                    match stream.message().await {
+                        Ok(Some(j)) if j.done => return Some(j),
+                        Ok(Some(_)) => {}
+                        Ok(None) => {
+                            last_error = "the watch ended before the job was done".into();
+                            break;
+                        }
+                        Err(e) => {
+                            last_error = e.to_string();
+                            break;
+                        }
+                    }
+                }
+            }
+            Err(e) => last_error = e.to_string(),
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    eprintln!("job {name} never finished: {last_error}");
+    None
 }
 
 /// One minute of `session` as an uploaded wear recording, 40 days old when
