@@ -170,6 +170,11 @@ impl Shared {
     fn stopped(&self) -> bool {
         self.stop.load(Relaxed) || Instant::now() >= self.deadline
     }
+    /// How much of the day's stream all phones together have sent, 0 to 1.
+    fn day_done(&self) -> f64 {
+        let day = self.args.day_hours * 3600.0 * 100.0 * self.args.recipients as f64;
+        self.c.frames.load(Relaxed) as f64 / day.max(1.0)
+    }
     fn ack(&self, a: Ack) {
         self.acks.lock().unwrap().push(a);
     }
@@ -600,11 +605,16 @@ async fn main() -> Result<()> {
         let (sh, names, c) = (sh.clone(), names.clone(), c.clone());
         background.push(tokio::spawn(async move {
             let mut running = Vec::new();
-            // No new version in the last fifth: every recipient's active
+            // No new version in the last fifth of the wall time or of the
+            // stream day, whichever comes first: every recipient's active
             // version then has streams after it, whose evidence the end
-            // checks.
+            // checks (a 24 h run whose phones finished before 80 % of the
+            // wall time left 5 active versions without a stream).
             let mut every = Every::new(sh.args.job_every, t0 + wall.mul_f64(0.8));
             while let Some(i) = every.next(&sh).await {
+                if sh.day_done() >= 0.8 {
+                    break;
+                }
                 let (r, s) = names[i % names.len()].clone();
                 let (sh, mut c) = (sh.clone(), c.clone());
                 running.push(tokio::spawn(async move {
