@@ -33,14 +33,17 @@
 //! sleeping for something to have happened.
 
 mod browser;
+mod firefox;
 mod http;
 pub mod load;
 mod rpc;
 mod server;
 mod tls;
 mod wait;
+mod websocket;
 
 pub use browser::Browser;
+pub use firefox::Firefox;
 pub use http::{HttpReply, http};
 pub use rpc::{
     Clients, activate, create_recipient, fuse_batch, fuse_frame, fuse_frames, fuse_open, get_job,

@@ -1,17 +1,21 @@
-//! The dashboard in headless Chromium against a real server holding a
-//! simulated 90-day recipient and a second clinic: sign-in (a wrong token
+//! The dashboard in headless Chromium and Firefox against a real server
+//! holding a simulated 90-day recipient and a second clinic. Firefox (first,
+//! since it only reads): a wrong token refused, the recipients table scoped
+//! to the clinic, the drifted module flagged with its chart. Chromium:
+//! sign-in (a wrong token
 //! and a device token refused), the recipients table scoped to the clinic,
 //! the drifted module flagged on the recipient's page with its chart,
 //! re-weighting, activation (seen over gRPC), resolving the request and a
 //! review through the page, and the other clinic's
 //! clinician told "not found" at the same URL. Screenshots of each page go
 //! to `$TRUNKCAL_SCREENSHOTS`, or `dashboard-screenshots` in Cargo's
-//! temporary directory for integration tests; the path is printed.
+//! temporary directory for integration tests; the path is printed
+//! (Firefox's are named `firefox-*.png`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use serde_json::json;
-use trunkcal_e2e::Browser;
+use serde_json::{Value, json};
+use trunkcal_e2e::{Browser, Firefox};
 
 use super::World;
 
@@ -26,7 +30,38 @@ fn shots() -> PathBuf {
     dir
 }
 
-async fn sign_in(b: &Browser, token: &str, name: &str) {
+/// What the flows need of a browser, the same in Chromium ([`Browser`],
+/// WebDriver through chromedriver) and Firefox ([`Firefox`], its built-in
+/// WebDriver BiDi).
+trait Page {
+    async fn eval(&self, script: &str, args: Vec<Value>) -> Value;
+    async fn wait_for(&self, css: &str);
+    async fn type_into(&self, css: &str, text: &str);
+    async fn click(&self, css: &str);
+}
+
+macro_rules! page {
+    ($t:ty) => {
+        impl Page for $t {
+            async fn eval(&self, script: &str, args: Vec<Value>) -> Value {
+                <$t>::eval(self, script, args).await
+            }
+            async fn wait_for(&self, css: &str) {
+                <$t>::wait_for(self, css).await;
+            }
+            async fn type_into(&self, css: &str, text: &str) {
+                <$t>::type_into(self, css, text).await
+            }
+            async fn click(&self, css: &str) {
+                <$t>::click(self, css).await
+            }
+        }
+    };
+}
+page!(Browser);
+page!(Firefox);
+
+async fn sign_in(b: &impl Page, token: &str, name: &str) {
     b.wait_for("#signin").await;
     // A fresh form: no earlier value, no earlier message to mistake for this one's.
     b.eval(
@@ -41,7 +76,7 @@ async fn sign_in(b: &Browser, token: &str, name: &str) {
     b.click("#signin-button").await;
 }
 
-async fn count(b: &Browser, css: &str) -> u64 {
+async fn count(b: &impl Page, css: &str) -> u64 {
     b.eval(
         "return document.querySelectorAll(arguments[0]).length;",
         vec![json!(css)],
@@ -88,7 +123,7 @@ async fn tab_to(b: &Browser, target: &str) {
 }
 
 /// Every badge says its state in words (a symbol and colour besides).
-async fn badges_have_words(b: &Browser) {
+async fn badges_have_words(b: &impl Page) {
     let silent = b
         .eval(
             "return [...document.querySelectorAll('.badge')].map((e) => e.textContent.trim())
@@ -99,10 +134,76 @@ async fn badges_have_words(b: &Browser) {
     assert_eq!(silent, json!([]), "badges without words");
 }
 
+/// The chart's points, as the page counts them.
+async fn chart_points(b: &impl Page) -> u64 {
+    b.eval(
+        "return Number(document.getElementById('drift-chart').dataset.points);",
+        vec![],
+    )
+    .await
+    .as_u64()
+    .unwrap_or(0)
+}
+
+/// The main flow in Firefox, reading only (the world is Chromium's next):
+/// a wrong token refused, the clinic's recipients only, the drifted module
+/// flagged on the recipient's page and its chart drawn with points.
+async fn in_firefox(w: &World, dir: &Path) {
+    let f = Firefox::start().await;
+    let base = w.server.url();
+    f.goto(&format!("{base}/")).await;
+    sign_in(&f, "tcal_not-a-real-token", "Dr North").await;
+    let m = f.text("#signin-message [role=alert]").await;
+    assert!(
+        m.contains("Sign-in failed") && m.contains("unknown token"),
+        "{m}"
+    );
+    f.screenshot(&dir.join("firefox-signin.png")).await;
+
+    sign_in(&f, &w.north, "Dr North").await;
+    f.wait_for("#recipients tbody tr").await;
+    assert_eq!(count(&f, "#recipients tbody tr").await, 2);
+    let table = f.text("#recipients").await;
+    assert!(
+        table.contains("N-0001") && table.contains("N-0002") && !table.contains("S-0001"),
+        "{table}"
+    );
+    let row = format!("#recipients tr[data-recipient='{}']", w.drifting.name);
+    assert!(
+        f.text(&format!("{row} .flag"))
+            .await
+            .contains("recalibrate")
+    );
+    badges_have_words(&f).await;
+    f.screenshot(&dir.join("firefox-recipients.png")).await;
+
+    f.click(&format!("{row} th a")).await;
+    f.wait_for("#drift-chart canvas").await;
+    let badge = format!(
+        "#drift-badges [data-sensor='{}'][data-state='DRIFT_STATE_DRIFTED']",
+        w.jumped
+    );
+    assert_eq!(count(&f, &badge).await, 1, "the jumped module flagged");
+    let points = chart_points(&f).await;
+    assert!(points >= 6 * 30, "the chart has {points} points");
+    assert!(
+        f.text("#advice")
+            .await
+            .contains("Recalibration recommended")
+    );
+    f.set_window(1280, 2400).await;
+    f.eval("window.scrollTo(0, 0); return true;", vec![]).await;
+    f.screenshot(&dir.join("firefox-recipient.png")).await;
+    f.quit().await;
+}
+
+/// One world for both browsers: building the 90-day recipient is most of
+/// the test's time.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
     let mut w = World::build(90).await;
     let dir = shots();
+    in_firefox(&w, &dir).await;
     let b = Browser::start().await;
     let base = w.server.url();
     let r = World::id(&w.drifting.name).to_string();
@@ -167,14 +268,7 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
         1,
         "the jumped module flagged on the page"
     );
-    let points: u64 = b
-        .eval(
-            "return Number(document.getElementById('drift-chart').dataset.points);",
-            vec![],
-        )
-        .await
-        .as_u64()
-        .unwrap_or(0);
+    let points = chart_points(&b).await;
     // Six sensors, one point per wear day that had still windows.
     assert!(points >= 6 * 30, "the chart has {points} points");
     let advice = b.text("#advice").await;
