@@ -440,6 +440,7 @@ pub(crate) fn calibration_pb(c: &CalibrationRecord) -> Result<pb::Calibration, A
             .map(|a| pb::Activation {
                 activate_time: Some(timestamp(a.activated_at)),
                 actor: a.actor.clone(),
+                reason: a.reason.clone(),
             })
             .collect(),
         warnings,

@@ -14,7 +14,8 @@
 //! | `Token` | label 200, names < 100, < 400 B | 1000 | < 0.4 MB |
 //! | `Clinic` | display name 200, < 300 B | 1000 | < 0.3 MB |
 //! | `RecalibrationRequest` | reason + resolution 2 × 2000, actors 2 × 241, < 5 KB | 1000 | < 5 MB |
-//! | `Calibration` | document ≤ 128 KB (59 KB measured for 16 sensors, the most), spec < 3 KB (trials 2 × 256, 32 sensor names), the newest 100 activations × (241 + 12) B = 25 KB, < 160 KB | 50 (`MAX_CALIBRATION_PAGE_SIZE`) | < 8 MB |
+//! | `Calibration` | document ≤ 128 KB (59 KB measured for 16 sensors, the most), spec < 3 KB (trials 2 × 256, 32 sensor names), the newest 20 activations × (actor 241 + reason 2000 + time 12) B = 45 KB, < 180 KB | 50 (`MAX_CALIBRATION_PAGE_SIZE`) | < 9 MB |
+//! | `CalibrationHistoryEntry` | spec-derived names < 3 KB, the newest 20 active periods × (241 + 2000 + 24) B = 45 KB, < 50 KB | 50 | < 2.5 MB |
 //!
 //! Names and single-line fields also refuse control characters (a newline
 //! in an actor would forge a line in a text export of the audit trail).
@@ -394,5 +395,11 @@ mod tests {
         assert!(session * 1000 < limit / 2, "{session}");
         let request = 2 * REASON.max_bytes + 2 * (ACTOR.max_bytes + 41) + 300;
         assert!(request * 1000 < limit / 2, "{request}");
+        // Each activation shown carries its reason (`Activation.reason`).
+        let shown = crate::store::MAX_ACTIVATIONS_SHOWN as usize;
+        let activations = shown * (ACTOR.max_bytes + 41 + REASON.max_bytes + 12);
+        let calibration = 128 * 1024 + 3 * 1024 + activations + 1024;
+        let page = crate::store::MAX_CALIBRATION_PAGE_SIZE as usize;
+        assert!(calibration * page < limit * 6 / 10, "{calibration}");
     }
 }

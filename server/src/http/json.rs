@@ -115,6 +115,7 @@ pub(crate) fn calibration(c: &pb::Calibration) -> Value {
         "activations": c.activations.iter().map(|a| json!({
             "activate_time": time(a.activate_time.as_ref()),
             "actor": a.actor,
+            "reason": a.reason,
         })).collect::<Vec<_>>(),
         "warnings": c.warnings,
     })

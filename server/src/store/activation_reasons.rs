@@ -11,18 +11,16 @@
 //! writer can touch before the commit (the write transaction holds the
 //! write lock on both backends). Re-activating the active version logs another activation.
 
-use super::calibrations::{ActivationRecord, CalibrationRecord, activate_in};
+use super::calibrations::{ActivationRecord, CalibrationRecord, activate_in, fetch_calibration};
 use super::db::{self, Conn};
 use super::requests::{self, RequestKey};
 use super::{Store, StoreError, UnixMs};
 
-/// One activation of one of a recipient's versions, with its reason.
+/// One activation of one of a recipient's versions (with its reason).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub(crate) struct ReasonedActivation {
     pub(crate) version: i64,
     pub(crate) activation: ActivationRecord,
-    /// Empty when none was given.
-    pub(crate) reason: String,
 }
 
 /// Sets `reason` on the newest activation of the version and on the newest
@@ -65,9 +63,19 @@ impl Store {
         key: Option<&RequestKey>,
     ) -> Result<CalibrationRecord, StoreError> {
         let mut tx = self.begin_write().await?;
-        let c = activate_in(&mut tx, recipient_id, version, actor).await?;
+        let mut c = activate_in(&mut tx, recipient_id, version, actor).await?;
         if !reason.is_empty() {
             record_reason(&mut tx, recipient_id, version, reason).await?;
+            // `activate_in` read the record back before the reason was
+            // written: read it again, so the answer shows the reason.
+            c = fetch_calibration(&mut tx, recipient_id, version)
+                .await?
+                .ok_or_else(|| {
+                    StoreError::not_found(
+                        "calibration",
+                        format!("{recipient_id} version {version}"),
+                    )
+                })?;
         }
         let name = format!("recipients/{recipient_id}/calibrations/{version}");
         requests::record(&mut tx, key, &name).await?;
@@ -96,8 +104,8 @@ impl Store {
                     activation: ActivationRecord {
                         activated_at: UnixMs(r.try_get("activated_at")?),
                         actor: r.try_get("actor")?,
+                        reason: r.try_get("reason")?,
                     },
-                    reason: r.try_get("reason")?,
                 })
             })
             .collect::<Result<_, sqlx::Error>>()
@@ -121,10 +129,13 @@ mod tests {
                 .activate_calibration_with_reason(&r, v1, "Dr A", "", None)
                 .await
                 .unwrap();
-            store
+            let answer = store
                 .activate_calibration_with_reason(&r, v2, "Dr B", "v1 drifted on L1", None)
                 .await
                 .unwrap();
+            // The answer shows the activation it made, with its reason.
+            let last = answer.activations.last().unwrap();
+            assert_eq!((last.actor.as_str(), last.reason.as_str()), ("Dr B", "v1 drifted on L1"));
             store
                 .activate_calibration_with_reason(&r, v1, "Dr A", "roll back: v2 worse", None)
                 .await
@@ -135,7 +146,7 @@ mod tests {
                 .unwrap();
             let got: Vec<_> = t
                 .iter()
-                .map(|a| (a.version, a.activation.actor.as_str(), a.reason.as_str()))
+                .map(|a| (a.version, a.activation.actor.as_str(), a.activation.reason.as_str()))
                 .collect();
             assert_eq!(
                 got,

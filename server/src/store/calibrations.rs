@@ -28,6 +28,8 @@ pub(crate) struct NewCalibration {
 pub(crate) struct ActivationRecord {
     pub(crate) activated_at: UnixMs,
     pub(crate) actor: String,
+    /// Why (`ActivateCalibrationRequest.reason`); empty when none was given.
+    pub(crate) reason: String,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -85,12 +87,13 @@ pub(crate) const MAX_CALIBRATION_PAGE_SIZE: u32 = 50;
 
 /// The activations a calibration record carries: the newest this many, so
 /// a version re-activated without end cannot grow every read of it past
-/// the message limit (the audit trail keeps them all).
-pub(crate) const MAX_ACTIVATIONS_SHOWN: i64 = 100;
+/// the message limit (the audit trail keeps them all). 20, not more: each
+/// carries its reason, up to 2000 bytes (`api::text_limits`).
+pub(crate) const MAX_ACTIVATIONS_SHOWN: i64 = 20;
 
 async fn load_activations(conn: &mut Conn, c: &mut CalibrationRecord) -> Result<(), StoreError> {
     let rows = db::query(
-        "SELECT activated_at, actor FROM calibration_activations \
+        "SELECT activated_at, actor, reason FROM calibration_activations \
          WHERE recipient_id = ? AND version = ? ORDER BY seq DESC LIMIT ?",
     )
     .bind(&c.recipient_id)
@@ -105,6 +108,7 @@ async fn load_activations(conn: &mut Conn, c: &mut CalibrationRecord) -> Result<
             Ok(ActivationRecord {
                 activated_at: UnixMs(r.try_get("activated_at")?),
                 actor: r.try_get("actor")?,
+                reason: r.try_get("reason")?,
             })
         })
         .collect::<Result<_, sqlx::Error>>()?;

@@ -48,6 +48,9 @@ pub(crate) mod tests;
 pub(crate) use access::Clinic;
 pub use access::{NewToken, Role, TokenRecord, TokenScope};
 pub(crate) use calibrations::{CalibrationRecord, MAX_ACTIVATIONS_SHOWN, NewCalibration};
+// For the page-size arithmetic in `api::text_limits`' tests.
+#[cfg(test)]
+pub(crate) use calibrations::MAX_CALIBRATION_PAGE_SIZE;
 pub use db::Backend;
 pub(crate) use drift::{
     NewWearSummary, RecalibrationRequestRecord, WearSource, WearSummaryRecord, WearWindows,

@@ -1,6 +1,7 @@
 //! A recipient's calibrations end to end: a lab (mocap) fit as a job, the
 //! same numbers as the engine, evaluation, activation, fusing with it, a
-//! clinic (goniometer) version, rollback and pinning.
+//! clinic (goniometer) version, rollback (its reason in every answer that
+//! shows the activation) and pinning.
 
 use tonic::Code;
 use trunkcal_e2e::*;
@@ -178,22 +179,62 @@ async fn lab_and_clinic_calibrations_end_to_end() {
     let job2 = wait_for_job(&mut c, &job2.name).await;
     assert_eq!(job2.state, pb::JobState::Succeeded as i32, "{job2:?}");
     assert_eq!(job2.calibration, format!("{}/calibrations/2", r.name));
-    for (name, actor) in [
-        (&job2.calibration, "clinician"),
-        (&v1.name, "clinician-rollback"),
-    ] {
-        activate(&mut c, name, actor).await;
-    }
+    activate(&mut c, &job2.calibration, "clinician").await;
+    // The rollback says why; every answer that shows an activation of v1
+    // carries the reason with it (and none for the first, given none).
+    let why = "v2 worse on the test trials";
+    let rolled_back = c
+        .calibrations
+        .activate_calibration(pb::ActivateCalibrationRequest {
+            name: v1.name.clone(),
+            actor: "clinician-rollback".into(),
+            reason: why.into(),
+            ..Default::default()
+        })
+        .await
+        .expect("v1 activated again")
+        .into_inner();
+    let got = c
+        .calibrations
+        .get_calibration(pb::GetCalibrationRequest {
+            name: v1.name.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
     let list = list_calibrations(&mut c, &r.name).await;
     let versions: Vec<i64> = list.iter().map(|c| c.version).collect();
     assert_eq!(versions, [2, 1], "newest first");
     assert!(list[1].active && !list[0].active);
-    let actors: Vec<&str> = list[1]
-        .activations
+    let want = [("lab-engineer", ""), ("clinician-rollback", why)];
+    for (answer, cal) in [
+        ("ActivateCalibration", &rolled_back),
+        ("GetCalibration", &got),
+        ("ListCalibrations", &list[1]),
+    ] {
+        let seen: Vec<(&str, &str)> = cal
+            .activations
+            .iter()
+            .map(|a| (a.actor.as_str(), a.reason.as_str()))
+            .collect();
+        assert_eq!(seen, want, "{answer}");
+    }
+    let history = c
+        .drift
+        .list_calibration_history(pb::ListCalibrationHistoryRequest {
+            parent: r.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let v1_entry = history.entries.iter().find(|e| e.version == 1).unwrap();
+    let seen: Vec<(&str, &str)> = v1_entry
+        .active_periods
         .iter()
-        .map(|a| a.actor.as_str())
+        .map(|p| (p.actor.as_str(), p.reason.as_str()))
         .collect();
-    assert_eq!(actors, ["lab-engineer", "clinician-rollback"]);
+    assert_eq!(seen, want, "ListCalibrationHistory");
     let r_now = c
         .recipients
         .get_recipient(pb::GetRecipientRequest {

@@ -60,7 +60,7 @@ impl DriftsService {
                         .get(i + 1)
                         .map(|next| timestamp(next.activation.activated_at)),
                     actor: a.activation.actor.clone(),
-                    reason: a.reason.clone(),
+                    reason: a.activation.reason.clone(),
                 })
                 .collect::<Vec<_>>();
             // The newest periods only, as a calibration's activations: a

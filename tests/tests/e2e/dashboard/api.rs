@@ -283,7 +283,8 @@ async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
             .as_array()
             .unwrap()
             .iter()
-            .any(|a| a["actor"].as_str().unwrap().contains("Dr North")),
+            .any(|a| a["actor"].as_str().unwrap().contains("Dr North")
+                && a["reason"] == body["reason"]),
         "{v}"
     );
     assert_eq!(
