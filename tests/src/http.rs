@@ -57,6 +57,34 @@ pub async fn http(
     if let Some(b) = body {
         s.write_all(b).await?;
     }
+    read_reply(&mut s, method, path).await
+}
+
+/// Sends a request that declares a `declared`-byte body but sends only
+/// `sent` of it, then waits for the reply with the connection left open:
+/// a client stalled mid-upload, which the server must still answer.
+pub async fn http_stalled(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    declared: usize,
+    sent: &[u8],
+) -> std::io::Result<HttpReply> {
+    let mut s = TcpStream::connect(addr).await?;
+    let mut head = format!(
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: {declared}\r\n"
+    );
+    for (k, v) in headers {
+        head.push_str(&format!("{k}: {v}\r\n"));
+    }
+    head.push_str("\r\n");
+    s.write_all(head.as_bytes()).await?;
+    s.write_all(sent).await?;
+    read_reply(&mut s, method, path).await
+}
+
+async fn read_reply(s: &mut TcpStream, method: &str, path: &str) -> std::io::Result<HttpReply> {
     // Read until the reply is whole: some servers (chromedriver) keep the
     // connection open despite `Connection: close`.
     let mut raw = Vec::new();

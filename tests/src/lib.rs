@@ -44,7 +44,7 @@ mod websocket;
 
 pub use browser::Browser;
 pub use firefox::Firefox;
-pub use http::{HttpReply, http};
+pub use http::{HttpReply, http, http_stalled};
 pub use rpc::{
     Clients, activate, create_recipient, fuse_batch, fuse_frame, fuse_frames, fuse_open, get_job,
     header, open_fuse, req, same_bits, start_calibration, upload, upload_messages, wait_for_job,

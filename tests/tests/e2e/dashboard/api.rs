@@ -434,3 +434,46 @@ async fn the_page_and_its_assets_are_served_with_types_and_etags() {
     assert_eq!(get("/assets/nope.js", None).await.status, 404);
     server.stop().await;
 }
+
+/// `--request-timeout-seconds` bounds a dashboard request as it bounds a
+/// gRPC call, and the answer is the API's JSON error, not gRPC trailers: a
+/// client that stalls mid-body (declares 200 bytes, sends 10) holds the
+/// activation handler past the 1 s limit and gets a 504 naming the
+/// setting; the server goes on answering.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_stalled_past_the_timeout_gets_the_json_504() {
+    let server = trunkcal_e2e::TestServer::setup()
+        .auth()
+        .config(|c| c.request_timeout_seconds = 1)
+        .start()
+        .await;
+    let admin = server.admin_token().await;
+    let auth = format!("Bearer {admin}");
+    let headers = [
+        ("Authorization", auth.as_str()),
+        ("Content-Type", "application/json"),
+    ];
+    let r = trunkcal_e2e::http_stalled(
+        server.addr,
+        "POST",
+        "/api/v1/recipients/r1/calibrations/1/activate",
+        &headers,
+        200,
+        br#"{"actor":"#,
+    )
+    .await
+    .expect("the server answers a stalled request");
+    let m = refused(&r, 504, "DEADLINE_EXCEEDED");
+    assert!(m.starts_with("request_timeout_seconds: "), "{m}");
+    let me = trunkcal_e2e::http(
+        server.addr,
+        "GET",
+        "/api/v1/me",
+        &[("Authorization", auth.as_str())],
+        None,
+    )
+    .await
+    .expect("the server still answers");
+    assert_eq!(me.status, 200, "{}", me.text());
+    server.stop().await;
+}
