@@ -175,8 +175,16 @@ fn full_workflow_through_the_cli() {
 
     // Activate, list, show, evaluate.
     assert!(
-        srv.ok(&["calibrations", "activate", "1", "--recipient", &r])
-            .contains(&format!("activated {r}/calibrations/1"))
+        srv.ok(&[
+            "calibrations",
+            "activate",
+            "1",
+            "--recipient",
+            &r,
+            "--reason",
+            "first lab fit"
+        ])
+        .contains(&format!("activated {r}/calibrations/1"))
     );
     assert_eq!(
         srv.json(&["recipients", "show", &r])["active_calibration_version"],
@@ -192,6 +200,14 @@ fn full_workflow_through_the_cli() {
     ]);
     assert_eq!(shown["active"], true);
     assert_eq!(shown["document"]["format"], "trunkcal.calibration.v1");
+    // The activation with its reason, in JSON and in the text.
+    assert_eq!(
+        shown["activations"][0]["reason"], "first lab fit",
+        "{shown}"
+    );
+    let text = srv.ok(&["calibrations", "show", &format!("{r}/calibrations/1")]);
+    assert!(text.contains(" by "), "{text}");
+    assert!(text.contains(": first lab fit\n"), "{text}");
     let eval = srv.json(&[
         "calibrations",
         "evaluate",

@@ -23,6 +23,7 @@ pub(crate) fn history_json(h: &pb::CalibrationHistoryEntry) -> Value {
             "start": time(p.start_time.as_ref()),
             "end": p.end_time.as_ref().map(|t| time(Some(t))),
             "actor": p.actor,
+            "reason": p.reason,
         })).collect::<Vec<_>>(),
         "reweighted_from_version": (h.reweighted_from_version > 0).then_some(h.reweighted_from_version),
         "excluded_sensors": h.excluded_sensors,

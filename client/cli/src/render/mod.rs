@@ -330,6 +330,7 @@ pub(crate) fn calibration_json(c: &pb::Calibration, with_document: bool) -> Valu
         "activations": c.activations.iter().map(|a| json!({
             "activate_time": time_json(a.activate_time.as_ref()),
             "actor": a.actor,
+            "reason": a.reason,
         })).collect::<Vec<_>>(),
         "warnings": c.warnings,
     });
@@ -368,9 +369,15 @@ pub(crate) fn calibration_text(c: &pb::Calibration) -> String {
         c.job
     );
     for a in &c.activations {
+        let why = if a.reason.is_empty() {
+            String::new()
+        } else {
+            // A reason may span lines; the listing keeps one per activation.
+            format!(": {}", a.reason.lines().collect::<Vec<_>>().join(" "))
+        };
         let _ = writeln!(
             out,
-            "  activated {} by {}",
+            "  activated {} by {}{why}",
             time(a.activate_time.as_ref()),
             a.actor
         );
