@@ -3,12 +3,12 @@
 //! acknowledged write is there, and the database passes `integrity_check`.
 
 use std::net::TcpListener;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use tonic::transport::Channel;
-use trunkcal_engine::simulate::{SimConfig, simulate};
+use trunkcal_engine::simulate::{SimConfig, SimulatedRecipient, simulate};
 use trunkcal_proto::v1 as pb;
 use trunkcal_proto::v1::calibration_service_client::CalibrationServiceClient;
 use trunkcal_proto::v1::job_service_client::JobServiceClient;
@@ -1161,19 +1161,17 @@ async fn versions(ch: &Channel, recipient: &str) -> Vec<pb::Calibration> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_database_interrupts_a_recording_at_once_and_refuses_a_fit_whole() {
     const CHUNK: i64 = 4096;
-    let dir = tempfile::tempdir().unwrap();
-    let db = dir.path().join("full-job.db");
-    let log = dir.path().join("server.log");
-    let sim = simulate(&SimConfig {
-        seed: 7,
-        ..SimConfig::default()
-    })
-    .unwrap();
-    let server = Running::start(&db, &log, &[]).await;
-    let r = calibrated_recipient(&server.ch, "FULL-JOB", &sim.mocap).await;
-    let training = mocap_session(&server.ch, &r.name).await;
-    let sensors = vec!["a".to_string(), "b".to_string()];
-    let filler = create_recipient(&server.ch, "FULL-FILLER", &sensors).await;
+    let FullDiskWorld {
+        _dir,
+        db,
+        log,
+        sim,
+        server,
+        r,
+        training,
+        sensors,
+        filler,
+    } = FullDiskWorld::start(7, "FULL-JOB", "FULL-FILLER").await;
     server.kill();
     let fit = |request_id: &str| pb::StartCalibrationRequest {
         parent: r.name.clone(),
@@ -1334,19 +1332,17 @@ async fn a_fit_that_cannot_store_its_version_says_why_and_stores_it_once_space_r
     // Pages left for the job's row, its claim and its progress reports:
     // fewer than a version's document alone takes (checked below).
     const SPARE_PAGES: u64 = 3;
-    let dir = tempfile::tempdir().unwrap();
-    let db = dir.path().join("wait-store.db");
-    let log = dir.path().join("server.log");
-    let sim = simulate(&SimConfig {
-        seed: 8,
-        ..SimConfig::default()
-    })
-    .unwrap();
-    let server = Running::start(&db, &log, &[]).await;
-    let r = calibrated_recipient(&server.ch, "WAIT-STORE", &sim.mocap).await;
-    let training = mocap_session(&server.ch, &r.name).await;
-    let sensors = vec!["a".to_string(), "b".to_string()];
-    let filler = create_recipient(&server.ch, "WAIT-FILLER", &sensors).await;
+    let FullDiskWorld {
+        _dir,
+        db,
+        log,
+        server,
+        r,
+        training,
+        sensors,
+        filler,
+        ..
+    } = FullDiskWorld::start(8, "WAIT-STORE", "WAIT-FILLER").await;
     for _ in 0..2 {
         upload_wear(&server.ch, &filler.name, &sensors, 5000, "room to free")
             .await
@@ -1447,6 +1443,50 @@ async fn a_fit_that_cannot_store_its_version_says_why_and_stores_it_once_space_r
 }
 
 /// `recipient`'s first motion-capture session.
+/// What the full-disk tests start from: a server on a fresh file, a
+/// calibrated recipient with its motion-capture session, and a second
+/// recipient whose uploads fill the database and are deleted to free it.
+struct FullDiskWorld {
+    _dir: tempfile::TempDir,
+    db: PathBuf,
+    log: PathBuf,
+    sim: SimulatedRecipient,
+    server: Running,
+    r: pb::Recipient,
+    training: pb::Session,
+    sensors: Vec<String>,
+    filler: pb::Recipient,
+}
+
+impl FullDiskWorld {
+    async fn start(seed: u64, code: &str, filler_code: &str) -> FullDiskWorld {
+        let dir = tempfile::tempdir().unwrap();
+        let db = dir.path().join(format!("{}.db", code.to_lowercase()));
+        let log = dir.path().join("server.log");
+        let sim = simulate(&SimConfig {
+            seed,
+            ..SimConfig::default()
+        })
+        .unwrap();
+        let server = Running::start(&db, &log, &[]).await;
+        let r = calibrated_recipient(&server.ch, code, &sim.mocap).await;
+        let training = mocap_session(&server.ch, &r.name).await;
+        let sensors = vec!["a".to_string(), "b".to_string()];
+        let filler = create_recipient(&server.ch, filler_code, &sensors).await;
+        FullDiskWorld {
+            _dir: dir,
+            db,
+            log,
+            sim,
+            server,
+            r,
+            training,
+            sensors,
+            filler,
+        }
+    }
+}
+
 async fn mocap_session(ch: &Channel, recipient: &str) -> pb::Session {
     SessionServiceClient::new(ch.clone())
         .list_sessions(pb::ListSessionsRequest {
