@@ -91,6 +91,10 @@ fn rotation_errors(fit: &[Matrix3<f64>], truth: &[Matrix3<f64>]) -> (f64, f64, f
     )
 }
 
+/// Per subject: the scores of [`COLUMNS`], the rotation errors of three
+/// fits, and the weights' distances to uniform and to the mocap fit's.
+type SubjectRow = (Vec<f64>, [(f64, f64, f64); 3], [f64; 2]);
+
 const COLUMNS: [&str; 12] = [
     "gonio as fitted",
     "gonio, no operator error",
@@ -142,7 +146,7 @@ fn main() {
         hold_seconds,
         ..CalibrationOptions::default()
     };
-    let rows: Vec<(Vec<f64>, [(f64, f64, f64); 3], [f64; 2])> = (1..=subjects as u64)
+    let rows: Vec<SubjectRow> = (1..=subjects as u64)
         .into_par_iter()
         .map(|seed| {
             let r = sim(variant, seed, true);
@@ -161,15 +165,22 @@ fn main() {
             let rot = |c: &Calibration| -> Vec<Matrix3<f64>> {
                 c.sensors.iter().map(|s| matrix(&s.matrix)).collect()
             };
-            let truth: Vec<Matrix3<f64>> =
-                r.truth.sensors.iter().map(|s| matrix(&s.rotation)).collect();
+            let truth: Vec<Matrix3<f64>> = r
+                .truth
+                .sensors
+                .iter()
+                .map(|s| matrix(&s.rotation))
+                .collect();
             let n = g.sensors.len();
             let uniform = vec![1.0 / n as f64; n];
             let (mw_p, mw_r) = (&m.fusions.weighted.pitch, &m.fusions.weighted.roll);
             let test = &r.mocap;
-            let mut mocap_default = evaluate(&m, test, Some(&TrialSet::parse("5-9").unwrap()))
-                .expect("evaluation");
-            let md = mocap_default.fusion.remove(&mocap_default.default_fusion).unwrap();
+            let mut mocap_default =
+                evaluate(&m, test, Some(&TrialSet::parse("5-9").unwrap())).expect("evaluation");
+            let md = mocap_default
+                .fusion
+                .remove(&mocap_default.default_fusion)
+                .unwrap();
             let scores = vec![
                 score(&g, test),
                 score(&g0, test),
@@ -183,10 +194,7 @@ fn main() {
                     &with_weights(&with_rotations(&g, &truth), &uniform, &uniform),
                     test,
                 ),
-                score(
-                    &with_weights(&with_rotations(&g, &truth), mw_p, mw_r),
-                    test,
-                ),
+                score(&with_weights(&with_rotations(&g, &truth), mw_p, mw_r), test),
                 score(&m, test),
                 0.5 * (md.pitch.rmse_deg + md.roll.rmse_deg),
             ];
@@ -220,7 +228,10 @@ fn main() {
         );
     }
     println!("rotation error vs truth, degrees (mean over subjects of the mean over sensors):");
-    for (i, name) in ["gonio", "gonio, no operator error", "mocap"].iter().enumerate() {
+    for (i, name) in ["gonio", "gonio, no operator error", "mocap"]
+        .iter()
+        .enumerate()
+    {
         let m = |f: fn(&(f64, f64, f64)) -> f64| rows.iter().map(|r| f(&r.1[i])).sum::<f64>() / k;
         println!(
             "  {name:30} |error| {:.3}  |common| {:.3}  |per-sensor rest| {:.3}",
@@ -265,7 +276,10 @@ fn holds(s: &Session) -> Vec<(usize, usize)> {
 }
 
 fn sub_session(s: &Session, keep: impl Fn(usize) -> bool) -> Session {
-    let frames = (0..s.len()).filter(|&i| keep(i)).map(|i| s.raw_frame(i)).collect();
+    let frames = (0..s.len())
+        .filter(|&i| keep(i))
+        .map(|i| s.raw_frame(i))
+        .collect();
     Session::new(s.sensors().to_vec(), frames).expect("sub-session")
 }
 
@@ -344,8 +358,7 @@ fn candidates(variant: TissueVariant, subjects: usize) {
         .enumerate()
         .map(|(i, r)| {
             let mut site = [[0.0; 6]; 2];
-            for (j, w) in mocap_w.iter().enumerate().filter(|&(j, _)| j != i) {
-                let _ = j;
+            for (_, w) in mocap_w.iter().enumerate().filter(|&(j, _)| j != i) {
                 for a in 0..2 {
                     for k in 0..6 {
                         site[a][k] += w[a][k];
