@@ -25,6 +25,11 @@
 //! either by α ∈ {0, ¼, ½, ¾, 1} chosen by leave-one-hold-out CV of the
 //! whole calibration (D: toward the site means, E: toward uniform).
 //! `--variant all` runs every tissue variant.
+//!
+//! `--rounds N`: the goniometer session records the five holds N times
+//! (`ProtocolParams::goniometer_rounds`). `--hold-seconds S`: the training
+//! length of each hold. `--hold-check SLIP_DEG`: leave-one-hold-out errors
+//! of each hold, as simulated and with one hold's target SLIP_DEG off.
 
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rayon::prelude::*;
@@ -34,11 +39,22 @@ use trunkcal_engine::session::{Session, TrialSet};
 use trunkcal_engine::simulate::{SimConfig, SimulatedRecipient, TissueVariant, simulate};
 
 fn sim(variant: TissueVariant, seed: u64, operator_error: bool) -> SimulatedRecipient {
+    sim_rounds(variant, seed, operator_error, 1)
+}
+
+/// `rounds`: the goniometer protocol's five holds recorded that many times.
+fn sim_rounds(
+    variant: TissueVariant,
+    seed: u64,
+    operator_error: bool,
+    rounds: u32,
+) -> SimulatedRecipient {
     let mut config = SimConfig {
         seed,
         ..SimConfig::default()
     };
     config.realism.variant = variant;
+    config.protocol.goniometer_rounds = rounds;
     if !operator_error {
         config.realism.goniometer_error_deg = 0.0;
     }
@@ -114,6 +130,8 @@ fn main() {
     let mut variants = vec![TissueVariant::Standard];
     let mut subjects = 30usize;
     let mut cands = false;
+    let mut check: Option<f64> = None;
+    let mut rounds = 1u32;
     let mut hold_seconds = trunkcal_engine::calibration::DEFAULT_HOLD_SECONDS;
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -129,10 +147,25 @@ fn main() {
                 ]
             }
             "--candidates" => cands = v == "on",
+            "--hold-check" => check = Some(v.parse().expect("--hold-check SLIP_DEG")),
+            "--rounds" => rounds = v.parse().expect("--rounds N"),
             "--hold-seconds" => hold_seconds = v.parse().expect("--hold-seconds S"),
             "--subjects" => subjects = v.parse().expect("--subjects N"),
             _ => panic!("unknown flag {flag}"),
         }
+    }
+    if rounds > 1 && cands {
+        // `--candidates on --rounds N`: N rounds against one, per subject.
+        for v in variants {
+            compare_rounds(v, subjects, rounds);
+        }
+        return;
+    }
+    if let Some(slip) = check {
+        for v in variants {
+            hold_check(v, subjects, slip);
+        }
+        return;
     }
     if cands {
         for v in variants {
@@ -149,8 +182,8 @@ fn main() {
     let rows: Vec<SubjectRow> = (1..=subjects as u64)
         .into_par_iter()
         .map(|seed| {
-            let r = sim(variant, seed, true);
-            let r0 = sim(variant, seed, false);
+            let r = sim_rounds(variant, seed, true, rounds);
+            let r0 = sim_rounds(variant, seed, false, rounds);
             let g = calibrate(&r.goniometer, &gonio).expect("goniometer");
             let g0 = calibrate(&r0.goniometer, &gonio).expect("goniometer, no error");
             let m = calibrate(
@@ -215,7 +248,10 @@ fn main() {
         })
         .collect();
     let k = rows.len() as f64;
-    println!("variant {} , {subjects} subjects", variant.name());
+    println!(
+        "variant {}, {subjects} subjects, {rounds} round(s) of goniometer holds",
+        variant.name()
+    );
     println!("test RMSE° (mean of pitch and roll, weighted fusion, mocap trials 5-9):");
     let base = rows.iter().map(|r| r.0[0]).sum::<f64>() / k;
     for (c, name) in COLUMNS.iter().enumerate() {
@@ -430,4 +466,138 @@ fn candidates(variant: TissueVariant, subjects: usize) {
 
 fn test_train() -> TrialSet {
     TrialSet::parse("0-4").expect("valid")
+}
+
+/// Leave-one-hold-out: the whole calibration refitted without each hold,
+/// and the fused (eq. 8) error on that hold's training rows, √(pitch² +
+/// roll²) of its RMSE (a hold is static: ≈ the size of its mean error).
+fn loho_errors(s: &Session, opts: &CalibrationOptions) -> Vec<f64> {
+    holds(s)
+        .into_iter()
+        .map(|(a, b)| {
+            let train = sub_session(s, |i| i < a || i >= b);
+            let t0 = s.t(a);
+            let held = sub_session(s, |i| i >= a && i < b && s.t(i) - t0 < opts.hold_seconds);
+            let cal = calibrate(&train, opts).expect("fold calibration");
+            let e = evaluate(&cal, &held, Some(&TrialSet::parse("0").expect("valid")))
+                .expect("fold evaluation");
+            let m = &e.fusion[&FusionKind::Weighted];
+            m.pitch.rmse_deg.hypot(m.roll.rmse_deg)
+        })
+        .collect()
+}
+
+/// The session with hold `h`'s reference pitch moved by `deg` (the operator
+/// read the wrong mark on one hold).
+fn slipped(s: &Session, h: usize, deg: f64) -> Session {
+    let (a, b) = holds(s)[h];
+    let frames = (0..s.len())
+        .map(|i| {
+            let mut f = s.raw_frame(i);
+            if i >= a && i < b {
+                f.ref_pitch = f.ref_pitch.map(|p| p + deg);
+            }
+            f
+        })
+        .collect();
+    Session::new(s.sensors().to_vec(), frames).expect("slipped session")
+}
+
+fn quantiles(mut v: Vec<f64>) -> String {
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    format!(
+        "median {:.2}, 90 % {:.2}, max {:.2}",
+        q(0.5),
+        q(0.9),
+        q(1.0)
+    )
+}
+
+/// The distribution of each subject's largest leave-one-hold-out error,
+/// as simulated and with one hold's target `slip` degrees off in pitch
+/// (hold `seed mod 5`), and what dropping the worst hold does to the test
+/// error of the slipped calibration.
+fn hold_check(variant: TissueVariant, subjects: usize, slip: f64) {
+    let gonio = CalibrationOptions {
+        method: Method::Goniometer,
+        ..CalibrationOptions::default()
+    };
+    let runs: Vec<(f64, f64, bool, [f64; 3])> = (1..=subjects as u64)
+        .into_par_iter()
+        .map(|seed| {
+            let r = sim(variant, seed, true);
+            let clean = loho_errors(&r.goniometer, &gonio);
+            let h = seed as usize % 5;
+            let bad = slipped(&r.goniometer, h, slip);
+            let e = loho_errors(&bad, &gonio);
+            let worst = (0..e.len()).max_by(|&x, &y| e[x].total_cmp(&e[y])).unwrap();
+            let (a, b) = holds(&bad)[worst];
+            let dropped = sub_session(&bad, |i| i < a || i >= b);
+            let fit = |s: &Session| calibrate(s, &gonio).expect("goniometer");
+            (
+                clean.iter().copied().fold(0.0, f64::max),
+                e[worst],
+                worst == h,
+                [
+                    score(&fit(&r.goniometer), &r.mocap),
+                    score(&fit(&bad), &r.mocap),
+                    score(&fit(&dropped), &r.mocap),
+                ],
+            )
+        })
+        .collect();
+    let n = runs.len() as f64;
+    let mean = |i: usize| runs.iter().map(|r| r.3[i]).sum::<f64>() / n;
+    println!(
+        "{}: largest leave-one-hold-out error per subject, as simulated: {}; with a {slip}° slip: {}; the slipped hold is the largest on {}/{}; test RMSE° as simulated {:.3}, slipped {:.3}, slipped without its largest hold {:.3}",
+        variant.name(),
+        quantiles(runs.iter().map(|r| r.0).collect()),
+        quantiles(runs.iter().map(|r| r.1).collect()),
+        runs.iter().filter(|r| r.2).count(),
+        runs.len(),
+        mean(0),
+        mean(1),
+        mean(2),
+    );
+}
+
+/// Each subject's goniometer calibration (eq. 8) from one round of holds
+/// and from `rounds` rounds, both scored on mocap trials 5–9.
+fn compare_rounds(variant: TissueVariant, subjects: usize, rounds: u32) {
+    let gonio = CalibrationOptions {
+        method: Method::Goniometer,
+        ..CalibrationOptions::default()
+    };
+    let runs: Vec<(u64, f64, f64)> = (1..=subjects as u64)
+        .into_par_iter()
+        .map(|seed| {
+            let fit = |n: u32| {
+                let r = sim_rounds(variant, seed, true, n);
+                score(
+                    &calibrate(&r.goniometer, &gonio).expect("goniometer"),
+                    &r.mocap,
+                )
+            };
+            (seed, fit(1), fit(rounds))
+        })
+        .collect();
+    let n = runs.len() as f64;
+    let (one, more) = (
+        runs.iter().map(|r| r.1).sum::<f64>() / n,
+        runs.iter().map(|r| r.2).sum::<f64>() / n,
+    );
+    let worst = runs
+        .iter()
+        .max_by(|x, y| (x.2 - x.1).total_cmp(&(y.2 - y.1)))
+        .expect("subjects");
+    println!(
+        "{}: eq. 8 from 1 round {one:.3}°, from {rounds} rounds {more:.3}° (×{:.3}); not worse {}/{}; worst subject {:+.2}° (seed {})",
+        variant.name(),
+        more / one,
+        runs.iter().filter(|r| r.2 <= r.1 + 1e-3).count(),
+        runs.len(),
+        worst.2 - worst.1,
+        worst.0
+    );
 }

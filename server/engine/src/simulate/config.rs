@@ -212,6 +212,17 @@ pub struct ProtocolParams {
     pub goniometer_target_deg: f64,
     pub goniometer_hold: Timing,
     pub goniometer_transition: Timing,
+    /// How many times the clinical protocol's five holds are recorded in
+    /// a row (the paper: once). More rounds average the operator's
+    /// misjudged targets (docs/accuracy.md, section 9); absent = 1, so
+    /// configurations and truth files written before it read and simulate
+    /// as they always did.
+    #[serde(skip_serializing_if = "is_one")]
+    pub goniometer_rounds: u32,
+}
+
+fn is_one(n: &u32) -> bool {
+    *n == 1
 }
 
 impl Default for ProtocolParams {
@@ -226,6 +237,7 @@ impl Default for ProtocolParams {
             goniometer_target_deg: 30.0,
             goniometer_hold: Timing::new(10.0, 0.5),
             goniometer_transition: Timing::new(2.0, 0.3),
+            goniometer_rounds: 1,
         }
     }
 }
@@ -296,6 +308,9 @@ impl SimConfig {
                     "{name}: need 0 ≤ jitter_s < mean_s ≤ 600"
                 )));
             }
+        }
+        if !(1..=20).contains(&p.goniometer_rounds) {
+            return bad("goniometer_rounds must be between 1 and 20");
         }
         let r = &self.realism;
         let t = &r.tissue;

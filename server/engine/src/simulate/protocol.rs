@@ -292,7 +292,13 @@ pub(crate) fn goniometer_protocol(cfg: &SimConfig, rng: &mut impl Rng) -> Trajec
     let sway = Sway::draw(realism.sway_rms_deg, &mut sway_rng);
     let sd = realism.goniometer_error_deg;
     let mut b = Builder::new(cfg.sample_rate_hz, sway, TrunkAngles::default());
-    for (i, &posture) in GONIOMETER_SEQUENCE.iter().enumerate() {
+    // Extra rounds repeat the sequence after the first (no draw of the
+    // first round changes).
+    let sequence = GONIOMETER_SEQUENCE
+        .iter()
+        .cycle()
+        .take(GONIOMETER_SEQUENCE.len() * p.goniometer_rounds as usize);
+    for (i, &posture) in sequence.enumerate() {
         let target = goniometer_target(posture, p.goniometer_target_deg);
         let (ep, er) = (normal(&mut plan, sd), normal(&mut plan, sd));
         let hold_s = p.goniometer_hold.draw(&mut plan);

@@ -403,3 +403,31 @@ fn each_variant_changes_only_the_readings() {
         );
     }
 }
+
+/// Extra goniometer rounds repeat the five holds after the first round,
+/// which stays exactly the one-round session; zero rounds are refused.
+#[test]
+fn goniometer_rounds_repeat_the_holds_after_an_unchanged_first_round() {
+    let one = simulate(&SimConfig::default()).unwrap();
+    let mut cfg = SimConfig::default();
+    cfg.protocol.goniometer_rounds = 2;
+    let two = simulate(&cfg).unwrap();
+    assert_eq!(one.truth.goniometer_holds.len(), 5);
+    assert_eq!(two.truth.goniometer_holds.len(), 10);
+    assert_eq!(
+        two.truth.goniometer_holds[..5],
+        one.truth.goniometer_holds[..],
+        "the first round is unchanged"
+    );
+    for (a, b) in two.truth.goniometer_holds[5..]
+        .iter()
+        .zip(&one.truth.goniometer_holds)
+    {
+        assert_eq!(a.posture, b.posture, "the same sequence again");
+    }
+    // Its default is not written, so a one-round truth file is as before.
+    let json = serde_json::to_string(&one.truth.config).unwrap();
+    assert!(!json.contains("goniometer_rounds"), "{json}");
+    cfg.protocol.goniometer_rounds = 0;
+    assert!(simulate(&cfg).is_err());
+}
