@@ -59,13 +59,16 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> LocalError + '_ {
 pub(crate) fn simulate_to_dir(
     seed: u64,
     sensors: usize,
+    goniometer_rounds: u32,
     out: &Path,
 ) -> Result<Vec<PathBuf>, LocalError> {
-    let sim = simulate(&SimConfig {
+    let mut config = SimConfig {
         seed,
         sensors,
         ..SimConfig::default()
-    })?;
+    };
+    config.protocol.goniometer_rounds = goniometer_rounds;
+    let sim = simulate(&config)?;
     std::fs::create_dir_all(out).map_err(io_err(out))?;
     let mocap = out.join("mocap.csv");
     let gonio = out.join("goniometer.csv");

@@ -134,6 +134,54 @@ fn simulate_fit_evaluate_round_trip() {
     assert!(out.contains("fusion weighted"), "{out}");
 }
 
+/// Two rounds of goniometer holds: ten holds in the CSV, and the fit
+/// trains on each of them as its own cross-validation group.
+#[test]
+fn a_goniometer_session_with_two_rounds_of_holds_fits_on_all_ten() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    run_ok(&[
+        "local",
+        "simulate",
+        "--seed",
+        "4",
+        "--goniometer-rounds",
+        "2",
+        "--out",
+        s(&sim),
+    ]);
+    let truth: Value =
+        serde_json::from_str(&std::fs::read_to_string(sim.join("truth.json")).unwrap()).unwrap();
+    assert_eq!(truth["goniometer_holds"].as_array().unwrap().len(), 10);
+    assert_eq!(truth["config"]["protocol"]["goniometer_rounds"], 2);
+    let cal = dir.path().join("cal.json");
+    run_ok(&[
+        "local",
+        "fit",
+        "--train",
+        s(&sim.join("goniometer.csv")),
+        "--method",
+        "goniometer",
+        "--out",
+        s(&cal),
+    ]);
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
+    assert_eq!(doc["fusions"]["cv_folds"], 10);
+    // Ten holds × 2.5 s × 100 Hz.
+    let rows = doc["training"]["rows"].as_u64().unwrap();
+    assert!((2490..=2510).contains(&rows), "{rows}");
+    assert_eq!(doc["fusions"]["default"], "weighted");
+    let err = run_err(&[
+        "local",
+        "simulate",
+        "--goniometer-rounds",
+        "0",
+        "--out",
+        s(&dir.path().join("never")),
+    ]);
+    assert!(err.contains("--goniometer-rounds"), "{err}");
+}
+
 #[test]
 fn malformed_files_name_the_line_and_column() {
     let dir = tempfile::tempdir().unwrap();

@@ -40,6 +40,11 @@ pub(crate) enum LocalCommand {
         /// With --long-term: length of each daily wear session [default: 150s].
         #[arg(long, requires = "long_term", value_parser = humantime::parse_duration)]
         wear: Option<std::time::Duration>,
+        /// Record the goniometer session's five holds this many times in a
+        /// row, each with its own operator error (docs/accuracy.md,
+        /// section 9: two rounds average the misjudged targets).
+        #[arg(long, default_value_t = 1, conflicts_with = "long_term", value_parser = clap::value_parser!(u32).range(1..=20))]
+        goniometer_rounds: u32,
     },
     /// Calibrate from a session CSV and write the calibration document.
     Fit(FitArgs),
@@ -207,6 +212,7 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
             long_term,
             days,
             wear,
+            goniometer_rounds,
         } => {
             let print = |path: &std::path::Path| {
                 if !json {
@@ -222,7 +228,7 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
                 let done = local::simulate_long_term_to_dir(config, &out, print)?;
                 (done.files, Some(done.migrating))
             } else {
-                let files = local::simulate_to_dir(seed, sensors, &out)?;
+                let files = local::simulate_to_dir(seed, sensors, goniometer_rounds, &out)?;
                 files.iter().for_each(|p| print(p));
                 (files, None)
             };
