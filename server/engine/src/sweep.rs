@@ -169,10 +169,10 @@ pub struct VariantSummary {
 }
 
 /// One summary per (variant, method) present in `runs`, in the order of
-/// [`TissueVariant::ALL`], mocap first.
+/// [`TissueVariant::EVERY`], mocap first.
 pub fn summarise_sweep(runs: &[SweepRun]) -> Vec<VariantSummary> {
     let mut out = Vec::new();
-    for variant in TissueVariant::ALL {
+    for variant in TissueVariant::EVERY {
         for method in [Method::Mocap, Method::Goniometer] {
             let sel: Vec<&SweepRun> = runs
                 .iter()

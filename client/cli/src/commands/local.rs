@@ -65,9 +65,10 @@ pub(crate) enum LocalCommand {
         /// MultiStart starts of the paper solver.
         #[arg(long, default_value_t = Solver::DEFAULT_STARTS)]
         starts: usize,
-        /// Tissue variants to sweep (repeatable, or `all`): standard,
+        /// Tissue variants to sweep (repeatable): standard,
         /// directional_gain, hysteresis, slow_creep, angle_dependent_gain,
-        /// propulsion.
+        /// propulsion, or `all` of these; breathing, tissue_resonance, or
+        /// `held_out` for both (kept out of every design: docs/accuracy.md §8).
         #[arg(long = "variant", value_parser = parse_variant)]
         variants: Vec<VariantArg>,
         /// With --variant: the calibrations' pre-filter: auto
@@ -113,22 +114,29 @@ impl ModelSearchArg {
     }
 }
 
-/// One `--variant` value: a variant, or every one.
+/// One `--variant` value: a variant, every design variant, or the held-out
+/// ones.
 #[derive(Clone, Debug)]
 pub(crate) enum VariantArg {
     One(TissueVariant),
     All,
+    HeldOut,
 }
 
 fn parse_variant(s: &str) -> Result<VariantArg, String> {
-    if s == "all" {
-        return Ok(VariantArg::All);
+    match s {
+        "all" => return Ok(VariantArg::All),
+        "held_out" => return Ok(VariantArg::HeldOut),
+        _ => {}
     }
     TissueVariant::from_name(s)
         .map(VariantArg::One)
         .ok_or_else(|| {
-            let names: Vec<&str> = TissueVariant::ALL.iter().map(|v| v.name()).collect();
-            format!("unknown variant {s:?} (expected all, {})", names.join(", "))
+            let names: Vec<&str> = TissueVariant::EVERY.iter().map(|v| v.name()).collect();
+            format!(
+                "unknown variant {s:?} (expected all, held_out, {})",
+                names.join(", ")
+            )
         })
 }
 
@@ -346,7 +354,18 @@ fn run_sweep(
     let mut chosen: Vec<TissueVariant> = Vec::new();
     for v in variants {
         match v {
-            VariantArg::All => chosen = TissueVariant::ALL.to_vec(),
+            VariantArg::All | VariantArg::HeldOut => {
+                let set: &[TissueVariant] = if matches!(v, VariantArg::All) {
+                    &TissueVariant::ALL
+                } else {
+                    &TissueVariant::HELD_OUT
+                };
+                for v in set {
+                    if !chosen.contains(v) {
+                        chosen.push(*v);
+                    }
+                }
+            }
             VariantArg::One(v) if !chosen.contains(v) => chosen.push(*v),
             VariantArg::One(_) => {}
         }

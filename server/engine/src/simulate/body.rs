@@ -11,6 +11,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::config::{Realism, STANDARD_GRAVITY, SoftTissue, Stream, stream_rng};
+use super::held_out::{Breathing, HeldOutParams, HeldOutState};
 use super::protocol::Trajectory;
 use super::variant::{Propulsion, TissueVariant, VariantParams, VariantState};
 use crate::rotation::{SensorToTrunk, rx, ry, rz};
@@ -177,6 +178,8 @@ pub struct SimulatedSensor {
     /// This sensor's draw of the structural tissue variants (only
     /// `realism.variant` is applied).
     pub variant: VariantParams,
+    /// This sensor's draw of the held-out variants.
+    pub held_out: HeldOutParams,
 }
 
 /// A recipient's body with its sensors.
@@ -190,6 +193,8 @@ pub struct SimulatedBody {
     pub sensors: Vec<SimulatedSensor>,
     /// The push pattern of [`TissueVariant::Propulsion`].
     pub propulsion: Propulsion,
+    /// The breathing of [`TissueVariant::Breathing`].
+    pub breathing: Breathing,
     /// The effects applied when recording.
     pub realism: Realism,
 }
@@ -221,6 +226,8 @@ impl SimulatedBody {
         let mut errors = stream_rng(seed, Stream::SensorErrors);
         let mut variant = stream_rng(seed, Stream::Variant);
         let propulsion = Propulsion::draw(&mut variant);
+        let mut held_out = stream_rng(seed, Stream::HeldOutVariant);
+        let breathing = Breathing::draw(&mut held_out);
         let sensors = (0..sensors)
             .map(|k| {
                 let site = Site::for_index(k);
@@ -241,6 +248,7 @@ impl SimulatedBody {
                     bias_g: bias,
                     scale,
                     variant: VariantParams::draw(&mut variant),
+                    held_out: HeldOutParams::draw(site, &mut held_out),
                 }
             })
             .collect();
@@ -249,6 +257,7 @@ impl SimulatedBody {
             pivot_m,
             sensors,
             propulsion,
+            breathing,
             realism: realism.clone(),
         }
     }
@@ -284,13 +293,14 @@ impl SimulatedBody {
             accel[0] = accel[1];
             accel[n - 1] = accel[n - 2];
         }
-        let mut lags: Vec<(Lag, VariantState)> = self
+        let mut lags: Vec<(Lag, VariantState, Option<HeldOutState>)> = self
             .sensors
             .iter()
             .map(|s| {
                 (
                     Lag::new(&s.tissue, dt),
                     VariantState::new(self.realism.variant, s.variant, dt),
+                    HeldOutState::new(self.realism.variant, s.held_out, s.lever_arm_m.x, dt),
                 )
             })
             .collect();
@@ -307,18 +317,31 @@ impl SimulatedBody {
                 .sensors
                 .iter()
                 .zip(&mut lags)
-                .map(|(s, (lag, variant))| {
+                .map(|(s, (lag, variant, held_out))| {
+                    let bone_accel = acc * s.lever_arm_m;
+                    // A held-out variant's own specific force (trunk frame).
+                    let mut extra: Option<Vector3<f64>> = None;
                     let tissue_from_world = if s.tissue.is_rigid() {
                         trunk_from_world(f.truth, self.heading)
                     } else {
                         let drive = variant.drive(trunk);
                         let [lp, lr] = variant.shape(drive, lag.step(drive));
                         let t = &s.tissue;
-                        let pk = t.gain_pitch * lp + t.coupling_pitch * lr;
-                        let rk = t.gain_roll * lr + t.coupling_roll * lp;
+                        let mut pk = t.gain_pitch * lp + t.coupling_pitch * lr;
+                        let mut rk = t.gain_roll * lr + t.coupling_roll * lp;
+                        if let Some(h) = held_out {
+                            let trunk_now = trunk_from_world(f.truth, self.heading);
+                            let (a, force) =
+                                h.step(f.t, &self.breathing, trunk_now * bone_accel, [pk, rk]);
+                            [pk, rk] = a;
+                            extra = Some(trunk_now.transpose() * force);
+                        }
                         rx(Radians(-rk)) * ry(Radians(pk)) * heading
                     };
-                    let mut f_w = Vector3::z() + acc * s.lever_arm_m;
+                    let mut f_w = Vector3::z() + bone_accel;
+                    if let Some(e) = extra {
+                        f_w += e;
+                    }
                     if propelled {
                         f_w += forward * self.propulsion.forward_g(f.t);
                     }

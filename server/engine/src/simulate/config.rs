@@ -366,6 +366,8 @@ pub enum Stream {
     Markers = 10,
     /// Parameters of the structural tissue variants and of propulsion.
     Variant = 11,
+    /// Parameters of the held-out variants (breathing, tissue resonance).
+    HeldOutVariant = 12,
 }
 
 /// The ChaCha8 generator of one stream of a seed.

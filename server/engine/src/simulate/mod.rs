@@ -21,6 +21,7 @@
 
 mod body;
 mod config;
+mod held_out;
 pub mod longterm;
 mod protocol;
 mod variant;
@@ -32,6 +33,7 @@ pub use config::{
     PeakAngles, ProtocolParams, Realism, SimConfig, SimError, SoftTissue, Stream, Timing,
     stream_rng,
 };
+pub use held_out::{Breathing, HeldOutParams};
 pub(crate) use protocol::goniometer_protocol;
 #[cfg(test)]
 use protocol::{GONIOMETER_SEQUENCE, MOCAP_SEQUENCE, goniometer_target};
@@ -92,6 +94,10 @@ pub struct SensorTruth {
     /// The sensor's variant parameters (only `config.realism.variant`'s apply).
     #[serde(default)]
     pub variant: VariantParams,
+    /// The sensor's held-out variant parameters (only
+    /// `config.realism.variant`'s apply).
+    #[serde(default)]
+    pub held_out: HeldOutParams,
 }
 
 impl SensorTruth {
@@ -108,6 +114,7 @@ impl SensorTruth {
             bias_g: s.bias_g.into(),
             scale: s.scale.into(),
             variant: s.variant,
+            held_out: s.held_out,
         }
     }
 }

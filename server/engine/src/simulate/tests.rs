@@ -382,7 +382,7 @@ fn invalid_configs_are_rejected() {
 fn each_variant_changes_only_the_readings() {
     let base = simulate(&small(5)).unwrap();
     assert_eq!(base.truth.config.realism.variant, TissueVariant::Standard);
-    for v in TissueVariant::ALL.into_iter().skip(1) {
+    for v in TissueVariant::EVERY.into_iter().skip(1) {
         let mut cfg = small(5);
         cfg.realism.variant = v;
         let sim = simulate(&cfg).unwrap();

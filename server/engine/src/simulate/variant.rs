@@ -39,9 +39,18 @@ pub enum TissueVariant {
     /// 0.8–1.2 Hz with 0.03–0.08 g (with a second harmonic), specific force
     /// that is not gravity on every sensor at once.
     Propulsion,
+    /// Held out (round 3, [`super::held_out`]): respiration rocks each
+    /// module at 0.2–0.35 Hz by 0.1–1° (different per site) and moves it in
+    /// and out by a few millimetres.
+    Breathing,
+    /// Held out (round 3, [`super::held_out`]): an under-damped tissue
+    /// (3–8 Hz, ζ 0.2–0.5) driven by the bone's acceleration: overshoot and
+    /// wobble after quick moves.
+    TissueResonance,
 }
 
 impl TissueVariant {
+    /// The variants that defaults have been chosen on (`--variant all`).
     pub const ALL: [TissueVariant; 6] = [
         TissueVariant::Standard,
         TissueVariant::DirectionalGain,
@@ -49,6 +58,24 @@ impl TissueVariant {
         TissueVariant::SlowCreep,
         TissueVariant::AngleDependentGain,
         TissueVariant::Propulsion,
+    ];
+
+    /// Variants fixed before the round-3 model selection and kept out of its
+    /// design (docs/accuracy.md section 8): run them only for a baseline or
+    /// a final evaluation (`--variant held_out`).
+    pub const HELD_OUT: [TissueVariant; 2] =
+        [TissueVariant::Breathing, TissueVariant::TissueResonance];
+
+    /// Every variant: [`Self::ALL`], then [`Self::HELD_OUT`].
+    pub const EVERY: [TissueVariant; 8] = [
+        TissueVariant::Standard,
+        TissueVariant::DirectionalGain,
+        TissueVariant::Hysteresis,
+        TissueVariant::SlowCreep,
+        TissueVariant::AngleDependentGain,
+        TissueVariant::Propulsion,
+        TissueVariant::Breathing,
+        TissueVariant::TissueResonance,
     ];
 
     pub fn name(self) -> &'static str {
@@ -59,11 +86,13 @@ impl TissueVariant {
             TissueVariant::SlowCreep => "slow_creep",
             TissueVariant::AngleDependentGain => "angle_dependent_gain",
             TissueVariant::Propulsion => "propulsion",
+            TissueVariant::Breathing => "breathing",
+            TissueVariant::TissueResonance => "tissue_resonance",
         }
     }
 
     pub fn from_name(s: &str) -> Option<TissueVariant> {
-        Self::ALL.into_iter().find(|v| v.name() == s)
+        Self::EVERY.into_iter().find(|v| v.name() == s)
     }
 }
 
@@ -175,7 +204,11 @@ impl VariantState {
     pub(super) fn shape(&mut self, x: [f64; 2], l: [f64; 2]) -> [f64; 2] {
         let p = &self.params;
         match self.variant {
-            TissueVariant::Standard | TissueVariant::Hysteresis | TissueVariant::Propulsion => l,
+            TissueVariant::Standard
+            | TissueVariant::Hysteresis
+            | TissueVariant::Propulsion
+            | TissueVariant::Breathing
+            | TissueVariant::TissueResonance => l,
             TissueVariant::DirectionalGain => std::array::from_fn(|a| {
                 // A smooth sign (tanh over 5°) so the gain does not jump at 0.
                 l[a] * (1.0 + p.asymmetry[a] * (l[a] / 5f64.to_radians()).tanh())
