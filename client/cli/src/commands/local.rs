@@ -99,6 +99,13 @@ pub(crate) enum ModelSearchArg {
     CvMinimumGated,
     /// The gain model fitted conservatively, the weighted model the default.
     WeightedDefault,
+    /// cv-minimum on smaller folds: each trial cut into 4 blocks,
+    /// leave-one-block-out with a 1 s gap (motion capture).
+    CvMinimumBlocks,
+    /// cv-minimum, plus separate penalties for the rate terms.
+    CvMinimumPerTerm,
+    /// Both: block folds and per-term penalties.
+    CvMinimumBlocksPerTerm,
 }
 
 impl ModelSearchArg {
@@ -110,6 +117,9 @@ impl ModelSearchArg {
             ModelSearchArg::CvMinimum => Some(ModelSearch::CvMinimum),
             ModelSearchArg::CvMinimumGated => Some(ModelSearch::CvMinimumGated),
             ModelSearchArg::WeightedDefault => Some(ModelSearch::WeightedDefault),
+            ModelSearchArg::CvMinimumBlocks => Some(ModelSearch::CvMinimumBlocks),
+            ModelSearchArg::CvMinimumPerTerm => Some(ModelSearch::CvMinimumPerTerm),
+            ModelSearchArg::CvMinimumBlocksPerTerm => Some(ModelSearch::CvMinimumBlocksPerTerm),
         }
     }
 }

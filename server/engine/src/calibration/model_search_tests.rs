@@ -83,3 +83,119 @@ fn a_goniometer_calibration_defaults_to_the_weighted_model() {
     assert!(cal.fusions.gain.is_some());
     assert_eq!(cal.fusions.stats.dim, 2 * 6 + 3);
 }
+
+/// Block folds (round 3): a motion-capture calibration with
+/// `CvMinimumBlocks` cuts each of its five training trials into four
+/// blocks (20 folds), every training row is scored exactly once, no fold
+/// trains on the rows within the gap of the block it holds out, and the
+/// nested CV of the choice is reported; the document reads back equal.
+#[test]
+fn block_folds_hold_out_each_block_with_a_gap() {
+    use crate::fusion::{BLOCK_GAP_S, BLOCKS_PER_TRIAL};
+    let sim = simulate(&SimConfig {
+        seed: 4,
+        sensors: 3,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let opts = CalibrationOptions {
+        trials: Some(TrialSet::parse("0-4").unwrap()),
+        model_search: Some(ModelSearch::CvMinimumBlocks),
+        ..CalibrationOptions::default()
+    };
+    let sel = super::selection::select_training(&sim.mocap, &opts).unwrap();
+    assert_eq!(sel.fold_by, crate::fusion::FoldBy::Block);
+    // Per block: its rows' times; per group: its part (the group mod 3).
+    let mut blocks: std::collections::BTreeMap<u32, Vec<(f64, u32)>> = Default::default();
+    for (&i, g) in sel.frames.iter().zip(&sel.training) {
+        if let Some(g) = g {
+            blocks
+                .entry(g / 3)
+                .or_default()
+                .push((sim.mocap.t(i), g % 3));
+        }
+    }
+    assert_eq!(blocks.len() as u32, 5 * BLOCKS_PER_TRIAL);
+    for (b, rows) in &blocks {
+        let (t0, t1) = rows
+            .iter()
+            .fold((f64::MAX, f64::MIN), |a, r| (a.0.min(r.0), a.1.max(r.0)));
+        let first = b % BLOCKS_PER_TRIAL == 0;
+        let last = b % BLOCKS_PER_TRIAL == BLOCKS_PER_TRIAL - 1;
+        for &(t, part) in rows {
+            // An edge faces a neighbour in the same trial, within the gap.
+            let expect = if !first && t - t0 < BLOCK_GAP_S - 0.02 {
+                Some(0)
+            } else if !last && t1 - t < BLOCK_GAP_S - 0.02 {
+                Some(2)
+            } else if (first || t - t0 > BLOCK_GAP_S + 0.02)
+                && (last || t1 - t > BLOCK_GAP_S + 0.02)
+            {
+                Some(1)
+            } else {
+                None // within a sample of the gap's end
+            };
+            if let Some(p) = expect {
+                assert_eq!(part, p, "block {b} at t = {t}");
+            }
+        }
+    }
+    let cal = calibrate(&sim.mocap, &opts).unwrap();
+    let f = &cal.fusions;
+    assert_eq!(f.fold_by, crate::fusion::FoldBy::Block);
+    assert_eq!(f.cv_folds, (5 * BLOCKS_PER_TRIAL) as usize);
+    assert!(f.nested_cv_rmse_deg.is_some());
+    assert!(f.gain.is_some());
+    let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
+    assert_eq!(back, cal);
+}
+
+/// Per-term penalties (round 3): the per-term search tries every
+/// single-penalty candidate of `CvMinimum` first, so its CV error is never
+/// above `CvMinimum`'s; when it gives the rate terms their own penalty the
+/// document keeps it, the refit without a sensor uses it, and streamed =
+/// offline fusion bit for bit.
+#[test]
+fn per_term_penalties_never_cross_validate_worse_and_are_kept() {
+    let sim = simulate(&SimConfig {
+        seed: 3,
+        sensors: 4,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let fit = |search| {
+        calibrate(
+            &sim.mocap,
+            &CalibrationOptions {
+                trials: Some(TrialSet::parse("0-4").unwrap()),
+                model_search: Some(search),
+                ..CalibrationOptions::default()
+            },
+        )
+        .unwrap()
+    };
+    let (plain, per_term) = (
+        fit(ModelSearch::CvMinimum),
+        fit(ModelSearch::CvMinimumPerTerm),
+    );
+    let cv = |c: &Calibration| c.fusions.cv_rmse_deg[&FusionKind::Gain];
+    assert!(cv(&per_term).pitch <= cv(&plain).pitch);
+    assert!(cv(&per_term).roll <= cv(&plain).roll);
+    // The single-penalty search never writes a rate penalty.
+    let g = plain.fusions.gain.as_ref().unwrap();
+    assert!(g.pitch.rate_lambda.is_none() && g.roll.rate_lambda.is_none());
+    let json = serde_json::to_string(&plain).unwrap();
+    assert!(!json.contains("rate_lambda"));
+    let back: Calibration =
+        serde_json::from_str(&serde_json::to_string(&per_term).unwrap()).unwrap();
+    assert_eq!(back, per_term);
+    let (a, b) = (per_term.fuser().unwrap(), back.fuser().unwrap());
+    let (mut sa, mut sb) = (StreamState::default(), StreamState::default());
+    let s = &sim.mocap;
+    for i in (0..s.len()).step_by(7) {
+        assert_eq!(
+            a.fuse(s.t(i), s.frame_readings(i), &mut sa),
+            b.fuse(s.t(i), s.frame_readings(i), &mut sb)
+        );
+    }
+}

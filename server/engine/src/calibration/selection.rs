@@ -3,8 +3,8 @@
 //! cannot identify a rotation.
 
 use super::error::CalibrationError;
-use super::options::{CalibrationOptions, MIN_POSTURE_SPREAD_DEG, Method};
-use crate::fusion::FoldBy;
+use super::options::{CalibrationOptions, MIN_POSTURE_SPREAD_DEG, Method, model_search_of};
+use crate::fusion::{BLOCK_GAP_S, BLOCKS_PER_TRIAL, BlockPart, FoldBy, block_group};
 use crate::session::{Session, TrialSet};
 use crate::units::TrunkAngles;
 
@@ -82,10 +82,35 @@ pub(super) fn select_training(
         .filter(|&(pos, &i)| is_training(pos, i))
         .map(|(_, &i)| session.trial(i))
         .collect();
-    let fold_by = if training_trials.len() >= 3 {
-        FoldBy::Trial
-    } else {
-        FoldBy::Hold
+    let fold_by = match training_trials.len() >= 3 {
+        true if opts.method == Method::Mocap && model_search_of(opts).block_folds() => {
+            FoldBy::Block
+        }
+        true => FoldBy::Trial,
+        false => FoldBy::Hold,
+    };
+    // Block folds: each training trial's span of training rows, in order.
+    let mut spans: std::collections::BTreeMap<u32, (f64, f64)> = Default::default();
+    if fold_by == FoldBy::Block {
+        for (pos, &i) in frames.iter().enumerate() {
+            if is_training(pos, i) {
+                let e = spans
+                    .entry(session.trial(i))
+                    .or_insert((session.t(i), session.t(i)));
+                e.0 = e.0.min(session.t(i));
+                e.1 = e.1.max(session.t(i));
+            }
+        }
+    }
+    let trial_order: std::collections::BTreeMap<u32, u32> = spans
+        .keys()
+        .enumerate()
+        .map(|(n, &t)| (t, n as u32))
+        .collect();
+    let block_of = |i: usize| {
+        let trial = session.trial(i);
+        let (t0, t1) = spans[&trial];
+        block_group_of(trial_order[&trial], session.t(i), t0, t1)
     };
     let training = frames
         .iter()
@@ -94,6 +119,7 @@ pub(super) fn select_training(
             is_training(pos, i).then(|| match fold_by {
                 FoldBy::Trial => session.trial(i),
                 FoldBy::Hold => holds[pos].0,
+                FoldBy::Block => block_of(i),
             })
         })
         .collect::<Vec<_>>();
@@ -115,6 +141,25 @@ pub(super) fn select_training(
         training,
         fold_by,
     })
+}
+
+/// The CV group of a training row at `t` of the `trial_index`-th training
+/// trial, whose training rows span `[t0, t1]`: [`BLOCKS_PER_TRIAL`] blocks
+/// of equal duration, with the rows within [`BLOCK_GAP_S`] of a boundary
+/// between two of them marked as that block's edge.
+fn block_group_of(trial_index: u32, t: f64, t0: f64, t1: f64) -> u32 {
+    let k = BLOCKS_PER_TRIAL;
+    let len = (t1 - t0).max(f64::MIN_POSITIVE) / k as f64;
+    let local = (((t - t0) / len).floor().max(0.0) as u32).min(k - 1);
+    let start = t0 + local as f64 * len;
+    let part = if local > 0 && t - start < BLOCK_GAP_S {
+        BlockPart::Start
+    } else if local + 1 < k && start + len - t <= BLOCK_GAP_S {
+        BlockPart::End
+    } else {
+        BlockPart::Core
+    };
+    block_group(trial_index * k + local, part)
 }
 
 /// With a single posture all gravity directions coincide and the rotation

@@ -2,18 +2,19 @@
 //! leave-one-group-out cross-validation (groups = trials, or holds for a
 //! one-trial goniometer session).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use nalgebra::DVector;
 
 use super::gain::{GainTerms, gain_axis_for, weighted_coefs};
 use super::model_search::{
-    ModelSearch, candidates, choose, folds_of, mean_and_se, nested_cv, prior_candidate,
+    ModelSearch, block_plans, candidates, choose, folds_of, leave_one_group_out, mean_and_se,
+    nested_cv, prior_candidate,
 };
 use super::prior::AxisPrior;
 use super::set::{CvError, FoldBy, FusionSet};
 use super::simplex::fit_weights;
-use super::stats::{FusionTrainingSet, GramStats};
+use super::stats::FusionTrainingSet;
 use super::townsend::{townsend_sigma_for, townsend_weights};
 use super::types::{Axis, FusionError, FusionKind, PerAxis, SensorMask};
 
@@ -81,15 +82,21 @@ pub(crate) fn fit_fusions_scored(
     let mut cv_rmse = BTreeMap::new();
     let mut gain = None;
     let mut nested = None;
-    let folds = set.group_count();
+    // Block folds only where the selection cut the trials into blocks.
+    let plans = if fold_by == FoldBy::Block {
+        block_plans(&set.groups)
+    } else {
+        leave_one_group_out(&set.groups)
+    };
+    let folds = plans.len();
     // Per axis: the weighted and the chosen gain model's per-fold SSE.
     let mut fold_sse: PerAxis<(Vec<f64>, Vec<f64>)> = PerAxis::default();
     if folds >= 2 {
-        let fold_data = folds_of(&total, set.groups.values(), layout)?;
+        let fold_data = folds_of(&total, &set.groups, &plans, &BTreeSet::new(), layout)?;
         let rows = total.rows as f64;
         let mut weighted_cv = [0.0; 2];
         let mut townsend_cv = [0.0; 2];
-        let mut chosen = [(GainTerms::Offset, None, f64::INFINITY); 2];
+        let mut chosen = [(GainTerms::Offset, None, None, f64::INFINITY); 2];
         for axis in Axis::BOTH {
             let base_idx = GainTerms::Offset.indices(layout, axis, full);
             let mut sse_t = 0.0;
@@ -111,18 +118,17 @@ pub(crate) fn fit_fusions_scored(
                 }
             };
             let best_rmse = (best.fold_sse.iter().sum::<f64>() / rows).sqrt();
-            chosen[axis as usize] = (best.terms, best.lambda, best_rmse);
+            chosen[axis as usize] = (best.terms, best.lambda, best.rate_lambda, best_rmse);
             let pair = (sse_w, best.fold_sse.clone());
             match axis {
                 Axis::Pitch => fold_sse.pitch = pair,
                 Axis::Roll => fold_sse.roll = pair,
             }
         }
-        let groups: Vec<&GramStats> = set.groups.values().collect();
         // Not for the conservative search: its documents stay exactly
         // those of engines before the nested CV existed.
         if search != ModelSearch::Conservative && !search.uses_prior() {
-            nested = nested_cv(&groups, &total, layout, search)?;
+            nested = nested_cv(&set.groups, &plans, &total, layout, search)?;
         }
         // The gate: a choice whose nested CV (the honest estimate of the
         // whole selection) does not beat the weighted model's CV falls back
@@ -131,7 +137,7 @@ pub(crate) fn fit_fusions_scored(
             for axis in Axis::BOTH {
                 let a = axis as usize;
                 if *nested.get(axis) >= weighted_cv[a] {
-                    chosen[a] = (GainTerms::Offset, None, weighted_cv[a]);
+                    chosen[a] = (GainTerms::Offset, None, None, weighted_cv[a]);
                     match axis {
                         Axis::Pitch => fold_sse.pitch.1 = fold_sse.pitch.0.clone(),
                         Axis::Roll => fold_sse.roll.1 = fold_sse.roll.0.clone(),
@@ -145,9 +151,9 @@ pub(crate) fn fit_fusions_scored(
         };
         cv_rmse.insert(FusionKind::Weighted, per_axis(weighted_cv));
         cv_rmse.insert(FusionKind::Townsend, per_axis(townsend_cv));
-        cv_rmse.insert(FusionKind::Gain, per_axis(chosen.map(|c| c.2)));
+        cv_rmse.insert(FusionKind::Gain, per_axis(chosen.map(|c| c.3)));
         gain = Some(PerAxis::try_from_fn(|axis| {
-            let (terms, lambda, _) = chosen[axis as usize];
+            let (terms, lambda, rate_lambda, _) = chosen[axis as usize];
             gain_axis_for(
                 &total,
                 layout,
@@ -155,6 +161,7 @@ pub(crate) fn fit_fusions_scored(
                 full,
                 terms,
                 lambda,
+                rate_lambda,
                 weighted.get(axis),
                 prior.map(|p| p.get(axis)),
             )
@@ -289,13 +296,12 @@ mod tests {
     /// `θ ≈ a + τ ρ`, so the fitted rate coefficient over the angle's is the
     /// lag; and the cross-validated choice takes a rate term and more than
     /// halves the weighted model's error.
-    #[test]
-    fn a_known_lag_is_recovered_by_the_sensor_rate_term() {
+    /// One sensor reading the trunk's pitch `tau` late, five trials of
+    /// broadband motion.
+    fn lagged_set(tau: f64) -> FusionTrainingSet {
         use crate::fusion::StreamState;
-        use crate::fusion::gain::gain_axis_for;
         use crate::fusion::types::MAX_SENSORS;
         use crate::units::TrunkAngles;
-        let tau = 0.2;
         let mut set = FusionTrainingSet::new(1, true).unwrap();
         for g in 0..5u32 {
             let mut state = StreamState::default();
@@ -321,6 +327,14 @@ mod tests {
                 );
             }
         }
+        set
+    }
+
+    #[test]
+    fn a_known_lag_is_recovered_by_the_sensor_rate_term() {
+        use crate::fusion::gain::gain_axis_for;
+        let tau = 0.2;
+        let set = lagged_set(tau);
         let total = set.total();
         let w = DVector::from_vec(vec![1.0]);
         let fit = gain_axis_for(
@@ -330,6 +344,7 @@ mod tests {
             SensorMask(1),
             GainTerms::SensorRate,
             Some(1e-4),
+            None,
             &w,
             None,
         )
@@ -355,6 +370,49 @@ mod tests {
         // the choice itself (the selection costs little here).
         let nested = fusions.nested_cv_rmse_deg.expect("five groups");
         assert!(nested.pitch < 0.5 * wt.pitch, "{nested:?} vs {wt:?}");
+    }
+
+    /// Per-term penalties: the rate term's own penalty acts on the rate
+    /// alone. With the gains pinned to eq. (8) (a huge penalty) and the rate
+    /// free, the lag is still recovered; with the rate pinned it is 0; and a
+    /// rate penalty equal to the common one is the single-penalty fit bit
+    /// for bit.
+    #[test]
+    fn a_rate_penalty_of_its_own_shrinks_only_the_rate() {
+        use crate::fusion::gain::gain_axis_for;
+        let tau = 0.2;
+        let set = lagged_set(tau);
+        let total = set.total();
+        let w = DVector::from_vec(vec![1.0]);
+        let fit = |lambda: f64, rate: Option<f64>| {
+            gain_axis_for(
+                &total,
+                set.layout,
+                Axis::Pitch,
+                SensorMask(1),
+                GainTerms::SensorRate,
+                Some(lambda),
+                rate,
+                &w,
+                None,
+            )
+            .unwrap()
+        };
+        let free_rate = fit(1e6, Some(1e-4));
+        assert!((free_rate.sensor[0] - 1.0).abs() < 1e-3, "{free_rate:?}");
+        assert!(free_rate.intercept_deg.abs() < 1e-3, "{free_rate:?}");
+        let lag = free_rate.sensor_rate_s[0];
+        assert!((lag - tau).abs() < 0.1 * tau, "lag {lag} s");
+        assert_eq!(free_rate.rate_lambda, Some(1e-4));
+        let pinned_rate = fit(1e-4, Some(1e6));
+        assert!(pinned_rate.sensor_rate_s[0].abs() < 1e-3, "{pinned_rate:?}");
+        let same = fit(1e-4, Some(1e-4));
+        let single = fit(1e-4, None);
+        assert_eq!(
+            (same.intercept_deg, &same.sensor, &same.sensor_rate_s),
+            (single.intercept_deg, &single.sensor, &single.sensor_rate_s)
+        );
+        assert_eq!(single.rate_lambda, None);
     }
 
     /// The conservative search on data without per-sensor rates is today's:

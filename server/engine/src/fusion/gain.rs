@@ -54,6 +54,11 @@ impl GainTerms {
         )
     }
 
+    /// Whether the terms have a rate term (common or per sensor).
+    pub(super) fn has_rates(self) -> bool {
+        self == GainTerms::CrossRate || self.has_sensor_rates()
+    }
+
     /// Whether the terms need each sensor's own rates as features.
     pub(super) fn has_sensor_rates(self) -> bool {
         matches!(self, GainTerms::SensorRate | GainTerms::CrossSensorRate)
@@ -97,6 +102,12 @@ impl GainTerms {
 pub(super) const GAIN_LAMBDAS: [f64; 11] =
     [1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0];
 
+/// The per-term search (issue 11, round 3): the penalty on the gain and
+/// offset terms and, separately, on the rate terms (a rate's coefficient is
+/// a lag, seconds, and may need more or less shrinking than a gain).
+pub(super) const PER_TERM_BASE_LAMBDAS: [f64; 5] = [1e-3, 0.01, 0.1, 1.0, 10.0];
+pub(super) const PER_TERM_RATE_LAMBDAS: [f64; 5] = [1e-4, 1e-3, 0.01, 0.1, 1.0];
+
 /// Floors on a feature's RMS when scaling its penalty, so that a feature the
 /// training data never excites (rates in a goniometer hold, roll in a
 /// pitch-only session) stays pinned to its prior instead of going free.
@@ -111,6 +122,11 @@ pub struct GainAxis {
     /// a [`Self::prior`], the strength κ of that prior (degrees², see
     /// `fusion::prior`).
     pub lambda: Option<f64>,
+    /// The penalty on the rate terms where the per-term search gave them
+    /// their own; absent: `lambda` for every term (and in documents written
+    /// before it, which therefore fuse exactly as they always did).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rate_lambda: Option<f64>,
     pub intercept_deg: f64,
     /// Per-sensor coefficient on the own-axis angle.
     pub sensor: Vec<f64>,
@@ -143,7 +159,9 @@ pub(super) fn weighted_coefs(w: &DVector<f64>) -> DVector<f64> {
 
 /// Ridge fit toward the weighted prior of the model `terms` on the sensors
 /// of `mask`; coefficients over `terms.indices(..)` (intercept first, then
-/// own-axis sensors in mask order, ...).
+/// own-axis sensors in mask order, ...). `rate_lambda`: the rate terms'
+/// own penalty (`None`: `lambda`).
+#[allow(clippy::too_many_arguments)]
 pub(super) fn fit_gain(
     stats: &GramStats,
     layout: Layout,
@@ -151,6 +169,7 @@ pub(super) fn fit_gain(
     terms: GainTerms,
     mask: SensorMask,
     lambda: f64,
+    rate_lambda: Option<f64>,
     prior_weights: &DVector<f64>,
 ) -> Option<DVector<f64>> {
     if !terms.fits(layout) {
@@ -158,7 +177,15 @@ pub(super) fn fit_gain(
     }
     let idx = terms.indices(layout, axis, mask);
     if terms != GainTerms::Common {
-        return fit_ridge(stats, layout, axis, &idx, lambda, prior_weights);
+        let rate_lambda = rate_lambda.unwrap_or(lambda);
+        return fit_ridge(
+            stats,
+            layout,
+            axis,
+            &idx,
+            [lambda, rate_lambda],
+            prior_weights,
+        );
     }
     // ā = c + g · Σ w_k a_k: the coefficients are P θ with θ = (c, g) and
     // P = [e_0, (0, w)]; the ridge pulls θ toward (0, 1).
@@ -185,13 +212,14 @@ pub(super) fn fit_gain(
 }
 
 /// Ridge regression toward the weighted prior on features `idx` (intercept
-/// first, then own-axis sensors in `mask` order, ...).
+/// first, then own-axis sensors in `mask` order, ...); `lambda` = (penalty
+/// on the angle and offset terms, penalty on the rate terms).
 fn fit_ridge(
     stats: &GramStats,
     layout: Layout,
     axis: Axis,
     idx: &[usize],
-    lambda: f64,
+    lambda: [f64; 2],
     prior_weights: &DVector<f64>,
 ) -> Option<DVector<f64>> {
     let m = idx.len();
@@ -205,14 +233,15 @@ fn fit_ridge(
     let mut a = g;
     let mut rhs = c;
     for (p, &i) in idx.iter().enumerate() {
+        let is_rate = i >= layout.rate(Axis::Pitch);
         let floor = if i == 0 {
             1.0
-        } else if i >= layout.rate(Axis::Pitch) {
+        } else if is_rate {
             RATE_FLOOR_DEG_S * RATE_FLOOR_DEG_S
         } else {
             ANGLE_FLOOR_DEG * ANGLE_FLOOR_DEG
         };
-        let d = lambda * (stats.xtx[i * stats.dim + i]).max(rows * floor);
+        let d = lambda[is_rate as usize] * (stats.xtx[i * stats.dim + i]).max(rows * floor);
         a[(p, p)] += d;
         rhs[p] += d * prior[p];
     }
@@ -230,6 +259,7 @@ pub(super) fn gain_axis_for(
     mask: SensorMask,
     terms: GainTerms,
     lambda: Option<f64>,
+    rate_lambda: Option<f64>,
     weights: &DVector<f64>,
     prior: Option<&AxisPrior>,
 ) -> Option<GainAxis> {
@@ -240,6 +270,7 @@ pub(super) fn gain_axis_for(
     let mut out = GainAxis {
         terms,
         lambda,
+        rate_lambda: rate_lambda.filter(|_| lambda.is_some() && prior.is_none()),
         intercept_deg: 0.0,
         sensor: vec![0.0; n],
         cross: vec![0.0; n],
@@ -260,7 +291,16 @@ pub(super) fn gain_axis_for(
     };
     let beta = match prior {
         Some(p) => fit_toward_prior(stats, layout, axis, mask, p, weights, lambda)?,
-        None => fit_gain(stats, layout, axis, terms, mask, lambda, weights)?,
+        None => fit_gain(
+            stats,
+            layout,
+            axis,
+            terms,
+            mask,
+            lambda,
+            rate_lambda,
+            weights,
+        )?,
     };
     out.intercept_deg = beta[0];
     let m = present.len();

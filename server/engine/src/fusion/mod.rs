@@ -66,7 +66,8 @@ pub(crate) use cross_validation::{FoldScores, beats_fold_by_fold, fit_fusions_sc
 pub(crate) use fuser::frame_features;
 pub use fuser::{FusedFrame, Fuser};
 pub use gain::{GainAxis, GainTerms};
-pub use model_search::ModelSearch;
+pub use model_search::{BLOCK_GAP_S, BLOCKS_PER_TRIAL, ModelSearch};
+pub(crate) use model_search::{BlockPart, block_group};
 pub(crate) use prefilter::CANDIDATE_CUTOFFS_HZ;
 pub use prefilter::PreFilter;
 pub(crate) use prior::corrections;

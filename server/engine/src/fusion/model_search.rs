@@ -2,10 +2,14 @@
 //! cross-validation, under one of two rules ([`ModelSearch`]), and the nested
 //! cross-validation that measures what the choice itself costs.
 
+use std::collections::{BTreeMap, BTreeSet};
+
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
-use super::gain::{GAIN_LAMBDAS, GainTerms, fit_gain, weighted_coefs};
+use super::gain::{
+    GAIN_LAMBDAS, GainTerms, PER_TERM_BASE_LAMBDAS, PER_TERM_RATE_LAMBDAS, fit_gain, weighted_coefs,
+};
 use super::prior::{AxisPrior, eb_strength, fit_toward_prior};
 use super::simplex::fit_weights;
 use super::stats::{GramStats, Layout};
@@ -45,10 +49,30 @@ pub enum ModelSearch {
     /// [`Self::EmpiricalPrior`], but the default only if its
     /// leave-one-group-out error beats the weighted model's (the usual rule).
     EmpiricalPriorCv,
+    /// [`Self::CvMinimum`] on smaller folds: each training trial cut into
+    /// [`BLOCKS_PER_TRIAL`] contiguous blocks, leave-one-block-out, with the
+    /// neighbouring blocks' rows within [`BLOCK_GAP_S`] of the held-out
+    /// block left out of its training (smoothing and tissue lag leak across
+    /// a boundary). Motion capture only (round 3, docs/accuracy.md §8).
+    CvMinimumBlocks,
+    /// [`Self::CvMinimum`] with, besides its candidates, separate penalties
+    /// for the rate terms and for the gain and offset terms
+    /// ([`PER_TERM_BASE_LAMBDAS`] × [`PER_TERM_RATE_LAMBDAS`]).
+    CvMinimumPerTerm,
+    /// Both: [`Self::CvMinimumBlocks`]' folds, [`Self::CvMinimumPerTerm`]'s
+    /// candidates.
+    CvMinimumBlocksPerTerm,
 }
 
+/// [`ModelSearch::CvMinimumBlocks`]: blocks per training trial.
+pub const BLOCKS_PER_TRIAL: u32 = 4;
+/// [`ModelSearch::CvMinimumBlocks`]: the gap left out of training on each
+/// side of a held-out block, seconds (the 0.1 s rate smoothing and lags of
+/// up to ~0.3 s, with margin; fixed before any run).
+pub const BLOCK_GAP_S: f64 = 1.0;
+
 impl ModelSearch {
-    pub const ALL: [ModelSearch; 7] = [
+    pub const ALL: [ModelSearch; 10] = [
         ModelSearch::Conservative,
         ModelSearch::ConservativeGated,
         ModelSearch::CvMinimum,
@@ -56,6 +80,9 @@ impl ModelSearch {
         ModelSearch::WeightedDefault,
         ModelSearch::EmpiricalPrior,
         ModelSearch::EmpiricalPriorCv,
+        ModelSearch::CvMinimumBlocks,
+        ModelSearch::CvMinimumPerTerm,
+        ModelSearch::CvMinimumBlocksPerTerm,
     ];
 
     pub fn name(self) -> &'static str {
@@ -67,7 +94,26 @@ impl ModelSearch {
             ModelSearch::WeightedDefault => "weighted_default",
             ModelSearch::EmpiricalPrior => "empirical_prior",
             ModelSearch::EmpiricalPriorCv => "empirical_prior_cv",
+            ModelSearch::CvMinimumBlocks => "cv_minimum_blocks",
+            ModelSearch::CvMinimumPerTerm => "cv_minimum_per_term",
+            ModelSearch::CvMinimumBlocksPerTerm => "cv_minimum_blocks_per_term",
         }
+    }
+
+    /// Whether the folds are blocks of trials ([`Self::CvMinimumBlocks`]).
+    pub fn block_folds(self) -> bool {
+        matches!(
+            self,
+            ModelSearch::CvMinimumBlocks | ModelSearch::CvMinimumBlocksPerTerm
+        )
+    }
+
+    /// Whether the rate terms get their own penalty among the candidates.
+    fn per_term(self) -> bool {
+        matches!(
+            self,
+            ModelSearch::CvMinimumPerTerm | ModelSearch::CvMinimumBlocksPerTerm
+        )
     }
 
     /// Whether the gain model is shrunk toward a prior from other
@@ -86,7 +132,14 @@ impl ModelSearch {
 
     /// Whether the plain minimum (not the conservative rule) chooses.
     fn plain_minimum(self) -> bool {
-        matches!(self, ModelSearch::CvMinimum | ModelSearch::CvMinimumGated)
+        matches!(
+            self,
+            ModelSearch::CvMinimum
+                | ModelSearch::CvMinimumGated
+                | ModelSearch::CvMinimumBlocks
+                | ModelSearch::CvMinimumPerTerm
+                | ModelSearch::CvMinimumBlocksPerTerm
+        )
     }
 
     /// Whether the nested cross-validation may veto the gain model.
@@ -119,24 +172,113 @@ impl ModelSearch {
     }
 }
 
-/// One cross-validation fold: the statistics it trains on, the group it
+/// One cross-validation fold: the statistics it trains on, the rows it
 /// holds out and the weighted (eq. 8) prior fitted on its training rows.
-pub(super) struct Fold<'a> {
+pub(super) struct Fold {
     pub(super) train: GramStats,
-    pub(super) held: &'a GramStats,
+    pub(super) held: GramStats,
     pub(super) w: PerAxis<DVector<f64>>,
 }
 
-/// The leave-one-group-out folds of `groups`, whose sum is `total`.
-pub(super) fn folds_of<'a>(
-    total: &GramStats,
-    groups: impl Iterator<Item = &'a GramStats>,
-    layout: Layout,
-) -> Result<Vec<Fold<'a>>, FusionError> {
-    let full = SensorMask::all(layout.n);
+/// Which groups a fold scores (`held`) and which it takes out of its
+/// training (`removed`: the held ones and any gap around them).
+#[derive(Clone, Debug, PartialEq)]
+pub(super) struct FoldPlan {
+    pub(super) held: Vec<u32>,
+    pub(super) removed: Vec<u32>,
+}
+
+/// Leave-one-group-out: one fold per group.
+pub(super) fn leave_one_group_out(groups: &BTreeMap<u32, GramStats>) -> Vec<FoldPlan> {
     groups
-        .map(|held| {
-            let train = total.combine(held, -1.0);
+        .keys()
+        .map(|&g| FoldPlan {
+            held: vec![g],
+            removed: vec![g],
+        })
+        .collect()
+}
+
+/// The group of a training row under block folds: block `b` (numbered
+/// across trials) has its core `3b + 1` and, within the gap of a boundary
+/// with the next or previous block *of the same trial*, its edges `3b` and
+/// `3b + 2`.
+pub(crate) fn block_group(block: u32, part: BlockPart) -> u32 {
+    3 * block + part as u32
+}
+
+/// Where in its block a row lies (see [`block_group`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum BlockPart {
+    /// Within the gap after the previous block of the same trial.
+    Start = 0,
+    Core = 1,
+    /// Within the gap before the next block of the same trial.
+    End = 2,
+}
+
+/// Leave-one-block-out with a gap: block `b` is scored on all its rows and
+/// its neighbours' edges facing it leave the training too.
+pub(super) fn block_plans(groups: &BTreeMap<u32, GramStats>) -> Vec<FoldPlan> {
+    let blocks: BTreeSet<u32> = groups.keys().map(|g| g / 3).collect();
+    blocks
+        .into_iter()
+        .map(|b| {
+            let held: Vec<u32> = (0..3)
+                .map(|p| 3 * b + p)
+                .filter(|g| groups.contains_key(g))
+                .collect();
+            let mut removed = held.clone();
+            let facing = [
+                b.checked_sub(1).map(|p| block_group(p, BlockPart::End)),
+                Some(block_group(b + 1, BlockPart::Start)),
+            ];
+            removed.extend(
+                facing
+                    .into_iter()
+                    .flatten()
+                    .filter(|g| groups.contains_key(g)),
+            );
+            FoldPlan { held, removed }
+        })
+        .collect()
+}
+
+/// The sum of `keys`' statistics that are not in `skip` (`None`: none).
+fn sum_of(
+    groups: &BTreeMap<u32, GramStats>,
+    keys: &[u32],
+    skip: &BTreeSet<u32>,
+) -> Option<GramStats> {
+    let mut it = keys
+        .iter()
+        .filter(|k| !skip.contains(k))
+        .filter_map(|k| groups.get(k));
+    let first = it.next()?.clone();
+    Some(it.fold(first, |acc, g| acc.combine(g, 1.0)))
+}
+
+/// The folds of `plans` on `train` (the sum of every group not in `skip`):
+/// each fold trains on `train` less its removed groups and scores its held
+/// ones, leaving out what `skip` already took. A plan with nothing left to
+/// score is no fold.
+pub(super) fn folds_of(
+    train: &GramStats,
+    groups: &BTreeMap<u32, GramStats>,
+    plans: &[FoldPlan],
+    skip: &BTreeSet<u32>,
+    layout: Layout,
+) -> Result<Vec<Fold>, FusionError> {
+    let full = SensorMask::all(layout.n);
+    plans
+        .iter()
+        .filter_map(|p| {
+            let held = sum_of(groups, &p.held, skip)?;
+            let removed = sum_of(groups, &p.removed, skip)?;
+            Some((held, removed))
+        })
+        .map(|(held, removed)| {
+            let train = train.combine(&removed, -1.0);
             let w = PerAxis::try_from_fn(|axis| fit_weights(&train, layout, axis, full))?;
             Ok(Fold { train, held, w })
         })
@@ -148,6 +290,8 @@ pub(super) fn folds_of<'a>(
 pub(super) struct Candidate {
     pub(super) terms: GainTerms,
     pub(super) lambda: Option<f64>,
+    /// The rate terms' own penalty (per-term search); `None`: `lambda`.
+    pub(super) rate_lambda: Option<f64>,
     pub(super) fold_sse: Vec<f64>,
 }
 
@@ -155,7 +299,7 @@ pub(super) struct Candidate {
 /// the weighted model first, then decreasing λ, for each λ the fewest terms
 /// first (ties go to the earlier one under both rules).
 pub(super) fn candidates(
-    folds: &[Fold<'_>],
+    folds: &[Fold],
     layout: Layout,
     axis: Axis,
     search: ModelSearch,
@@ -169,24 +313,45 @@ pub(super) fn candidates(
     let mut out = vec![Candidate {
         terms: GainTerms::Offset,
         lambda: None,
+        rate_lambda: None,
         fold_sse: weighted,
     }];
+    let mut push = |terms: GainTerms, lambda: f64, rate_lambda: Option<f64>| {
+        let idx = terms.indices(layout, axis, full);
+        let fold_sse: Option<Vec<f64>> = folds
+            .iter()
+            .map(|f| {
+                let w = f.w.get(axis);
+                fit_gain(&f.train, layout, axis, terms, full, lambda, rate_lambda, w)
+                    .map(|beta| f.held.sse(axis, &idx, &beta))
+            })
+            .collect();
+        if let Some(fold_sse) = fold_sse {
+            out.push(Candidate {
+                terms,
+                lambda: Some(lambda),
+                rate_lambda,
+                fold_sse,
+            });
+        }
+    };
     for &lambda in GAIN_LAMBDAS.iter().rev() {
         for &terms in search.terms(layout) {
-            let idx = terms.indices(layout, axis, full);
-            let fold_sse: Option<Vec<f64>> = folds
-                .iter()
-                .map(|f| {
-                    fit_gain(&f.train, layout, axis, terms, full, lambda, f.w.get(axis))
-                        .map(|beta| f.held.sse(axis, &idx, &beta))
-                })
-                .collect();
-            if let Some(fold_sse) = fold_sse {
-                out.push(Candidate {
-                    terms,
-                    lambda: Some(lambda),
-                    fold_sse,
-                });
+            push(terms, lambda, None);
+        }
+    }
+    // After the single-penalty candidates, so that ties keep them.
+    if search.per_term() {
+        for &lambda in PER_TERM_BASE_LAMBDAS.iter().rev() {
+            for &rate in PER_TERM_RATE_LAMBDAS.iter().rev() {
+                if rate == lambda {
+                    continue;
+                }
+                for &terms in search.terms(layout) {
+                    if terms.has_rates() {
+                        push(terms, lambda, Some(rate));
+                    }
+                }
             }
         }
     }
@@ -197,7 +362,7 @@ pub(super) fn candidates(
 /// fold with the empirical-Bayes strength of its own training rows; its
 /// `lambda` is the strength on `total` (what the calibration stores).
 pub(super) fn prior_candidate(
-    folds: &[Fold<'_>],
+    folds: &[Fold],
     total: &GramStats,
     layout: Layout,
     axis: Axis,
@@ -224,13 +389,14 @@ pub(super) fn prior_candidate(
     Ok(Candidate {
         terms: GainTerms::CrossSensorRate,
         lambda: Some(strength(total, &w, folds.len())),
+        rate_lambda: None,
         fold_sse,
     })
 }
 
 /// The index of the candidate `search` chooses (`candidates[0]`, the
 /// weighted model, is always a valid answer).
-pub(super) fn choose(search: ModelSearch, candidates: &[Candidate], folds: &[Fold<'_>]) -> usize {
+pub(super) fn choose(search: ModelSearch, candidates: &[Candidate], folds: &[Fold]) -> usize {
     let rows: f64 = folds
         .iter()
         .map(|f| f.held.rows as f64)
@@ -256,7 +422,7 @@ pub(super) fn choose(search: ModelSearch, candidates: &[Candidate], folds: &[Fol
 /// 2. among the eligible, the one-standard-error rule (Hastie, Tibshirani &
 ///    Friedman, ESL §7.10): from most to least regularised, the first whose
 ///    pooled CV MSE is within one standard error of the best.
-fn one_standard_error_choice(candidates: &[Candidate], folds: &[Fold<'_>], rows: f64) -> usize {
+fn one_standard_error_choice(candidates: &[Candidate], folds: &[Fold], rows: f64) -> usize {
     let fold_rows: Vec<f64> = folds.iter().map(|f| f.held.rows.max(1) as f64).collect();
     let per_fold =
         |sse: &[f64]| -> Vec<f64> { sse.iter().zip(&fold_rows).map(|(s, r)| s / r).collect() };
@@ -298,34 +464,43 @@ pub(super) fn mean_and_se(v: &[f64]) -> (f64, f64) {
     (mean, (var / k).sqrt())
 }
 
-/// Nested leave-one-group-out cross-validation of the whole choice: for
-/// each outer group, `search` chooses terms and penalty by cross-validation
-/// on the *other* groups only, the choice is fitted on them and scored on
-/// the outer group. The gap between this RMSE and the chosen candidate's
-/// own CV RMSE is what the selection costs (optimism of the minimum).
-/// `None` with fewer than three groups (the inner CV needs two).
+/// Nested cross-validation of the whole choice: for each outer fold of
+/// `plans`, `search` chooses terms and penalty by cross-validation on the
+/// *other* folds only (less the outer fold's removed rows), the choice is
+/// fitted on the outer fold's training rows and scored on its held rows.
+/// The gap between this RMSE and the chosen candidate's own CV RMSE is what
+/// the selection costs (optimism of the minimum). `None` with fewer than
+/// three folds (the inner CV needs two).
 pub(super) fn nested_cv(
-    groups: &[&GramStats],
+    groups: &BTreeMap<u32, GramStats>,
+    plans: &[FoldPlan],
     total: &GramStats,
     layout: Layout,
     search: ModelSearch,
 ) -> Result<Option<PerAxis<f64>>, FusionError> {
-    if groups.len() < 3 {
+    if plans.len() < 3 {
         return Ok(None);
     }
     let full = SensorMask::all(layout.n);
     let mut sse = [0.0f64; 2];
-    for (o, &outer) in groups.iter().enumerate() {
-        let train = total.combine(outer, -1.0);
-        let inner = folds_of(
-            &train,
-            groups
-                .iter()
-                .enumerate()
-                .filter(|&(i, _)| i != o)
-                .map(|(_, g)| *g),
-            layout,
-        )?;
+    let mut scored = 0usize;
+    for (o, outer) in plans.iter().enumerate() {
+        let skip: BTreeSet<u32> = outer.removed.iter().copied().collect();
+        let none = BTreeSet::new();
+        let (Some(held), Some(removed)) = (
+            sum_of(groups, &outer.held, &none),
+            sum_of(groups, &outer.removed, &none),
+        ) else {
+            continue;
+        };
+        let train = total.combine(&removed, -1.0);
+        let others: Vec<FoldPlan> = plans
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| i != o)
+            .map(|(_, p)| p.clone())
+            .collect();
+        let inner = folds_of(&train, groups, &others, &skip, layout)?;
         for axis in Axis::BOTH {
             let cands = candidates(&inner, layout, axis, search);
             let pick = &cands[choose(search, &cands, &inner)];
@@ -337,15 +512,24 @@ pub(super) fn nested_cv(
                 ),
                 Some(lambda) => (
                     pick.terms.indices(layout, axis, full),
-                    fit_gain(&train, layout, axis, pick.terms, full, lambda, &w).ok_or_else(
-                        || FusionError::Inconsistent("gain model is singular".into()),
-                    )?,
+                    fit_gain(
+                        &train,
+                        layout,
+                        axis,
+                        pick.terms,
+                        full,
+                        lambda,
+                        pick.rate_lambda,
+                        &w,
+                    )
+                    .ok_or_else(|| FusionError::Inconsistent("gain model is singular".into()))?,
                 ),
             };
-            sse[axis as usize] += outer.sse(axis, &idx, &beta);
+            sse[axis as usize] += held.sse(axis, &idx, &beta);
         }
+        scored += held.rows;
     }
-    let rows = total.rows.max(1) as f64;
+    let rows = scored.max(1) as f64;
     Ok(Some(PerAxis::from_fn(|axis| {
         (sse[axis as usize] / rows).sqrt()
     })))

@@ -23,6 +23,8 @@ pub type CvError = PerAxis<f64>;
 pub enum FoldBy {
     Trial,
     Hold,
+    /// Contiguous blocks of trials with a gap ([`super::ModelSearch::CvMinimumBlocks`]).
+    Block,
 }
 
 /// All fitted fusions of a calibration, with their cross-validated errors.
@@ -186,6 +188,7 @@ impl FusionSet {
             mask,
             ga.terms,
             ga.lambda,
+            ga.rate_lambda,
             w,
             ga.prior.as_ref(),
         )

@@ -218,10 +218,6 @@ impl FusionTrainingSet {
         self.groups.values().map(|g| g.rows).sum()
     }
 
-    pub(super) fn group_count(&self) -> usize {
-        self.groups.len()
-    }
-
     pub(super) fn total(&self) -> GramStats {
         let mut t = GramStats::zeros(self.layout.dim());
         for g in self.groups.values() {

@@ -193,9 +193,9 @@ impl HeldOutState {
                 ];
                 let rel = |u: f64, v: f64, a: f64| -a - 2.0 * zeta * omega * v - omega * omega * u;
                 for _ in 0..SUBSTEPS {
-                    for i in 0..2 {
-                        self.v[i] += h * rel(self.u[i], self.v[i], a[i]);
-                        self.u[i] += h * self.v[i];
+                    for ((u, v), a) in self.u.iter_mut().zip(self.v.iter_mut()).zip(a) {
+                        *v += h * rel(*u, *v, a);
+                        *u += h * *v;
                     }
                 }
                 let acc: [f64; 2] =
