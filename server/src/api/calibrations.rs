@@ -14,6 +14,7 @@ use super::convert::{
 };
 use super::error::{ApiError, internal, invalid};
 use super::idempotency::{Once, request_key};
+use super::own_prior::LeanRequest;
 use super::text_limits::{ACTOR, REASON, TRIALS};
 use crate::jobs::JobSpec;
 use crate::store::{SessionKind, SessionRecord};
@@ -140,6 +141,7 @@ impl CalibrationService for CalibrationsService {
             .recipient_for(&p, &recipient, Action::Write)
             .await?;
         let spec = req.spec.ok_or_else(|| invalid("spec", "required"))?;
+        let lean_on = LeanRequest::of(&spec);
         if spec.training_session.is_empty() {
             return Err(invalid("spec.training_session", "required").into());
         }
@@ -165,7 +167,7 @@ impl CalibrationService for CalibrationsService {
             )
             .into());
         }
-        let job_spec = JobSpec {
+        let mut job_spec = JobSpec {
             training_session,
             training_trials: trials("spec.training_trials", &spec.training_trials)?,
             test_session,
@@ -179,6 +181,7 @@ impl CalibrationService for CalibrationsService {
             },
             reweight: None,
             merge: None,
+            lean_on: None,
         };
         // Refuse a selection the fit cannot use now, as INVALID_ARGUMENT,
         // instead of queueing a job that is bound to fail.
@@ -199,6 +202,7 @@ impl CalibrationService for CalibrationsService {
                 trials_exist("spec.test_trials", t, &test)?;
             }
         }
+        let sensors = training.sensors().to_vec();
         let opts = job_spec.options(String::new());
         tokio::task::spawn_blocking(move || check_training_selection(&training, &opts))
             .await
@@ -210,6 +214,12 @@ impl CalibrationService for CalibrationsService {
                 };
                 invalid(field, e)
             })?;
+        // Fixed now, so a retry leans on the same version (the spec is the
+        // job's durable record).
+        job_spec.lean_on = self
+            .state
+            .resolve_lean_on(&recipient, job_spec.method, lean_on, &sensors)
+            .await?;
         let spec_json = serde_json::to_string(&job_spec).map_err(|e| internal("job spec", e))?;
         let enqueue = self
             .state

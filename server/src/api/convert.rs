@@ -3,6 +3,7 @@
 //! frames (uploads, Fuse) is checked in [`super::decode`].
 
 use trunkcal_proto::v1 as pb;
+use trunkcal_proto::v1::calibration_spec::LeanOn as LeanOnPb;
 use trunkcal_proto::wire::{
     CalibrationName, ClinicName, JobName, NameError, RecalibrationRequestName, RecipientName,
     SessionName, TokenName,
@@ -10,12 +11,12 @@ use trunkcal_proto::wire::{
 
 use super::error::{ApiError, echo, internal, invalid};
 use super::text_limits::RESOURCE_NAME;
-use crate::jobs::JobSpec;
+use crate::jobs::{JobSpec, LeanOn};
 use crate::store::{
     CalibrationRecord, JobRecord, JobState, Recipient, SessionKind, SessionRecord, SessionState,
     UnixMs,
 };
-use trunkcal_engine::calibration::{Evaluation, Method};
+use trunkcal_engine::calibration::{Evaluation, Method, OwnPriorUse};
 use trunkcal_engine::fit::Solver;
 use trunkcal_engine::fusion::FusionKind;
 use trunkcal_engine::metrics::Metric;
@@ -406,7 +407,56 @@ pub(crate) fn spec_pb(recipient: &str, spec: &JobSpec) -> pb::CalibrationSpec {
         merged_base_version: base,
         merged_candidate_version: candidate,
         merged_sensors: merged,
+        lean_on: match &spec.lean_on {
+            Some(LeanOn::Named { version }) => Some(LeanOnPb::LeanOnCalibration(calibration_name(
+                recipient, *version,
+            ))),
+            Some(LeanOn::Nothing) => Some(LeanOnPb::LeanOnNothing(true)),
+            Some(LeanOn::Newest { .. } | LeanOn::NoneAvailable { .. }) | None => None,
+        },
+        leaned_on_version: spec.lean_on.as_ref().and_then(LeanOn::version).unwrap_or(0),
     }
+}
+
+/// What a goniometer version leaned on: the choice from its spec, each
+/// sensor's part (`used`) from its document.
+pub(crate) fn own_prior_pb(
+    recipient: &str,
+    lean_on: &LeanOn,
+    used: Option<OwnPriorUse>,
+) -> pb::OwnPriorUse {
+    let version = lean_on.version();
+    pb::OwnPriorUse {
+        calibration: version
+            .map(|v| calibration_name(recipient, v))
+            .unwrap_or_default(),
+        version: version.unwrap_or(0),
+        reason: lean_on.reason(),
+        sensors: used
+            .filter(|_| version.is_some())
+            .map(|u| u.sensors)
+            .unwrap_or_default()
+            .into_iter()
+            .map(|s| pb::OwnPriorSensor {
+                name: s.name,
+                leaned: s.leaned,
+                rotation_change_deg: s.rotation_change_deg,
+            })
+            .collect(),
+    }
+}
+
+/// A stored document's `own_prior`, decoding only that key (a listing
+/// must not pay for whole documents).
+fn own_prior_of(document_json: &str) -> Result<Option<OwnPriorUse>, ApiError> {
+    #[derive(serde::Deserialize)]
+    struct OwnPriorOf {
+        #[serde(default)]
+        own_prior: Option<OwnPriorUse>,
+    }
+    serde_json::from_str::<OwnPriorOf>(document_json)
+        .map(|d| d.own_prior)
+        .map_err(|e| internal("calibration document", e))
 }
 
 pub(crate) fn calibration_pb(c: &CalibrationRecord) -> Result<pb::Calibration, ApiError> {
@@ -445,6 +495,15 @@ pub(crate) fn calibration_pb(c: &CalibrationRecord) -> Result<pb::Calibration, A
             .collect(),
         warnings,
         document_json: c.document_json.clone(),
+        own_prior: match &spec.lean_on {
+            Some(l) if l.version().is_some() => Some(own_prior_pb(
+                &c.recipient_id,
+                l,
+                own_prior_of(&c.document_json)?,
+            )),
+            Some(l) => Some(own_prior_pb(&c.recipient_id, l, None)),
+            None => None,
+        },
     })
 }
 

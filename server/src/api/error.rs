@@ -10,6 +10,7 @@ use tracing::error;
 use crate::auth::AuthError;
 use crate::monitor::MonitorError;
 use crate::store::StoreError;
+use trunkcal_engine::calibration::OwnPriorError;
 use trunkcal_engine::session::SessionError;
 
 /// An RPC's refusal or failure, by what the caller can do about it. Each
@@ -114,6 +115,13 @@ pub(crate) fn invalid(field: &str, message: impl std::fmt::Display) -> ApiError 
         field: field.to_string(),
         message: message.to_string(),
     }
+}
+
+/// The calibration `name`, given in `field`, cannot be the prior of a
+/// goniometer fit (`CalibrationSpec.lean_on_calibration`): every reason is
+/// the state of that version, so `FAILED_PRECONDITION` naming both.
+pub(crate) fn own_prior_refused(field: &str, name: &str, e: OwnPriorError) -> ApiError {
+    ApiError::FailedPrecondition(format!("{field}: {name} cannot be leaned on: {e}"))
 }
 
 /// A server fault while doing `context`; `e` goes to the log only.

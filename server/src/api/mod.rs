@@ -14,6 +14,7 @@ pub(crate) mod error;
 pub(crate) mod fuse;
 pub(crate) mod idempotency;
 pub(crate) mod jobs;
+pub(crate) mod own_prior;
 pub(crate) mod page_tokens;
 pub(crate) mod quota;
 pub(crate) mod recipients;

@@ -21,6 +21,7 @@ use super::convert::{
 use super::decode::{UploadFrames, UploadHeader, upload_header};
 use super::error::{ApiError, echo_list, internal, invalid};
 use super::idempotency::{Once, RequestHash, check_request_id};
+use super::own_prior::LeanRequest;
 use crate::jobs::JobSpec;
 use crate::monitor;
 use crate::store::{NewSession, SessionFollowUp, SessionKind, UnixMs, WearSource};
@@ -153,9 +154,24 @@ impl SessionService for SessionsService {
             .map_err(|e| internal("still-window summary", e))?
             .map(|w| (WearSource::Upload, w));
         // A goniometer session answers an open recalibration request: its
-        // calibration job is queued in the same transaction.
+        // calibration job is queued in the same transaction, leaning on
+        // what a StartCalibration with lean_on unset would (the phone app
+        // cannot be expected to ask; docs/accuracy.md, section 7).
+        let lean_on = match kind {
+            SessionKind::Goniometer => {
+                self.state
+                    .resolve_lean_on(
+                        &recipient_id,
+                        Method::Goniometer,
+                        LeanRequest::Default,
+                        session.sensors(),
+                    )
+                    .await?
+            }
+            _ => None,
+        };
         let answer_open_request = (kind == SessionKind::Goniometer).then(|| {
-            Box::new(|session_id: &str| {
+            Box::new(move |session_id: &str| {
                 serde_json::to_string(&JobSpec {
                     training_session: session_id.to_string(),
                     training_trials: None,
@@ -166,6 +182,7 @@ impl SessionService for SessionsService {
                     hold_seconds: DEFAULT_HOLD_SECONDS,
                     reweight: None,
                     merge: None,
+                    lean_on,
                 })
                 .expect("a job spec serialises")
             }) as Box<dyn FnOnce(&str) -> String + Send>

@@ -286,6 +286,10 @@ mod tests {
                 "StartCalibrationRequest.spec.merged_sensors[]",
                 "ignored: output only",
             ),
+            (
+                "StartCalibrationRequest.spec.lean_on_calibration",
+                "RESOURCE_NAME",
+            ),
             ("StartCalibrationRequest.spec.test_session", "RESOURCE_NAME"),
             ("StartCalibrationRequest.spec.test_trials", "TRIALS"),
             (

@@ -99,6 +99,7 @@ pub(crate) fn history_entry(e: &pb::CalibrationHistoryEntry) -> Value {
         "merged_base_version": e.merged_base_version,
         "merged_candidate_version": e.merged_candidate_version,
         "merged_sensors": e.merged_sensors,
+        "own_prior": e.own_prior.as_ref().map(own_prior),
     })
 }
 
@@ -118,6 +119,21 @@ pub(crate) fn calibration(c: &pb::Calibration) -> Value {
             "reason": a.reason,
         })).collect::<Vec<_>>(),
         "warnings": c.warnings,
+        "own_prior": c.own_prior.as_ref().map(own_prior),
+    })
+}
+
+/// What a goniometer version leaned on (CalibrationSpec.lean_on).
+fn own_prior(u: &pb::OwnPriorUse) -> Value {
+    json!({
+        "calibration": u.calibration,
+        "version": u.version,
+        "reason": u.reason,
+        "sensors": u.sensors.iter().map(|s| json!({
+            "name": s.name,
+            "leaned": s.leaned,
+            "rotation_change_deg": s.rotation_change_deg.map(num),
+        })).collect::<Vec<_>>(),
     })
 }
 

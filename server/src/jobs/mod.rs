@@ -25,7 +25,7 @@ use tracing::{Instrument, debug, error, info, info_span, warn};
 use crate::store::{JobRecord, NewCalibration, Store, StoreError};
 use error::JobError;
 use run::{Outcome, run_job};
-pub(crate) use spec::{JobSpec, Reweight, RotationMerge};
+pub(crate) use spec::{JobSpec, LeanOn, Reweight, RotationMerge};
 
 /// How often a worker holding a fitted version it could not store tries
 /// again (at most a third of the lease, which each try renews).

@@ -12,10 +12,10 @@ use tokio_util::sync::CancellationToken;
 use tracing::warn;
 
 use super::error::JobError;
-use super::{JobEvents, JobSpec, Reweight, RotationMerge, WorkerConfig};
+use super::{JobEvents, JobSpec, LeanOn, Reweight, RotationMerge, WorkerConfig};
 use crate::store::{JobRecord, NewCalibration, Store, StoreError};
 use trunkcal_engine::calibration::{
-    Calibration, CalibrationError, Evaluation, FitControl, calibrate_with, evaluate,
+    Calibration, CalibrationError, Evaluation, FitControl, OwnPrior, calibrate_with, evaluate,
     merge_rotations,
 };
 use trunkcal_engine::session::Session;
@@ -61,10 +61,18 @@ pub(super) async fn run_job(
     if let Some(rw) = &spec.reweight {
         return run_reweight(store, job, &spec, rw, created_at).await;
     }
-    let opts = spec.options(created_at);
+    let mut opts = spec.options(created_at);
     let test_trials = spec.test_trials.clone();
     let train = load_training_session(store, &spec).await?;
     let test = load_test_session(store, &spec).await?;
+    if let Some(version) = spec.lean_on.as_ref().and_then(LeanOn::version) {
+        // The version was fixed and checked when the job was queued; it is
+        // immutable, so this only fails if it was deleted with its recipient.
+        let earlier = load_document(store, job, version).await?;
+        let prior = OwnPrior::from_calibration(&earlier, train.sensors())
+            .map_err(|e| JobError::Failed(format!("lean_on version {version}: {e}")))?;
+        opts.own_prior = Some(prior);
+    }
 
     let cancel = Arc::new(AtomicBool::new(false));
     let (tx, mut rx) = mpsc::unbounded_channel();

@@ -31,6 +31,48 @@ pub(crate) struct JobSpec {
     /// fusion).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub(crate) merge: Option<RotationMerge>,
+    /// Goniometer fits queued since `CalibrationSpec.lean_on` existed: what
+    /// the fit leans on, resolved when it was queued so that a retry after
+    /// a crash leans on the same version. Absent: nothing (older specs and
+    /// motion-capture fits).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub(crate) lean_on: Option<LeanOn>,
+}
+
+/// What a goniometer fit leans on (docs/accuracy.md, section 7).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "source", rename_all = "snake_case")]
+pub(crate) enum LeanOn {
+    /// The default: the recipient's newest usable motion-capture version
+    /// with the session's sensors, as it was when the job was queued.
+    Newest { version: i64 },
+    /// The version the caller named.
+    Named { version: i64 },
+    /// The caller opted out.
+    Nothing,
+    /// The default found no version to lean on; `why` says so.
+    NoneAvailable { why: String },
+}
+
+impl LeanOn {
+    /// The version leaned on, if any.
+    pub(crate) fn version(&self) -> Option<i64> {
+        match self {
+            LeanOn::Newest { version } | LeanOn::Named { version } => Some(*version),
+            LeanOn::Nothing | LeanOn::NoneAvailable { .. } => None,
+        }
+    }
+
+    /// How the version was chosen, or why there is none (the API's
+    /// `OwnPriorUse.reason`).
+    pub(crate) fn reason(&self) -> String {
+        match self {
+            LeanOn::Newest { .. } => "newest motion-capture version".into(),
+            LeanOn::Named { .. } => "named".into(),
+            LeanOn::Nothing => "opted out".into(),
+            LeanOn::NoneAvailable { why } => why.clone(),
+        }
+    }
 }
 
 /// A version with `sensors`' rotations from `candidate_version` and every
@@ -126,6 +168,7 @@ mod tests {
             }
         );
         assert_eq!((spec.reweight, spec.merge), (None, None));
+        assert_eq!(spec.lean_on, None);
         let none: JobSpec = serde_json::from_str(
             r#"{"training_session":"s","training_trials":null,"test_session":null,"test_trials":null,"method":"goniometer","solver":{"kind":"exact"},"hold_seconds":2.5}"#,
         )
@@ -151,6 +194,32 @@ mod tests {
             listed.training_trials,
             Some(TrialSet::new(vec![0, 1, 2, 5]))
         );
+    }
+
+    #[test]
+    fn what_a_fit_leans_on_is_stored_tagged_and_read_back() {
+        let mut spec: JobSpec = serde_json::from_str(OLD_SPEC).unwrap();
+        for (lean, json) in [
+            (
+                LeanOn::Newest { version: 3 },
+                r#"{"source":"newest","version":3}"#,
+            ),
+            (
+                LeanOn::Named { version: 2 },
+                r#"{"source":"named","version":2}"#,
+            ),
+            (LeanOn::Nothing, r#"{"source":"nothing"}"#),
+            (
+                LeanOn::NoneAvailable { why: "none".into() },
+                r#"{"source":"none_available","why":"none"}"#,
+            ),
+        ] {
+            spec.lean_on = Some(lean.clone());
+            let stored = serde_json::to_value(&spec).unwrap();
+            assert_eq!(stored["lean_on"].to_string(), json);
+            let back: JobSpec = serde_json::from_value(stored).unwrap();
+            assert_eq!(back.lean_on, Some(lean));
+        }
     }
 
     #[test]

@@ -245,6 +245,30 @@ impl Store {
         Ok(page)
     }
 
+    /// Every version of a recipient as (version, spec JSON), newest first:
+    /// the specs say which versions are motion-capture fits of their own,
+    /// so a goniometer fit's default prior reads only their documents
+    /// (`api::own_prior`). `NotFound` for an unknown recipient.
+    pub(crate) async fn calibration_specs(
+        &self,
+        recipient_id: &str,
+    ) -> Result<Vec<(i64, String)>, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        require_recipient(&mut tx, recipient_id).await?;
+        let rows = db::query(
+            "SELECT version, spec_json FROM calibrations WHERE recipient_id = ? \
+             ORDER BY version DESC",
+        )
+        .bind(recipient_id)
+        .fetch_all(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        rows.iter()
+            .map(|row| Ok((row.try_get("version")?, row.try_get("spec_json")?)))
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(StoreError::from)
+    }
+
     pub(crate) async fn get_calibration(
         &self,
         recipient_id: &str,

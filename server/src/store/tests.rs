@@ -1967,3 +1967,29 @@ on_both_backends! {
         );
     }
 }
+
+on_both_backends! {
+    #[tokio::test]
+    async fn calibration_specs_are_every_version_of_the_recipient_newest_first() {
+        let (_dir, store) = open().await;
+        let r = recipient(&store, "A1").await;
+        let other = recipient(&store, "B2").await;
+        assert_eq!(store.calibration_specs(&r.id).await.unwrap(), vec![]);
+        for n in 1..=2 {
+            let job = store.enqueue_job(&r.id, "{}").await.unwrap();
+            store.claim_next_job("w", LEASE).await.unwrap().unwrap();
+            let mut c = new_calibration(&r.id, &job.id);
+            c.spec_json = format!(r#"{{"n":{n}}}"#);
+            store.complete_job(&job.id, "w", c).await.unwrap();
+        }
+        make_version(&store, &other.id).await;
+        assert_eq!(
+            store.calibration_specs(&r.id).await.unwrap(),
+            vec![(2, r#"{"n":2}"#.to_string()), (1, r#"{"n":1}"#.to_string())]
+        );
+        assert!(matches!(
+            store.calibration_specs("nobody").await,
+            Err(StoreError::NotFound { what: "recipient", .. })
+        ));
+    }
+}

@@ -274,5 +274,15 @@ async fn lab_and_clinic_calibrations_end_to_end() {
         .unwrap()
         .into_inner();
     assert_eq!(jobs.jobs.len(), 2);
+
+    crate::own_prior::goniometer_versions_lean_on_the_mocap_one(
+        &mut c,
+        &r.name,
+        &sim,
+        &v1,
+        &job2.calibration,
+        &gonio.name,
+    )
+    .await;
     server.stop().await;
 }

@@ -4,6 +4,8 @@
 //!
 //! - [`sessions`]: uploads, refusals naming the field, durability.
 //! - [`calibrations`]: fits as jobs, evaluation, activation and rollback.
+//! - [`own_prior`]: a goniometer fit leaning on the recipient's motion-capture
+//!   version (run inside `calibrations`' test).
 //! - [`jobs`]: cancelling queued and running jobs.
 //! - [`fuse`]: the Fuse stream's per-frame errors, recording and limits.
 //! - [`errors`]: codes for unknown ids, bad names, conflicts; pagination.
@@ -39,6 +41,7 @@ mod jobs;
 mod limits;
 mod outage;
 mod overload;
+mod own_prior;
 mod retries;
 mod sessions;
 mod support;

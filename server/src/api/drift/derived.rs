@@ -98,6 +98,8 @@ impl DriftsService {
         // source that was itself re-weighted already lacks its sensors.
         let mut spec = spec_of(&source)?;
         let from_version = source.version;
+        // Derived, not fitted: what its source leaned on is the source's to show.
+        spec.lean_on = None;
         spec.reweight = Some(Reweight {
             from_version,
             exclude: exclude.clone(),
@@ -190,6 +192,8 @@ impl DriftsService {
             Err(e) => return Err(e.into()),
         }
         spec.reweight = None;
+        // Its fusion is the base's: neither version's lean describes it.
+        spec.lean_on = None;
         spec.merge = Some(RotationMerge {
             base_version: base.version,
             candidate_version: cand.version,

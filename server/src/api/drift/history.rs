@@ -6,7 +6,7 @@ use trunkcal_proto::v1 as pb;
 use super::{DriftsService, document_of, spec_of};
 use crate::api::access::Action;
 use crate::api::convert::{
-    calibration_name, derivation, method_pb, metrics_pb, optional_unix_ms, page_size,
+    calibration_name, derivation, method_pb, metrics_pb, optional_unix_ms, own_prior_pb, page_size,
     parse_recipient, timestamp,
 };
 use crate::api::error::{ApiError, internal};
@@ -90,6 +90,10 @@ impl DriftsService {
                 merged_base_version: base,
                 merged_candidate_version: candidate,
                 merged_sensors: merged,
+                own_prior: spec
+                    .lean_on
+                    .as_ref()
+                    .map(|l| own_prior_pb(&r, l, doc.own_prior.clone())),
             });
         }
         Ok(pb::ListCalibrationHistoryResponse {

@@ -16,7 +16,20 @@ function made(e) {
   if (e.reweighted_from_version) return `re-weighted from v${e.reweighted_from_version} without ${e.excluded_sensors.join(", ")}`;
   const m = { CALIBRATION_METHOD_MOCAP: "motion capture", CALIBRATION_METHOD_GONIOMETER: "goniometer" }[e.method] || e.method;
   const s = { SOLVER_EXACT: "exact", SOLVER_PAPER: "paper" }[e.solver] || e.solver;
-  return `fit (${m}, ${s} solver)`;
+  return `fit (${m}, ${s} solver)${leaned(e.own_prior)}`;
+}
+
+// What a goniometer fit leaned on: "; leaned on v3 (s1, s2; s4 moved 10.2°,
+// fitted alone)", or why it leaned on nothing.
+function leaned(u) {
+  if (!u) return "";
+  if (!u.version) return `; leaned on nothing (${u.reason})`;
+  const on = u.sensors.filter((s) => s.leaned).map((s) => s.name);
+  const alone = u.sensors
+    .filter((s) => !s.leaned)
+    .map((s) => (s.rotation_change_deg == null ? `${s.name} not in v${u.version}` : `${s.name} moved ${s.rotation_change_deg.toFixed(1)}°`));
+  const parts = [on.join(", "), alone.length ? `${alone.join(", ")}, fitted alone` : ""].filter(Boolean);
+  return `; leaned on v${u.version}${parts.length ? ` (${parts.join("; ")})` : ""}`;
 }
 
 function periods(e) {

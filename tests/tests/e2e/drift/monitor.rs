@@ -262,6 +262,25 @@ async fn months_of_wear_flag_the_moving_modules_and_only_them() {
         "the goniometer upload started a job: {q:?}"
     );
     let v3 = succeeded_version(&mut c, &q.job).await;
+    // Unasked, it leaned on the newest motion-capture fit (v1: the
+    // re-weighted v2 is not a fit of its own), and the two modules that
+    // moved (12° and 10°) leaned on nothing.
+    let used = c
+        .calibrations
+        .get_calibration(pb::GetCalibrationRequest { name: v3.clone() })
+        .await
+        .unwrap()
+        .into_inner()
+        .own_prior
+        .expect("a goniometer version says what it leaned on");
+    assert_eq!((used.calibration.as_str(), used.version), (v1.as_str(), 1));
+    for moved in [slow, jump] {
+        let s = used.sensors.iter().find(|s| &s.name == moved).unwrap();
+        assert!(
+            !s.leaned && s.rotation_change_deg.unwrap() > 3.0,
+            "{moved}: {used:?}"
+        );
+    }
 
     // Before activation: the review compares it with the active version on
     // the same recent still windows.
