@@ -205,6 +205,21 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
             "{rest:?}"
         );
     }
+    // What a goniometer fit leans on (--lean-on), refused before queueing.
+    let gonio_on = |v: &str| calibrate(&["--train", &g, "--method", "goniometer", "--lean-on", v]);
+    assert_eq!(
+        gonio_on("abc"),
+        "error: --lean-on: expected a calibration VERSION (e.g. 3) or `none`, got \"abc\""
+    );
+    assert_eq!(
+        gonio_on("7"),
+        format!("error: not_found: spec.lean_on_calibration: {r}/calibrations/7 not found")
+    );
+    assert_eq!(
+        calibrate(&["--train", &m, "--method", "mocap", "--lean-on", "1"]),
+        "error: invalid_argument: spec.lean_on_calibration: only a goniometer fit leans on an \
+         earlier calibration: a motion-capture session shows the soft-tissue gain and lag itself"
+    );
     // Codes are accepted wherever a recipient is, and shown in tables.
     let jobs = srv.ok(&["jobs", "list", "--recipient", "SCI-007"]);
     assert_eq!(jobs.lines().count(), 2, "no job was queued: {jobs}");
@@ -244,8 +259,33 @@ fn what_was_scored_and_what_is_refused_before_queueing() {
         &g,
         "--method",
         "goniometer",
+        "--lean-on",
+        "1",
         "--wait",
     ]);
+    // It says what it leaned on, in text and JSON.
+    let shown = srv.ok(&["calibrations", "show", "2", "--recipient", "SCI-007"]);
+    let line = shown
+        .lines()
+        .find(|l| l.starts_with("  leaned on "))
+        .unwrap_or_else(|| panic!("{shown}"));
+    assert!(line.starts_with("  leaned on v1 (named): s1 "), "{line}");
+    let json: serde_json::Value = serde_json::from_str(&srv.ok(&[
+        "--json",
+        "calibrations",
+        "show",
+        "2",
+        "--recipient",
+        "SCI-007",
+    ]))
+    .unwrap();
+    assert_eq!(json["own_prior"]["version"], 1, "{json}");
+    assert_eq!(
+        json["own_prior"]["sensors"].as_array().map(Vec::len),
+        Some(6)
+    );
+    assert_eq!(json["spec"]["lean_on"], format!("{r}/calibrations/1"));
+    assert_eq!(json["spec"]["leaned_on_version"], 1);
     let list = srv.ok(&["calibrations", "list", "--recipient", "SCI-007"]);
     let header = list.lines().next().unwrap();
     for col in [

@@ -1,10 +1,11 @@
 //! `trunkcal calibrate` and `trunkcal calibrations …` (the drift-related
 //! subcommands run in `drift`).
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::Value;
 use trunkcal::names::{calibration_name, parent_recipient, recipient_name, session_name};
+use trunkcal::pb::calibration_spec::LeanOn;
 use trunkcal::{Client, pb};
 use trunkcal_engine::session::TrialSet;
 
@@ -62,9 +63,33 @@ pub(crate) struct CalibrateArgs {
     /// Goniometer: seconds of each hold used for training (default 2.5).
     #[arg(long)]
     hold_seconds: Option<f64>,
+    /// Goniometer: the motion-capture version whose soft-tissue gain and
+    /// lag the fit leans on (VERSION or its full name), or `none` for the
+    /// paper's weighted average alone (default: the recipient's newest
+    /// motion-capture version with these sensors).
+    #[arg(long, value_name = "VERSION|none")]
+    lean_on: Option<String>,
     /// Follow the job and print the new version's metrics.
     #[arg(long)]
     wait: bool,
+}
+
+/// `--lean-on` as the spec's `lean_on`: `none`, or a version of `recipient`.
+fn lean_on(arg: Option<&str>, recipient: &str) -> Result<Option<LeanOn>> {
+    let Some(v) = arg else {
+        return Ok(None);
+    };
+    if v.eq_ignore_ascii_case("none") {
+        return Ok(Some(LeanOn::LeanOnNothing(true)));
+    }
+    // A full name is the server's to check; a bare one must be a version.
+    if !v.contains('/') && !v.parse::<i64>().is_ok_and(|n| n > 0) {
+        bail!("--lean-on: expected a calibration VERSION (e.g. 3) or `none`, got {v:?}");
+    }
+    Ok(Some(LeanOn::LeanOnCalibration(calibration_name(
+        v,
+        Some(recipient),
+    )?)))
 }
 
 #[derive(Subcommand, Debug)]
@@ -203,6 +228,7 @@ pub(crate) async fn calibrate(client: &Client, out: Output, a: CalibrateArgs) ->
         solver: a.solver.pb() as i32,
         starts: a.starts.map_or(0, |s| s.min(i32::MAX as u32) as i32),
         hold_seconds: a.hold_seconds.unwrap_or(0.0),
+        lean_on: lean_on(a.lean_on.as_deref(), &r)?,
         ..Default::default()
     };
     let job = client.start_calibration(&r, spec).await?;

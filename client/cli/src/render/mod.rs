@@ -3,6 +3,7 @@
 
 pub(crate) mod admin;
 pub(crate) mod drift;
+pub(crate) mod own_prior;
 
 use std::fmt::Write as _;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -313,6 +314,8 @@ fn spec_json(s: Option<&pb::CalibrationSpec>) -> Value {
         "solver": solver_name(s.solver()),
         "starts": s.starts,
         "hold_seconds": num(s.hold_seconds),
+        "lean_on": own_prior::lean_on_json(&s),
+        "leaned_on_version": s.leaned_on_version,
     })
 }
 
@@ -333,6 +336,7 @@ pub(crate) fn calibration_json(c: &pb::Calibration, with_document: bool) -> Valu
             "reason": a.reason,
         })).collect::<Vec<_>>(),
         "warnings": c.warnings,
+        "own_prior": own_prior::own_prior_json(c.own_prior.as_ref()),
     });
     if with_document {
         v["document"] = serde_json::from_str(&c.document_json)
@@ -368,6 +372,9 @@ pub(crate) fn calibration_text(c: &pb::Calibration) -> String {
         time(c.create_time.as_ref()),
         c.job
     );
+    if let Some(u) = &c.own_prior {
+        let _ = writeln!(out, "  {}", own_prior::own_prior_line(u));
+    }
     for a in &c.activations {
         let why = if a.reason.is_empty() {
             String::new()
