@@ -29,7 +29,7 @@
 //!
 //! ```text
 //! cargo run --release -p trunkcal-engine --example gonio_prior -- \
-//!     --variant all --subjects 30 --prior own [--moved-deg 10]
+//!     --variant all|held_out|NAME --subjects 30 --prior own [--moved-deg 10]
 //! ```
 //!
 //! Diagnostics used
@@ -74,8 +74,11 @@ fn parse_variant(s: &str) -> Vec<TissueVariant> {
     if s == "all" {
         return TissueVariant::ALL.to_vec();
     }
+    if s == "held_out" {
+        return TissueVariant::HELD_OUT.to_vec();
+    }
     vec![
-        TissueVariant::ALL
+        TissueVariant::EVERY
             .into_iter()
             .find(|v| v.name() == s)
             .unwrap_or_else(|| panic!("unknown variant {s}")),
