@@ -111,6 +111,10 @@ pub(crate) enum ModelSearchArg {
     CvMinimumPerTerm,
     /// Both: block folds and per-term penalties.
     CvMinimumBlocksPerTerm,
+    /// cv-minimum on the trials' holds and transitions (found from the
+    /// reference angle), leave-one-segment-out with a 1 s gap; block folds
+    /// if a training trial has no hold (motion capture).
+    CvMinimumSegments,
 }
 
 impl ModelSearchArg {
@@ -125,6 +129,7 @@ impl ModelSearchArg {
             ModelSearchArg::CvMinimumBlocks => Some(ModelSearch::CvMinimumBlocks),
             ModelSearchArg::CvMinimumPerTerm => Some(ModelSearch::CvMinimumPerTerm),
             ModelSearchArg::CvMinimumBlocksPerTerm => Some(ModelSearch::CvMinimumBlocksPerTerm),
+            ModelSearchArg::CvMinimumSegments => Some(ModelSearch::CvMinimumSegments),
         }
     }
 }

@@ -28,6 +28,7 @@ mod prefilter_tests;
 #[cfg(test)]
 mod prior_tests;
 mod reweight;
+mod segments;
 mod selection;
 
 pub use calibrate::{FitControl, calibrate, calibrate_with};

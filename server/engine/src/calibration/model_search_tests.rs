@@ -199,3 +199,130 @@ fn per_term_penalties_never_cross_validate_worse_and_are_kept() {
         );
     }
 }
+
+/// Segment folds (round 4, docs/accuracy.md §11): a motion-capture
+/// calibration with `CvMinimumSegments` finds each training trial's holds
+/// from the reference angle (the simulator's holds, within 0.4 s, one
+/// segment per hold and per transition), its folds hold out every segment
+/// exactly once and never train on a row within the gap of the segment
+/// held out, the nested CV is reported and the document reads back equal.
+#[test]
+fn segment_folds_are_the_holds_and_transitions_with_a_gap() {
+    use crate::fusion::{BLOCK_GAP_S, FoldBy, MAX_SEGMENTS_PER_TRIAL, segment_plans};
+    let sim = simulate(&SimConfig {
+        seed: 4,
+        sensors: 3,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let opts = CalibrationOptions {
+        trials: Some(TrialSet::parse("0-4").unwrap()),
+        model_search: Some(ModelSearch::CvMinimumSegments),
+        ..CalibrationOptions::default()
+    };
+    let sel = super::selection::select_training(&sim.mocap, &opts).unwrap();
+    assert_eq!(sel.fold_by, FoldBy::Segment);
+    // Per segment (group / 9): its rows' times.
+    let mut segments: std::collections::BTreeMap<u32, Vec<f64>> = Default::default();
+    let mut rows: Vec<(f64, u32)> = Vec::new();
+    for (&i, g) in sel.frames.iter().zip(&sel.training) {
+        if let Some(g) = *g {
+            segments.entry(g / 9).or_default().push(sim.mocap.t(i));
+            rows.push((sim.mocap.t(i), g));
+        }
+    }
+    let trial_of = |s: u32| s / MAX_SEGMENTS_PER_TRIAL;
+    for trial in 0..5 {
+        let truth: Vec<_> = sim
+            .truth
+            .mocap_holds
+            .iter()
+            .filter(|h| h.trial == trial)
+            .collect();
+        let mine: Vec<&Vec<f64>> = segments
+            .iter()
+            .filter(|(s, _)| trial_of(**s) == trial)
+            .map(|(_, t)| t)
+            .collect();
+        // Hold, transition, hold, …: the even segments are the holds.
+        assert_eq!(mine.len(), 2 * truth.len() - 1, "trial {trial}");
+        for (h, t) in truth.iter().zip(mine.iter().step_by(2)) {
+            let (first, last) = (t[0], t[t.len() - 1]);
+            assert!((first - h.start_s).abs() < 0.4, "{first} vs {h:?}");
+            assert!((last - h.end_s).abs() < 0.4, "{last} vs {h:?}");
+        }
+    }
+    // Every segment held out once; no fold trains within the gap of it.
+    let keys = rows.iter().map(|r| r.1).collect();
+    let plans = segment_plans(&keys);
+    assert_eq!(plans.len(), segments.len());
+    for p in &plans {
+        let s = p.held[0] / 9;
+        assert!(p.held.iter().all(|g| g / 9 == s));
+        let times = &segments[&s];
+        let (lo, hi) = (times[0] - BLOCK_GAP_S, times[times.len() - 1] + BLOCK_GAP_S);
+        for &(t, g) in &rows {
+            let trains = !p.removed.contains(&g);
+            let same_trial = trial_of(g / 9) == trial_of(s);
+            assert!(
+                !(trains && same_trial && t >= lo && t <= hi),
+                "segment {s}, t = {t}"
+            );
+            assert_eq!(p.held.contains(&g), g / 9 == s);
+        }
+    }
+    let cal = calibrate(&sim.mocap, &opts).unwrap();
+    let f = &cal.fusions;
+    assert_eq!(f.fold_by, FoldBy::Segment);
+    assert_eq!(f.cv_folds, segments.len());
+    assert!(f.nested_cv_rmse_deg.is_some());
+    assert!(f.gain.is_some());
+    let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
+    assert_eq!(back, cal);
+}
+
+/// The fallback: when one training trial never holds still (its reference
+/// keeps swinging), the whole calibration uses block folds, and the
+/// document says so (`fold_by: block` beside `model_search:
+/// cv_minimum_segments`).
+#[test]
+fn segment_folds_fall_back_to_blocks_without_a_hold() {
+    use crate::fusion::{BLOCKS_PER_TRIAL, FoldBy};
+    use crate::session::Session;
+    let sim = simulate(&SimConfig {
+        seed: 5,
+        sensors: 3,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let s = &sim.mocap;
+    // Trial 2's reference swings by ±20° at 0.5 Hz on top of the truth:
+    // never below 10°/s for more than ~0.1 s.
+    let frames = (0..s.len())
+        .map(|i| {
+            let mut f = s.raw_frame(i);
+            if f.trial == 2 {
+                let swing = 20.0 * (std::f64::consts::PI * f.t).sin();
+                f.ref_pitch = f.ref_pitch.map(|p| p + swing);
+            }
+            f
+        })
+        .collect();
+    let swinging = Session::new(s.sensors().to_vec(), frames).unwrap();
+    let opts = CalibrationOptions {
+        trials: Some(TrialSet::parse("0-4").unwrap()),
+        model_search: Some(ModelSearch::CvMinimumSegments),
+        ..CalibrationOptions::default()
+    };
+    let sel = super::selection::select_training(&swinging, &opts).unwrap();
+    assert_eq!(sel.fold_by, FoldBy::Block);
+    let cal = calibrate(&swinging, &opts).unwrap();
+    assert_eq!(cal.fusions.fold_by, FoldBy::Block);
+    assert_eq!(cal.fusions.model_search, ModelSearch::CvMinimumSegments);
+    assert_eq!(cal.fusions.cv_folds, (5 * BLOCKS_PER_TRIAL) as usize);
+    let json = serde_json::to_value(&cal).unwrap();
+    assert_eq!(json["fusions"]["fold_by"], "block");
+    // Without the swing the same trials are cut into segments.
+    let sel = super::selection::select_training(s, &opts).unwrap();
+    assert_eq!(sel.fold_by, FoldBy::Segment);
+}

@@ -4,7 +4,11 @@
 
 use super::error::CalibrationError;
 use super::options::{CalibrationOptions, MIN_POSTURE_SPREAD_DEG, Method, model_search_of};
-use crate::fusion::{BLOCK_GAP_S, BLOCKS_PER_TRIAL, BlockPart, FoldBy, block_group};
+use super::segments::trial_segments;
+use crate::fusion::{
+    BLOCK_GAP_S, BLOCKS_PER_TRIAL, BlockPart, FoldBy, MAX_SEGMENTS_PER_TRIAL, block_group,
+    segment_group,
+};
 use crate::session::{Session, TrialSet};
 use crate::units::TrunkAngles;
 
@@ -82,13 +86,22 @@ pub(super) fn select_training(
         .filter(|&(pos, &i)| is_training(pos, i))
         .map(|(_, &i)| session.trial(i))
         .collect();
-    let fold_by = match training_trials.len() >= 3 {
-        true if opts.method == Method::Mocap && model_search_of(opts).block_folds() => {
-            FoldBy::Block
-        }
+    let search = model_search_of(opts);
+    let mut fold_by = match training_trials.len() >= 3 {
+        true if opts.method == Method::Mocap && search.block_folds() => FoldBy::Block,
+        true if opts.method == Method::Mocap && search.segment_folds() => FoldBy::Segment,
         true => FoldBy::Trial,
         false => FoldBy::Hold,
     };
+    // Segment folds: per frame position, its group; a training trial
+    // without any hold sends the whole calibration to block folds.
+    let mut segment_of: Vec<Option<u32>> = Vec::new();
+    if fold_by == FoldBy::Segment {
+        match segment_groups(session, &frames, &|pos, i| is_training(pos, i)) {
+            Some(groups) => segment_of = groups,
+            None => fold_by = FoldBy::Block,
+        }
+    }
     // Block folds: each training trial's span of training rows, in order.
     let mut spans: std::collections::BTreeMap<u32, (f64, f64)> = Default::default();
     if fold_by == FoldBy::Block {
@@ -120,6 +133,7 @@ pub(super) fn select_training(
                 FoldBy::Trial => session.trial(i),
                 FoldBy::Hold => holds[pos].0,
                 FoldBy::Block => block_of(i),
+                FoldBy::Segment => segment_of[pos].expect("every training row has a segment"),
             })
         })
         .collect::<Vec<_>>();
@@ -160,6 +174,44 @@ fn block_group_of(trial_index: u32, t: f64, t0: f64, t1: f64) -> u32 {
         BlockPart::Core
     };
     block_group(trial_index * k + local, part)
+}
+
+/// Segment folds: per position in `frames`, the CV group of a training
+/// row (see [`segment_group`]); `None` if a training trial has no hold (or
+/// an absurd number of segments).
+fn segment_groups(
+    session: &Session,
+    frames: &[usize],
+    is_training: &dyn Fn(usize, usize) -> bool,
+) -> Option<Vec<Option<u32>>> {
+    // Per training trial, in order: its training rows' positions.
+    let mut by_trial: std::collections::BTreeMap<u32, Vec<usize>> = Default::default();
+    for (pos, &i) in frames.iter().enumerate() {
+        if is_training(pos, i) {
+            by_trial.entry(session.trial(i)).or_default().push(pos);
+        }
+    }
+    let mut out = vec![None; frames.len()];
+    for (trial_index, positions) in by_trial.values().enumerate() {
+        let t: Vec<f64> = positions.iter().map(|&p| session.t(frames[p])).collect();
+        let refs: Vec<(f64, f64)> = positions
+            .iter()
+            .map(|&p| {
+                let r = session
+                    .reference(frames[p])
+                    .expect("a training row has a reference");
+                (r.pitch.0, r.roll.0)
+            })
+            .collect();
+        let seg = trial_segments(&t, &refs)?;
+        if seg.holds.len() >= (MAX_SEGMENTS_PER_TRIAL - 2) as usize {
+            return None;
+        }
+        for (&p, &(s, part)) in positions.iter().zip(&seg.rows) {
+            out[p] = Some(segment_group(trial_index as u32, s, part));
+        }
+    }
+    Some(out)
 }
 
 /// With a single posture all gravity directions coincide and the rotation

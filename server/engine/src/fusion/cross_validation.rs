@@ -9,7 +9,7 @@ use nalgebra::DVector;
 use super::gain::{GainTerms, gain_axis_for, weighted_coefs};
 use super::model_search::{
     ModelSearch, block_plans, candidates, choose, folds_of, leave_one_group_out, mean_and_se,
-    nested_cv, prior_candidate,
+    nested_cv, prior_candidate, segment_plans, segment_trial_plans,
 };
 use super::prior::AxisPrior;
 use super::set::{CvError, FoldBy, FusionSet};
@@ -82,11 +82,11 @@ pub(crate) fn fit_fusions_scored(
     let mut cv_rmse = BTreeMap::new();
     let mut gain = None;
     let mut nested = None;
-    // Block folds only where the selection cut the trials into blocks.
-    let plans = if fold_by == FoldBy::Block {
-        block_plans(&set.groups)
-    } else {
-        leave_one_group_out(&set.groups)
+    // Block or segment folds only where the selection cut the trials so.
+    let plans = match fold_by {
+        FoldBy::Block => block_plans(&set.groups),
+        FoldBy::Segment => segment_plans(&set.groups.keys().copied().collect()),
+        FoldBy::Trial | FoldBy::Hold => leave_one_group_out(&set.groups),
     };
     let folds = plans.len();
     // Per axis: the weighted and the chosen gain model's per-fold SSE.
@@ -128,7 +128,16 @@ pub(crate) fn fit_fusions_scored(
         // Not for the conservative search: its documents stay exactly
         // those of engines before the nested CV existed.
         if search != ModelSearch::Conservative && !search.uses_prior() {
-            nested = nested_cv(&set.groups, &plans, &total, layout, search)?;
+            let outer = (fold_by == FoldBy::Segment)
+                .then(|| segment_trial_plans(&set.groups.keys().copied().collect()));
+            nested = nested_cv(
+                &set.groups,
+                &plans,
+                outer.as_deref(),
+                &total,
+                layout,
+                search,
+            )?;
         }
         // The gate: a choice whose nested CV (the honest estimate of the
         // whole selection) does not beat the weighted model's CV falls back

@@ -66,8 +66,15 @@ pub(crate) use cross_validation::{FoldScores, beats_fold_by_fold, fit_fusions_sc
 pub(crate) use fuser::frame_features;
 pub use fuser::{FusedFrame, Fuser};
 pub use gain::{GainAxis, GainTerms};
-pub use model_search::{BLOCK_GAP_S, BLOCKS_PER_TRIAL, ModelSearch};
-pub(crate) use model_search::{BlockPart, block_group};
+#[cfg(test)]
+pub(crate) use model_search::segment_plans;
+pub use model_search::{
+    BLOCK_GAP_S, BLOCKS_PER_TRIAL, ModelSearch, SEGMENT_MIN_HOLD_S, SEGMENT_SPEED_WINDOW_S,
+    SEGMENT_STILL_DEG_S,
+};
+pub(crate) use model_search::{
+    BlockPart, MAX_SEGMENTS_PER_TRIAL, Reach, SegmentPart, block_group, segment_group,
+};
 pub(crate) use prefilter::CANDIDATE_CUTOFFS_HZ;
 pub use prefilter::PreFilter;
 pub(crate) use prior::corrections;

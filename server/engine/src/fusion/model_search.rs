@@ -62,6 +62,15 @@ pub enum ModelSearch {
     /// Both: [`Self::CvMinimumBlocks`]' folds, [`Self::CvMinimumPerTerm`]'s
     /// candidates.
     CvMinimumBlocksPerTerm,
+    /// [`Self::CvMinimum`] on the trials' holds and transitions: segments
+    /// found from the *reference* angle (known at training), a hold where
+    /// its speed stays below [`SEGMENT_STILL_DEG_S`] for at least
+    /// [`SEGMENT_MIN_HOLD_S`], a transition between holds;
+    /// leave-one-segment-out with a [`BLOCK_GAP_S`] gap at each boundary.
+    /// A calibration with a training trial without any hold falls back to
+    /// [`Self::CvMinimumBlocks`]' folds (`FusionSet::fold_by` says which
+    /// were used). Motion capture only (docs/accuracy.md §11).
+    CvMinimumSegments,
 }
 
 /// [`ModelSearch::CvMinimumBlocks`]: blocks per training trial.
@@ -70,9 +79,21 @@ pub const BLOCKS_PER_TRIAL: u32 = 4;
 /// side of a held-out block, seconds (the 0.1 s rate smoothing and lags of
 /// up to ~0.3 s, with margin; fixed before any run).
 pub const BLOCK_GAP_S: f64 = 1.0;
+/// [`ModelSearch::CvMinimumSegments`]: the reference speed (°/s, norm of
+/// pitch and roll rates over [`SEGMENT_SPEED_WINDOW_S`]) below which the
+/// trunk is still: about twice the fastest sway plus reference noise seen
+/// inside the simulator's holds (7.5–8.8°/s) and half the slowest peak of
+/// its posture changes (43°/s; `standard`, seeds 4, 5, 9).
+pub const SEGMENT_STILL_DEG_S: f64 = 20.0;
+/// A still run this long (s) or longer is a hold; shorter pauses belong to
+/// their transition.
+pub const SEGMENT_MIN_HOLD_S: f64 = 1.0;
+/// The centred window (s) over which the reference speed is measured
+/// (averages out optical reference noise: 0.3° per sample in the simulator).
+pub const SEGMENT_SPEED_WINDOW_S: f64 = 0.5;
 
 impl ModelSearch {
-    pub const ALL: [ModelSearch; 10] = [
+    pub const ALL: [ModelSearch; 11] = [
         ModelSearch::Conservative,
         ModelSearch::ConservativeGated,
         ModelSearch::CvMinimum,
@@ -83,6 +104,7 @@ impl ModelSearch {
         ModelSearch::CvMinimumBlocks,
         ModelSearch::CvMinimumPerTerm,
         ModelSearch::CvMinimumBlocksPerTerm,
+        ModelSearch::CvMinimumSegments,
     ];
 
     pub fn name(self) -> &'static str {
@@ -97,6 +119,7 @@ impl ModelSearch {
             ModelSearch::CvMinimumBlocks => "cv_minimum_blocks",
             ModelSearch::CvMinimumPerTerm => "cv_minimum_per_term",
             ModelSearch::CvMinimumBlocksPerTerm => "cv_minimum_blocks_per_term",
+            ModelSearch::CvMinimumSegments => "cv_minimum_segments",
         }
     }
 
@@ -106,6 +129,12 @@ impl ModelSearch {
             self,
             ModelSearch::CvMinimumBlocks | ModelSearch::CvMinimumBlocksPerTerm
         )
+    }
+
+    /// Whether the folds are holds and transitions
+    /// ([`Self::CvMinimumSegments`]).
+    pub fn segment_folds(self) -> bool {
+        self == ModelSearch::CvMinimumSegments
     }
 
     /// Whether the rate terms get their own penalty among the candidates.
@@ -139,6 +168,7 @@ impl ModelSearch {
                 | ModelSearch::CvMinimumBlocks
                 | ModelSearch::CvMinimumPerTerm
                 | ModelSearch::CvMinimumBlocksPerTerm
+                | ModelSearch::CvMinimumSegments
         )
     }
 
@@ -183,9 +213,9 @@ pub(super) struct Fold {
 /// Which groups a fold scores (`held`) and which it takes out of its
 /// training (`removed`: the held ones and any gap around them).
 #[derive(Clone, Debug, PartialEq)]
-pub(super) struct FoldPlan {
-    pub(super) held: Vec<u32>,
-    pub(super) removed: Vec<u32>,
+pub(crate) struct FoldPlan {
+    pub(crate) held: Vec<u32>,
+    pub(crate) removed: Vec<u32>,
 }
 
 /// Leave-one-group-out: one fold per group.
@@ -240,6 +270,89 @@ pub(super) fn block_plans(groups: &BTreeMap<u32, GramStats>) -> Vec<FoldPlan> {
                     .filter(|g| groups.contains_key(g)),
             );
             FoldPlan { held, removed }
+        })
+        .collect()
+}
+
+/// Segment folds: at most this many segments per trial (a trial with
+/// more falls back to block folds), so that a group names its trial.
+pub(crate) const MAX_SEGMENTS_PER_TRIAL: u32 = 1 << 16;
+
+/// The group of a training row under segment folds: segment `s` of the
+/// `trial_index`-th training trial (numbered consecutively within the
+/// trial, `s < MAX_SEGMENTS_PER_TRIAL - 2`, so no segment of another trial
+/// is ever within reach) is `S` (its number across trials), and its rows
+/// are split by how many segments *of the same trial* before and after
+/// them lie within the gap ([`SegmentPart`]): `9 S + 3 back + fwd`.
+pub(crate) fn segment_group(trial_index: u32, segment: u32, part: SegmentPart) -> u32 {
+    let s = trial_index * MAX_SEGMENTS_PER_TRIAL + segment;
+    9 * s + 3 * part.back as u32 + part.fwd as u32
+}
+
+/// How many neighbouring segments a row is within the gap of, on one side.
+/// A hold lasts at least [`SEGMENT_MIN_HOLD_S`] ≥ [`BLOCK_GAP_S`] and holds
+/// and transitions alternate, so the gap reaches across at most one
+/// (short) transition: two segments.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub(crate) enum Reach {
+    None = 0,
+    /// The neighbour.
+    One = 1,
+    /// The neighbour and the one beyond it.
+    Two = 2,
+}
+
+/// Where in its segment a row lies (see [`segment_group`]): the segments
+/// before (`back`) and after (`fwd`) it within the gap.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct SegmentPart {
+    pub(crate) back: Reach,
+    pub(crate) fwd: Reach,
+}
+
+/// Leave-one-segment-out with a gap: segment `S` is scored on all its rows,
+/// and the rows of the segments before and after it that are within the
+/// gap of it leave the training too.
+pub(crate) fn segment_plans(keys: &BTreeSet<u32>) -> Vec<FoldPlan> {
+    let segments: BTreeSet<u32> = keys.iter().map(|g| g / 9).collect();
+    let reach = |g: u32| ((g % 9) / 3, g % 3);
+    segments
+        .into_iter()
+        .map(|s| {
+            let mut held = Vec::new();
+            let mut removed = Vec::new();
+            for &g in keys.range(9 * s.saturating_sub(2)..9 * (s + 3)) {
+                let (back, fwd) = reach(g);
+                let other = g / 9;
+                if other == s {
+                    held.push(g);
+                    removed.push(g);
+                } else if (other > s && back >= other - s) || (other < s && fwd >= s - other) {
+                    removed.push(g);
+                }
+            }
+            FoldPlan { held, removed }
+        })
+        .collect()
+}
+
+/// Segment folds' outer folds for the nested CV: whole trials (the inner
+/// CV of each is leave-one-segment-out on the other trials): the cost of
+/// leave-one-segment-out nested in itself grows with the square of ~17
+/// segments per trial.
+pub(super) fn segment_trial_plans(keys: &BTreeSet<u32>) -> Vec<FoldPlan> {
+    let mut trials: BTreeMap<u32, Vec<u32>> = BTreeMap::new();
+    for &g in keys {
+        trials
+            .entry(g / (9 * MAX_SEGMENTS_PER_TRIAL))
+            .or_default()
+            .push(g);
+    }
+    trials
+        .into_values()
+        .map(|held| FoldPlan {
+            removed: held.clone(),
+            held,
         })
         .collect()
 }
@@ -470,34 +583,38 @@ pub(super) fn mean_and_se(v: &[f64]) -> (f64, f64) {
 /// fitted on the outer fold's training rows and scored on its held rows.
 /// The gap between this RMSE and the chosen candidate's own CV RMSE is what
 /// the selection costs (optimism of the minimum). `None` with fewer than
-/// three folds (the inner CV needs two).
+/// three folds (the inner CV needs two). `outer`: the outer folds when they
+/// are not `plans` themselves (segment folds: whole trials); the inner CV
+/// is `plans` less every group an outer fold removes.
 pub(super) fn nested_cv(
     groups: &BTreeMap<u32, GramStats>,
     plans: &[FoldPlan],
+    outer: Option<&[FoldPlan]>,
     total: &GramStats,
     layout: Layout,
     search: ModelSearch,
 ) -> Result<Option<PerAxis<f64>>, FusionError> {
-    if plans.len() < 3 {
+    if plans.len() < 3 || outer.is_some_and(|o| o.len() < 3) {
         return Ok(None);
     }
     let full = SensorMask::all(layout.n);
     let mut sse = [0.0f64; 2];
     let mut scored = 0usize;
-    for (o, outer) in plans.iter().enumerate() {
-        let skip: BTreeSet<u32> = outer.removed.iter().copied().collect();
+    for (o, outer_plan) in outer.unwrap_or(plans).iter().enumerate() {
+        let skip: BTreeSet<u32> = outer_plan.removed.iter().copied().collect();
         let none = BTreeSet::new();
         let (Some(held), Some(removed)) = (
-            sum_of(groups, &outer.held, &none),
-            sum_of(groups, &outer.removed, &none),
+            sum_of(groups, &outer_plan.held, &none),
+            sum_of(groups, &outer_plan.removed, &none),
         ) else {
             continue;
         };
         let train = total.combine(&removed, -1.0);
+        // With its own folds as the outer ones, every plan but the outer.
         let others: Vec<FoldPlan> = plans
             .iter()
             .enumerate()
-            .filter(|&(i, _)| i != o)
+            .filter(|&(i, _)| outer.is_some() || i != o)
             .map(|(_, p)| p.clone())
             .collect();
         let inner = folds_of(&train, groups, &others, &skip, layout)?;

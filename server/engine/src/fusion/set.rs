@@ -25,6 +25,9 @@ pub enum FoldBy {
     Hold,
     /// Contiguous blocks of trials with a gap ([`super::ModelSearch::CvMinimumBlocks`]).
     Block,
+    /// The trials' holds and transitions with a gap
+    /// ([`super::ModelSearch::CvMinimumSegments`]).
+    Segment,
 }
 
 /// All fitted fusions of a calibration, with their cross-validated errors.
