@@ -7,7 +7,7 @@ use serde::Serialize;
 use thiserror::Error;
 use trunkcal::csv::{CsvFileError, read_session_path, write_session_path};
 use trunkcal_engine::calibration::{
-    Calibration, CalibrationError, CalibrationOptions, Evaluation, FitControl, Method,
+    BiasChoice, Calibration, CalibrationError, CalibrationOptions, Evaluation, FitControl, Method,
     calibrate_with, evaluate,
 };
 use trunkcal_engine::fusion::FusionKind;
@@ -375,6 +375,43 @@ pub(crate) fn evaluation_table(e: &Evaluation) -> String {
     scores_table(e.samples, e.no_estimate, &rows)
 }
 
+/// The accelerometer offsets a calibration chose (docs/accuracy.md §10).
+fn bias_summary(cal: &Calibration, b: &BiasChoice) -> String {
+    let lambda = |l: Option<f64>| l.map_or_else(|| "none".to_string(), |l| format!("{l}"));
+    let mut out = format!("\naccelerometer offsets: ridge weight {}", lambda(b.lambda));
+    if let Some(why) = &b.reason {
+        let _ = write!(out, " ({why})");
+    }
+    out += "\n";
+    if !b.cv.is_empty() {
+        let cv: Vec<String> =
+            b.cv.iter()
+                .map(|c| {
+                    let e = c
+                        .rmse_deg
+                        .map_or_else(|| "failed".into(), |e| format!("{e:.3}°"));
+                    format!("{} {e}", lambda(c.lambda))
+                })
+                .collect();
+        let _ = writeln!(
+            out,
+            "cross-validated sensor error by ridge weight: {}",
+            cv.join(", ")
+        );
+    }
+    for s in &cal.sensors {
+        if let Some(g) = s.bias_g {
+            let g = g.g();
+            let _ = writeln!(
+                out,
+                "  {}: offset ({:.4}, {:.4}, {:.4}) g",
+                s.name, g[0], g[1], g[2]
+            );
+        }
+    }
+    out
+}
+
 pub(crate) fn calibration_summary(cal: &Calibration) -> String {
     let mut out = format!(
         "{} calibration, solver {}, trained on trials {} ({} rows)\n",
@@ -410,6 +447,9 @@ pub(crate) fn calibration_summary(cal: &Calibration) -> String {
         ],
         &rows,
     );
+    if let Some(b) = &cal.bias {
+        out += &bias_summary(cal, b);
+    }
     let f = &cal.fusions;
     let cv_rows: Vec<Vec<String>> = FusionKind::ALL
         .iter()

@@ -6,8 +6,8 @@
 use serde::{Deserialize, Serialize};
 
 use super::calibration::{
-    Calibration, CalibrationError, CalibrationOptions, Evaluation, Method, PreFilterSearch,
-    calibrate, evaluate,
+    BiasSearch, Calibration, CalibrationError, CalibrationOptions, Evaluation, Method,
+    PreFilterSearch, calibrate, evaluate,
 };
 use super::fit::Solver;
 use super::fusion::{FusionKind, ModelSearch};
@@ -85,8 +85,15 @@ pub fn replicate(
                     solver: solver.name(),
                     source,
                 };
-                let (_, test) =
-                    paper_split(&sim, method, solver, PreFilterSearch::Off, None).map_err(err)?;
+                let (_, test) = paper_split(
+                    &sim,
+                    method,
+                    solver,
+                    PreFilterSearch::Off,
+                    None,
+                    BiasSearch::Off,
+                )
+                .map_err(err)?;
                 let run = SubjectRun {
                     subject,
                     seed,
@@ -110,6 +117,7 @@ pub(crate) fn paper_split(
     solver: Solver,
     prefilter: PreFilterSearch,
     model_search: Option<ModelSearch>,
+    bias: BiasSearch,
 ) -> Result<(Calibration, Evaluation), CalibrationError> {
     let (train, trials) = match method {
         Method::Mocap => (&sim.mocap, Some(TrialSet::parse("0-4").expect("valid"))),
@@ -123,6 +131,7 @@ pub(crate) fn paper_split(
             trials,
             prefilter,
             model_search,
+            bias,
             ..CalibrationOptions::default()
         },
     )?;

@@ -10,7 +10,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::calibration::{CalibrationError, Evaluation, Method, PreFilterSearch};
+use super::calibration::{BiasSearch, CalibrationError, Evaluation, Method, PreFilterSearch};
 use super::fit::Solver;
 use super::fusion::{FusionKind, ModelSearch};
 use super::replicate::paper_split;
@@ -25,6 +25,9 @@ pub struct SweepOptions {
     pub seed: u64,
     pub prefilter: PreFilterSearch,
     pub model_search: Option<ModelSearch>,
+    /// Accelerometer offsets (docs/accuracy.md §10).
+    #[serde(default)]
+    pub bias: BiasSearch,
 }
 
 impl Default for SweepOptions {
@@ -35,6 +38,7 @@ impl Default for SweepOptions {
             seed: 1,
             prefilter: PreFilterSearch::default(),
             model_search: None,
+            bias: BiasSearch::Off,
         }
     }
 }
@@ -52,6 +56,9 @@ pub struct SweepRun {
     pub weighted_rmse_deg: f64,
     /// The pre-filter's cut-off the calibration chose (`None`: no filter).
     pub prefilter_hz: Option<f64>,
+    /// The offsets' ridge weight the calibration chose, if it fitted any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bias_lambda: Option<f64>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -84,8 +91,7 @@ fn subject_runs(
     variant: TissueVariant,
     subject: usize,
     seed: u64,
-    prefilter: PreFilterSearch,
-    model_search: Option<ModelSearch>,
+    opts: &SweepOptions,
 ) -> Result<[SweepRun; 2], SweepError> {
     let mut config = SimConfig {
         seed,
@@ -98,13 +104,20 @@ fn subject_runs(
         source,
     })?;
     let run = |method: Method| {
-        let (cal, test) = paper_split(&sim, method, Solver::Exact, prefilter, model_search)
-            .map_err(|source| SweepError::Calibrate {
-                variant: variant.name(),
-                seed,
-                method: method.name(),
-                source,
-            })?;
+        let (cal, test) = paper_split(
+            &sim,
+            method,
+            Solver::Exact,
+            opts.prefilter,
+            opts.model_search,
+            opts.bias,
+        )
+        .map_err(|source| SweepError::Calibrate {
+            variant: variant.name(),
+            seed,
+            method: method.name(),
+            source,
+        })?;
         Ok(SweepRun {
             variant,
             method,
@@ -114,6 +127,7 @@ fn subject_runs(
             default_rmse_deg: mean_rmse(&test, test.default_fusion),
             weighted_rmse_deg: mean_rmse(&test, FusionKind::Weighted),
             prefilter_hz: cal.fusions.prefilter.map(|f| f.cutoff_hz),
+            bias_lambda: cal.bias.as_ref().and_then(|b| b.lambda),
         })
     };
     Ok([run(Method::Mocap)?, run(Method::Goniometer)?])
@@ -133,13 +147,7 @@ pub fn sweep(
     let done: Vec<[SweepRun; 2]> = jobs
         .par_iter()
         .map(|&(v, s)| {
-            let runs = subject_runs(
-                v,
-                s,
-                opts.seed + s as u64,
-                opts.prefilter,
-                opts.model_search,
-            )?;
+            let runs = subject_runs(v, s, opts.seed + s as u64, opts)?;
             runs.iter().for_each(&on_run);
             Ok(runs)
         })

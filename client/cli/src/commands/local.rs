@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use trunkcal_engine::calibration::{
-    CalibrationOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch,
+    BiasSearch, CalibrationOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch,
 };
 use trunkcal_engine::fit::Solver;
 use trunkcal_engine::fusion::ModelSearch;
@@ -83,6 +83,10 @@ pub(crate) enum LocalCommand {
         /// With --variant: how the calibrations choose the gain model.
         #[arg(long, value_enum, default_value_t = ModelSearchArg::Default, requires = "variants")]
         model_search: ModelSearchArg,
+        /// With --variant: accelerometer offsets: off, cv (ridge weight by
+        /// cross-validation, or none), or a fixed ridge weight ≥ 0.
+        #[arg(long, default_value = "off", value_parser = parse_bias, requires = "variants")]
+        bias: BiasSearch,
     },
 }
 
@@ -178,6 +182,21 @@ fn parse_prefilter(s: &str) -> Result<PreFilterSearch, String> {
     }
 }
 
+/// `--bias`: `off` (no offset), `cv` (the ridge weight, or no offset, by
+/// cross-validation), or a fixed ridge weight ≥ 0 (docs/accuracy.md §10).
+fn parse_bias(s: &str) -> Result<BiasSearch, String> {
+    match s {
+        "off" => Ok(BiasSearch::Off),
+        "cv" => Ok(BiasSearch::CrossValidated),
+        l => match l.parse::<f64>() {
+            Ok(lambda) if lambda.is_finite() && lambda >= 0.0 => Ok(BiasSearch::Fixed { lambda }),
+            _ => Err(format!(
+                "expected off, cv or a ridge weight (a number ≥ 0), got {s:?}"
+            )),
+        },
+    }
+}
+
 #[derive(Copy, Clone, Debug, ValueEnum)]
 enum SolverArg {
     Exact,
@@ -211,6 +230,10 @@ pub(crate) struct FitArgs {
     /// How the gain model's terms and penalty are chosen.
     #[arg(long, value_enum, default_value_t = ModelSearchArg::Default)]
     model_search: ModelSearchArg,
+    /// Accelerometer offsets: off, cv (ridge weight by cross-validation, or
+    /// none), or a fixed ridge weight ≥ 0.
+    #[arg(long, default_value = "off", value_parser = parse_bias)]
+    bias: BiasSearch,
     #[arg(long)]
     out: PathBuf,
 }
@@ -281,6 +304,7 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
                 hold_seconds: a.hold_seconds,
                 prefilter: a.prefilter,
                 model_search: a.model_search.search(),
+                bias: a.bias,
                 created_at: humantime::format_rfc3339_seconds(std::time::SystemTime::now())
                     .to_string(),
                 ..CalibrationOptions::default()
@@ -312,6 +336,7 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
             variants,
             prefilter,
             model_search,
+            bias,
         } => {
             if !variants.is_empty() {
                 let search = model_search.search();
@@ -321,6 +346,7 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
                     seed,
                     prefilter,
                     search,
+                    bias,
                     json,
                 );
             }
@@ -362,6 +388,7 @@ fn run_sweep(
     seed: u64,
     prefilter: PreFilterSearch,
     model_search: Option<ModelSearch>,
+    bias: BiasSearch,
     json: bool,
 ) -> Result<()> {
     if subjects == 0 {
@@ -392,6 +419,7 @@ fn run_sweep(
         seed,
         prefilter,
         model_search,
+        bias,
     };
     let total = opts.variants.len() * subjects;
     let done = std::sync::atomic::AtomicUsize::new(0);

@@ -1,9 +1,10 @@
 //! A whole calibration (paper Figure 4): fit each sensor's rotation, fit
 //! every fusion on the rows where all sensors are usable, and score it.
 
-use nalgebra::Matrix3;
+use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
+use super::bias::choose_biases;
 use super::document::{
     Calibration, ENGINE_VERSION, Evaluation, FORMAT, SensorCalibration, SolverInfo, TrainingInfo,
     TrainingResidual,
@@ -12,7 +13,7 @@ use super::error::CalibrationError;
 use super::evaluate::score_training;
 use super::options::{CalibrationOptions, Method, PreFilterSearch, model_search_of};
 use super::selection::{Selection, select_training};
-use crate::fit::{FitError, RotationSamples, WahbaDiagnostics, fit_rotation_until};
+use crate::fit::{BiasRow, FitError, WahbaDiagnostics, corrected_samples, fit_rotation_until};
 use crate::fusion::{
     AxisPrior, CANDIDATE_CUTOFFS_HZ, CvError, FoldScores, FusionError, FusionKind, FusionSet,
     FusionTrainingSet, MAX_SENSORS, ModelSearch, PerAxis, PreFilter, PreFilterScore, SensorMask,
@@ -90,6 +91,13 @@ pub fn calibrate_with(
     let sel = select_training(session, opts)?;
     control.progress(0.0, "rotations");
 
+    // 0. Each sensor's training rows, raw, and the accelerometer offsets
+    // (none unless asked for: docs/accuracy.md §10).
+    let (rows, groups) = training_rows(session, &sel);
+    let bias = choose_biases(opts.bias, session.sensors(), &rows, &groups, &|| {
+        control.cancelled()
+    })?;
+
     // 1. Rotations, each sensor separately (paper §2.3), in parallel.
     let done = std::sync::atomic::AtomicUsize::new(0);
     let fits = (0..n)
@@ -98,11 +106,7 @@ pub fn calibrate_with(
             if control.cancelled() {
                 return Err(CalibrationError::Cancelled);
             }
-            let samples =
-                RotationSamples::new(sel.frames.iter().zip(&sel.training).filter_map(|(&i, g)| {
-                    g.and(session.reference(i))
-                        .map(|r| (session.reading(i, k).0, Inclination::from_trunk_angles(r)))
-                }));
+            let samples = corrected_samples(&rows[k], bias.biases.as_ref().map(|b| b[k]));
             let fit = fit_rotation_until(&samples, opts.solver, &|| control.cancelled()).map_err(
                 |source| match source {
                     FitError::Stopped => CalibrationError::Cancelled,
@@ -121,6 +125,10 @@ pub fn calibrate_with(
         return Err(CalibrationError::Cancelled);
     }
     let rotations: Vec<Matrix3<f64>> = fits.iter().map(|f| *f.rotation.matrix()).collect();
+    let biases: Option<Vec<Vector3<f64>>> = bias
+        .biases
+        .as_ref()
+        .map(|b| b.iter().map(|b| b.vector()).collect());
 
     // 2. Fusion on the rows where every sensor is usable.
     control.progress(0.8, "fusion");
@@ -137,6 +145,7 @@ pub fn calibrate_with(
         session,
         &sel,
         &rotations,
+        biases.as_deref(),
         opts.usable,
         search,
         model_search,
@@ -146,7 +155,8 @@ pub fn calibrate_with(
     let sensors: Vec<SensorCalibration> = fits
         .iter()
         .zip(session.sensors())
-        .map(|(f, name)| {
+        .enumerate()
+        .map(|(k, (f, name))| {
             let e: EulerAngles = f.euler;
             let m = f.rotation.matrix();
             SensorCalibration {
@@ -168,6 +178,7 @@ pub fn calibrate_with(
                 samples: f.samples,
                 wahba: f.wahba,
                 poorly_determined: f.wahba.is_poorly_determined(),
+                bias_g: bias.biases.as_ref().map(|b| b[k]),
             }
         })
         .collect();
@@ -188,6 +199,7 @@ pub fn calibrate_with(
         reweighted: None,
         rotations_from: None,
         own_prior: own.map(|(_, u)| u),
+        bias: bias.choice,
     };
     // 3. Training metrics, through the same run-time path as any evaluation.
     score_training(&mut cal, session, &sel)?;
@@ -207,10 +219,12 @@ pub fn calibrate_with(
 /// model (eq. 8) does not cross-validate worse: the paper's model fitted by
 /// trunkcal must not pay for a filter that only the gain model's rate term
 /// can compensate. Among those, the lowest pooled CV error wins.
+#[allow(clippy::too_many_arguments)]
 fn fit_fusion_on(
     session: &Session,
     sel: &Selection,
     rotations: &[Matrix3<f64>],
+    biases: Option<&[Vector3<f64>]>,
     usable: UsableRange,
     search: PreFilterSearch,
     model_search: ModelSearch,
@@ -221,6 +235,7 @@ fn fit_fusion_on(
             session,
             sel,
             rotations,
+            biases,
             usable,
             prefilter,
             model_search,
@@ -281,10 +296,12 @@ fn fit_fusion_on(
 
 /// The fusion fit for one pre-filter: the training rows' features through
 /// [`frame_features`], the very function run-time fusion uses.
+#[allow(clippy::too_many_arguments)]
 fn fit_fusion_with(
     session: &Session,
     sel: &Selection,
     rotations: &[Matrix3<f64>],
+    biases: Option<&[Vector3<f64>]>,
     usable: UsableRange,
     prefilter: Option<PreFilter>,
     model_search: ModelSearch,
@@ -298,6 +315,7 @@ fn fit_fusion_with(
         let mut angles = [[0.0; 2]; MAX_SENSORS];
         let (mask, rate) = frame_features(
             rotations,
+            biases,
             usable,
             prefilter,
             SensorMask(0),
@@ -320,6 +338,32 @@ fn fit_fusion_with(
     let (mut fusions, folds) = fit_fusions_scored(&set, sel.fold_by, model_search, prior)?;
     fusions.prefilter = prefilter;
     Ok((fusions, set.rows(), folds))
+}
+
+/// Per sensor, the raw training rows that have a reference, in frame order,
+/// and each row's CV group (the same frames for every sensor).
+fn training_rows(session: &Session, sel: &Selection) -> (Vec<Vec<BiasRow>>, Vec<u32>) {
+    let picked: Vec<(usize, u32, Inclination)> = sel
+        .frames
+        .iter()
+        .zip(&sel.training)
+        .filter_map(|(&i, g)| {
+            let r = session.reference(i)?;
+            Some((i, (*g)?, Inclination::from_trunk_angles(r)))
+        })
+        .collect();
+    let rows = (0..session.sensor_count())
+        .map(|k| {
+            picked
+                .iter()
+                .map(|&(i, _, reference)| BiasRow {
+                    reading: session.reading(i, k).0,
+                    reference,
+                })
+                .collect()
+        })
+        .collect();
+    (rows, picked.iter().map(|&(_, g, _)| g).collect())
 }
 
 pub(super) fn rotation_warnings(sensors: &[SensorCalibration]) -> Vec<String> {

@@ -3,12 +3,13 @@
 
 use std::collections::BTreeMap;
 
-use nalgebra::Matrix3;
+use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
+use super::bias::BiasChoice;
 use super::options::Method;
 use super::own_prior::OwnPriorUse;
-use crate::fit::{Solver, WahbaDiagnostics};
+use crate::fit::{SensorBias, Solver, WahbaDiagnostics};
 use crate::fusion::{Fuser, FusionError, FusionKind, FusionSet, UsableRange};
 use crate::metrics::{AxisMetrics, Metric};
 use crate::rotation::SensorToTrunk;
@@ -33,6 +34,10 @@ pub struct SensorCalibration {
     pub wahba: WahbaDiagnostics,
     /// The training data leave this rotation poorly determined.
     pub poorly_determined: bool,
+    /// The accelerometer offset corrected before the rotation (g, sensor
+    /// frame); absent in documents without one, which fuse as before.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bias_g: Option<SensorBias>,
 }
 
 impl SensorCalibration {
@@ -118,6 +123,9 @@ pub struct Calibration {
     /// (and in documents written before it existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub own_prior: Option<OwnPriorUse>,
+    /// How the offsets on the sensors were chosen, if one was asked for.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bias: Option<BiasChoice>,
 }
 
 /// Which document a sensor's rotation was taken from.
@@ -205,10 +213,26 @@ impl Calibration {
 
     /// Compiles the document for run-time fusion.
     pub fn fuser(&self) -> Result<Fuser, FusionError> {
-        Fuser::new(self.rotations(), self.fusions.clone(), self.usable)
+        Fuser::new(
+            self.rotations(),
+            self.biases(),
+            self.fusions.clone(),
+            self.usable,
+        )
     }
 
     /// Each sensor's rotation as run-time fusion uses it.
+    /// Every sensor's offset (zero where it has none), or `None` if no
+    /// sensor has one: then readings are used exactly as they come.
+    fn biases(&self) -> Option<Vec<Vector3<f64>>> {
+        self.sensors.iter().any(|s| s.bias_g.is_some()).then(|| {
+            self.sensors
+                .iter()
+                .map(|s| s.bias_g.map_or_else(Vector3::zeros, |b| b.vector()))
+                .collect()
+        })
+    }
+
     fn rotations(&self) -> Vec<Matrix3<f64>> {
         self.sensors
             .iter()

@@ -39,6 +39,8 @@ pub enum CalibrationError {
     OwnPrior(String),
     #[error("gain_prior: {0}")]
     GainPrior(String),
+    #[error("bias: {0}")]
+    Bias(String),
     #[error("cancelled")]
     Cancelled,
 }

@@ -147,6 +147,8 @@ pub fn merge_rotations(
         warnings,
         reweighted: None,
         own_prior: None,
+        // Each sensor keeps its own offset (`bias_g`) with its rotation.
+        bias: None,
         rotations_from: Some(RotationSources {
             sensors: names
                 .iter()

@@ -12,6 +12,9 @@
 //! sensors left out of the fusion), `merge` (rotations taken from two
 //! documents) and `error`.
 
+mod bias;
+#[cfg(test)]
+mod bias_tests;
 mod calibrate;
 mod document;
 mod error;
@@ -30,6 +33,7 @@ mod prior_tests;
 mod reweight;
 mod selection;
 
+pub use bias::{BIAS_RIDGES, BiasChoice, BiasCvScore, BiasSearch};
 pub use calibrate::{FitControl, calibrate, calibrate_with};
 pub use document::{
     Calibration, Evaluation, Reweighting, RotationOrigin, RotationSources, SensorCalibration,

@@ -2,6 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::bias::BiasSearch;
 use super::own_prior::OwnPrior;
 use crate::fit::Solver;
 use crate::fusion::{AxisPrior, ModelSearch, PerAxis, UsableRange};
@@ -81,6 +82,9 @@ pub struct CalibrationOptions {
     /// [`ModelSearch::EmpiricalPrior`] unless `model_search` names
     /// [`ModelSearch::EmpiricalPriorCv`]; the two priors exclude each other.
     pub own_prior: Option<OwnPrior>,
+    /// A constant offset per accelerometer, corrected before rotation
+    /// (docs/accuracy.md §10); default none.
+    pub bias: BiasSearch,
 }
 
 impl Default for CalibrationOptions {
@@ -96,6 +100,7 @@ impl Default for CalibrationOptions {
             model_search: None,
             gain_prior: None,
             own_prior: None,
+            bias: BiasSearch::Off,
         }
     }
 }

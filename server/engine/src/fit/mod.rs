@@ -17,13 +17,15 @@
 //! of rows this is what makes the exact fit take milliseconds.
 
 //!
-//! Code map: `samples` (one sensor's training rows), `pass` (the streaming
+//! Code map: `samples` (one sensor's training rows), `bias` (a per-sensor
+//! accelerometer offset, ridge-regularised), `pass` (the streaming
 //! pass that accumulates cost, gradient and Hessian), `wahba` (the
 //! closed-form start and its diagnostics), `lm` (the Levenberg–Marquardt
 //! settings both solvers share), `exact` (LM over a small rotation),
 //! `paper` (bounded LM in the Euler angles from random starts) and `solver`
 //! (the entry point, [`fit_rotation`]).
 
+mod bias;
 mod exact;
 mod lm;
 mod paper;
@@ -34,6 +36,8 @@ mod solver;
 mod test_support;
 mod wahba;
 
+pub use bias::{BiasRidge, BiasRow, SensorBias};
+pub(crate) use bias::{corrected_samples, fit_bias, held_out_sse};
 pub use samples::RotationSamples;
 pub(crate) use solver::fit_rotation_until;
 pub use solver::{FitError, RotationFit, Solver, fit_rotation};

@@ -49,9 +49,24 @@ pub(crate) fn wahba_rotation(samples: &RotationSamples) -> (Rotation3<f64>, Wahb
     }
     let mut b = Matrix3::from_fn(|row, col| sums[3 * row + col].total());
     b /= samples.len().max(1) as f64;
+    let (r, s) = proper_rotation_of(&b);
+    let conditioning = if s[0] > 0.0 { s[1] / s[0] } else { 0.0 };
+    (
+        Rotation3::from_matrix_unchecked(r),
+        WahbaDiagnostics {
+            singular_values: s,
+            conditioning,
+        },
+    )
+}
+
+/// The proper rotation `R` maximising `tr(Rᵀ B)` and the singular values of
+/// `B`, largest first (Markley's solution of Wahba's problem, with the sign
+/// fix for a proper rotation).
+pub(super) fn proper_rotation_of(b: &Matrix3<f64>) -> (Matrix3<f64>, [f64; 3]) {
     let svd = b.svd(true, true);
     let (u, v_t) = (svd.u.unwrap(), svd.v_t.unwrap());
-    let mut s = [
+    let s = [
         svd.singular_values[0],
         svd.singular_values[1],
         svd.singular_values[2],
@@ -61,15 +76,10 @@ pub(crate) fn wahba_rotation(samples: &RotationSamples) -> (Rotation3<f64>, Wahb
     order.sort_by(|&i, &j| s[j].total_cmp(&s[i]));
     let u = Matrix3::from_columns(&[u.column(order[0]), u.column(order[1]), u.column(order[2])]);
     let v_t = Matrix3::from_rows(&[v_t.row(order[0]), v_t.row(order[1]), v_t.row(order[2])]);
-    s = [s[order[0]], s[order[1]], s[order[2]]];
+    let s = [s[order[0]], s[order[1]], s[order[2]]];
     let d = (u.determinant() * v_t.determinant()).signum();
-    let r = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t;
-    let conditioning = if s[0] > 0.0 { s[1] / s[0] } else { 0.0 };
     (
-        Rotation3::from_matrix_unchecked(r),
-        WahbaDiagnostics {
-            singular_values: s,
-            conditioning,
-        },
+        u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t,
+        s,
     )
 }

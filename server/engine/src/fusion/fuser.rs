@@ -166,6 +166,7 @@ impl FusionSet {
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn frame_features(
     rotations: &[Matrix3<f64>],
+    biases: Option<&[Vector3<f64>]>,
     usable: UsableRange,
     prefilter: Option<PreFilter>,
     excluded: SensorMask,
@@ -174,7 +175,19 @@ pub(crate) fn frame_features(
     readings: &[Vector3<f64>],
     angles: &mut [[f64; 2]; MAX_SENSORS],
 ) -> (SensorMask, [f64; 2]) {
-    // Initialised only when used: the unfiltered path stays as fast as it was.
+    // Each initialised only when used: the path without an offset or a
+    // filter stays as fast as it was.
+    let mut corrected;
+    let readings = match biases {
+        Some(b) => {
+            corrected = [Vector3::zeros(); MAX_SENSORS];
+            for ((c, a), b) in corrected.iter_mut().zip(readings).zip(b) {
+                *c = a - b;
+            }
+            &corrected[..readings.len().min(MAX_SENSORS)]
+        }
+        None => readings,
+    };
     let mut filtered;
     let readings = match prefilter {
         Some(f) => {
@@ -221,6 +234,9 @@ impl FusedFrame {
 pub struct Fuser {
     n: usize,
     rotations: Vec<Matrix3<f64>>,
+    /// Per sensor, the offset subtracted from its reading first (sensor
+    /// frame, g); `None`: readings used as they come.
+    biases: Option<Vec<Vector3<f64>>>,
     usable: UsableRange,
     default: FusionKind,
     /// Every subset's parameters by mask (up to [`SUBSET_TABLE_MAX_SENSORS`];
@@ -251,6 +267,7 @@ impl Deref for ParamsRef<'_> {
 impl Fuser {
     pub(crate) fn new(
         rotations: Vec<Matrix3<f64>>,
+        biases: Option<Vec<Vector3<f64>>>,
         fusions: FusionSet,
         usable: UsableRange,
     ) -> Result<Fuser, FusionError> {
@@ -263,6 +280,14 @@ impl Fuser {
                 "{} rotations but fusions for {} sensors",
                 n, fusions.sensors
             )));
+        }
+        if let Some(b) = &biases {
+            if b.len() != n {
+                return Err(FusionError::Inconsistent(format!(
+                    "{n} rotations but {} offsets",
+                    b.len()
+                )));
+            }
         }
         let mut table = Vec::new();
         let active = fusions.active();
@@ -288,6 +313,7 @@ impl Fuser {
             return Ok(Fuser {
                 n,
                 rotations,
+                biases,
                 usable,
                 default: fusions.default,
                 table,
@@ -298,6 +324,7 @@ impl Fuser {
         Ok(Fuser {
             n,
             rotations,
+            biases,
             usable,
             default: fusions.default,
             table,
@@ -338,6 +365,7 @@ impl Fuser {
         }
         let (mask, rate) = frame_features(
             &self.rotations,
+            self.biases.as_deref(),
             self.usable,
             self.fusions.prefilter,
             self.fusions.excluded,
@@ -411,6 +439,7 @@ mod tests {
         let n = fusions.sensors;
         Fuser::new(
             vec![Matrix3::identity(); n],
+            None,
             fusions,
             UsableRange::default(),
         )

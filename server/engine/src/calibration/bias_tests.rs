@@ -1,0 +1,167 @@
+//! Accelerometer offsets in whole calibrations (docs/accuracy.md §10):
+//! recovered where the postures span enough directions, applied identically
+//! at training and run time, absent from documents that have none, and not
+//! fitted where the postures barely tilt.
+
+use nalgebra::{Rotation3, Vector3};
+
+use super::*;
+use crate::fusion::{FusionKind, StreamState};
+use crate::inclination::{Inclination, up_vector};
+use crate::rotation::geodesic_angle;
+use crate::session::{RawFrame, Session, TrialSet};
+use crate::units::TrunkAngles;
+
+fn trials(s: &str) -> Option<TrialSet> {
+    Some(TrialSet::parse(s).unwrap())
+}
+
+const BIASES: [[f64; 3]; 2] = [[0.03, -0.02, 0.015], [-0.01, 0.025, -0.02]];
+
+fn mountings() -> [Rotation3<f64>; 2] {
+    [
+        Rotation3::from_euler_angles(0.3, -1.2, 2.0),
+        Rotation3::from_euler_angles(-2.5, 0.4, -0.7),
+    ]
+}
+
+/// Two rigid, noise-free sensors with constant offsets [`BIASES`] on a trunk
+/// that sways `pitch_deg · sin` and `roll_deg · sin` (other periods) about
+/// `pitch_offset_deg`, four trials of 8 s at 50 Hz.
+fn swaying(pitch_offset_deg: f64, pitch_deg: f64, roll_deg: f64) -> Session {
+    let mut frames = Vec::new();
+    for trial in 0..4u32 {
+        for i in 0..400 {
+            let t = trial as f64 * 10.0 + i as f64 * 0.02;
+            let p = pitch_offset_deg + pitch_deg * (0.9 * t + trial as f64).sin();
+            let r = roll_deg * (0.55 * t).sin();
+            let u = up_vector(Inclination::from_trunk_angles(TrunkAngles::new(p, r))).0;
+            frames.push(RawFrame {
+                t,
+                trial,
+                label: None,
+                ref_pitch: Some(p),
+                ref_roll: Some(r),
+                readings: mountings()
+                    .iter()
+                    .zip(BIASES)
+                    .map(|(m, b)| m.inverse() * u + Vector3::from(b))
+                    .collect(),
+            });
+        }
+    }
+    Session::new(vec!["s1".into(), "s2".into()], frames).unwrap()
+}
+
+fn opts(bias: BiasSearch) -> CalibrationOptions {
+    CalibrationOptions {
+        trials: trials("0-2"),
+        bias,
+        ..CalibrationOptions::default()
+    }
+}
+
+fn test_rmse(cal: &Calibration, s: &Session) -> f64 {
+    let e = evaluate(cal, s, trials("3").as_ref()).unwrap();
+    let m = &e.fusion[&FusionKind::Weighted];
+    m.pitch.rmse_deg + m.roll.rmse_deg
+}
+
+/// Postures that tilt both ways: cross-validation picks a finite ridge
+/// weight, the offsets and rotations are recovered, the test error falls
+/// from the bias's degrees to nothing; and a stream fused by a fuser
+/// compiled from the JSON document, its state carried from batch to batch,
+/// gives the offline fuser's estimates bit for bit.
+#[test]
+fn a_known_bias_is_recovered_and_streamed_equals_offline() {
+    let s = swaying(0.0, 30.0, 25.0);
+    let cal = calibrate(&s, &opts(BiasSearch::CrossValidated)).unwrap();
+    let choice = cal.bias.as_ref().unwrap();
+    assert_eq!(choice.cv.len(), 1 + BIAS_RIDGES.len());
+    assert_eq!(choice.cv[0].lambda, None);
+    let lambda = choice.lambda.expect("a bias is chosen");
+    assert!(lambda <= 0.01, "{choice:?}");
+    for ((sensor, truth), m) in cal.sensors.iter().zip(BIASES).zip(mountings()) {
+        let b = sensor.bias_g.unwrap().vector();
+        assert!(
+            (b - Vector3::from(truth)).norm() < 1e-3,
+            "{}: {b:?} vs {truth:?}",
+            sensor.name
+        );
+        let r = Rotation3::from_matrix_unchecked(sensor.rotation());
+        let err = geodesic_angle(&r, &m).to_degrees().0;
+        assert!(err < 0.05, "{}: {err}°", sensor.name);
+    }
+    let off = calibrate(&s, &opts(BiasSearch::Off)).unwrap();
+    let (with, without) = (test_rmse(&cal, &s), test_rmse(&off, &s));
+    assert!(
+        with < 0.05 && without > 0.3,
+        "with {with}°, without {without}°"
+    );
+
+    let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
+    assert_eq!(back, cal);
+    let (offline, streamed) = (cal.fuser().unwrap(), back.fuser().unwrap());
+    let (mut a, mut b) = (StreamState::default(), StreamState::default());
+    for batch in (0..s.len()).collect::<Vec<_>>().chunks(37) {
+        let mut carried = b.clone();
+        for &i in batch {
+            let x = offline.fuse(s.t(i), s.frame_readings(i), &mut a);
+            let y = streamed.fuse(s.t(i), s.frame_readings(i), &mut carried);
+            assert_eq!(x, y, "frame {i}");
+        }
+        b = carried;
+    }
+}
+
+/// Postures that barely tilt (pitch 0–12°, no roll): a bias cannot be told
+/// from the rotation. Cross-validation fits none and says why, and the
+/// calibration is today's exactly (λ = ∞); a fixed ridge weight is refused
+/// with an error naming `bias`, as is a negative one. A document without
+/// offsets has no trace of them in its JSON.
+#[test]
+fn too_little_tilt_fits_no_bias_and_no_bias_is_todays_calibration() {
+    let s = swaying(6.0, 6.0, 0.0);
+    let off = calibrate(&s, &opts(BiasSearch::Off)).unwrap();
+    assert!(off.sensors.iter().all(|x| x.poorly_determined));
+    let json = serde_json::to_string(&off).unwrap();
+    assert!(!json.contains("bias"), "{json}");
+    assert_eq!(off.bias, None);
+
+    let cv = calibrate(&s, &opts(BiasSearch::CrossValidated)).unwrap();
+    let choice = cv.bias.clone().unwrap();
+    assert_eq!(choice.lambda, None);
+    assert!(
+        choice
+            .reason
+            .as_deref()
+            .unwrap()
+            .starts_with("sensor s1: rotation poorly determined"),
+        "{choice:?}"
+    );
+    // Compared as JSON: a constant reference has a NaN correlation.
+    let cv = serde_json::to_string(&Calibration { bias: None, ..cv }).unwrap();
+    assert_eq!(cv, json);
+
+    let e = calibrate(&s, &opts(BiasSearch::Fixed { lambda: 0.1 })).unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with("bias: sensor s1: rotation poorly determined"),
+        "{e}"
+    );
+    assert!(e.to_string().ends_with("calibrate without a bias"), "{e}");
+    let tilting = swaying(0.0, 30.0, 25.0);
+    let e = calibrate(&tilting, &opts(BiasSearch::Fixed { lambda: -1.0 })).unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "bias: lambda must be a finite number ≥ 0, got -1"
+    );
+    // A fixed weight on postures that tilt: its offsets, no CV scores.
+    let fixed = calibrate(&tilting, &opts(BiasSearch::Fixed { lambda: 1.0 })).unwrap();
+    let c = fixed.bias.unwrap();
+    assert_eq!((c.lambda, c.cv.len()), (Some(1.0), 0));
+    let b = fixed.sensors[0].bias_g.unwrap().vector();
+    // Shrunk toward no offset (the rotation takes part of it).
+    let truth = Vector3::from(BIASES[0]).norm();
+    assert!(b.norm() > 1e-4 && b.norm() < 0.5 * truth, "{b:?}");
+}
