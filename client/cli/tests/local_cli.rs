@@ -132,6 +132,48 @@ fn simulate_fit_evaluate_round_trip() {
         "5-9",
     ]);
     assert!(out.contains("fusion weighted"), "{out}");
+
+    // Accelerometer offsets only when asked for (docs/accuracy.md §10).
+    assert!(doc.get("bias").is_none() && doc["sensors"][0].get("bias_g").is_none());
+    let bcal = dir.path().join("gonio-bias.json");
+    let table = run_ok(&[
+        "local",
+        "fit",
+        "--train",
+        s(&sim.join("goniometer.csv")),
+        "--method",
+        "goniometer",
+        "--bias",
+        "cv",
+        "--out",
+        s(&bcal),
+    ]);
+    let b: Value = serde_json::from_str(&std::fs::read_to_string(&bcal).unwrap()).unwrap();
+    assert_eq!(b["bias"]["search"], "cross_validated");
+    assert_eq!(b["bias"]["cv"].as_array().unwrap().len(), 5);
+    let lambda = b["bias"]["lambda"]
+        .as_f64()
+        .expect("five holds pick a bias here");
+    assert!(
+        table.contains(&format!("accelerometer offsets: ridge weight {lambda}")),
+        "{table}"
+    );
+    assert_eq!(b["sensors"][0]["bias_g"].as_array().unwrap().len(), 3);
+    let e = run_err(&[
+        "local",
+        "fit",
+        "--train",
+        s(&sim.join("goniometer.csv")),
+        "--method",
+        "goniometer",
+        "--bias=-1",
+        "--out",
+        s(&dir.path().join("never.json")),
+    ]);
+    assert!(
+        e.contains("expected off, cv or a ridge weight (a number ≥ 0), got \"-1\""),
+        "{e}"
+    );
 }
 
 /// Two rounds of goniometer holds: ten holds in the CSV, and the fit

@@ -5,8 +5,9 @@
 
 use nalgebra::{Rotation3, Vector3};
 
+use super::test_support::assert_streamed_equals_offline;
 use super::*;
-use crate::fusion::{FusionKind, StreamState};
+use crate::fusion::FusionKind;
 use crate::inclination::{Inclination, up_vector};
 use crate::rotation::geodesic_angle;
 use crate::session::{RawFrame, Session, TrialSet};
@@ -99,19 +100,7 @@ fn a_known_bias_is_recovered_and_streamed_equals_offline() {
         "with {with}°, without {without}°"
     );
 
-    let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
-    assert_eq!(back, cal);
-    let (offline, streamed) = (cal.fuser().unwrap(), back.fuser().unwrap());
-    let (mut a, mut b) = (StreamState::default(), StreamState::default());
-    for batch in (0..s.len()).collect::<Vec<_>>().chunks(37) {
-        let mut carried = b.clone();
-        for &i in batch {
-            let x = offline.fuse(s.t(i), s.frame_readings(i), &mut a);
-            let y = streamed.fuse(s.t(i), s.frame_readings(i), &mut carried);
-            assert_eq!(x, y, "frame {i}");
-        }
-        b = carried;
-    }
+    assert_streamed_equals_offline(&cal, &s, 37);
 }
 
 /// Postures that barely tilt (pitch 0–12°, no roll): a bias cannot be told

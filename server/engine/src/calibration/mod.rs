@@ -32,6 +32,8 @@ mod prefilter_tests;
 mod prior_tests;
 mod reweight;
 mod selection;
+#[cfg(test)]
+mod test_support;
 
 pub use bias::{BIAS_RIDGES, BiasChoice, BiasCvScore, BiasSearch};
 pub use calibrate::{FitControl, calibrate, calibrate_with};

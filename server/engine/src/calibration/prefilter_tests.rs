@@ -4,8 +4,9 @@
 
 use nalgebra::Vector3;
 
+use super::test_support::assert_streamed_equals_offline;
 use super::*;
-use crate::fusion::{FusionKind, ModelSearch, PreFilter, StreamState};
+use crate::fusion::{FusionKind, ModelSearch, PreFilter};
 use crate::session::{RawFrame, Session, TrialSet};
 use crate::simulate::{SimConfig, TissueVariant, simulate};
 
@@ -94,20 +95,7 @@ fn with_a_prefilter_training_offline_and_streamed_fusion_agree() {
         (sse / st.rows as f64).sqrt()
     );
 
-    let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
-    let (offline, streamed) = (cal.fuser().unwrap(), back.fuser().unwrap());
-    let mut a = StreamState::default();
-    let mut b = StreamState::default();
-    let s = &sim.mocap;
-    for batch in (0..s.len()).collect::<Vec<_>>().chunks(37) {
-        let mut carried = b.clone();
-        for &i in batch {
-            let x = offline.fuse(s.t(i), s.frame_readings(i), &mut a);
-            let y = streamed.fuse(s.t(i), s.frame_readings(i), &mut carried);
-            assert_eq!(x, y, "frame {i}");
-        }
-        b = carried;
-    }
+    assert_streamed_equals_offline(&cal, &sim.mocap, 37);
 }
 
 /// Readings with a 12 Hz vibration (0.15 g) on rigid, noise-free sensors:
