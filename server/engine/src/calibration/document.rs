@@ -225,12 +225,19 @@ impl Calibration {
     /// Every sensor's offset (zero where it has none), or `None` if no
     /// sensor has one: then readings are used exactly as they come.
     fn biases(&self) -> Option<Vec<Vector3<f64>>> {
-        self.sensors.iter().any(|s| s.bias_g.is_some()).then(|| {
-            self.sensors
-                .iter()
-                .map(|s| s.bias_g.map_or_else(Vector3::zeros, |b| b.vector()))
-                .collect()
-        })
+        self.sensors
+            .iter()
+            .any(|s| s.bias_g.is_some())
+            .then(|| self.offsets())
+    }
+
+    /// Every sensor's accelerometer offset, zero where it has none (for
+    /// code that corrects window means itself: `a − 0 = a` exactly).
+    pub(crate) fn offsets(&self) -> Vec<Vector3<f64>> {
+        self.sensors
+            .iter()
+            .map(|s| s.bias_g.map_or_else(Vector3::zeros, |b| b.vector()))
+            .collect()
     }
 
     fn rotations(&self) -> Vec<Matrix3<f64>> {

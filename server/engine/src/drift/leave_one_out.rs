@@ -64,6 +64,9 @@ pub(super) struct Loo {
     pub(super) fuser: Fuser,
     pub(super) kind: FusionKind,
     pub(super) rotations: Vec<Matrix3<f64>>,
+    /// Each sensor's accelerometer offset (zero where none), subtracted
+    /// before its rotation as the Fuser does.
+    pub(super) biases: Vec<Vector3<f64>>,
     pub(super) names: Vec<String>,
     pub(super) active: Vec<bool>,
 }
@@ -80,6 +83,7 @@ impl Loo {
                 .iter()
                 .map(SensorCalibration::rotation)
                 .collect(),
+            biases: cal.offsets(),
             names: cal.sensor_names(),
             active: (0..cal.sensors.len())
                 .map(|k| active_mask.contains(k))
@@ -116,7 +120,7 @@ impl Loo {
             .fuser
             .fuse(w.start_t, &readings, &mut StreamState::default());
         let fused = f.estimate(self.kind)?;
-        let v = self.rotations[k] * own;
+        let v = self.rotations[k] * (own - self.biases[k]);
         if v.norm().is_nan() || v.norm() <= 1e-9 {
             return None;
         }

@@ -34,6 +34,9 @@ pub(super) struct WindowDiff {
 /// The calibration's rotations and which sensors may form a reference.
 pub(super) struct Reference {
     rotations: Vec<Matrix3<f64>>,
+    /// Each sensor's accelerometer offset, subtracted before its rotation
+    /// as in fusion (zero where the calibration has none: exact, `a − 0 = a`).
+    biases: Vec<Vector3<f64>>,
     /// Sensors the calibration fuses (an excluded one is known bad).
     active: Vec<bool>,
 }
@@ -47,6 +50,7 @@ impl Reference {
                 .iter()
                 .map(SensorCalibration::rotation)
                 .collect(),
+            biases: cal.offsets(),
             active: (0..cal.sensors.len()).map(|k| mask.contains(k)).collect(),
         }
     }
@@ -59,7 +63,7 @@ impl Reference {
     pub(super) fn directions(&self, w: &StillWindow) -> Vec<Option<Vector3<f64>>> {
         (0..self.sensors())
             .map(|k| {
-                let v = self.rotations[k] * w.mean(k)?;
+                let v = self.rotations[k] * (w.mean(k)? - self.biases[k]);
                 v.try_normalize(1e-9)
             })
             .collect()

@@ -61,7 +61,8 @@ pub(super) fn estimate_rotation_change(
             let target = Inclination::from_trunk_angles(crate::units::TrunkAngles::new(
                 l.fused[0], l.fused[1],
             ));
-            pairs.push((a, target));
+            // The offset-corrected mean, as the rotation was fitted on.
+            pairs.push((a - loo.biases[k], target));
         }
     }
     if pairs.is_empty() {
