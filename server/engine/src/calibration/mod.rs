@@ -12,6 +12,9 @@
 //! sensors left out of the fusion), `merge` (rotations taken from two
 //! documents) and `error`.
 
+mod bias;
+#[cfg(test)]
+mod bias_tests;
 mod calibrate;
 mod document;
 mod error;
@@ -30,7 +33,10 @@ mod prior_tests;
 mod reweight;
 mod segments;
 mod selection;
+#[cfg(test)]
+mod test_support;
 
+pub use bias::{BIAS_RIDGES, BiasChoice, BiasCvScore, BiasSearch};
 pub use calibrate::{FitControl, calibrate, calibrate_with};
 pub use document::{
     Calibration, Evaluation, Reweighting, RotationOrigin, RotationSources, SensorCalibration,
