@@ -7,8 +7,8 @@ use serde::Serialize;
 use thiserror::Error;
 use trunkcal::csv::{CsvFileError, read_session_path, write_session_path};
 use trunkcal_engine::calibration::{
-    Calibration, CalibrationError, CalibrationOptions, Evaluation, FitControl, Method,
-    calibrate_with, evaluate,
+    Calibration, CalibrationError, CalibrationOptions, Evaluation, FitControl, Method, OwnPrior,
+    OwnPriorUse, calibrate_with, evaluate,
 };
 use trunkcal_engine::fusion::FusionKind;
 use trunkcal_engine::metrics::Metric;
@@ -19,6 +19,7 @@ use trunkcal_engine::simulate::{SimConfig, SimError, simulate};
 use trunkcal_engine::sweep::{SweepError, SweepOptions, SweepRun, VariantSummary};
 
 use crate::output::{fixed, scores_table, table};
+use crate::render::own_prior::{SensorLean, leaned_line};
 
 #[derive(Debug, Error)]
 pub(crate) enum LocalError {
@@ -36,6 +37,9 @@ pub(crate) enum LocalError {
         #[source]
         source: serde_json::Error,
     },
+    /// `local fit --lean-on FILE` refused before anything is fitted.
+    #[error("--lean-on {}: {why}", path.display())]
+    LeanOn { path: PathBuf, why: String },
     // Transparent: `{0}` with `#[from]` (a source) printed the message
     // twice in the one-line error.
     #[error(transparent)]
@@ -249,22 +253,58 @@ impl FitControl for BarControl {
     }
 }
 
-/// `local fit`.
+/// `local fit`; with `lean_on`, a goniometer fit that leans on the motion-
+/// capture calibration document in that file, by the server's rule for a
+/// named version (`OwnPrior::from_calibration`, then the moved-module check
+/// inside the fit: docs/accuracy.md sections 6 and 7). Every refusal comes
+/// before the fit, so nothing is written.
 pub(crate) fn fit_file(
     train: &Path,
-    opts: &CalibrationOptions,
+    mut opts: CalibrationOptions,
+    lean_on: Option<&Path>,
     out: &Path,
 ) -> Result<Calibration, LocalError> {
     let file = read_session_path(train)?;
+    if let Some(path) = lean_on {
+        opts.own_prior = Some(own_prior_from_file(path, opts.method, &file.session)?);
+    }
     // The paper solver takes seconds per sensor: show how far it is (on a
     // terminal only; the bar is hidden otherwise).
     let bar = crate::progress::job_bar(None, "fitting");
-    let cal = calibrate_with(&file.session, opts, &BarControl(bar.clone()));
+    let cal = calibrate_with(&file.session, &opts, &BarControl(bar.clone()));
     bar.finish_and_clear();
     let cal = cal?;
     let json = serde_json::to_string_pretty(&cal).expect("calibration serialises");
     std::fs::write(out, json + "\n").map_err(io_err(out))?;
     Ok(cal)
+}
+
+/// The prior a `--lean-on` file gives a fit of `method` on `session`.
+fn own_prior_from_file(
+    path: &Path,
+    method: Method,
+    session: &Session,
+) -> Result<OwnPrior, LocalError> {
+    let refuse = |why: String| LocalError::LeanOn {
+        path: path.to_path_buf(),
+        why,
+    };
+    if method != Method::Goniometer {
+        return Err(refuse(
+            "only a goniometer fit leans on an earlier calibration: a motion-capture \
+             session shows the soft-tissue gain and lag itself"
+                .into(),
+        ));
+    }
+    let earlier = match read_calibration(path) {
+        Ok(c) => c,
+        Err(LocalError::Io { source, .. }) => return Err(refuse(source.to_string())),
+        Err(LocalError::BadCalibration { source, .. }) => {
+            return Err(refuse(format!("not a calibration document: {source}")));
+        }
+        Err(e) => return Err(e),
+    };
+    OwnPrior::from_calibration(&earlier, session.sensors()).map_err(|e| refuse(e.to_string()))
 }
 
 fn read_calibration(path: &Path) -> Result<Calibration, LocalError> {
@@ -349,6 +389,21 @@ pub(crate) fn sweep_table(summary: &[VariantSummary]) -> String {
     );
     out += "RMSE: mean over subjects of the mean of pitch and roll test RMSE (mocap trials 5-9); exact solver; weighted = the paper's eq. 8 average.\n";
     out
+}
+
+/// What a `--lean-on` fit leaned on, one line (as `calibrations show`
+/// prints a server version's).
+pub(crate) fn own_prior_line(file: &str, u: &OwnPriorUse) -> String {
+    let sensors: Vec<SensorLean<'_>> = u
+        .sensors
+        .iter()
+        .map(|s| SensorLean {
+            name: &s.name,
+            rotation_change_deg: s.rotation_change_deg,
+            leaned: s.leaned,
+        })
+        .collect();
+    leaned_line(file, None, &sensors)
 }
 
 fn fmt_metric(m: &Metric) -> (String, String) {

@@ -109,18 +109,7 @@ fn simulate_fit_evaluate_round_trip() {
 
     // The goniometer calibration on the clinical session, tested on mocap.
     let gcal = dir.path().join("gonio.json");
-    run_ok(&[
-        "local",
-        "fit",
-        "--train",
-        s(&sim.join("goniometer.csv")),
-        "--method",
-        "goniometer",
-        "--hold-seconds",
-        "2.5",
-        "--out",
-        s(&gcal),
-    ]);
+    fit_goniometer(&sim, &gcal, &["--hold-seconds", "2.5"]);
     let out = run_ok(&[
         "local",
         "evaluate",
@@ -132,6 +121,126 @@ fn simulate_fit_evaluate_round_trip() {
         "5-9",
     ]);
     assert!(out.contains("fusion weighted"), "{out}");
+
+    lean_on_the_mocap_calibration(&sim, &cal, &gcal);
+}
+
+/// `local fit --method goniometer` on `sim`'s goniometer session; returns
+/// stdout.
+fn fit_goniometer(sim: &Path, out: &Path, extra: &[&str]) -> String {
+    let train = sim.join("goniometer.csv");
+    let mut args = vec![
+        "local",
+        "fit",
+        "--train",
+        s(&train),
+        "--method",
+        "goniometer",
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    run_ok(&args)
+}
+
+/// `local fit --lean-on`: the follow-up goniometer fit on the recipient's
+/// own motion-capture document equals, bit for bit, the engine call the
+/// server's worker makes (`jobs/run.rs`: `OwnPrior::from_calibration`, then
+/// `calibrate_with`); each refusal names the flag and the file and writes
+/// nothing.
+fn lean_on_the_mocap_calibration(sim: &Path, mocap_cal: &Path, gonio_cal: &Path) {
+    use trunkcal_engine::calibration::{
+        Calibration, CalibrationOptions, Method, OwnPrior, calibrate,
+    };
+    let dir = mocap_cal.parent().unwrap();
+    let leaned = dir.join("leaned.json");
+    let text = fit_goniometer(sim, &leaned, &["--lean-on", s(mocap_cal)]);
+    let line = format!("leaned on {}: s1 ", mocap_cal.display());
+    assert!(text.contains(&line), "{text}");
+    assert!(!text.contains("fitted alone"), "{text}");
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(&leaned).unwrap()).unwrap();
+    let sensors = doc["own_prior"]["sensors"].as_array().unwrap();
+    assert_eq!(sensors.len(), 6);
+    for sensor in sensors {
+        assert_eq!(sensor["leaned"], true, "{sensor}");
+        let change = sensor["rotation_change_deg"].as_f64().unwrap();
+        assert!(change < 3.0, "{sensor}");
+    }
+
+    // The engine call the server makes, on the same session and document.
+    let session = trunkcal::csv::read_session_path(&sim.join("goniometer.csv"))
+        .unwrap()
+        .session;
+    let earlier: Calibration =
+        serde_json::from_str(&std::fs::read_to_string(mocap_cal).unwrap()).unwrap();
+    let opts = CalibrationOptions {
+        method: Method::Goniometer,
+        own_prior: Some(OwnPrior::from_calibration(&earlier, session.sensors()).unwrap()),
+        created_at: doc["created_at"].as_str().unwrap().to_string(),
+        ..CalibrationOptions::default()
+    };
+    // `calibrate` is `calibrate_with` without progress or cancellation.
+    let engine = calibrate(&session, &opts).unwrap();
+    assert_eq!(serde_json::to_value(&engine).unwrap(), doc);
+    // And it is not the fit without the prior.
+    let plain: Value = serde_json::from_str(&std::fs::read_to_string(gonio_cal).unwrap()).unwrap();
+    assert!(plain.get("own_prior").is_none());
+
+    // --json: one object holding the document.
+    let again = dir.join("again.json");
+    let out = fit_goniometer(sim, &again, &["--lean-on", s(mocap_cal), "--json"]);
+    let v: Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["lean_on"], s(mocap_cal));
+    assert_eq!(v["calibration"]["own_prior"], doc["own_prior"]);
+
+    // Refusals: each names the flag and the file, and writes nothing.
+    let mut renamed: Value =
+        serde_json::from_str(&std::fs::read_to_string(mocap_cal).unwrap()).unwrap();
+    for sensor in renamed["sensors"].as_array_mut().unwrap() {
+        let name = format!("x{}", sensor["name"].as_str().unwrap());
+        sensor["name"] = name.into();
+    }
+    let renamed_path = dir.join("renamed.json");
+    std::fs::write(&renamed_path, renamed.to_string()).unwrap();
+    let missing = dir.join("missing.json");
+    let csv = sim.join("mocap.csv");
+    let never = dir.join("never.json");
+    for (prior, method, why) in [
+        (&missing, "goniometer", "No such file"),
+        (&csv, "goniometer", "not a calibration document"),
+        (
+            &renamed_path,
+            "goniometer",
+            "has none of this session's sensors",
+        ),
+        (
+            &gonio_cal.to_path_buf(),
+            "goniometer",
+            "is a goniometer calibration",
+        ),
+        (
+            &mocap_cal.to_path_buf(),
+            "mocap",
+            "only a goniometer fit leans on",
+        ),
+    ] {
+        let e = run_err(&[
+            "local",
+            "fit",
+            "--train",
+            s(&sim.join(format!("{method}.csv"))),
+            "--method",
+            method,
+            "--lean-on",
+            s(prior),
+            "--out",
+            s(&never),
+        ]);
+        let head = format!("error: --lean-on {}: ", prior.display());
+        assert!(e.starts_with(&head) && e.contains(why), "{e}");
+        assert_eq!(e.lines().count(), 1, "{e}");
+        assert!(!never.exists(), "{e}");
+    }
 }
 
 /// Two rounds of goniometer holds: ten holds in the CSV, and the fit
@@ -155,16 +264,7 @@ fn a_goniometer_session_with_two_rounds_of_holds_fits_on_all_ten() {
     assert_eq!(truth["goniometer_holds"].as_array().unwrap().len(), 10);
     assert_eq!(truth["config"]["protocol"]["goniometer_rounds"], 2);
     let cal = dir.path().join("cal.json");
-    run_ok(&[
-        "local",
-        "fit",
-        "--train",
-        s(&sim.join("goniometer.csv")),
-        "--method",
-        "goniometer",
-        "--out",
-        s(&cal),
-    ]);
+    fit_goniometer(&sim, &cal, &[]);
     let doc: Value = serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
     assert_eq!(doc["fusions"]["cv_folds"], 10);
     // Ten holds × 2.5 s × 100 Hz.

@@ -211,6 +211,12 @@ pub(crate) struct FitArgs {
     /// How the gain model's terms and penalty are chosen.
     #[arg(long, value_enum, default_value_t = ModelSearchArg::Default)]
     model_search: ModelSearchArg,
+    /// Goniometer: lean on this motion-capture calibration document (one
+    /// `local fit --method mocap` wrote) for the sensors that did not move,
+    /// as the server's `calibrate --lean-on VERSION` does. Without it: the
+    /// paper's weighted average (eq. 8).
+    #[arg(long, value_name = "CALIBRATION.json")]
+    lean_on: Option<PathBuf>,
     #[arg(long)]
     out: PathBuf,
 }
@@ -285,11 +291,25 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
                     .to_string(),
                 ..CalibrationOptions::default()
             };
-            let cal = local::fit_file(&a.train, &opts, &a.out)?;
+            let cal = local::fit_file(&a.train, opts, a.lean_on.as_deref(), &a.out)?;
             for w in &cal.warnings {
                 eprintln!("warning: {w}");
             }
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "out": a.out.display().to_string(),
+                        "lean_on": a.lean_on.as_ref().map(|p| p.display().to_string()),
+                        "calibration": cal,
+                    })
+                );
+                return Ok(());
+            }
             print!("{}", local::calibration_summary(&cal));
+            if let (Some(path), Some(u)) = (&a.lean_on, &cal.own_prior) {
+                println!("{}", local::own_prior_line(&path.display().to_string(), u));
+            }
             println!("wrote {}", a.out.display());
         }
         LocalCommand::Evaluate {

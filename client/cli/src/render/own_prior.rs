@@ -1,5 +1,6 @@
 //! What a goniometer version leaned on (`Calibration.own_prior`), for
-//! `calibrations show` and `calibrate --wait`: text and JSON.
+//! `calibrations show` and `calibrate --wait`: text and JSON; the same line
+//! for `local fit --lean-on`.
 
 use serde_json::{Value, json};
 use trunkcal::pb;
@@ -41,13 +42,38 @@ pub(crate) fn own_prior_line(u: &pb::OwnPriorUse) -> String {
             u.reason
         );
     }
-    let change = |s: &pb::OwnPriorSensor| match s.rotation_change_deg {
-        Some(d) => format!("{} {d:.1}°", s.name),
-        None => format!("{} not in v{}", s.name, u.version),
-    };
-    let leaned: Vec<String> = u.sensors.iter().filter(|s| s.leaned).map(change).collect();
-    let alone: Vec<String> = u
+    let sensors: Vec<SensorLean<'_>> = u
         .sensors
+        .iter()
+        .map(|s| SensorLean {
+            name: &s.name,
+            rotation_change_deg: s.rotation_change_deg,
+            leaned: s.leaned,
+        })
+        .collect();
+    leaned_line(&format!("v{}", u.version), Some(&u.reason), &sensors)
+}
+
+/// One sensor of a lean, whichever side (server or `local fit`) made it.
+pub(crate) struct SensorLean<'a> {
+    pub(crate) name: &'a str,
+    pub(crate) rotation_change_deg: Option<f64>,
+    pub(crate) leaned: bool,
+}
+
+/// `leaned on SOURCE (REASON): chest 0.4°; fitted alone: left moved 10.2°,
+/// right not in SOURCE` — the server's version or `local fit`'s file.
+pub(crate) fn leaned_line(
+    source: &str,
+    reason: Option<&str>,
+    sensors: &[SensorLean<'_>],
+) -> String {
+    let change = |s: &SensorLean<'_>| match s.rotation_change_deg {
+        Some(d) => format!("{} {d:.1}°", s.name),
+        None => format!("{} not in {source}", s.name),
+    };
+    let leaned: Vec<String> = sensors.iter().filter(|s| s.leaned).map(change).collect();
+    let alone: Vec<String> = sensors
         .iter()
         .filter(|s| !s.leaned)
         .map(|s| match s.rotation_change_deg {
@@ -55,7 +81,10 @@ pub(crate) fn own_prior_line(u: &pb::OwnPriorUse) -> String {
             None => change(s),
         })
         .collect();
-    let mut line = format!("leaned on v{} ({})", u.version, u.reason);
+    let mut line = format!("leaned on {source}");
+    if let Some(reason) = reason {
+        line += &format!(" ({reason})");
+    }
     if !leaned.is_empty() {
         line += &format!(": {}", leaned.join(", "));
     }
