@@ -421,11 +421,24 @@ async fn a_clinician_follows_a_drifting_recipient_and_activates_a_version() {
         "{review}"
     );
 
+    // A follow-up goniometer fit (version 4) leaned on the lab's version 1
+    // for the modules that stayed, and the timeline says so in words.
+    let v4 = w.follow_up_goniometer().await;
+    assert!(v4.ends_with("/calibrations/4"), "{v4}");
+
     // On a tablet (768 px wide): the page reflows, nothing wider than the
     // screen but the tables that scroll in their own box.
     b.set_window(768, 2000).await;
     b.goto(&format!("{base}/recipients/{r}")).await;
     b.wait_for("#drift-chart canvas").await;
+    b.wait_for("#timeline li[data-version='4']").await;
+    let v4 = b.text("#timeline li[data-version='4']").await;
+    assert!(
+        v4.contains("fit (goniometer, exact solver); leaned on v1 (")
+            && v4.contains(&format!("{} moved ", w.jumped))
+            && v4.contains(", fitted alone)"),
+        "{v4}"
+    );
     let overflow = b
         .eval(
             "return document.documentElement.scrollWidth - document.documentElement.clientWidth;",

@@ -38,6 +38,9 @@ pub(super) struct World {
     pub(super) jumped: String,
     /// The open recalibration request on the drifting recipient.
     pub(super) request: String,
+    /// The scenario and its day 0, for sessions added later.
+    lt: LongTermConfig,
+    t0: SystemTime,
 }
 
 fn at(t0: SystemTime, day: u32) -> prost_types::Timestamp {
@@ -246,7 +249,44 @@ impl World {
             southern,
             jumped,
             request,
+            lt,
+            t0,
         }
+    }
+
+    /// The drifting recipient's follow-up goniometer session on the last
+    /// day, fitted with `lean_on` unset (the default: the newest
+    /// motion-capture version); the version it made. Upload it once the
+    /// recalibration request is resolved, or the upload answers it.
+    pub(super) async fn follow_up_goniometer(&mut self) -> String {
+        let sim = LongTermSim::new(self.lt.clone()).expect("valid scenario");
+        let day = self.lt.days;
+        let gonio = sim.goniometer_session(day).expect("a goniometer day");
+        let (c, north, r) = (&mut self.c, &self.north, &self.drifting.name);
+        let s = upload_at(
+            c,
+            north,
+            r,
+            pb::SessionKind::Goniometer,
+            &gonio,
+            at(self.t0, day),
+        )
+        .await;
+        let m = pb::StartCalibrationRequest {
+            parent: r.clone(),
+            spec: Some(pb::CalibrationSpec {
+                training_session: s.name,
+                method: pb::CalibrationMethod::Goniometer as i32,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let job = c
+            .calibrations
+            .start_calibration(req(m, Some(north)))
+            .await
+            .expect("the follow-up fit starts");
+        made(c, north, &job.into_inner().name).await
     }
 
     /// The id in a resource name's last segment (`recipients/{id}` → id).
