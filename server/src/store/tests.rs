@@ -120,7 +120,7 @@ impl Store {
     }
 
     /// A session without follow-ups (no wear summary, no request answered).
-    async fn insert_session(
+    pub(crate) async fn insert_session(
         &self,
         new: NewSession,
         session: &Session,
@@ -129,6 +129,18 @@ impl Store {
             .insert_session_with(new, session, SessionFollowUp::default())
             .await?;
         Ok(record)
+    }
+}
+
+impl Store {
+    /// Lets a running job's lease lapse, as a worker that died mid-fit
+    /// leaves it.
+    pub(crate) async fn lapse_lease(&self, job_id: &str) {
+        db::query("UPDATE jobs SET lease_expires_at = 1 WHERE id = ?")
+            .bind(job_id)
+            .execute(self.db())
+            .await
+            .unwrap();
     }
 }
 
