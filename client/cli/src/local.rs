@@ -352,7 +352,7 @@ pub(crate) fn sweep_table(summary: &[VariantSummary]) -> String {
         .iter()
         .map(|s| {
             let w = &s.worst;
-            vec![
+            let mut row = vec![
                 s.variant.name().to_string(),
                 s.method.name().to_string(),
                 s.subjects.to_string(),
@@ -369,7 +369,9 @@ pub(crate) fn sweep_table(summary: &[VariantSummary]) -> String {
                     fixed(w.weighted_rmse_deg, 2),
                     w.default_rmse_deg - w.weighted_rmse_deg
                 ),
-            ]
+            ];
+            row.extend(follow_up_cells(s));
+            row
         })
         .collect();
     let mut out = table(
@@ -384,11 +386,37 @@ pub(crate) fn sweep_table(summary: &[VariantSummary]) -> String {
             "gain chosen",
             "filter chosen",
             "worst subject (default vs weighted)",
+            "follow-up RMSE°",
+            "follow-up/weighted",
+            "follow-up not worse",
+            "worst subject (follow-up vs weighted)",
         ],
         &rows,
     );
     out += "RMSE: mean over subjects of the mean of pitch and roll test RMSE (mocap trials 5-9); exact solver; weighted = the paper's eq. 8 average.\n";
+    out += "follow-up: the goniometer fit leaning on the subject's own motion-capture calibration (trials 0-4) for the sensors that did not move (docs/accuracy.md, section 6).\n";
     out
+}
+
+/// The follow-up columns of a sweep row; `-` where there is none (mocap).
+fn follow_up_cells(s: &VariantSummary) -> Vec<String> {
+    let Some(f) = &s.follow_up else {
+        return vec!["-".into(); 4];
+    };
+    let w = &f.worst;
+    let own = w.own_prior_rmse_deg.unwrap_or(f64::NAN);
+    vec![
+        fixed(f.mean_rmse_deg, 2),
+        fixed(f.ratio, 3),
+        format!("{}/{}", f.subjects_not_worse, s.subjects),
+        format!(
+            "seed {}: {} vs {} ({:+.2})",
+            w.seed,
+            fixed(own, 2),
+            fixed(w.weighted_rmse_deg, 2),
+            own - w.weighted_rmse_deg
+        ),
+    ]
 }
 
 /// What a `--lean-on` fit leaned on, one line (as `calibrations show`

@@ -361,6 +361,15 @@ fn replicate_sweeps_a_tissue_variant() {
     assert!(out.contains("mocap") && out.contains("goniometer"), "{out}");
     assert!(out.contains("worst subject"), "{out}");
     assert!(out.contains("seed 1:"), "{out}");
+    // The follow-up column: on the goniometer row only.
+    assert!(out.contains("follow-up/weighted"), "{out}");
+    let row = |method: &str| {
+        out.lines()
+            .find(|l| l.contains("hysteresis") && l.contains(method))
+            .unwrap_or_else(|| panic!("no {method} row: {out}"))
+    };
+    assert_eq!(row("goniometer").matches("seed 1:").count(), 2, "{out}");
+    assert_eq!(row("mocap").matches("seed 1:").count(), 1, "{out}");
     let err = run_err(&["local", "replicate", "--variant", "jelly"]);
     assert!(
         err.contains("unknown variant") && err.contains("slow_creep"),

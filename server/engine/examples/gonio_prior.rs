@@ -39,10 +39,9 @@
 //! (not leave-one-out: an upper bound on what a prior can give).
 
 use rayon::prelude::*;
-use trunkcal_engine::calibration::{
-    Calibration, CalibrationOptions, Method, OwnPrior, calibrate, evaluate,
-};
+use trunkcal_engine::calibration::{Calibration, CalibrationOptions, Method, calibrate, evaluate};
 use trunkcal_engine::fusion::{FusionKind, ModelSearch, PriorSource, empirical_prior};
+use trunkcal_engine::replicate::own_prior_split;
 use trunkcal_engine::session::TrialSet;
 use trunkcal_engine::simulate::{SimConfig, TissueVariant, remount, simulate};
 
@@ -212,25 +211,16 @@ fn main() {
                     (r.goniometer.clone(), r.mocap.clone())
                 };
                 if a.own {
-                    let own = OwnPrior::from_calibration(&models[i].1, goniometer.sensors())
-                        .expect("own prior");
-                    let cal = calibrate(
-                        &goniometer,
-                        &CalibrationOptions {
-                            method: Method::Goniometer,
-                            model_search: Some(a.search),
-                            own_prior: Some(own),
-                            ..CalibrationOptions::default()
-                        },
-                    )
-                    .expect("goniometer calibration");
+                    // The engine's follow-up fit, as `local replicate` runs it.
+                    let (cal, e) =
+                        own_prior_split(&models[i].1, &goniometer, &later, Some(a.search))
+                            .expect("goniometer calibration");
                     let used = cal.own_prior.as_ref().expect("leaned");
                     let right = used
                         .sensors
                         .iter()
                         .enumerate()
                         .all(|(k, s)| s.leaned == (a.moved_deg <= 0.0 || k != moved));
-                    let e = evaluate(&cal, &later, Some(&test)).expect("evaluation");
                     return (
                         seed,
                         mean(&e, FusionKind::Weighted),

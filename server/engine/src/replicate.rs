@@ -6,12 +6,12 @@
 use serde::{Deserialize, Serialize};
 
 use super::calibration::{
-    Calibration, CalibrationError, CalibrationOptions, Evaluation, Method, PreFilterSearch,
-    calibrate, evaluate,
+    Calibration, CalibrationError, CalibrationOptions, Evaluation, Method, OwnPrior,
+    PreFilterSearch, calibrate, evaluate,
 };
 use super::fit::Solver;
 use super::fusion::{FusionKind, ModelSearch};
-use super::session::TrialSet;
+use super::session::{Session, TrialSet};
 use super::simulate::{SimConfig, SimError, SimulatedRecipient, simulate};
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -132,6 +132,33 @@ pub(crate) fn paper_split(
         Some(&TrialSet::parse("5-9").expect("valid")),
     )?;
     Ok((cal, test))
+}
+
+/// A follow-up goniometer calibration of `goniometer` that leans on the
+/// recipient's own earlier motion-capture calibration `earlier`
+/// (docs/accuracy.md section 6, the rule unchanged: `OwnPrior`, the moved-
+/// module check, `model_search` `None` for the default with a prior), and
+/// its score on `test`'s trials 5–9. Its eq. (8) model is the one without
+/// the prior: the prior touches only the gain model.
+pub fn own_prior_split(
+    earlier: &Calibration,
+    goniometer: &Session,
+    test: &Session,
+    model_search: Option<ModelSearch>,
+) -> Result<(Calibration, Evaluation), CalibrationError> {
+    let own = OwnPrior::from_calibration(earlier, goniometer.sensors())
+        .map_err(|e| CalibrationError::OwnPrior(e.to_string()))?;
+    let cal = calibrate(
+        goniometer,
+        &CalibrationOptions {
+            method: Method::Goniometer,
+            model_search,
+            own_prior: Some(own),
+            ..CalibrationOptions::default()
+        },
+    )?;
+    let scored = evaluate(&cal, test, Some(&TrialSet::parse("5-9").expect("valid")))?;
+    Ok((cal, scored))
 }
 
 /// Test RMSEs closer than this count as equal: the paper solver stops at
@@ -261,6 +288,32 @@ pub fn summarise(runs: &[SubjectRun]) -> Summary {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The follow-up fit leans every unmoved sensor on the subject's own
+    /// mocap calibration, leaves eq. (8) exactly as without it, and is
+    /// scored on the same trials.
+    #[test]
+    fn a_follow_up_leans_on_the_own_mocap_calibration_and_keeps_eq_8() {
+        let sim = simulate(&SimConfig {
+            seed: 3,
+            ..SimConfig::default()
+        })
+        .unwrap();
+        let split =
+            |method| paper_split(&sim, method, Solver::Exact, PreFilterSearch::Off, None).unwrap();
+        let (mocap, _) = split(Method::Mocap);
+        let (plain, plain_test) = split(Method::Goniometer);
+        let (cal, test) = own_prior_split(&mocap, &sim.goniometer, &sim.mocap, None).unwrap();
+        let used = cal.own_prior.as_ref().expect("it leaned");
+        assert!(used.sensors.iter().all(|s| s.leaned), "{used:?}");
+        assert_eq!(cal.fusions.weighted, plain.fusions.weighted);
+        assert_eq!(
+            test.fusion[&FusionKind::Weighted],
+            plain_test.fusion[&FusionKind::Weighted]
+        );
+        assert_eq!(test.samples, plain_test.samples);
+        assert_ne!(cal.fusions.gain, plain.fusions.gain);
+    }
 
     /// The acceptance on the default simulation, six seeded
     /// recipients, the paper solver with its 50 starts.

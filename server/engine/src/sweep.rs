@@ -5,7 +5,10 @@
 //! Both fusions come from the same `exact` calibration (the paper solver
 //! finds the same rotations within 1e-3°, see [`crate::replicate`], at
 //! ~2000× the cost), trained and tested the paper's way: mocap trials 0–4 or
-//! the goniometer holds, tested on mocap trials 5–9.
+//! the goniometer holds, tested on mocap trials 5–9. For the goniometer a
+//! third score: the follow-up session's fit leaning on the subject's own
+//! motion-capture calibration ([`own_prior_split`], docs/accuracy.md
+//! section 6).
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -13,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use super::calibration::{CalibrationError, Evaluation, Method, PreFilterSearch};
 use super::fit::Solver;
 use super::fusion::{FusionKind, ModelSearch};
-use super::replicate::paper_split;
+use super::replicate::{EQUAL_WITHIN_DEG, own_prior_split, paper_split};
 use super::simulate::{SimConfig, SimError, TissueVariant, simulate};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -52,6 +55,10 @@ pub struct SweepRun {
     pub weighted_rmse_deg: f64,
     /// The pre-filter's cut-off the calibration chose (`None`: no filter).
     pub prefilter_hz: Option<f64>,
+    /// Goniometer: the default fusion's test RMSE of the follow-up fit that
+    /// leans on this subject's own mocap calibration (the mocap run's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub own_prior_rmse_deg: Option<f64>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -97,15 +104,18 @@ fn subject_runs(
         seed,
         source,
     })?;
+    let failed = |method: Method| {
+        move |source| SweepError::Calibrate {
+            variant: variant.name(),
+            seed,
+            method: method.name(),
+            source,
+        }
+    };
     let run = |method: Method| {
         let (cal, test) = paper_split(&sim, method, Solver::Exact, prefilter, model_search)
-            .map_err(|source| SweepError::Calibrate {
-                variant: variant.name(),
-                seed,
-                method: method.name(),
-                source,
-            })?;
-        Ok(SweepRun {
+            .map_err(failed(method))?;
+        let run = SweepRun {
             variant,
             method,
             subject,
@@ -114,9 +124,16 @@ fn subject_runs(
             default_rmse_deg: mean_rmse(&test, test.default_fusion),
             weighted_rmse_deg: mean_rmse(&test, FusionKind::Weighted),
             prefilter_hz: cal.fusions.prefilter.map(|f| f.cutoff_hz),
-        })
+            own_prior_rmse_deg: None,
+        };
+        Ok::<_, SweepError>((run, cal))
     };
-    Ok([run(Method::Mocap)?, run(Method::Goniometer)?])
+    let (mocap, earlier) = run(Method::Mocap)?;
+    let (mut gonio, _) = run(Method::Goniometer)?;
+    let (_, follow_up) = own_prior_split(&earlier, &sim.goniometer, &sim.mocap, None)
+        .map_err(failed(Method::Goniometer))?;
+    gonio.own_prior_rmse_deg = Some(mean_rmse(&follow_up, follow_up.default_fusion));
+    Ok([mocap, gonio])
 }
 
 /// Runs every variant × subject (in parallel); `on_run` hears of each
@@ -166,6 +183,45 @@ pub struct VariantSummary {
     pub filter_chosen: usize,
     /// The subject where default − weighted is largest.
     pub worst: SweepRun,
+    /// Goniometer: the follow-up fit leaning on each subject's own mocap
+    /// calibration, against the same weighted average.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub follow_up: Option<FollowUpSummary>,
+}
+
+/// The follow-up goniometer fits of a variant ([`SweepRun::own_prior_rmse_deg`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FollowUpSummary {
+    pub mean_rmse_deg: f64,
+    /// Mean follow-up / mean weighted.
+    pub ratio: f64,
+    /// Subjects where it is not worse than the weighted average (within
+    /// [`EQUAL_WITHIN_DEG`]).
+    pub subjects_not_worse: usize,
+    /// The subject where follow-up − weighted is largest.
+    pub worst: SweepRun,
+}
+
+fn follow_up_summary(sel: &[&SweepRun]) -> Option<FollowUpSummary> {
+    let own: Vec<(&SweepRun, f64)> = sel
+        .iter()
+        .map(|r| r.own_prior_rmse_deg.map(|o| (*r, o)))
+        .collect::<Option<_>>()?;
+    let (worst, _) = own
+        .iter()
+        .max_by(|(a, x), (b, y)| (x - a.weighted_rmse_deg).total_cmp(&(y - b.weighted_rmse_deg)))?;
+    let n = own.len() as f64;
+    let mean = own.iter().map(|(_, o)| o).sum::<f64>() / n;
+    let weighted = own.iter().map(|(r, _)| r.weighted_rmse_deg).sum::<f64>() / n;
+    Some(FollowUpSummary {
+        mean_rmse_deg: mean,
+        ratio: mean / weighted,
+        subjects_not_worse: own
+            .iter()
+            .filter(|(r, o)| *o <= r.weighted_rmse_deg + EQUAL_WITHIN_DEG)
+            .count(),
+        worst: (*worst).clone(),
+    })
 }
 
 /// One summary per (variant, method) present in `runs`, in the order of
@@ -196,10 +252,7 @@ pub fn summarise_sweep(runs: &[SweepRun]) -> Vec<VariantSummary> {
                 ratio: d / w,
                 subjects_not_worse: sel
                     .iter()
-                    .filter(|r| {
-                        r.default_rmse_deg
-                            <= r.weighted_rmse_deg + crate::replicate::EQUAL_WITHIN_DEG
-                    })
+                    .filter(|r| r.default_rmse_deg <= r.weighted_rmse_deg + EQUAL_WITHIN_DEG)
                     .count(),
                 gain_chosen: sel
                     .iter()
@@ -207,6 +260,7 @@ pub fn summarise_sweep(runs: &[SweepRun]) -> Vec<VariantSummary> {
                     .count(),
                 filter_chosen: sel.iter().filter(|r| r.prefilter_hz.is_some()).count(),
                 worst: worst.clone(),
+                follow_up: follow_up_summary(&sel),
             });
         }
     }
@@ -245,6 +299,19 @@ mod tests {
                 .map(gap)
                 .fold(f64::NEG_INFINITY, f64::max);
             assert_eq!(gap(&v.worst), max);
+            // The follow-up column: goniometer rows only, from every subject.
+            let f = v.follow_up.as_ref();
+            assert_eq!(f.is_some(), v.method == Method::Goniometer, "{v:?}");
+            if let Some(f) = f {
+                let own: Vec<f64> = runs
+                    .iter()
+                    .filter(|r| r.variant == v.variant && r.method == v.method)
+                    .map(|r| r.own_prior_rmse_deg.unwrap())
+                    .collect();
+                assert_eq!(f.mean_rmse_deg, (own[0] + own[1]) / 2.0);
+                assert!((f.ratio - f.mean_rmse_deg / v.weighted_mean_rmse_deg).abs() < 1e-12);
+                assert!(own.contains(&f.worst.own_prior_rmse_deg.unwrap()));
+            }
         }
     }
 }
