@@ -8,7 +8,7 @@ use thiserror::Error;
 use trunkcal::csv::{CsvFileError, read_session_path, write_session_path};
 use trunkcal_engine::calibration::{
     Calibration, CalibrationError, CalibrationOptions, Evaluation, FitControl, Method, OwnPrior,
-    OwnPriorUse, calibrate_with, evaluate,
+    calibrate_with, evaluate,
 };
 use trunkcal_engine::fusion::FusionKind;
 use trunkcal_engine::metrics::Metric;
@@ -19,7 +19,6 @@ use trunkcal_engine::simulate::{SimConfig, SimError, simulate};
 use trunkcal_engine::sweep::{SweepError, SweepOptions, SweepRun, VariantSummary};
 
 use crate::output::{fixed, scores_table, table};
-use crate::render::own_prior::{SensorLean, leaned_line};
 
 #[derive(Debug, Error)]
 pub(crate) enum LocalError {
@@ -417,21 +416,6 @@ fn follow_up_cells(s: &VariantSummary) -> Vec<String> {
             own - w.weighted_rmse_deg
         ),
     ]
-}
-
-/// What a `--lean-on` fit leaned on, one line (as `calibrations show`
-/// prints a server version's).
-pub(crate) fn own_prior_line(file: &str, u: &OwnPriorUse) -> String {
-    let sensors: Vec<SensorLean<'_>> = u
-        .sensors
-        .iter()
-        .map(|s| SensorLean {
-            name: &s.name,
-            rotation_change_deg: s.rotation_change_deg,
-            leaned: s.leaned,
-        })
-        .collect();
-    leaned_line(file, None, &sensors)
 }
 
 fn fmt_metric(m: &Metric) -> (String, String) {

@@ -308,7 +308,10 @@ pub(crate) fn run(cmd: LocalCommand, json: bool) -> Result<()> {
             }
             print!("{}", local::calibration_summary(&cal));
             if let (Some(path), Some(u)) = (&a.lean_on, &cal.own_prior) {
-                println!("{}", local::own_prior_line(&path.display().to_string(), u));
+                println!(
+                    "{}",
+                    crate::render::own_prior::local_own_prior_line(&path.display().to_string(), u)
+                );
             }
             println!("wrote {}", a.out.display());
         }

@@ -5,6 +5,7 @@
 use serde_json::{Value, json};
 use trunkcal::pb;
 use trunkcal::pb::calibration_spec::LeanOn;
+use trunkcal_engine::calibration::OwnPriorUse;
 
 /// `CalibrationSpec.lean_on` as asked: a calibration name, "none", or null
 /// (the default).
@@ -42,42 +43,41 @@ pub(crate) fn own_prior_line(u: &pb::OwnPriorUse) -> String {
             u.reason
         );
     }
-    let sensors: Vec<SensorLean<'_>> = u
-        .sensors
-        .iter()
-        .map(|s| SensorLean {
-            name: &s.name,
-            rotation_change_deg: s.rotation_change_deg,
-            leaned: s.leaned,
-        })
+    let sensors = u.sensors.iter();
+    let sensors: Vec<SensorLean<'_>> = sensors
+        .map(|s| (s.name.as_str(), s.rotation_change_deg, s.leaned))
         .collect();
     leaned_line(&format!("v{}", u.version), Some(&u.reason), &sensors)
 }
 
-/// One sensor of a lean, whichever side (server or `local fit`) made it.
-pub(crate) struct SensorLean<'a> {
-    pub(crate) name: &'a str,
-    pub(crate) rotation_change_deg: Option<f64>,
-    pub(crate) leaned: bool,
+/// The same line for `local fit --lean-on FILE` (the engine's record, no
+/// version: the file is named instead).
+pub(crate) fn local_own_prior_line(file: &str, u: &OwnPriorUse) -> String {
+    let sensors = u.sensors.iter();
+    let sensors: Vec<SensorLean<'_>> = sensors
+        .map(|s| (s.name.as_str(), s.rotation_change_deg, s.leaned))
+        .collect();
+    leaned_line(file, None, &sensors)
 }
+
+/// One sensor of a lean, whichever side (server or `local fit`) made it:
+/// its name, rotation change (degrees; `None`: not in the earlier
+/// calibration) and whether it leaned.
+type SensorLean<'a> = (&'a str, Option<f64>, bool);
 
 /// `leaned on SOURCE (REASON): chest 0.4°; fitted alone: left moved 10.2°,
 /// right not in SOURCE` — the server's version or `local fit`'s file.
-pub(crate) fn leaned_line(
-    source: &str,
-    reason: Option<&str>,
-    sensors: &[SensorLean<'_>],
-) -> String {
-    let change = |s: &SensorLean<'_>| match s.rotation_change_deg {
-        Some(d) => format!("{} {d:.1}°", s.name),
-        None => format!("{} not in {source}", s.name),
+fn leaned_line(source: &str, reason: Option<&str>, sensors: &[SensorLean<'_>]) -> String {
+    let change = |&(name, change, _): &SensorLean<'_>| match change {
+        Some(d) => format!("{name} {d:.1}°"),
+        None => format!("{name} not in {source}"),
     };
-    let leaned: Vec<String> = sensors.iter().filter(|s| s.leaned).map(change).collect();
+    let leaned: Vec<String> = sensors.iter().filter(|s| s.2).map(change).collect();
     let alone: Vec<String> = sensors
         .iter()
-        .filter(|s| !s.leaned)
-        .map(|s| match s.rotation_change_deg {
-            Some(d) => format!("{} moved {d:.1}°", s.name),
+        .filter(|s| !s.2)
+        .map(|s| match s.1 {
+            Some(d) => format!("{} moved {d:.1}°", s.0),
             None => change(s),
         })
         .collect();
