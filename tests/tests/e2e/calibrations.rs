@@ -264,16 +264,7 @@ async fn lab_and_clinic_calibrations_end_to_end() {
             .all(|f| f.version == 2 && f.has_estimate)
     );
 
-    let jobs = c
-        .jobs
-        .list_jobs(pb::ListJobsRequest {
-            parent: r.name.clone(),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(jobs.jobs.len(), 2);
+    assert_eq!(list_jobs(&mut c, &r.name).await.len(), 2);
 
     crate::own_prior::goniometer_versions_lean_on_the_mocap_one(
         &mut c,

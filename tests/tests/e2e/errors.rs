@@ -221,16 +221,8 @@ async fn unknown_ids_bad_names_and_conflicts_get_proper_codes() {
         e.message(),
         "spec.method: the goniometer method does not fit spec.training_session, a mocap session: use the mocap method"
     );
-    let jobs = c
-        .jobs
-        .list_jobs(pb::ListJobsRequest {
-            parent: r.name.clone(),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert!(jobs.jobs.is_empty(), "nothing was queued: {jobs:?}");
+    let jobs = list_jobs(&mut c, &r.name).await;
+    assert!(jobs.is_empty(), "nothing was queued: {jobs:?}");
     let list = list_calibrations(&mut c, &r.name).await;
     assert!(list.is_empty());
 

@@ -31,19 +31,6 @@ async fn get(c: &mut Clients, name: &str) -> pb::Calibration {
         .into_inner()
 }
 
-async fn job_count(c: &mut Clients, recipient: &str) -> usize {
-    c.jobs
-        .list_jobs(pb::ListJobsRequest {
-            parent: recipient.into(),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-        .len()
-}
-
 /// `recipient` has mocap version 1 (`v1`, trials 0-4 of `sim.mocap`) and
 /// goniometer version 2 (`v2`, `gonio_session`, queued with lean_on unset).
 pub(crate) async fn goniometer_versions_lean_on_the_mocap_one(
@@ -122,7 +109,7 @@ pub(crate) async fn goniometer_versions_lean_on_the_mocap_one(
     );
 
     // Refused before anything is queued, naming the field and the version.
-    let jobs = job_count(c, recipient).await;
+    let jobs = list_jobs(c, recipient).await.len();
     let other = create_recipient(c, "SCI-OTHER", sim.goniometer.sensors()).await;
     let v = |n: i64| format!("{recipient}/calibrations/{n}");
     let named = |name: String| Some(LeanOn::LeanOnCalibration(name));
@@ -182,7 +169,11 @@ pub(crate) async fn goniometer_versions_lean_on_the_mocap_one(
             .expect_err("refused");
         assert_eq!((status.code(), status.message()), (code, message.as_str()));
     }
-    assert_eq!(job_count(c, recipient).await, jobs, "nothing was queued");
+    assert_eq!(
+        list_jobs(c, recipient).await.len(),
+        jobs,
+        "nothing was queued"
+    );
 
     // A recipient with no motion-capture version: today's fit, and why.
     let session = upload(c, &other.name, pb::SessionKind::Goniometer, &sim.goniometer)

@@ -56,18 +56,6 @@ fn assert_reused(r: Result<impl std::fmt::Debug, tonic::Status>, field: &str) {
     );
 }
 
-async fn jobs(c: &mut Clients, recipient: &str) -> Vec<pb::Job> {
-    c.jobs
-        .list_jobs(pb::ListJobsRequest {
-            parent: recipient.into(),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-}
-
 /// Every mutating RPC with a request id, each sent twice (as a client whose
 /// first reply was lost would): one recipient, one session, one job, one
 /// activation with one audit event, one re-weighting job, one
@@ -155,7 +143,7 @@ async fn a_repeated_request_id_acts_once_and_returns_the_first_result() {
     };
     let (job, job2) = twice!(c.calibrations, start_calibration, start.clone());
     assert_eq!(job2.name, job.name);
-    assert_eq!(jobs(&mut c, &r.name).await.len(), 1);
+    assert_eq!(list_jobs(&mut c, &r.name).await.len(), 1);
     let mut other = start;
     other.spec.as_mut().unwrap().training_trials = "0-3".into();
     assert_reused(c.calibrations.start_calibration(other).await, "request_id");
@@ -192,7 +180,7 @@ async fn a_repeated_request_id_acts_once_and_returns_the_first_result() {
     };
     let (rw, rw2) = twice!(c.drift, reweight_calibration, reweight);
     assert_eq!(rw2.name, rw.name);
-    assert_eq!(jobs(&mut c, &r.name).await.len(), 2);
+    assert_eq!(list_jobs(&mut c, &r.name).await.len(), 2);
     let ask = pb::RequestRecalibrationRequest {
         recipient: r.name.clone(),
         reason: "module slipped".into(),

@@ -35,6 +35,19 @@ pub(crate) fn mocap_spec(session: &str) -> pb::CalibrationSpec {
     }
 }
 
+/// Every job of `recipient` (one page holds them all here).
+pub(crate) async fn list_jobs(c: &mut Clients, recipient: &str) -> Vec<pb::Job> {
+    c.jobs
+        .list_jobs(pb::ListJobsRequest {
+            parent: recipient.into(),
+            ..Default::default()
+        })
+        .await
+        .expect("jobs listed")
+        .into_inner()
+        .jobs
+}
+
 /// Every version of `recipient`, newest first (one page holds them all here).
 pub(crate) async fn list_calibrations(c: &mut Clients, recipient: &str) -> Vec<pb::Calibration> {
     c.calibrations
