@@ -8,7 +8,7 @@ use thiserror::Error;
 use trunkcal::csv::{CsvFileError, read_session_path, write_session_path};
 use trunkcal_engine::calibration::{
     BiasChoice, Calibration, CalibrationError, CalibrationOptions, Evaluation, FitControl, Method,
-    calibrate_with, evaluate,
+    OwnPrior, calibrate_with, evaluate,
 };
 use trunkcal_engine::fusion::FusionKind;
 use trunkcal_engine::metrics::Metric;
@@ -36,6 +36,9 @@ pub(crate) enum LocalError {
         #[source]
         source: serde_json::Error,
     },
+    /// `local fit --lean-on FILE` refused before anything is fitted.
+    #[error("--lean-on {}: {why}", path.display())]
+    LeanOn { path: PathBuf, why: String },
     // Transparent: `{0}` with `#[from]` (a source) printed the message
     // twice in the one-line error.
     #[error(transparent)]
@@ -249,22 +252,58 @@ impl FitControl for BarControl {
     }
 }
 
-/// `local fit`.
+/// `local fit`; with `lean_on`, a goniometer fit that leans on the motion-
+/// capture calibration document in that file, by the server's rule for a
+/// named version (`OwnPrior::from_calibration`, then the moved-module check
+/// inside the fit: docs/accuracy.md sections 6 and 7). Every refusal comes
+/// before the fit, so nothing is written.
 pub(crate) fn fit_file(
     train: &Path,
-    opts: &CalibrationOptions,
+    mut opts: CalibrationOptions,
+    lean_on: Option<&Path>,
     out: &Path,
 ) -> Result<Calibration, LocalError> {
     let file = read_session_path(train)?;
+    if let Some(path) = lean_on {
+        opts.own_prior = Some(own_prior_from_file(path, opts.method, &file.session)?);
+    }
     // The paper solver takes seconds per sensor: show how far it is (on a
     // terminal only; the bar is hidden otherwise).
     let bar = crate::progress::job_bar(None, "fitting");
-    let cal = calibrate_with(&file.session, opts, &BarControl(bar.clone()));
+    let cal = calibrate_with(&file.session, &opts, &BarControl(bar.clone()));
     bar.finish_and_clear();
     let cal = cal?;
     let json = serde_json::to_string_pretty(&cal).expect("calibration serialises");
     std::fs::write(out, json + "\n").map_err(io_err(out))?;
     Ok(cal)
+}
+
+/// The prior a `--lean-on` file gives a fit of `method` on `session`.
+fn own_prior_from_file(
+    path: &Path,
+    method: Method,
+    session: &Session,
+) -> Result<OwnPrior, LocalError> {
+    let refuse = |why: String| LocalError::LeanOn {
+        path: path.to_path_buf(),
+        why,
+    };
+    if method != Method::Goniometer {
+        return Err(refuse(
+            "only a goniometer fit leans on an earlier calibration: a motion-capture \
+             session shows the soft-tissue gain and lag itself"
+                .into(),
+        ));
+    }
+    let earlier = match read_calibration(path) {
+        Ok(c) => c,
+        Err(LocalError::Io { source, .. }) => return Err(refuse(source.to_string())),
+        Err(LocalError::BadCalibration { source, .. }) => {
+            return Err(refuse(format!("not a calibration document: {source}")));
+        }
+        Err(e) => return Err(e),
+    };
+    OwnPrior::from_calibration(&earlier, session.sensors()).map_err(|e| refuse(e.to_string()))
 }
 
 fn read_calibration(path: &Path) -> Result<Calibration, LocalError> {
@@ -312,7 +351,7 @@ pub(crate) fn sweep_table(summary: &[VariantSummary]) -> String {
         .iter()
         .map(|s| {
             let w = &s.worst;
-            vec![
+            let mut row = vec![
                 s.variant.name().to_string(),
                 s.method.name().to_string(),
                 s.subjects.to_string(),
@@ -329,7 +368,9 @@ pub(crate) fn sweep_table(summary: &[VariantSummary]) -> String {
                     fixed(w.weighted_rmse_deg, 2),
                     w.default_rmse_deg - w.weighted_rmse_deg
                 ),
-            ]
+            ];
+            row.extend(follow_up_cells(s));
+            row
         })
         .collect();
     let mut out = table(
@@ -344,11 +385,37 @@ pub(crate) fn sweep_table(summary: &[VariantSummary]) -> String {
             "gain chosen",
             "filter chosen",
             "worst subject (default vs weighted)",
+            "follow-up RMSE°",
+            "follow-up/weighted",
+            "follow-up not worse",
+            "worst subject (follow-up vs weighted)",
         ],
         &rows,
     );
     out += "RMSE: mean over subjects of the mean of pitch and roll test RMSE (mocap trials 5-9); exact solver; weighted = the paper's eq. 8 average.\n";
+    out += "follow-up: the goniometer fit leaning on the subject's own motion-capture calibration (trials 0-4) for the sensors that did not move (docs/accuracy.md, section 6).\n";
     out
+}
+
+/// The follow-up columns of a sweep row; `-` where there is none (mocap).
+fn follow_up_cells(s: &VariantSummary) -> Vec<String> {
+    let Some(f) = &s.follow_up else {
+        return vec!["-".into(); 4];
+    };
+    let w = &f.worst;
+    let own = w.own_prior_rmse_deg.unwrap_or(f64::NAN);
+    vec![
+        fixed(f.mean_rmse_deg, 2),
+        fixed(f.ratio, 3),
+        format!("{}/{}", f.subjects_not_worse, s.subjects),
+        format!(
+            "seed {}: {} vs {} ({:+.2})",
+            w.seed,
+            fixed(own, 2),
+            fixed(w.weighted_rmse_deg, 2),
+            own - w.weighted_rmse_deg
+        ),
+    ]
 }
 
 fn fmt_metric(m: &Metric) -> (String, String) {
