@@ -308,8 +308,17 @@ mod tests {
             ..SimConfig::default()
         })
         .unwrap();
-        let split =
-            |method| paper_split(&sim, method, Solver::Exact, PreFilterSearch::Off, None).unwrap();
+        let split = |method| {
+            paper_split(
+                &sim,
+                method,
+                Solver::Exact,
+                PreFilterSearch::Off,
+                None,
+                BiasSearch::Off,
+            )
+            .unwrap()
+        };
         let (mocap, _) = split(Method::Mocap);
         let (plain, plain_test) = split(Method::Goniometer);
         let (cal, test) = own_prior_split(&mocap, &sim.goniometer, &sim.mocap, None).unwrap();
