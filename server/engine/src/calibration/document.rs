@@ -221,7 +221,6 @@ impl Calibration {
         )
     }
 
-    /// Each sensor's rotation as run-time fusion uses it.
     /// Every sensor's offset (zero where it has none), or `None` if no
     /// sensor has one: then readings are used exactly as they come.
     fn biases(&self) -> Option<Vec<Vector3<f64>>> {
@@ -240,6 +239,7 @@ impl Calibration {
             .collect()
     }
 
+    /// Each sensor's rotation as run-time fusion uses it.
     fn rotations(&self) -> Vec<Matrix3<f64>> {
         self.sensors
             .iter()

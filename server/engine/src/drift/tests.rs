@@ -3,9 +3,10 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use super::test_support::{ideal_with_moved, rot};
+use super::test_support::{ideal, ideal_with_moved, rot};
 use super::*;
 use crate::calibration::{Calibration, CalibrationOptions, calibrate, evaluate};
+use crate::fit::SensorBias;
 use crate::session::TrialSet;
 use crate::simulate::longterm::{LongTermConfig, LongTermSim};
 
@@ -221,4 +222,37 @@ fn reweighting_helps(
     let a = consistency_score(cal, recent).unwrap().median_deg.unwrap();
     let b = consistency_score(&re, recent).unwrap().median_deg.unwrap();
     assert!(b < a, "{b} vs {a}");
+}
+
+/// A calibration's accelerometer offsets (docs/accuracy.md, section 10) are
+/// subtracted from the still windows' means before they are rotated, as
+/// the `Fuser` does: a module reading 0.05 g off disagrees with the others
+/// by degrees unless its calibration carries that offset, and then it
+/// agrees as if there were none.
+#[test]
+fn a_calibrated_offset_is_removed_from_still_windows() {
+    let (cal, windows) = ideal();
+    let offset = [0.05, -0.04, 0.03];
+    let shifted: Vec<StillWindow> = windows
+        .iter()
+        .cloned()
+        .map(|mut w| {
+            if let Some(s) = w.sensors[2].as_mut() {
+                for (m, b) in s.mean_g.iter_mut().zip(offset) {
+                    *m += b;
+                }
+            }
+            w
+        })
+        .collect();
+    let median = |cal: &Calibration| {
+        let d = leave_one_out_disagreement(cal, &shifted).unwrap();
+        d[2].stats.unwrap().median_deg
+    };
+    let unaware = median(cal);
+    assert!(unaware > 1.0, "{unaware}");
+    let mut aware = cal.clone();
+    aware.sensors[2].bias_g = SensorBias::from_g(offset);
+    let corrected = median(&aware);
+    assert!(corrected < 0.05, "{corrected}");
 }
