@@ -92,18 +92,7 @@ fn a_goniometer_calibration_defaults_to_the_weighted_model() {
 #[test]
 fn block_folds_hold_out_each_block_with_a_gap() {
     use crate::fusion::{BLOCK_GAP_S, BLOCKS_PER_TRIAL};
-    let sim = simulate(&SimConfig {
-        seed: 4,
-        sensors: 3,
-        ..SimConfig::default()
-    })
-    .unwrap();
-    let opts = CalibrationOptions {
-        trials: Some(TrialSet::parse("0-4").unwrap()),
-        model_search: Some(ModelSearch::CvMinimumBlocks),
-        ..CalibrationOptions::default()
-    };
-    let sel = super::selection::select_training(&sim.mocap, &opts).unwrap();
+    let (sim, opts, sel) = mocap_training(ModelSearch::CvMinimumBlocks);
     assert_eq!(sel.fold_by, crate::fusion::FoldBy::Block);
     // Per block: its rows' times; per group: its part (the group mod 3).
     let mut blocks: std::collections::BTreeMap<u32, Vec<(f64, u32)>> = Default::default();
@@ -140,10 +129,50 @@ fn block_folds_hold_out_each_block_with_a_gap() {
             }
         }
     }
-    let cal = calibrate(&sim.mocap, &opts).unwrap();
+    assert_calibrated_with_folds(
+        &sim.mocap,
+        &opts,
+        crate::fusion::FoldBy::Block,
+        (5 * BLOCKS_PER_TRIAL) as usize,
+    );
+}
+
+/// Three sensors' motion capture (seed 4), trials 0–4 as the training set
+/// with `search`, and the rows and folds it selects.
+fn mocap_training(
+    search: ModelSearch,
+) -> (
+    crate::simulate::SimulatedRecipient,
+    CalibrationOptions,
+    super::selection::Selection,
+) {
+    let sim = simulate(&SimConfig {
+        seed: 4,
+        sensors: 3,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let opts = CalibrationOptions {
+        trials: Some(TrialSet::parse("0-4").unwrap()),
+        model_search: Some(search),
+        ..CalibrationOptions::default()
+    };
+    let sel = super::selection::select_training(&sim.mocap, &opts).unwrap();
+    (sim, opts, sel)
+}
+
+/// What a calibration with smaller folds records (the folds, the nested
+/// CV, a gain model), and that its document reads back unchanged.
+fn assert_calibrated_with_folds(
+    session: &crate::session::Session,
+    opts: &CalibrationOptions,
+    fold_by: crate::fusion::FoldBy,
+    folds: usize,
+) {
+    let cal = calibrate(session, opts).unwrap();
     let f = &cal.fusions;
-    assert_eq!(f.fold_by, crate::fusion::FoldBy::Block);
-    assert_eq!(f.cv_folds, (5 * BLOCKS_PER_TRIAL) as usize);
+    assert_eq!(f.fold_by, fold_by);
+    assert_eq!(f.cv_folds, folds);
     assert!(f.nested_cv_rmse_deg.is_some());
     assert!(f.gain.is_some());
     let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
@@ -209,18 +238,7 @@ fn per_term_penalties_never_cross_validate_worse_and_are_kept() {
 #[test]
 fn segment_folds_are_the_holds_and_transitions_with_a_gap() {
     use crate::fusion::{BLOCK_GAP_S, FoldBy, MAX_SEGMENTS_PER_TRIAL, segment_plans};
-    let sim = simulate(&SimConfig {
-        seed: 4,
-        sensors: 3,
-        ..SimConfig::default()
-    })
-    .unwrap();
-    let opts = CalibrationOptions {
-        trials: Some(TrialSet::parse("0-4").unwrap()),
-        model_search: Some(ModelSearch::CvMinimumSegments),
-        ..CalibrationOptions::default()
-    };
-    let sel = super::selection::select_training(&sim.mocap, &opts).unwrap();
+    let (sim, opts, sel) = mocap_training(ModelSearch::CvMinimumSegments);
     assert_eq!(sel.fold_by, FoldBy::Segment);
     // Per segment (group / 9): its rows' times.
     let mut segments: std::collections::BTreeMap<u32, Vec<f64>> = Default::default();
@@ -271,14 +289,7 @@ fn segment_folds_are_the_holds_and_transitions_with_a_gap() {
             assert_eq!(p.held.contains(&g), g / 9 == s);
         }
     }
-    let cal = calibrate(&sim.mocap, &opts).unwrap();
-    let f = &cal.fusions;
-    assert_eq!(f.fold_by, FoldBy::Segment);
-    assert_eq!(f.cv_folds, segments.len());
-    assert!(f.nested_cv_rmse_deg.is_some());
-    assert!(f.gain.is_some());
-    let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
-    assert_eq!(back, cal);
+    assert_calibrated_with_folds(&sim.mocap, &opts, FoldBy::Segment, segments.len());
 }
 
 /// The fallback: when one training trial never holds still (its reference
