@@ -166,8 +166,12 @@ fn full_workflow_through_the_cli() {
     assert_eq!(j["recipient"], r.as_str());
     let jobs = srv.json(&["jobs", "list", "--recipient", &r]);
     assert_eq!(jobs.as_array().unwrap().len(), 3);
-    // Cancelling a job returns it (unchanged when it already finished).
+    // Cancelling a job returns it once it is done (unchanged when it
+    // already finished; a running fit stops at its next progress report).
     let cancelled = srv.json(&["jobs", "cancel", &job]);
+    assert_eq!(cancelled["done"], true, "{cancelled}");
+    let again = srv.json(&["jobs", "cancel", "--no-wait", &job]);
+    assert_eq!(again["state"], cancelled["state"], "{again}");
     assert!(
         ["cancelled", "succeeded"].contains(&cancelled["state"].as_str().unwrap()),
         "{cancelled}"

@@ -18,8 +18,15 @@ pub(crate) enum JobsCommand {
     Show {
         name: String,
     },
+    /// Cancels a queued or running job and waits until it is done: a
+    /// running fit stops when its worker next reports progress, so the job
+    /// printed is `cancelled` (or `succeeded`, if it finished first).
     Cancel {
         name: String,
+        /// Return at once with the job as it is now (a running job is then
+        /// still `running`, its cancellation pending).
+        #[arg(long)]
+        no_wait: bool,
     },
 }
 
@@ -52,7 +59,15 @@ pub(crate) async fn run(client: &Client, out: Output, c: JobsCommand) -> Result<
             }
         }
         JobsCommand::Show { name } => one(&client.get_job(&job_name(&name)).await?)?,
-        JobsCommand::Cancel { name } => one(&client.cancel_job(&job_name(&name)).await?)?,
+        JobsCommand::Cancel { name, no_wait } => {
+            let name = job_name(&name);
+            let job = client.cancel_job(&name).await?;
+            if job.done || no_wait {
+                one(&job)?
+            } else {
+                one(&client.watch_job(&name, |_| {}).await?)?
+            }
+        }
     }
     Ok(())
 }
