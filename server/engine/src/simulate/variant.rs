@@ -66,17 +66,22 @@ impl TissueVariant {
     pub const HELD_OUT: [TissueVariant; 2] =
         [TissueVariant::Breathing, TissueVariant::TissueResonance];
 
-    /// Every variant: [`Self::ALL`], then [`Self::HELD_OUT`].
-    pub const EVERY: [TissueVariant; 8] = [
-        TissueVariant::Standard,
-        TissueVariant::DirectionalGain,
-        TissueVariant::Hysteresis,
-        TissueVariant::SlowCreep,
-        TissueVariant::AngleDependentGain,
-        TissueVariant::Propulsion,
-        TissueVariant::Breathing,
-        TissueVariant::TissueResonance,
-    ];
+    /// Every variant: [`Self::ALL`], then [`Self::HELD_OUT`] (built from
+    /// them, so a variant added to either list is here too).
+    pub const EVERY: [TissueVariant; TissueVariant::ALL.len() + TissueVariant::HELD_OUT.len()] = {
+        let mut every =
+            [TissueVariant::Standard; TissueVariant::ALL.len() + TissueVariant::HELD_OUT.len()];
+        let mut i = 0;
+        while i < every.len() {
+            every[i] = if i < Self::ALL.len() {
+                Self::ALL[i]
+            } else {
+                Self::HELD_OUT[i - Self::ALL.len()]
+            };
+            i += 1;
+        }
+        every
+    };
 
     pub fn name(self) -> &'static str {
         match self {
