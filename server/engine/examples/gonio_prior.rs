@@ -32,6 +32,14 @@
 //!     --variant all|held_out|NAME --subjects 30 --prior own [--moved-deg 10]
 //! ```
 //!
+//! `--consistency transitions|unreferenced` (docs/accuracy.md, section 13):
+//! each subject's goniometer calibration with the prior is fitted a second
+//! time with the sensors' agreement on those unreferenced rows
+//! (`CalibrationOptions::consistency`), and its columns are appended to the
+//! line (the prior's columns unchanged, so the gain of the new rows is read
+//! beside them), with the consistency rows per session (rows, runs, RMS own
+//! pitch rate). `--consistency-scale F`: its weight × F (a diagnostic).
+//!
 //! Diagnostics used
 //! while designing (not options of the service): `--sd-scale F` multiplies
 //! every prior spread, `--rates off` zeroes the prior's lag terms,
@@ -39,8 +47,12 @@
 //! (not leave-one-out: an upper bound on what a prior can give).
 
 use rayon::prelude::*;
-use trunkcal_engine::calibration::{Calibration, CalibrationOptions, Method, calibrate, evaluate};
-use trunkcal_engine::fusion::{FusionKind, ModelSearch, PriorSource, empirical_prior};
+use trunkcal_engine::calibration::{
+    Calibration, CalibrationOptions, ConsistencyOptions, Method, calibrate, evaluate,
+};
+use trunkcal_engine::fusion::{
+    ConsistencyRows, FusionKind, ModelSearch, PriorSource, empirical_prior,
+};
 use trunkcal_engine::replicate::own_prior_split;
 use trunkcal_engine::session::TrialSet;
 use trunkcal_engine::simulate::{SimConfig, TissueVariant, remount, simulate};
@@ -64,6 +76,8 @@ struct Args {
     /// The goniometer session and test trials from softer tissue than the
     /// earlier mocap calibration saw.
     softer_later: bool,
+    /// Also fit with the sensors' agreement on these rows (section 13).
+    consistency: Option<ConsistencyOptions>,
 }
 
 /// The axis a moved module is turned about (its own frame).
@@ -97,7 +111,9 @@ fn args() -> Args {
         own: false,
         moved_deg: 0.0,
         softer_later: false,
+        consistency: None,
     };
+    let mut consistency_scale = 1.0;
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let v = it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
@@ -112,6 +128,16 @@ fn args() -> Args {
             "--prior" => a.own = v == "own",
             "--moved-deg" => a.moved_deg = v.parse().expect("--moved-deg D"),
             "--later-tissue" => a.softer_later = v == "softer",
+            "--consistency" => {
+                let rows = ConsistencyRows::ALL
+                    .into_iter()
+                    .find(|r| r.name() == v)
+                    .expect("--consistency transitions|unreferenced");
+                a.consistency = Some(ConsistencyOptions::new(rows));
+            }
+            "--consistency-scale" => {
+                consistency_scale = v.parse().expect("--consistency-scale F");
+            }
             "--search" => {
                 a.search = ModelSearch::ALL
                     .into_iter()
@@ -121,7 +147,46 @@ fn args() -> Args {
             _ => panic!("unknown flag {flag}"),
         }
     }
+    if let Some(c) = &mut a.consistency {
+        c.scale = consistency_scale;
+    }
     a
+}
+
+/// One subject's run: seed, eq. 8 and default RMSE, whether the lean
+/// decisions were right, and with consistency rows its RMSE and those rows
+/// (rows, runs, RMS own pitch rate °/s, mean over sensors) and how many
+/// sensors the fused output uses.
+struct Run {
+    seed: u64,
+    weighted: f64,
+    prior: f64,
+    right: bool,
+    consistency: Option<(f64, usize, usize, f64, f64, usize)>,
+}
+
+/// Mean ratio of means, per-subject min / median / max, not worse, worst.
+fn summary(runs: &[Run], of: impl Fn(&Run) -> f64) -> String {
+    let n = runs.len() as f64;
+    let w = runs.iter().map(|r| r.weighted).sum::<f64>() / n;
+    let p = runs.iter().map(&of).sum::<f64>() / n;
+    let mut ratios: Vec<f64> = runs.iter().map(|r| of(r) / r.weighted).collect();
+    ratios.sort_by(f64::total_cmp);
+    let worst = runs
+        .iter()
+        .max_by(|x, y| (of(x) - x.weighted).total_cmp(&(of(y) - y.weighted)))
+        .expect("subjects");
+    let not_worse = runs.iter().filter(|r| of(r) <= r.weighted + 1e-3).count();
+    format!(
+        "{p:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {not_worse}/{} | {:+.2}° (seed {})",
+        p / w,
+        ratios[0],
+        ratios[ratios.len() / 2],
+        ratios[ratios.len() - 1],
+        runs.len(),
+        of(worst) - worst.weighted,
+        worst.seed,
+    )
 }
 
 fn sim(variant: TissueVariant, seed: u64) -> trunkcal_engine::simulate::SimulatedRecipient {
@@ -198,7 +263,7 @@ fn main() {
             a.prior_variant.unwrap_or(variant)
         };
         let models = mocap_models(from, &a);
-        let runs: Vec<(u64, f64, f64, bool)> = (0..a.subjects)
+        let runs: Vec<Run> = (0..a.subjects)
             .into_par_iter()
             .map(|i| {
                 let seed = a.seed + i as u64;
@@ -221,12 +286,17 @@ fn main() {
                         .iter()
                         .enumerate()
                         .all(|(k, s)| s.leaned == (a.moved_deg <= 0.0 || k != moved));
-                    return (
-                        seed,
-                        mean(&e, FusionKind::Weighted),
-                        mean(&e, e.default_fusion),
-                        right,
+                    assert!(
+                        a.consistency.is_none(),
+                        "--consistency needs the others' prior"
                     );
+                    return Run {
+                        seed,
+                        weighted: mean(&e, FusionKind::Weighted),
+                        prior: mean(&e, e.default_fusion),
+                        right,
+                        consistency: None,
+                    };
                 }
                 let own = sites(&r);
                 // Leave this recipient out of its own prior (same seed =
@@ -255,16 +325,20 @@ fn main() {
                         s.rate_s.mean = 0.0;
                     }
                 }
-                let cal = calibrate(
-                    &goniometer,
-                    &CalibrationOptions {
-                        method: Method::Goniometer,
-                        model_search: Some(a.search),
-                        gain_prior: Some(prior),
-                        ..CalibrationOptions::default()
-                    },
-                )
-                .expect("goniometer calibration");
+                let gonio = |consistency| {
+                    calibrate(
+                        &goniometer,
+                        &CalibrationOptions {
+                            method: Method::Goniometer,
+                            model_search: Some(a.search),
+                            gain_prior: Some(prior.clone()),
+                            consistency,
+                            ..CalibrationOptions::default()
+                        },
+                    )
+                    .expect("goniometer calibration")
+                };
+                let cal = gonio(None);
                 let e = evaluate(&cal, &later, Some(&test)).expect("evaluation");
                 if std::env::var("GP_DEBUG").is_ok() && i == 0 {
                     eprintln!(
@@ -272,42 +346,80 @@ fn main() {
                         cal.fusions.gain.as_ref().unwrap().pitch
                     );
                 }
-                (
+                let consistency = a.consistency.map(|c| {
+                    let cal = gonio(Some(c));
+                    let e = evaluate(&cal, &later, Some(&test)).expect("evaluation");
+                    let c = cal.fusions.consistency.as_ref().expect("consistency rows");
+                    let (st, n) = (&c.stats, cal.fusions.sensors);
+                    // Own pitch rates: features 3 + 2n .. 3 + 3n.
+                    let ms = (0..n)
+                        .map(|k| {
+                            let f = 3 + 2 * n + k;
+                            st.xtx[f * st.dim + f] / st.rows as f64
+                        })
+                        .sum::<f64>()
+                        / n as f64;
+                    // Sensors the fused output uses (eq. 8 weight > 0),
+                    // mean of the two axes: with one, the term is 0.
+                    let used = |w: &[f64]| w.iter().filter(|&&v| v > 0.0).count() as f64;
+                    let wt = &cal.fusions.weighted;
+                    let fused = 0.5 * (used(&wt.pitch) + used(&wt.roll));
+                    let single = [&wt.pitch, &wt.roll]
+                        .into_iter()
+                        .filter(|w| used(w) == 1.0)
+                        .count();
+                    if std::env::var("GP_DEBUG").is_ok() {
+                        eprintln!("seed {seed}: fused sensors {:?} / {:?}", wt.pitch, wt.roll);
+                    }
+                    (
+                        mean(&e, e.default_fusion),
+                        st.rows,
+                        c.groups,
+                        ms.sqrt(),
+                        fused,
+                        single,
+                    )
+                });
+                Run {
                     seed,
-                    mean(&e, FusionKind::Weighted),
-                    mean(&e, e.default_fusion),
-                    true,
-                )
+                    weighted: mean(&e, FusionKind::Weighted),
+                    prior: mean(&e, e.default_fusion),
+                    right: true,
+                    consistency,
+                }
             })
             .collect();
         let n = runs.len() as f64;
-        let w = runs.iter().map(|r| r.1).sum::<f64>() / n;
-        let p = runs.iter().map(|r| r.2).sum::<f64>() / n;
-        let mut ratios: Vec<f64> = runs.iter().map(|r| r.2 / r.1).collect();
-        ratios.sort_by(f64::total_cmp);
-        let worst = runs
-            .iter()
-            .max_by(|x, y| (x.2 - x.1).total_cmp(&(y.2 - y.1)))
-            .expect("subjects");
-        let not_worse = runs.iter().filter(|r| r.2 <= r.1 + 1e-3).count();
-        let right = runs.iter().filter(|r| r.3).count();
+        let w = runs.iter().map(|r| r.weighted).sum::<f64>() / n;
+        let right = runs.iter().filter(|r| r.right).count();
         let from = if a.own {
             "own mocap".to_string()
         } else {
             a.prior_variant.unwrap_or(variant).name().to_string()
         };
-        println!(
-            "{} | {from} | {} | {w:.3} | {p:.3} | {:.3} | {:.3} / {:.3} / {:.3} | {not_worse}/{} | {:+.2}° (seed {}) | {right}/{}",
+        let mut line = format!(
+            "{} | {from} | {} | {w:.3} | {} | {right}/{}",
             variant.name(),
             a.search.name(),
-            p / w,
-            ratios[0],
-            ratios[ratios.len() / 2],
-            ratios[ratios.len() - 1],
-            runs.len(),
-            worst.2 - worst.1,
-            worst.0,
+            summary(&runs, |r| r.prior),
             runs.len(),
         );
+        if let Some(c) = a.consistency {
+            let of = |r: &Run| r.consistency.expect("consistency run");
+            let avg = |f: &dyn Fn(&Run) -> f64| runs.iter().map(f).sum::<f64>() / n;
+            line += &format!(
+                " | consistency {} ×{} | {} | rows {:.0}, runs {:.1}, RMS own pitch rate {:.1}°/s, fused sensors {:.2} ({} of {} axes use one)",
+                c.rows.name(),
+                c.scale,
+                summary(&runs, |r| of(r).0),
+                avg(&|r| of(r).1 as f64),
+                avg(&|r| of(r).2 as f64),
+                avg(&|r| of(r).3),
+                avg(&|r| of(r).4),
+                runs.iter().map(|r| of(r).5).sum::<usize>(),
+                2 * runs.len(),
+            );
+        }
+        println!("{line}");
     }
 }

@@ -11,13 +11,16 @@ use super::document::{
 };
 use super::error::CalibrationError;
 use super::evaluate::score_training;
-use super::options::{CalibrationOptions, Method, PreFilterSearch, model_search_of};
+use super::options::{
+    CalibrationOptions, ConsistencyOptions, Method, PreFilterSearch, model_search_of,
+};
 use super::selection::{Selection, select_training};
 use crate::fit::{BiasRow, FitError, WahbaDiagnostics, corrected_samples, fit_rotation_until};
 use crate::fusion::{
-    AxisPrior, CANDIDATE_CUTOFFS_HZ, CvError, FoldScores, FusionError, FusionKind, FusionSet,
-    FusionTrainingSet, MAX_SENSORS, ModelSearch, PerAxis, PreFilter, PreFilterScore, SensorMask,
-    StreamState, UsableRange, beats_fold_by_fold, fit_fusions_scored, frame_features,
+    AxisPrior, CANDIDATE_CUTOFFS_HZ, Consistency, ConsistencyRows, CvError, FoldScores,
+    FusionError, FusionKind, FusionSet, FusionTrainingSet, MAX_SENSORS, ModelSearch, PerAxis,
+    PreFilter, PreFilterScore, SensorMask, StreamState, UsableRange, beats_fold_by_fold,
+    fit_fusions_scored, frame_features,
 };
 use crate::inclination::Inclination;
 use crate::rotation::EulerAngles;
@@ -88,6 +91,23 @@ pub fn calibrate_with(
         }
         None => {}
     }
+    if let Some(c) = &opts.consistency {
+        let bad = |why: String| Err(CalibrationError::Consistency(why));
+        if opts.method != Method::Goniometer {
+            return bad("only a goniometer session has unreferenced rows to weigh".into());
+        }
+        if opts.gain_prior.is_none() && opts.own_prior.is_none() {
+            return bad(
+                "it refines a prior's gain model: give gain_prior or own_prior as well".into(),
+            );
+        }
+        if !(c.scale.is_finite() && c.scale > 0.0) {
+            return bad(format!(
+                "scale must be a positive finite number, got {}",
+                c.scale
+            ));
+        }
+    }
     let sel = select_training(session, opts)?;
     control.progress(0.0, "rotations");
 
@@ -150,6 +170,7 @@ pub fn calibrate_with(
         search,
         model_search,
         prior,
+        opts.consistency,
     )?;
 
     let sensors: Vec<SensorCalibration> = fits
@@ -184,6 +205,13 @@ pub fn calibrate_with(
         .collect();
     let mut warnings = rotation_warnings(&sensors);
     warnings.extend(cv_warning(&fusions));
+    if let (Some(c), None) = (&opts.consistency, &fusions.consistency) {
+        warnings.push(format!(
+            "consistency: no {} rows with every sensor usable (or no gain model): \
+             the gain model leans on the prior and the holds alone",
+            c.rows.name()
+        ));
+    }
     let mut cal = Calibration {
         format: FORMAT.into(),
         engine_version: ENGINE_VERSION.into(),
@@ -229,6 +257,7 @@ fn fit_fusion_on(
     search: PreFilterSearch,
     model_search: ModelSearch,
     prior: Option<&PerAxis<AxisPrior>>,
+    consistency: Option<ConsistencyOptions>,
 ) -> Result<(FusionSet, usize), CalibrationError> {
     let fit = |prefilter| {
         fit_fusion_with(
@@ -240,6 +269,7 @@ fn fit_fusion_on(
             prefilter,
             model_search,
             prior,
+            consistency,
         )
     };
     if let PreFilterSearch::Fixed { cutoff_hz } = search {
@@ -306,9 +336,14 @@ fn fit_fusion_with(
     prefilter: Option<PreFilter>,
     model_search: ModelSearch,
     prior: Option<&PerAxis<AxisPrior>>,
+    consistency: Option<ConsistencyOptions>,
 ) -> Result<(FusionSet, usize, Option<FoldScores>), CalibrationError> {
     let n = session.sensor_count();
     let mut set = FusionTrainingSet::new(n, model_search.sensor_rates())?;
+    let mut unreferenced = FusionTrainingSet::new(n, model_search.sensor_rates())?;
+    // The current run of consistency rows (trial, label), and how many.
+    let mut run: Option<(u32, Option<crate::session::Posture>)> = None;
+    let mut runs = 0usize;
     let mut state = StreamState::default();
     let all = SensorMask::all(n);
     for (&i, group) in sel.frames.iter().zip(&sel.training) {
@@ -329,13 +364,41 @@ fn fit_fusion_with(
                 set.push(*g, &angles, rate, &state.sensor_rates(mask), r);
             }
         }
+        // Consistency rows: never a training row (their reference, if any,
+        // unused); each maximal run of one trial and label is one
+        // independent observation (docs/accuracy.md §13).
+        let label = session.label(i);
+        let wanted = consistency.is_some_and(|c| match c.rows {
+            ConsistencyRows::Transitions => label.is_none(),
+            ConsistencyRows::Unreferenced => true,
+        });
+        if group.is_none() && wanted && mask == all {
+            let key = (session.trial(i), label);
+            if run != Some(key) {
+                runs += 1;
+                run = Some(key);
+            }
+            let own = state.sensor_rates(mask);
+            unreferenced.push(runs as u32, &angles, rate, &own, Default::default());
+        } else {
+            run = None;
+        }
     }
     if set.rows() == 0 {
         return Err(CalibrationError::NoTrainingRows(
             "no training row has every sensor present and near 1 g".into(),
         ));
     }
-    let (mut fusions, folds) = fit_fusions_scored(&set, sel.fold_by, model_search, prior)?;
+    let consistency = consistency
+        .filter(|_| unreferenced.rows() > 0)
+        .map(|c| Consistency {
+            rows: c.rows,
+            scale: c.scale,
+            groups: runs,
+            stats: unreferenced.total(),
+        });
+    let (mut fusions, folds) =
+        fit_fusions_scored(&set, sel.fold_by, model_search, prior, consistency)?;
     fusions.prefilter = prefilter;
     Ok((fusions, set.rows(), folds))
 }

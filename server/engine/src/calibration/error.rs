@@ -41,6 +41,8 @@ pub enum CalibrationError {
     GainPrior(String),
     #[error("bias: {0}")]
     Bias(String),
+    #[error("consistency: {0}")]
+    Consistency(String),
     #[error("cancelled")]
     Cancelled,
 }

@@ -46,7 +46,8 @@ pub use error::CalibrationError;
 pub use evaluate::evaluate;
 pub use merge::{MergeError, check_rotation_merge, merge_rotations};
 pub use options::{
-    CalibrationOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch, default_model_search,
+    CalibrationOptions, ConsistencyOptions, DEFAULT_HOLD_SECONDS, Method, PreFilterSearch,
+    default_model_search,
 };
 pub use own_prior::{MOVED_SENSOR_DEG, OwnPrior, OwnPriorError, OwnPriorSensor, OwnPriorUse};
 pub use reweight::ReweightError;

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use super::bias::BiasSearch;
 use super::own_prior::OwnPrior;
 use crate::fit::Solver;
-use crate::fusion::{AxisPrior, ModelSearch, PerAxis, UsableRange};
+use crate::fusion::{AxisPrior, ConsistencyRows, ModelSearch, PerAxis, UsableRange};
 use crate::session::TrialSet;
 
 /// Default length of a goniometer hold used for training (paper §2.4).
@@ -85,6 +85,26 @@ pub struct CalibrationOptions {
     /// A constant offset per accelerometer, corrected before rotation
     /// (docs/accuracy.md §10); default none.
     pub bias: BiasSearch,
+    /// Goniometer with a prior (`gain_prior` or `own_prior`) only: also
+    /// hold the sensors' corrected angles to agree with each other on the
+    /// session's unreferenced rows (docs/accuracy.md §13); default none.
+    pub consistency: Option<ConsistencyOptions>,
+}
+
+/// Which unreferenced rows weigh the sensors' agreement, and how much.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ConsistencyOptions {
+    pub rows: ConsistencyRows,
+    /// A multiplier of the stated weight rule (one transition weighs as
+    /// much as one hold); 1 unless measuring its sensitivity.
+    pub scale: f64,
+}
+
+impl ConsistencyOptions {
+    /// These rows at the stated weight.
+    pub fn new(rows: ConsistencyRows) -> ConsistencyOptions {
+        ConsistencyOptions { rows, scale: 1.0 }
+    }
 }
 
 impl Default for CalibrationOptions {
@@ -101,6 +121,7 @@ impl Default for CalibrationOptions {
             gain_prior: None,
             own_prior: None,
             bias: BiasSearch::Off,
+            consistency: None,
         }
     }
 }

@@ -6,9 +6,10 @@
 
 use super::*;
 use crate::fusion::{
-    FusionKind, FusionSet, GainTerms, ModelSearch, PriorSource, SensorMask, StreamState,
-    empirical_prior,
+    AxisPrior, ConsistencyRows, FusionKind, FusionSet, GainTerms, ModelSearch, PerAxis,
+    PriorSource, SensorMask, StreamState, empirical_prior,
 };
+use crate::session::Session;
 use crate::session::TrialSet;
 use crate::simulate::{SimConfig, SimulatedRecipient, simulate};
 
@@ -41,8 +42,9 @@ fn mocap_fusions(r: &SimulatedRecipient) -> FusionSet {
     .fusions
 }
 
-#[test]
-fn a_goniometer_calibration_with_a_prior_defaults_to_the_prior_model() {
+/// Recipient `seed` and the prior from recipients 11–13's mocap
+/// calibrations.
+fn new_recipient_and_prior(seed: u64) -> (SimulatedRecipient, PerAxis<AxisPrior>) {
     let others: Vec<(Vec<String>, FusionSet)> = (11..14)
         .map(recipient)
         .map(|r| (sites(&r), mocap_fusions(&r)))
@@ -54,8 +56,14 @@ fn a_goniometer_calibration_with_a_prior_defaults_to_the_prior_model() {
             fusions: f,
         })
         .collect();
-    let new = recipient(20);
+    let new = recipient(seed);
     let prior = empirical_prior(&sources, &sites(&new)).unwrap();
+    (new, prior)
+}
+
+#[test]
+fn a_goniometer_calibration_with_a_prior_defaults_to_the_prior_model() {
+    let (new, prior) = new_recipient_and_prior(20);
     let gonio = |search: Option<ModelSearch>, gain_prior| {
         calibrate(
             &new.goniometer,
@@ -151,4 +159,147 @@ fn a_goniometer_calibration_with_a_prior_defaults_to_the_prior_model() {
         e.to_string(),
         "gain_prior: pitch: the prior is for 3 sensors, the calibration has 4"
     );
+}
+
+/// The sensors' agreement on the unreferenced rows (docs/accuracy.md §13):
+/// stored with the fusions, the same gain-model form (so the document fuses
+/// identically streamed and offline after a JSON round trip), refits on
+/// fewer sensors weigh it too, and a session without such rows gives
+/// section 4's fit exactly. Bad options name `consistency`.
+#[test]
+fn consistency_rows_refine_the_prior_fit_and_are_stored_with_it() {
+    // A recipient whose eq. (8) weights share both axes among sensors:
+    // with one fused sensor the term is 0 (nothing to disagree with).
+    let (new, prior) = new_recipient_and_prior(25);
+    let gonio = |session: &Session, consistency, gain_prior: Option<PerAxis<AxisPrior>>| {
+        calibrate(
+            session,
+            &CalibrationOptions {
+                method: Method::Goniometer,
+                gain_prior,
+                consistency,
+                ..CalibrationOptions::default()
+            },
+        )
+    };
+    let plain = gonio(&new.goniometer, None, Some(prior.clone())).unwrap();
+    assert!(plain.fusions.consistency.is_none());
+    assert!(
+        !serde_json::to_string(&plain)
+            .unwrap()
+            .contains("consistency")
+    );
+    let opts = |rows| Some(ConsistencyOptions::new(rows));
+    let cal = gonio(
+        &new.goniometer,
+        opts(ConsistencyRows::Transitions),
+        Some(prior.clone()),
+    )
+    .unwrap();
+    let f = &cal.fusions;
+    let c = f.consistency.as_ref().expect("stored");
+    // Four moves between five holds, ~2 s each at 100 Hz.
+    assert_eq!((c.rows, c.groups), (ConsistencyRows::Transitions, 4));
+    assert!(
+        c.stats.rows > 400 && c.stats.rows < 1200,
+        "{}",
+        c.stats.rows
+    );
+    let all = gonio(
+        &new.goniometer,
+        opts(ConsistencyRows::Unreferenced),
+        Some(prior.clone()),
+    )
+    .unwrap();
+    let u = all.fusions.consistency.as_ref().unwrap();
+    assert!(u.stats.rows > c.stats.rows && u.groups > c.groups, "{u:?}");
+    // Same model form and prior, other coefficients, same eq. 8.
+    let (g, g4) = (
+        f.gain.as_ref().unwrap(),
+        plain.fusions.gain.as_ref().unwrap(),
+    );
+    assert_eq!(g.pitch.terms, GainTerms::CrossSensorRate);
+    assert_eq!(g.pitch.prior, g4.pitch.prior);
+    assert_eq!(g.pitch.lambda, g4.pitch.lambda);
+    assert_ne!(g.pitch.sensor_rate_s, g4.pitch.sensor_rate_s);
+    assert_ne!(g.roll.sensor_rate_s, g4.roll.sensor_rate_s);
+    assert_eq!(f.weighted, plain.fusions.weighted);
+    assert_eq!(f.default, FusionKind::Gain);
+
+    let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
+    assert_eq!(back, cal);
+    let (offline, streamed) = (cal.fuser().unwrap(), back.fuser().unwrap());
+    let (mut a, mut b) = (StreamState::default(), StreamState::default());
+    let s = &new.mocap;
+    for batch in (0..s.len()).collect::<Vec<_>>().chunks(89) {
+        let mut carried = b.clone();
+        for &i in batch {
+            let x = offline.fuse(s.t(i), s.frame_readings(i), &mut a);
+            let y = streamed.fuse(s.t(i), s.frame_readings(i), &mut carried);
+            assert_eq!(x, y, "frame {i}");
+        }
+        b = carried;
+    }
+
+    // A refit without a sensor weighs the same rows (not section 4's refit).
+    let fewer = f.without(SensorMask(8)).unwrap();
+    let mut dropped = f.clone();
+    dropped.consistency = None;
+    let fewer4 = dropped.without(SensorMask(8)).unwrap();
+    let (r, r4) = (fewer.gain.unwrap(), fewer4.gain.unwrap());
+    assert_eq!(r.roll.sensor_rate_s[3], 0.0);
+    assert_ne!(r.roll.sensor_rate_s, r4.roll.sensor_rate_s);
+
+    // No transitions in the session: section 4's fit exactly, with a warning.
+    let frames = (0..new.goniometer.len())
+        .filter(|&i| new.goniometer.label(i).is_some())
+        .map(|i| new.goniometer.raw_frame(i))
+        .collect();
+    let holds = Session::new(new.goniometer.sensors().to_vec(), frames).unwrap();
+    let none = gonio(
+        &holds,
+        opts(ConsistencyRows::Transitions),
+        Some(prior.clone()),
+    )
+    .unwrap();
+    let none4 = gonio(&holds, None, Some(prior.clone())).unwrap();
+    assert_eq!(none.fusions, none4.fusions);
+    assert!(none.fusions.consistency.is_none());
+    assert!(
+        none.warnings
+            .iter()
+            .any(|w| w.starts_with("consistency: no transitions rows")),
+        "{:?}",
+        none.warnings
+    );
+
+    // Bad options, each naming the option.
+    let bad = |rows, scale: f64, method, gain_prior| {
+        calibrate(
+            &new.goniometer,
+            &CalibrationOptions {
+                method,
+                gain_prior,
+                consistency: Some(ConsistencyOptions { rows, scale }),
+                ..CalibrationOptions::default()
+            },
+        )
+        .unwrap_err()
+        .to_string()
+    };
+    let t = ConsistencyRows::Transitions;
+    for scale in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let e = bad(t, scale, Method::Goniometer, Some(prior.clone()));
+        assert!(
+            e.starts_with("consistency: scale must be a positive"),
+            "{e}"
+        );
+    }
+    let e = bad(t, 1.0, Method::Goniometer, None);
+    assert!(
+        e.starts_with("consistency: ") && e.contains("gain_prior"),
+        "{e}"
+    );
+    let e = bad(t, 1.0, Method::Mocap, Some(prior));
+    assert!(e.starts_with("consistency: only a goniometer"), "{e}");
 }

@@ -6,6 +6,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use nalgebra::DVector;
 
+use super::consistency::Consistency;
 use super::gain::{GainTerms, gain_axis_for, weighted_coefs};
 use super::model_search::{
     ModelSearch, block_plans, candidates, choose, folds_of, leave_one_group_out, mean_and_se,
@@ -36,18 +37,21 @@ pub(crate) fn fit_fusions(
     set: &FusionTrainingSet,
     fold_by: FoldBy,
 ) -> Result<FusionSet, FusionError> {
-    fit_fusions_scored(set, fold_by, ModelSearch::Conservative, None).map(|(f, _)| f)
+    fit_fusions_scored(set, fold_by, ModelSearch::Conservative, None, None).map(|(f, _)| f)
 }
 
 /// [`fit_fusions`] under `search`, with the default model's per-fold errors
 /// (`None` without cross-validation). `prior`: the gain model's prior, which
 /// a search that [uses one](ModelSearch::uses_prior) needs, for exactly
-/// this set's sensors.
+/// this set's sensors. `consistency`: unreferenced rows whose sensors'
+/// agreement the prior's fit also weighs (docs/accuracy.md section 13);
+/// only with a prior.
 pub(crate) fn fit_fusions_scored(
     set: &FusionTrainingSet,
     fold_by: FoldBy,
     search: ModelSearch,
     prior: Option<&PerAxis<AxisPrior>>,
+    consistency: Option<Consistency>,
 ) -> Result<(FusionSet, Option<FoldScores>), FusionError> {
     let layout = set.layout;
     let n = layout.n;
@@ -74,6 +78,19 @@ pub(crate) fn fit_fusions_scored(
             )));
         }
     };
+    if let Some(c) = &consistency {
+        if prior.is_none() {
+            return Err(FusionError::Inconsistent(
+                "consistency rows need a gain prior".into(),
+            ));
+        }
+        if c.stats.dim != layout.dim() {
+            return Err(FusionError::Inconsistent(format!(
+                "consistency statistics of dimension {} do not fit {} sensors",
+                c.stats.dim, n
+            )));
+        }
+    }
     let total = set.total();
     let full = SensorMask::all(n);
     let weighted = PerAxis::try_from_fn(|axis| fit_weights(&total, layout, axis, full))?;
@@ -111,7 +128,14 @@ pub(crate) fn fit_fusions_scored(
             weighted_cv[axis as usize] = (sse_w.iter().sum::<f64>() / rows).sqrt();
             townsend_cv[axis as usize] = (sse_t / rows).sqrt();
             let best = match prior {
-                Some(p) => prior_candidate(&fold_data, &total, layout, axis, p.get(axis))?,
+                Some(p) => prior_candidate(
+                    &fold_data,
+                    &total,
+                    layout,
+                    axis,
+                    p.get(axis),
+                    consistency.as_ref(),
+                )?,
                 None => {
                     let i = choose(search, &cands, &fold_data);
                     cands.swap_remove(i)
@@ -173,6 +197,9 @@ pub(crate) fn fit_fusions_scored(
                 rate_lambda,
                 weighted.get(axis),
                 prior.map(|p| p.get(axis)),
+                consistency
+                    .as_ref()
+                    .map(|c| (c, c.weight(total.rows, folds))),
             )
             .ok_or_else(|| FusionError::Inconsistent("gain model is singular".into()))
         })?);
@@ -231,6 +258,7 @@ pub(crate) fn fit_fusions_scored(
         prefilter_cv: Vec::new(),
         model_search: search,
         nested_cv_rmse_deg: nested,
+        consistency: consistency.filter(|_| folds >= 2),
     };
     Ok((fusions, scores))
 }
@@ -356,12 +384,13 @@ mod tests {
             None,
             &w,
             None,
+            None,
         )
         .unwrap();
         let lag = fit.sensor_rate_s[0] / fit.sensor[0];
         assert!((lag - tau).abs() < 0.1 * tau, "lag {lag} s, fit {fit:?}");
         let (fusions, _) =
-            fit_fusions_scored(&set, FoldBy::Trial, ModelSearch::CvMinimum, None).unwrap();
+            fit_fusions_scored(&set, FoldBy::Trial, ModelSearch::CvMinimum, None, None).unwrap();
         let cv = &fusions.cv_rmse_deg;
         let (g, wt) = (cv[&FusionKind::Gain], cv[&FusionKind::Weighted]);
         assert!(g.pitch < 0.5 * wt.pitch, "gain {g:?} vs weighted {wt:?}");
@@ -403,6 +432,7 @@ mod tests {
                 Some(lambda),
                 rate,
                 &w,
+                None,
                 None,
             )
             .unwrap()

@@ -5,6 +5,7 @@
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
+use super::consistency::Consistency;
 use super::prior::{AxisPrior, fit_toward_prior};
 use super::stats::{GramStats, Layout};
 use super::types::{Axis, SensorMask};
@@ -250,7 +251,8 @@ fn fit_ridge(
 
 /// The gain model on sensor subset `mask`, as full-length coefficients;
 /// with a `prior`, shrunk toward it with strength `lambda` (terms must then
-/// be `CrossSensorRate`).
+/// be `CrossSensorRate`) and, with `consistency`, held to the sensors'
+/// agreement on unreferenced rows with its weight (docs/accuracy.md §13).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn gain_axis_for(
     stats: &GramStats,
@@ -262,6 +264,7 @@ pub(super) fn gain_axis_for(
     rate_lambda: Option<f64>,
     weights: &DVector<f64>,
     prior: Option<&AxisPrior>,
+    consistency: Option<(&Consistency, f64)>,
 ) -> Option<GainAxis> {
     let n = layout.n;
     if prior.is_some() && terms != GainTerms::CrossSensorRate {
@@ -290,7 +293,7 @@ pub(super) fn gain_axis_for(
         return Some(out);
     };
     let beta = match prior {
-        Some(p) => fit_toward_prior(stats, layout, axis, mask, p, weights, lambda)?,
+        Some(p) => fit_toward_prior(stats, layout, axis, mask, p, weights, lambda, consistency)?,
         None => fit_gain(
             stats,
             layout,

@@ -39,12 +39,14 @@
 //! and sufficient statistics), `simplex` (eq. 8), `townsend` (eq. 9), `gain`
 //! (the gain-corrected model), `model_search` (choosing its terms and
 //! penalty), `prior` (its empirical-Bayes prior from other recipients'
-//! calibrations), `set` (the fitted [`FusionSet`] and its refits
+//! calibrations), `consistency` (the sensors' agreement on a goniometer
+//! session's unreferenced rows, added to that prior's fit), `set` (the fitted [`FusionSet`] and its refits
 //! on fewer sensors), `cross_validation` (fitting every model and choosing
 //! the default), `angles` (eqs. 5–7 for a frame's sensors), `stream` (the
 //! rate history) and `fuser` (the compiled run-time [`Fuser`]).
 
 mod angles;
+mod consistency;
 mod cross_validation;
 mod fuser;
 mod gain;
@@ -61,6 +63,7 @@ mod townsend;
 mod types;
 
 pub use angles::UsableRange;
+pub use consistency::{Consistency, ConsistencyRows};
 
 pub(crate) use cross_validation::{FoldScores, beats_fold_by_fold, fit_fusions_scored};
 pub(crate) use fuser::frame_features;

@@ -7,6 +7,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
+use super::consistency::Consistency;
 use super::gain::{
     GAIN_LAMBDAS, GainTerms, PER_TERM_BASE_LAMBDAS, PER_TERM_RATE_LAMBDAS, fit_gain, weighted_coefs,
 };
@@ -480,6 +481,7 @@ pub(super) fn prior_candidate(
     layout: Layout,
     axis: Axis,
     prior: &AxisPrior,
+    consistency: Option<&Consistency>,
 ) -> Result<Candidate, FusionError> {
     let full = SensorMask::all(layout.n);
     let idx = GainTerms::CrossSensorRate.indices(layout, axis, full);
@@ -493,7 +495,9 @@ pub(super) fn prior_candidate(
         .iter()
         .map(|f| {
             let kappa = strength(&f.train, f.w.get(axis), folds.len() - 1);
-            fit_toward_prior(&f.train, layout, axis, full, prior, f.w.get(axis), kappa)
+            // The consistency rows have no reference: no fold holds them out.
+            let c = consistency.map(|c| (c, c.weight(f.train.rows, folds.len() - 1)));
+            fit_toward_prior(&f.train, layout, axis, full, prior, f.w.get(axis), kappa, c)
                 .map(|beta| f.held.sse(axis, &idx, &beta))
                 .ok_or_else(singular)
         })

@@ -34,6 +34,7 @@ use std::collections::BTreeMap;
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
+use super::consistency::Consistency;
 use super::gain::GainTerms;
 use super::set::FusionSet;
 use super::stats::{GramStats, Layout};
@@ -363,7 +364,9 @@ fn sensor_fit(stats: &GramStats, layout: Layout, axis: Axis, k: usize) -> Option
 /// of the sensors of `mask`: coefficients over
 /// `GainTerms::CrossSensorRate.indices(layout, axis, mask)`; `None` when
 /// the statistics lack per-sensor rates, the prior is unusable or the
-/// system is singular.
+/// system is singular. `consistency`: the unreferenced rows' term and its
+/// weight `λ_c` (docs/accuracy.md section 13), added to the same system.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn fit_toward_prior(
     stats: &GramStats,
     layout: Layout,
@@ -372,6 +375,7 @@ pub(super) fn fit_toward_prior(
     prior: &AxisPrior,
     w: &DVector<f64>,
     kappa: f64,
+    consistency: Option<(&Consistency, f64)>,
 ) -> Option<DVector<f64>> {
     let idx = GainTerms::CrossSensorRate.indices(layout, axis, mask);
     let usable = layout.sensor_rates
@@ -392,6 +396,12 @@ pub(super) fn fit_toward_prior(
             a[(4 * j + i, 4 * j + i)] += d;
             rhs[4 * j + i] += d * m.mean;
         }
+    }
+    if let Some((c, lambda)) = consistency {
+        if !(lambda.is_finite() && lambda >= 0.0) || c.stats.dim != stats.dim {
+            return None;
+        }
+        a += c.form(layout, axis, mask, w) * lambda;
     }
     let theta = a.cholesky()?.solve(&rhs);
     Some(p * theta)
@@ -440,7 +450,7 @@ mod tests {
                 );
             }
         }
-        crate::fusion::fit_fusions_scored(&set, FoldBy::Trial, ModelSearch::CvMinimum, None)
+        crate::fusion::fit_fusions_scored(&set, FoldBy::Trial, ModelSearch::CvMinimum, None, None)
             .unwrap()
             .0
     }
@@ -566,7 +576,7 @@ mod tests {
             let w = DVector::from_vec(vec![w0, 1.0 - w0]);
             for axis in Axis::BOTH {
                 let fit = |kappa: f64| {
-                    fit_toward_prior(&total, set.layout, axis, full, &prior, &w, kappa).unwrap()
+                    fit_toward_prior(&total, set.layout, axis, full, &prior, &w, kappa, None).unwrap()
                 };
                 // [c, a_1, a_2, b_1, b_2, ρ_1, ρ_2]
                 let beta = fit(10f64.powf(log_kappa));

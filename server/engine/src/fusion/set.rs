@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
+use super::consistency::Consistency;
 use super::gain::{GainAxis, gain_axis_for};
 use super::model_search::ModelSearch;
 use super::prefilter::PreFilter;
@@ -74,6 +75,12 @@ pub struct FusionSet {
     /// fewer than three groups and in older documents.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub nested_cv_rmse_deg: Option<CvError>,
+    /// A goniometer session's unreferenced rows whose sensors' agreement
+    /// the prior's gain model also weighed (docs/accuracy.md section 13),
+    /// kept so refits on fewer sensors weigh it alike. Absent unless asked
+    /// for (and in every document written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub consistency: Option<Consistency>,
 }
 
 fn is_conservative(s: &ModelSearch) -> bool {
@@ -194,6 +201,9 @@ impl FusionSet {
             ga.rate_lambda,
             w,
             ga.prior.as_ref(),
+            self.consistency
+                .as_ref()
+                .map(|c| (c, c.weight(self.stats.rows, self.cv_folds))),
         )
         .map(Some)
         .ok_or_else(|| FusionError::Inconsistent("gain subset is singular".into()))

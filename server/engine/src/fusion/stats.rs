@@ -218,7 +218,7 @@ impl FusionTrainingSet {
         self.groups.values().map(|g| g.rows).sum()
     }
 
-    pub(super) fn total(&self) -> GramStats {
+    pub(crate) fn total(&self) -> GramStats {
         let mut t = GramStats::zeros(self.layout.dim());
         for g in self.groups.values() {
             t = t.combine(g, 1.0);
