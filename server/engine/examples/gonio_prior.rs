@@ -38,7 +38,10 @@
 //! (`CalibrationOptions::consistency`), and its columns are appended to the
 //! line (the prior's columns unchanged, so the gain of the new rows is read
 //! beside them), with the consistency rows per session (rows, runs, RMS own
-//! pitch rate). `--consistency-scale F`: its weight × F (a diagnostic).
+//! pitch rate). `--consistency-about uniform`: about the unweighted mean
+//! of all sensors (candidate V). `--consistency-weight noise_ratio`: the
+//! weight times the measured noise ratio (candidate W). `--consistency-scale F`: its weight × F (a
+//! diagnostic).
 //!
 //! Diagnostics used
 //! while designing (not options of the service): `--sd-scale F` multiplies
@@ -51,7 +54,8 @@ use trunkcal_engine::calibration::{
     Calibration, CalibrationOptions, ConsistencyOptions, Method, calibrate, evaluate,
 };
 use trunkcal_engine::fusion::{
-    ConsistencyRows, FusionKind, ModelSearch, PriorSource, empirical_prior,
+    ConsistencyMean, ConsistencyRows, ConsistencyWeight, FusionKind, ModelSearch, PriorSource,
+    empirical_prior,
 };
 use trunkcal_engine::replicate::own_prior_split;
 use trunkcal_engine::session::TrialSet;
@@ -114,6 +118,8 @@ fn args() -> Args {
         consistency: None,
     };
     let mut consistency_scale = 1.0;
+    let mut about = ConsistencyMean::Weighted;
+    let mut weight_rule = ConsistencyWeight::PerObservation;
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let v = it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
@@ -135,6 +141,18 @@ fn args() -> Args {
                     .expect("--consistency transitions|unreferenced");
                 a.consistency = Some(ConsistencyOptions::new(rows));
             }
+            "--consistency-about" => {
+                about = ConsistencyMean::ALL
+                    .into_iter()
+                    .find(|m| m.name() == v)
+                    .expect("--consistency-about weighted|uniform");
+            }
+            "--consistency-weight" => {
+                weight_rule = ConsistencyWeight::ALL
+                    .into_iter()
+                    .find(|m| m.name() == v)
+                    .expect("--consistency-weight per_observation|noise_ratio");
+            }
             "--consistency-scale" => {
                 consistency_scale = v.parse().expect("--consistency-scale F");
             }
@@ -149,6 +167,8 @@ fn args() -> Args {
     }
     if let Some(c) = &mut a.consistency {
         c.scale = consistency_scale;
+        c.about = about;
+        c.weight_rule = weight_rule;
     }
     a
 }
@@ -408,8 +428,10 @@ fn main() {
             let of = |r: &Run| r.consistency.expect("consistency run");
             let avg = |f: &dyn Fn(&Run) -> f64| runs.iter().map(f).sum::<f64>() / n;
             line += &format!(
-                " | consistency {} ×{} | {} | rows {:.0}, runs {:.1}, RMS own pitch rate {:.1}°/s, fused sensors {:.2} ({} of {} axes use one)",
+                " | consistency {} about {}, {} ×{} | {} | rows {:.0}, runs {:.1}, RMS own pitch rate {:.1}°/s, fused sensors {:.2} ({} of {} axes use one)",
                 c.rows.name(),
+                c.about.name(),
+                c.weight_rule.name(),
                 c.scale,
                 summary(&runs, |r| of(r).0),
                 avg(&|r| of(r).1 as f64),

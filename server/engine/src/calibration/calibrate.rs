@@ -393,6 +393,8 @@ fn fit_fusion_with(
         .filter(|_| unreferenced.rows() > 0)
         .map(|c| Consistency {
             rows: c.rows,
+            about: c.about,
+            weight_rule: c.weight_rule,
             scale: c.scale,
             groups: runs,
             stats: unreferenced.total(),

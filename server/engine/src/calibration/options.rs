@@ -5,7 +5,10 @@ use serde::{Deserialize, Serialize};
 use super::bias::BiasSearch;
 use super::own_prior::OwnPrior;
 use crate::fit::Solver;
-use crate::fusion::{AxisPrior, ConsistencyRows, ModelSearch, PerAxis, UsableRange};
+use crate::fusion::{
+    AxisPrior, ConsistencyMean, ConsistencyRows, ConsistencyWeight, ModelSearch, PerAxis,
+    UsableRange,
+};
 use crate::session::TrialSet;
 
 /// Default length of a goniometer hold used for training (paper §2.4).
@@ -95,15 +98,22 @@ pub struct CalibrationOptions {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ConsistencyOptions {
     pub rows: ConsistencyRows,
+    pub about: ConsistencyMean,
+    pub weight_rule: ConsistencyWeight,
     /// A multiplier of the stated weight rule (one transition weighs as
     /// much as one hold); 1 unless measuring its sensitivity.
     pub scale: f64,
 }
 
 impl ConsistencyOptions {
-    /// These rows at the stated weight.
+    /// These rows about the weighted mean at the per-observation weight.
     pub fn new(rows: ConsistencyRows) -> ConsistencyOptions {
-        ConsistencyOptions { rows, scale: 1.0 }
+        ConsistencyOptions {
+            rows,
+            about: ConsistencyMean::Weighted,
+            weight_rule: ConsistencyWeight::PerObservation,
+            scale: 1.0,
+        }
     }
 }
 

@@ -6,8 +6,8 @@
 
 use super::*;
 use crate::fusion::{
-    AxisPrior, ConsistencyRows, FusionKind, FusionSet, GainTerms, ModelSearch, PerAxis,
-    PriorSource, SensorMask, StreamState, empirical_prior,
+    AxisPrior, ConsistencyMean, ConsistencyRows, ConsistencyWeight, FusionKind, FusionSet,
+    GainTerms, ModelSearch, PerAxis, PriorSource, SensorMask, StreamState, empirical_prior,
 };
 use crate::session::Session;
 use crate::session::TrialSet;
@@ -226,19 +226,29 @@ fn consistency_rows_refine_the_prior_fit_and_are_stored_with_it() {
     assert_eq!(f.weighted, plain.fusions.weighted);
     assert_eq!(f.default, FusionKind::Gain);
 
-    let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
-    assert_eq!(back, cal);
-    let (offline, streamed) = (cal.fuser().unwrap(), back.fuser().unwrap());
-    let (mut a, mut b) = (StreamState::default(), StreamState::default());
-    let s = &new.mocap;
-    for batch in (0..s.len()).collect::<Vec<_>>().chunks(89) {
-        let mut carried = b.clone();
-        for &i in batch {
-            let x = offline.fuse(s.t(i), s.frame_readings(i), &mut a);
-            let y = streamed.fuse(s.t(i), s.frame_readings(i), &mut carried);
-            assert_eq!(x, y, "frame {i}");
-        }
-        b = carried;
+    // Candidate W (section 13): about all sensors, the noise-ratio weight;
+    // stored, and the first form's document names neither.
+    let w_opts = ConsistencyOptions {
+        about: ConsistencyMean::Uniform,
+        weight_rule: ConsistencyWeight::NoiseRatio,
+        ..ConsistencyOptions::new(ConsistencyRows::Transitions)
+    };
+    let w_cal = gonio(&new.goniometer, Some(w_opts), Some(prior.clone())).unwrap();
+    let wc = w_cal.fusions.consistency.as_ref().unwrap();
+    assert_eq!(
+        (wc.about, wc.weight_rule),
+        (w_opts.about, w_opts.weight_rule)
+    );
+    let w_gain = w_cal.fusions.gain.as_ref().unwrap();
+    assert_ne!(w_gain.pitch.sensor_rate_s, g.pitch.sensor_rate_s);
+    let first = serde_json::to_string(&cal).unwrap();
+    assert!(
+        !first.contains("about") && !first.contains("weight_rule"),
+        "{first}"
+    );
+
+    for cal in [&cal, &w_cal] {
+        check_streamed_equals_offline(cal, &new);
     }
 
     // A refit without a sensor weighs the same rows (not section 4's refit).
@@ -280,7 +290,10 @@ fn consistency_rows_refine_the_prior_fit_and_are_stored_with_it() {
             &CalibrationOptions {
                 method,
                 gain_prior,
-                consistency: Some(ConsistencyOptions { rows, scale }),
+                consistency: Some(ConsistencyOptions {
+                    scale,
+                    ..ConsistencyOptions::new(rows)
+                }),
                 ..CalibrationOptions::default()
             },
         )
@@ -302,4 +315,23 @@ fn consistency_rows_refine_the_prior_fit_and_are_stored_with_it() {
     );
     let e = bad(t, 1.0, Method::Mocap, Some(prior));
     assert!(e.starts_with("consistency: only a goniometer"), "{e}");
+}
+
+/// The document round-trips through JSON and fuses the mocap session
+/// streamed (in batches, the state carried) exactly as offline.
+fn check_streamed_equals_offline(cal: &Calibration, new: &SimulatedRecipient) {
+    let back: Calibration = serde_json::from_str(&serde_json::to_string(cal).unwrap()).unwrap();
+    assert_eq!(&back, cal);
+    let (offline, streamed) = (cal.fuser().unwrap(), back.fuser().unwrap());
+    let (mut a, mut b) = (StreamState::default(), StreamState::default());
+    let s = &new.mocap;
+    for batch in (0..s.len()).collect::<Vec<_>>().chunks(89) {
+        let mut carried = b.clone();
+        for &i in batch {
+            let x = offline.fuse(s.t(i), s.frame_readings(i), &mut a);
+            let y = streamed.fuse(s.t(i), s.frame_readings(i), &mut carried);
+            assert_eq!(x, y, "frame {i}");
+        }
+        b = carried;
+    }
 }

@@ -51,12 +51,76 @@ impl ConsistencyRows {
     }
 }
 
+/// The mean each sensor's corrected angle is held to.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ConsistencyMean {
+    /// The eq. (8) weighted mean, each sensor weighted as it is fused: a
+    /// sensor without weight is neither held nor holds (with one fused
+    /// sensor the term is 0).
+    #[default]
+    Weighted,
+    /// The unweighted mean of all sensors: one without eq. (8) weight is
+    /// held by its prior and this term only, and so is a reference for the
+    /// fused ones (docs/accuracy.md section 13, candidate V).
+    Uniform,
+}
+
+impl ConsistencyMean {
+    pub const ALL: [ConsistencyMean; 2] = [ConsistencyMean::Weighted, ConsistencyMean::Uniform];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ConsistencyMean::Weighted => "weighted",
+            ConsistencyMean::Uniform => "uniform",
+        }
+    }
+}
+
+/// How the term's weight is set beside the holds'.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ConsistencyWeight {
+    /// The same noise per independent observation as the holds: one
+    /// transition weighs as much as one hold.
+    #[default]
+    PerObservation,
+    /// That, times the measured ratio of the noise per row: the eq. (8)
+    /// residual variance on the hold rows over the term's value per row at
+    /// the prior's mean corrections (docs/accuracy.md section 13, W).
+    NoiseRatio,
+}
+
+impl ConsistencyWeight {
+    pub const ALL: [ConsistencyWeight; 2] = [
+        ConsistencyWeight::PerObservation,
+        ConsistencyWeight::NoiseRatio,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ConsistencyWeight::PerObservation => "per_observation",
+            ConsistencyWeight::NoiseRatio => "noise_ratio",
+        }
+    }
+}
+
+/// Floors of the noise ratio's two variances, degrees².
+const HOLD_NOISE_FLOOR_DEG2: f64 = 0.1;
+const CONSISTENCY_NOISE_FLOOR_DEG2: f64 = 0.01;
+
 /// The consistency rows of a calibration, as statistics (their reference
 /// features unused), stored with the fusions so that refits on fewer
 /// sensors use them as the calibration did.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Consistency {
     pub rows: ConsistencyRows,
+    /// Absent in documents of the weighted form.
+    #[serde(default, skip_serializing_if = "is_weighted")]
+    pub about: ConsistencyMean,
+    /// Absent in documents of the per-observation rule.
+    #[serde(default, skip_serializing_if = "is_per_observation")]
+    pub weight_rule: ConsistencyWeight,
     /// A multiplier of the stated weight rule (1 unless asked otherwise; a
     /// diagnostic of docs/accuracy.md section 13).
     pub scale: f64,
@@ -64,6 +128,14 @@ pub struct Consistency {
     /// kind (a transition, a hold's remainder).
     pub groups: usize,
     pub stats: GramStats,
+}
+
+fn is_weighted(m: &ConsistencyMean) -> bool {
+    *m == ConsistencyMean::Weighted
+}
+
+fn is_per_observation(w: &ConsistencyWeight) -> bool {
+    *w == ConsistencyWeight::PerObservation
 }
 
 impl Consistency {
@@ -75,9 +147,29 @@ impl Consistency {
         self.scale * (rows as f64 / groups as f64) * (self.groups as f64 / self.stats.rows as f64)
     }
 
+    /// The factor [`ConsistencyWeight::NoiseRatio`] puts on the weight:
+    /// `σ²_h / σ²_c` from the holds' eq. (8) residual per row
+    /// (`hold_mse`) and the form `C` at the prior's mean `mu` per row
+    /// (1 under the per-observation rule).
+    pub(super) fn noise_factor(
+        &self,
+        hold_mse: f64,
+        form: &DMatrix<f64>,
+        mu: &DVector<f64>,
+    ) -> f64 {
+        match self.weight_rule {
+            ConsistencyWeight::PerObservation => 1.0,
+            ConsistencyWeight::NoiseRatio => {
+                let per_row = mu.dot(&(form * mu)) / self.stats.rows.max(1) as f64;
+                hold_mse.max(HOLD_NOISE_FLOOR_DEG2) / per_row.max(CONSISTENCY_NOISE_FLOOR_DEG2)
+            }
+        }
+    }
+
     /// The quadratic form `C` of the consistency term in the per-sensor
     /// corrections `θ = (θ_a)_a`, `θ_a = (c_a, G_a, X_a, L_a)` of the
-    /// sensors of `mask` (in mask order) with eq. (8) weights `w`:
+    /// sensors of `mask` (in mask order) with eq. (8) weights `w` (or
+    /// uniform ones, [`ConsistencyMean::Uniform`]):
     /// `Σ_t Σ_a w_a (u_a − Σ_b w_b u_b)² = θᵀ C θ` with `u_a = z_aᵀ θ_a`,
     /// i.e. the blocks `C_ab = (δ_ab w_a − w_a w_b) Σ_t z_a z_bᵀ`.
     pub(super) fn form(
@@ -100,9 +192,14 @@ impl Consistency {
             })
             .collect();
         let s = self.stats.sub_matrix(&idx);
-        // Normalised, so that the form is blind to the common mode exactly.
-        let total: f64 = w.iter().sum();
-        let wn: Vec<f64> = w.iter().map(|v| v / total).collect();
+        // Normalised, so that the form is blind to a common offset exactly.
+        let wn: Vec<f64> = match self.about {
+            ConsistencyMean::Weighted => {
+                let total: f64 = w.iter().sum();
+                w.iter().map(|v| v / total).collect()
+            }
+            ConsistencyMean::Uniform => vec![1.0 / present.len() as f64; present.len()],
+        };
         DMatrix::from_fn(idx.len(), idx.len(), |i, j| {
             let (a, b) = (i / 4, j / 4);
             let delta = if a == b { wn[a] } else { 0.0 };
@@ -140,6 +237,8 @@ mod tests {
         }
         Consistency {
             rows: ConsistencyRows::Transitions,
+            about: ConsistencyMean::Weighted,
+            weight_rule: ConsistencyWeight::PerObservation,
             scale: 1.0,
             groups: 1,
             stats: set.total(),
@@ -211,6 +310,8 @@ mod tests {
         }
         let c = Consistency {
             rows: ConsistencyRows::Transitions,
+            about: ConsistencyMean::Weighted,
+            weight_rule: ConsistencyWeight::PerObservation,
             scale: 1.0,
             groups: 4,
             stats: moves.total(),
@@ -274,5 +375,31 @@ mod tests {
         assert_eq!(c.weight(1250, 0), 0.0);
         c.stats.rows = 0;
         assert_eq!(c.weight(1250, 5), 0.0);
+    }
+
+    /// The noise ratio: 1 under the per-observation rule; else the holds'
+    /// residual variance per row (floored at 0.1) over the form's value per
+    /// row at the prior mean (floored at 0.01).
+    #[test]
+    fn the_noise_ratio_is_the_two_variances_per_row() {
+        let mut c = moves(2, 2);
+        let layout = Layout {
+            n: 2,
+            sensor_rates: true,
+        };
+        let w = DVector::from_vec(vec![0.5, 0.5]);
+        let form = c.form(layout, Axis::Pitch, SensorMask::all(2), &w);
+        // Sensor 2's gain 1.1 against sensor 1's 1: a disagreement of 0.1 a.
+        let mu = DVector::from_vec(vec![0.0, 1.0, 0.0, 0.0, 0.0, 1.1, 0.0, 0.0]);
+        let per_row = mu.dot(&(&form * &mu)) / c.stats.rows as f64;
+        assert!(per_row > 0.01, "{per_row}");
+        assert_eq!(c.noise_factor(9.0, &form, &mu), 1.0);
+        c.weight_rule = ConsistencyWeight::NoiseRatio;
+        assert!((c.noise_factor(9.0, &form, &mu) - 9.0 / per_row).abs() < 1e-9);
+        assert!((c.noise_factor(0.01, &form, &mu) - 0.1 / per_row).abs() < 1e-9);
+        let rigid = DVector::from_vec(vec![0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]);
+        // Identical sensors' angles differ by their noise only; the floor
+        // keeps the ratio finite whatever.
+        assert!(c.noise_factor(9.0, &form, &rigid) <= 9.0 / 0.01);
     }
 }

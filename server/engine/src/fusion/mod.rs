@@ -63,7 +63,7 @@ mod townsend;
 mod types;
 
 pub use angles::UsableRange;
-pub use consistency::{Consistency, ConsistencyRows};
+pub use consistency::{Consistency, ConsistencyMean, ConsistencyRows, ConsistencyWeight};
 
 pub(crate) use cross_validation::{FoldScores, beats_fold_by_fold, fit_fusions_scored};
 pub(crate) use fuser::frame_features;

@@ -35,7 +35,7 @@ use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
 use super::consistency::Consistency;
-use super::gain::GainTerms;
+use super::gain::{GainTerms, weighted_coefs};
 use super::set::FusionSet;
 use super::stats::{GramStats, Layout};
 use super::types::{Axis, PerAxis, SensorMask};
@@ -401,7 +401,16 @@ pub(super) fn fit_toward_prior(
         if !(lambda.is_finite() && lambda >= 0.0) || c.stats.dim != stats.dim {
             return None;
         }
-        a += c.form(layout, axis, mask, w) * lambda;
+        let form = c.form(layout, axis, mask, w);
+        let mu = DVector::from_iterator(
+            4 * w.len(),
+            mask.indices()
+                .filter(|&k| k < layout.n)
+                .flat_map(|k| prior.sensor[k].terms().map(|m| m.mean)),
+        );
+        let base = GainTerms::Offset.indices(layout, axis, mask);
+        let hold_mse = stats.sse(axis, &base, &weighted_coefs(w)) / stats.rows.max(1) as f64;
+        a += &form * (lambda * c.noise_factor(hold_mse, &form, &mu));
     }
     let theta = a.cholesky()?.solve(&rhs);
     Some(p * theta)
