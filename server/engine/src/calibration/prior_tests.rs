@@ -103,24 +103,7 @@ fn a_goniometer_calibration_with_a_prior_defaults_to_the_prior_model() {
     );
 
     // The document round-trips, and streamed fusion is the offline one.
-    let back: Calibration = serde_json::from_str(&serde_json::to_string(&cal).unwrap()).unwrap();
-    assert_eq!(back, cal);
-    let (offline, streamed) = (cal.fuser().unwrap(), back.fuser().unwrap());
-    let (mut a, mut b) = (StreamState::default(), StreamState::default());
-    let s = &new.mocap;
-    let mut differs_from_weighted = false;
-    for batch in (0..s.len()).collect::<Vec<_>>().chunks(97) {
-        let mut carried = b.clone();
-        for &i in batch {
-            let x = offline.fuse(s.t(i), s.frame_readings(i), &mut a);
-            let y = streamed.fuse(s.t(i), s.frame_readings(i), &mut carried);
-            assert_eq!(x, y, "frame {i}");
-            differs_from_weighted |=
-                x.estimate(FusionKind::Gain) != x.estimate(FusionKind::Weighted);
-        }
-        b = carried;
-    }
-    assert!(differs_from_weighted);
+    assert!(check_streamed_equals_offline(&cal, &new));
 
     // A sensor left out: the gain model is refitted toward the same prior.
     let fewer = f.without(SensorMask(1)).unwrap();
@@ -248,7 +231,7 @@ fn consistency_rows_refine_the_prior_fit_and_are_stored_with_it() {
     );
 
     for cal in [&cal, &w_cal] {
-        check_streamed_equals_offline(cal, &new);
+        assert!(check_streamed_equals_offline(cal, &new));
     }
 
     // A refit without a sensor weighs the same rows (not section 4's refit).
@@ -318,20 +301,25 @@ fn consistency_rows_refine_the_prior_fit_and_are_stored_with_it() {
 }
 
 /// The document round-trips through JSON and fuses the mocap session
-/// streamed (in batches, the state carried) exactly as offline.
-fn check_streamed_equals_offline(cal: &Calibration, new: &SimulatedRecipient) {
+/// streamed (in batches, the state carried) exactly as offline; whether
+/// its gain model's estimate ever differs from the weighted one's.
+fn check_streamed_equals_offline(cal: &Calibration, new: &SimulatedRecipient) -> bool {
     let back: Calibration = serde_json::from_str(&serde_json::to_string(cal).unwrap()).unwrap();
     assert_eq!(&back, cal);
     let (offline, streamed) = (cal.fuser().unwrap(), back.fuser().unwrap());
     let (mut a, mut b) = (StreamState::default(), StreamState::default());
     let s = &new.mocap;
-    for batch in (0..s.len()).collect::<Vec<_>>().chunks(89) {
+    let mut differs_from_weighted = false;
+    for batch in (0..s.len()).collect::<Vec<_>>().chunks(97) {
         let mut carried = b.clone();
         for &i in batch {
             let x = offline.fuse(s.t(i), s.frame_readings(i), &mut a);
             let y = streamed.fuse(s.t(i), s.frame_readings(i), &mut carried);
             assert_eq!(x, y, "frame {i}");
+            differs_from_weighted |=
+                x.estimate(FusionKind::Gain) != x.estimate(FusionKind::Weighted);
         }
         b = carried;
     }
+    differs_from_weighted
 }
