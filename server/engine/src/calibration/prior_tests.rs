@@ -7,7 +7,7 @@
 use super::*;
 use crate::fusion::{
     AxisPrior, ConsistencyMean, ConsistencyRows, ConsistencyWeight, FusionKind, FusionSet,
-    GainTerms, ModelSearch, PerAxis, PriorSource, SensorMask, StreamState, empirical_prior,
+    GainTerms, ModelSearch, PerAxis, PriorSource, SensorMask, empirical_prior,
 };
 use crate::session::Session;
 use crate::session::TrialSet;
@@ -301,25 +301,10 @@ fn consistency_rows_refine_the_prior_fit_and_are_stored_with_it() {
 }
 
 /// The document round-trips through JSON and fuses the mocap session
-/// streamed (in batches, the state carried) exactly as offline; whether
-/// its gain model's estimate ever differs from the weighted one's.
+/// streamed exactly as offline (`test_support`); whether its gain model's
+/// estimate ever differs from the weighted one's.
 fn check_streamed_equals_offline(cal: &Calibration, new: &SimulatedRecipient) -> bool {
-    let back: Calibration = serde_json::from_str(&serde_json::to_string(cal).unwrap()).unwrap();
-    assert_eq!(&back, cal);
-    let (offline, streamed) = (cal.fuser().unwrap(), back.fuser().unwrap());
-    let (mut a, mut b) = (StreamState::default(), StreamState::default());
-    let s = &new.mocap;
-    let mut differs_from_weighted = false;
-    for batch in (0..s.len()).collect::<Vec<_>>().chunks(97) {
-        let mut carried = b.clone();
-        for &i in batch {
-            let x = offline.fuse(s.t(i), s.frame_readings(i), &mut a);
-            let y = streamed.fuse(s.t(i), s.frame_readings(i), &mut carried);
-            assert_eq!(x, y, "frame {i}");
-            differs_from_weighted |=
-                x.estimate(FusionKind::Gain) != x.estimate(FusionKind::Weighted);
-        }
-        b = carried;
-    }
-    differs_from_weighted
+    super::test_support::assert_streamed_equals_offline(cal, &new.mocap, 97)
+        .iter()
+        .any(|x| x.estimate(FusionKind::Gain) != x.estimate(FusionKind::Weighted))
 }
