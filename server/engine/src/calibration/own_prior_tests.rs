@@ -206,3 +206,46 @@ fn unusable_earlier_calibrations_are_clear_errors() {
         "own_prior: it was read for 3 sensors, the session has 4"
     );
 }
+
+/// The consistency rows (docs/accuracy.md §13) refine a follow-up fit as
+/// they do a fit toward other recipients' prior: stored with the fusions,
+/// the own prior kept as the gain model's prior, other coefficients.
+#[test]
+fn a_follow_up_fit_takes_the_consistency_rows_too() {
+    use crate::fusion::{ConsistencyMean, ConsistencyRows, ConsistencyWeight};
+    let r = recipient(3);
+    let earlier = mocap(&r);
+    let own = OwnPrior::from_calibration(&earlier, r.goniometer.sensors()).unwrap();
+    let plain = gonio(&r.goniometer, Some(own.clone()));
+    let cal = calibrate(
+        &r.goniometer,
+        &CalibrationOptions {
+            method: Method::Goniometer,
+            own_prior: Some(own),
+            consistency: Some(ConsistencyOptions {
+                about: ConsistencyMean::Uniform,
+                weight_rule: ConsistencyWeight::NoiseRatio,
+                ..ConsistencyOptions::new(ConsistencyRows::Transitions)
+            }),
+            ..CalibrationOptions::default()
+        },
+    )
+    .unwrap();
+    let c = cal.fusions.consistency.as_ref().expect("stored");
+    assert_eq!(c.groups, 4);
+    let (g, g0) = (
+        cal.fusions.gain.as_ref().unwrap(),
+        plain.fusions.gain.as_ref().unwrap(),
+    );
+    assert_eq!(g.pitch.prior, g0.pitch.prior);
+    assert_eq!(cal.own_prior, plain.own_prior);
+    assert_ne!(g.pitch, g0.pitch);
+    assert!(
+        g.pitch
+            .sensor
+            .iter()
+            .chain(&g.roll.sensor)
+            .all(|v| v.is_finite()),
+        "{g:?}"
+    );
+}
