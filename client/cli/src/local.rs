@@ -7,8 +7,8 @@ use serde::Serialize;
 use thiserror::Error;
 use trunkcal::csv::{CsvFileError, read_session_path, write_session_path};
 use trunkcal_engine::calibration::{
-    BiasChoice, Calibration, CalibrationError, CalibrationOptions, Evaluation, FitControl, Method,
-    OwnPrior, calibrate_with, evaluate,
+    BiasChoice, BiasSearch, Calibration, CalibrationError, CalibrationOptions, Evaluation,
+    FitControl, Method, OwnPrior, calibrate_with, evaluate,
 };
 use trunkcal_engine::fusion::FusionKind;
 use trunkcal_engine::metrics::Metric;
@@ -460,9 +460,13 @@ fn bias_summary(cal: &Calibration, b: &BiasChoice) -> String {
                     format!("{} {e}", lambda(c.lambda))
                 })
                 .collect();
+        let what = match b.search {
+            BiasSearch::Joint => "default fusion",
+            _ => "sensor",
+        };
         let _ = writeln!(
             out,
-            "cross-validated sensor error by ridge weight: {}",
+            "cross-validated {what} error by ridge weight: {}",
             cv.join(", ")
         );
     }

@@ -149,7 +149,7 @@ fn simulate_fit_evaluate_round_trip() {
         s(&dir.path().join("never.json")),
     ]);
     assert!(
-        e.contains("expected off, cv or a ridge weight (a number ≥ 0), got \"-1\""),
+        e.contains("expected off, cv, joint or a ridge weight (a number ≥ 0), got \"-1\""),
         "{e}"
     );
     lean_on_the_mocap_calibration(&sim, &cal, &gcal);

@@ -84,7 +84,8 @@ pub(crate) enum LocalCommand {
         #[arg(long, value_enum, default_value_t = ModelSearchArg::Default, requires = "variants")]
         model_search: ModelSearchArg,
         /// With --variant: accelerometer offsets: off, cv (ridge weight by
-        /// cross-validation, or none), or a fixed ridge weight ≥ 0.
+        /// cross-validation, or none), joint (each weight scored by the
+        /// whole fusion fit), or a fixed ridge weight ≥ 0.
         #[arg(long, default_value = "off", value_parser = parse_bias, requires = "variants")]
         bias: BiasSearch,
     },
@@ -188,15 +189,17 @@ fn parse_prefilter(s: &str) -> Result<PreFilterSearch, String> {
 }
 
 /// `--bias`: `off` (no offset), `cv` (the ridge weight, or no offset, by
-/// cross-validation), or a fixed ridge weight ≥ 0 (docs/accuracy.md §10).
+/// cross-validation), `joint` (the same, each weight scored by the whole
+/// fusion fit, §14) or a fixed ridge weight ≥ 0 (docs/accuracy.md §10).
 fn parse_bias(s: &str) -> Result<BiasSearch, String> {
     match s {
         "off" => Ok(BiasSearch::Off),
         "cv" => Ok(BiasSearch::CrossValidated),
+        "joint" => Ok(BiasSearch::Joint),
         l => match l.parse::<f64>() {
             Ok(lambda) if lambda.is_finite() && lambda >= 0.0 => Ok(BiasSearch::Fixed { lambda }),
             _ => Err(format!(
-                "expected off, cv or a ridge weight (a number ≥ 0), got {s:?}"
+                "expected off, cv, joint or a ridge weight (a number ≥ 0), got {s:?}"
             )),
         },
     }
@@ -236,7 +239,8 @@ pub(crate) struct FitArgs {
     #[arg(long, value_enum, default_value_t = ModelSearchArg::Default)]
     model_search: ModelSearchArg,
     /// Accelerometer offsets: off, cv (ridge weight by cross-validation, or
-    /// none), or a fixed ridge weight ≥ 0.
+    /// none), joint (the same, each weight scored by the whole fusion fit),
+    /// or a fixed ridge weight ≥ 0.
     #[arg(long, default_value = "off", value_parser = parse_bias)]
     bias: BiasSearch,
     /// Goniometer: lean on this motion-capture calibration document (one

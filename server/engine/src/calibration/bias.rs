@@ -1,6 +1,7 @@
 //! Whether a calibration corrects each accelerometer by a constant offset,
 //! and with which ridge weight (docs/accuracy.md §10): by the same
-//! leave-one-group-out folds as the fusion, or fixed, or not at all.
+//! leave-one-group-out folds as the fusion, or fixed, or not at all; or
+//! (§14) jointly with the gain model, each λ scored by the whole fusion fit.
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -10,6 +11,7 @@ use crate::fit::{
     BiasRidge, BiasRow, SensorBias, WahbaDiagnostics, corrected_samples, fit_bias, held_out_sse,
     wahba_rotation,
 };
+use crate::fusion::{FoldScores, beats_fold_by_fold};
 
 /// The finite ridge weights cross-validation weighs against "no bias"
 /// (λ = ∞), largest first: a finite one must beat every larger one.
@@ -28,6 +30,11 @@ pub enum BiasSearch {
     /// Always this ridge weight (refused where the rotation is poorly
     /// determined).
     Fixed { lambda: f64 },
+    /// λ from [`BIAS_RIDGES`] or none, each scored by the whole fusion fit
+    /// (rotations, fusion, the gain model's own term and penalty search) on
+    /// the fusion's folds, so an offset is kept only where it beats what
+    /// the gain model's intercept does alone (docs/accuracy.md §14).
+    Joint,
 }
 
 /// One candidate of the cross-validation.
@@ -36,7 +43,8 @@ pub struct BiasCvScore {
     /// The ridge weight; `None` = ∞ (no bias).
     pub lambda: Option<f64>,
     /// Held-out RMS of pitch and roll errors pooled over sensors and folds,
-    /// degrees; `None` if a fold's fit failed.
+    /// degrees ([`BiasSearch::Joint`]: of the default fusion's estimates,
+    /// pooled over folds); `None` if a fold's fit failed.
     pub rmse_deg: Option<f64>,
 }
 
@@ -89,35 +97,27 @@ pub(super) fn choose_biases(
             CalibrationError::Bias(format!("lambda must be a finite number ≥ 0, got {lambda}"))
         })?),
         BiasSearch::CrossValidated => None,
-    };
-    // With postures that barely tilt, an offset across gravity is a
-    // rotation and one along it a scale: nothing to learn.
-    for (name, r) in names.iter().zip(rows) {
-        let (_, w) = wahba_rotation(&corrected_samples(r, None));
-        if w.is_poorly_determined() {
-            let why = format!(
-                "sensor {name}: rotation poorly determined (Wahba conditioning s2/s1 = {:.4} < {}), so an offset cannot be told from the rotation",
-                w.conditioning,
-                WahbaDiagnostics::WARN_BELOW
-            );
-            return match fixed {
-                Some(_) => Err(CalibrationError::Bias(format!(
-                    "{why}; calibrate without a bias"
-                ))),
-                None => Ok(none(Some(why))),
-            };
+        // Chosen with the fusion, by `choose_jointly`.
+        BiasSearch::Joint => {
+            return Err(CalibrationError::Bias(
+                "a joint choice needs the fusion fit".into(),
+            ));
         }
+    };
+    if let Some(why) = undetermined(names, rows) {
+        return match fixed {
+            Some(_) => Err(CalibrationError::Bias(format!(
+                "{why}; calibrate without a bias"
+            ))),
+            None => Ok(none(Some(why))),
+        };
     }
     let ridge = match fixed {
         Some(l) => l,
         None => {
-            let mut distinct = groups.to_vec();
-            distinct.sort_unstable();
-            distinct.dedup();
+            let distinct = distinct_groups(groups);
             if distinct.len() < 2 {
-                return Ok(none(Some(
-                    "cross-validation needs at least two trials or holds".into(),
-                )));
+                return Ok(none(Some(TOO_FEW_GROUPS.into())));
             }
             let (best, cv) = cross_validate(rows, groups, &distinct, cancelled)?;
             let Some(ridge) = best else {
@@ -144,6 +144,122 @@ pub(super) fn choose_biases(
         c.search = search;
     }
     Ok(out)
+}
+
+const TOO_FEW_GROUPS: &str = "cross-validation needs at least two trials or holds";
+
+/// Why no offset can be learned, if so: with postures that barely tilt, an
+/// offset across gravity is a rotation and one along it a scale.
+fn undetermined(names: &[String], rows: &[Vec<BiasRow>]) -> Option<String> {
+    names.iter().zip(rows).find_map(|(name, r)| {
+        let (_, w) = wahba_rotation(&corrected_samples(r, None));
+        w.is_poorly_determined().then(|| {
+            format!(
+                "sensor {name}: rotation poorly determined (Wahba conditioning s2/s1 = {:.4} < {}), so an offset cannot be told from the rotation",
+                w.conditioning,
+                WahbaDiagnostics::WARN_BELOW
+            )
+        })
+    })
+}
+
+fn distinct_groups(groups: &[u32]) -> Vec<u32> {
+    let mut distinct = groups.to_vec();
+    distinct.sort_unstable();
+    distinct.dedup();
+    distinct
+}
+
+/// How one whole fit cross-validates, for the joint choice: the pooled
+/// squared CV errors (pitch² + roll² of the per-axis RMSE) of the default
+/// and the weighted (eq. 8) model, and the default's per-fold errors.
+pub(super) struct WholeFitScore {
+    pub(super) default_ss: f64,
+    pub(super) weighted_ss: f64,
+    pub(super) folds: FoldScores,
+}
+
+/// One whole calibration fit for the given offsets and candidate index,
+/// with its CV score.
+pub(super) type WholeFit<'a, T> = dyn FnMut(Option<&[SensorBias]>, usize) -> Result<(T, Option<WholeFitScore>), CalibrationError>
+    + 'a;
+
+/// [`BiasSearch::Joint`] (docs/accuracy.md §14): `fit` is the whole
+/// calibration fit (rotations and fusion) for the given offsets and the
+/// candidate's index (for progress), with its CV score (`None` without
+/// cross-validation). "No bias" is fitted first; a finite λ replaces it
+/// only if its default model beats no bias's fold by fold and its eq. 8
+/// model does not cross-validate worse (the pre-filter's rule: the offsets
+/// are fitted on every training row, so a pooled score alone would favour
+/// them); among those the lowest pooled default error wins, the larger λ on
+/// ties. Returns the chosen fit and the offsets' record.
+pub(super) fn choose_jointly<T>(
+    names: &[String],
+    rows: &[Vec<BiasRow>],
+    groups: &[u32],
+    fit: &mut WholeFit<'_, T>,
+) -> Result<(T, BiasOutcome), CalibrationError> {
+    let choice = |lambda: Option<f64>, cv: Vec<BiasCvScore>, reason: Option<String>| {
+        Some(BiasChoice {
+            search: BiasSearch::Joint,
+            lambda,
+            cv,
+            reason,
+        })
+    };
+    let reason = undetermined(names, rows)
+        .or_else(|| (distinct_groups(groups).len() < 2).then(|| TOO_FEW_GROUPS.to_string()));
+    let (base, base_score) = fit(None, 0)?;
+    let none = |reason, cv| BiasOutcome {
+        biases: None,
+        choice: choice(None, cv, reason),
+    };
+    if let Some(why) = reason {
+        return Ok((base, none(Some(why), Vec::new())));
+    }
+    let Some(base_score) = base_score else {
+        return Ok((base, none(Some(TOO_FEW_GROUPS.into()), Vec::new())));
+    };
+    let rmse = |s: &WholeFitScore| (s.default_ss / 2.0).sqrt();
+    let mut cv = vec![BiasCvScore {
+        lambda: None,
+        rmse_deg: Some(rmse(&base_score)),
+    }];
+    let mut best: (T, Option<(BiasRidge, Vec<SensorBias>)>, f64) =
+        (base, None, base_score.default_ss);
+    for (i, &l) in BIAS_RIDGES.iter().enumerate() {
+        let ridge = BiasRidge::new(l).expect("a valid grid weight");
+        let biases: Option<Vec<SensorBias>> = rows.iter().map(|r| fit_bias(r, ridge)).collect();
+        // A weight whose offsets or fusion cannot be fitted is no candidate.
+        let scored = match biases {
+            None => None,
+            Some(b) => match fit(Some(&b), i + 1) {
+                Ok((t, Some(s))) => Some((t, b, s)),
+                Ok((_, None)) => None,
+                Err(CalibrationError::Cancelled) => return Err(CalibrationError::Cancelled),
+                Err(_) => None,
+            },
+        };
+        cv.push(BiasCvScore {
+            lambda: Some(l),
+            rmse_deg: scored.as_ref().map(|(_, _, s)| rmse(s)),
+        });
+        let Some((t, b, s)) = scored else { continue };
+        let admitted = s.weighted_ss <= base_score.weighted_ss
+            && beats_fold_by_fold(&base_score.folds, &s.folds);
+        if admitted && s.default_ss < best.2 * (1.0 - 1e-9) {
+            best = (t, Some((ridge, b)), s.default_ss);
+        }
+    }
+    let (t, chosen, _) = best;
+    let outcome = match chosen {
+        None => none(None, cv),
+        Some((ridge, b)) => BiasOutcome {
+            biases: Some(b),
+            choice: choice(Some(ridge.value()), cv, None),
+        },
+    };
+    Ok((t, outcome))
 }
 
 /// Every sensor's offset with ridge weight `ridge`, on all its rows.

@@ -4,7 +4,7 @@
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use super::bias::choose_biases;
+use super::bias::{BIAS_RIDGES, BiasSearch, WholeFitScore, choose_biases, choose_jointly};
 use super::document::{
     Calibration, ENGINE_VERSION, Evaluation, FORMAT, SensorCalibration, SolverInfo, TrainingInfo,
     TrainingResidual,
@@ -12,8 +12,12 @@ use super::document::{
 use super::error::CalibrationError;
 use super::evaluate::score_training;
 use super::options::{CalibrationOptions, Method, PreFilterSearch, model_search_of};
+use super::own_prior::OwnPriorUse;
 use super::selection::{Selection, select_training};
-use crate::fit::{BiasRow, FitError, WahbaDiagnostics, corrected_samples, fit_rotation_until};
+use crate::fit::{
+    BiasRow, FitError, RotationFit, SensorBias, WahbaDiagnostics, corrected_samples,
+    fit_rotation_until,
+};
 use crate::fusion::{
     AxisPrior, CANDIDATE_CUTOFFS_HZ, CvError, FoldScores, FusionError, FusionKind, FusionSet,
     FusionTrainingSet, MAX_SENSORS, ModelSearch, PerAxis, PreFilter, PreFilterScore, SensorMask,
@@ -92,65 +96,44 @@ pub fn calibrate_with(
     control.progress(0.0, "rotations");
 
     // 0. Each sensor's training rows, raw, and the accelerometer offsets
-    // (none unless asked for: docs/accuracy.md §10).
+    // (none unless asked for: docs/accuracy.md §10), chosen before the fit
+    // or, `Joint`, with it (§14).
     let (rows, groups) = training_rows(session, &sel);
-    let bias = choose_biases(opts.bias, session.sensors(), &rows, &groups, &|| {
-        control.cancelled()
-    })?;
-
-    // 1. Rotations, each sensor separately (paper §2.3), in parallel.
-    let done = std::sync::atomic::AtomicUsize::new(0);
-    let fits = (0..n)
-        .into_par_iter()
-        .map(|k| {
-            if control.cancelled() {
-                return Err(CalibrationError::Cancelled);
-            }
-            let samples = corrected_samples(&rows[k], bias.biases.as_ref().map(|b| b[k]));
-            let fit = fit_rotation_until(&samples, opts.solver, &|| control.cancelled()).map_err(
-                |source| match source {
-                    FitError::Stopped => CalibrationError::Cancelled,
-                    source => CalibrationError::Fit {
-                        sensor: session.sensors()[k].clone(),
-                        source,
-                    },
-                },
-            )?;
-            let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-            control.progress(0.8 * finished as f64 / n as f64, "rotations");
-            Ok(fit)
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    if control.cancelled() {
-        return Err(CalibrationError::Cancelled);
-    }
-    let rotations: Vec<Matrix3<f64>> = fits.iter().map(|f| *f.rotation.matrix()).collect();
-    let biases: Option<Vec<Vector3<f64>>> = bias
-        .biases
-        .as_ref()
-        .map(|b| b.iter().map(|b| b.vector()).collect());
-
-    // 2. Fusion on the rows where every sensor is usable.
-    control.progress(0.8, "fusion");
-    // Holds cannot show a filter's lag (see `PreFilterSearch`).
-    let search = match (opts.method, opts.prefilter) {
-        (Method::Goniometer, PreFilterSearch::CrossValidated) => PreFilterSearch::Off,
-        (_, search) => search,
+    let whole = |biases: Option<&[SensorBias]>, span: (f64, f64)| {
+        fit_rotations_and_fusion(
+            session,
+            &sel,
+            opts,
+            model_search,
+            &rows,
+            biases,
+            span,
+            control,
+        )
     };
-    // Which sensors lean on the earlier calibration depends on these
-    // rotations (a moved one leans on nothing).
-    let own = opts.own_prior.as_ref().map(|p| p.lean(&rotations));
-    let prior = own.as_ref().map(|(p, _)| p).or(opts.gain_prior.as_ref());
-    let (fusions, rows) = fit_fusion_on(
-        session,
-        &sel,
-        &rotations,
-        biases.as_deref(),
-        opts.usable,
-        search,
-        model_search,
-        prior,
-    )?;
+    let (fitted, bias) = if opts.bias == BiasSearch::Joint {
+        let span = |i: usize| {
+            let step = 1.0 / (1 + BIAS_RIDGES.len()) as f64;
+            (i as f64 * step, (i + 1) as f64 * step)
+        };
+        choose_jointly(session.sensors(), &rows, &groups, &mut |biases, i| {
+            let f = whole(biases, span(i))?;
+            let score = f.score();
+            Ok((f, score))
+        })?
+    } else {
+        let bias = choose_biases(opts.bias, session.sensors(), &rows, &groups, &|| {
+            control.cancelled()
+        })?;
+        (whole(bias.biases.as_deref(), (0.0, 1.0))?, bias)
+    };
+    let Fitted {
+        fits,
+        fusions,
+        rows,
+        own,
+        ..
+    } = fitted;
 
     let sensors: Vec<SensorCalibration> = fits
         .iter()
@@ -198,13 +181,113 @@ pub fn calibrate_with(
         warnings,
         reweighted: None,
         rotations_from: None,
-        own_prior: own.map(|(_, u)| u),
+        own_prior: own,
         bias: bias.choice,
     };
     // 3. Training metrics, through the same run-time path as any evaluation.
     score_training(&mut cal, session, &sel)?;
     control.progress(1.0, "done");
     Ok(cal)
+}
+
+/// Steps 1 and 2 of a calibration for given offsets.
+struct Fitted {
+    fits: Vec<RotationFit>,
+    fusions: FusionSet,
+    rows: usize,
+    folds: Option<FoldScores>,
+    own: Option<OwnPriorUse>,
+}
+
+impl Fitted {
+    /// Its CV score for the joint bias choice (`None` without CV).
+    fn score(&self) -> Option<WholeFitScore> {
+        let ss = |k: FusionKind| {
+            let e = self.fusions.cv_rmse_deg.get(&k)?;
+            Some(e.pitch * e.pitch + e.roll * e.roll)
+        };
+        Some(WholeFitScore {
+            default_ss: ss(self.fusions.default)?,
+            weighted_ss: ss(FusionKind::Weighted)?,
+            folds: self.folds.clone()?,
+        })
+    }
+}
+
+/// Steps 1 (rotations) and 2 (fusion) on the readings corrected by
+/// `biases`, reporting progress within `span` of the whole calibration.
+#[allow(clippy::too_many_arguments)]
+fn fit_rotations_and_fusion(
+    session: &Session,
+    sel: &Selection,
+    opts: &CalibrationOptions,
+    model_search: ModelSearch,
+    rows: &[Vec<BiasRow>],
+    biases: Option<&[SensorBias]>,
+    span: (f64, f64),
+    control: &dyn FitControl,
+) -> Result<Fitted, CalibrationError> {
+    let n = session.sensor_count();
+    let at = |f: f64| span.0 + f * (span.1 - span.0);
+    control.progress(at(0.0), "rotations");
+
+    // 1. Rotations, each sensor separately (paper §2.3), in parallel.
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let fits = (0..n)
+        .into_par_iter()
+        .map(|k| {
+            if control.cancelled() {
+                return Err(CalibrationError::Cancelled);
+            }
+            let samples = corrected_samples(&rows[k], biases.map(|b| b[k]));
+            let fit = fit_rotation_until(&samples, opts.solver, &|| control.cancelled()).map_err(
+                |source| match source {
+                    FitError::Stopped => CalibrationError::Cancelled,
+                    source => CalibrationError::Fit {
+                        sensor: session.sensors()[k].clone(),
+                        source,
+                    },
+                },
+            )?;
+            let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            control.progress(at(0.8 * finished as f64 / n as f64), "rotations");
+            Ok(fit)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if control.cancelled() {
+        return Err(CalibrationError::Cancelled);
+    }
+    let rotations: Vec<Matrix3<f64>> = fits.iter().map(|f| *f.rotation.matrix()).collect();
+    let offsets: Option<Vec<Vector3<f64>>> = biases.map(|b| b.iter().map(|b| b.vector()).collect());
+
+    // 2. Fusion on the rows where every sensor is usable.
+    control.progress(at(0.8), "fusion");
+    // Holds cannot show a filter's lag (see `PreFilterSearch`).
+    let search = match (opts.method, opts.prefilter) {
+        (Method::Goniometer, PreFilterSearch::CrossValidated) => PreFilterSearch::Off,
+        (_, search) => search,
+    };
+    // Which sensors lean on the earlier calibration depends on these
+    // rotations (a moved one leans on nothing).
+    let own = opts.own_prior.as_ref().map(|p| p.lean(&rotations));
+    let prior = own.as_ref().map(|(p, _)| p).or(opts.gain_prior.as_ref());
+    let (fusions, rows, folds) = fit_fusion_on(
+        session,
+        sel,
+        &rotations,
+        offsets.as_deref(),
+        opts.usable,
+        search,
+        model_search,
+        prior,
+    )?;
+    Ok(Fitted {
+        fits,
+        fusions,
+        rows,
+        folds,
+        own: own.map(|(_, u)| u),
+    })
 }
 
 /// Step 2 of a calibration: every fusion model (eq. 8 on the simplex,
@@ -229,7 +312,7 @@ fn fit_fusion_on(
     search: PreFilterSearch,
     model_search: ModelSearch,
     prior: Option<&PerAxis<AxisPrior>>,
-) -> Result<(FusionSet, usize), CalibrationError> {
+) -> Result<(FusionSet, usize, Option<FoldScores>), CalibrationError> {
     let fit = |prefilter| {
         fit_fusion_with(
             session,
@@ -249,12 +332,14 @@ fn fit_fusion_on(
             ))
             .into());
         }
-        let (f, rows, _) = fit(Some(PreFilter { cutoff_hz }))?;
-        return Ok((f, rows));
+        return fit(Some(PreFilter { cutoff_hz }));
     }
     let (base, rows, base_folds) = fit(None)?;
-    let Some(base_folds) = base_folds.filter(|_| search != PreFilterSearch::Off) else {
-        return Ok((base, rows));
+    let Some(base_folds) = base_folds
+        .clone()
+        .filter(|_| search != PreFilterSearch::Off)
+    else {
+        return Ok((base, rows, base_folds));
     };
     let score = |f: &FusionSet, cutoff_hz: Option<f64>| {
         let cv = |k: FusionKind| f.cv_rmse_deg.get(&k).copied();
@@ -268,10 +353,10 @@ fn fit_fusion_on(
     };
     let ss = |e: &CvError| e.pitch * e.pitch + e.roll * e.roll;
     let Some(base_score) = score(&base, None) else {
-        return Ok((base, rows));
+        return Ok((base, rows, Some(base_folds)));
     };
     let mut scores = vec![base_score.clone()];
-    let mut best = (base, rows, ss(&base_score.default));
+    let mut best = (base, rows, ss(&base_score.default), base_folds.clone());
     for cutoff_hz in CANDIDATE_CUTOFFS_HZ {
         let filter = PreFilter { cutoff_hz };
         // A candidate that leaves no complete training row is no candidate.
@@ -285,13 +370,13 @@ fn fit_fusion_on(
             && ss(&s.weighted) <= ss(&base_score.weighted)
             && beats_fold_by_fold(&base_folds, &folds);
         if better {
-            best = (fusions, rows, ss(&s.default));
+            best = (fusions, rows, ss(&s.default), folds);
         }
         scores.push(s);
     }
-    let (mut fusions, rows, _) = best;
+    let (mut fusions, rows, _, folds) = best;
     fusions.prefilter_cv = scores;
-    Ok((fusions, rows))
+    Ok((fusions, rows, Some(folds)))
 }
 
 /// The fusion fit for one pre-filter: the training rows' features through
