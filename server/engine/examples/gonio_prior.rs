@@ -39,7 +39,9 @@
 //! (not leave-one-out: an upper bound on what a prior can give).
 
 use rayon::prelude::*;
-use trunkcal_engine::calibration::{Calibration, CalibrationOptions, Method, calibrate, evaluate};
+use trunkcal_engine::calibration::{
+    BiasSearch, Calibration, CalibrationOptions, Method, PreFilterSearch, calibrate, evaluate,
+};
 use trunkcal_engine::fusion::{FusionKind, ModelSearch, PriorSource, empirical_prior};
 use trunkcal_engine::replicate::own_prior_split;
 use trunkcal_engine::session::TrialSet;
@@ -212,9 +214,15 @@ fn main() {
                 };
                 if a.own {
                     // The engine's follow-up fit, as `local replicate` runs it.
-                    let (cal, e) =
-                        own_prior_split(&models[i].1, &goniometer, &later, Some(a.search))
-                            .expect("goniometer calibration");
+                    let (cal, e) = own_prior_split(
+                        &models[i].1,
+                        &goniometer,
+                        &later,
+                        Some(a.search),
+                        PreFilterSearch::Off,
+                        BiasSearch::Off,
+                    )
+                    .expect("goniometer calibration");
                     let used = cal.own_prior.as_ref().expect("leaned");
                     let right = used
                         .sensors

@@ -148,12 +148,16 @@ pub(crate) fn paper_split(
 /// (docs/accuracy.md section 6, the rule unchanged: `OwnPrior`, the moved-
 /// module check, `model_search` `None` for the default with a prior), and
 /// its score on `test`'s trials 5–9. Its eq. (8) model is the one without
-/// the prior: the prior touches only the gain model.
+/// the prior: the prior touches only the gain model. `prefilter` and `bias`
+/// as for the sweep's other fits (a goniometer fit never cross-validates a
+/// filter; the defaults, `Off`, are the follow-up of section 12 exactly).
 pub fn own_prior_split(
     earlier: &Calibration,
     goniometer: &Session,
     test: &Session,
     model_search: Option<ModelSearch>,
+    prefilter: PreFilterSearch,
+    bias: BiasSearch,
 ) -> Result<(Calibration, Evaluation), CalibrationError> {
     let own = OwnPrior::from_calibration(earlier, goniometer.sensors())
         .map_err(|e| CalibrationError::OwnPrior(e.to_string()))?;
@@ -163,6 +167,8 @@ pub fn own_prior_split(
             method: Method::Goniometer,
             model_search,
             own_prior: Some(own),
+            prefilter,
+            bias,
             ..CalibrationOptions::default()
         },
     )?;
@@ -321,7 +327,15 @@ mod tests {
         };
         let (mocap, _) = split(Method::Mocap);
         let (plain, plain_test) = split(Method::Goniometer);
-        let (cal, test) = own_prior_split(&mocap, &sim.goniometer, &sim.mocap, None).unwrap();
+        let (cal, test) = own_prior_split(
+            &mocap,
+            &sim.goniometer,
+            &sim.mocap,
+            None,
+            PreFilterSearch::Off,
+            BiasSearch::Off,
+        )
+        .unwrap();
         let used = cal.own_prior.as_ref().expect("it leaned");
         assert!(used.sensors.iter().all(|s| s.leaned), "{used:?}");
         assert_eq!(cal.fusions.weighted, plain.fusions.weighted);

@@ -144,8 +144,17 @@ fn subject_runs(
     };
     let (mocap, earlier) = run(Method::Mocap)?;
     let (mut gonio, _) = run(Method::Goniometer)?;
-    let (_, follow_up) = own_prior_split(&earlier, &sim.goniometer, &sim.mocap, None)
-        .map_err(failed(Method::Goniometer))?;
+    // The same options as the first fits (a `--bias cv` sweep's follow-up
+    // corrects the offsets too).
+    let (_, follow_up) = own_prior_split(
+        &earlier,
+        &sim.goniometer,
+        &sim.mocap,
+        None,
+        opts.prefilter,
+        opts.bias,
+    )
+    .map_err(failed(Method::Goniometer))?;
     gonio.own_prior_rmse_deg = Some(mean_rmse(&follow_up, follow_up.default_fusion));
     Ok([mocap, gonio])
 }
@@ -278,6 +287,8 @@ pub fn summarise_sweep(runs: &[SweepRun]) -> Vec<VariantSummary> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::calibration::{CalibrationOptions, OwnPrior, calibrate, evaluate};
+    use crate::session::TrialSet;
 
     /// Two subjects of two variants: every run is scored, the summary has
     /// one row per variant and method, and its worst subject is one of the
@@ -321,5 +332,77 @@ mod tests {
                 assert!(own.contains(&f.worst.own_prior_rmse_deg.unwrap()));
             }
         }
+    }
+
+    /// The follow-up column fits with the sweep's own options: with `--bias
+    /// cv` it is the follow-up fit *with* the offsets (not the one without,
+    /// which the column used to be), and with the defaults it is the fit of
+    /// `CalibrationOptions::default()` leaning on the own calibration, bit
+    /// for bit (the column before the options were passed on).
+    #[test]
+    fn the_follow_up_column_fits_with_the_sweeps_options() {
+        let (variant, seed) = (TissueVariant::Hysteresis, 3);
+        let mut config = SimConfig {
+            seed,
+            ..SimConfig::default()
+        };
+        config.realism.variant = variant;
+        let sim = simulate(&config).unwrap();
+        let follow_up = |earlier: &_, bias| {
+            let (_, e) = own_prior_split(
+                earlier,
+                &sim.goniometer,
+                &sim.mocap,
+                None,
+                PreFilterSearch::Off,
+                bias,
+            )
+            .unwrap();
+            mean_rmse(&e, e.default_fusion)
+        };
+        let column = |bias| {
+            let opts = SweepOptions {
+                bias,
+                ..SweepOptions::default()
+            };
+            subject_runs(variant, 0, seed, &opts).unwrap()[1]
+                .own_prior_rmse_deg
+                .unwrap()
+        };
+        let earlier = |bias| {
+            paper_split(
+                &sim,
+                Method::Mocap,
+                Solver::Exact,
+                PreFilterSearch::Off,
+                None,
+                bias,
+            )
+            .unwrap()
+            .0
+        };
+
+        let cv = BiasSearch::CrossValidated;
+        let with = column(cv);
+        let earlier_cv = earlier(cv);
+        assert_eq!(with, follow_up(&earlier_cv, cv));
+        assert_ne!(with, follow_up(&earlier_cv, BiasSearch::Off));
+
+        let own = OwnPrior::from_calibration(&earlier(BiasSearch::Off), sim.goniometer.sensors())
+            .unwrap();
+        let before = calibrate(
+            &sim.goniometer,
+            &CalibrationOptions {
+                method: Method::Goniometer,
+                own_prior: Some(own),
+                ..CalibrationOptions::default()
+            },
+        )
+        .unwrap();
+        let e = evaluate(&before, &sim.mocap, Some(&TrialSet::parse("5-9").unwrap())).unwrap();
+        assert_eq!(
+            column(BiasSearch::Off).to_bits(),
+            mean_rmse(&e, e.default_fusion).to_bits()
+        );
     }
 }
