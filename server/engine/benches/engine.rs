@@ -8,7 +8,9 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use trunkcal_engine::calibration::{Calibration, CalibrationOptions, PreFilterSearch, calibrate};
+use trunkcal_engine::calibration::{
+    BiasSearch, Calibration, CalibrationOptions, PreFilterSearch, calibrate,
+};
 use trunkcal_engine::fit::{RotationSamples, Solver, fit_rotation};
 use trunkcal_engine::fusion::{ModelSearch, StreamState};
 use trunkcal_engine::inclination::Inclination;
@@ -112,6 +114,21 @@ fn bench_calibrate(c: &mut Criterion) {
     group.bench_function("mocap_exact_prefilter_cv", |b| {
         b.iter(|| calibrate(black_box(&session), &search).expect("calibrates"))
     });
+    // Issue 11, docs/accuracy.md §10 and §14: today's default with the
+    // accelerometer offsets, λ by the sensors' own CV (`cv`) or by the whole
+    // fusion fit of each λ (`joint`, five whole fits).
+    for (name, bias) in [
+        ("mocap_exact_cv_minimum_bias_cv", BiasSearch::CrossValidated),
+        ("mocap_exact_cv_minimum_bias_joint", BiasSearch::Joint),
+    ] {
+        let opts = CalibrationOptions {
+            bias,
+            ..CalibrationOptions::default()
+        };
+        group.bench_function(name, |b| {
+            b.iter(|| calibrate(black_box(&session), &opts).expect("calibrates"))
+        });
+    }
     group.finish();
 }
 
