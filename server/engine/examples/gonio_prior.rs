@@ -51,7 +51,8 @@
 
 use rayon::prelude::*;
 use trunkcal_engine::calibration::{
-    Calibration, CalibrationOptions, ConsistencyOptions, Method, calibrate, evaluate,
+    BiasSearch, Calibration, CalibrationOptions, ConsistencyOptions, Method, PreFilterSearch,
+    calibrate, evaluate,
 };
 use trunkcal_engine::fusion::{
     ConsistencyMean, ConsistencyRows, ConsistencyWeight, FusionKind, ModelSearch, PriorSource,
@@ -297,9 +298,15 @@ fn main() {
                 };
                 if a.own {
                     // The engine's follow-up fit, as `local replicate` runs it.
-                    let (cal, e) =
-                        own_prior_split(&models[i].1, &goniometer, &later, Some(a.search))
-                            .expect("goniometer calibration");
+                    let (cal, e) = own_prior_split(
+                        &models[i].1,
+                        &goniometer,
+                        &later,
+                        Some(a.search),
+                        PreFilterSearch::Off,
+                        BiasSearch::Off,
+                    )
+                    .expect("goniometer calibration");
                     let used = cal.own_prior.as_ref().expect("leaned");
                     let right = used
                         .sensors
