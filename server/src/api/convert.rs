@@ -526,5 +526,6 @@ pub(crate) fn job_pb(j: &JobRecord) -> pb::Job {
             .unwrap_or_default(),
         attempts: j.attempts as i32,
         wait_reason: String::new(),
+        cancel_requested: j.cancel_requested,
     }
 }

@@ -230,6 +230,7 @@ pub(crate) fn job(j: &pb::Job) -> Value {
         "create_time": time(j.create_time.as_ref()),
         "error": j.error,
         "calibration": j.calibration,
+        "cancel_requested": j.cancel_requested,
     })
 }
 

@@ -1264,10 +1264,13 @@ on_both_backends! {
         let running = store.enqueue_job(&r.id, "{}").await.unwrap();
         store.claim_next_job("w", LEASE).await.unwrap().unwrap();
         let queued = store.enqueue_job(&r.id, "{}").await.unwrap();
+        assert!(!store.get_job(&running.id).await.unwrap().cancel_requested);
+        assert!(!queued.cancel_requested);
 
         // Queued: cancelled at once, and never claimed.
         let c = store.cancel_job(&queued.id, "tester").await.unwrap();
         assert_eq!(c.state, JobState::Cancelled);
+        assert!(c.cancel_requested, "the flag stays on the finished job");
         assert!(c.finished_at.is_some());
         assert_eq!(store.claim_next_job("w2", LEASE).await.unwrap(), None);
 
@@ -1283,6 +1286,7 @@ on_both_backends! {
         assert!(ack.cancel_requested);
         let done = store.finish_cancelled(&running.id, "w").await.unwrap();
         assert_eq!(done.state, JobState::Cancelled);
+        assert!(done.cancel_requested);
 
         // Finished: unchanged.
         let before = store.get_job(&done.id).await.unwrap();
@@ -1292,6 +1296,20 @@ on_both_backends! {
         let after = store.cancel_job(&job.id, "tester").await.unwrap();
         assert_eq!(after, job);
         assert_eq!(after.state, JobState::Succeeded);
+        assert!(!after.cancel_requested, "a finished job is not flagged");
+
+        // Cancelled too late: the fit stores its version first and ends
+        // succeeded, still flagged, so a client can tell.
+        let late = store.enqueue_job(&r.id, "{}").await.unwrap();
+        store.claim_next_job("w", LEASE).await.unwrap().unwrap();
+        store.cancel_job(&late.id, "tester").await.unwrap();
+        store
+            .complete_job(&late.id, "w", new_calibration(&r.id, &late.id))
+            .await
+            .unwrap();
+        let late = store.get_job(&late.id).await.unwrap();
+        assert_eq!(late.state, JobState::Succeeded);
+        assert!(late.cancel_requested);
 
         assert!(matches!(
             store.cancel_job("nope", "tester").await,
@@ -1403,6 +1421,7 @@ on_both_backends! {
         // A cancel requested before the worker died is honoured, not retried.
         let c = store.get_job(&cancelled.id).await.unwrap();
         assert_eq!(c.state, JobState::Cancelled);
+        assert!(c.cancel_requested);
         assert!(c.finished_at.is_some());
     }
 }
@@ -1430,9 +1449,34 @@ on_both_backends! {
         store.cancel_job(&job.id, "tester").await.unwrap();
         let c = store.release_job(&job.id, "w2").await.unwrap();
         assert_eq!(c.state, JobState::Cancelled);
+        assert!(c.cancel_requested);
         assert!(c.finished_at.is_some());
         assert!(store.claim_next_job("w3", LEASE).await.unwrap().is_none());
     }
+}
+
+/// A cancel requested of a running job is on disk once acknowledged: a
+/// server that dies before its worker sees it cancels the job at its next
+/// start (flag still set), and does not run it again.
+#[tokio::test]
+async fn a_cancel_request_survives_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    let store = Store::open(&path).await.unwrap();
+    let r = recipient(&store, "A").await;
+    let job = store.enqueue_job(&r.id, "{}").await.unwrap();
+    store.claim_next_job("old", LEASE).await.unwrap().unwrap();
+    let flagged = store.cancel_job(&job.id, "tester").await.unwrap();
+    assert_eq!(flagged.state, JobState::Running);
+    assert!(flagged.cancel_requested);
+    store.close().await;
+
+    let store = Store::open(&path).await.unwrap();
+    assert_eq!(store.get_job(&job.id).await.unwrap(), flagged);
+    assert_eq!(store.requeue_running_jobs().await.unwrap(), 1);
+    let c = store.get_job(&job.id).await.unwrap();
+    assert_eq!((c.state, c.cancel_requested), (JobState::Cancelled, true));
+    assert!(store.claim_next_job("new", LEASE).await.unwrap().is_none());
 }
 
 /// A real SQLITE_BUSY (another connection holds the write lock, this one

@@ -353,17 +353,16 @@ async fn every_endpoint_answers_as_grpc_would_to_each_caller() {
         404,
         "NOT_FOUND",
     );
-    assert_eq!(
-        w.api(
+    let seen = w
+        .api(
             "GET",
             &format!("/api/v1/jobs/{job_id}"),
             Some(&w.north),
-            None
+            None,
         )
-        .await
-        .status,
-        200
-    );
+        .await;
+    assert_eq!(seen.status, 200, "{}", seen.text());
+    assert_eq!(seen.json()["cancel_requested"], false, "{}", seen.text());
 
     // Resolving the request: once only.
     let ok = w
