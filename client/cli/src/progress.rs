@@ -54,11 +54,11 @@ pub(crate) fn job_bar(multi: Option<&MultiProgress>, label: &str) -> ProgressBar
 /// Shows a job update on its bar.
 pub(crate) fn show_job(pb: &ProgressBar, j: &pb::Job) {
     pb.set_position((j.progress.clamp(0.0, 1.0) * 1000.0) as u64);
-    let state = job_state_name(j.state());
+    let state = crate::render::job_state_text(j);
     if !j.wait_reason.is_empty() {
         pb.set_message(format!("{state}, waiting: {}", j.wait_reason));
-    } else if j.stage.is_empty() || j.stage == state {
-        pb.set_message(state.to_string());
+    } else if j.stage.is_empty() || j.stage == job_state_name(j.state()) {
+        pb.set_message(state);
     } else {
         pb.set_message(format!("{state}: {}", j.stage));
     }

@@ -164,6 +164,7 @@ fn full_workflow_through_the_cli() {
     assert!(job.starts_with("jobs/"), "{job}");
     let j = srv.json(&["jobs", "show", &job]);
     assert_eq!(j["recipient"], r.as_str());
+    assert_eq!(j["cancel_requested"], false, "{j}");
     let jobs = srv.json(&["jobs", "list", "--recipient", &r]);
     assert_eq!(jobs.as_array().unwrap().len(), 3);
     // Cancelling a job returns it once it is done (unchanged when it
@@ -176,6 +177,11 @@ fn full_workflow_through_the_cli() {
         ["cancelled", "succeeded"].contains(&cancelled["state"].as_str().unwrap()),
         "{cancelled}"
     );
+    // Flagged unless it had finished before the cancel (then: unchanged).
+    assert_eq!(again["cancel_requested"], cancelled["cancel_requested"]);
+    if cancelled["state"] == "cancelled" {
+        assert_eq!(cancelled["cancel_requested"], true, "{cancelled}");
+    }
 
     // Activate, list, show, evaluate.
     assert!(

@@ -24,7 +24,8 @@ pub(crate) enum JobsCommand {
     Cancel {
         name: String,
         /// Return at once with the job as it is now (a running job is then
-        /// still `running`, its cancellation pending).
+        /// still `running`, shown as `running, cancelling`, and
+        /// `"cancel_requested": true` in --json).
         #[arg(long)]
         no_wait: bool,
     },

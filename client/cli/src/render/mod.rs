@@ -471,6 +471,29 @@ pub(crate) fn calibrations_table(cs: &[pb::Calibration]) -> String {
 // ---------------------------------------------------------------------------
 // Jobs
 
+/// What became of a cancel request, where the state alone does not say:
+/// `None` for a job nobody cancelled and for a cancelled one.
+fn cancel_note(j: &pb::Job) -> Option<&'static str> {
+    if !j.cancel_requested {
+        return None;
+    }
+    match j.state() {
+        pb::JobState::Cancelled => None,
+        pb::JobState::Succeeded => Some("cancel came too late: the version was stored first"),
+        pb::JobState::Failed => Some("cancel requested, but the job failed first"),
+        _ => Some("cancelling"),
+    }
+}
+
+/// The state, with a pending (or too late) cancellation after it.
+pub(crate) fn job_state_text(j: &pb::Job) -> String {
+    let state = job_state_name(j.state());
+    match cancel_note(j) {
+        Some(note) => format!("{state}, {note}"),
+        None => state.to_string(),
+    }
+}
+
 pub(crate) fn job_json(j: &pb::Job) -> Value {
     json!({
         "name": j.name,
@@ -486,6 +509,7 @@ pub(crate) fn job_json(j: &pb::Job) -> Value {
         "calibration": j.calibration,
         "attempts": j.attempts,
         "wait_reason": j.wait_reason,
+        "cancel_requested": j.cancel_requested,
     })
 }
 
@@ -496,7 +520,7 @@ pub(crate) fn job_text(j: &pb::Job) -> String {
     let _ = writeln!(
         out,
         "  state:     {} ({:.0}%{})",
-        job_state_name(j.state()),
+        job_state_text(j),
         100.0 * j.progress,
         if j.stage.is_empty() {
             String::new()
@@ -539,7 +563,7 @@ pub(crate) fn jobs_table(
                     .filter(|c| !c.is_empty())
                     .unwrap_or(&j.recipient)
                     .clone(),
-                job_state_name(j.state()).into(),
+                job_state_text(j),
                 format!("{:.0}%", 100.0 * j.progress),
                 j.stage.clone(),
                 if !j.error.is_empty() {
@@ -633,5 +657,44 @@ mod tests {
         );
         assert!(job_text(&j).contains(&format!("  waiting:   {reason}\n")));
         assert_eq!(job_json(&j)["wait_reason"], reason);
+    }
+
+    #[test]
+    fn a_cancel_request_shows_in_every_form_until_and_after_the_end() {
+        let job = |state: pb::JobState, cancel_requested| pb::Job {
+            name: "jobs/j1".into(),
+            state: state as i32,
+            cancel_requested,
+            ..Default::default()
+        };
+        let forms = |j: &pb::Job| {
+            let table = jobs_table(std::slice::from_ref(j), &Default::default());
+            (table, job_text(j), job_json(j))
+        };
+        let (table, text, json) = forms(&job(pb::JobState::Running, true));
+        assert!(table.contains("running, cancelling"), "{table}");
+        assert!(
+            text.contains("  state:     running, cancelling (0%)\n"),
+            "{text}"
+        );
+        assert_eq!(json["cancel_requested"], true);
+        let (table, text, _) = forms(&job(pb::JobState::Succeeded, true));
+        assert!(table.contains("succeeded, cancel came too late"), "{table}");
+        assert!(text.contains("succeeded, cancel came too late"), "{text}");
+        let (_, text, _) = forms(&job(pb::JobState::Failed, true));
+        assert!(text.contains("failed, cancel requested, but the job failed first"));
+        for j in [
+            job(pb::JobState::Cancelled, true),
+            job(pb::JobState::Running, false),
+        ] {
+            let (table, text, json) = forms(&j);
+            assert!(!table.contains(", cancel"), "{table}");
+            let state = job_state_name(j.state());
+            assert!(
+                text.contains(&format!("  state:     {state} (0%)\n")),
+                "{text}"
+            );
+            assert_eq!(json["cancel_requested"], j.cancel_requested);
+        }
     }
 }
