@@ -186,10 +186,14 @@ export async function recipientPage(app, id) {
       while (!job.done && Date.now() < until) {
         await new Promise((res) => setTimeout(res, 500));
         job = await api(`jobs/${encodeURIComponent(jobId)}`);
+        // Cancelled elsewhere (CLI or API): it stops at its next progress report.
+        if (job.cancel_requested && !job.done) say(result, "Re-weighting… cancel requested, stopping.", true);
       }
       if (!job.done) return say(result, "The re-weighting is still running; reload the page later.", true);
+      if (job.state === "JOB_STATE_CANCELLED") return say(result, "The re-weighting was cancelled; no version was made.", true);
       if (job.state !== "JOB_STATE_SUCCEEDED") return say(result, `Re-weighting failed: ${job.error}`, true);
-      await done(`Version ${job.calibration.split("/").pop()} made, not active: review it, then activate it.`);
+      const late = job.cancel_requested ? " (it was cancelled too late)" : "";
+      await done(`Version ${job.calibration.split("/").pop()} made${late}, not active: review it, then activate it.`);
     } catch (err) {
       say(result, `Refused: ${err.message}`, true);
     }
