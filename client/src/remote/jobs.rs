@@ -36,6 +36,9 @@ impl Client {
         .await
     }
 
+    /// Cancels a job: a queued one comes back cancelled; a running one comes
+    /// back still running with `cancel_requested` set, and stops at its
+    /// worker's next progress report ([`Client::watch_job`] follows it).
     pub async fn cancel_job(&self, name: &str) -> Result<pb::Job> {
         Ok(self
             .jobs
