@@ -271,6 +271,7 @@ async fn a_fit_killed_mid_way_is_finished_exactly_once_after_restart() {
         finished.attempts, 2,
         "claimed once before the kill, once after"
     );
+    assert!(!finished.cancel_requested, "a retry is not a cancel");
     let versions = CalibrationServiceClient::new(ch.clone())
         .list_calibrations(pb::ListCalibrationsRequest {
             parent: r.name.clone(),

@@ -1371,6 +1371,7 @@ on_both_backends! {
             .unwrap();
         assert_eq!(again.id, job.id);
         assert_eq!(again.attempts, 2);
+        assert!(!again.cancel_requested, "a retry is not a cancel");
         assert_eq!(again.started_at, first.started_at, "first start is kept");
         assert!(matches!(
             store
