@@ -145,14 +145,7 @@ fn too_little_tilt_fits_no_bias_and_no_bias_is_todays_calibration() {
     let cv = calibrate(&s, &opts(BiasSearch::CrossValidated)).unwrap();
     let choice = cv.bias.clone().unwrap();
     assert_eq!(choice.lambda, None);
-    assert!(
-        choice
-            .reason
-            .as_deref()
-            .unwrap()
-            .starts_with("sensor s1: rotation poorly determined"),
-        "{choice:?}"
-    );
+    assert_refused_for_a_poor_rotation(&choice);
     // Compared as JSON: a constant reference has a NaN correlation.
     let cv = serde_json::to_string(&Calibration { bias: None, ..cv }).unwrap();
     assert_eq!(cv, json);
@@ -225,6 +218,25 @@ fn a_joint_choice_finds_a_known_bias() {
 /// keeps no offset (λ = ∞, every finite λ scored), and the calibration is
 /// then the no-bias one byte for byte apart from its `bias` record; with too
 /// little tilt it fits none and says why, like `cv`.
+/// No offset, because sensor s1's rotation is poorly determined (said so).
+fn assert_refused_for_a_poor_rotation(choice: &BiasChoice) {
+    let reason = choice.reason.as_deref().unwrap_or_default();
+    assert!(
+        reason.starts_with("sensor s1: rotation poorly determined"),
+        "{choice:?}"
+    );
+}
+
+/// `with` is the calibration of `session` without offsets, byte for byte,
+/// apart from its `bias` record.
+fn assert_is_the_no_bias_fit_but_its_record(session: &Session, with: Calibration) {
+    let off = calibrate(session, &opts(BiasSearch::Off)).unwrap();
+    assert_eq!(
+        serde_json::to_string(&Calibration { bias: None, ..with }).unwrap(),
+        serde_json::to_string(&off).unwrap()
+    );
+}
+
 #[test]
 fn a_constant_angle_offset_goes_to_the_intercept_not_to_a_bias() {
     let s = swaying_as(0.0, 30.0, 25.0, &|k, p, r| {
@@ -239,35 +251,12 @@ fn a_constant_angle_offset_goes_to_the_intercept_not_to_a_bias() {
         "{choice:?}"
     );
     assert!(choice.cv.iter().all(|c| c.rmse_deg.is_some()), "{choice:?}");
-    let off = calibrate(&s, &opts(BiasSearch::Off)).unwrap();
-    assert_eq!(
-        serde_json::to_string(&Calibration {
-            bias: None,
-            ..joint
-        })
-        .unwrap(),
-        serde_json::to_string(&off).unwrap()
-    );
+    assert_is_the_no_bias_fit_but_its_record(&s, joint);
 
     let flat = swaying(6.0, 6.0, 0.0);
     let joint = calibrate(&flat, &opts(BiasSearch::Joint)).unwrap();
     let choice = joint.bias.clone().unwrap();
     assert_eq!((choice.lambda, choice.cv.len()), (None, 0));
-    assert!(
-        choice
-            .reason
-            .as_deref()
-            .unwrap()
-            .starts_with("sensor s1: rotation poorly determined"),
-        "{choice:?}"
-    );
-    let off = calibrate(&flat, &opts(BiasSearch::Off)).unwrap();
-    assert_eq!(
-        serde_json::to_string(&Calibration {
-            bias: None,
-            ..joint
-        })
-        .unwrap(),
-        serde_json::to_string(&off).unwrap()
-    );
+    assert_refused_for_a_poor_rotation(&choice);
+    assert_is_the_no_bias_fit_but_its_record(&flat, joint);
 }
